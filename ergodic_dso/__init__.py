@@ -13,6 +13,7 @@ from ergodic_dso.preferences import (
     gaussian_process_noise,
     straight_line_intent,
 )
+from ergodic_dso.problem import CouplingProblem, ProblemState
 from ergodic_dso.safety import (
     Walls,
     ball_volume,
@@ -22,10 +23,17 @@ from ergodic_dso.safety import (
     probability_to_overlap,
     wall_mass,
 )
+from ergodic_dso.solver import SOLVERS, SolveResult, shift_preference, solve
 
 __version__ = "0.1.0"
 
 __all__ = [
+    "CouplingProblem",
+    "ProblemState",
+    "SOLVERS",
+    "SolveResult",
+    "shift_preference",
+    "solve",
     "DIVERGENCES",
     "GaussianMixturePreference",
     "GaussianPreference",

@@ -98,8 +98,10 @@ def kl(
             )
         lw, lv = p.log_weights, q.log_weights
         w = lw.exp()
-        terms = torch.where(w > 0, w * (lw - lv), torch.zeros_like(w))
-        return terms.sum(-1)
+        # Mask the log-ratio, not the product: 0 * (-inf) in the unused branch of a where
+        # would still send NaN into the gradient.
+        ratio = torch.where(w > 0, lw - lv, torch.zeros_like(w))
+        return (w * ratio).sum(-1)
     if method == "plugin":
         if not parts:
             raise ValueError("kl method 'plugin' needs p to be a ParticlePreference")
@@ -169,7 +171,10 @@ def wasserstein2(p: Preference, q: Preference, n_samples: int = 256) -> Tensor:
         M = torch.cdist(xp[t], xq[t]) ** 2
         a = wp[t] / wp[t].sum()
         b = wq[t] / wq[t].sum()
-        out.append(ot.emd2(a, b, M))
+        # POT's default cap of 1e5 network-simplex iterations stops short of the optimum (with
+        # only a warning) from a few thousand points on; the cap only bounds the work.
+        n_iter = max(100_000, 10 * M.shape[0] * M.shape[1])
+        out.append(ot.emd2(a, b, M, numItermax=n_iter))
     return torch.stack(out)
 
 

@@ -91,10 +91,17 @@ def log_cross_kernel(a: Components, b: Components, extra_var: float | Tensor = 0
     if a.kind == "iso" and b.kind == "iso":
         var = a.cov[:, :, None] + b.cov[:, None, :] + extra  # (T, Ka', Kb')
         d = a.means.shape[-1]
+        # |m - n|^2 expanded, about a common centre: the shift leaves the differences (and the
+        # gradients) unchanged but keeps the expansion from cancelling catastrophically when
+        # the points sit far from the origin (float32 positions of metres, bandwidths of cm).
+        centre = 0.5 * (
+            a.means.detach().mean(1, keepdim=True) + b.means.detach().mean(1, keepdim=True)
+        )
+        am, bm = a.means - centre, b.means - centre
         sq = (
-            (a.means * a.means).sum(-1)[:, :, None]
-            + (b.means * b.means).sum(-1)[:, None, :]
-            - 2.0 * a.means @ b.means.transpose(-1, -2)
+            (am * am).sum(-1)[:, :, None]
+            + (bm * bm).sum(-1)[:, None, :]
+            - 2.0 * am @ bm.transpose(-1, -2)
         ).clamp_min(0.0)
         return -0.5 * (d * (math.log(2 * math.pi) + torch.log(var)) + sq / var)
     d = a.means.shape[-1]
@@ -234,7 +241,10 @@ class Preference(ABC):
         T, K, d = c.means.shape
         idx = torch.multinomial(c.log_weights.exp().cpu().float(), n, True, generator=generator)
         idx = idx.to(self.device)
-        z = torch.randn(T, n, d, generator=generator, dtype=self.dtype).to(self.device)
+        # Drawn in float64 and cast, so that one seed gives the same draws in every dtype
+        # (torch's float32 and float64 normal streams differ).
+        z = torch.randn(T, n, d, generator=generator, dtype=torch.float64)
+        z = z.to(dtype=self.dtype, device=self.device)
         m = torch.gather(c.means, 1, idx[..., None].expand(T, n, d))
         if c.kind == "iso":
             var = c.cov if c.cov.shape[1] == 1 else torch.gather(c.cov, 1, idx)
@@ -479,13 +489,15 @@ class ParticlePreference(Preference):
         dt: float = 0.2,
         kernel: str = "se",
     ) -> ParticlePreference:
-        """Trajectory samples of a Gaussian or Gaussian-mixture prior, uniform weights.
+        """Trajectory samples of a Gaussian or Gaussian-mixture prior.
 
-        Each particle picks one mixture component (by the weights of the first step) for its
-        whole trajectory and follows ``x_n^t = m_k^t + L_k^t z_n^t`` with ``L_k^t L_k^{tT} =
-        C_k^t`` and standard normal noise ``z_n`` correlated in time by a temporal kernel of
-        length scale ``lengthscale`` seconds (``None``: independent steps). Every step's
-        marginal is therefore exactly the prior's.
+        Each particle picks one mixture component for its whole trajectory and follows
+        ``x_n^t = m_k^t + L_k^t z_n^t`` with ``L_k^t L_k^{tT} = C_k^t`` and standard normal
+        noise ``z_n`` correlated in time by a temporal kernel of length scale ``lengthscale``
+        seconds (``None``: independent steps). Every step's marginal is therefore the
+        prior's. The weights are uniform when the prior's mixture weights are the same at
+        every step (always so for a Gaussian); otherwise components are drawn by the
+        time-averaged weights ``pi_bar_k`` and weighted by ``pi_k^t / pi_bar_k`` per step.
 
         Parameters
         ----------
@@ -505,8 +517,16 @@ class ParticlePreference(Preference):
         T, K, d = c.means.shape
         full = c.full_cov().expand(T, K, d, d)
         chol = torch.linalg.cholesky(full)
-        comp = torch.multinomial(c.log_weights[0].exp().cpu().float(), n, True, generator=generator)
+        # One component per trajectory. With the same mixture weights at every step they are
+        # drawn by those weights and the particles are uniformly weighted; with weights that
+        # change over time they are drawn by the time-averaged weights pi_bar and particle n
+        # (component k) carries the importance weight pi_k^t / pi_bar_k at step t, so that
+        # every step's weighted marginal is still the prior's.
+        constant = bool((c.log_weights == c.log_weights[:1]).all())
+        w_bar = c.log_weights[0].exp() if constant else c.log_weights.exp().mean(0)
+        comp = torch.multinomial(w_bar.detach().cpu().float(), n, True, generator=generator)
         comp = comp.to(prior.device)
+        lw = None if constant else (c.log_weights - torch.log(w_bar))[:, comp]
         z = gaussian_process_noise(T, n, d, dt, lengthscale, kernel, generator, prior.dtype)
         z = z.to(prior.device)
         m = c.means[:, comp]  # (T, n, d)
@@ -514,7 +534,7 @@ class ParticlePreference(Preference):
         x = m + (L @ z.unsqueeze(-1)).squeeze(-1)
         if isinstance(bandwidth, str) and bandwidth == "prior":
             bandwidth = PRIOR_BANDWIDTH_FRACTION * torch.sqrt(prior.flexibility() / d)
-        return cls(x, None, bandwidth)
+        return cls(x, lw, bandwidth, normalize=lw is not None)
 
     def components(self) -> Components:
         return Components(self._x, self._lw, (self._h**2).unsqueeze(-1), "iso")
@@ -617,7 +637,7 @@ class GaussianMixturePreference(Preference):
             lw = torch.full((T, K), -math.log(K), dtype=m.dtype, device=m.device)
         else:
             lw = as_float_tensor("log_weights", log_weights, dtype=m.dtype, device=m.device)
-            if lw.dim() == 1:
+            if lw.shape == (K,):
                 lw = lw.expand(T, K)
             if validate:
                 check_shape("log_weights", lw, (T, K), "(T, K) or (K,)")

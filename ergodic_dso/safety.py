@@ -255,7 +255,10 @@ def wall_mass(p: Preference, walls: Walls | Tensor, nodes: int = 24) -> Tensor:
     T, K, d = c.means.shape
     cov = c.cov.expand(T, K, d, d)
     offdiag = cov - torch.diag_embed(torch.diagonal(cov, dim1=-2, dim2=-1))
-    if not bool(offdiag.abs().gt(0).any()):
+    # The product-of-CDFs shortcut for diagonal covariances has no derivative in the
+    # off-diagonal entries (which is not zero), so it is taken only when no gradient is needed.
+    needs_grad = d > 1 and torch.is_grad_enabled() and cov.requires_grad
+    if not needs_grad and not bool(offdiag.abs().gt(0).any()):
         std = torch.diagonal(cov, dim1=-2, dim2=-1).sqrt()  # (T, K, d)
         m = c.means.unsqueeze(-2)
         a = (cells[:, 0] - m) / std.unsqueeze(-2)

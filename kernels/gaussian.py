@@ -82,7 +82,10 @@ def log_gaussian_gram(x: Tensor, y: Tensor, cov: Tensor, kind: str = "iso") -> T
         raise ValueError(f"x and y must have the same last dimension, got {x.shape} and {y.shape}")
     d = x.shape[-1]
     if kind == "iso":
-        # |x - y|^2 expanded; clamp guards the cancellation of the expansion.
+        # |x - y|^2 expanded about a common centre (which leaves the differences unchanged
+        # and avoids catastrophic cancellation far from the origin); clamp guards rounding.
+        centre = 0.5 * (x.detach().mean(-2, keepdim=True) + y.detach().mean(-2, keepdim=True))
+        x, y = x - centre, y - centre
         sq = (
             (x * x).sum(-1).unsqueeze(-1)
             + (y * y).sum(-1).unsqueeze(-2)
