@@ -68,6 +68,14 @@ class ProblemState:
     preferences: list[Preference]
 
 
+def _per_particle_wall_mass(p: ParticlePreference, walls: Walls) -> Tensor:
+    """Mass of each particle's kernel inside the walls, ``(T, N)``."""
+    from ergodic_dso.safety import _box_mass_iso
+
+    cells = walls.cells.to(dtype=p.dtype, device=p.device)
+    return _box_mass_iso(p.particles, p.bandwidth.unsqueeze(-1), cells)
+
+
 def _tril_raw_from_chol(chol: Tensor) -> Tensor:
     raw = torch.tril(chol, -1)
     return raw + torch.diag_embed(torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)))
@@ -117,6 +125,11 @@ class CouplingProblem:
         human).
     collision_width : float, optional
         Width of a Gaussian collision kernel (``None``: the Dirac delta).
+    trajectory_wall_std : float, optional
+        For agents optimised in ``"mean"`` mode (trajectory space), evaluate the wall
+        constraint on the trajectory itself, as the mass of ``N(mu^t, s^2 I)`` with this
+        ``s``, instead of on the fixed-spread preference (a trajectory planner checks its
+        path against the walls, not the spread it does not control).
     """
 
     priors: Sequence[Preference]
@@ -133,6 +146,7 @@ class CouplingProblem:
     optimize: Sequence[str] | None = None
     free: Sequence[bool] | None = None
     collision_width: float | None = None
+    trajectory_wall_std: float | None = None
     _cache: dict = field(default_factory=dict, init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -385,7 +399,27 @@ class CouplingProblem:
         """``P_i^t(W)`` for every agent, ``(A, T)`` (zeros without walls)."""
         if self.walls is None:
             return torch.zeros(self.A, self.T, dtype=self.dtype, device=self.device)
-        return torch.stack([wall_mass(p, self.walls) for p in prefs])
+        rows = []
+        for i, p in enumerate(prefs):
+            mode = self.modes[i]
+            if isinstance(p, ParticlePreference) and mode in ("weights", "fixed"):
+                # Fixed particles: the mass of each particle's kernel is computed once.
+                key = ("wall", i)
+                if key not in self._cache:
+                    self._cache[key] = _per_particle_wall_mass(p, self.walls).detach()
+                rows.append((p.weights * self._cache[key]).sum(-1))
+            elif (
+                self.trajectory_wall_std is not None
+                and isinstance(p, GaussianPreference)
+                and mode in ("mean", "fixed")
+            ):
+                eye = torch.eye(self.d, dtype=self.dtype, device=self.device)
+                cov = (self.trajectory_wall_std**2 * eye).expand(self.T, self.d, self.d)
+                point = GaussianPreference(p.mean(), cov, validate=False)
+                rows.append(wall_mass(point, self.walls))
+            else:
+                rows.append(wall_mass(p, self.walls))
+        return torch.stack(rows)
 
     def evaluate(self, variables: Sequence[Tensor]) -> ProblemState:
         """Objective and constraint functions ``g (C,)`` at ``variables``."""

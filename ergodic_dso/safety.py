@@ -14,6 +14,7 @@
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 
@@ -133,8 +134,8 @@ class Walls:
             c = 0.5 * (lo + hi)
             if np.any(np.all((bn[:, 0] <= c) & (c <= bn[:, 1]), axis=1)):
                 cells.append(np.stack([lo, hi]))
-        out = torch.as_tensor(np.stack(cells), dtype=b.dtype, device=b.device)
-        return out
+        cells = _merge_cells(cells)
+        return torch.as_tensor(np.stack(cells), dtype=b.dtype, device=b.device)
 
     @property
     def d(self) -> int:
@@ -146,10 +147,50 @@ class Walls:
         w.cells = self.cells.to(dtype=dtype, device=device)
         return w
 
+    def near(self, points: Tensor, margin: float) -> Walls | None:
+        """The cells within ``margin`` (Euclidean) of any of ``points (M, d)``; ``None`` if
+        no cell is that close. Far cells carry no mass for preferences near the points."""
+        pts = torch.as_tensor(points, dtype=self.cells.dtype, device=self.cells.device)
+        pts = pts.reshape(-1, self.d)
+        gap = (torch.clamp(self.cells[None, :, 0] - pts[:, None], min=0)
+               + torch.clamp(pts[:, None] - self.cells[None, :, 1], min=0))
+        keep = (gap.norm(dim=-1) <= margin).any(0)
+        if not bool(keep.any()):
+            return None
+        w = Walls.__new__(Walls)
+        w.boxes = self.cells[keep]
+        w.cells = self.cells[keep]
+        return w
+
     def contains(self, x: Tensor) -> Tensor:
         """Whether points ``x (..., d)`` lie in the union, ``(...)`` bool."""
         x = x.unsqueeze(-2)
         return ((x >= self.boxes[:, 0]) & (x <= self.boxes[:, 1])).all(-1).any(-1)
+
+
+def _merge_cells(cells: list[np.ndarray]) -> list[np.ndarray]:
+    """Greedily merge disjoint boxes that share a whole face (fewer cells, same union)."""
+    cells = [c.copy() for c in cells]
+    merged = True
+    while merged:
+        merged = False
+        for a in range(len(cells)):
+            for b in range(a + 1, len(cells)):
+                ca, cb = cells[a], cells[b]
+                same = np.isclose(ca, cb).all(0)  # axes on which both extents agree
+                if same.sum() != ca.shape[1] - 1:
+                    continue
+                k = int(np.flatnonzero(~same)[0])
+                if np.isclose(ca[1, k], cb[0, k]) or np.isclose(cb[1, k], ca[0, k]):
+                    lo = min(ca[0, k], cb[0, k])
+                    hi = max(ca[1, k], cb[1, k])
+                    ca[0, k], ca[1, k] = lo, hi
+                    del cells[b]
+                    merged = True
+                    break
+            if merged:
+                break
+    return cells
 
 
 def _ndtr_diff(a: Tensor, b: Tensor) -> Tensor:
@@ -170,7 +211,9 @@ def _box_mass_iso(means: Tensor, std: Tensor, cells: Tensor) -> Tensor:
     return _ndtr_diff(a, b).prod(-1).sum(-1)
 
 
+@functools.lru_cache(maxsize=32)
 def _legendre(n: int, dtype, device) -> tuple[Tensor, Tensor]:
+    """Gauss-Legendre nodes and weights on ``[0, 1]`` (cached)."""
     x, w = np.polynomial.legendre.leggauss(n)
     return (
         torch.as_tensor((x + 1) / 2, dtype=dtype, device=device),
@@ -205,26 +248,23 @@ def _box_mass_full(means: Tensor, chol: Tensor, cells: Tensor, nodes: int = 24) 
         sob = torch.quasirandom.SobolEngine(d - 1, scramble=True, seed=0)
         u = sob.draw(4096).to(dtype=dtype, device=device)
         qw = torch.full((4096,), 1 / 4096, dtype=dtype, device=device)
-    Q = u.shape[0]
     eps = torch.finfo(dtype).eps
-    total = torch.zeros(B, dtype=dtype, device=device)
     diag = torch.diagonal(chol, dim1=-2, dim2=-1)  # (B, d)
-    for r in range(cells.shape[0]):
-        lo = (cells[r, 0] - means)[:, None, :].expand(B, Q, d)
-        hi = (cells[r, 1] - means)[:, None, :].expand(B, Q, d)
-        prob = torch.ones(B, Q, dtype=dtype, device=device)
-        zs: list[Tensor] = []
-        for k in range(d):
-            shift = sum(chol[:, None, k, j] * zs[j] for j in range(k)) if k else 0.0
-            a = (lo[..., k] - shift) / diag[:, None, k]
-            b = (hi[..., k] - shift) / diag[:, None, k]
-            pa, mass = torch.special.ndtr(a), _ndtr_diff(a, b)
-            prob = prob * mass
-            if k < d - 1:
-                p = (pa + u[None, :, k] * mass).clamp(eps, 1 - eps)
-                zs.append(torch.special.ndtri(p))
-        total = total + (prob * qw).sum(-1)
-    return total
+    # Every cell at once: (R, B, Q) arrays; cells (R, 2, d) broadcast against the means.
+    lo = (cells[:, 0, None, :] - means[None]).unsqueeze(2)  # (R, B, 1, d)
+    hi = (cells[:, 1, None, :] - means[None]).unsqueeze(2)
+    prob = None
+    zs: list[Tensor] = []
+    for k in range(d):
+        shift = sum(chol[None, :, None, k, j] * zs[j] for j in range(k)) if k else 0.0
+        a = (lo[..., k] - shift) / diag[None, :, None, k]
+        b = (hi[..., k] - shift) / diag[None, :, None, k]
+        mass = _ndtr_diff(a, b)
+        prob = mass if prob is None else prob * mass
+        if k < d - 1:
+            p = (torch.special.ndtr(a) + u[None, None, :, k] * mass).clamp(eps, 1 - eps)
+            zs.append(torch.special.ndtri(p))
+    return (prob * qw).sum(-1).sum(0)
 
 
 def wall_mass(p: Preference, walls: Walls | Tensor, nodes: int = 24) -> Tensor:

@@ -176,8 +176,11 @@ def _solve_al(
     multipliers: Tensor | None = None,
     history_size: int = 20,
     progress: bool = False,
+    gtol: float | None = None,
 ) -> SolveResult:
     t0 = time.perf_counter()
+    if gtol is None:
+        gtol = 1e-9 if problem.dtype == torch.float64 else 1e-6
     warm_prefs = warm_start.preferences if isinstance(warm_start, SolveResult) else warm_start
     if multipliers is None and isinstance(warm_start, SolveResult):
         multipliers = warm_start.multipliers
@@ -223,7 +226,7 @@ def _solve_al(
             lr=1.0,
             max_iter=max_inner,
             history_size=history_size,
-            tolerance_grad=1e-9 if prob.dtype == torch.float64 else 1e-6,
+            tolerance_grad=gtol,
             tolerance_change=1e-12 if prob.dtype == torch.float64 else 1e-8,
             line_search_fn="strong_wolfe",
         )
@@ -428,7 +431,8 @@ def solve(problem: CouplingProblem, method: str = "al", **options) -> SolveResul
         ``"al"``: ``warm_start`` (a :class:`SolveResult` or preferences; multipliers are
         reused from a result), ``tol`` (relative violation, default ``1e-4``), ``ftol``,
         ``max_outer``, ``max_inner``, ``penalty``, ``penalty_growth``, ``max_penalty``,
-        ``multipliers``, ``history_size``, ``progress``. ``"ibr"``: ``warm_start``,
+        ``multipliers``, ``history_size``, ``progress``, ``gtol`` (the inner L-BFGS
+        gradient tolerance). ``"ibr"``: ``warm_start``,
         ``n_iters``, ``beta``.
 
     Returns

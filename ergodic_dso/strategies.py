@@ -1,0 +1,396 @@
+"""Planning strategies of the case study, each one ``plan(state) -> Plan`` call.
+
+=================  =========================================================================
+``ptp``            prediction then planning: the human is predicted as its prior (intent and
+                   the open-space spread, not reacting); the robot plans its trajectory
+                   (mean only) against it, the prior spreads acting as the safety zone
+``tsc``            trajectory space coupling: both trajectories optimised jointly, spreads
+                   fixed at the open-space prior (static flexibility)
+``dsc-gaussian``   distribution space coupling: both agents' Gaussian means and covariances
+``dsc-particle``   distribution space coupling on weighted particle sets (trajectory samples
+                   of the priors; mixtures allowed)
+``ibr``            iterative best response on the same particles, no constraint (baseline)
+=================  =========================================================================
+
+All five build a :class:`~ergodic_dso.CouplingProblem` and call
+:func:`~ergodic_dso.solve`; they differ only in what is optimised. Trajectory-space
+strategies check walls on the trajectory itself (``trajectory_wall_std``), distribution-space
+ones on the whole preference. The robot's command is the velocity that reaches the first
+step of its planned intent, limited to the speed limit.
+"""
+
+from __future__ import annotations
+
+import time
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+import torch
+
+from ergodic_dso.preferences import (
+    GaussianMixturePreference,
+    GaussianPreference,
+    ParticlePreference,
+    Preference,
+)
+from ergodic_dso.problem import CouplingProblem
+from ergodic_dso.records import Plan
+from ergodic_dso.safety import Walls
+from ergodic_dso.solver import SolveResult, shift_preference, solve
+
+__all__ = [
+    "STRATEGIES",
+    "PlannerConfig",
+    "PlanningState",
+    "Strategy",
+    "inflate_walls",
+    "make_strategy",
+    "straight_line_prior",
+]
+
+
+@dataclass
+class PlannerConfig:
+    """Settings shared by the strategies (every number a default, not a constant).
+
+    Attributes
+    ----------
+    horizon : int, steps planned ahead ``T``
+    dt : float, step length (s)
+    prior_std : float, open-space spread at the first step (m)
+    prior_diffusion : float, growth of the prior variance (m^2/s)
+    collision_probability : float, bound on ``pi rho^2 <P_r^t, P_h^t>`` per step
+    max_wall_mass : float, bound on ``P^t(W)`` per step (walls inflated by the radius)
+    divergence : {"kl", "ergodic", "wasserstein"}
+    n_particles : int, particles per agent for ``dsc-particle`` and ``ibr``
+    bandwidth : the particles' kernel width (``"prior"``: a tenth of the prior spread)
+    gp_lengthscale : float, temporal correlation of particle trajectories (s)
+    trajectory_wall_std : float, spread of the trajectory point in the wall check of
+        ``ptp``/``tsc`` (m)
+    wall_margin : float, wall cells farther than this from every prior mean are left out (m)
+    tol, ftol, gtol, max_outer, max_inner : solver settings (``tol`` is the relative violation allowed)
+    ibr_iters, ibr_beta : settings of ``ibr``
+    warm_start : bool, warm-start each call from the previous solution shifted by a step
+    seed : int, seed of the particle draws
+    dtype : torch dtype of the planning problem
+    """
+
+    horizon: int = 25
+    dt: float = 0.2
+    prior_std: float = 0.3
+    prior_diffusion: float = 0.02
+    collision_probability: float = 0.01
+    max_wall_mass: float = 0.01
+    divergence: str = "kl"
+    n_particles: int = 256
+    bandwidth: Any = "prior"
+    gp_lengthscale: float = 1.0
+    trajectory_wall_std: float = 0.05
+    wall_margin: float = 2.0
+    tol: float = 1e-2
+    ftol: float = 1e-4
+    gtol: float = 1e-5
+    max_outer: int = 8
+    max_inner: int = 30
+    ibr_iters: int = 20
+    ibr_beta: float = 1.0
+    warm_start: bool = True
+    seed: int = 0
+    dtype: torch.dtype = torch.float64
+
+    def __post_init__(self) -> None:
+        if self.horizon < 2:
+            raise ValueError(f"horizon must be at least 2, got {self.horizon}")
+        for name in ("dt", "prior_std", "trajectory_wall_std"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.prior_diffusion < 0:
+            raise ValueError(f"prior_diffusion must be non-negative, got {self.prior_diffusion}")
+        for name in ("collision_probability", "max_wall_mass"):
+            if not 0 < getattr(self, name) < 1:
+                raise ValueError(f"{name} must lie in (0, 1), got {getattr(self, name)}")
+        if self.n_particles < 2:
+            raise ValueError(f"n_particles must be at least 2, got {self.n_particles}")
+
+
+@dataclass
+class PlanningState:
+    """What the robot knows when it plans.
+
+    Attributes
+    ----------
+    t : float, time (s)
+    robot_pos, robot_vel, robot_goal : np.ndarray (2,)
+    robot_speed, robot_radius : float
+    humans_pos, humans_vel : np.ndarray (H, 2)
+    human_priors : list[Preference]
+        The robot's open-space prediction of each human over the horizon (Gaussian or
+        mixture), built by the caller from what it has observed.
+    humans_radius : np.ndarray (H,)
+    walls : np.ndarray (R, 2, 2) or None
+    speed_limit : float, the robot's maximum speed (m/s)
+    robot_prior : Preference, optional; default the straight line to the goal
+    """
+
+    t: float
+    robot_pos: np.ndarray
+    robot_vel: np.ndarray
+    robot_goal: np.ndarray
+    robot_speed: float
+    robot_radius: float
+    humans_pos: np.ndarray
+    humans_vel: np.ndarray
+    human_priors: list[Preference]
+    humans_radius: np.ndarray
+    walls: np.ndarray | None
+    speed_limit: float
+    robot_prior: Preference | None = None
+    extra: dict = field(default_factory=dict)
+
+
+def straight_line_prior(
+    pos: np.ndarray,
+    goal: np.ndarray,
+    speed: float,
+    config: PlannerConfig,
+    std: float | None = None,
+) -> GaussianPreference:
+    """The open-space prior of DESIGN.md: straight line to the goal at the preferred speed,
+    variance ``std^2 + diffusion (t + 1) dt`` per axis."""
+    return GaussianPreference.straight_line(
+        torch.as_tensor(pos, dtype=config.dtype),
+        torch.as_tensor(goal, dtype=config.dtype),
+        speed,
+        config.dt,
+        config.horizon,
+        std=config.prior_std if std is None else std,
+        diffusion=config.prior_diffusion,
+    )
+
+
+def inflate_walls(walls: np.ndarray | None, radius: float) -> Walls | None:
+    """Boxes grown by ``radius`` on every side (Minkowski sum with the agent's square hull,
+    a slight over-approximation of the disc), so that the agent's centre stays clear."""
+    if walls is None or len(walls) == 0:
+        return None
+    b = np.array(walls, dtype=np.float64)
+    b[:, 0] -= radius
+    b[:, 1] += radius
+    return Walls(torch.as_tensor(b))
+
+
+class Strategy(ABC):
+    """A planner: ``plan(state) -> Plan``; keeps its own warm start between calls."""
+
+    name: str = ""
+
+    def __init__(self, config: PlannerConfig | None = None, **overrides: Any) -> None:
+        self.config = replace(config or PlannerConfig(), **overrides)
+        self._last: SolveResult | None = None
+
+    def reset(self) -> None:
+        """Forget the warm start (a new episode)."""
+        self._last = None
+
+    def plan(self, state: PlanningState) -> Plan:
+        """Plan from ``state``; returns the robot's plan, the predicted humans, the command."""
+        cfg = self.config
+        t0 = time.perf_counter()
+        robot_prior = state.robot_prior or straight_line_prior(
+            state.robot_pos, state.robot_goal, state.robot_speed, cfg
+        )
+        priors = [robot_prior.to(dtype=cfg.dtype)] + [
+            p.to(dtype=cfg.dtype) for p in state.human_priors
+        ]
+        radii = [state.robot_radius] + [float(r) for r in state.humans_radius]
+        walls = inflate_walls(state.walls, max(radii))
+        if walls is not None:
+            # Only the wall cells near the priors matter (and cost time).
+            walls = walls.near(torch.cat([p.mean() for p in priors]), cfg.wall_margin)
+        problem = self.build_problem(priors, radii, walls)
+        warm = self._warm_start(problem)
+        result = self.solve(problem, warm)
+        self._last = result
+        robot = result.preferences[0]
+        command = self.command(robot, state)
+        diag = {
+            "status": result.status,
+            "objective": result.objective,
+            "max_violation": result.max_violation,
+            "iterations": result.iterations,
+            "inner_iterations": result.inner_iterations,
+            "evaluations": result.evaluations,
+            "seconds": time.perf_counter() - t0,
+            "solver_seconds": result.seconds,
+        }
+        return Plan(self.name, robot, result.preferences[1:], command, diag, result)
+
+    @abstractmethod
+    def build_problem(
+        self, priors: list[Preference], radii: list[float], walls: Walls | None
+    ) -> CouplingProblem:
+        """The coupling problem this strategy solves."""
+
+    def solve(self, problem: CouplingProblem, warm: list[Preference] | None) -> SolveResult:
+        cfg = self.config
+        multipliers = None
+        if warm is not None and self._last is not None:
+            multipliers = self._last.multipliers
+        return solve(
+            problem,
+            tol=cfg.tol,
+            max_outer=cfg.max_outer,
+            max_inner=cfg.max_inner,
+            warm_start=warm,
+            multipliers=multipliers,
+            ftol=cfg.ftol,
+            gtol=cfg.gtol,
+        )
+
+    def _warm_start(self, problem: CouplingProblem) -> list[Preference] | None:
+        if not self.config.warm_start or self._last is None:
+            return None
+        prev = self._last.preferences
+        if len(prev) != problem.A:
+            return None
+        return [shift_preference(p) if isinstance(p, GaussianPreference) else p for p in prev]
+
+    def command(self, robot: Preference, state: PlanningState) -> np.ndarray:
+        """Velocity to the first step of the planned intent, limited to the speed limit."""
+        target = robot.mean()[0].detach().cpu().double().numpy()
+        v = (target - np.asarray(state.robot_pos, dtype=np.float64)) / self.config.dt
+        speed = float(np.linalg.norm(v))
+        if speed > state.speed_limit:
+            v = v * (state.speed_limit / speed)
+        return v
+
+    def _common(self, radii: list[float], walls: Walls | None) -> dict[str, Any]:
+        cfg = self.config
+        return {
+            "collision_probability": cfg.collision_probability,
+            "radius": [r for r in radii],
+            "walls": walls,
+            "max_wall_mass": cfg.max_wall_mass,
+            "divergence": cfg.divergence,
+        }
+
+
+def _gaussian(p: Preference) -> GaussianPreference:
+    """Gaussian strategies approximate a mixture prior by its moment-matched Gaussian."""
+    if isinstance(p, GaussianMixturePreference):
+        return p.moment_matched()
+    if isinstance(p, GaussianPreference):
+        return p
+    return GaussianPreference(p.mean(), p.covariance())
+
+
+class PredictionThenPlanning(Strategy):
+    """``ptp``: the human fixed at its prior; the robot optimises its trajectory only."""
+
+    name = "ptp"
+
+    def build_problem(self, priors, radii, walls):
+        g = [_gaussian(p) for p in priors]
+        return CouplingProblem(
+            g,
+            optimize=["mean"] + ["fixed"] * (len(g) - 1),
+            trajectory_wall_std=self.config.trajectory_wall_std,
+            **self._common(radii, walls),
+        )
+
+
+class TrajectorySpaceCoupling(Strategy):
+    """``tsc``: all trajectories optimised jointly, spreads fixed at the priors."""
+
+    name = "tsc"
+
+    def build_problem(self, priors, radii, walls):
+        g = [_gaussian(p) for p in priors]
+        return CouplingProblem(
+            g,
+            optimize=["mean"] * len(g),
+            trajectory_wall_std=self.config.trajectory_wall_std,
+            **self._common(radii, walls),
+        )
+
+
+class GaussianDSC(Strategy):
+    """``dsc-gaussian``: means and covariances of every agent at every step."""
+
+    name = "dsc-gaussian"
+
+    def build_problem(self, priors, radii, walls):
+        g = [_gaussian(p) for p in priors]
+        return CouplingProblem(g, optimize=["mean+cov"] * len(g), **self._common(radii, walls))
+
+
+class ParticleDSC(Strategy):
+    """``dsc-particle``: log-weights of trajectory samples of every agent's prior.
+
+    The particles are redrawn from the new priors at every call with the same seed, so
+    particle ``n`` keeps its noise draw; the previous weights warm-start the next call.
+    """
+
+    name = "dsc-particle"
+
+    def _particles(self, priors: list[Preference]) -> list[ParticlePreference]:
+        cfg = self.config
+        out = []
+        for k, p in enumerate(priors):
+            if isinstance(p, ParticlePreference):
+                out.append(p)
+                continue
+            g = torch.Generator().manual_seed(cfg.seed * 1000 + k)
+            out.append(
+                ParticlePreference.from_preference(
+                    p,
+                    cfg.n_particles,
+                    g,
+                    bandwidth=cfg.bandwidth,
+                    lengthscale=cfg.gp_lengthscale,
+                    dt=cfg.dt,
+                )
+            )
+        return out
+
+    def build_problem(self, priors, radii, walls):
+        parts = self._particles(priors)
+        return CouplingProblem(
+            priors, init=parts, optimize=["weights"] * len(parts), **self._common(radii, walls)
+        )
+
+    def _warm_start(self, problem):
+        if not self.config.warm_start or self._last is None:
+            return None
+        return self._last.preferences
+
+
+class IterativeBestResponse(ParticleDSC):
+    """``ibr``: multiplicative weights on the same particles, no constraint."""
+
+    name = "ibr"
+
+    def solve(self, problem, warm):
+        cfg = self.config
+        return solve(problem, method="ibr", n_iters=cfg.ibr_iters, beta=cfg.ibr_beta)
+
+    def _warm_start(self, problem):
+        return None
+
+
+STRATEGIES: dict[str, type[Strategy]] = {
+    "ptp": PredictionThenPlanning,
+    "tsc": TrajectorySpaceCoupling,
+    "dsc-gaussian": GaussianDSC,
+    "dsc-particle": ParticleDSC,
+    "ibr": IterativeBestResponse,
+}
+
+
+def make_strategy(name: str, config: PlannerConfig | None = None, **overrides: Any) -> Strategy:
+    """A strategy by name (see :data:`STRATEGIES`)."""
+    if name not in STRATEGIES:
+        raise ValueError(f"strategy must be one of {sorted(STRATEGIES)}, got {name!r}")
+    return STRATEGIES[name](config, **overrides)
