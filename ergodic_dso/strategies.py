@@ -70,7 +70,7 @@ class PlannerConfig:
     trajectory_wall_std : float, spread of the trajectory point in the wall check of
         ``ptp``/``tsc`` (m)
     wall_margin : float, wall cells farther than this from every prior mean are left out (m)
-    tol, ftol, gtol, max_outer, max_inner : solver settings (``tol`` is the relative violation allowed)
+    tol, ftol, gtol, max_outer, max_inner : solver settings (``tol``: relative violation)
     ibr_iters, ibr_beta : settings of ``ibr``
     warm_start : bool, warm-start each call from the previous solution shifted by a step
     seed : int, seed of the particle draws
