@@ -30,7 +30,7 @@ Constraint functions, all dimensionless and ``<= 0`` when met:
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import torch
 from torch import Tensor
@@ -477,22 +477,9 @@ class CouplingProblem:
 
         Cached kernel matrices are kept when every particle agent keeps its particles.
         """
-        new = CouplingProblem(
-            self.priors,
-            init,
-            self.collision_probability,
-            self.radius,
-            self.max_overlap,
-            self.walls,
-            self.max_wall_mass,
-            self.divergence,
-            self.aggregate,
-            self.budget,
-            self.smoothness,
-            self.optimize,
-            self.free,
-            self.collision_width,
-        )
+        kwargs = {f.name: getattr(self, f.name) for f in fields(self) if f.init}
+        kwargs["init"] = init
+        new = CouplingProblem(**kwargs)
         same = all(
             not isinstance(a, ParticlePreference)
             or (isinstance(b, ParticlePreference) and a.particles is b.particles)

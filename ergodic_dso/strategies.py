@@ -70,6 +70,10 @@ class PlannerConfig:
     trajectory_wall_std : float, spread of the trajectory point in the wall check of
         ``ptp``/``tsc`` (m)
     wall_margin : float, wall cells farther than this from every prior mean are left out (m)
+    keep_right : float, lateral offset (m) to the right of each agent's motion applied to the
+        solver's starting point: head-on agents on one line sit at a saddle of the overlap
+        (zero gradient across the line), and this breaks the tie by the keep-right
+        convention; 0 disables it
     tol, ftol, gtol, max_outer, max_inner : solver settings (``tol``: relative violation)
     ibr_iters, ibr_beta : settings of ``ibr``
     warm_start : bool, warm-start each call from the previous solution shifted by a step
@@ -89,6 +93,7 @@ class PlannerConfig:
     gp_lengthscale: float = 1.0
     trajectory_wall_std: float = 0.05
     wall_margin: float = 2.0
+    keep_right: float = 0.01
     tol: float = 1e-2
     ftol: float = 1e-4
     gtol: float = 1e-5
@@ -211,6 +216,8 @@ class Strategy(ABC):
             walls = walls.near(torch.cat([p.mean() for p in priors]), cfg.wall_margin)
         problem = self.build_problem(priors, radii, walls)
         warm = self._warm_start(problem)
+        if cfg.keep_right > 0:
+            warm = _keep_right(warm if warm is not None else problem.init, cfg.keep_right)
         result = self.solve(problem, warm)
         self._last = result
         robot = result.preferences[0]
@@ -275,6 +282,23 @@ class Strategy(ABC):
             "max_wall_mass": cfg.max_wall_mass,
             "divergence": cfg.divergence,
         }
+
+
+def _keep_right(prefs: list[Preference], offset: float) -> list[Preference]:
+    """Shift each Gaussian's means by ``offset`` to the right of its direction of motion
+    (2-D only; other preferences unchanged)."""
+    out: list[Preference] = []
+    for p in prefs:
+        if isinstance(p, GaussianPreference) and p.d == 2 and p.T >= 2:
+            m = p.mean()
+            v = m[-1] - m[0]
+            n = torch.linalg.norm(v)
+            if float(n) > 1e-9:
+                right = torch.stack([v[1], -v[0]]) / n
+                p = GaussianPreference(m + offset * right, p.covariance(), validate=False,
+                                       _chol=p.cholesky)
+        out.append(p)
+    return out
 
 
 def _gaussian(p: Preference) -> GaussianPreference:
