@@ -432,7 +432,8 @@ def solve(problem: CouplingProblem, method: str = "al", **options) -> SolveResul
         reused from a result), ``tol`` (relative violation, default ``1e-4``), ``ftol``,
         ``max_outer``, ``max_inner``, ``penalty``, ``penalty_growth``, ``max_penalty``,
         ``multipliers``, ``history_size``, ``progress``, ``gtol`` (the inner L-BFGS
-        gradient tolerance). ``"ibr"``: ``warm_start``,
+        gradient tolerance). Every method: ``threads`` (intra-op CPU threads during the
+        solve, default 1; ``None`` leaves torch's setting). ``"ibr"``: ``warm_start``,
         ``n_iters``, ``beta``.
 
     Returns
@@ -451,6 +452,13 @@ def solve(problem: CouplingProblem, method: str = "al", **options) -> SolveResul
     # Weights that drift below exp(-708) become subnormal floats, whose arithmetic is
     # 10-20x slower on x86; flush them to zero during the solve (restored afterwards).
     flushed = torch.set_flush_denormal(True)
+    # Planning problems are many small tensor operations: extra intra-op threads only add
+    # synchronisation (a small batched Cholesky is ~1000x slower with 2 threads on a busy
+    # machine), so the solve runs single-threaded on the CPU unless told otherwise.
+    threads = options.pop("threads", 1)
+    saved = torch.get_num_threads()
+    if threads is not None and problem.device.type == "cpu":
+        torch.set_num_threads(int(threads))
     try:
         return SOLVERS[method](problem, **options)
     except TypeError as exc:
@@ -458,5 +466,6 @@ def solve(problem: CouplingProblem, method: str = "al", **options) -> SolveResul
             raise ValueError(f"solve(method={method!r}): {exc}") from exc
         raise
     finally:
+        torch.set_num_threads(saved)
         if flushed:
             torch.set_flush_denormal(False)
