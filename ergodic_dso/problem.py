@@ -130,6 +130,9 @@ class CouplingProblem:
         constraint on the trajectory itself, as the mass of ``N(mu^t, s^2 I)`` with this
         ``s``, instead of on the fixed-spread preference (a trajectory planner checks its
         path against the walls, not the spread it does not control).
+    pairs : sequence of (i, j), optional
+        The agent pairs that carry a collision constraint (default: every pair). Agents in
+        independent scenes solved as one problem have no pair across scenes.
     """
 
     priors: Sequence[Preference]
@@ -147,6 +150,7 @@ class CouplingProblem:
     free: Sequence[bool] | None = None
     collision_width: float | None = None
     trajectory_wall_std: float | None = None
+    pairs: Sequence[tuple[int, int]] | None = None
     _cache: dict = field(default_factory=dict, init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -208,7 +212,17 @@ class CouplingProblem:
         if r.shape != (A,) or bool((r <= 0).any()):
             raise ValueError(f"radius must be positive, one value or one per agent ({A}), got {r}")
         self.radii = r
-        self.pairs = [(i, j) for i in range(A) for j in range(i + 1, A)]
+        if self.pairs is None:
+            self.pairs = [(i, j) for i in range(A) for j in range(i + 1, A)]
+        else:
+            pairs = []
+            for pair in self.pairs:
+                i, j = (int(k) for k in pair)
+                if not (0 <= i < A and 0 <= j < A and i != j):
+                    raise ValueError(f"pairs must hold distinct agent indices in [0, {A}), "
+                                     f"got {pair}")
+                pairs.append((min(i, j), max(i, j)))
+            self.pairs = sorted(set(pairs))
         self._log_bounds = self._pair_log_bounds()
         if self.walls is not None and not isinstance(self.walls, Walls):
             self.walls = Walls(self.walls)
