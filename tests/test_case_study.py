@@ -1,0 +1,152 @@
+"""Strategies, the closed loop and the case-study command on small settings."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from ergodic_dso.case_study import SUMMARY_KEYS, _state, initial_plans
+from ergodic_dso.cli import main
+from ergodic_dso.records import Episode
+from ergodic_dso.scenes import bottleneck
+from ergodic_dso.simulation import SimulationConfig, simulate
+from ergodic_dso.strategies import STRATEGIES, PlannerConfig, make_strategy, straight_line_prior
+
+CONSTRAINED = ("ptp", "tsc", "dsc-gaussian", "dsc-particle")
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return bottleneck(horizon=10)
+
+
+@pytest.fixture(scope="module")
+def planner():
+    return PlannerConfig(horizon=10, n_particles=48, tol=1e-2)
+
+
+@pytest.fixture(scope="module")
+def plans(scene, planner):
+    # Start 3 m from the door, so the two agents meet at it inside the 2 s horizon.
+    s = scene.with_(starts=torch.tensor([[-1.2, 0.0], [1.4, 0.0]], dtype=torch.float64))
+    return s, initial_plans(s, list(STRATEGIES), planner)
+
+
+@pytest.mark.parametrize("name", CONSTRAINED)
+def test_strategy_keeps_its_constraints(plans, name, planner):
+    _, got = plans
+    plan = got[name]
+    # Every plan meets its constraints to the planner's tolerance. The Gaussian and
+    # trajectory strategies also meet the objective's stopping rule; the particle solver's
+    # objective is still creeping down after the closed loop's 8 outer iterations.
+    assert plan.diagnostics["max_violation"] <= planner.tol
+    expected = ("converged", "max_iterations") if name == "dsc-particle" else ("converged",)
+    assert plan.diagnostics["status"] in expected
+    assert plan.robot.mean().shape == (planner.horizon, 2)
+    assert len(plan.humans) == 1 and plan.humans[0].T == planner.horizon
+    assert np.linalg.norm(plan.command) <= 1.5 * 1.0 + 1e-9  # speed limit of the robot
+
+
+def test_strategies_differ_in_what_they_optimise(plans):
+    _, got = plans
+    # ptp keeps the human at its prior; tsc keeps both spreads; dsc changes spreads.
+    ptp, tsc, dsc = got["ptp"], got["tsc"], got["dsc-gaussian"]
+    prior_h = ptp.humans[0]
+    assert torch.allclose(ptp.humans[0].mean(), prior_h.mean())
+    assert torch.allclose(tsc.humans[0].covariance(), prior_h.covariance())
+    assert not torch.allclose(dsc.humans[0].covariance(), prior_h.covariance(), atol=1e-4)
+    # the constraints are active at the door: the robot's plan is not its prior
+    s, _ = plans
+    prior_r = straight_line_prior(
+        s.starts[0].numpy(), s.goals[0].numpy(), 1.0, PlannerConfig(horizon=10)
+    )
+    assert (dsc.robot.mean() - prior_r.mean()).norm(dim=-1).max() > 0.05
+    assert (dsc.robot.flexibility() - prior_r.flexibility()).abs().max() > 0.01
+
+
+def test_ibr_runs_unconstrained(plans):
+    _, got = plans
+    assert got["ibr"].diagnostics["status"] == "unconstrained"
+    assert np.isfinite(got["ibr"].command).all()
+
+
+def test_unknown_strategy(planner):
+    with pytest.raises(ValueError, match="strategy must be one of"):
+        make_strategy("nope", planner)
+
+
+def test_planner_config_validation():
+    with pytest.raises(ValueError, match="collision_probability"):
+        PlannerConfig(collision_probability=1.5)
+    with pytest.raises(ValueError, match="horizon"):
+        PlannerConfig(horizon=1)
+
+
+@pytest.fixture(scope="module")
+def episode(scene, planner) -> Episode:
+    s = scene.with_(starts=torch.tensor([[-1.5, 0.0], [1.5, 0.0]], dtype=torch.float64))
+    return simulate(s, "dsc-gaussian", "constant-velocity", SimulationConfig(max_time=1.0), planner)
+
+
+def test_simulation_records_are_complete(episode, planner):
+    K = len(episode.times)
+    assert K == 6  # 1.0 s at dt 0.2, plus the start
+    np.testing.assert_allclose(np.diff(episode.times), planner.dt)
+    assert episode.robot_path.shape == (K, 2)
+    assert episode.human_paths.shape == (1, K, 2)
+    assert len(episode.plans) == K - 1
+    for k, plan in enumerate(episode.plans):
+        # the robot executed the plan's command for one step
+        np.testing.assert_allclose(
+            episode.robot_path[k + 1], episode.robot_path[k] + plan.command * planner.dt
+        )
+        assert {"status", "seconds", "max_violation"} <= set(plan.diagnostics)
+    for key in SUMMARY_KEYS:
+        assert key in episode.metrics
+
+
+def test_constant_velocity_human_walks_straight(episode):
+    # standing start: walks to its goal at the preferred speed 1.2 m/s along -x
+    steps = np.diff(episode.human_paths[0], axis=0)
+    np.testing.assert_allclose(steps, np.tile([-1.2 * 0.2, 0.0], (len(steps), 1)), atol=1e-12)
+
+
+def test_initial_state_matches_scene(scene, planner):
+    st = _state(scene, planner)
+    np.testing.assert_allclose(st.robot_pos, [-5.0, 0.0])
+    np.testing.assert_allclose(st.humans_pos, [[5.0, 0.0]])
+    assert st.human_priors[0].T == planner.horizon
+
+
+def test_case_study_command_end_to_end(tmp_path):
+    out = tmp_path / "cs"
+    rc = main(
+        [
+            "case-study",
+            "--out",
+            str(out),
+            "--max-time",
+            "0.4",
+            "--horizon",
+            "6",
+            "--n-particles",
+            "32",
+            "--no-animation",
+            "--no-progress",
+        ]
+    )
+    assert rc == 0
+    summary = json.loads((out / "summary.json").read_text())
+    for name in CONSTRAINED:
+        assert name in summary
+        for key in SUMMARY_KEYS:
+            assert key in summary[name], (name, key)
+    for fig in ("fig1_preferences.png", "fig2_strategies.png", "fig3_evolution.png", "metrics.png"):
+        assert (out / fig).stat().st_size > 0
+    assert (out / "episodes" / "dsc-gaussian__cooperative.npz").exists()
+    # strict JSON: no NaN or Infinity tokens
+    text = (out / "summary.json").read_text()
+    assert "NaN" not in text and "Infinity" not in text
