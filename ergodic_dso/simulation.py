@@ -26,6 +26,7 @@ from ergodic_dso.strategies import (
     Strategy,
     inflate_walls,
     make_strategy,
+    nudge_right,
     straight_line_prior,
 )
 
@@ -102,6 +103,8 @@ class Cooperative(HumanModel):
             divergence=cfg.divergence,
         )
         warm = None if self._last is None else [shift_preference(p) for p in self._last.preferences]
+        if cfg.keep_right > 0:  # people keep right too (the same tie-break as the robot's)
+            warm = nudge_right(warm if warm is not None else problem.init, cfg.keep_right)
         res = solve(
             problem,
             tol=cfg.tol,

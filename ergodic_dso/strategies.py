@@ -46,6 +46,7 @@ __all__ = [
     "PlanningState",
     "Strategy",
     "inflate_walls",
+    "nudge_right",
     "make_strategy",
     "straight_line_prior",
 ]
@@ -63,6 +64,13 @@ class PlannerConfig:
     prior_diffusion : float, growth of the prior variance (m^2/s)
     collision_probability : float, bound on ``pi rho^2 <P_r^t, P_h^t>`` per step
     max_wall_mass : float, bound on ``P^t(W)`` per step (walls inflated by the radius)
+    collision_width : ``"disc"``, a float or None
+        Width of the Gaussian collision kernel. ``None`` is the paper's Dirac delta, whose
+        probability ``pi rho^2 <P_r, P_h>`` undercounts collisions once the spreads shrink
+        below the bodies' size (it measures coincidence, not contact). ``"disc"`` (default)
+        uses ``rho / 2``, the Gaussian with the second moment of the contact disc of radius
+        ``rho = r_i + r_j``, so that ``pi rho^2 N(mu_i - mu_j; 0, S_i + S_j + rho^2/4 I)``
+        approximates the contact probability at every spread
     divergence : {"kl", "ergodic", "wasserstein"}
     n_particles : int, particles per agent for ``dsc-particle`` and ``ibr``
     bandwidth : the particles' kernel width (``"prior"``: a tenth of the prior spread)
@@ -87,6 +95,7 @@ class PlannerConfig:
     prior_diffusion: float = 0.02
     collision_probability: float = 0.01
     max_wall_mass: float = 0.01
+    collision_width: Any = "disc"
     divergence: str = "kl"
     n_particles: int = 256
     bandwidth: Any = "prior"
@@ -217,7 +226,7 @@ class Strategy(ABC):
         problem = self.build_problem(priors, radii, walls)
         warm = self._warm_start(problem)
         if cfg.keep_right > 0:
-            warm = _keep_right(warm if warm is not None else problem.init, cfg.keep_right)
+            warm = nudge_right(warm if warm is not None else problem.init, cfg.keep_right)
         result = self.solve(problem, warm)
         self._last = result
         robot = result.preferences[0]
@@ -281,10 +290,21 @@ class Strategy(ABC):
             "walls": walls,
             "max_wall_mass": cfg.max_wall_mass,
             "divergence": cfg.divergence,
+            "collision_width": _collision_width(cfg.collision_width, radii),
         }
 
 
-def _keep_right(prefs: list[Preference], offset: float) -> list[Preference]:
+def _collision_width(width: Any, radii: list[float]) -> float | None:
+    """The collision kernel width: ``"disc"`` -> ``rho / 2`` for the largest pair radius."""
+    if width is None or width == 0:
+        return None
+    if width == "disc":
+        r = sorted(radii)[-2:]
+        return 0.5 * (r[0] + r[-1])
+    return float(width)
+
+
+def nudge_right(prefs: list[Preference], offset: float) -> list[Preference]:
     """Shift each Gaussian's means by ``offset`` to the right of its direction of motion
     (2-D only; other preferences unchanged)."""
     out: list[Preference] = []
