@@ -285,11 +285,18 @@ def simulate(
         robot_path=np.array(rpath),
         human_paths=np.stack(hpath, 1) if H else np.zeros((0, 0, 2)),
         plans=plans,
-        human_flex=np.stack(hflex, 1) if H and hflex else None,
+        human_flex=_flex_record(hflex, H),
         status=status,
     )
     ep.metrics = episode_summary(ep, config)
     return ep
+
+
+def _flex_record(hflex: list[np.ndarray], H: int) -> np.ndarray | None:
+    """Realised human flexibility ``(H, K)``: one entry per plan, NaN at the final state."""
+    if not H or not hflex:
+        return None
+    return np.concatenate([np.stack(hflex, 1), np.full((H, 1), np.nan)], 1)
 
 
 def episode_summary(ep: Episode, config: SimulationConfig | None = None) -> dict[str, float]:
