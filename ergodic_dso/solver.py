@@ -307,7 +307,10 @@ def _progress(enabled: bool, total: int):
 def _result(prob, state, lam, mu, history, outer, inner, n_eval, t0, status, message):
     prefs = [p.detach() for p in state.preferences]
     viol = prob.violation_report(prefs)
-    maxv = max((float(v.max()) for v in viol.values() if v.numel()), default=0.0)
+    # With the aggregated constraint the per-step overlaps and wall masses may exceed their
+    # own bounds (only their weighted sum is constrained): report the constraint solved.
+    fams = [viol["aggregate"]] if "aggregate" in viol else list(viol.values())
+    maxv = max((float(v.max()) for v in fams if v.numel()), default=0.0)
     return SolveResult(
         preferences=prefs,
         objective=float(state.objective),
