@@ -1,0 +1,798 @@
+"""Planning-call benchmark: our solvers against DistNav on the same trajectory samples.
+
+Run from the repository root::
+
+    python benchmarks/bench_planning.py                      # full run (tens of minutes)
+    python benchmarks/bench_planning.py --quick              # 1 size, 2 repeats (CI smoke)
+    python benchmarks/bench_planning.py --batched --json out.json
+
+For each size ``(A, N, T)`` it draws ``make_test_particles(A, N, T, seed)`` (agents on a
+circle walking to antipodal points, see ``distnav_adapter``) and times one planning call,
+the median of ``--repeats`` calls after one warm-up call, each call on a fresh problem
+(kernels cached inside a call count, none carry over between calls), of
+
+* ``dsc-particle``: ``solve(method="al")``, particles fixed at the samples, per-step
+  log-weights optimised, KL to the uniform prior weights, per-step overlap constraints;
+* ``dsc-gaussian``: Gaussian priors moment-matched to the particles' kernel density
+  surrogates, means and covariances optimised, the same bound;
+* ``ibr``: ``solve(method="ibr")`` with as many sweeps as DistNav's call;
+* ``distnav``: ``distnav.prepare() + optimize()`` (``--iters`` sweeps), timed in a separate
+  process that never imports torch (torch's and numba's OpenMP runtimes oversubscribe the
+  cores; see ``NOTES_distnav.md``).
+
+The "equivalent collision function" is printed in the header. It then fits how the time of
+``dsc-particle`` and ``dsc-gaussian`` grows with ``N``, ``A`` and ``T`` (log-log least
+squares), measures peak memory (the peak RSS of one solve above the RSS before it, in a
+fresh process: ``VmHWM`` reset through ``/proc/self/clear_refs``),
+times ``dsc-gaussian`` with 2 agents and ``T = 25`` under the closed-loop settings of
+``PlannerConfig`` (cold, warm-started from its own solution, and receding horizon), and
+with ``--batched`` times ``solve_batch`` against one-by-one solves.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+
+import distnav_adapter as da  # noqa: E402  (numpy only at import; numba/distnav lazily)
+
+SIZES = [(2, 256, 20), (4, 256, 20), (8, 196, 25)]
+SCALING = {
+    "N": [(2, n, 20) for n in (64, 128, 256, 512)],
+    "A": [(a, 128, 20) for a in (2, 4, 8)],
+    "T": [(2, 128, t) for t in (10, 20, 40)],
+}
+# The closed-loop solver settings (PlannerConfig defaults), used for every planning call.
+CLOSED_LOOP = {"tol": 1e-2, "ftol": 1e-4, "gtol": 1e-5, "max_outer": 8, "max_inner": 30}
+
+
+# ------------------------------------------------------------------------------ set-up
+
+
+def _torch():
+    import torch
+
+    return torch
+
+
+def machine_info(threads: int | None = None) -> dict:
+    """CPU model, core count, library versions and thread settings."""
+    model = platform.processor() or "unknown"
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    model = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    info = {
+        "cpu": model,
+        "cores": os.cpu_count(),
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "load_average": os.getloadavg() if hasattr(os, "getloadavg") else None,
+    }
+    if "torch" in sys.modules or threads is not None:
+        torch = _torch()
+        info["torch"] = torch.__version__
+        info["torch_threads_solve"] = threads
+        info["torch_threads_default"] = torch.get_num_threads()
+        if torch.cuda.is_available():
+            info["gpu"] = torch.cuda.get_device_name(0)
+    return info
+
+
+def particle_priors(particles: np.ndarray, bandwidth: float, dtype=None, device="cpu"):
+    """One ``ParticlePreference`` per agent from ``(A, N, T, 2)`` samples, uniform weights."""
+    torch = _torch()
+    import ergodic_dso as eds
+
+    x = torch.as_tensor(particles, dtype=dtype or torch.float64, device=device)
+    x = x.permute(0, 2, 1, 3).contiguous()  # (A, T, N, 2)
+    return [eds.ParticlePreference(x[a], None, bandwidth) for a in range(x.shape[0])]
+
+
+def gaussian_priors(parts):
+    """Gaussians with each particle surrogate's per-step mean and covariance
+    (sample covariance + ``h^2 I``)."""
+    import ergodic_dso as eds
+
+    return [eds.GaussianPreference(p.mean(), p.covariance()) for p in parts]
+
+
+def prior_max_overlap(priors) -> float:
+    """``max_{t, i<j} <P_i^t, P_j^t>`` of the priors (density units)."""
+    import ergodic_dso as eds
+
+    A = len(priors)
+    return max(
+        float(eds.overlap(priors[i], priors[j]).max()) for i in range(A) for j in range(i + 1, A)
+    )
+
+
+def _sync(device: str) -> None:
+    if device == "cuda":
+        _torch().cuda.synchronize()
+
+
+def time_calls(build, run, repeats: int, device: str = "cpu"):
+    """Median wall time (s) of ``run(build())`` over ``repeats`` calls after one warm-up;
+    returns (median, min, list of seconds, last result)."""
+    run(build())
+    _sync(device)
+    ts, res = [], None
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        res = run(build())
+        _sync(device)
+        ts.append(time.perf_counter() - t0)
+    return statistics.median(ts), min(ts), ts, res
+
+
+# -------------------------------------------------------------------- DistNav (no torch)
+
+
+def _distnav_worker(args) -> None:
+    """Time DistNav in this process (torch is never imported here); write JSON."""
+    import numba
+
+    out = {
+        "numba": numba.__version__,
+        "threads": numba.config.NUMBA_NUM_THREADS,
+        "layer": numba.config.THREADING_LAYER,
+        "warm_up_s": da.warm_up(args.width),
+        "sizes": {},
+    }
+    for A, N, T in _parse_sizes(args.sizes):
+        p = da.make_test_particles(A, N, T, args.seed)
+        ts, prep, opt, w = [], [], [], None
+        for _ in range(args.repeats + 1):  # the first call is the warm-up, dropped
+            w, s, info = da.run_distnav(p, args.width, args.iters, return_info=True)
+            ts.append(s)
+            prep.append(info["prepare_s"])
+            opt.append(info["optimize_s"])
+        table = da.collision_table(p, args.width)
+        out["sizes"][f"{A},{N},{T}"] = {
+            "seconds": ts[1:],
+            "prepare_s": statistics.median(prep[1:]),
+            "optimize_s": statistics.median(opt[1:]),
+            "weights": w.tolist(),
+            "E_uniform": da.expected_collision(table),
+            "E_distnav": da.expected_collision(table, w),
+        }
+    with open(args.distnav_worker, "w") as f:
+        json.dump(out, f)
+
+
+def run_distnav_subprocess(args, sizes) -> dict | None:
+    try:
+        import distnav  # noqa: F401
+        import numba  # noqa: F401
+    except ImportError as exc:
+        print(f"DistNav not available ({exc}); skipped")
+        return None
+    with tempfile.TemporaryDirectory() as tmp:
+        path = os.path.join(tmp, "distnav.json")
+        cmd = [sys.executable, os.path.abspath(__file__), "--distnav-worker", path]
+        cmd += ["--sizes", *[f"{a},{n},{t}" for a, n, t in sizes]]
+        cmd += ["--repeats", str(args.repeats), "--width", str(args.width)]
+        cmd += ["--iters", str(args.iters), "--seed", str(args.seed)]
+        threads = args.threads if args.distnav_threads is None else args.distnav_threads
+        env = dict(os.environ, NUMBA_NUM_THREADS=str(threads))
+        subprocess.run(cmd, check=True, env=env)
+        with open(path) as f:
+            return json.load(f)
+
+
+# -------------------------------------------------------------------------- our solvers
+
+
+def build_particle_problem(parts, bound):
+    import ergodic_dso as eds
+
+    return eds.CouplingProblem(parts, optimize=["weights"] * len(parts), max_overlap=bound)
+
+
+def build_gaussian_problem(gauss, bound):
+    import ergodic_dso as eds
+
+    return eds.CouplingProblem(gauss, optimize=["mean+cov"] * len(gauss), max_overlap=bound)
+
+
+def evaluate_trajectory_weights(parts, bound, weights: np.ndarray) -> dict:
+    """DistNav's per-trajectory weights ``(A, N)`` put into our per-step problem (the same
+    weights at every step): their max relative violation of our bound and their KL."""
+    torch = _torch()
+
+    prob = build_particle_problem(parts, bound)
+    prefs = []
+    for a, p in enumerate(parts):
+        lw = torch.log(torch.as_tensor(weights[a], dtype=p.dtype, device=p.device))
+        prefs.append(p.with_weights(lw.expand(p.T, -1).clamp_min(-1e30)))
+    with torch.no_grad():
+        rep = prob.violation_report(prefs)
+        kl = float(prob.divergence_terms(prefs).sum())
+    return {"max_violation": float(rep["overlap"].max()), "objective": kl}
+
+
+def bench_sizes(args, sizes, device, dtype) -> list[dict]:
+    torch = _torch()
+    import ergodic_dso as eds
+
+    h = args.width / math.sqrt(2.0)
+    rows = []
+    for A, N, T in sizes:
+        P = da.make_test_particles(A, N, T, args.seed)
+        parts = particle_priors(P, h, dtype, device)
+        gauss = gaussian_priors(parts)
+        prior = prior_max_overlap(parts)
+        bound = args.bound_fraction * prior
+        row = {"A": A, "N": N, "T": T, "bound": bound, "prior_max_overlap": prior}
+        row["gauss_prior_max_overlap"] = prior_max_overlap(gauss)
+        with torch.no_grad():
+            lo = build_particle_problem(parts, bound).pair_log_overlaps(parts)
+        row["active_fraction"] = float((lo.exp() > bound).double().mean())
+
+        med, mn, ts, res = time_calls(
+            lambda parts=parts, bound=bound: build_particle_problem(parts, bound),
+            lambda p: eds.solve(p, threads=args.threads, **CLOSED_LOOP),
+            args.repeats,
+            device,
+        )
+        row["dsc-particle"] = _summary(med, mn, res)
+        med, mn, ts, res = time_calls(
+            lambda gauss=gauss, bound=bound: build_gaussian_problem(gauss, bound),
+            lambda p: eds.solve(p, threads=args.threads, **CLOSED_LOOP),
+            args.repeats,
+            device,
+        )
+        row["dsc-gaussian"] = _summary(med, mn, res)
+        med, mn, ts, res = time_calls(
+            lambda parts=parts, bound=bound: build_particle_problem(parts, bound),
+            lambda p: eds.solve(p, method="ibr", n_iters=args.iters, threads=args.threads),
+            args.repeats,
+            device,
+        )
+        row["ibr"] = _summary(med, mn, res)
+        rows.append(row)
+        print(
+            f"  ({A}, {N}, {T}): particle {row['dsc-particle']['ms']:.0f} ms, gaussian "
+            f"{row['dsc-gaussian']['ms']:.0f} ms, ibr {row['ibr']['ms']:.0f} ms",
+            flush=True,
+        )
+    return rows
+
+
+def _summary(med, mn, res) -> dict:
+    return {
+        "ms": 1e3 * med,
+        "ms_min": 1e3 * mn,
+        "status": res.status,
+        "objective": res.objective,
+        "max_violation": res.max_violation,
+        "iterations": res.iterations,
+        "evaluations": res.evaluations,
+    }
+
+
+# ------------------------------------------------------------------------------ scaling
+
+
+def bench_scaling(args, device, dtype) -> dict:
+    import ergodic_dso as eds
+
+    h = args.width / math.sqrt(2.0)
+    out = {}
+    for axis, sizes in SCALING.items():
+        pts = []
+        for A, N, T in sizes:
+            P = da.make_test_particles(A, N, T, args.seed)
+            parts = particle_priors(P, h, dtype, device)
+            gauss = gaussian_priors(parts)
+            bound = args.bound_fraction * prior_max_overlap(parts)
+            pt = {"A": A, "N": N, "T": T}
+            for name, builder, pri in (
+                ("dsc-particle", build_particle_problem, parts),
+                ("dsc-gaussian", build_gaussian_problem, gauss),
+            ):
+                med, mn, _, res = time_calls(
+                    lambda builder=builder, pri=pri, bound=bound: builder(pri, bound),
+                    lambda p: eds.solve(p, threads=args.threads, **CLOSED_LOOP),
+                    args.scaling_repeats,
+                    device,
+                )
+                pt[name] = {"ms": 1e3 * med, "evaluations": res.evaluations}
+            pts.append(pt)
+            print(
+                f"  scaling {axis} ({A}, {N}, {T}): particle {pt['dsc-particle']['ms']:.0f} ms"
+                f" ({pt['dsc-particle']['evaluations']} evals), gaussian "
+                f"{pt['dsc-gaussian']['ms']:.0f} ms ({pt['dsc-gaussian']['evaluations']} evals)",
+                flush=True,
+            )
+        fits = {}
+        for name in ("dsc-particle", "dsc-gaussian"):
+            x = np.log([p[axis] for p in pts])
+            t = np.array([p[name]["ms"] for p in pts])
+            e = np.array([p[name]["evaluations"] for p in pts])
+            fits[name] = {
+                "time": float(np.polyfit(x, np.log(t), 1)[0]),
+                "time_per_eval": float(np.polyfit(x, np.log(t / e), 1)[0]),
+            }
+        out[axis] = {"points": pts, "exponents": fits}
+    return out
+
+
+# ------------------------------------------------------------------------------- memory
+
+
+def _rss_kib() -> tuple[int, int] | None:
+    """(VmRSS, VmHWM) of this process in KiB, from /proc/self/status (Linux)."""
+    try:
+        with open("/proc/self/status") as f:
+            text = f.read()
+    except OSError:
+        return None
+    vals = {}
+    for line in text.splitlines():
+        key, _, rest = line.partition(":")
+        if key in ("VmRSS", "VmHWM"):
+            vals[key] = int(rest.split()[0])
+    return (vals["VmRSS"], vals["VmHWM"]) if len(vals) == 2 else None
+
+
+def _reset_peak_rss() -> bool:
+    """Reset the peak RSS (VmHWM) to the current RSS (Linux >= 4.0, /proc/self/clear_refs)."""
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+        return True
+    except OSError:
+        return False
+
+
+def _memory_worker(args) -> None:
+    """One solve in this fresh process; print its peak memory above the RSS before (JSON).
+
+    Peak resident set size during the solve: the kernel's high-water mark ``VmHWM`` is reset
+    to the current RSS just before the solve and read after it, so the figure is the peak
+    of everything the solve allocated (tensors, autograd buffers, L-BFGS history) on top of
+    the process as it stood (after a tiny warm-up solve). Without ``/proc/self/clear_refs``
+    it falls back to the growth of ``ru_maxrss``, which misses peaks below earlier ones.
+    """
+    import resource
+
+    torch = _torch()
+    import ergodic_dso as eds
+
+    A, N, T = _parse_sizes(args.sizes)[0]
+    method = args.memory_worker
+    device = args.device
+    h = args.width / math.sqrt(2.0)
+    parts = particle_priors(da.make_test_particles(A, N, T, args.seed), h, None, device)
+    bound = args.bound_fraction * prior_max_overlap(parts)
+    pri = gaussian_priors(parts) if method == "dsc-gaussian" else parts
+    build = build_gaussian_problem if method == "dsc-gaussian" else build_particle_problem
+    prob = build(pri, bound)
+    opts = {"method": "ibr", "n_iters": args.iters} if method == "ibr" else dict(CLOSED_LOOP)
+    # a tiny solve first, so that lazy imports and one-off initialisation are not counted
+    tiny = particle_priors(da.make_test_particles(2, 8, 4, args.seed), h, None, device)
+    tiny_bound = prior_max_overlap(tiny)  # met at the start: only the code paths matter
+    eds.solve(
+        build(gaussian_priors(tiny) if method == "dsc-gaussian" else tiny, tiny_bound),
+        threads=args.threads,
+        **opts,
+    )
+    if device == "cuda":
+        torch.cuda.synchronize()
+        torch.cuda.reset_peak_memory_stats()
+    rss0 = _rss_kib()
+    hwm = rss0 is not None and _reset_peak_rss()
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    eds.solve(prob, threads=args.threads, **opts)
+    after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    out = {"maxrss_delta_mb": (after - before) / 1024}
+    if hwm:
+        out["rss_before_mb"] = rss0[0] / 1024
+        out["peak_mb"] = (_rss_kib()[1] - rss0[0]) / 1024
+        out["method"] = "VmHWM reset"
+    else:
+        out["peak_mb"] = out["maxrss_delta_mb"]
+        out["method"] = "ru_maxrss delta"
+    if device == "cuda":
+        out["cuda_peak_mb"] = torch.cuda.max_memory_allocated() / 2**20
+    print(json.dumps(out))
+
+
+def bench_memory(args, sizes) -> list[dict]:
+    rows = []
+    for A, N, T in sizes:
+        row = {"A": A, "N": N, "T": T}
+        # the fixed-particle kernel cache: one (T, N, N) float64 table per pair
+        row["kernel_cache_mb"] = A * (A - 1) / 2 * T * N * N * 8 / 2**20
+        for method in ("dsc-particle", "dsc-gaussian", "ibr"):
+            cmd = [sys.executable, os.path.abspath(__file__), "--memory-worker", method]
+            cmd += ["--sizes", f"{A},{N},{T}", "--width", str(args.width)]
+            cmd += ["--bound-fraction", str(args.bound_fraction), "--seed", str(args.seed)]
+            cmd += ["--device", args.device, "--threads", str(args.threads)]
+            cmd += ["--iters", str(args.iters)]
+            res = subprocess.run(cmd, check=True, capture_output=True, text=True)
+            row[method] = json.loads(res.stdout.strip().splitlines()[-1])
+        rows.append(row)
+        print(
+            f"  memory ({A}, {N}, {T}): particle +{row['dsc-particle']['peak_mb']:.1f} "
+            f"MB, gaussian +{row['dsc-gaussian']['peak_mb']:.1f} MB, ibr "
+            f"+{row['ibr']['peak_mb']:.1f} MB",
+            flush=True,
+        )
+    return rows
+
+
+# ------------------------------------------------------------- closed-loop dsc-gaussian
+
+
+def bench_closed_loop(args, device, dtype) -> dict:
+    """dsc-gaussian, 2 agents, T = 25, PlannerConfig settings: cold; warm-started from its
+    own previous solution (same problem); receding horizon (the scene one step later, warm
+    start = previous solution shifted by a step, multipliers kept)."""
+    import ergodic_dso as eds
+
+    A, N, T = 2, 256, 25
+    h = args.width / math.sqrt(2.0)
+    reps = max(args.repeats, 5)
+    P = da.make_test_particles(A, N, T + reps + 1, args.seed)
+    windows = [
+        gaussian_priors(particle_priors(P[:, :, k : k + T], h, dtype, device))
+        for k in range(reps + 1)
+    ]
+    parts0 = particle_priors(P[:, :, :T], h, dtype, device)
+    bound = args.bound_fraction * prior_max_overlap(parts0)
+    gauss = windows[0]
+    opts = dict(CLOSED_LOOP, threads=args.threads)
+    med_c, min_c, _, cold = time_calls(
+        lambda: build_gaussian_problem(gauss, bound), lambda p: eds.solve(p, **opts), reps, device
+    )
+    med_w, min_w, _, warm = time_calls(
+        lambda: build_gaussian_problem(gauss, bound),
+        lambda p: eds.solve(p, warm_start=cold, **opts),
+        reps,
+        device,
+    )
+    # receding horizon: call k plans window k, warm-started from call k-1 shifted by a step
+    prev = eds.solve(build_gaussian_problem(windows[0], bound), **opts)
+    ts, evals = [], []
+    for k in range(1, reps + 1):
+        t0 = time.perf_counter()
+        prob = build_gaussian_problem(windows[k], bound)
+        shifted = [eds.shift_preference(p) for p in prev.preferences]
+        prev = eds.solve(prob, warm_start=shifted, multipliers=prev.multipliers, **opts)
+        _sync(device)
+        ts.append(time.perf_counter() - t0)
+        evals.append(prev.evaluations)
+    return {
+        "bound": bound,
+        "repeats": reps,
+        "cold": {**_summary(med_c, min_c, cold)},
+        "warm_same": {**_summary(med_w, min_w, warm)},
+        "receding": {
+            "ms": 1e3 * statistics.median(ts),
+            "ms_min": 1e3 * min(ts),
+            "evaluations": statistics.median(evals),
+            "max_violation": prev.max_violation,
+            "status": prev.status,
+        },
+    }
+
+
+# ------------------------------------------------------------------------------ batched
+
+
+def bench_batched(args, device, dtype) -> dict:
+    """S independent scenes: S one-by-one solves against one solve_batch call."""
+    import ergodic_dso as eds
+    from ergodic_dso.batched import solve_batch
+
+    S = args.batched_scenes
+    h = args.width / math.sqrt(2.0)
+    out = {"scenes": S}
+    opts = dict(CLOSED_LOOP, threads=args.threads)
+    for kind, (A, N, T) in (("dsc-gaussian", (2, 256, 25)), ("dsc-particle", (2, 64, 20))):
+        specs = []
+        for s in range(S):
+            parts = particle_priors(
+                da.make_test_particles(A, N, T, args.seed + s), h, dtype, device
+            )
+            frac = args.bound_fraction * (0.8 + 0.4 * s / max(S - 1, 1))  # bounds differ
+            bound = frac * prior_max_overlap(parts)
+            if kind == "dsc-gaussian":
+                specs.append((build_gaussian_problem, gaussian_priors(parts), bound))
+            else:
+                specs.append((build_particle_problem, parts, bound))
+
+        def fresh(specs=specs):
+            # new problems every call: no kernel cached between calls
+            return [build(pri, bound) for build, pri, bound in specs]
+
+        med_s, min_s, _, seq = time_calls(
+            fresh, lambda ps: [eds.solve(p, **opts) for p in ps], args.repeats, device
+        )
+        med_b, min_b, _, bat = time_calls(
+            fresh, lambda ps: solve_batch(ps, **opts), args.repeats, device
+        )
+        out[kind] = {
+            "A": A,
+            "N": N,
+            "T": T,
+            "sequential_ms": 1e3 * med_s,
+            "batched_ms": 1e3 * med_b,
+            "sequential_ms_min": 1e3 * min_s,
+            "batched_ms_min": 1e3 * min_b,
+            "speedup": med_s / med_b,
+            "max_rel_objective_diff": max(
+                abs(a.objective - b.objective) / max(abs(a.objective), 1e-12)
+                for a, b in zip(seq, bat, strict=True)
+            ),
+            "max_violation_sequential": max(r.max_violation for r in seq),
+            "max_violation_batched": max(r.max_violation for r in bat),
+            "evaluations_sequential": sum(r.evaluations for r in seq),
+            "evaluations_batched": bat[0].evaluations,
+        }
+        print(
+            f"  batched {kind} x{S}: sequential {1e3 * med_s:.0f} ms, batched {1e3 * med_b:.0f} ms",
+            flush=True,
+        )
+    return out
+
+
+# ------------------------------------------------------------------------------ report
+
+
+def _parse_sizes(items) -> list[tuple[int, int, int]]:
+    out = []
+    for it in items:
+        parts = it.replace("x", ",").split(",")
+        if len(parts) != 3:
+            raise SystemExit(f"--sizes entries must be A,N,T; got {it!r}")
+        out.append(tuple(int(v) for v in parts))
+    return out
+
+
+def print_report(res: dict) -> None:
+    args = res["args"]
+    s = args["width"]
+    m = res["machine"]
+    print()
+    print(f"machine: {m['cpu']}, {m['cores']} cores, load average {m.get('load_average')}")
+    print(
+        f"python {m['python']}, torch {m.get('torch')} (solve threads "
+        f"{m.get('torch_threads_solve')}), numpy {m['numpy']}, device {args['device']}"
+    )
+    dn = res.get("distnav")
+    if dn:
+        print(f"distnav 0.0.1, numba {dn['numba']} ({dn['threads']} threads, {dn['layer']} layer)")
+    print(
+        "equivalent collision function: DistNav scores a trajectory pair by "
+        f"max_t c exp(-|x(t) - y(t)|^2 / (2 s^2)), s = {s}, c = 1/sqrt(2 pi s^2) (its authors'"
+        " kernel), in the objective, one weight per trajectory; ours bounds, at every step t, "
+        "<P_i^t, P_j^t> = sum_nm w_n v_m N(x_n - y_m; 0, 2 h^2 I) with bandwidth h = s/sqrt(2)"
+        f" = {s / math.sqrt(2):.4f}, i.e. the 2-D Gaussian of DistNav's width s, per-step "
+        f"weights; bound b = {args['bound_fraction']} x the prior's max overlap (printed per "
+        "size), KL to the prior as the objective."
+    )
+    print(
+        f"solver settings (PlannerConfig closed loop): {CLOSED_LOOP}; ibr and distnav: "
+        f"{args['iters']} sweeps. Times: median of {args['repeats']} calls after 1 warm-up "
+        "(fresh problem each call), milliseconds."
+    )
+    if res["sizes"]:
+        print()
+        hdr = (
+            f"{'(A, N, T)':<13}{'bound':>8}{'prior max':>10}{'dsc-particle':>13}{'viol':>9}"
+            f"{'dsc-gauss':>10}{'viol':>9}{'ibr':>8}{'viol':>8}{'distnav':>9}{'dn viol':>8}"
+            f"{'DN/part':>8}{'DN/ibr':>8}"
+        )
+        print(hdr)
+        print("-" * len(hdr))
+        for r in res["sizes"]:
+            key = f"{r['A']},{r['N']},{r['T']}"
+            d = (dn or {}).get("sizes", {}).get(key) if dn else None
+            dms = 1e3 * statistics.median(d["seconds"]) if d else float("nan")
+            dv = r.get("distnav_eval", {}).get("max_violation", float("nan"))
+            print(
+                f"{'(' + key.replace(',', ', ') + ')':<13}{r['bound']:>8.4f}"
+                f"{r['prior_max_overlap']:>10.4f}"
+                f"{r['dsc-particle']['ms']:>13.1f}{r['dsc-particle']['max_violation']:>9.2g}"
+                f"{r['dsc-gaussian']['ms']:>10.1f}{r['dsc-gaussian']['max_violation']:>9.2g}"
+                f"{r['ibr']['ms']:>8.1f}{r['ibr']['max_violation']:>8.2g}{dms:>9.1f}{dv:>8.2g}"
+                f"{dms / r['dsc-particle']['ms']:>8.3f}{dms / r['ibr']['ms']:>8.2f}"
+            )
+        print(
+            "viol: the solution's max_violation (relative, max over pairs and steps of "
+            "overlap/b - 1, floored at 0); dn viol: DistNav's per-trajectory weights put at "
+            "every step of our problem. DN/part, DN/ibr: DistNav's time / ours (> 1: ours faster)."
+        )
+        print()
+        print("details (status, outer iterations, evaluations, objective; min ms):")
+        for r in res["sizes"]:
+            key = f"({r['A']}, {r['N']}, {r['T']})"
+            parts = []
+            for name in ("dsc-particle", "dsc-gaussian", "ibr"):
+                x = r[name]
+                parts.append(
+                    f"{name} {x['status']} {x['iterations']} it {x['evaluations']} ev "
+                    f"obj {x['objective']:.4g} min {x['ms_min']:.0f} ms"
+                )
+            line = f"  {key} active {100 * r['active_fraction']:.0f}% of (pair, t); " + "; ".join(
+                parts
+            )
+            if dn:
+                d = dn["sizes"][f"{r['A']},{r['N']},{r['T']}"]
+                ev = r.get("distnav_eval", {})
+                line += (
+                    f"; distnav prepare {1e3 * d['prepare_s']:.1f} ms + optimize "
+                    f"{1e3 * d['optimize_s']:.1f} ms, min {1e3 * min(d['seconds']):.0f} ms, "
+                    f"our-KL {ev.get('objective', float('nan')):.4g}, E[coll] "
+                    f"{d['E_uniform']:.3g} -> {d['E_distnav']:.3g}"
+                )
+            print(line)
+    if "scaling" in res:
+        print()
+        print("scaling (log-log least-squares exponent of the median time; of time/evaluation):")
+        for axis, v in res["scaling"].items():
+            pts = ", ".join(
+                f"{p[axis]}: {p['dsc-particle']['ms']:.0f}/{p['dsc-gaussian']['ms']:.0f} ms"
+                for p in v["points"]
+            )
+            e = v["exponents"]
+            print(
+                f"  {axis}: dsc-particle {e['dsc-particle']['time']:.2f} "
+                f"({e['dsc-particle']['time_per_eval']:.2f}), dsc-gaussian "
+                f"{e['dsc-gaussian']['time']:.2f} ({e['dsc-gaussian']['time_per_eval']:.2f})"
+                f"   [{axis} = particle/gaussian ms: {pts}]"
+            )
+    if "memory" in res:
+        print()
+        print(
+            "peak memory of one solve in a fresh process: its peak RSS (VmHWM, reset through "
+            "/proc/self/clear_refs before the solve) minus the RSS before it; kernel = the "
+            "(T, N, N) float64 tables the problem caches, one per pair"
+        )
+        for r in res["memory"]:
+            line = (
+                f"  ({r['A']}, {r['N']}, {r['T']}): dsc-particle "
+                f"+{r['dsc-particle']['peak_mb']:.1f} MB (kernel "
+                f"{r['kernel_cache_mb']:.1f} MB), dsc-gaussian "
+                f"+{r['dsc-gaussian']['peak_mb']:.1f} MB, ibr "
+                f"+{r['ibr']['peak_mb']:.1f} MB [{r['dsc-particle']['method']}]"
+            )
+            if "cuda_peak_mb" in r["dsc-particle"]:
+                line += f" (cuda peak {r['dsc-particle']['cuda_peak_mb']:.1f} MB)"
+            print(line)
+    if "closed_loop" in res:
+        c = res["closed_loop"]
+        print()
+        print(
+            f"dsc-gaussian, A = 2, T = 25, closed-loop settings, bound {c['bound']:.4f} "
+            f"(target < 10 ms per planning call), median of {c['repeats']}:"
+        )
+        for name, label in (
+            ("cold", "cold"),
+            ("warm_same", "warm (same problem)"),
+            ("receding", "receding (shifted)"),
+        ):
+            x = c[name]
+            print(
+                f"  {label:<21} {x['ms']:8.1f} ms (min {x['ms_min']:.1f}), evaluations "
+                f"{x['evaluations']}, max_violation {x['max_violation']:.2g}, {x['status']}"
+            )
+    if "batched" in res:
+        b = res["batched"]
+        print()
+        print(f"batched: {b['scenes']} independent scenes, closed-loop settings")
+        for kind in ("dsc-gaussian", "dsc-particle"):
+            x = b[kind]
+            print(
+                f"  {kind} ({x['A']}, {x['N']}, {x['T']}): one-by-one {x['sequential_ms']:.0f} "
+                f"ms ({x['evaluations_sequential']} evaluations), solve_batch "
+                f"{x['batched_ms']:.0f} ms ({x['evaluations_batched']} evaluations), speed-up "
+                f"{x['speedup']:.2f}x; max rel. objective diff {x['max_rel_objective_diff']:.2g}"
+                f", max_violation {x['max_violation_sequential']:.2g} / "
+                f"{x['max_violation_batched']:.2g}"
+            )
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", nargs="+", default=None, help="A,N,T triples (default 3 sizes)")
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--quick", action="store_true", help="1 size, 2 repeats, no scaling/memory")
+    ap.add_argument("--json", default=None, help="write all results to this JSON file")
+    ap.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
+    ap.add_argument("--threads", type=int, default=1, help="solve(threads=...) (CPU)")
+    ap.add_argument("--width", type=float, default=0.3, help="DistNav kernel width s (m)")
+    ap.add_argument("--iters", type=int, default=50, help="DistNav / ibr sweeps")
+    ap.add_argument(
+        "--distnav-threads",
+        type=int,
+        default=None,
+        help="NUMBA_NUM_THREADS for DistNav (default: --threads, the same resources as ours)",
+    )
+    ap.add_argument("--bound-fraction", type=float, default=0.25)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--scaling-repeats", type=int, default=3)
+    ap.add_argument("--no-sizes", action="store_true", help="skip the main table")
+    ap.add_argument("--no-distnav", action="store_true")
+    ap.add_argument("--no-scaling", action="store_true")
+    ap.add_argument("--no-memory", action="store_true")
+    ap.add_argument("--no-closed-loop", action="store_true")
+    ap.add_argument("--batched", action="store_true", help="also time solve_batch")
+    ap.add_argument("--batched-scenes", type=int, default=16)
+    ap.add_argument("--distnav-worker", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--memory-worker", default=None, help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.distnav_worker:
+        _distnav_worker(args)
+        return
+    if args.memory_worker:
+        _memory_worker(args)
+        return
+    sizes = _parse_sizes(args.sizes) if args.sizes else list(SIZES)
+    if args.quick:
+        sizes, args.repeats = sizes[:1], 2
+        args.no_scaling = args.no_memory = True
+        args.batched_scenes = min(args.batched_scenes, 4)
+        args.scaling_repeats = 1
+    args.sizes = [f"{a},{n},{t}" for a, n, t in sizes]
+
+    # DistNav first, in its own process, before this one loads torch.
+    distnav = None if args.no_distnav or args.no_sizes else run_distnav_subprocess(args, sizes)
+
+    torch = _torch()
+    if args.device == "cuda" and not torch.cuda.is_available():
+        raise SystemExit("--device cuda: no CUDA device available")
+    dtype = torch.float64
+    res = {"args": vars(args), "machine": machine_info(args.threads), "distnav": distnav}
+    print("timing our solvers ...", flush=True)
+    res["sizes"] = [] if args.no_sizes else bench_sizes(args, sizes, args.device, dtype)
+    if distnav:
+        h = args.width / math.sqrt(2.0)
+        for r in res["sizes"]:
+            key = f"{r['A']},{r['N']},{r['T']}"
+            P = da.make_test_particles(r["A"], r["N"], r["T"], args.seed)
+            parts = particle_priors(P, h, dtype, args.device)
+            w = np.asarray(distnav["sizes"][key]["weights"])
+            r["distnav_eval"] = evaluate_trajectory_weights(parts, r["bound"], w)
+            r["distnav_ms"] = 1e3 * statistics.median(distnav["sizes"][key]["seconds"])
+    if not args.no_closed_loop:
+        res["closed_loop"] = bench_closed_loop(args, args.device, dtype)
+    if args.batched:
+        res["batched"] = bench_batched(args, args.device, dtype)
+    if not args.no_scaling:
+        res["scaling"] = bench_scaling(args, args.device, dtype)
+    if not args.no_memory:
+        res["memory"] = bench_memory(args, sizes)
+    res["machine"]["load_average_end"] = os.getloadavg()
+    print_report(res)
+    if args.json:
+        if distnav:
+            for v in distnav["sizes"].values():
+                v.pop("weights", None)
+        with open(args.json, "w") as f:
+            json.dump(res, f, indent=2, default=str)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,649 @@
+"""Plan many independent scenes with one solve.
+
+``solve_batch(problems)`` merges ``S`` independent :class:`~ergodic_dso.CouplingProblem`
+instances into one problem whose agents are all the scenes' agents and whose collision
+pairs stay inside each scene (``pairs=``). The objective and the constraints are separable
+over scenes,
+
+.. math:: \\min_{P} \\sum_{s=1}^S \\sum_{i \\in s} \\sum_t D(P_i^t \\| \\bar P_i^t)
+          \\quad \\text{s.t.} \\quad g_s(P_s) \\le 0 \\quad (s = 1..S),
+
+so its optimum is the tuple of the scenes' optima. It is solved once (one L-BFGS loop, one
+set of augmented Lagrangian outer iterations for the whole batch) and the result is split
+back into one :class:`~ergodic_dso.SolveResult` per scene.
+
+What the merge needs, and checks (``ValueError`` otherwise): every problem has the same
+``T``, ``d``, dtype, device, divergence, smoothness, collision kernel width, trajectory wall
+spread and walls (or none), and none uses the aggregated constraint (a single constraint
+over all pairs is not separable by scene). Pair bounds may differ per scene (another
+collision probability, other radii, a raw ``max_overlap``): the merged problem takes them as
+an ``(A, A)`` ``max_overlap`` matrix, read from each scene with ``problem.bound(i, j)``.
+
+Examples
+--------
+>>> results = solve_batch([problem_a, problem_b], tol=1e-3)  # doctest: +SKIP
+>>> results[0].preferences, results[0].max_violation           # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from ergodic_dso.divergences import _same_support
+from ergodic_dso.preferences import GaussianPreference, ParticlePreference, log_cross_kernel
+from ergodic_dso.problem import CouplingProblem, ProblemState
+from ergodic_dso.solver import SolveResult, _init_for, solve
+
+__all__ = ["BatchLayout", "StackedProblem", "merge_problems", "solve_batch", "split_result"]
+
+# Default of ``solve(method="al")``'s ``tol``, used to tell whether one scene's constraints
+# are met when the batch as a whole did not converge.
+_DEFAULT_TOL = 1e-4
+
+
+@dataclass(frozen=True)
+class BatchLayout:
+    """Where each scene sits in the merged problem.
+
+    Attributes
+    ----------
+    agent_offsets : list[int], first merged agent index of each scene
+    pair_offsets : list[int], first merged pair index of each scene (pairs are scene-major)
+    constraint_offsets : list[tuple[int, int]]
+        Start of each scene's pair block and wall block in the merged constraint vector
+        ``(C,)`` (pairs x steps first, then agents x steps).
+    """
+
+    agent_offsets: list[int]
+    pair_offsets: list[int]
+    constraint_offsets: list[tuple[int, int]]
+
+
+# ------------------------------------------------------------------ stacked evaluation
+
+
+class _Bilinear(torch.autograd.Function):
+    """``w_i^T K w_j`` per batch element, ``(..., N) x (..., N, N) x (..., N) -> (...)``.
+
+    Both products it needs, ``u = w_i^T K`` (the gradient in ``w_j``) and ``v = w_j^T K^T``
+    (the gradient in ``w_i``), are row-vector products against contiguous matrices (``K``
+    and a stored ``K^T``), the fastest layout of a batched matrix-vector product on the
+    CPU; autograd through ``K @ w_j`` would need a product with the transposed view instead.
+    First derivatives only.
+    """
+
+    @staticmethod
+    def forward(ctx, wi: Tensor, wj: Tensor, K: Tensor, Kt: Tensor) -> Tensor:
+        u = (wi.unsqueeze(-2) @ K).squeeze(-2)
+        v = (wj.unsqueeze(-2) @ Kt).squeeze(-2)
+        ctx.save_for_backward(u, v)
+        return (u * wj).sum(-1)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad: Tensor):
+        u, v = ctx.saved_tensors
+        g = grad.unsqueeze(-1)
+        return g * v, g * u, None, None
+
+
+
+class StackedProblem(CouplingProblem):
+    """A :class:`CouplingProblem` that evaluates all agents and pairs at once.
+
+    :meth:`CouplingProblem.evaluate` loops over agents and pairs in Python, so the cost of
+    one evaluation of a merged batch grows with the number of scenes even when the tensors
+    are tiny. This subclass stacks the agents into ``(A, T, ...)`` tensors and the pairs
+    into ``(P, T, ...)`` ones, so that one evaluation is a fixed number of tensor
+    operations. Same problem, same numbers (to round-off): it applies when
+
+    * every agent is Gaussian (``"mean+cov"``, ``"mean"`` or ``"fixed"``), with Gaussian
+      priors for the free ones, or every agent is particles with ``"weights"`` or
+      ``"fixed"``, all with the same ``N``, each free one on its reference's particles;
+    * ``divergence == "kl"`` and the constraints are per step (not aggregated).
+
+    Otherwise (and for the walls, which are added through the base class) it falls back
+    to :meth:`CouplingProblem.evaluate`. ``stacked`` tells which path is used.
+    """
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        self._stack: dict | None = None
+        self._stack_ready = False
+
+    @property
+    def stacked(self) -> bool:
+        """Whether :meth:`evaluate` uses the stacked path."""
+        if not self._stack_ready:
+            self._stack = self._build_stack()
+            self._stack_ready = True
+        return self._stack is not None
+
+    # -- set-up ----------------------------------------------------------------------
+    def _build_stack(self) -> dict | None:
+        if self.divergence != "kl" or self.aggregate or self.A == 0:
+            return None
+        init, modes = self.init, self.modes
+        if all(isinstance(q, GaussianPreference) for q in init):
+            kind = "gaussian"
+            for i in self.free_agents:
+                if not isinstance(self.references[i], GaussianPreference):
+                    return None
+        elif all(isinstance(q, ParticlePreference) for q in init):
+            kind = "particles"
+            if any(m not in ("weights", "fixed") for m in modes):
+                return None
+            if len({q.N for q in init}) != 1:
+                return None
+            for i in self.free_agents:
+                ref = self.references[i]
+                if not (isinstance(ref, ParticlePreference) and _same_support(init[i], ref)):
+                    return None
+        else:
+            return None
+        dev, dt = self.device, self.dtype
+        # Where each agent's tensors sit in the variable list (see CouplingProblem.variables).
+        pos, k = {}, 0
+        for i in self.free_agents:
+            n = 2 if modes[i] in ("mean+cov",) else 1
+            pos[i] = list(range(k, k + n))
+            k += n
+        free = torch.tensor(self.free_agents, dtype=torch.long, device=dev)
+        st: dict = {"kind": kind, "pos": pos, "free": free, "n_vars": k}
+        if self.pairs:
+            st["I"] = torch.tensor([i for i, _ in self.pairs], dtype=torch.long, device=dev)
+            st["J"] = torch.tensor([j for _, j in self.pairs], dtype=torch.long, device=dev)
+        if kind == "gaussian":
+            st["mean0"] = torch.stack([q.mean().detach() for q in init])
+            st["chol0"] = torch.stack([q.cholesky.detach() for q in init])
+            st["all_mc"] = all(m == "mean+cov" for m in modes)
+            st["mc"] = [i for i in range(self.A) if modes[i] == "mean+cov"]
+            st["mean_free"] = [i for i in range(self.A) if modes[i] != "fixed"]
+            if self.free_agents:
+                refs = [self.references[i] for i in self.free_agents]
+                Lq = torch.stack([r.cholesky.detach() for r in refs])  # (F, T, d, d)
+                eye = torch.eye(self.d, dtype=dt, device=dev).expand_as(Lq)
+                st["Lq_inv"] = torch.linalg.solve_triangular(Lq, eye, upper=False)
+                st["mq"] = torch.stack([r.mean().detach() for r in refs])
+                st["logdet_q"] = 2.0 * torch.log(torch.diagonal(Lq, dim1=-2, dim2=-1)).sum(-1)
+        else:
+            st["lw0"] = torch.stack([q.log_weights.detach() for q in init])  # (A, T, N)
+            if self.free_agents:
+                st["lv"] = torch.stack(
+                    [self.references[i].log_weights.detach() for i in self.free_agents]
+                )
+            if self.pairs:
+                extra = 0.0 if self.collision_width is None else self.collision_width**2
+                Ks, cs = [], []
+                for i, j in self.pairs:
+                    cached = self._cache.get(("K", i, j))
+                    if cached is None:
+                        lk = log_cross_kernel(init[i].components(), init[j].components(), extra)
+                        lk = lk.detach()
+                        c = lk.flatten(1).amax(-1)
+                        cached = (torch.exp(lk - c[:, None, None]), c)
+                    Ks.append(cached[0])
+                    cs.append(cached[1])
+                st["K"] = torch.stack(Ks)  # (P, T, N, N)
+                st["Kt"] = st["K"].transpose(-1, -2).contiguous()
+                st["c"] = torch.stack(cs)  # (P, T)
+                # the base class's cache holds views of the stack (kept for its methods)
+                for p, (i, j) in enumerate(self.pairs):
+                    self._cache[("K", i, j)] = (st["K"][p], st["c"][p])
+        return st
+
+    def _pair_lb(self) -> Tensor:
+        # read at first use: merge_problems may write per-step bounds after construction
+        lb = self._stack.get("lb")
+        if lb is None:
+            lb = torch.stack([self._log_bounds[p] for p in self.pairs])
+            self._stack["lb"] = lb
+        return lb
+
+    # -- evaluation ------------------------------------------------------------------
+    def evaluate(self, variables: Sequence[Tensor]) -> ProblemState:
+        if not self.stacked or len(variables) != self._stack["n_vars"]:
+            return super().evaluate(variables)
+        if self._stack["kind"] == "gaussian":
+            obj, lo, prefs = self._evaluate_gaussian(variables)
+        else:
+            obj, lo, prefs = self._evaluate_particles(variables)
+        if self.smoothness > 0:
+            mus = torch.stack([prefs[i].mean() for i in self.free_agents])
+            if mus.shape[1] >= 3:
+                acc = mus[:, 2:] - 2 * mus[:, 1:-1] + mus[:, :-2]
+                obj = obj + self.smoothness * (acc * acc).sum()
+        parts = []
+        if self.pairs:
+            parts.append((lo - self._pair_lb()).flatten())
+        if self.walls is not None:
+            parts.append((self.wall_masses(prefs) / self.max_wall_mass).flatten() - 1.0)
+        if parts:
+            g = torch.cat(parts) if len(parts) > 1 else parts[0]
+        else:
+            g = torch.zeros(0, dtype=self.dtype, device=self.device)
+        return ProblemState(obj, g, prefs)
+
+    def _evaluate_gaussian(self, variables):
+        st, d = self._stack, self.d
+        pos = st["pos"]
+        if st["all_mc"]:
+            M = torch.stack([variables[pos[i][0]] for i in range(self.A)])
+            R = torch.stack([variables[pos[i][1]] for i in range(self.A)])
+            diag = torch.diagonal(R, dim1=-2, dim2=-1)
+            L = torch.tril(R, -1) + torch.diag_embed(torch.exp(diag))
+        else:
+            M, L = st["mean0"], st["chol0"]
+            if st["mean_free"]:
+                idx = torch.tensor(st["mean_free"], dtype=torch.long, device=M.device)
+                M = M.index_copy(
+                    0, idx, torch.stack([variables[pos[i][0]] for i in st["mean_free"]])
+                )
+            if st["mc"]:
+                idx = torch.tensor(st["mc"], dtype=torch.long, device=M.device)
+                R = torch.stack([variables[pos[i][1]] for i in st["mc"]])
+                Lmc = torch.tril(R, -1) + torch.diag_embed(
+                    torch.exp(torch.diagonal(R, dim1=-2, dim2=-1))
+                )
+                L = L.index_copy(0, idx, Lmc)
+        C = L @ L.transpose(-1, -2)
+        obj = torch.zeros((), dtype=M.dtype, device=M.device)
+        if self.free_agents:
+            # KL(N(mp, Lp Lp^T) || N(mq, Lq Lq^T)) per agent and step, as kl_gaussian
+            F = st["free"]
+            Lp, mp = L[F], M[F]
+            Aq = st["Lq_inv"] @ Lp
+            trace = (Aq * Aq).sum((-2, -1))
+            z = (st["Lq_inv"] @ (st["mq"] - mp).unsqueeze(-1)).squeeze(-1)
+            maha = (z * z).sum(-1)
+            logdet_p = 2.0 * torch.log(torch.diagonal(Lp, dim1=-2, dim2=-1)).sum(-1)
+            kl = 0.5 * (trace + maha - d + st["logdet_q"] - logdet_p)
+            obj = kl.sum()
+        lo = None
+        if self.pairs:
+            # log N(mu_i - mu_j; 0, S_i + S_j + rho^2 I) per pair and step
+            S = C[st["I"]] + C[st["J"]]
+            if self.collision_width is not None:
+                eye = torch.eye(d, dtype=S.dtype, device=S.device)
+                S = S + self.collision_width**2 * eye
+            diff = M[st["I"]] - M[st["J"]]
+            Ls = torch.linalg.cholesky(S)
+            zz = torch.linalg.solve_triangular(Ls, diff.unsqueeze(-1), upper=False).squeeze(-1)
+            logdet = 2.0 * torch.log(torch.diagonal(Ls, dim1=-2, dim2=-1)).sum(-1)
+            lo = -0.5 * (d * math.log(2 * math.pi) + logdet + (zz * zz).sum(-1))
+        prefs = [
+            q if m == "fixed" else GaussianPreference(mi, ci, validate=False, _chol=li)
+            for q, m, mi, ci, li in zip(
+                self.init, self.modes, M.unbind(0), C.unbind(0), L.unbind(0), strict=True
+            )
+        ]
+        return obj, lo, prefs
+
+    def _evaluate_particles(self, variables):
+        st = self._stack
+        pos = st["pos"]
+        free = self.free_agents
+        if len(free) == self.A:
+            LW = torch.stack([variables[pos[i][0]] for i in range(self.A)])
+        else:
+            LW = st["lw0"]
+            if free:
+                LW = LW.index_copy(0, st["free"], torch.stack([variables[pos[i][0]] for i in free]))
+        LW = LW - torch.logsumexp(LW, -1, keepdim=True)
+        W = LW.exp()
+        obj = torch.zeros((), dtype=LW.dtype, device=LW.device)
+        if free:
+            # importance-weight KL to the reference weights, as divergences.kl "weights"
+            Wf, LWf = W[st["free"]], LW[st["free"]]
+            ratio = torch.where(Wf > 0, LWf - st["lv"], torch.zeros_like(Wf))
+            obj = (Wf * ratio).sum()
+        lo = None
+        if self.pairs:
+            inner = _Bilinear.apply(W[st["I"]], W[st["J"]], st["K"], st["Kt"])  # (P, T)
+            lo = st["c"] + torch.log(inner.clamp_min(torch.finfo(inner.dtype).tiny))
+        prefs = [
+            q if m == "fixed" else ParticlePreference(q.particles, lw, q.bandwidth, validate=False)
+            for q, m, lw in zip(self.init, self.modes, LW.unbind(0), strict=True)
+        ]
+        return obj, lo, prefs
+
+
+# ------------------------------------------------------------------------------- merging
+
+
+def _same_walls(a, b) -> bool:
+    if a is None or b is None:
+        return a is None and b is None
+    ca = a.cells.detach().to("cpu", torch.float64)
+    cb = b.cells.detach().to("cpu", torch.float64)
+    return ca.shape == cb.shape and bool(torch.equal(ca, cb))
+
+
+def _check_batch(problems: Sequence[CouplingProblem]) -> None:
+    if len(problems) == 0:
+        raise ValueError("problems must hold at least one CouplingProblem")
+    for k, p in enumerate(problems):
+        if not isinstance(p, CouplingProblem):
+            raise ValueError(f"problems[{k}] must be a CouplingProblem, got {type(p).__name__}")
+        if p.aggregate:
+            raise ValueError(
+                f"problems[{k}] uses the aggregated constraint, which sums over all pairs and "
+                "is not separable by scene: solve it on its own"
+            )
+    p0 = problems[0]
+    for k, p in enumerate(problems[1:], start=1):
+        for name, a, b in (
+            ("(T, d)", (p.T, p.d), (p0.T, p0.d)),
+            ("dtype", p.dtype, p0.dtype),
+            ("device", p.device, p0.device),
+            ("divergence", p.divergence, p0.divergence),
+            ("smoothness", p.smoothness, p0.smoothness),
+            ("collision_width", p.collision_width, p0.collision_width),
+            ("trajectory_wall_std", p.trajectory_wall_std, p0.trajectory_wall_std),
+        ):
+            if a != b:
+                raise ValueError(
+                    f"problems[{k}] has {name} = {a}, but problems[0] has {b}: a batch needs "
+                    "them equal"
+                )
+        if not _same_walls(p.walls, p0.walls):
+            raise ValueError(
+                f"problems[{k}] has other walls than problems[0] (or walls where the other has "
+                "none): a batch needs the same walls for every scene"
+            )
+        if p.walls is not None and p.max_wall_mass != p0.max_wall_mass:
+            raise ValueError(
+                f"problems[{k}] has max_wall_mass = {p.max_wall_mass}, but problems[0] has "
+                f"{p0.max_wall_mass}: a batch needs them equal"
+            )
+
+
+def merge_problems(
+    problems: Sequence[CouplingProblem],
+    init: Sequence[Sequence] | None = None,
+    dtype: torch.dtype | None = None,
+    device: torch.device | str | None = None,
+    vectorize: bool = True,
+) -> tuple[CouplingProblem, BatchLayout]:
+    """One problem holding every scene's agents, with collision pairs inside scenes only.
+
+    Parameters
+    ----------
+    problems : sequence of CouplingProblem, ``S`` scenes (see the module docstring for what
+        they must share)
+    init : sequence (S) of preference lists, optional
+        Starting preferences per scene (default each scene's ``init``).
+    dtype, device : optional
+        Build the merged problem in this dtype / on this device (default the scenes').
+    vectorize : bool
+        Return a :class:`StackedProblem` (all agents evaluated at once; default) instead of
+        a plain :class:`CouplingProblem`.
+
+    Returns
+    -------
+    merged : CouplingProblem (or StackedProblem) with ``A = sum_s A_s`` agents
+    layout : BatchLayout
+    """
+    _check_batch(problems)
+    p0 = problems[0]
+    dtype = p0.dtype if dtype is None else dtype
+    device = p0.device if device is None else torch.device(device)
+    A = sum(p.A for p in problems)
+    T = p0.T
+    priors, inits, modes, radii, pairs = [], [], [], [], []
+    bounds = torch.ones(A, A, dtype=torch.float64)
+    varying: dict[tuple[int, int], Tensor] = {}
+    agent_offsets, pair_offsets, pair_cons = [], [], []
+    off = 0
+    for s, p in enumerate(problems):
+        agent_offsets.append(off)
+        pair_offsets.append(len(pairs))
+        start = p.init if init is None or init[s] is None else init[s]
+        priors += [q.to(dtype=dtype, device=device) for q in p.priors]
+        inits += [q.to(dtype=dtype, device=device) for q in start]
+        modes += list(p.modes)
+        radii.append(p.radii.to(torch.float64))
+        for i, j in p.pairs:
+            b = p.bound(i, j).detach().to("cpu", torch.float64)
+            key = (i + off, j + off)
+            pairs.append(key)
+            bounds[key] = bounds[key[::-1]] = b.max()
+            if not bool((b == b[0]).all()):
+                varying[key] = b
+        off += p.A
+    n_pairs = 0
+    for p in problems:
+        pair_cons.append(n_pairs * T)
+        n_pairs += len(p.pairs)
+    wall_cons = [n_pairs * T + a * T for a in agent_offsets]
+    cls = StackedProblem if vectorize else CouplingProblem
+    merged = cls(
+        priors,
+        init=inits,
+        optimize=modes,
+        radius=torch.cat(radii),
+        max_overlap=bounds if pairs else None,
+        walls=p0.walls,
+        max_wall_mass=p0.max_wall_mass,
+        divergence=p0.divergence,
+        smoothness=p0.smoothness,
+        collision_width=p0.collision_width,
+        trajectory_wall_std=p0.trajectory_wall_std,
+        pairs=pairs,
+    )
+    if varying:
+        # Bounds that change over time: CouplingProblem takes an (A, A) matrix of one value
+        # per pair, so the per-step bounds are written into its table of log bounds. (They
+        # would not survive ``with_init``; solve_batch never calls solve with a warm start
+        # for that reason, it builds the merged problem from the warm start instead.)
+        log_bounds = getattr(merged, "_log_bounds", None)
+        if not isinstance(log_bounds, dict):
+            raise ValueError("bounds that vary over time cannot be merged by this version")
+        for key, b in varying.items():
+            log_bounds[key] = torch.log(b).to(dtype=merged.dtype, device=merged.device)
+    layout = BatchLayout(agent_offsets, pair_offsets, list(zip(pair_cons, wall_cons, strict=True)))
+    return merged, layout
+
+
+def _scene_multipliers(p: CouplingProblem, lam: Tensor, start: tuple[int, int]) -> Tensor:
+    T = p.T
+    pair_start, wall_start = start
+    parts = [lam[pair_start : pair_start + len(p.pairs) * T]]
+    if p.walls is not None:
+        parts.append(lam[wall_start : wall_start + p.A * T])
+    return torch.cat(parts).to(dtype=p.dtype, device=p.device)
+
+
+def _merged_multipliers(
+    problems: Sequence[CouplingProblem],
+    merged: CouplingProblem,
+    layout: BatchLayout,
+    multipliers: Sequence[Tensor | None],
+) -> Tensor | None:
+    if all(m is None for m in multipliers):
+        return None
+    T = merged.T
+    C = len(merged.pairs) * T + (merged.A * T if merged.walls is not None else 0)
+    lam = torch.zeros(C, dtype=merged.dtype, device=merged.device)
+    for p, m, (pair_start, wall_start) in zip(
+        problems, multipliers, layout.constraint_offsets, strict=True
+    ):
+        n_pair = len(p.pairs) * T
+        n_wall = p.A * T if p.walls is not None else 0
+        if m is None or m.numel() != n_pair + n_wall:
+            continue
+        m = m.detach().to(dtype=merged.dtype, device=merged.device)
+        lam[pair_start : pair_start + n_pair] = m[:n_pair]
+        if n_wall:
+            lam[wall_start : wall_start + n_wall] = m[n_pair:]
+    return lam
+
+
+def _prime_cache(p: CouplingProblem, merged: CouplingProblem, offset: int) -> None:
+    """Hand the merged problem's fixed-particle kernels and wall masses to a scene, so that
+    its ``violation_report`` does not compute them again (same particles, dtype, device)."""
+    if (merged.dtype, merged.device) != (p.dtype, p.device):
+        return
+    cache = getattr(merged, "_cache", None)
+    target = getattr(p, "_cache", None)
+    if not isinstance(cache, dict) or not isinstance(target, dict):
+        return
+    for key, value in cache.items():
+        if not (isinstance(key, tuple) and key and key[0] in ("K", "wall")):
+            continue
+        idx = [k - offset for k in key[1:]]
+        if not all(isinstance(k, int) and 0 <= k < p.A for k in idx):
+            continue
+        if key[0] == "K" and tuple(idx) not in p.pairs:
+            continue
+        # The kernel was built from the merged init, which holds this scene's particles.
+        same = all(merged.init[k + offset].__class__ is p.init[k].__class__ for k in idx) and all(
+            not hasattr(p.init[k], "particles")
+            or torch.equal(merged.init[k + offset].particles, p.init[k].particles)
+            for k in idx
+        )
+        if same:
+            target.setdefault((key[0], *idx), value)
+
+
+def split_result(
+    problems: Sequence[CouplingProblem],
+    merged: CouplingProblem,
+    layout: BatchLayout,
+    result: SolveResult,
+    tol: float = _DEFAULT_TOL,
+) -> list[SolveResult]:
+    """Per-scene results from the merged problem's result.
+
+    Each scene gets its own preferences (in its dtype and on its device), objective,
+    violations and ``max_violation`` (from ``problem.violation_report`` on the scene),
+    multipliers and status. ``history``, ``iterations``, ``inner_iterations``,
+    ``evaluations``, ``penalty`` and ``seconds`` are those of the whole batch.
+
+    Status of a scene: the batch's, except that when the batch did not converge (or was
+    infeasible) a scene whose own constraints are met within ``tol`` is
+    ``"max_iterations"`` (met, but the joint solve did not settle), not ``"infeasible"``.
+    """
+    out = []
+    for s, p in enumerate(problems):
+        off = layout.agent_offsets[s]
+        prefs = [
+            q.detach().to(dtype=p.dtype, device=p.device)
+            for q in result.preferences[off : off + p.A]
+        ]
+        _prime_cache(p, merged, off)
+        with torch.no_grad():
+            viol = p.violation_report(prefs)
+            objective = float(p.evaluate(p.variables(prefs)).objective)
+        maxv = max((float(v.max()) for v in viol.values() if v.numel()), default=0.0)
+        status, message = result.status, result.message
+        if status in ("infeasible", "max_iterations") and maxv <= tol:
+            status = "max_iterations"
+            message = (
+                f"this scene's constraints are met (max violation {maxv:.3g}); the batch "
+                f"stopped with status {result.status!r}"
+            )
+        if result.multipliers.numel():
+            lam = _scene_multipliers(p, result.multipliers, layout.constraint_offsets[s])
+        else:
+            lam = torch.zeros(0, dtype=p.dtype, device=p.device)
+        out.append(
+            SolveResult(
+                preferences=prefs,
+                objective=objective,
+                max_violation=maxv,
+                converged=status == "converged",
+                status=status,
+                violations=viol,
+                multipliers=lam,
+                penalty=result.penalty,
+                history=list(result.history),
+                iterations=result.iterations,
+                inner_iterations=result.inner_iterations,
+                evaluations=result.evaluations,
+                seconds=result.seconds,
+                message=message,
+            )
+        )
+    return out
+
+
+def solve_batch(
+    problems: Sequence[CouplingProblem],
+    *,
+    dtype: torch.dtype | None = None,
+    device: torch.device | str | None = None,
+    vectorize: bool = True,
+    **solve_options,
+) -> list[SolveResult]:
+    """Solve independent scenes at once; one :class:`SolveResult` per problem, in order.
+
+    Parameters
+    ----------
+    problems : sequence of CouplingProblem
+        ``S`` independent scenes (same ``T``, ``d``, dtype, divergence, walls; see the module
+        docstring).
+    dtype, device : optional
+        Solve in this dtype / on this device (e.g. ``torch.float32`` for float64 scenes);
+        the results are returned in each scene's own dtype and device, and their violations
+        are evaluated there.
+    vectorize : bool
+        Evaluate the merged problem with :class:`StackedProblem` (default), one set of
+        tensor operations for all scenes; ``False`` uses the plain per-agent loop.
+    **solve_options
+        Passed to :func:`~ergodic_dso.solve` (``method``, ``tol``, ``max_outer``, ...).
+        ``warm_start`` and ``multipliers`` are per scene: sequences of length ``S`` whose
+        entries are a :class:`SolveResult`, a list of preferences, or ``None``.
+        ``method="ibr"`` solves the scenes one by one (its update runs over every agent
+        pair, so it cannot take a merged problem).
+
+    Returns
+    -------
+    list[SolveResult], one per scene. ``objective`` and ``max_violation`` are the scene's
+    own; iteration counts and ``seconds`` are those of the whole batch.
+
+    Raises
+    ------
+    ValueError
+        An empty or inconsistent batch (mismatched ``T``, ``d``, dtype, walls, ...).
+    """
+    problems = list(problems)
+    _check_batch(problems)
+    S = len(problems)
+    warm = solve_options.pop("warm_start", None)
+    mults = solve_options.pop("multipliers", None)
+    for name, value in (("warm_start", warm), ("multipliers", mults)):
+        if value is not None and (isinstance(value, (SolveResult, Tensor)) or len(value) != S):
+            raise ValueError(f"{name} must be a sequence with one entry per problem ({S})")
+    warm = [None] * S if warm is None else list(warm)
+    mults = [None] * S if mults is None else list(mults)
+    method = solve_options.get("method", "al")
+    if method == "ibr":
+        return [
+            solve(p, warm_start=w, **solve_options) for p, w in zip(problems, warm, strict=True)
+        ]
+    t0 = time.perf_counter()
+    init, lams = [], []
+    for p, w, m in zip(problems, warm, mults, strict=True):
+        prefs = w.preferences if isinstance(w, SolveResult) else w
+        init.append(_init_for(p, prefs) if prefs is not None else None)
+        if m is None and isinstance(w, SolveResult):
+            m = w.multipliers
+        lams.append(m)
+    merged, layout = merge_problems(
+        problems, init=init, dtype=dtype, device=device, vectorize=vectorize
+    )
+    lam = _merged_multipliers(problems, merged, layout, lams)
+    result = solve(merged, multipliers=lam, **solve_options)
+    tol = float(solve_options.get("tol", _DEFAULT_TOL))
+    out = split_result(problems, merged, layout, result, tol)
+    seconds = time.perf_counter() - t0
+    for r in out:
+        r.seconds = seconds
+    return out
