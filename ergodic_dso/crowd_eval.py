@@ -43,6 +43,8 @@ The command line is :func:`main_pedestrians` (``ergodic-dso pedestrians``).
 from __future__ import annotations
 
 import argparse
+import hashlib
+import importlib
 import json
 import math
 import os
@@ -787,6 +789,49 @@ def plot_min_distance_hist(
 
 
 # --------------------------------------------------------------------------- batch
+_FINGERPRINTED = (
+    "crowd_eval",
+    "pedestrians",
+    "strategies",
+    "problem",
+    "solver",
+    "preferences",
+    "safety",
+    "divergences",
+    "metrics",
+)
+
+
+def code_fingerprint() -> dict[str, Any]:
+    """MD5 of the source files this evaluation runs through (as they are on disk now) and
+    the git commit, if any: a record of which code produced a result."""
+    digests = {}
+    for name in _FINGERPRINTED:
+        try:
+            mod = importlib.import_module(f"ergodic_dso.{name}")
+            digests[name] = hashlib.md5(Path(mod.__file__).read_bytes()).hexdigest()
+        except (ImportError, OSError, TypeError):
+            digests[name] = None
+    commit = None
+    try:
+        import subprocess
+
+        root = Path(__file__).resolve().parents[1]
+        commit = (
+            subprocess.run(
+                ["git", "-C", str(root), "rev-parse", "HEAD"],
+                capture_output=True,
+                text=True,
+                timeout=10,
+                check=True,
+            ).stdout.strip()
+            or None
+        )
+    except (OSError, subprocess.SubprocessError):
+        commit = None
+    return {"git_commit": commit, "md5": digests}
+
+
 def evaluate_sequence(
     sequence_dir: str | os.PathLike[str],
     strategies: Sequence[str] = DEFAULT_STRATEGIES,
@@ -868,6 +913,7 @@ def evaluate_sequence(
         "seed": seed,
         "planner": {k: (str(v) if k == "dtype" else v) for k, v in asdict(planner).items()},
         "options": options,
+        "code": code_fingerprint(),
     }
     result = {
         "sequence": recording.name,

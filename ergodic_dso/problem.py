@@ -348,8 +348,12 @@ class CouplingProblem:
                 if m == "mean+cov":
                     prefs.append(GaussianPreference.from_cholesky(mean, _chol_from_raw(next(it))))
                 else:
+                    # Trajectory space: the spread stays the prior's (not the warm start's).
+                    fixed = self.priors[i] if isinstance(self.priors[i], GaussianPreference) else q
                     prefs.append(
-                        GaussianPreference(mean, q.covariance(), validate=False, _chol=q.cholesky)
+                        GaussianPreference(
+                            mean, fixed.covariance(), validate=False, _chol=fixed.cholesky
+                        )
                     )
             else:
                 assert isinstance(q, ParticlePreference)

@@ -1,39 +1,44 @@
 """Tests for ergodic_dso.solver: the augmented Lagrangian against independent references.
 
-References, all written here in numpy/scipy, apart from the library's formulas:
+References, written here in numpy/scipy independently of the library's formulas:
 
 * the Gaussian-restricted 1-D problem (closed-form KL and overlap) solved by scipy SLSQP
-  from several starts;
+  with exact gradients from several starts;
 * the unrestricted 1-D and 2-D problems on a fine grid, from the stationarity condition
   ``p_i ∝ pbar_i exp(-lambda p_j)``: a coupled fixed point for each ``lambda`` and a root in
-  ``lambda`` that puts the overlap on the bound (the same routine, with the kernel matrix
-  of the particles, certifies that a particle solution is a KKT point of its own problem).
+  ``lambda`` that puts the overlap on the bound;
+* for weights-only particles, a KKT certificate on the particles' own kernel matrix: each
+  agent's weights must be the (convex) block optimum given the other's, and both blocks
+  must share one multiplier.
 
 Tolerances, and why:
 
-* Gaussian solver vs SLSQP: 1e-4 in objective (measured ~1e-9), 1e-3 in the solution;
-* weights-only particles (fixed prior samples) against the exact optimum of their own
-  problem: each agent's weights are the block optimum given the other's, with the same
-  multiplier: 2e-4 relative in objective (the constraint is met to ``tol = 1e-4``
-  relative), 1e-2 relative in the two multipliers;
+* Gaussian solver vs SLSQP: 1e-4 in objective (measured 1e-9 to 1e-7), 1e-3 in the means
+  and standard deviations;
+* particles against their own optimum: 2e-4 relative per agent (the constraint is met to
+  ``tol = 1e-4`` relative, which moves the objective by ~lambda * 1e-4), 1e-2 relative
+  between the two multipliers;
 * particles against the unrestricted grid optimum, 1-D: the kernel bandwidth inflates every
-  overlap, a bias of the representation, measured here with noise-free (quantile)
-  particles: +0.3 % at 0.02 x the prior spread, +1.6 % at 0.05, +5.6 % at the library
-  default 0.1, +21 % at Scott's rule. The 2 % of DESIGN.md (section 2) holds at 0.05 x
-  spread (asserted) and not at the 0.1 default (a strict xfail that records the gap). With
-  2000 random prior samples the sampling error is ~4-5 % per seed on top of the bias;
+  overlap, a bias of the representation, measured with noise-free (quantile) particles:
+  +1.6 % at 0.05 x the prior's spread, +5.6 % at the library default 0.1, +29 % at Scott's
+  rule (1000 particles). DESIGN.md's 2 % holds at 0.05 x spread (asserted) but not at the
+  0.1 default (a strict xfail that records the gap). 2000 random prior samples add a
+  sampling error of ~3-5 % per seed (sd over seeds), checked in the mean over three seeds;
 * 2-D, particles against the Gaussian solver: the unrestricted optimum is not Gaussian
-  (on this problem it is ~24 % lower in objective; its means differ from the Gaussian
-  optimum's by up to ~0.2 std and its covariances by up to ~0.25 std^2), so the particle
-  plan is checked tightly against the grid optimum (noise-free Sobol particles: 8 % in
-  objective, 0.08 std in means, 0.12 std^2 in covariances) and against the Gaussian plan
-  within the gap the grid itself shows plus that error (0.3 std, 0.4 std^2);
-* constraints: ``max_violation <= tol`` for solve()'s default ``tol = 1e-4``, re-measured
-  with the library's public ``overlap`` and ``wall_mass``;
-* warm start: fewer inner iterations than a cold start, the same objective to 1e-6
-  relative;
-* float32 against float64: 1e-4 relative in objective, 1e-4 m in the means (float32
-  round-off through ~100 L-BFGS steps).
+  (here 24 % lower in objective, means up to 0.21 std and covariances up to 0.25 std^2 away
+  from the Gaussian optimum's, measured on the grid in the test), so the particle plan is
+  checked tightly against the grid optimum (noise-free Sobol particles: 8 % in objective,
+  0.08 std in means, 0.12 std^2 in covariances) and against the Gaussian plan within the
+  grid's own gap plus that error (0.3 std, 0.4 std^2);
+* constraints: ``max_violation <= tol`` for solve()'s default ``tol = 1e-4``, and the
+  constraints re-measured with the public ``overlap`` and ``wall_mass``;
+* warm start (shifted preferences and shifted multipliers): fewer inner iterations and
+  evaluations than a cold start, the same objective to 1e-6 relative;
+* float32 against float64: 1e-4 relative in objective, 1e-4 in means and covariances
+  (float32 round-off through ~100 L-BFGS steps; measured 1e-7 in objective).
+
+Known gap, recorded as a strict xfail: with solve()'s default initial penalty (10) a
+weights-only particle solve can stop ("converged") above its optimum; ``penalty=1`` does not.
 """
 
 from __future__ import annotations
@@ -291,7 +296,7 @@ def test_gaussian_solver_matches_slsqp_1d(T):
     res = eds.solve(eds.CouplingProblem([p1, p2], max_overlap=torch.tensor(bounds)))
     assert res.converged and res.max_violation <= TOL
     rng = np.random.default_rng(0)
-    want = 0.0
+    want = recomputed = 0.0
     for t, (m, s, b) in enumerate(zip(m2s, s2s, bounds, strict=True)):
         ref = slsqp_gauss_1d(M1, S1, m, s, b, _slsqp_starts(M1, S1, m, s, rng))
         want += ref.fun
@@ -301,7 +306,11 @@ def test_gaussian_solver_matches_slsqp_1d(T):
                math.sqrt(float(res.preferences[1].covariance()[t, 0, 0]))]
         ref_x = [ref.x[0], math.exp(ref.x[1]), ref.x[2], math.exp(ref.x[3])]
         np.testing.assert_allclose(got, ref_x, atol=1e-3)
+        # The solver's point, re-evaluated with the closed forms written here.
+        recomputed += kl_gauss_1d(got[0], got[1], M1, S1) + kl_gauss_1d(got[2], got[3], m, s)
+        assert overlap_gauss_1d(*got) <= b * (1 + TOL)
     _report(T=T, solver=res.objective, slsqp=want, diff=res.objective - want)
+    assert res.objective == pytest.approx(recomputed, rel=1e-10)
     assert res.objective == pytest.approx(want, abs=1e-4)
 
 
@@ -342,7 +351,8 @@ def test_particle_solver_reaches_its_own_optimum_1d(bandwidth):
 
 def _noise_free_gap(fraction):
     res, seconds = particle_solve_1d("quantile", fraction, n=1000)
-    assert res.converged and res.max_violation <= TOL
+    if not (res.converged and res.max_violation <= TOL):  # not an AssertionError (xfail)
+        pytest.fail(f"quantile particles, bandwidth {fraction}: {res}")
     grid = grid_optimum_1d()[0]
     return res.objective / grid - 1.0, res, seconds
 
@@ -355,7 +365,7 @@ def test_particle_solver_within_2pct_of_grid_optimum_at_half_default_bandwidth()
     assert 0.0 <= gap <= 0.02
 
 
-@pytest.mark.xfail(strict=True, reason=(
+@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
     "DESIGN.md section 2 quotes 2 % above the exact optimum at 0.1 x the prior's spread; "
     "with noise-free quantile particles the bandwidth alone costs +5.6 % (0.05 x spread: "
     "+1.6 %), so 2 % is not reached at the library's default PRIOR_BANDWIDTH_FRACTION = 0.1"))
@@ -397,7 +407,6 @@ def test_random_particles_against_grid_and_gaussian_optimum_1d():
     assert scott_bias > 3 * bias
 
 
-
 def _tight_problem_1d(seed=5, n=1000, fraction=0.05):
     p1, p2 = gauss_1d([M1], [S1]), gauss_1d([M2], [S2])
     g = torch.Generator().manual_seed(seed)
@@ -410,7 +419,8 @@ def _assert_kkt(res, bound):
     (f1, f2), (lam1, lam2), (g1, g2) = kkt_certificate(res, bound)
     _report(objective=res.objective, block=f1 + f2, lam1=lam1, lam2=lam2,
             evaluations=res.evaluations, status=res.status)
-    assert res.converged and res.max_violation <= TOL
+    if not (res.converged and res.max_violation <= TOL):  # not an AssertionError (xfail)
+        pytest.fail(f"not converged: {res}")
     assert g1 == pytest.approx(f1, rel=2e-4, abs=2e-4 * res.objective)
     assert g2 == pytest.approx(f2, rel=2e-4, abs=2e-4 * res.objective)
     assert lam1 == pytest.approx(lam2, rel=1e-2)
@@ -423,14 +433,16 @@ def test_particle_solver_tight_bound_with_unit_initial_penalty():
     _assert_kkt(eds.solve(problem, penalty=1.0), bound)
 
 
-@pytest.mark.xfail(strict=True, reason=(
+@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
     "solve()'s default initial penalty (10): the first L-BFGS step from the prior overshoots "
-    "deep into the feasible set and drives many log-weights to ~0, where their gradients "
-    "vanish; the solve reports 'converged' 1.3 % above the particle problem's optimum, the "
-    "two agents' multipliers disagreeing (1.61 vs 1.50). penalty=1 reaches it exactly"))
+    "deep into the feasible set and drives many weights to ~0, where their gradients "
+    "(proportional to the weights) vanish; the solve reports 'converged' 1.3 % above the "
+    "particle problem's optimum, the two agents' multipliers disagreeing (1.61 vs 1.50). "
+    "penalty=1 reaches it exactly"))
 def test_particle_solver_tight_bound_with_default_penalty():
     problem, bound = _tight_problem_1d()
     _assert_kkt(eds.solve(problem), bound)
+
 
 # -- 2. two dimensions -------------------------------------------------------------------
 
@@ -474,7 +486,7 @@ def sobol_particles(prior: eds.GaussianPreference, n: int, seed: int = 0):
 def grid_optimum_2d(priors, bound):
     """The unrestricted two-agent optimum per step on a 221 x 161 grid over
     ``[-2.2, 2.2] x [-1.6, 1.6]`` (spacing 0.02 m, 1/15 of the spread; the priors' mass
-    outside is below 1e-6). Returns the objective and per-step means ``(A, T, 2)`` and
+    outside is below 1e-5). Returns the objective and per-step means ``(A, T, 2)`` and
     covariances ``(A, T, 2, 2)``."""
     xs, ys = np.linspace(-2.2, 2.2, 221), np.linspace(-1.6, 1.6, 161)
     X, Y = (a.ravel() for a in np.meshgrid(xs, ys, indexing="ij"))
@@ -541,10 +553,11 @@ def test_particle_solver_agrees_with_gaussian_solver_2d():
 
 
 def _three_agents(dtype=F64):
-    """The head-on pair and a third person crossing from below (0.8 m/s, upwards)."""
+    """The head-on pair two steps on (4 steps) and a third person walking up towards their
+    crossing (0.8 m/s from (0, -0.9)): all three pairs exceed their bound at some step."""
     third = eds.GaussianPreference.straight_line(
-        torch.tensor([0.1, -1.2]), torch.tensor([0.1, 5.0]), 0.8, 0.2, 6, std=STD, dtype=dtype)
-    return [*head_on(dtype=dtype), third]
+        torch.tensor([0.0, -0.9]), torch.tensor([0.0, 5.0]), 0.8, 0.2, 4, std=STD, dtype=dtype)
+    return [*head_on(T=4, step=2, dtype=dtype), third]
 
 
 def _check_constraints(problem: eds.CouplingProblem, res: eds.SolveResult, tol=TOL):
@@ -651,11 +664,11 @@ def test_warm_start_from_shifted_solution():
     multipliers. Fewer inner iterations and evaluations than a cold start, the same
     optimum.
 
-    The multipliers matter: from the shifted preferences alone (zero multipliers) the
-    first inner solve, with no multiplier to hold the constraint, walks away from the
-    warm start, and the solve costs as much as a cold one (measured 111 vs 107 inner
-    iterations); unshifted multipliers (what ``warm_start=<SolveResult>`` reuses) are
-    worse than none (126)."""
+    The multipliers matter. From the shifted preferences alone (zero multipliers) the
+    first inner solve, with no multiplier to hold the constraints, walks away from the warm
+    start and the solve costs as much as a cold one (measured: 146 vs 147 inner iterations);
+    so it does with the unshifted multipliers that ``warm_start=<SolveResult>`` reuses
+    (142). With both shifted: 1."""
     T = 8
     first = eds.solve(eds.CouplingProblem(head_on(T), collision_probability=P_COLL,
                                           radius=RADIUS))
@@ -690,6 +703,7 @@ def test_shift_preference_matches_next_prior():
 
 
 def test_float32_agrees_with_float64():
+    """The same head-on problem in both dtypes; results keep the input dtype."""
     res = {}
     for dtype in (torch.float32, F64):
         res[dtype] = eds.solve(eds.CouplingProblem(head_on(dtype=dtype),
@@ -742,6 +756,8 @@ def test_results_stay_on_device_and_finite(device, rep):
 
 
 def test_ibr_lowers_overlap_unconstrained():
+    """The DistNav-style baseline runs on particles, lowers the overlap where the agents
+    meet, and says that it enforced no constraint."""
     priors = head_on()
     g = torch.Generator().manual_seed(3)
     init = [eds.ParticlePreference.from_preference(p, 200, generator=g) for p in priors]
@@ -758,9 +774,7 @@ def test_ibr_lowers_overlap_unconstrained():
 
 def _bad(**kw):
     priors = kw.pop("priors", head_on())
-    base = dict(collision_probability=P_COLL)
-    base.update(kw)
-    return eds.CouplingProblem(priors, **{k: v for k, v in base.items() if v is not None})
+    return eds.CouplingProblem(priors, **{"collision_probability": P_COLL, **kw})
 
 
 @pytest.mark.parametrize("build, match", [
@@ -786,7 +800,7 @@ def test_bad_solve_arguments_raise():
         eds.solve(problem, method="newton")
     with pytest.raises(ValueError, match="no_such_option"):
         eds.solve(problem, no_such_option=1)
-    with pytest.raises(ValueError, match="n_iters|tol"):
+    with pytest.raises(ValueError, match="tol"):
         eds.solve(problem, method="ibr", tol=1e-3)
 
 
@@ -795,7 +809,7 @@ def test_bad_solve_arguments_raise():
 
 @pytest.mark.parametrize("divergence", ["ergodic", "wasserstein"])
 def test_divergence_variants_solve(divergence):
-    priors = [p for p in head_on(T=3, step=3)]  # the three steps around the crossing
+    priors = head_on(T=3, step=3)  # the three steps around the crossing
     problem = eds.CouplingProblem(priors, collision_probability=P_COLL, radius=RADIUS,
                                   divergence=divergence)
     res = eds.solve(problem)
