@@ -670,7 +670,8 @@ def markdown_table(
     metrics: Sequence[str],
     digits: int = 2,
 ) -> str:
-    """A Markdown table of ``mean ± std`` (over the ok runs of each group) per metric.
+    """A Markdown table of ``mean ± std`` (over the ok runs of each group) per metric
+    (just the value for a group of one run).
 
     ``records`` is anything :func:`~ergodic_dso.sweep.aggregate` takes (records, a sweep
     result or its directory); ``by`` names params (dotted for nested ones). A metric's
@@ -689,7 +690,7 @@ def markdown_table(
             if n == 0:
                 cells.append("n/a")
                 continue
-            cell = f"{mean:.{digits}f} ± {std:.{digits}f}"
+            cell = f"{mean:.{digits}f}" if r["n"] == 1 else f"{mean:.{digits}f} ± {std:.{digits}f}"
             if n != r["n"]:
                 cell += f" ({n} finite)"
             cells.append(cell)

@@ -414,12 +414,20 @@ class CouplingProblem:
         return torch.stack([self._log_pair_overlap(prefs, i, j) for i, j in self.pairs])
 
     def wall_masses(self, prefs: Sequence[Preference]) -> Tensor:
-        """``P_i^t(W)`` for every agent, ``(A, T)`` (zeros without walls)."""
+        """``P_i^t(W)`` for every agent, ``(A, T)`` (zeros without walls).
+
+        A fixed agent's row is zero: it is not planned, so its wall mass is not a constraint
+        of this problem (a predicted person whose prior grazes a wall must not make the
+        robot's problem infeasible).
+        """
         if self.walls is None:
             return torch.zeros(self.A, self.T, dtype=self.dtype, device=self.device)
         rows = []
         for i, p in enumerate(prefs):
             mode = self.modes[i]
+            if mode == "fixed":
+                rows.append(torch.zeros(self.T, dtype=self.dtype, device=self.device))
+                continue
             if isinstance(p, ParticlePreference) and mode in ("weights", "fixed"):
                 # Fixed particles: the mass of each particle's kernel is computed once.
                 key = ("wall", i)

@@ -224,3 +224,22 @@ def test_ibr_runs_scene_by_scene():
     for p, r in zip(problems, batch, strict=True):
         ref = eds.solve(p, method="ibr", n_iters=5)
         torch.testing.assert_close(r.preferences[0].log_weights, ref.preferences[0].log_weights)
+
+
+def test_batch_with_shared_walls():
+    walls = eds.Walls(torch.tensor([[[-0.5, 0.35], [0.5, 2.0]]], dtype=torch.float64))
+    problems = [
+        eds.CouplingProblem(p.priors, init=p.init, max_overlap=p.bound(0, 1), walls=walls)
+        for p in particle_scenes()
+    ]
+    # the walls bind: the priors put more than max_wall_mass inside them
+    assert float(problems[0].wall_masses(problems[0].init).max()) > problems[0].max_wall_mass
+    one = [eds.solve(p, **TIGHT) for p in problems]
+    batch = solve_batch(problems, **TIGHT)
+    for p, r1, rb in zip(problems, one, batch, strict=True):
+        assert rb.converged and rb.max_violation <= TIGHT["tol"]
+        assert abs(rb.objective - r1.objective) <= OBJ_RTOL * abs(r1.objective)
+        _plans_close(r1, rb, PLAN_ATOL)
+        # multipliers: pairs x T then agents x T, like the scene's own solve
+        assert rb.multipliers.shape == r1.multipliers.shape == ((1 + p.A) * T,)
+        torch.testing.assert_close(rb.multipliers, r1.multipliers, atol=1e-2, rtol=1e-1)

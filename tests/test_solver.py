@@ -37,8 +37,9 @@ Tolerances, and why:
 * float32 against float64: 1e-4 relative in objective, 1e-4 in means and covariances
   (float32 round-off through ~100 L-BFGS steps; measured 1e-7 in objective).
 
-Known gap, recorded as a strict xfail: with solve()'s default initial penalty (10) a
-weights-only particle solve can stop ("converged") above its optimum; ``penalty=1`` does not.
+Known gap, recorded as a strict xfail: with an initial penalty of 10 (solve()'s default
+when this was written) a weights-only particle solve can stop ("converged") above its
+optimum; ``penalty=1`` does not.
 """
 
 from __future__ import annotations
@@ -434,14 +435,14 @@ def test_particle_solver_tight_bound_with_unit_initial_penalty():
 
 
 @pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-    "solve()'s default initial penalty (10): the first L-BFGS step from the prior overshoots "
-    "deep into the feasible set and drives many weights to ~0, where their gradients "
-    "(proportional to the weights) vanish; the solve reports 'converged' 1.3 % above the "
-    "particle problem's optimum, the two agents' multipliers disagreeing (1.61 vs 1.50). "
-    "penalty=1 reaches it exactly"))
-def test_particle_solver_tight_bound_with_default_penalty():
+    "initial penalty 10 (solve()'s default when written): the first L-BFGS step from the "
+    "prior overshoots deep into the feasible set and drives many weights to ~0, where their "
+    "gradients (proportional to the weights) vanish; the solve reports 'converged' 1.3 % "
+    "above the particle problem's optimum, the two agents' multipliers disagreeing (1.61 vs "
+    "1.50). penalty=1 reaches it exactly"))
+def test_particle_solver_tight_bound_with_penalty_10():
     problem, bound = _tight_problem_1d()
-    _assert_kkt(eds.solve(problem), bound)
+    _assert_kkt(eds.solve(problem, penalty=10.0), bound)
 
 
 # -- 2. two dimensions -------------------------------------------------------------------
