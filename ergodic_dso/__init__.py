@@ -23,7 +23,7 @@ from ergodic_dso.safety import (
     probability_to_overlap,
     wall_mass,
 )
-from ergodic_dso.solver import SOLVERS, SolveResult, shift_preference, solve
+from ergodic_dso.solver import SOLVERS, SolveResult, shift_multipliers, shift_preference, solve
 
 __version__ = "0.1.0"
 
@@ -32,6 +32,7 @@ __all__ = [
     "ProblemState",
     "SOLVERS",
     "SolveResult",
+    "shift_multipliers",
     "shift_preference",
     "solve",
     "DIVERGENCES",

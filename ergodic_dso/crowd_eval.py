@@ -881,6 +881,7 @@ def evaluate_sequence(
         default_planner(recording.dt) if planner is None else replace(planner, dt=recording.dt)
     )
     pids = select_episodes(recording, max_episodes=max_episodes, seed=seed)
+    code = code_fingerprint()  # the code as it is when the run starts
     jobs = [(pid, name) for pid in pids for name in strategies]
     old_threads = torch.get_num_threads()
     if num_threads is not None:
@@ -913,7 +914,7 @@ def evaluate_sequence(
         "seed": seed,
         "planner": {k: (str(v) if k == "dtype" else v) for k, v in asdict(planner).items()},
         "options": options,
-        "code": code_fingerprint(),
+        "code": code,
     }
     result = {
         "sequence": recording.name,

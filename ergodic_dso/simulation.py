@@ -19,7 +19,7 @@ from ergodic_dso.humans import HumanModel, WorldState, make_human_model
 from ergodic_dso.problem import CouplingProblem
 from ergodic_dso.records import Episode
 from ergodic_dso.scenes import Scene
-from ergodic_dso.solver import shift_preference, solve
+from ergodic_dso.solver import shift_multipliers, shift_preference, solve
 from ergodic_dso.strategies import (
     PlannerConfig,
     PlanningState,
@@ -113,7 +113,9 @@ class Cooperative(HumanModel):
             warm_start=warm,
             ftol=cfg.ftol,
             gtol=cfg.gtol,
-            multipliers=None if self._last is None else self._last.multipliers,
+            multipliers=None
+            if self._last is None
+            else shift_multipliers(self._last.multipliers, problem.T),
         )
         self._last = res
         vel = np.zeros((H, 2))

@@ -36,7 +36,7 @@ from torch import Tensor
 from ergodic_dso.preferences import GaussianPreference, ParticlePreference, Preference
 from ergodic_dso.problem import CouplingProblem
 
-__all__ = ["SOLVERS", "SolveResult", "shift_preference", "solve"]
+__all__ = ["SOLVERS", "SolveResult", "shift_multipliers", "shift_preference", "solve"]
 
 
 @dataclass
@@ -126,6 +126,19 @@ def shift_preference(p: Preference, steps: int = 1) -> Preference:
     raise ValueError(f"cannot shift a {type(p).__name__}")
 
 
+def shift_multipliers(multipliers: Tensor, T: int, steps: int = 1) -> Tensor:
+    """Per-step multipliers shifted like :func:`shift_preference`, for a receding-horizon
+    warm start: rows of ``T`` (pairs x steps, then agents x steps, the layout of
+    :meth:`CouplingProblem.constraint_values`); step ``t`` takes step ``t + steps``'s, the
+    last repeated. Warm-starting from the shifted preferences with unshifted (or zero)
+    multipliers saves almost nothing; with both shifted the next solve starts near its
+    optimum."""
+    if multipliers.numel() == 0 or multipliers.numel() % T:
+        return multipliers
+    rows = multipliers.reshape(-1, T)
+    return torch.cat([rows[:, steps:], rows[:, -1:].expand(-1, steps)], 1).flatten()
+
+
 def _init_for(problem: CouplingProblem, warm: Sequence[Preference] | None) -> list[Preference]:
     """Initial preferences: the problem's, with free agents replaced by the warm start where
     it has the same representation (and, for weights-only particles, the same particles)."""
@@ -170,7 +183,7 @@ def _solve_al(
     ftol: float = 1e-7,
     max_outer: int = 40,
     max_inner: int = 60,
-    penalty: float = 10.0,
+    penalty: float = 1.0,
     penalty_growth: float = 10.0,
     max_penalty: float = 1e9,
     multipliers: Tensor | None = None,

@@ -38,7 +38,7 @@ from ergodic_dso.preferences import (
 from ergodic_dso.problem import CouplingProblem
 from ergodic_dso.records import Plan
 from ergodic_dso.safety import Walls
-from ergodic_dso.solver import SolveResult, shift_preference, solve
+from ergodic_dso.solver import SolveResult, shift_multipliers, shift_preference, solve
 
 __all__ = [
     "STRATEGIES",
@@ -199,6 +199,9 @@ class Strategy(ABC):
     """A planner: ``plan(state) -> Plan``; keeps its own warm start between calls."""
 
     name: str = ""
+    #: whether the warm start is shifted by a step in time (Gaussian plans are; particle
+    #: weights belong to freshly drawn particles and are reused as they are)
+    shift_warm_start: bool = True
 
     def __init__(self, config: PlannerConfig | None = None, **overrides: Any) -> None:
         self.config = replace(config or PlannerConfig(), **overrides)
@@ -254,6 +257,8 @@ class Strategy(ABC):
         multipliers = None
         if warm is not None and self._last is not None:
             multipliers = self._last.multipliers
+            if self.shift_warm_start and not problem.aggregate:
+                multipliers = shift_multipliers(multipliers, problem.T)
         return solve(
             problem,
             tol=cfg.tol,
@@ -315,8 +320,9 @@ def nudge_right(prefs: list[Preference], offset: float) -> list[Preference]:
             n = torch.linalg.norm(v)
             if float(n) > 1e-9:
                 right = torch.stack([v[1], -v[0]]) / n
-                p = GaussianPreference(m + offset * right, p.covariance(), validate=False,
-                                       _chol=p.cholesky)
+                p = GaussianPreference(
+                    m + offset * right, p.covariance(), validate=False, _chol=p.cholesky
+                )
         out.append(p)
     return out
 
@@ -378,6 +384,7 @@ class ParticleDSC(Strategy):
     """
 
     name = "dsc-particle"
+    shift_warm_start = False
 
     def _particles(self, priors: list[Preference]) -> list[ParticlePreference]:
         cfg = self.config
