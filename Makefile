@@ -22,7 +22,7 @@ case-study: setup
 	$(BIN)/ergodic-dso case-study --out $(OUT)
 
 test: setup
-	$(BIN)/ruff check ergodic_dso kernels tests experiments benchmarks
+	$(BIN)/ruff check ergodic_dso kernels tests experiments benchmarks notebooks
 	$(BIN)/python -m pytest -q
 
 bench: setup

@@ -223,6 +223,10 @@ class CouplingProblem:
                                      f"got {pair}")
                 pairs.append((min(i, j), max(i, j)))
             self.pairs = sorted(set(pairs))
+        free = set(self.free_agents)
+        if free:
+            # A pair of two fixed agents is a constant, not a constraint of this problem.
+            self.pairs = [(i, j) for i, j in self.pairs if i in free or j in free]
         self._log_bounds = self._pair_log_bounds()
         if self.walls is not None and not isinstance(self.walls, Walls):
             self.walls = Walls(self.walls)
