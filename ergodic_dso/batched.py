@@ -54,15 +54,16 @@ class BatchLayout:
     Attributes
     ----------
     agent_offsets : list[int], first merged agent index of each scene
-    pair_offsets : list[int], first merged pair index of each scene (pairs are scene-major)
-    constraint_offsets : list[tuple[int, int]]
-        Start of each scene's pair block and wall block in the merged constraint vector
-        ``(C,)`` (pairs x steps first, then agents x steps).
+    constraint_index : list[Tensor]
+        Per scene, a ``(C_s,)`` long tensor: for each of the scene's own constraint values
+        (pairs x steps, then agents x steps, the layout of
+        :meth:`CouplingProblem.constraint_values`), its index in the merged constraint
+        vector, or ``-1`` where the merged problem has no such constraint (a pair of two
+        fixed agents is a constraint of a scene without free agents only).
     """
 
     agent_offsets: list[int]
-    pair_offsets: list[int]
-    constraint_offsets: list[tuple[int, int]]
+    constraint_index: list[Tensor]
 
 
 # ------------------------------------------------------------------ stacked evaluation
@@ -91,7 +92,6 @@ class _Bilinear(torch.autograd.Function):
         u, v = ctx.saved_tensors
         g = grad.unsqueeze(-1)
         return g * v, g * u, None, None
-
 
 
 class StackedProblem(CouplingProblem):
@@ -159,9 +159,13 @@ class StackedProblem(CouplingProblem):
         if self.pairs:
             st["I"] = torch.tensor([i for i, _ in self.pairs], dtype=torch.long, device=dev)
             st["J"] = torch.tensor([j for _, j in self.pairs], dtype=torch.long, device=dev)
+        # Constant parts (fixed agents, the spread of "mean" agents) exactly as the base
+        # class builds them.
+        with torch.no_grad():
+            base = CouplingProblem.preferences(self, CouplingProblem.variables(self))
         if kind == "gaussian":
-            st["mean0"] = torch.stack([q.mean().detach() for q in init])
-            st["chol0"] = torch.stack([q.cholesky.detach() for q in init])
+            st["mean0"] = torch.stack([q.mean().detach() for q in base])
+            st["chol0"] = torch.stack([q.cholesky.detach() for q in base])
             st["all_mc"] = all(m == "mean+cov" for m in modes)
             st["mc"] = [i for i in range(self.A) if modes[i] == "mean+cov"]
             st["mean_free"] = [i for i in range(self.A) if modes[i] != "fixed"]
@@ -173,7 +177,7 @@ class StackedProblem(CouplingProblem):
                 st["mq"] = torch.stack([r.mean().detach() for r in refs])
                 st["logdet_q"] = 2.0 * torch.log(torch.diagonal(Lq, dim1=-2, dim2=-1)).sum(-1)
         else:
-            st["lw0"] = torch.stack([q.log_weights.detach() for q in init])  # (A, T, N)
+            st["lw0"] = torch.stack([q.log_weights.detach() for q in base])  # (A, T, N)
             if self.free_agents:
                 st["lv"] = torch.stack(
                     [self.references[i].log_weights.detach() for i in self.free_agents]
@@ -395,15 +399,13 @@ def merge_problems(
     dtype = p0.dtype if dtype is None else dtype
     device = p0.device if device is None else torch.device(device)
     A = sum(p.A for p in problems)
-    T = p0.T
     priors, inits, modes, radii, pairs = [], [], [], [], []
     bounds = torch.ones(A, A, dtype=torch.float64)
     varying: dict[tuple[int, int], Tensor] = {}
-    agent_offsets, pair_offsets, pair_cons = [], [], []
+    agent_offsets = []
     off = 0
     for s, p in enumerate(problems):
         agent_offsets.append(off)
-        pair_offsets.append(len(pairs))
         start = p.init if init is None or init[s] is None else init[s]
         priors += [q.to(dtype=dtype, device=device) for q in p.priors]
         inits += [q.to(dtype=dtype, device=device) for q in start]
@@ -417,11 +419,6 @@ def merge_problems(
             if not bool((b == b[0]).all()):
                 varying[key] = b
         off += p.A
-    n_pairs = 0
-    for p in problems:
-        pair_cons.append(n_pairs * T)
-        n_pairs += len(p.pairs)
-    wall_cons = [n_pairs * T + a * T for a in agent_offsets]
     cls = StackedProblem if vectorize else CouplingProblem
     merged = cls(
         priors,
@@ -446,42 +443,53 @@ def merge_problems(
         if not isinstance(log_bounds, dict):
             raise ValueError("bounds that vary over time cannot be merged by this version")
         for key, b in varying.items():
-            log_bounds[key] = torch.log(b).to(dtype=merged.dtype, device=merged.device)
-    layout = BatchLayout(agent_offsets, pair_offsets, list(zip(pair_cons, wall_cons, strict=True)))
+            if key in log_bounds:
+                log_bounds[key] = torch.log(b).to(dtype=merged.dtype, device=merged.device)
+    layout = BatchLayout(agent_offsets, _constraint_index(problems, merged, agent_offsets))
     return merged, layout
 
 
-def _scene_multipliers(p: CouplingProblem, lam: Tensor, start: tuple[int, int]) -> Tensor:
-    T = p.T
-    pair_start, wall_start = start
-    parts = [lam[pair_start : pair_start + len(p.pairs) * T]]
-    if p.walls is not None:
-        parts.append(lam[wall_start : wall_start + p.A * T])
-    return torch.cat(parts).to(dtype=p.dtype, device=p.device)
+def _constraint_index(
+    problems: Sequence[CouplingProblem], merged: CouplingProblem, agent_offsets: list[int]
+) -> list[Tensor]:
+    """Merged index of every scene constraint value (see :class:`BatchLayout`)."""
+    T = merged.T
+    where = {pair: k for k, pair in enumerate(merged.pairs)}
+    n_pair = len(merged.pairs) * T
+    steps = torch.arange(T)
+    out = []
+    for p, off in zip(problems, agent_offsets, strict=True):
+        rows = []
+        for i, j in p.pairs:
+            k = where.get((i + off, j + off))
+            rows.append(steps + k * T if k is not None else torch.full((T,), -1))
+        if p.walls is not None:
+            rows += [n_pair + (a + off) * T + steps for a in range(p.A)]
+        out.append(torch.cat(rows) if rows else torch.zeros(0, dtype=torch.long))
+    return out
+
+
+def _scene_multipliers(p: CouplingProblem, lam: Tensor, index: Tensor) -> Tensor:
+    out = torch.zeros(index.numel(), dtype=lam.dtype, device=lam.device)
+    ok = index >= 0
+    out[ok.to(lam.device)] = lam[index[ok].to(lam.device)]
+    return out.to(dtype=p.dtype, device=p.device)
 
 
 def _merged_multipliers(
-    problems: Sequence[CouplingProblem],
-    merged: CouplingProblem,
-    layout: BatchLayout,
-    multipliers: Sequence[Tensor | None],
+    merged: CouplingProblem, layout: BatchLayout, multipliers: Sequence[Tensor | None]
 ) -> Tensor | None:
     if all(m is None for m in multipliers):
         return None
     T = merged.T
     C = len(merged.pairs) * T + (merged.A * T if merged.walls is not None else 0)
     lam = torch.zeros(C, dtype=merged.dtype, device=merged.device)
-    for p, m, (pair_start, wall_start) in zip(
-        problems, multipliers, layout.constraint_offsets, strict=True
-    ):
-        n_pair = len(p.pairs) * T
-        n_wall = p.A * T if p.walls is not None else 0
-        if m is None or m.numel() != n_pair + n_wall:
+    for m, index in zip(multipliers, layout.constraint_index, strict=True):
+        if m is None or m.numel() != index.numel():
             continue
         m = m.detach().to(dtype=merged.dtype, device=merged.device)
-        lam[pair_start : pair_start + n_pair] = m[:n_pair]
-        if n_wall:
-            lam[wall_start : wall_start + n_wall] = m[n_pair:]
+        ok = index >= 0
+        lam[index[ok].to(lam.device)] = m[ok.to(lam.device)]
     return lam
 
 
@@ -550,7 +558,7 @@ def split_result(
                 f"stopped with status {result.status!r}"
             )
         if result.multipliers.numel():
-            lam = _scene_multipliers(p, result.multipliers, layout.constraint_offsets[s])
+            lam = _scene_multipliers(p, result.multipliers, layout.constraint_index[s])
         else:
             lam = torch.zeros(0, dtype=p.dtype, device=p.device)
         out.append(
@@ -639,7 +647,7 @@ def solve_batch(
     merged, layout = merge_problems(
         problems, init=init, dtype=dtype, device=device, vectorize=vectorize
     )
-    lam = _merged_multipliers(problems, merged, layout, lams)
+    lam = _merged_multipliers(merged, layout, lams)
     result = solve(merged, multipliers=lam, **solve_options)
     tol = float(solve_options.get("tol", _DEFAULT_TOL))
     out = split_result(problems, merged, layout, result, tol)

@@ -754,8 +754,9 @@ def episode_metrics(
         sum(collisions(robot, humans[h], radii[0] + radii[h + 1], interpolate) for h in range(n_h))
     )
     out["wall_contacts"] = float(wall_contacts(robot, scene, float(radii[0])))
-    out["peak_accel"] = peak_accel(t, robot)
-    out["rms_jerk"] = rms_jerk(t, robot)
+    # Too short an episode has no acceleration (3 samples) or jerk (4 samples): NaN.
+    out["peak_accel"] = peak_accel(t, robot) if len(t) >= 3 else math.nan
+    out["rms_jerk"] = rms_jerk(t, robot) if len(t) >= 4 else math.nan
     if not scene.doors:
         out["door_time_gap"] = math.nan
     else:

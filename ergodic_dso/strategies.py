@@ -202,6 +202,10 @@ class Strategy(ABC):
     #: whether the warm start is shifted by a step in time (Gaussian plans are; particle
     #: weights belong to freshly drawn particles and are reused as they are)
     shift_warm_start: bool = True
+    #: initial augmented-Lagrangian penalty: 1 for Gaussian problems (fewer evaluations);
+    #: 10 for particle weights, which otherwise meet their bounds too slowly for the closed
+    #: loop's outer-iteration budget
+    penalty: float = 1.0
 
     def __init__(self, config: PlannerConfig | None = None, **overrides: Any) -> None:
         self.config = replace(config or PlannerConfig(), **overrides)
@@ -261,6 +265,7 @@ class Strategy(ABC):
                 multipliers = shift_multipliers(multipliers, problem.T)
         return solve(
             problem,
+            penalty=self.penalty,
             tol=cfg.tol,
             max_outer=cfg.max_outer,
             max_inner=cfg.max_inner,
@@ -385,6 +390,7 @@ class ParticleDSC(Strategy):
 
     name = "dsc-particle"
     shift_warm_start = False
+    penalty = 10.0
 
     def _particles(self, priors: list[Preference]) -> list[ParticlePreference]:
         cfg = self.config

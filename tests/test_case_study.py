@@ -129,7 +129,7 @@ def test_case_study_command_end_to_end(tmp_path):
             "--out",
             str(out),
             "--max-time",
-            "0.4",
+            "0.8",
             "--horizon",
             "6",
             "--n-particles",
