@@ -59,6 +59,22 @@ SCALING = {
 CLOSED_LOOP = {"tol": 1e-2, "ftol": 1e-4, "gtol": 1e-5, "max_outer": 8, "max_inner": 30}
 
 
+def closed_loop(kind: str) -> dict:
+    """The closed loop's solver options for ``dsc-gaussian`` or ``dsc-particle``: the
+    PlannerConfig settings plus the strategy's initial penalty (``Strategy.penalty``, where
+    the strategies set one)."""
+    opts = dict(CLOSED_LOOP)
+    try:
+        from ergodic_dso.strategies import STRATEGIES
+
+        penalty = getattr(STRATEGIES[kind], "penalty", None)
+    except (ImportError, KeyError):
+        penalty = None
+    if penalty is not None:
+        opts["penalty"] = float(penalty)
+    return opts
+
+
 # ------------------------------------------------------------------------------ set-up
 
 
@@ -86,6 +102,19 @@ def machine_info(threads: int | None = None) -> dict:
         "numpy": np.__version__,
         "load_average": os.getloadavg() if hasattr(os, "getloadavg") else None,
     }
+    try:
+        root = os.path.dirname(HERE)
+        rev = subprocess.run(
+            ["git", "-C", root, "rev-parse", "--short", "HEAD"], capture_output=True, text=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "-C", root, "status", "--porcelain", "--", "ergodic_dso", "kernels"],
+            capture_output=True,
+            text=True,
+        ).stdout.strip()
+        info["git"] = rev + (" (uncommitted changes in the library)" if dirty else "")
+    except OSError:
+        pass
     if "torch" in sys.modules or threads is not None:
         torch = _torch()
         info["torch"] = torch.__version__
@@ -249,14 +278,14 @@ def bench_sizes(args, sizes, device, dtype) -> list[dict]:
 
         med, mn, ts, res = time_calls(
             lambda parts=parts, bound=bound: build_particle_problem(parts, bound),
-            lambda p: eds.solve(p, threads=args.threads, **CLOSED_LOOP),
+            lambda p: eds.solve(p, threads=args.threads, **closed_loop("dsc-particle")),
             args.repeats,
             device,
         )
         row["dsc-particle"] = _summary(med, mn, res)
         med, mn, ts, res = time_calls(
             lambda gauss=gauss, bound=bound: build_gaussian_problem(gauss, bound),
-            lambda p: eds.solve(p, threads=args.threads, **CLOSED_LOOP),
+            lambda p: eds.solve(p, threads=args.threads, **closed_loop("dsc-gaussian")),
             args.repeats,
             device,
         )
@@ -311,7 +340,7 @@ def bench_scaling(args, device, dtype) -> dict:
             ):
                 med, mn, _, res = time_calls(
                     lambda builder=builder, pri=pri, bound=bound: builder(pri, bound),
-                    lambda p: eds.solve(p, threads=args.threads, **CLOSED_LOOP),
+                    lambda p, name=name: eds.solve(p, threads=args.threads, **closed_loop(name)),
                     args.scaling_repeats,
                     device,
                 )
@@ -387,7 +416,7 @@ def _memory_worker(args) -> None:
     pri = gaussian_priors(parts) if method == "dsc-gaussian" else parts
     build = build_gaussian_problem if method == "dsc-gaussian" else build_particle_problem
     prob = build(pri, bound)
-    opts = {"method": "ibr", "n_iters": args.iters} if method == "ibr" else dict(CLOSED_LOOP)
+    opts = {"method": "ibr", "n_iters": args.iters} if method == "ibr" else closed_loop(method)
     # a tiny solve first, so that lazy imports and one-off initialisation are not counted
     tiny = particle_priors(da.make_test_particles(2, 8, 4, args.seed), h, None, device)
     tiny_bound = prior_max_overlap(tiny)  # met at the start: only the code paths matter
@@ -461,7 +490,7 @@ def bench_closed_loop(args, device, dtype) -> dict:
     parts0 = particle_priors(P[:, :, :T], h, dtype, device)
     bound = args.bound_fraction * prior_max_overlap(parts0)
     gauss = windows[0]
-    opts = dict(CLOSED_LOOP, threads=args.threads)
+    opts = dict(closed_loop("dsc-gaussian"), threads=args.threads)
     med_c, min_c, _, cold = time_calls(
         lambda: build_gaussian_problem(gauss, bound), lambda p: eds.solve(p, **opts), reps, device
     )
@@ -471,30 +500,45 @@ def bench_closed_loop(args, device, dtype) -> dict:
         reps,
         device,
     )
-    # receding horizon: call k plans window k, warm-started from call k-1 shifted by a step
-    prev = eds.solve(build_gaussian_problem(windows[0], bound), **opts)
-    ts, evals = [], []
-    for k in range(1, reps + 1):
-        t0 = time.perf_counter()
-        prob = build_gaussian_problem(windows[k], bound)
-        shifted = [eds.shift_preference(p) for p in prev.preferences]
-        prev = eds.solve(prob, warm_start=shifted, multipliers=prev.multipliers, **opts)
-        _sync(device)
-        ts.append(time.perf_counter() - t0)
-        evals.append(prev.evaluations)
-    return {
+    out = {
         "bound": bound,
         "repeats": reps,
+        "options": opts,
         "cold": {**_summary(med_c, min_c, cold)},
         "warm_same": {**_summary(med_w, min_w, warm)},
-        "receding": {
+    }
+    # receding horizon: call k plans window k, warm-started from call k-1 shifted by a step,
+    # with the multipliers shifted too (as the strategies do) or as they were
+    for name, shift in (("receding", True), ("receding_unshifted", False)):
+        prev = eds.solve(build_gaussian_problem(windows[0], bound), **opts)
+        ts, evals = [], []
+        for k in range(1, reps + 1):
+            t0 = time.perf_counter()
+            prob = build_gaussian_problem(windows[k], bound)
+            shifted = [eds.shift_preference(p) for p in prev.preferences]
+            lam = _shift_multipliers(prev.multipliers, T) if shift else prev.multipliers
+            prev = eds.solve(prob, warm_start=shifted, multipliers=lam, **opts)
+            _sync(device)
+            ts.append(time.perf_counter() - t0)
+            evals.append(prev.evaluations)
+        out[name] = {
             "ms": 1e3 * statistics.median(ts),
             "ms_min": 1e3 * min(ts),
             "evaluations": statistics.median(evals),
             "max_violation": prev.max_violation,
             "status": prev.status,
-        },
-    }
+        }
+    return out
+
+
+def _shift_multipliers(lam, T: int):
+    import ergodic_dso as eds
+
+    if hasattr(eds, "shift_multipliers"):
+        return eds.shift_multipliers(lam, T)
+    torch = _torch()
+    rows = lam.reshape(-1, T)
+    return torch.cat([rows[:, 1:], rows[:, -1:]], 1).flatten()
 
 
 # ------------------------------------------------------------------------------ batched
@@ -508,8 +552,8 @@ def bench_batched(args, device, dtype) -> dict:
     S = args.batched_scenes
     h = args.width / math.sqrt(2.0)
     out = {"scenes": S}
-    opts = dict(CLOSED_LOOP, threads=args.threads)
     for kind, (A, N, T) in (("dsc-gaussian", (2, 256, 25)), ("dsc-particle", (2, 64, 20))):
+        opts = dict(closed_loop(kind), threads=args.threads)
         specs = []
         for s in range(S):
             parts = particle_priors(
@@ -527,10 +571,13 @@ def bench_batched(args, device, dtype) -> dict:
             return [build(pri, bound) for build, pri, bound in specs]
 
         med_s, min_s, _, seq = time_calls(
-            fresh, lambda ps: [eds.solve(p, **opts) for p in ps], args.repeats, device
+            fresh,
+            lambda ps, opts=opts: [eds.solve(p, **opts) for p in ps],
+            args.repeats,
+            device,
         )
         med_b, min_b, _, bat = time_calls(
-            fresh, lambda ps: solve_batch(ps, **opts), args.repeats, device
+            fresh, lambda ps, opts=opts: solve_batch(ps, **opts), args.repeats, device
         )
         out[kind] = {
             "A": A,
@@ -576,6 +623,7 @@ def print_report(res: dict) -> None:
     m = res["machine"]
     print()
     print(f"machine: {m['cpu']}, {m['cores']} cores, load average {m.get('load_average')}")
+    print(f"code: git {m.get('git')}")
     print(
         f"python {m['python']}, torch {m.get('torch')} (solve threads "
         f"{m.get('torch_threads_solve')}), numpy {m['numpy']}, device {args['device']}"
@@ -593,7 +641,10 @@ def print_report(res: dict) -> None:
         "size), KL to the prior as the objective."
     )
     print(
-        f"solver settings (PlannerConfig closed loop): {CLOSED_LOOP}; ibr and distnav: "
+        f"solver settings (PlannerConfig closed loop): {CLOSED_LOOP}, initial penalty "
+        f"{closed_loop('dsc-particle').get('penalty', 'default')} (dsc-particle) / "
+        f"{closed_loop('dsc-gaussian').get('penalty', 'default')} (dsc-gaussian) as the "
+        f"strategies set it; ibr and distnav: "
         f"{args['iters']} sweeps. Times: median of {args['repeats']} calls after 1 warm-up "
         "(fresh problem each call), milliseconds."
     )
@@ -692,6 +743,7 @@ def print_report(res: dict) -> None:
             ("cold", "cold"),
             ("warm_same", "warm (same problem)"),
             ("receding", "receding (shifted)"),
+            ("receding_unshifted", "receding, old lambda"),
         ):
             x = c[name]
             print(

@@ -251,3 +251,51 @@ def test_batch_with_shared_walls():
         # multipliers: pairs x T then agents x T, like the scene's own solve
         assert rb.multipliers.shape == r1.multipliers.shape == ((1 + p.A) * T,)
         torch.testing.assert_close(rb.multipliers, r1.multipliers, atol=1e-2, rtol=1e-1)
+
+
+def _walled_particle_scenes():
+    walls = eds.Walls(torch.tensor([[[-0.5, 0.35], [0.5, 2.0]]], dtype=torch.float64))
+    return [
+        eds.CouplingProblem(p.priors, init=p.init, max_overlap=p.bound(0, 1), walls=walls)
+        for p in particle_scenes()
+    ]
+
+
+@pytest.mark.parametrize("vectorize", [True, False], ids=["stacked", "loop"])
+def test_merged_constraints_are_the_scenes_constraints(vectorize):
+    """The layout, exactly: the merged constraint vector, gathered by the layout, is every
+    scene's own constraint vector (pairs x steps, then walls), at any point."""
+    problems = _walled_particle_scenes()
+    merged, layout = merge_problems(problems, vectorize=vectorize)
+    v = _perturbed_variables(merged, seed=3)
+    with torch.no_grad():
+        state = merged.evaluate(v)
+        for p, off, index in zip(
+            problems, layout.agent_offsets, layout.constraint_index, strict=True
+        ):
+            own = p.constraint_values(state.preferences[off : off + p.A])
+            assert bool((index >= 0).all())
+            torch.testing.assert_close(state.constraints[index], own, rtol=1e-12, atol=1e-12)
+        total = sum(
+            float(p.divergence_terms(state.preferences[off : off + p.A]).sum())
+            for p, off in zip(problems, layout.agent_offsets, strict=True)
+        )
+        assert float(state.objective) == pytest.approx(total, rel=1e-12)
+
+
+def test_batch_with_shared_walls_loose():
+    """Walls that bind, at a looser tolerance (the tight version above is a known solver
+    gap; here both solves may stop at max_iterations with the constraints met). Measured:
+    objectives within 5e-6 (relative), plans within 4e-6."""
+    problems = _walled_particle_scenes()
+    assert float(problems[0].wall_masses(problems[0].init).max()) > problems[0].max_wall_mass
+    opts = {"tol": 1e-4, "ftol": 1e-9}
+    one = [eds.solve(p, **opts) for p in problems]
+    batch = solve_batch(problems, **opts)
+    for p, r1, rb in zip(problems, one, batch, strict=True):
+        assert rb.max_violation <= opts["tol"] and r1.max_violation <= opts["tol"]
+        assert abs(rb.objective - r1.objective) <= 20 * OBJ_RTOL * abs(r1.objective)
+        _plans_close(r1, rb, 5 * PLAN_ATOL)
+        assert rb.multipliers.shape == r1.multipliers.shape == ((1 + p.A) * T,)
+        # the walls bind in the batch too: positive wall multipliers
+        assert float(rb.multipliers[T:].max()) > 0
