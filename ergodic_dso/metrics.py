@@ -343,6 +343,16 @@ def wall_contacts(path: Any, scene: Scene, radius: float, substeps: int = 4) -> 
 
 
 # ----------------------------------------------------------------------------- smoothness
+def _finite_derivative(times: Any, path: Any, order: int, what: str) -> np.ndarray:
+    """``order``-th finite difference of ``path (K, d)`` on the uniform grid ``times``,
+    divided by ``dt^order``: ``(K - order, d)``."""
+    t = _times(times)
+    x = _path(path, "path", k=t.shape[0])
+    if x.shape[0] < order + 1:
+        raise ValueError(f"path needs at least {order + 1} samples for {what}, got {x.shape[0]}")
+    return np.diff(x, n=order, axis=0) / _uniform_dt(t) ** order
+
+
 def peak_accel(times: Any, path: Any) -> float:
     r"""Peak acceleration magnitude by central second differences.
 
@@ -359,12 +369,7 @@ def peak_accel(times: Any, path: Any) -> float:
     float
         m/s^2.
     """
-    t = _times(times)
-    x = _path(path, "path", k=t.shape[0])
-    if x.shape[0] < 3:
-        raise ValueError(f"path needs at least 3 samples for an acceleration, got {x.shape[0]}")
-    dt = _uniform_dt(t)
-    acc = np.diff(x, n=2, axis=0) / dt**2
+    acc = _finite_derivative(times, path, 2, "an acceleration")
     return float(np.linalg.norm(acc, axis=1).max())
 
 
@@ -387,12 +392,7 @@ def rms_jerk(times: Any, path: Any) -> float:
     float
         m/s^3.
     """
-    t = _times(times)
-    x = _path(path, "path", k=t.shape[0])
-    if x.shape[0] < 4:
-        raise ValueError(f"path needs at least 4 samples for a jerk, got {x.shape[0]}")
-    dt = _uniform_dt(t)
-    jerk = np.diff(x, n=3, axis=0) / dt**3
+    jerk = _finite_derivative(times, path, 3, "a jerk")
     return float(np.sqrt(np.mean(np.sum(jerk**2, axis=1))))
 
 
