@@ -604,6 +604,52 @@ def bench_batched(args, device, dtype) -> dict:
     return out
 
 
+# ------------------------------------------------------------------- case-study closed loop
+
+
+def bench_case_study(args) -> dict:
+    """The case study's closed loop: each strategy drives the robot through the bottleneck
+    against the cooperative person (``simulate`` on its defaults, ``--case-study-time``
+    seconds at most). Every planning call of the robot is timed as the simulator records it
+    (``Plan.diagnostics["seconds"]``: priors, problem construction and solve), so the
+    target "replanning at 10 Hz" reads as every call under 100 ms."""
+    torch = _torch()
+    from ergodic_dso.scenes import bottleneck
+    from ergodic_dso.simulation import SimulationConfig, simulate
+
+    torch.set_num_threads(args.threads)
+    scene = bottleneck()
+    out = {"scene": scene.name, "max_time": args.case_study_time, "strategies": {}}
+    for name in args.case_study_strategies:
+        t0 = time.perf_counter()
+        ep = simulate(scene, name, "cooperative", SimulationConfig(max_time=args.case_study_time))
+        wall = time.perf_counter() - t0
+        s = np.array([p.diagnostics["seconds"] for p in ep.plans]) * 1e3
+        ev = np.array([p.diagnostics["evaluations"] for p in ep.plans])
+        m = ep.metrics
+        out["strategies"][name] = {
+            "calls": int(s.size),
+            "first_ms": float(s[0]),
+            "median_ms": float(np.median(s)),
+            "mean_ms": float(s.mean()),
+            "p95_ms": float(np.percentile(s, 95)),
+            "max_ms": float(s.max()),
+            "replans_under_100ms": float(np.mean(s[1:] < 100.0)) if s.size > 1 else float("nan"),
+            "median_evaluations": float(np.median(ev)),
+            "unconverged": int(m.get("unconverged_plans", 0)),
+            "status": ep.status,
+            "min_separation": float(m.get("min_separation", float("nan"))),
+            "collisions": float(m.get("collisions", float("nan"))),
+            "episode_seconds": wall,
+        }
+        print(
+            f"  case study {name}: median {np.median(s):.0f} ms, max {s.max():.0f} ms over "
+            f"{s.size} calls ({ep.status})",
+            flush=True,
+        )
+    return out
+
+
 # ------------------------------------------------------------------------------ report
 
 
@@ -750,6 +796,32 @@ def print_report(res: dict) -> None:
                 f"  {label:<21} {x['ms']:8.1f} ms (min {x['ms_min']:.1f}), evaluations "
                 f"{x['evaluations']}, max_violation {x['max_violation']:.2g}, {x['status']}"
             )
+    if "case_study" in res:
+        c = res["case_study"]
+        print()
+        print(
+            f"case-study closed loop ({c['scene']}, cooperative person, at most "
+            f"{c['max_time']:g} s): every planning call of the robot (priors, problem, solve), "
+            "ms; target: replanning at 10 Hz, i.e. every call after the first under 100 ms"
+        )
+        hdr = (
+            f"{'strategy':<14}{'calls':>6}{'first':>8}{'median':>8}{'mean':>8}{'p95':>8}"
+            f"{'max':>8}{'<100ms':>8}{'evals':>7}{'unconv':>7}  outcome"
+        )
+        print(hdr)
+        print("-" * len(hdr))
+        for name, x in c["strategies"].items():
+            print(
+                f"{name:<14}{x['calls']:>6}{x['first_ms']:>8.0f}{x['median_ms']:>8.0f}"
+                f"{x['mean_ms']:>8.0f}{x['p95_ms']:>8.0f}{x['max_ms']:>8.0f}"
+                f"{100 * x['replans_under_100ms']:>7.0f}%{x['median_evaluations']:>7.0f}"
+                f"{x['unconverged']:>7}  {x['status']}, min separation "
+                f"{x['min_separation']:.2f} m, contacts {x['collisions']:.0f}"
+            )
+        print(
+            "<100ms: share of the calls after the first under 100 ms; evals: median objective "
+            "evaluations (dual: passes over the kernel tables); unconv: calls not converged"
+        )
     if "batched" in res:
         b = res["batched"]
         print()
@@ -792,6 +864,15 @@ def main(argv=None) -> None:
     ap.add_argument("--no-closed-loop", action="store_true")
     ap.add_argument("--batched", action="store_true", help="also time solve_batch")
     ap.add_argument("--batched-scenes", type=int, default=16)
+    ap.add_argument(
+        "--case-study", action="store_true", help="also time the case study's closed loop"
+    )
+    ap.add_argument("--case-study-time", type=float, default=20.0, help="simulated seconds")
+    ap.add_argument(
+        "--case-study-strategies",
+        nargs="+",
+        default=["ptp", "tsc", "dsc-gaussian", "dsc-particle", "ibr"],
+    )
     ap.add_argument("--distnav-worker", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--memory-worker", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -832,6 +913,8 @@ def main(argv=None) -> None:
         res["closed_loop"] = bench_closed_loop(args, args.device, dtype)
     if args.batched:
         res["batched"] = bench_batched(args, args.device, dtype)
+    if args.case_study:
+        res["case_study"] = bench_case_study(args)
     if not args.no_scaling:
         res["scaling"] = bench_scaling(args, args.device, dtype)
     if not args.no_memory:
