@@ -27,7 +27,6 @@ Examples
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -36,7 +35,7 @@ import torch
 from torch import Tensor
 
 from ergodic_dso.divergences import _same_support
-from ergodic_dso.preferences import GaussianPreference, ParticlePreference, log_cross_kernel
+from ergodic_dso.preferences import ParticlePreference, log_cross_kernel
 from ergodic_dso.problem import CouplingProblem, ProblemState
 from ergodic_dso.solver import SolveResult, _init_for, solve
 
@@ -97,19 +96,15 @@ class _Bilinear(torch.autograd.Function):
 class StackedProblem(CouplingProblem):
     """A :class:`CouplingProblem` that evaluates all agents and pairs at once.
 
-    :meth:`CouplingProblem.evaluate` loops over agents and pairs in Python, so the cost of
-    one evaluation of a merged batch grows with the number of scenes even when the tensors
-    are tiny. This subclass stacks the agents into ``(A, T, ...)`` tensors and the pairs
-    into ``(P, T, ...)`` ones, so that one evaluation is a fixed number of tensor
-    operations. Same problem, same numbers (to round-off): it applies when
-
-    * every agent is Gaussian (``"mean+cov"``, ``"mean"`` or ``"fixed"``), with Gaussian
-      priors for the free ones, or every agent is particles with ``"weights"`` or
-      ``"fixed"``, all with the same ``N``, each free one on its reference's particles;
-    * ``divergence == "kl"`` and the constraints are per step (not aggregated).
-
-    Otherwise (and for the walls, which are added through the base class) it falls back
-    to :meth:`CouplingProblem.evaluate`. ``stacked`` tells which path is used.
+    All-Gaussian problems are stacked by :class:`CouplingProblem` itself (see
+    :meth:`CouplingProblem.evaluate`); this subclass adds the stacked evaluation of particle
+    problems: the agents' log-weights as ``(A, T, N)`` and the pairs' fixed kernel matrices
+    as ``(P, T, N, N)``, so that one evaluation of a merged batch is a fixed number of tensor
+    operations. Same problem, same numbers (to round-off). The particle path applies when
+    every agent is particles with ``"weights"`` or ``"fixed"``, all with the same ``N``, each
+    free one on its reference's particles, ``divergence == "kl"`` and the constraints are per
+    step (not aggregated); walls are added through the base class. Otherwise it is the base
+    class's evaluation. ``stacked`` tells whether either stacked path is used.
     """
 
     def __post_init__(self) -> None:
@@ -119,7 +114,9 @@ class StackedProblem(CouplingProblem):
 
     @property
     def stacked(self) -> bool:
-        """Whether :meth:`evaluate` uses the stacked path."""
+        """Whether :meth:`evaluate` uses a stacked path (Gaussian or particles)."""
+        if self.gaussian_stacked:
+            return True
         if not self._stack_ready:
             self._stack = self._build_stack()
             self._stack_ready = True
@@ -130,164 +127,68 @@ class StackedProblem(CouplingProblem):
         if self.divergence != "kl" or self.aggregate or self.A == 0:
             return None
         init, modes = self.init, self.modes
-        if all(isinstance(q, GaussianPreference) for q in init):
-            kind = "gaussian"
-            for i in self.free_agents:
-                if not isinstance(self.references[i], GaussianPreference):
-                    return None
-        elif all(isinstance(q, ParticlePreference) for q in init):
-            kind = "particles"
-            if any(m not in ("weights", "fixed") for m in modes):
-                return None
-            if len({q.N for q in init}) != 1:
-                return None
-            for i in self.free_agents:
-                ref = self.references[i]
-                if not (isinstance(ref, ParticlePreference) and _same_support(init[i], ref)):
-                    return None
-        else:
+        if not all(isinstance(q, ParticlePreference) for q in init):
             return None
-        dev, dt = self.device, self.dtype
-        # Where each agent's tensors sit in the variable list (see CouplingProblem.variables).
-        pos, k = {}, 0
+        if any(m not in ("weights", "fixed") for m in modes):
+            return None
+        if len({q.N for q in init}) != 1:
+            return None
         for i in self.free_agents:
-            n = 2 if modes[i] in ("mean+cov",) else 1
-            pos[i] = list(range(k, k + n))
-            k += n
+            ref = self.references[i]
+            if not (isinstance(ref, ParticlePreference) and _same_support(init[i], ref)):
+                return None
+        dev = self.device
+        # Where each agent's log-weights sit in the variable list (CouplingProblem.variables).
+        pos = {i: [k] for k, i in enumerate(self.free_agents)}
         free = torch.tensor(self.free_agents, dtype=torch.long, device=dev)
-        st: dict = {"kind": kind, "pos": pos, "free": free, "n_vars": k}
+        st: dict = {"pos": pos, "free": free, "n_vars": len(self.free_agents)}
         if self.pairs:
             st["I"] = torch.tensor([i for i, _ in self.pairs], dtype=torch.long, device=dev)
             st["J"] = torch.tensor([j for _, j in self.pairs], dtype=torch.long, device=dev)
-        # Constant parts (fixed agents, the spread of "mean" agents) exactly as the base
-        # class builds them.
+        # Constant parts (fixed agents) exactly as the base class builds them.
         with torch.no_grad():
             base = CouplingProblem.preferences(self, CouplingProblem.variables(self))
-        if kind == "gaussian":
-            st["mean0"] = torch.stack([q.mean().detach() for q in base])
-            st["chol0"] = torch.stack([q.cholesky.detach() for q in base])
-            st["all_mc"] = all(m == "mean+cov" for m in modes)
-            st["mc"] = [i for i in range(self.A) if modes[i] == "mean+cov"]
-            st["mean_free"] = [i for i in range(self.A) if modes[i] != "fixed"]
-            if self.free_agents:
-                refs = [self.references[i] for i in self.free_agents]
-                Lq = torch.stack([r.cholesky.detach() for r in refs])  # (F, T, d, d)
-                eye = torch.eye(self.d, dtype=dt, device=dev).expand_as(Lq)
-                st["Lq_inv"] = torch.linalg.solve_triangular(Lq, eye, upper=False)
-                st["mq"] = torch.stack([r.mean().detach() for r in refs])
-                st["logdet_q"] = 2.0 * torch.log(torch.diagonal(Lq, dim1=-2, dim2=-1)).sum(-1)
-        else:
-            st["lw0"] = torch.stack([q.log_weights.detach() for q in base])  # (A, T, N)
-            if self.free_agents:
-                st["lv"] = torch.stack(
-                    [self.references[i].log_weights.detach() for i in self.free_agents]
-                )
-            if self.pairs:
-                extra = 0.0 if self.collision_width is None else self.collision_width**2
-                Ks, cs = [], []
-                for i, j in self.pairs:
-                    cached = self._cache.get(("K", i, j))
-                    if cached is None:
-                        lk = log_cross_kernel(init[i].components(), init[j].components(), extra)
-                        lk = lk.detach()
-                        c = lk.flatten(1).amax(-1)
-                        cached = (torch.exp(lk - c[:, None, None]), c)
-                    Ks.append(cached[0])
-                    cs.append(cached[1])
-                st["K"] = torch.stack(Ks)  # (P, T, N, N)
-                st["Kt"] = st["K"].transpose(-1, -2).contiguous()
-                st["c"] = torch.stack(cs)  # (P, T)
-                # the base class's cache holds views of the stack (kept for its methods)
-                for p, (i, j) in enumerate(self.pairs):
-                    self._cache[("K", i, j)] = (st["K"][p], st["c"][p])
+        st["lw0"] = torch.stack([q.log_weights.detach() for q in base])  # (A, T, N)
+        if self.free_agents:
+            st["lv"] = torch.stack(
+                [self.references[i].log_weights.detach() for i in self.free_agents]
+            )
+        if self.pairs:
+            extra = 0.0 if self.collision_width is None else self.collision_width**2
+            Ks, cs = [], []
+            for i, j in self.pairs:
+                cached = self._cache.get(("K", i, j))
+                if cached is None:
+                    lk = log_cross_kernel(init[i].components(), init[j].components(), extra)
+                    lk = lk.detach()
+                    c = lk.flatten(1).amax(-1)
+                    cached = (torch.exp(lk - c[:, None, None]), c)
+                Ks.append(cached[0])
+                cs.append(cached[1])
+            st["K"] = torch.stack(Ks)  # (P, T, N, N)
+            st["Kt"] = st["K"].transpose(-1, -2).contiguous()
+            st["c"] = torch.stack(cs)  # (P, T)
+            # the base class's cache holds views of the stack (kept for its methods)
+            for p, (i, j) in enumerate(self.pairs):
+                self._cache[("K", i, j)] = (st["K"][p], st["c"][p])
         return st
-
-    def _pair_lb(self) -> Tensor:
-        # read at first use: merge_problems may write per-step bounds after construction
-        lb = self._stack.get("lb")
-        if lb is None:
-            lb = torch.stack([self._log_bounds[p] for p in self.pairs])
-            self._stack["lb"] = lb
-        return lb
 
     # -- evaluation ------------------------------------------------------------------
     def evaluate(self, variables: Sequence[Tensor]) -> ProblemState:
-        if not self.stacked or len(variables) != self._stack["n_vars"]:
+        if (
+            self.gaussian_stacked
+            or not self.stacked
+            or len(variables) != self._stack["n_vars"]
+        ):
             return super().evaluate(variables)
-        if self._stack["kind"] == "gaussian":
-            obj, lo, prefs = self._evaluate_gaussian(variables)
-        else:
-            obj, lo, prefs = self._evaluate_particles(variables)
+        obj, lo, prefs = self._evaluate_particles(variables)
         if self.smoothness > 0:
             mus = torch.stack([prefs[i].mean() for i in self.free_agents])
             if mus.shape[1] >= 3:
                 acc = mus[:, 2:] - 2 * mus[:, 1:-1] + mus[:, :-2]
                 obj = obj + self.smoothness * (acc * acc).sum()
-        parts = []
-        if self.pairs:
-            parts.append((lo - self._pair_lb()).flatten())
-        if self.walls is not None:
-            parts.append((self.wall_masses(prefs) / self.max_wall_mass).flatten() - 1.0)
-        if parts:
-            g = torch.cat(parts) if len(parts) > 1 else parts[0]
-        else:
-            g = torch.zeros(0, dtype=self.dtype, device=self.device)
-        return ProblemState(obj, g, prefs)
-
-    def _evaluate_gaussian(self, variables):
-        st, d = self._stack, self.d
-        pos = st["pos"]
-        if st["all_mc"]:
-            M = torch.stack([variables[pos[i][0]] for i in range(self.A)])
-            R = torch.stack([variables[pos[i][1]] for i in range(self.A)])
-            diag = torch.diagonal(R, dim1=-2, dim2=-1)
-            L = torch.tril(R, -1) + torch.diag_embed(torch.exp(diag))
-        else:
-            M, L = st["mean0"], st["chol0"]
-            if st["mean_free"]:
-                idx = torch.tensor(st["mean_free"], dtype=torch.long, device=M.device)
-                M = M.index_copy(
-                    0, idx, torch.stack([variables[pos[i][0]] for i in st["mean_free"]])
-                )
-            if st["mc"]:
-                idx = torch.tensor(st["mc"], dtype=torch.long, device=M.device)
-                R = torch.stack([variables[pos[i][1]] for i in st["mc"]])
-                Lmc = torch.tril(R, -1) + torch.diag_embed(
-                    torch.exp(torch.diagonal(R, dim1=-2, dim2=-1))
-                )
-                L = L.index_copy(0, idx, Lmc)
-        C = L @ L.transpose(-1, -2)
-        obj = torch.zeros((), dtype=M.dtype, device=M.device)
-        if self.free_agents:
-            # KL(N(mp, Lp Lp^T) || N(mq, Lq Lq^T)) per agent and step, as kl_gaussian
-            F = st["free"]
-            Lp, mp = L[F], M[F]
-            Aq = st["Lq_inv"] @ Lp
-            trace = (Aq * Aq).sum((-2, -1))
-            z = (st["Lq_inv"] @ (st["mq"] - mp).unsqueeze(-1)).squeeze(-1)
-            maha = (z * z).sum(-1)
-            logdet_p = 2.0 * torch.log(torch.diagonal(Lp, dim1=-2, dim2=-1)).sum(-1)
-            kl = 0.5 * (trace + maha - d + st["logdet_q"] - logdet_p)
-            obj = kl.sum()
-        lo = None
-        if self.pairs:
-            # log N(mu_i - mu_j; 0, S_i + S_j + rho^2 I) per pair and step
-            S = C[st["I"]] + C[st["J"]]
-            if self.collision_width is not None:
-                eye = torch.eye(d, dtype=S.dtype, device=S.device)
-                S = S + self.collision_width**2 * eye
-            diff = M[st["I"]] - M[st["J"]]
-            Ls = torch.linalg.cholesky(S)
-            zz = torch.linalg.solve_triangular(Ls, diff.unsqueeze(-1), upper=False).squeeze(-1)
-            logdet = 2.0 * torch.log(torch.diagonal(Ls, dim1=-2, dim2=-1)).sum(-1)
-            lo = -0.5 * (d * math.log(2 * math.pi) + logdet + (zz * zz).sum(-1))
-        prefs = [
-            q if m == "fixed" else GaussianPreference(mi, ci, validate=False, _chol=li)
-            for q, m, mi, ci, li in zip(
-                self.init, self.modes, M.unbind(0), C.unbind(0), L.unbind(0), strict=True
-            )
-        ]
-        return obj, lo, prefs
+        W = self.wall_masses(prefs) if self.walls is not None else None
+        return ProblemState(obj, self._assemble_constraints(lo, W), prefs)
 
     def _evaluate_particles(self, variables):
         st = self._stack

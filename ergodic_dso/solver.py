@@ -8,19 +8,28 @@
   .. math:: L_\\mu(x, \\lambda) = f(x) + \\frac{1}{2\\mu} \\sum_c
             \\left(\\max(0, \\lambda_c + \\mu g_c(x))^2 - \\lambda_c^2\\right)
 
-  minimised over ``x`` by L-BFGS with a strong Wolfe line search (deterministic), then
-  ``lambda <- max(0, lambda + mu g(x))``; the penalty ``mu`` grows by ``penalty_growth``
-  whenever the violation has not fallen to a quarter of the previous one. Stops when the
-  relative violation of every constraint is at most ``tol`` and the objective has settled.
-  Reports ``"infeasible"`` when the penalty reaches ``max_penalty`` with the constraints
-  still violated.
+  minimised over ``x`` by a quasi-Newton method with a strong Wolfe line search
+  (deterministic), then ``lambda <- max(0, lambda + mu g(x))``; the penalty ``mu`` grows by
+  ``penalty_growth`` whenever the violation has not fallen to a quarter of the previous one.
+  Stops when the relative violation of every constraint is at most ``tol`` and the objective
+  has settled. Reports ``"infeasible"`` when the penalty reaches ``max_penalty`` with the
+  constraints still violated. The quasi-Newton model: when ``L_mu`` is a sum of per-step
+  terms (per-step constraints, no smoothness term; every Gaussian problem of the
+  strategies) one dense BFGS matrix per time step (:class:`_BlockBFGS`, the partitioned
+  quasi-Newton method of Griewank & Toint), otherwise L-BFGS (:class:`_LBFGSMemory`, the
+  iteration of ``torch.optim.LBFGS``); either keeps its curvature from one outer iteration
+  to the next while the penalty stays. The gradient is the problem's vector-Jacobian
+  product (:meth:`CouplingProblem.evaluate_vjp`).
 * ``"ibr"``: the iterative best response of earlier sample-based work (DistNav):
   multiplicative weight updates ``w_i <- wbar_i exp(-beta sum_j K_ij w_j / b_ij)``,
   normalised, agent by agent, with no constraint. A baseline on particle problems.
 
 References: Nocedal & Wright, *Numerical Optimization*, 2nd ed., section 17.4 (PHR
-augmented Lagrangian); Sun, Baldini, Trautman, Murphey, *Move Beyond Trajectories:
-Distribution Space Coupling for Crowd Navigation*, RSS 2021 (iterative best response).
+augmented Lagrangian), section 7.2 (L-BFGS; the compact form: Byrd, Nocedal & Schnabel,
+Math. Programming 63, 1994) and section 7.4 (partially separable functions; Griewank & Toint,
+*Partitioned variable metric updates for large structured optimization problems*, Numer.
+Math. 39, 1982); Sun, Baldini, Trautman, Murphey, *Move Beyond Trajectories: Distribution
+Space Coupling for Crowd Navigation*, RSS 2021 (iterative best response).
 """
 
 from __future__ import annotations
@@ -30,7 +39,9 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
+import numpy as np
 import torch
+from scipy.linalg.lapack import dtrtri as _dtrtri
 from torch import Tensor
 
 from ergodic_dso.preferences import GaussianPreference, ParticlePreference, Preference
@@ -176,6 +187,403 @@ def _flat_violation(problem: CouplingProblem, g: Tensor) -> Tensor:
     return torch.cat([pair, g[n_pair:].clamp_min(0.0)])
 
 
+class _LBFGSMemory:
+    """Limited-memory BFGS inverse Hessian in compact form (Byrd, Nocedal & Schnabel 1994).
+
+    With the ``k <= size`` most recent pairs ``s_i = x_{i+1} - x_i``, ``y_i = g_{i+1} - g_i``
+    (oldest first) as rows of ``S, Y (k, n)``, ``R = triu(S Y^T)`` (``R_ij = s_i^T y_j``,
+    ``i <= j``), ``D = diag(R)`` and ``gamma = s^T y / y^T y`` of the newest pair,
+
+    .. math:: H = \\gamma I + V^T \\Gamma \\begin{pmatrix} R^{-T} (D + \\gamma Y Y^T) R^{-1}
+              & -R^{-T} \\\\ -R^{-1} & 0 \\end{pmatrix} \\Gamma V, \\qquad
+              V = \\begin{pmatrix} S \\\\ Y \\end{pmatrix}, \\quad
+              \\Gamma = \\mathrm{diag}(I_k, \\gamma I_k),
+
+    the same matrix as the two-loop recursion of :class:`torch.optim.LBFGS`. The pairs sit in
+    a ring buffer ``(2, size, n)`` (no copies when the oldest is dropped); the Gram matrices
+    ``S Y^T``, ``Y Y^T`` and the middle ``(2k, 2k)`` block are kept in float64 NumPy arrays,
+    the block formed once per new pair. A direction ``-H g`` is then three small
+    matrix-vector products instead of the ``4k`` vector operations of the two-loop recursion.
+    """
+
+    def __init__(self, size: int) -> None:
+        self.size = int(size)
+        self.V: Tensor | None = None  # (2, size, n): s_i then y_i, in ring order
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget every pair (``H = I``)."""
+        m = self.size
+        self.k = 0  # stored pairs
+        self.start = 0  # ring slot of the oldest pair
+        self.SY = np.zeros((m, m))  # s_a^T y_b, ring slots
+        self.YY = np.zeros((m, m))  # y_a^T y_b
+        self._upper = np.triu(np.ones((m, m)))
+        self.mid: Tensor | None = None  # (2k, 2k), ring order, Gamma folded in
+        self.gamma = 1.0
+
+    def push(self, s: Tensor, y: Tensor, ys: float) -> None:
+        """Store the pair ``(s, y)`` (``ys = s^T y > 0``), dropping the oldest when full."""
+        m = self.size
+        if self.V is None or self.V.shape[-1] != s.numel() or self.V.dtype != s.dtype:
+            self.V = torch.zeros(2, m, s.numel(), dtype=s.dtype, device=s.device)
+            self.k = self.start = 0
+        if self.k < m:
+            slot = self.k
+            self.k += 1
+        else:
+            slot = self.start
+            self.start = (self.start + 1) % m
+        k = self.k
+        V = self.V
+        V[0, slot].copy_(s)
+        V[1, slot].copy_(y)
+        # products of every stored vector with the new pair: [S s, S y; Y s, Y y]
+        P = torch.matmul(V[:, :k], torch.stack([s, y], 1))  # (2, k, 2)
+        P = P.numpy() if P.device.type == "cpu" and P.dtype == torch.float64 else (
+            P.double().cpu().numpy()
+        )
+        SY, YY = self.SY, self.YY
+        SY[:k, slot] = P[0, :, 1]  # s_a^T y_new
+        SY[slot, :k] = P[1, :, 0]  # s_new^T y_b
+        YY[:k, slot] = YY[slot, :k] = P[1, :, 1]
+        gamma = ys / float(P[1, slot, 1])
+        self.gamma = gamma
+        # the middle block in chronological order (oldest first), then back to ring order
+        wrapped = k == m and self.start != 0
+        if wrapped:
+            order = (self.start + np.arange(k)) % m
+            SYc, YYc = SY[order][:, order], YY[order][:, order]
+        else:
+            SYc, YYc = SY[:k, :k], YY[:k, :k]
+        R = SYc * self._upper[:k, :k]
+        Rinv, info = _dtrtri(R, lower=0)
+        if info != 0:  # not expected (the diagonal s^T y is positive); start afresh
+            self.reset()
+            return
+        inner = gamma * YYc
+        inner.flat[:: k + 1] += np.diagonal(SYc)
+        mid = np.zeros((2 * k, 2 * k))
+        mid[:k, :k] = Rinv.T @ inner @ Rinv
+        mid[:k, k:] = -gamma * Rinv.T
+        mid[k:, :k] = -gamma * Rinv
+        if wrapped:
+            inv = np.empty(k, dtype=np.int64)
+            inv[order] = np.arange(k)
+            both = np.concatenate([inv, inv + k])
+            mid = mid[both][:, both]
+        if s.device.type == "cpu" and s.dtype == torch.float64:
+            self.mid = torch.from_numpy(mid)
+        else:
+            self.mid = torch.as_tensor(mid, dtype=s.dtype, device=s.device)
+
+    def direction(self, g: Tensor) -> Tensor:
+        """The quasi-Newton direction ``-H g`` (``-g`` without pairs)."""
+        if not self.k:
+            return g.neg()
+        Vk = self.V[:, : self.k]  # (2, k, n)
+        t = self.mid @ (Vk @ g).reshape(-1)  # (2k,)
+        Hg = (t.view(2, 1, self.k) @ Vk).sum(0).squeeze(0)
+        return Hg.add_(g, alpha=self.gamma).neg_()
+
+
+class _BlockBFGS:
+    """Partitioned quasi-Newton model for step-separable problems (Griewank & Toint 1982;
+    Nocedal & Wright, section 7.4): one dense BFGS inverse Hessian per time step.
+
+    When the augmented Lagrangian is a sum of per-step terms, ``L(x) = sum_t L_t(x_t)`` with
+    ``x_t`` the variables of step ``t`` (every agent's mean and factor at ``t``), its Hessian
+    is block diagonal and the block parts ``s_t, y_t`` of a step and its gradient change are
+    exact secant pairs of ``L_t``. Each block ``H_t (B, B)`` gets the BFGS update
+
+    .. math:: H_t \\leftarrow (I - \\rho s y^T) H_t (I - \\rho y s^T) + \\rho s s^T,
+              \\qquad \\rho = 1 / (y^T s),
+
+    skipped where ``y^T s`` is not positive, and starts at ``(y^T s / y^T y) I`` at its first
+    update. All blocks are updated at once (``(T, B, B)`` tensors); the direction is
+    ``-H_t g_t`` per block. This keeps the full curvature of every step (``T B^2`` numbers)
+    instead of the ``2 m n`` of L-BFGS, and converges in far fewer iterations.
+
+    Parameters
+    ----------
+    index : Tensor (T, B)
+        Flat positions of each block's variables.
+    """
+
+    def __init__(self, index: Tensor) -> None:
+        self.index = index
+        self.reset()
+
+    def reset(self) -> None:
+        self.H: Tensor | None = None  # (T, B, B)
+        self.started: Tensor | None = None  # (T,) bool: block updated at least once
+        self.k = 0
+        self.gamma = 1.0
+
+    def push(self, s: Tensor, y: Tensor, ys: float) -> None:
+        idx = self.index
+        S, Y = s[idx], y[idx]  # (T, B)
+        T, B = S.shape
+        self.gamma = ys / float(y.dot(y))
+        if self.H is None:
+            eye = torch.eye(B, dtype=s.dtype, device=s.device)
+            self.H = eye.expand(T, B, B).clone()
+            self.started = torch.zeros(T, dtype=torch.bool, device=s.device)
+        sy = (S * Y).sum(-1)
+        yy = (Y * Y).sum(-1)
+        # curvature condition per block, with a margin on the angle between s_t and y_t (a
+        # block that barely moved has a secant pair made of round-off)
+        ok = sy > 1e-8 * torch.sqrt((S * S).sum(-1) * yy)
+        # the first update of a block scales its identity by y^T s / y^T y
+        scale = torch.where(ok & ~self.started, sy / torch.where(ok, yy, 1.0), 1.0)
+        H = self.H * scale[:, None, None]
+        rho = torch.where(ok, 1.0 / torch.where(ok, sy, 1.0), 0.0)
+        Hy = (H @ Y.unsqueeze(-1)).squeeze(-1)  # (T, B)
+        yHy = (Y * Hy).sum(-1)
+        upd = (
+            -(rho[:, None, None])
+            * (S.unsqueeze(-1) * Hy.unsqueeze(-2) + Hy.unsqueeze(-1) * S.unsqueeze(-2))
+            + (rho * rho * yHy + rho)[:, None, None] * (S.unsqueeze(-1) * S.unsqueeze(-2))
+        )
+        new = H + upd
+        finite = torch.isfinite(new).flatten(1).all(-1)
+        ok = ok & finite
+        self.H = torch.where(ok[:, None, None], new, self.H)
+        self.started = self.started | ok
+        self.k += 1
+
+    def direction(self, g: Tensor) -> Tensor:
+        """``-H_t g_t`` per block; blocks without an update yet take the scaled steepest
+        descent ``-gamma g_t`` of L-BFGS (``gamma = s^T y / y^T y`` of the last full step)."""
+        if not self.k:
+            return g.neg()
+        G = g[self.index]
+        D = (self.H @ G.unsqueeze(-1)).squeeze(-1)
+        D = torch.where(self.started[:, None], D, self.gamma * G)
+        d = torch.zeros_like(g)
+        d[self.index] = -D
+        return d
+
+
+def _cubic_min(x1, f1, g1, x2, f2, g2, bounds=None) -> float:
+    """Minimiser of the cubic through ``(x1, f1, g1)`` and ``(x2, f2, g2)``, clipped to
+    ``bounds`` (default the interval), as in :func:`torch.optim.lbfgs._cubic_interpolate`."""
+    lo, hi = bounds if bounds is not None else (min(x1, x2), max(x1, x2))
+    if not all(math.isfinite(v) for v in (f1, g1, f2, g2)):  # a step too far: bisect
+        return (lo + hi) / 2.0
+    d1 = g1 + g2 - 3 * (f1 - f2) / (x1 - x2)
+    d2_square = d1 * d1 - g1 * g2
+    if d2_square >= 0:
+        d2 = math.sqrt(d2_square)
+        if x1 <= x2:
+            pos = x2 - (x2 - x1) * ((g2 + d2 - d1) / (g2 - g1 + 2 * d2))
+        else:
+            pos = x1 - (x1 - x2) * ((g1 + d2 - d1) / (g1 - g2 + 2 * d2))
+        return min(max(pos, lo), hi)
+    return (lo + hi) / 2.0
+
+
+def _strong_wolfe(
+    fg, x, t, d, f, g, gtd, aux=None, c1=1e-4, c2=0.9, tolerance_change=1e-9, max_ls=25
+):
+    """Strong Wolfe line search along ``d`` from ``x`` (``f, g, gtd`` at ``x``): the
+    bracketing and cubic zoom of :func:`torch.optim.lbfgs._strong_wolfe` (same steps, same
+    decisions), on Python floats. ``fg(x) -> (f, g, aux)``; ``aux`` is the one at ``x``.
+
+    Returns ``(f, g, aux, t, evaluations)`` at the accepted step ``t``.
+    """
+    d_norm = float(d.abs().max())
+    f_new, g_new, aux_new = fg(x + t * d)
+    evals = 1
+    # a non-finite value (a step so long that a spread overflows): back off by 10 first
+    while not math.isfinite(f_new) and evals < max_ls:
+        t *= 0.1
+        f_new, g_new, aux_new = fg(x + t * d)
+        evals += 1
+    gtd_new = float(g_new.dot(d))
+    t_prev, f_prev, g_prev, gtd_prev, aux_prev = 0.0, f, g, gtd, aux
+    done = False
+    ls_iter = 0
+    bracket = bracket_f = bracket_g = bracket_gtd = bracket_aux = None
+    while ls_iter < max_ls:
+        if f_new > (f + c1 * t * gtd) or (ls_iter > 1 and f_new >= f_prev):
+            bracket, bracket_f = [t_prev, t], [f_prev, f_new]
+            bracket_g, bracket_gtd = [g_prev, g_new], [gtd_prev, gtd_new]
+            bracket_aux = [aux_prev, aux_new]
+            break
+        if abs(gtd_new) <= -c2 * gtd:
+            bracket, bracket_f, bracket_g, bracket_aux = [t], [f_new], [g_new], [aux_new]
+            done = True
+            break
+        if gtd_new >= 0:
+            bracket, bracket_f = [t_prev, t], [f_prev, f_new]
+            bracket_g, bracket_gtd = [g_prev, g_new], [gtd_prev, gtd_new]
+            bracket_aux = [aux_prev, aux_new]
+            break
+        min_step = t + 0.01 * (t - t_prev)
+        max_step = t * 10
+        tmp = t
+        t = _cubic_min(t_prev, f_prev, gtd_prev, t, f_new, gtd_new, bounds=(min_step, max_step))
+        t_prev, f_prev, g_prev, gtd_prev, aux_prev = tmp, f_new, g_new, gtd_new, aux_new
+        f_new, g_new, aux_new = fg(x + t * d)
+        evals += 1
+        gtd_new = float(g_new.dot(d)) if math.isfinite(f_new) else math.nan
+        ls_iter += 1
+    if ls_iter == max_ls:
+        bracket, bracket_f, bracket_g = [0.0, t], [f, f_new], [g, g_new]
+        bracket_aux = [aux, aux_new]
+        bracket_gtd = [gtd, gtd_new]
+    insuf_progress = False
+    low, high = (0, 1) if bracket_f[0] <= bracket_f[-1] else (1, 0)
+    while not done and ls_iter < max_ls:
+        if abs(bracket[1] - bracket[0]) * d_norm < tolerance_change:
+            break
+        t = _cubic_min(
+            bracket[0], bracket_f[0], bracket_gtd[0], bracket[1], bracket_f[1], bracket_gtd[1]
+        )
+        eps = 0.1 * (max(bracket) - min(bracket))
+        if min(max(bracket) - t, t - min(bracket)) < eps:
+            if insuf_progress or t >= max(bracket) or t <= min(bracket):
+                t = max(bracket) - eps if abs(t - max(bracket)) < abs(t - min(bracket)) else (
+                    min(bracket) + eps
+                )
+                insuf_progress = False
+            else:
+                insuf_progress = True
+        else:
+            insuf_progress = False
+        f_new, g_new, aux_new = fg(x + t * d)
+        evals += 1
+        gtd_new = float(g_new.dot(d)) if math.isfinite(f_new) else math.nan
+        ls_iter += 1
+        if not (f_new <= (f + c1 * t * gtd) and f_new < bracket_f[low]):
+            bracket[high], bracket_f[high], bracket_g[high] = t, f_new, g_new
+            bracket_gtd[high], bracket_aux[high] = gtd_new, aux_new
+            low, high = (0, 1) if bracket_f[0] <= bracket_f[1] else (1, 0)
+        else:
+            if abs(gtd_new) <= -c2 * gtd:
+                done = True
+            elif gtd_new * (bracket[high] - bracket[low]) >= 0:
+                bracket[high], bracket_f[high], bracket_g[high] = (
+                    bracket[low],
+                    bracket_f[low],
+                    bracket_g[low],
+                )
+                bracket_gtd[high], bracket_aux[high] = bracket_gtd[low], bracket_aux[low]
+            bracket[low], bracket_f[low], bracket_g[low] = t, f_new, g_new
+            bracket_gtd[low], bracket_aux[low] = gtd_new, aux_new
+    t = bracket[low]
+    return bracket_f[low], bracket_g[low], bracket_aux[low], t, evals
+
+
+@dataclass
+class _InnerResult:
+    x: Tensor
+    f: float
+    g: Tensor
+    aux: object
+    iterations: int
+    evaluations: int
+
+
+def _lbfgs(
+    fg,
+    x: Tensor,
+    f: float,
+    g: Tensor,
+    aux,
+    memory: _LBFGSMemory,
+    max_iter: int,
+    tolerance_grad: float,
+    tolerance_change: float,
+) -> _InnerResult:
+    """Minimise from ``x`` (``f, g, aux = fg(x)`` given) by L-BFGS with the strong Wolfe
+    line search, the iteration and stopping rules of :class:`torch.optim.LBFGS` (``lr = 1``,
+    ``max_eval = 1.25 max_iter`` evaluations counting the one at ``x``), except that the
+    curvature pairs live in ``memory``, which the caller may keep from an earlier call (an
+    augmented Lagrangian subproblem with other multipliers): the first step is then a
+    quasi-Newton step of length 1 instead of ``-g`` scaled to ``min(1, 1/|g|_1)``.
+
+    Returns the point reached, its ``f, g, aux``, the iterations and the evaluations made
+    (not counting the one at ``x``).
+    """
+    max_eval = max_iter * 5 // 4
+    evals = 1  # the evaluation at x, as torch counts it
+    n_iter = 0
+    if float(g.abs().max()) <= tolerance_grad:
+        return _InnerResult(x, f, g, aux, 0, 0)
+    prev_g: Tensor | None = None
+    d = g
+    t = 1.0
+    while n_iter < max_iter:
+        n_iter += 1
+        if prev_g is not None:
+            y = g - prev_g
+            s = d * t
+            ys = float(y.dot(s))
+            if ys > 1e-10:
+                memory.push(s, y, ys)
+        if memory.k:
+            d = memory.direction(g)
+            t = 1.0
+        elif prev_g is None:
+            d = g.neg()
+            t = min(1.0, 1.0 / float(g.abs().sum()))
+        else:  # no pair accepted yet: scaled steepest descent, as torch
+            d = g.mul(-memory.gamma)
+            t = 1.0
+        prev_g, prev_f = g, f
+        gtd = float(g.dot(d))
+        if gtd > -tolerance_change:
+            break
+        f_new, g_new, aux_new, t, ls_evals = _strong_wolfe(
+            fg, x, t, d, f, g, gtd, aux, max_ls=max_eval - evals
+        )
+        evals += ls_evals
+        if not math.isfinite(f_new):  # no finite point along d: stop where we are
+            break
+        f, g, aux = f_new, g_new, aux_new
+        x = x + t * d
+        if n_iter == max_iter or evals >= max_eval:
+            break
+        if float(g.abs().max()) <= tolerance_grad:
+            break
+        if float((d * t).abs().max()) <= tolerance_change:
+            break
+        if abs(f - prev_f) < tolerance_change:
+            break
+    return _InnerResult(x, f, g, aux, n_iter, evals - 1)
+
+
+#: Use the per-step block BFGS model (:class:`_BlockBFGS`) for step-separable problems.
+BLOCK_QUASI_NEWTON = True
+#: Largest block (variables per time step) for :class:`_BlockBFGS`; L-BFGS beyond.
+MAX_BLOCK = 64
+
+
+def _step_blocks(prob: CouplingProblem, shapes: Sequence[torch.Size]) -> Tensor | None:
+    """Flat indices ``(T, B)`` of each time step's variables when the augmented Lagrangian
+    is a sum of per-step terms (per-step constraints, no smoothness term), else ``None``.
+
+    Every variable's first axis is time (:meth:`CouplingProblem.variables`); block ``t``
+    gathers ``v[t]`` of every variable ``v``.
+    """
+    if prob.aggregate or prob.smoothness > 0 or not shapes:
+        return None
+    T = prob.T
+    if any(sh[0] != T for sh in shapes):
+        return None
+    rows, off = [], 0
+    for sh in shapes:
+        k = math.prod(sh[1:])
+        rows.append(off + torch.arange(T)[:, None] * k + torch.arange(k)[None, :])
+        off += T * k
+    index = torch.cat(rows, 1)
+    if index.shape[1] > MAX_BLOCK:
+        return None
+    return index.to(prob.device)
+
+
 def _solve_al(
     problem: CouplingProblem,
     warm_start: Sequence[Preference] | SolveResult | None = None,
@@ -191,6 +599,16 @@ def _solve_al(
     progress: bool = False,
     gtol: float | None = None,
 ) -> SolveResult:
+    """The PHR augmented Lagrangian (see the module docstring).
+
+    The inner minimiser (:func:`_lbfgs`) is a quasi-Newton iteration with a strong Wolfe
+    line search on the flattened variables, its model per-step BFGS blocks
+    (:class:`_BlockBFGS`) for step-separable problems and L-BFGS (``history_size`` pairs)
+    otherwise. The model is kept from one outer iteration to the next while the penalty stays
+    the same (the subproblems differ only in the multipliers there), and dropped when the
+    penalty grows. The evaluation at the point an inner solve stops gives the constraint
+    values of the multiplier update (no separate evaluation).
+    """
     t0 = time.perf_counter()
     if gtol is None:
         gtol = 1e-9 if problem.dtype == torch.float64 else 1e-6
@@ -199,80 +617,79 @@ def _solve_al(
         multipliers = warm_start.multipliers
     prob = problem.with_init(_init_for(problem, warm_prefs)) if warm_prefs else problem
     _check_particle_feasibility(prob)
-    x = prob.variables()
-    with torch.no_grad():
-        g0 = prob.evaluate(x).constraints
-    C = g0.numel()
-    lam = torch.zeros(C, dtype=prob.dtype, device=prob.device)
-    if multipliers is not None and multipliers.numel() == C:
-        lam = multipliers.detach().to(lam).clamp_min(0.0).clone()
+    x0 = prob.variables()
     mu = float(penalty)
     history: list[dict] = []
-    n_eval = 0
-    inner_total = 0
     status, message = "max_iterations", ""
-    prev_viol = math.inf
-    prev_obj = math.inf
-    state = None
-    if not x:  # nothing free: evaluate only
+    if not x0:  # nothing free: evaluate only
         with torch.no_grad():
-            state = prob.evaluate(x)
+            state = prob.evaluate(x0)
+        C = state.constraints.numel()
+        lam = torch.zeros(C, dtype=prob.dtype, device=prob.device)
         viol = float(_flat_violation(prob, state.constraints).max()) if C else 0.0
         status = "converged" if viol <= tol else "infeasible"
         return _result(
-            prob,
-            state,
-            lam,
-            mu,
-            history,
-            0,
-            0,
-            0,
-            t0,
-            status,
+            prob, state, lam, mu, history, 0, 0, 0, t0, status,
             "no free agent; constraints evaluated only",
         )
+    shapes = [v.shape for v in x0]
+    sizes = [v.numel() for v in x0]
+    x = torch.cat([v.detach().reshape(-1) for v in x0])
+    tol_change = 1e-12 if prob.dtype == torch.float64 else 1e-8
+    n_eval = 0
+    lam: Tensor | None = None
+    lam_sq = 0.0
+
+    def fg(z: Tensor):
+        """Augmented Lagrangian, its gradient and the problem state at ``z``.
+
+        ``L = f + (sum_c max(0, lam_c + mu g_c)^2 - |lam|^2) / (2 mu)``, whose gradient is
+        the vector-Jacobian product of ``(f, g)`` with weights ``(1, max(0, lam + mu g))``.
+        """
+        nonlocal n_eval, lam, lam_sq
+        n_eval += 1
+        st, vjp = prob.evaluate_vjp(z)
+        g_c = st.constraints.detach()
+        if lam is None:  # first evaluation: the constraint count is known now
+            lam = torch.zeros(g_c.numel(), dtype=prob.dtype, device=prob.device)
+            if multipliers is not None and multipliers.numel() == g_c.numel():
+                lam = multipliers.detach().to(lam).clamp_min(0.0).clone()
+            lam_sq = float(lam.square().sum())
+        f = float(st.objective.detach())
+        if g_c.numel():
+            shifted = (lam + mu * g_c).clamp_min(0.0)
+            f += (float(shifted.square().sum()) - lam_sq) / (2.0 * mu)
+        else:
+            shifted = g_c
+        if not math.isfinite(f):
+            # a trial step too far (an overflowing spread): the line search backs off
+            return math.inf, torch.full_like(z, math.nan), st
+        return f, vjp(1.0, shifted), st
+
+    blocks = _step_blocks(prob, shapes) if BLOCK_QUASI_NEWTON else None
+    memory = _BlockBFGS(blocks) if blocks is not None else _LBFGSMemory(history_size)
+    prev_viol = math.inf
+    prev_obj = math.inf
+    state = None
     bar = _progress(progress, max_outer)
+    inner_total = 0
     for outer in range(max_outer):
-        opt = torch.optim.LBFGS(
-            x,
-            lr=1.0,
-            max_iter=max_inner,
-            history_size=history_size,
-            tolerance_grad=gtol,
-            tolerance_change=1e-12 if prob.dtype == torch.float64 else 1e-8,
-            line_search_fn="strong_wolfe",
-        )
-
-        def closure(opt=opt, lam=lam, mu=mu) -> Tensor:
-            nonlocal n_eval
-            n_eval += 1
-            opt.zero_grad()
-            st = prob.evaluate(x)
-            if C:
-                shifted = (lam + mu * st.constraints).clamp_min(0.0)
-                loss = st.objective + (shifted.square() - lam.square()).sum() / (2.0 * mu)
-            else:
-                loss = st.objective
-            if not torch.isfinite(loss):
-                raise FloatingPointError("non-finite augmented Lagrangian")
-            loss.backward()
-            return loss
-
-        try:
-            opt.step(closure)
-        except FloatingPointError as exc:
-            status, message = "failed", str(exc)
+        f, grad, aux = fg(x)
+        res = _lbfgs(fg, x, f, grad, aux, memory, max_inner, gtol, tol_change)
+        if not math.isfinite(res.f):
+            status, message = "failed", "non-finite augmented Lagrangian"
             break
-        inner = int(opt.state[opt._params[0]].get("n_iter", 0))
+        x, state = res.x, res.aux
+        inner = res.iterations
         inner_total += inner
         with torch.no_grad():
-            state = prob.evaluate(x)
-            g = state.constraints
+            g = state.constraints.detach()
+            C = g.numel()
             viol = float(_flat_violation(prob, g).max()) if C else 0.0
             obj = float(state.objective)
             if C:
                 lam = (lam + mu * g).clamp_min(0.0)
+                lam_sq = float(lam.square().sum())
         history.append(
             {
                 "outer": outer,
@@ -298,12 +715,16 @@ def _solve_al(
                 )
                 break
             mu = min(mu * penalty_growth, max_penalty)
+            memory.reset()  # another penalty: another curvature
         prev_viol, prev_obj = viol, obj
     if bar is not None:
         bar.close()
     if state is None:
         with torch.no_grad():
-            state = prob.evaluate(x)
+            variables = [p.view(s) for p, s in zip(x.split(sizes), shapes, strict=True)]
+            state = prob.evaluate(variables)
+    if lam is None:
+        lam = torch.zeros(state.constraints.numel(), dtype=prob.dtype, device=prob.device)
     return _result(
         prob, state, lam, mu, history, len(history), inner_total, n_eval, t0, status, message
     )
@@ -326,7 +747,7 @@ def _result(prob, state, lam, mu, history, outer, inner, n_eval, t0, status, mes
     maxv = max((float(v.max()) for v in fams if v.numel()), default=0.0)
     return SolveResult(
         preferences=prefs,
-        objective=float(state.objective),
+        objective=float(state.objective.detach()),
         max_violation=maxv,
         converged=status == "converged",
         status=status,
@@ -447,10 +868,10 @@ def solve(problem: CouplingProblem, method: str = "al", **options) -> SolveResul
         ``"al"``: ``warm_start`` (a :class:`SolveResult` or preferences; multipliers are
         reused from a result), ``tol`` (relative violation, default ``1e-4``), ``ftol``,
         ``max_outer``, ``max_inner``, ``penalty``, ``penalty_growth``, ``max_penalty``,
-        ``multipliers``, ``history_size``, ``progress``, ``gtol`` (the inner L-BFGS
-        gradient tolerance). Every method: ``threads`` (intra-op CPU threads during the
-        solve, default 1; ``None`` leaves torch's setting). ``"ibr"``: ``warm_start``,
-        ``n_iters``, ``beta``.
+        ``multipliers``, ``history_size`` (L-BFGS pairs, where the per-step BFGS model does
+        not apply), ``progress``, ``gtol`` (the inner gradient tolerance, max-norm). Every
+        method: ``threads`` (intra-op CPU threads during the solve, default 1; ``None``
+        leaves torch's setting). ``"ibr"``: ``warm_start``, ``n_iters``, ``beta``.
 
     Returns
     -------

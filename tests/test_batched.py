@@ -226,14 +226,11 @@ def test_ibr_runs_scene_by_scene():
         torch.testing.assert_close(r.preferences[0].log_weights, ref.preferences[0].log_weights)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="known gap: particle weights with binding walls converge slowly (small weights have "
-    "vanishing gradients); since the initial penalty became 1 the batched and one-by-one "
-    "solves stop 1.1e-5 apart (relative objective), above OBJ_RTOL, and tighter settings end "
-    "at max_iterations",
-)
 def test_batch_with_shared_walls():
+    """Particle weights with binding walls (a known gap with torch's L-BFGS restarted at every
+    outer iteration, recorded as a strict xfail before: the batched and one-by-one solves
+    stopped 1.1e-5 apart). With the curvature kept across outer iterations both converge;
+    measured 1e-6 (relative objective) apart."""
     walls = eds.Walls(torch.tensor([[[-0.5, 0.35], [0.5, 2.0]]], dtype=torch.float64))
     problems = [
         eds.CouplingProblem(p.priors, init=p.init, max_overlap=p.bound(0, 1), walls=walls)
