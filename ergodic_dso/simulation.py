@@ -19,7 +19,7 @@ from ergodic_dso.humans import HumanModel, WorldState, make_human_model
 from ergodic_dso.problem import CouplingProblem
 from ergodic_dso.records import Episode
 from ergodic_dso.scenes import Scene
-from ergodic_dso.solver import shift_multipliers, shift_preference, solve
+from ergodic_dso.solver import receding_candidates, solve
 from ergodic_dso.strategies import (
     PlannerConfig,
     PlanningState,
@@ -102,21 +102,22 @@ class Cooperative(HumanModel):
             max_wall_mass=cfg.max_wall_mass,
             divergence=cfg.divergence,
         )
-        warm = None if self._last is None else [shift_preference(p) for p in self._last.preferences]
-        if cfg.keep_right > 0:  # people keep right too (the same tie-break as the robot's)
-            warm = nudge_right(warm if warm is not None else problem.init, cfg.keep_right)
-        res = solve(
-            problem,
-            tol=cfg.tol,
-            max_outer=cfg.max_outer,
-            max_inner=cfg.max_inner,
-            warm_start=warm,
-            ftol=cfg.ftol,
-            gtol=cfg.gtol,
-            multipliers=None
-            if self._last is None
-            else shift_multipliers(self._last.multipliers, problem.T),
-        )
+        opts = {
+            "tol": cfg.tol,
+            "max_outer": cfg.max_outer,
+            "max_inner": cfg.max_inner,
+            "ftol": cfg.ftol,
+            "gtol": cfg.gtol,
+            "time_limit": cfg.time_limit,
+        }
+        if self._last is None:
+            # people keep right too (the same tie-break as the robot's)
+            warm = nudge_right(problem.init, cfg.keep_right) if cfg.keep_right > 0 else None
+            res = solve(problem, warm_start=warm, **opts)
+        else:
+            # the previous plan shifted by a step and as it was, the better one per step
+            cands = receding_candidates(self._last, problem.T, offset=cfg.keep_right)
+            res = solve(problem, candidates=cands, **opts)
         self._last = res
         vel = np.zeros((H, 2))
         flex = np.zeros(H)

@@ -38,6 +38,7 @@ import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -47,7 +48,16 @@ from torch import Tensor
 from ergodic_dso.preferences import GaussianPreference, ParticlePreference, Preference
 from ergodic_dso.problem import CouplingProblem
 
-__all__ = ["SOLVERS", "SolveResult", "shift_multipliers", "shift_preference", "solve"]
+__all__ = [
+    "SOLVERS",
+    "SolveResult",
+    "WarmStart",
+    "receding_candidates",
+    "shift_curvature",
+    "shift_multipliers",
+    "shift_preference",
+    "solve",
+]
 
 
 @dataclass
@@ -81,6 +91,9 @@ class SolveResult:
         Objective and gradient evaluations.
     seconds : float
         Wall time of the solve.
+    curvature : Tensor (T, B, B) or None
+        The per-step BFGS inverse Hessians of the last inner solve (step-separable problems,
+        :class:`_BlockBFGS`), for a warm start (:func:`shift_curvature`); ``None`` otherwise.
     """
 
     preferences: list[Preference]
@@ -97,6 +110,7 @@ class SolveResult:
     evaluations: int = 0
     seconds: float = 0.0
     message: str = ""
+    curvature: Tensor | None = None
 
     @property
     def robot(self) -> Preference:
@@ -148,6 +162,115 @@ def shift_multipliers(multipliers: Tensor, T: int, steps: int = 1) -> Tensor:
         return multipliers
     rows = multipliers.reshape(-1, T)
     return torch.cat([rows[:, steps:], rows[:, -1:].expand(-1, steps)], 1).flatten()
+
+
+def shift_curvature(curvature: Tensor | None, steps: int = 1) -> Tensor | None:
+    """Per-step inverse Hessians ``(T, B, B)`` (:attr:`SolveResult.curvature`) shifted like
+    :func:`shift_preference` for a receding-horizon warm start: step ``t`` takes step ``t +
+    steps``'s, the last repeated."""
+    if curvature is None or steps == 0:
+        return curvature
+    H = curvature
+    return torch.cat([H[steps:], H[-1:].expand(min(steps, H.shape[0]), -1, -1)])[: H.shape[0]]
+
+class WarmStart(NamedTuple):
+    """One candidate warm start of :func:`solve` (option ``candidates``).
+
+    Attributes
+    ----------
+    preferences : list[Preference], one per agent
+    multipliers : Tensor (C,) or None
+    curvature : Tensor (T, B, B) or None, per-step inverse Hessians
+        (:attr:`SolveResult.curvature`)
+    """
+
+    preferences: Sequence[Preference]
+    multipliers: Tensor | None = None
+    curvature: Tensor | None = None
+
+
+def receding_candidates(
+    result: SolveResult, T: int, steps: int = 1, offset: float = 0.0
+) -> list[WarmStart]:
+    """The two warm starts of a receding-horizon re-plan from the previous ``result``: shifted
+    by ``steps`` (:func:`shift_preference`, :func:`shift_multipliers`,
+    :func:`shift_curvature`: the agents moved along the plan) and as it is (they did not:
+    a stand-off). ``offset`` nudges the Gaussian means to the right of their motion
+    (``nudge_right`` of the strategies; 0: none)."""
+    prefs = list(result.preferences)
+    shifted = [shift_preference(p, steps) if isinstance(p, GaussianPreference) else p
+               for p in prefs]
+    if offset:
+        from ergodic_dso.strategies import nudge_right
+
+        prefs, shifted = nudge_right(prefs, offset), nudge_right(shifted, offset)
+    return [
+        WarmStart(shifted, shift_multipliers(result.multipliers, T, steps),
+                  shift_curvature(result.curvature, steps)),
+        WarmStart(prefs, result.multipliers, result.curvature),
+    ]
+
+
+def _select_warm(prob: CouplingProblem, candidates: Sequence[WarmStart], blocks, mu: float):
+    """The warm start assembled from ``candidates``: per time step for step-separable
+    problems (``blocks`` not ``None``), else as a whole, the candidate of the smallest KKT
+    residual at the starting penalty ``mu``,
+
+    .. math:: r_t = \\| \\nabla_{x_t} L_\\mu(x, \\lambda) \\|_\\infty + \\max_{c \\in t}
+              v_c(x),
+
+    the Lagrangian gradient ``grad f + J^T max(0, lam + mu g)`` of the step's variables plus
+    the step's largest relative violation ``v_c`` (zero at a KKT point of the new problem).
+    One evaluation per candidate. Returns the flat variables, the multipliers, the curvature
+    and the number of evaluations made.
+    """
+    xs, lams, curvs, scores = [], [], [], []
+    T = prob.T
+    for cand in candidates:
+        init = _init_for(prob, cand.preferences)
+        x = torch.cat([v.detach().reshape(-1) for v in prob.variables(init)])
+        st, vjp = prob.evaluate_vjp(x)
+        g = st.constraints.detach()
+        C = g.numel()
+        lam = torch.zeros(C, dtype=prob.dtype, device=prob.device)
+        if cand.multipliers is not None and cand.multipliers.numel() == C:
+            lam = cand.multipliers.detach().to(lam).clamp_min(0.0)
+        with torch.no_grad():
+            grad = vjp(1.0, (lam + mu * g).clamp_min(0.0)).abs()
+            viol = _flat_violation(prob, g)
+            if blocks is not None:
+                score = grad[blocks].amax(-1)
+                if C and C % T == 0:
+                    score = score + viol.reshape(-1, T).amax(0)
+            else:
+                score = grad.amax() + (viol.amax() if C else 0.0)
+        if not bool(torch.isfinite(score).all()):
+            score = torch.full_like(score, math.inf)
+        xs.append(x)
+        lams.append(lam)
+        curvs.append(cand.curvature)
+        scores.append(score)
+    S = torch.stack(scores)  # (K, T) or (K,)
+    if blocks is None or S.dim() == 1:
+        k = int(S.reshape(len(candidates), -1).sum(-1).argmin())
+        return xs[k], lams[k], curvs[k], len(candidates)
+    pick = S.argmin(0)  # (T,)
+    x = xs[0].clone()
+    lam = lams[0].clone()
+    for k in range(1, len(candidates)):
+        sel = pick == k
+        if not bool(sel.any()):
+            continue
+        x[blocks[sel]] = xs[k][blocks[sel]]
+        if lam.numel() and lam.numel() % T == 0:
+            lam.view(-1, T)[:, sel] = lams[k].view(-1, T)[:, sel]
+    curv = None
+    if all(c is not None and c.shape == curvs[0].shape for c in curvs):
+        curv = curvs[0].clone()
+        for k in range(1, len(candidates)):
+            sel = pick == k
+            curv[sel] = curvs[k][sel]
+    return x, lam, curv, len(candidates)
 
 
 def _init_for(problem: CouplingProblem, warm: Sequence[Preference] | None) -> list[Preference]:
@@ -314,13 +437,53 @@ class _BlockBFGS:
         self.index = index
         self.reset()
 
-    def reset(self) -> None:
-        self.H: Tensor | None = None  # (T, B, B)
-        self.started: Tensor | None = None  # (T,) bool: block updated at least once
+    def reset(self, steps: Tensor | None = None) -> None:
+        """Forget every update (``H_t = I``), or only those of the blocks where ``steps
+        (T,)`` (bool) is true."""
+        if steps is not None and self.H is not None:
+            mask = steps.cpu().numpy() if self._np else steps.to(self.index.device)
+            if self._np:
+                B = self.H.shape[-1]
+                self.H[mask] = np.eye(B, dtype=self.H.dtype)
+                self.started[mask] = False
+            else:
+                B = self.H.shape[-1]
+                self.H[mask] = torch.eye(B, dtype=self.H.dtype, device=self.H.device)
+                self.started[mask] = False
+            if bool(mask.all()):
+                self.reset()
+            return
+        self.H = None  # (T, B, B), a tensor or (on the CPU) a NumPy array
+        self.started = None  # (T,) bool: block updated at least once
         self.k = 0
         self.gamma = 1.0
+        self._np: bool | None = None  # NumPy arithmetic (CPU), decided at the first push
+
+    def warm(self, H: Tensor) -> None:
+        """Start from the inverse Hessians ``H (T, B, B)`` (a previous solve's, shifted by
+        :func:`shift_curvature`) instead of the identity; ignored on a shape mismatch."""
+        T, B = self.index.shape
+        if tuple(H.shape) != (T, B, B) or not bool(torch.isfinite(H).all()):
+            return
+        self._np = self.index.device.type == "cpu"
+        if self._np:
+            self._index_np = self.index.cpu().numpy()
+            self.H = H.detach().cpu().double().numpy().copy()
+            self.started = np.ones(T, dtype=bool)
+        else:
+            self.H = H.detach().to(self.index.device).clone()
+            self.started = torch.ones(T, dtype=torch.bool, device=self.index.device)
+        self.k = 1
 
     def push(self, s: Tensor, y: Tensor, ys: float) -> None:
+        """Update every block with its part of the pair ``(s, y)`` (``ys = s^T y``)."""
+        if self._np is None:
+            self._np = s.device.type == "cpu"
+            if self._np:
+                self._index_np = self.index.cpu().numpy()
+        if self._np:
+            self._push_numpy(s.numpy(), y.numpy(), ys)
+            return
         idx = self.index
         S, Y = s[idx], y[idx]  # (T, B)
         T, B = S.shape
@@ -352,11 +515,50 @@ class _BlockBFGS:
         self.started = self.started | ok
         self.k += 1
 
+    def _push_numpy(self, s: np.ndarray, y: np.ndarray, ys: float) -> None:
+        """:meth:`push` on NumPy views of CPU tensors (the same update; a third of the
+        per-call overhead of the torch version for these small arrays)."""
+        idx = self._index_np
+        S, Y = s[idx], y[idx]  # (T, B)
+        T, B = S.shape
+        self.gamma = ys / float(y @ y)
+        if self.H is None:
+            self.H = np.broadcast_to(np.eye(B, dtype=s.dtype), (T, B, B)).copy()
+            self.started = np.zeros(T, dtype=bool)
+        sy = np.einsum("tb,tb->t", S, Y)
+        yy = np.einsum("tb,tb->t", Y, Y)
+        ss = np.einsum("tb,tb->t", S, S)
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+            ok = sy > 1e-8 * np.sqrt(ss * yy)
+            first = ok & ~self.started
+            H = self.H if not first.any() else self.H * np.where(
+                first, sy / np.where(ok, yy, 1.0), 1.0
+            )[:, None, None]
+            rho = np.where(ok, 1.0 / np.where(ok, sy, 1.0), 0.0)
+            Hy = np.einsum("tab,tb->ta", H, Y)
+            yHy = np.einsum("tb,tb->t", Y, Hy)
+            SHy = S[:, :, None] * Hy[:, None, :]
+            new = H - rho[:, None, None] * (SHy + SHy.transpose(0, 2, 1)) + (
+                (rho * rho * yHy + rho)[:, None, None] * (S[:, :, None] * S[:, None, :])
+            )
+            ok &= np.isfinite(new).reshape(T, -1).all(-1)
+        self.H = np.where(ok[:, None, None], new, self.H)
+        self.started = self.started | ok
+        self.k += 1
+
     def direction(self, g: Tensor) -> Tensor:
         """``-H_t g_t`` per block; blocks without an update yet take the scaled steepest
         descent ``-gamma g_t`` of L-BFGS (``gamma = s^T y / y^T y`` of the last full step)."""
         if not self.k:
             return g.neg()
+        if self._np:
+            idx = self._index_np
+            G = g.numpy()[idx]
+            D = np.einsum("tab,tb->ta", self.H, G)
+            D = np.where(self.started[:, None], D, self.gamma * G)
+            d = np.zeros(g.shape[0], dtype=D.dtype)
+            d[idx] = -D
+            return torch.from_numpy(d)
         G = g[self.index]
         D = (self.H @ G.unsqueeze(-1)).squeeze(-1)
         D = torch.where(self.started[:, None], D, self.gamma * G)
@@ -496,6 +698,7 @@ def _lbfgs(
     max_iter: int,
     tolerance_grad: float,
     tolerance_change: float,
+    deadline: float = math.inf,
 ) -> _InnerResult:
     """Minimise from ``x`` (``f, g, aux = fg(x)`` given) by L-BFGS with the strong Wolfe
     line search, the iteration and stopping rules of :class:`torch.optim.LBFGS` (``lr = 1``,
@@ -504,8 +707,11 @@ def _lbfgs(
     augmented Lagrangian subproblem with other multipliers): the first step is then a
     quasi-Newton step of length 1 instead of ``-g`` scaled to ``min(1, 1/|g|_1)``.
 
-    Returns the point reached, its ``f, g, aux``, the iterations and the evaluations made
-    (not counting the one at ``x``).
+    A quasi-Newton direction that is not a descent direction, or along which the line
+    search finds no decrease, discards the model (the next step is steepest descent).
+    Stops early (after a completed iteration) once ``time.perf_counter()`` passes
+    ``deadline``. Returns the point reached, its ``f, g, aux``, the iterations and the
+    evaluations made (not counting the one at ``x``).
     """
     max_eval = max_iter * 5 // 4
     evals = 1  # the evaluation at x, as torch counts it
@@ -534,12 +740,23 @@ def _lbfgs(
             t = 1.0
         prev_g, prev_f = g, f
         gtd = float(g.dot(d))
+        model = memory.k > 0
         if gtd > -tolerance_change:
+            if model and RESTART:  # not a descent direction: forget the model
+                memory.reset()
+                prev_g = None
+                continue
             break
         f_new, g_new, aux_new, t, ls_evals = _strong_wolfe(
             fg, x, t, d, f, g, gtd, aux, max_ls=max_eval - evals
         )
         evals += ls_evals
+        if RESTART and model and not f_new < f and evals < max_eval:
+            # no decrease along the quasi-Newton direction (a model kept from another
+            # subproblem or another call can be that wrong): forget it, steepest descent
+            memory.reset()
+            prev_g = None
+            continue
         if not math.isfinite(f_new):  # no finite point along d: stop where we are
             break
         f, g, aux = f_new, g_new, aux_new
@@ -552,11 +769,23 @@ def _lbfgs(
             break
         if abs(f - prev_f) < tolerance_change:
             break
+        if time.perf_counter() > deadline:
+            break
     return _InnerResult(x, f, g, aux, n_iter, evals - 1)
 
 
 #: Use the per-step block BFGS model (:class:`_BlockBFGS`) for step-separable problems.
 BLOCK_QUASI_NEWTON = True
+#: The penalty grows while the violation exceeds this many times ``tol`` and did not fall
+#: to a quarter of the previous one (a violation stalled between ``tol`` and this many times
+#: ``tol`` never raises it; 1 fixes such stalls in the closed loop but not every test).
+PENALTY_FLOOR = 10.0
+#: Restart from steepest descent when a quasi-Newton step fails (see :func:`_lbfgs`).
+RESTART = True
+#: Stop on the KKT conditions as well as on the settled objective (see :func:`_solve_al`).
+KKT_STOP = True
+#: On a penalty increase, forget the per-step curvature only where a constraint is active.
+PARTIAL_RESET = True
 #: Largest block (variables per time step) for :class:`_BlockBFGS`; L-BFGS beyond.
 MAX_BLOCK = 64
 
@@ -598,8 +827,31 @@ def _solve_al(
     history_size: int = 20,
     progress: bool = False,
     gtol: float | None = None,
+    time_limit: float | None = None,
+    curvature: Tensor | None = None,
+    candidates: Sequence[WarmStart] | None = None,
 ) -> SolveResult:
     """The PHR augmented Lagrangian (see the module docstring).
+
+    Stopping (Birgin & Martinez, *Practical Augmented Lagrangian Methods for Constrained
+    Optimization*, SIAM 2014, chapter 4): after the inner solve of an outer iteration and the
+    multiplier update ``lam+ = max(0, lam + mu g(x))``, the inner gradient is the gradient of
+    the Lagrangian at the new multipliers,
+
+    .. math:: \\nabla_x L_\\mu(x, \\lambda) = \\nabla f(x) + J(x)^T \\lambda^+ .
+
+    The solve has converged when the relative violation is at most ``tol`` and either the
+    KKT conditions hold to the tolerances (stationarity: the inner solve reached
+    ``|grad L|_inf <= gtol``; complementarity: the gap ``|lam+^T g(x)| = |f(x) - L(x,
+    lam+)|`` between the objective and the Lagrangian, which bounds how far the objective
+    can still move, is at most ``ftol (1 + |f|)``), or the objective has settled, ``|f_k -
+    f_{k-1}| <= ftol (1 + |f_k|)`` (or the inner solve made at most one step).
+
+    ``time_limit`` (seconds of wall time; ``None``: none) is a real-time budget: the inner
+    solve stops after the iteration that passes it and the solve returns with status
+    ``"time_limit"`` (not converged) at the best iterate met at the end of an inner solve:
+    the feasible one (relative violation at most ``tol``) of least objective, else the
+    least violating one. Its multipliers are the latest ones (for the next warm start).
 
     The inner minimiser (:func:`_lbfgs`) is a quasi-Newton iteration with a strong Wolfe
     line search on the flattened variables, its model per-step BFGS blocks
@@ -612,6 +864,10 @@ def _solve_al(
     t0 = time.perf_counter()
     if gtol is None:
         gtol = 1e-9 if problem.dtype == torch.float64 else 1e-6
+    if candidates:
+        if warm_start is not None or multipliers is not None or curvature is not None:
+            raise ValueError("give either candidates or warm_start/multipliers/curvature")
+        warm_start = candidates[0].preferences
     warm_prefs = warm_start.preferences if isinstance(warm_start, SolveResult) else warm_start
     if multipliers is None and isinstance(warm_start, SolveResult):
         multipliers = warm_start.multipliers
@@ -668,28 +924,42 @@ def _solve_al(
 
     blocks = _step_blocks(prob, shapes) if BLOCK_QUASI_NEWTON else None
     memory = _BlockBFGS(blocks) if blocks is not None else _LBFGSMemory(history_size)
+    if candidates:
+        x, multipliers, curvature, used = _select_warm(prob, candidates, blocks, mu)
+        n_eval += used
+    if curvature is not None and blocks is not None:
+        memory.warm(curvature)
     prev_viol = math.inf
     prev_obj = math.inf
     state = None
     bar = _progress(progress, max_outer)
     inner_total = 0
+    deadline = math.inf if time_limit is None else t0 + float(time_limit)
+    best = None  # (infeasible?, objective or violation, state) of the best inner end point
     for outer in range(max_outer):
         f, grad, aux = fg(x)
-        res = _lbfgs(fg, x, f, grad, aux, memory, max_inner, gtol, tol_change)
+        res = _lbfgs(fg, x, f, grad, aux, memory, max_inner, gtol, tol_change, deadline)
         if not math.isfinite(res.f):
             status, message = "failed", "non-finite augmented Lagrangian"
             break
         x, state = res.x, res.aux
         inner = res.iterations
         inner_total += inner
+        stationary = float(res.g.abs().max()) <= gtol
         with torch.no_grad():
             g = state.constraints.detach()
             C = g.numel()
             viol = float(_flat_violation(prob, g).max()) if C else 0.0
             obj = float(state.objective)
+            comp = 0.0
             if C:
                 lam = (lam + mu * g).clamp_min(0.0)
                 lam_sq = float(lam.square().sum())
+                # complementarity gap |lam+^T g| = |f - L(x, lam+)|, in objective units
+                comp = float((lam * g).sum().abs())
+        key = (viol > tol, obj if viol <= tol else viol)
+        if best is None or key < best[:2]:
+            best = (*key, state)
         history.append(
             {
                 "outer": outer,
@@ -703,10 +973,20 @@ def _solve_al(
             bar.update(1)
             bar.set_postfix(objective=f"{obj:.4g}", violation=f"{viol:.2g}")
         settled = abs(obj - prev_obj) <= ftol * (1.0 + abs(obj)) or inner <= 1
-        if viol <= tol and (settled or C == 0):
+        kkt = KKT_STOP and stationary and comp <= ftol * (1.0 + abs(obj))
+        if viol <= tol and (settled or kkt or C == 0):
             status = "converged"
             break
-        if C and viol > max(0.25 * prev_viol, 10.0 * tol):
+        if time.perf_counter() > deadline:
+            status = "time_limit"
+            state = best[2]
+            message = f"time limit of {time_limit:.3g} s reached after {outer + 1} outer " + (
+                f"iterations; no feasible iterate, the least violating one ({best[1]:.3g})"
+                if best[0]
+                else "iterations; the best feasible iterate"
+            )
+            break
+        if C and viol > max(0.25 * prev_viol, PENALTY_FLOOR * tol):
             if mu >= max_penalty:
                 status = "infeasible"
                 message = (
@@ -715,7 +995,13 @@ def _solve_al(
                 )
                 break
             mu = min(mu * penalty_growth, max_penalty)
-            memory.reset()  # another penalty: another curvature
+            if isinstance(memory, _BlockBFGS) and not prob.aggregate and PARTIAL_RESET:
+                # another penalty: another curvature, but only in the steps where a
+                # constraint enters the penalty (lam_c + mu g_c > 0 for the new lam, mu)
+                active = ((lam + mu * g) > 0).reshape(-1, prob.T).any(0)
+                memory.reset(active)
+            else:
+                memory.reset()  # another penalty: another curvature
         prev_viol, prev_obj = viol, obj
     if bar is not None:
         bar.close()
@@ -725,9 +1011,13 @@ def _solve_al(
             state = prob.evaluate(variables)
     if lam is None:
         lam = torch.zeros(state.constraints.numel(), dtype=prob.dtype, device=prob.device)
-    return _result(
+    out = _result(
         prob, state, lam, mu, history, len(history), inner_total, n_eval, t0, status, message
     )
+    if isinstance(memory, _BlockBFGS) and memory.H is not None:
+        H = memory.H
+        out.curvature = torch.from_numpy(H.copy()) if isinstance(H, np.ndarray) else H.clone()
+    return out
 
 
 def _progress(enabled: bool, total: int):
@@ -853,7 +1143,14 @@ def _solve_ibr(
     return res
 
 
-SOLVERS = {"al": _solve_al, "ibr": _solve_ibr}
+def _solve_dual(problem: CouplingProblem, **options) -> SolveResult:
+    """Weights-only particle problems: :func:`ergodic_dso.dual.solve_dual`."""
+    from ergodic_dso.dual import solve_dual
+
+    return solve_dual(problem, **options)
+
+
+SOLVERS = {"al": _solve_al, "ibr": _solve_ibr, "dual": _solve_dual}
 
 
 def solve(problem: CouplingProblem, method: str = "al", **options) -> SolveResult:
@@ -862,14 +1159,18 @@ def solve(problem: CouplingProblem, method: str = "al", **options) -> SolveResul
     Parameters
     ----------
     problem : CouplingProblem
-    method : {"al", "ibr"}
-        Augmented Lagrangian (default) or iterative best response (particles only).
+    method : {"al", "dual", "ibr"}
+        Augmented Lagrangian (default, every problem), the dual solver for weights-only
+        particle problems (:func:`ergodic_dso.dual.solve_dual`; much faster there), or
+        iterative best response (particles only, no constraint).
     **options
         ``"al"``: ``warm_start`` (a :class:`SolveResult` or preferences; multipliers are
         reused from a result), ``tol`` (relative violation, default ``1e-4``), ``ftol``,
         ``max_outer``, ``max_inner``, ``penalty``, ``penalty_growth``, ``max_penalty``,
         ``multipliers``, ``history_size`` (L-BFGS pairs, where the per-step BFGS model does
-        not apply), ``progress``, ``gtol`` (the inner gradient tolerance, max-norm). Every
+        not apply), ``progress``, ``gtol`` (the inner gradient tolerance, max-norm),
+        ``time_limit`` (a real-time budget in seconds: the best iterate so far, status
+        ``"time_limit"``). Every
         method: ``threads`` (intra-op CPU threads during the solve, default 1; ``None``
         leaves torch's setting). ``"ibr"``: ``warm_start``, ``n_iters``, ``beta``.
 

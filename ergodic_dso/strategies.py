@@ -38,7 +38,13 @@ from ergodic_dso.preferences import (
 from ergodic_dso.problem import CouplingProblem
 from ergodic_dso.records import Plan
 from ergodic_dso.safety import Walls
-from ergodic_dso.solver import SolveResult, shift_multipliers, shift_preference, solve
+from ergodic_dso.solver import (
+    SolveResult,
+    receding_candidates,
+    shift_multipliers,
+    shift_preference,
+    solve,
+)
 
 __all__ = [
     "STRATEGIES",
@@ -83,6 +89,9 @@ class PlannerConfig:
         (zero gradient across the line), and this breaks the tie by the keep-right
         convention; 0 disables it
     tol, ftol, gtol, max_outer, max_inner : solver settings (``tol``: relative violation)
+    time_limit : float, optional, a real-time budget per planning call (s): the solver
+        returns its best iterate when it is spent (status ``"time_limit"``, not converged;
+        off by default, as the plan then depends on the machine's speed)
     ibr_iters, ibr_beta : settings of ``ibr``
     warm_start : bool, warm-start each call from the previous solution shifted by a step
     seed : int, seed of the particle draws
@@ -107,7 +116,8 @@ class PlannerConfig:
     ftol: float = 1e-4
     gtol: float = 1e-5
     max_outer: int = 8
-    max_inner: int = 30
+    max_inner: int = 60
+    time_limit: float | None = None
     ibr_iters: int = 20
     ibr_beta: float = 1.0
     warm_start: bool = True
@@ -127,6 +137,8 @@ class PlannerConfig:
                 raise ValueError(f"{name} must lie in (0, 1), got {getattr(self, name)}")
         if self.n_particles < 2:
             raise ValueError(f"n_particles must be at least 2, got {self.n_particles}")
+        if self.time_limit is not None and not self.time_limit > 0:
+            raise ValueError(f"time_limit must be positive or None, got {self.time_limit}")
 
 
 @dataclass
@@ -258,22 +270,33 @@ class Strategy(ABC):
 
     def solve(self, problem: CouplingProblem, warm: list[Preference] | None) -> SolveResult:
         cfg = self.config
+        opts: dict[str, Any] = {
+            "penalty": self.penalty,
+            "tol": cfg.tol,
+            "max_outer": cfg.max_outer,
+            "max_inner": cfg.max_inner,
+            "ftol": cfg.ftol,
+            "gtol": cfg.gtol,
+            "time_limit": cfg.time_limit,
+        }
+        last = self._last
+        if (
+            warm is not None
+            and last is not None
+            and self.shift_warm_start
+            and not problem.aggregate
+            and len(last.preferences) == problem.A
+        ):
+            # Receding horizon: the previous plan shifted by a step (the agents moved along
+            # it) and as it was (a stand-off); the solver keeps, per step, the better one.
+            cands = receding_candidates(last, problem.T, offset=cfg.keep_right)
+            return solve(problem, candidates=cands, **opts)
         multipliers = None
-        if warm is not None and self._last is not None:
-            multipliers = self._last.multipliers
+        if warm is not None and last is not None:
+            multipliers = last.multipliers
             if self.shift_warm_start and not problem.aggregate:
                 multipliers = shift_multipliers(multipliers, problem.T)
-        return solve(
-            problem,
-            penalty=self.penalty,
-            tol=cfg.tol,
-            max_outer=cfg.max_outer,
-            max_inner=cfg.max_inner,
-            warm_start=warm,
-            multipliers=multipliers,
-            ftol=cfg.ftol,
-            gtol=cfg.gtol,
-        )
+        return solve(problem, warm_start=warm, multipliers=multipliers, **opts)
 
     def _warm_start(self, problem: CouplingProblem) -> list[Preference] | None:
         if not self.config.warm_start or self._last is None:
