@@ -56,22 +56,26 @@ SCALING = {
     "T": [(2, 128, t) for t in (10, 20, 40)],
 }
 # The closed-loop solver settings (PlannerConfig defaults), used for every planning call.
-CLOSED_LOOP = {"tol": 1e-2, "ftol": 1e-4, "gtol": 1e-5, "max_outer": 8, "max_inner": 30}
+CLOSED_LOOP = ("tol", "ftol", "gtol", "max_outer", "max_inner")
 
 
 def closed_loop(kind: str) -> dict:
-    """The closed loop's solver options for ``dsc-gaussian`` or ``dsc-particle``: the
-    PlannerConfig settings plus the strategy's initial penalty (``Strategy.penalty``, where
-    the strategies set one)."""
-    opts = dict(CLOSED_LOOP)
-    try:
-        from ergodic_dso.strategies import STRATEGIES
+    """The closed loop's solver options for ``dsc-gaussian`` or ``dsc-particle``, as the
+    strategies call :func:`ergodic_dso.solve`: ``dsc-particle`` the dual solver
+    (``method="dual"``) at the closed loop's ``tol`` and ``dual_max_iter``; ``dsc-gaussian``
+    and ``dsc-particle-al`` (the augmented Lagrangian on the particle problem, for
+    reference) the PlannerConfig settings plus the initial penalty (``Strategy.penalty``;
+    10 for particles, what the particle strategy used with the AL)."""
+    from ergodic_dso.strategies import STRATEGIES, PlannerConfig
 
-        penalty = getattr(STRATEGIES[kind], "penalty", None)
-    except (ImportError, KeyError):
-        penalty = None
-    if penalty is not None:
-        opts["penalty"] = float(penalty)
+    cfg = PlannerConfig()
+    if kind == "dsc-particle":
+        return {"method": "dual", "tol": cfg.tol, "max_iter": cfg.dual_max_iter}
+    opts = {k: getattr(cfg, k) for k in CLOSED_LOOP}
+    if kind == "dsc-particle-al":
+        opts["penalty"] = 10.0
+    else:
+        opts["penalty"] = float(STRATEGIES[kind].penalty)
     return opts
 
 
@@ -283,6 +287,14 @@ def bench_sizes(args, sizes, device, dtype) -> list[dict]:
             device,
         )
         row["dsc-particle"] = _summary(med, mn, res)
+        if args.particle_al:
+            med, mn, ts, res = time_calls(
+                lambda parts=parts, bound=bound: build_particle_problem(parts, bound),
+                lambda p: eds.solve(p, threads=args.threads, **closed_loop("dsc-particle-al")),
+                max(1, min(args.repeats, 3)),
+                device,
+            )
+            row["dsc-particle-al"] = _summary(med, mn, res)
         med, mn, ts, res = time_calls(
             lambda gauss=gauss, bound=bound: build_gaussian_problem(gauss, bound),
             lambda p: eds.solve(p, threads=args.threads, **closed_loop("dsc-gaussian")),
@@ -687,12 +699,11 @@ def print_report(res: dict) -> None:
         "size), KL to the prior as the objective."
     )
     print(
-        f"solver settings (PlannerConfig closed loop): {CLOSED_LOOP}, initial penalty "
-        f"{closed_loop('dsc-particle').get('penalty', 'default')} (dsc-particle) / "
-        f"{closed_loop('dsc-gaussian').get('penalty', 'default')} (dsc-gaussian) as the "
-        f"strategies set it; ibr and distnav: "
+        "solver settings (as the strategies call solve in the closed loop): dsc-particle "
+        f"{closed_loop('dsc-particle')}; dsc-gaussian {closed_loop('dsc-gaussian')}; "
+        f"dsc-particle-al (reference) {closed_loop('dsc-particle-al')}; ibr and distnav: "
         f"{args['iters']} sweeps. Times: median of {args['repeats']} calls after 1 warm-up "
-        "(fresh problem each call), milliseconds."
+        "(fresh problem each call, kernel tables built inside the call), milliseconds."
     )
     if res["sizes"]:
         print()
@@ -745,6 +756,19 @@ def print_report(res: dict) -> None:
                     f"{d['E_uniform']:.3g} -> {d['E_distnav']:.3g}"
                 )
             print(line)
+        if any("dsc-particle-al" in r for r in res["sizes"]):
+            print()
+            print("dsc-particle with the augmented Lagrangian instead (reference, median of 3):")
+            for r in res["sizes"]:
+                x = r.get("dsc-particle-al")
+                if x:
+                    print(
+                        f"  ({r['A']}, {r['N']}, {r['T']}): {x['ms']:.0f} ms, {x['status']}, "
+                        f"{x['evaluations']} evaluations, obj {x['objective']:.4g}, "
+                        f"max_violation {x['max_violation']:.2g} (dual: "
+                        f"{r['dsc-particle']['ms']:.1f} ms, obj "
+                        f"{r['dsc-particle']['objective']:.4g})"
+                    )
     if "scaling" in res:
         print()
         print("scaling (log-log least-squares exponent of the median time; of time/evaluation):")
@@ -864,6 +888,11 @@ def main(argv=None) -> None:
     ap.add_argument("--no-closed-loop", action="store_true")
     ap.add_argument("--batched", action="store_true", help="also time solve_batch")
     ap.add_argument("--batched-scenes", type=int, default=16)
+    ap.add_argument(
+        "--particle-al",
+        action="store_true",
+        help="also time the augmented Lagrangian on the particle problem (slow; 3 repeats)",
+    )
     ap.add_argument(
         "--case-study", action="store_true", help="also time the case study's closed loop"
     )

@@ -1091,9 +1091,12 @@ def _solve_ibr(
 ) -> SolveResult:
     """Multiplicative weights: ``log w_i = log wbar_i - beta sum_j (K_ij w_j) / b_ij``.
 
-    Agents are updated in turn (Gauss-Seidel) from their reference weights ``wbar_i``. The
-    kernel ``K_ij`` is the overlap kernel of the problem; dividing by the bound makes
-    ``beta`` dimensionless. Walls and the bounds as constraints are ignored.
+    Agents are updated in turn (Gauss-Seidel) from their reference weights ``wbar_i``, over
+    the problem's pairs. The kernel ``K_ij`` is the overlap kernel of the problem; dividing
+    by the bound makes ``beta`` dimensionless. Walls and the bounds as constraints are
+    ignored. Each pair's ``(T, N, N)`` table is built once, into the problem's cache (the
+    final evaluation reuses it), and a transposed copy serves the products for the pair's
+    second agent as row-vector products (``w^T K``), the fast form on the CPU.
     """
     t0 = time.perf_counter()
     warm_prefs = warm_start.preferences if isinstance(warm_start, SolveResult) else warm_start
@@ -1101,28 +1104,24 @@ def _solve_ibr(
     for i in prob.free_agents:
         if not isinstance(prob.init[i], ParticlePreference) or prob.modes[i] != "weights":
             raise ValueError("ibr needs every free agent to be particles with mode 'weights'")
-    from ergodic_dso.preferences import log_cross_kernel
-
-    extra = 0.0 if prob.collision_width is None else prob.collision_width**2
     prefs = list(prob.init)
-    K = {}
     with torch.no_grad():
+        # (T, N_j, N_i) tables, scaled so that row-vector products give sum_j K_ij w_j / b_ij
+        left: dict[int, list[tuple[Tensor, int]]] = {i: [] for i in range(prob.A)}
         for i, j in prob.pairs:
-            lk = log_cross_kernel(prefs[i].components(), prefs[j].components(), extra)
-            K[(i, j)] = torch.exp(lk - prob._log_bounds[(i, j)][:, None, None])
+            prob._log_pair_overlap(prefs, i, j)  # builds the cached (exp(lk - c), c)
+            K, c = prob._cache[("K", i, j)]
+            scale = torch.exp(c - prob._log_bounds[(i, j)])[:, None, None]
+            Kij = K * scale  # (T, N_i, N_j)
+            left[j].append((Kij, i))  # agent j's cost: w_i^T K_ij
+            left[i].append((Kij.transpose(-1, -2).contiguous(), j))  # agent i's: w_j^T K_ij^T
         lw = {i: prefs[i].log_weights.clone() for i in range(prob.A)}
         ref = {i: prob.references[i].log_weights for i in prob.free_agents}
         for _ in range(n_iters):
             for i in prob.free_agents:
                 cost = torch.zeros_like(lw[i])
-                for j in range(prob.A):
-                    if j == i:
-                        continue
-                    wj = lw[j].exp()
-                    if (i, j) in K:
-                        cost = cost + (K[(i, j)] @ wj.unsqueeze(-1)).squeeze(-1)
-                    else:
-                        cost = cost + (K[(j, i)].transpose(-1, -2) @ wj.unsqueeze(-1)).squeeze(-1)
+                for table, j in left[i]:
+                    cost += (lw[j].exp().unsqueeze(-2) @ table).squeeze(-2)
                 new = ref[i] - beta * cost
                 lw[i] = new - torch.logsumexp(new, -1, keepdim=True)
         out = [prefs[i].with_weights(lw[i]) if i in ref else prefs[i] for i in range(prob.A)]

@@ -92,6 +92,8 @@ class PlannerConfig:
     time_limit : float, optional, a real-time budget per planning call (s): the solver
         returns its best iterate when it is spent (status ``"time_limit"``, not converged;
         off by default, as the plan then depends on the machine's speed)
+    dual_max_iter : int, iterations (passes over the kernel tables) of ``dsc-particle``'s
+        solver at most
     ibr_iters, ibr_beta : settings of ``ibr``
     warm_start : bool, warm-start each call from the previous solution shifted by a step
     seed : int, seed of the particle draws
@@ -118,6 +120,7 @@ class PlannerConfig:
     max_outer: int = 8
     max_inner: int = 60
     time_limit: float | None = None
+    dual_max_iter: int = 200
     ibr_iters: int = 20
     ibr_beta: float = 1.0
     warm_start: bool = True
@@ -214,9 +217,8 @@ class Strategy(ABC):
     #: whether the warm start is shifted by a step in time (Gaussian plans are; particle
     #: weights belong to freshly drawn particles and are reused as they are)
     shift_warm_start: bool = True
-    #: initial augmented-Lagrangian penalty: 1 for Gaussian problems (fewer evaluations);
-    #: 10 for particle weights, which otherwise meet their bounds too slowly for the closed
-    #: loop's outer-iteration budget
+    #: initial augmented-Lagrangian penalty of the Gaussian strategies (``dsc-particle``
+    #: uses the dual solver, ``ibr`` no penalty)
     penalty: float = 1.0
 
     def __init__(self, config: PlannerConfig | None = None, **overrides: Any) -> None:
@@ -413,7 +415,23 @@ class ParticleDSC(Strategy):
 
     name = "dsc-particle"
     shift_warm_start = False
-    penalty = 10.0
+
+    def solve(self, problem: CouplingProblem, warm: list[Preference] | None) -> SolveResult:
+        """The exact-dual solver (:func:`ergodic_dso.dual.solve_dual`), warm-started from the
+        previous call's weights and multipliers."""
+        cfg = self.config
+        last = self._last if warm is not None else None
+        multipliers = None
+        if last is not None and last.multipliers.numel():
+            multipliers = last.multipliers
+        return solve(
+            problem,
+            method="dual",
+            tol=cfg.tol,
+            max_iter=cfg.dual_max_iter,
+            warm_start=warm,
+            multipliers=multipliers,
+        )
 
     def _particles(self, priors: list[Preference]) -> list[ParticlePreference]:
         cfg = self.config

@@ -226,6 +226,23 @@ def test_ibr_runs_scene_by_scene():
         torch.testing.assert_close(r.preferences[0].log_weights, ref.preferences[0].log_weights)
 
 
+def test_ibr_on_merged_problem_respects_pairs():
+    """ibr on the merged problem (pairs only inside scenes) equals ibr scene by scene: an
+    agent's update sees only its own pairs (it raised a KeyError on merged problems)."""
+    problems = particle_scenes()
+    merged, layout = merge_problems(problems)
+    got = eds.solve(merged, method="ibr", n_iters=5)
+    for s, p in enumerate(problems):
+        ref = eds.solve(p, method="ibr", n_iters=5)
+        for k in range(p.A):
+            torch.testing.assert_close(
+                got.preferences[layout.agent_offsets[s] + k].log_weights,
+                ref.preferences[k].log_weights,
+                rtol=1e-12,
+                atol=1e-12,
+            )
+
+
 def test_batch_with_shared_walls():
     """Particle weights with binding walls (a known gap with torch's L-BFGS restarted at every
     outer iteration, recorded as a strict xfail before: the batched and one-by-one solves
