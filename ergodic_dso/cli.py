@@ -97,10 +97,20 @@ def build_parser() -> argparse.ArgumentParser:
         default="cooperative",
         help="comma-separated: cooperative, social-force, orca, constant-velocity",
     )
-    c.add_argument("--max-time", type=float, default=16.0, help="episode time limit (s)")
+    c.add_argument(
+        "--max-time",
+        type=float,
+        default=20.0,
+        help="episode time limit (s, default %(default)s)",
+    )
     c.add_argument("--horizon", type=int, default=25, help="planning horizon (steps)")
     c.add_argument("--door-width", type=float, default=1.8, help="door width (m)")
-    c.add_argument("--n-particles", type=int, default=128, help="particles for dsc-particle")
+    c.add_argument(
+        "--n-particles",
+        type=int,
+        default=256,
+        help="particles for dsc-particle (default %(default)s)",
+    )
     c.add_argument("--divergence", default="kl", choices=["kl", "ergodic", "wasserstein"])
     c.add_argument("--no-figures", action="store_true")
     c.add_argument("--no-animation", action="store_true")
