@@ -102,14 +102,7 @@ class Cooperative(HumanModel):
             max_wall_mass=cfg.max_wall_mass,
             divergence=cfg.divergence,
         )
-        opts = {
-            "tol": cfg.tol,
-            "max_outer": cfg.max_outer,
-            "max_inner": cfg.max_inner,
-            "ftol": cfg.ftol,
-            "gtol": cfg.gtol,
-            "time_limit": cfg.time_limit,
-        }
+        opts = cfg.solver_options()
         if self._last is None:
             # people keep right too (the same tie-break as the robot's)
             warm = nudge_right(problem.init, cfg.keep_right) if cfg.keep_right > 0 else None

@@ -143,6 +143,19 @@ class PlannerConfig:
         if self.time_limit is not None and not self.time_limit > 0:
             raise ValueError(f"time_limit must be positive or None, got {self.time_limit}")
 
+    def solver_options(self) -> dict[str, Any]:
+        """The augmented Lagrangian's settings of a closed-loop planning call, as keyword
+        arguments of :func:`~ergodic_dso.solve` (``tol``, ``max_outer``, ``max_inner``,
+        ``ftol``, ``gtol``, ``time_limit``)."""
+        return {
+            "tol": self.tol,
+            "max_outer": self.max_outer,
+            "max_inner": self.max_inner,
+            "ftol": self.ftol,
+            "gtol": self.gtol,
+            "time_limit": self.time_limit,
+        }
+
 
 @dataclass
 class PlanningState:
@@ -272,15 +285,7 @@ class Strategy(ABC):
 
     def solve(self, problem: CouplingProblem, warm: list[Preference] | None) -> SolveResult:
         cfg = self.config
-        opts: dict[str, Any] = {
-            "penalty": self.penalty,
-            "tol": cfg.tol,
-            "max_outer": cfg.max_outer,
-            "max_inner": cfg.max_inner,
-            "ftol": cfg.ftol,
-            "gtol": cfg.gtol,
-            "time_limit": cfg.time_limit,
-        }
+        opts = dict(cfg.solver_options(), penalty=self.penalty)
         last = self._last
         if (
             warm is not None
