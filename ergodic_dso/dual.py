@@ -1188,9 +1188,11 @@ def solve_dual(
     # subnormal weights make CPU arithmetic 10-20x slower: flush them (as solve() does)
     flushed = problem.device.type == "cpu" and torch.set_flush_denormal(True)
     try:
-        with torch.no_grad():
+        # the iteration runs in inference mode (less per-op overhead than no_grad); the
+        # result is built outside it, so that its tensors are ordinary ones
+        with torch.inference_mode():
             tb = _build(problem, wdt, wdt, l0)
-            return _solve(
+            out = _solve(
                 problem,
                 tb,
                 multipliers,
@@ -1204,6 +1206,8 @@ def solve_dual(
                 accelerate=bool(accelerate),
                 max_newton=max_newton,
             )
+        with torch.no_grad():
+            return _finish(problem, tb, *out)
     finally:
         if flushed:
             torch.set_flush_denormal(False)
@@ -1214,8 +1218,9 @@ def solve_dual(
 
 def _solve(
     problem, tb, multipliers, t0, *, tol, max_iter, progress, gtol, tau, rho, accelerate, max_newton
-) -> SolveResult:
-    """The outer iteration on the tables ``tb`` (see the module docstring).
+) -> tuple:
+    """The outer iteration on the tables ``tb`` (see the module docstring); returns the
+    arguments of :func:`_finish` after ``problem, tb``.
 
     Per iteration, on the live steps (local copies of the state, written back when the
     layout shrinks): the subproblem's dual at the current weights ``w`` gives ``w'``; the
@@ -1234,9 +1239,7 @@ def _solve(
     if tb.ref_ok:  # the reference meets every constraint: it is the optimum
         z = lv.new_zeros(C)
         tb.s_cold = tb.s_cold.new_zeros(tb.s_cold.shape)
-        return _finish(
-            problem,
-            tb,
+        return (
             lv,
             z,
             z,
@@ -1485,9 +1488,7 @@ def _solve(
     # tables of cold blocks read one by one count as (a fraction of) passes
     stored = tb.hot.bt.numel() + int(tb.cold_alive.sum())
     n_pass += math.ceil(cold_reads / stored) if cold_reads else 0
-    return _finish(
-        problem,
-        tb,
+    return (
         full["l"],
         full["s"],
         full["lam"],
