@@ -286,7 +286,7 @@ class Strategy(ABC):
     def solve(self, problem: CouplingProblem, warm: list[Preference] | None) -> SolveResult:
         cfg = self.config
         opts = dict(cfg.solver_options(), penalty=self.penalty)
-        last = self._last
+        last = self._last if cfg.warm_start else None
         if (
             warm is not None
             and last is not None
@@ -299,7 +299,7 @@ class Strategy(ABC):
             cands = receding_candidates(last, problem.T, offset=cfg.keep_right)
             return solve(problem, candidates=cands, **opts)
         multipliers = None
-        if warm is not None and last is not None:
+        if warm is not None and last is not None:  # (aggregated constraints)
             multipliers = last.multipliers
             if self.shift_warm_start and not problem.aggregate:
                 multipliers = shift_multipliers(multipliers, problem.T)
@@ -425,7 +425,7 @@ class ParticleDSC(Strategy):
         """The exact-dual solver (:func:`ergodic_dso.dual.solve_dual`), warm-started from the
         previous call's weights and multipliers."""
         cfg = self.config
-        last = self._last if warm is not None else None
+        last = self._last if warm is not None and cfg.warm_start else None
         multipliers = None
         if last is not None and last.multipliers.numel():
             multipliers = last.multipliers

@@ -73,6 +73,23 @@ def test_ibr_runs_unconstrained(plans):
     assert np.isfinite(got["ibr"].command).all()
 
 
+@pytest.mark.parametrize("name", ["dsc-gaussian", "dsc-particle"])
+def test_warm_start_off_plans_cold_every_call(plans, planner, name):
+    """``PlannerConfig(warm_start=False)``: a second call on the same state starts from the
+    priors again (no preferences, multipliers or curvature carried over), so it repeats the
+    first call exactly; with warm starts the second call starts at the first's solution."""
+    scene, _ = plans
+    state = _state(scene, planner)
+    cold = make_strategy(name, planner, warm_start=False)
+    first, second = cold.plan(state), cold.plan(state)
+    assert second.diagnostics["evaluations"] == first.diagnostics["evaluations"]
+    torch.testing.assert_close(second.robot.mean(), first.robot.mean(), rtol=0, atol=0)
+    warm = make_strategy(name, planner)
+    warm.plan(state)
+    again = warm.plan(state)
+    assert again.diagnostics["evaluations"] < first.diagnostics["evaluations"]
+
+
 def test_unknown_strategy(planner):
     with pytest.raises(ValueError, match="strategy must be one of"):
         make_strategy("nope", planner)
