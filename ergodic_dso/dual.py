@@ -77,6 +77,7 @@ import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
+from types import SimpleNamespace
 
 import torch
 from torch import Tensor
@@ -713,24 +714,14 @@ def _promote(tb: _Tables, sel: Tensor) -> None:
 def _pass(tb: _Tables, W: Tensor) -> tuple[Tensor, Tensor]:
     """One pass over all the hot tables: ``c_b = tilde K_b w_j`` and ``d_b = tilde K_b^T
     w_i`` for ``W (k, F*T, N)`` (``k`` sets of weights); each chunk of tables is read once
-    for all of them and for both products. Returns ``c, d (nh, k, N)``, working dtype."""
+    for all of them and for both products. Returns ``c, d (nh, k, N)``, working dtype.
+    (:func:`_pass_local` on the layout of every hot block, in global rows.)"""
     blk = tb.hot
-    n, k, N = blk.bt.numel(), W.shape[0], tb.N
-    if n == 0:
-        z = W.new_zeros(0, k, N)
-        return z, z
-    Wk = W.to(tb.kdt)
-    wi = Wk.index_select(1, blk.bi).transpose(0, 1)  # (n, k, N)
-    wj = Wk.index_select(1, blk.bj).transpose(0, 1)
-    c = torch.empty(n, k, N, dtype=tb.kdt, device=W.device)
-    d = torch.empty(n, k, N, dtype=tb.kdt, device=W.device)
-    ch = _chunk(N, tb.kdt)
-    for s0 in range(0, n, ch):
-        e = min(n, s0 + ch)
-        Kc = blk.K[s0:e]
-        torch.bmm(wj[s0:e], Kc.transpose(1, 2), out=c[s0:e])
-        torch.bmm(wi[s0:e], Kc, out=d[s0:e])
-    return c.to(tb.wdt), d.to(tb.wdt)
+    n = blk.bt.numel()
+    everything = SimpleNamespace(
+        blk=torch.arange(n, device=W.device), bi=blk.bi, bj=blk.bj, runs=[(0, n, 0)]
+    )
+    return _pass_local(tb, everything, W)
 
 
 def _runs(idx: list[int]) -> list[tuple[int, int, int]]:
