@@ -19,7 +19,7 @@ from ergodic_dso.humans import HumanModel, WorldState, make_human_model
 from ergodic_dso.problem import CouplingProblem
 from ergodic_dso.records import Episode
 from ergodic_dso.scenes import Scene
-from ergodic_dso.solver import receding_candidates, solve
+from ergodic_dso.solver import solve
 from ergodic_dso.strategies import (
     PlannerConfig,
     PlanningState,
@@ -27,6 +27,7 @@ from ergodic_dso.strategies import (
     inflate_walls,
     make_strategy,
     nudge_right,
+    receding_warm_starts,
     straight_line_prior,
 )
 
@@ -109,7 +110,7 @@ class Cooperative(HumanModel):
             res = solve(problem, warm_start=warm, **opts)
         else:
             # the previous plan shifted by a step and as it was, the better one per step
-            cands = receding_candidates(self._last, problem.T, offset=cfg.keep_right)
+            cands = receding_warm_starts(self._last, problem.T, cfg.keep_right)
             res = solve(problem, candidates=cands, **opts)
         self._last = res
         vel = np.zeros((H, 2))

@@ -189,21 +189,14 @@ class WarmStart(NamedTuple):
     curvature: Tensor | None = None
 
 
-def receding_candidates(
-    result: SolveResult, T: int, steps: int = 1, offset: float = 0.0
-) -> list[WarmStart]:
+def receding_candidates(result: SolveResult, T: int, steps: int = 1) -> list[WarmStart]:
     """The two warm starts of a receding-horizon re-plan from the previous ``result``: shifted
     by ``steps`` (:func:`shift_preference`, :func:`shift_multipliers`,
     :func:`shift_curvature`: the agents moved along the plan) and as it is (they did not:
-    a stand-off). ``offset`` nudges the Gaussian means to the right of their motion
-    (``nudge_right`` of the strategies; 0: none)."""
+    a stand-off)."""
     prefs = list(result.preferences)
     shifted = [shift_preference(p, steps) if isinstance(p, GaussianPreference) else p
                for p in prefs]
-    if offset:
-        from ergodic_dso.strategies import nudge_right
-
-        prefs, shifted = nudge_right(prefs, offset), nudge_right(shifted, offset)
     return [
         WarmStart(shifted, shift_multipliers(result.multipliers, T, steps),
                   shift_curvature(result.curvature, steps)),

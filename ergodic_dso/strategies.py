@@ -40,6 +40,7 @@ from ergodic_dso.records import Plan
 from ergodic_dso.safety import Walls
 from ergodic_dso.solver import (
     SolveResult,
+    WarmStart,
     receding_candidates,
     shift_multipliers,
     shift_preference,
@@ -54,6 +55,7 @@ __all__ = [
     "inflate_walls",
     "nudge_right",
     "make_strategy",
+    "receding_warm_starts",
     "straight_line_prior",
 ]
 
@@ -296,7 +298,7 @@ class Strategy(ABC):
         ):
             # Receding horizon: the previous plan shifted by a step (the agents moved along
             # it) and as it was (a stand-off); the solver keeps, per step, the better one.
-            cands = receding_candidates(last, problem.T, offset=cfg.keep_right)
+            cands = receding_warm_starts(last, problem.T, cfg.keep_right)
             return solve(problem, candidates=cands, **opts)
         multipliers = None
         if warm is not None and last is not None:  # (aggregated constraints)
@@ -360,6 +362,17 @@ def nudge_right(prefs: list[Preference], offset: float) -> list[Preference]:
                 )
         out.append(p)
     return out
+
+
+def receding_warm_starts(result: SolveResult, T: int, keep_right: float) -> list[WarmStart]:
+    """:func:`~ergodic_dso.solver.receding_candidates` of the previous ``result`` (shifted
+    by a step and as it was), each nudged ``keep_right`` to the right of its motion like
+    every other start point of the strategies (:func:`nudge_right`; 0: none)."""
+    cands = receding_candidates(result, T)
+    if keep_right > 0:
+        cands = [c._replace(preferences=nudge_right(list(c.preferences), keep_right))
+                 for c in cands]
+    return cands
 
 
 def _gaussian(p: Preference) -> GaussianPreference:
