@@ -261,7 +261,6 @@ def _chunk(N: int, kdt: torch.dtype) -> int:
 
 def _augmented(
     xc: Tensor,
-    sq: Tensor,
     ia: Tensor,
     ja: Tensor,
     t: Tensor,
@@ -273,21 +272,27 @@ def _augmented(
     """Coordinates ``(B, N, d + 2)`` and ``(B, d + 2, N)`` whose product is the exponent
     ``logc - |x_n - y_m|^2 / (2 var)`` of each block.
 
-    With ``x = mu_i + x'``, ``y = mu_j + y'`` (``xc`` the centred particles ``(A, T, N, d)``,
-    ``sq = |x'|^2``) and ``D = mu_i - mu_j``: ``|x - y|^2 = |x'|^2 + 2 D.x' + |D|^2 + |y'|^2 -
-    2 D.y' - 2 x'.y'``, so the exponent is ``x'/var . y' + a_n + b_m``.
+    With ``x = mu_i + x'``, ``y = mu_j + y'`` (``xc`` the centred particles ``(A, T, d, N)``)
+    and ``D = mu_i - mu_j``: ``|x - y|^2 = |x' + D|^2 + |y' - D|^2 - |D|^2 - 2 x'.y'``, so the
+    exponent is ``x'/var . y' + a_n + b_m`` with ``a_n = logc - |x'_n + D|^2 / (2 var)`` and
+    ``b_m = (|D|^2 - |y'_m - D|^2) / (2 var)``. (The first is a transposed view.)
     """
-    xi, xj = xc[ia, t], xc[ja, t]  # (B, N, d)
-    D = mu[ia, t] - mu[ja, t]  # (B, d)
-    iv = 1.0 / var
-    a = logc.unsqueeze(-1) - (0.5 * iv).unsqueeze(-1) * (
-        sq[ia, t] + 2.0 * (xi @ D.unsqueeze(-1)).squeeze(-1) + (D * D).sum(-1, keepdim=True)
-    )
-    b = -(0.5 * iv).unsqueeze(-1) * (sq[ja, t] - 2.0 * (xj @ D.unsqueeze(-1)).squeeze(-1))
-    one = torch.ones_like(a)
-    xa = torch.cat([xi * iv[:, None, None], a.unsqueeze(-1), one.unsqueeze(-1)], -1).to(kdt)
-    ya = torch.cat([xj, one.unsqueeze(-1), b.unsqueeze(-1)], -1).to(kdt)
-    return xa, ya.transpose(1, 2).contiguous()
+    B, d, N = ia.numel(), xc.shape[2], xc.shape[3]
+    # coordinate-major (B, d, N): elementwise work runs along N (a last axis of d = 2
+    # defeats vectorisation)
+    xi, xj = xc[ia, t], xc[ja, t]
+    D = (mu[ia, t] - mu[ja, t]).unsqueeze(-1)  # (B, d, 1)
+    h = (0.5 / var).unsqueeze(-1)  # (B, 1)
+    ei, ej = xi + D, xj - D  # |x'|^2 + 2 D.x' + |D|^2 = |x' + D|^2, likewise for y'
+    xt = torch.empty(B, d + 2, N, dtype=kdt, device=xc.device)  # xa, transposed
+    ya = torch.empty(B, d + 2, N, dtype=kdt, device=xc.device)
+    xt[:, :d] = xi * (2.0 * h).unsqueeze(-1)
+    xt[:, d] = logc.unsqueeze(-1) - h * sum(ei[:, k] * ei[:, k] for k in range(d))
+    xt[:, d + 1] = 1.0
+    ya[:, :d] = xj
+    ya[:, d] = 1.0
+    ya[:, d + 1] = h * ((D * D).sum(1) - sum(ej[:, k] * ej[:, k] for k in range(d)))
+    return xt.transpose(1, 2), ya
 
 
 def _scan(
@@ -321,11 +326,12 @@ def _scan(
     return (wik * c).sum(-1), c, d
 
 
-def _moments(x: Tensor, w: Tensor) -> tuple[Tensor, Tensor]:
-    """Weighted mean ``(..., d)`` and covariance ``(..., d, d)`` of ``x (..., N, d)``."""
-    mu = (w.unsqueeze(-1) * x).sum(-2)
-    xc = x - mu.unsqueeze(-2)
-    return mu, (w.unsqueeze(-1) * xc).transpose(-1, -2) @ xc
+def _moments(xt: Tensor, w: Tensor) -> tuple[Tensor, Tensor]:
+    """Weighted mean ``(..., d)`` and covariance ``(..., d, d)`` of the particles ``xt (...,
+    d, N)`` (coordinate-major) with weights ``w (..., N)``."""
+    mu = (xt * w.unsqueeze(-2)).sum(-1)
+    xc = xt - mu.unsqueeze(-1)
+    return mu, (xc * w.unsqueeze(-2)) @ xc.transpose(-1, -2)
 
 
 def _gauss_overlap(mi, ci, mj, cj, var, logb) -> Tensor:
@@ -404,14 +410,15 @@ def _build(
     if F:
         Wstart[fidx] = start.exp().reshape(F, T, N)
     # per agent and step: bounding boxes, centred particles and moments
+    # (coordinate-major (A, T, d, N): reductions and elementwise work run along N)
+    XT = X.transpose(-1, -2).contiguous()
     big = torch.finfo(gdt).max
-    um = usable.unsqueeze(-1)
-    lo = torch.where(um, X, big).amin(-2)  # (A, T, d)
-    hi = torch.where(um, X, -big).amax(-2)
-    mom = [_moments(X, Wall)] + ([] if start_is_ref else [_moments(X, Wstart)])
+    um = usable.unsqueeze(-2)
+    lo = torch.where(um, XT, big).amin(-1)  # (A, T, d)
+    hi = torch.where(um, XT, -big).amax(-1)
+    mom = [_moments(XT, Wall)] + ([] if start_is_ref else [_moments(XT, Wstart)])
     mu0 = mom[0][0]
-    xc = X - mu0.unsqueeze(-2)
-    sq = (xc * xc).sum(-1)  # (A, T, N)
+    xc = XT - mu0.unsqueeze(-1)  # (A, T, d, N)
     extra = 0.0 if problem.collision_width is None else float(problem.collision_width) ** 2
     pairs = list(problem.pairs)
     fset = set(free)
@@ -438,8 +445,9 @@ def _build(
         # where the boxes cannot rule out that every entry is above 1, a lower bound on
         # the largest distance (to one particle of the other cloud) nearly always can;
         # what is left is checked exactly
-        y0 = X[ja].gather(2, first_ok[ja][..., None, None].expand(-1, -1, 1, d))
-        far = torch.where(usable[ia], ((X[ia] - y0) ** 2).sum(-1), -big).amax(-1)  # (P, T)
+        y0 = XT[ja].gather(3, first_ok[ja][..., None, None].expand(-1, -1, d, 1))
+        dx = XT[ia] - y0  # (P, T, d, N)
+        far = torch.where(usable[ia], sum(dx[:, :, k] ** 2 for k in range(d)), -big).amax(-1)
         unsure = (far < thr) & cand
         if bool(unsure.any()):
             pu, tu = torch.nonzero(unsure, as_tuple=True)
@@ -489,7 +497,7 @@ def _build(
         if B0:
             a_, b_, t_ = blk["a"], blk["b"], blk["t"]
             nh = blk["n_hot"]
-            xa, ya = _augmented(xc, sq, a_, b_, t_, mu0, blk["var"], blk["logc"], kdt)
+            xa, ya = _augmented(xc, a_, b_, t_, mu0, blk["var"], blk["logc"], kdt)
             cols = [Wall] if start_is_ref else [Wall, Wstart]
             wi = torch.stack([W[a_, t_] for W in cols], 1)  # (B0, k, N)
             wj = torch.stack([W[b_, t_] for W in cols], 1)
@@ -520,7 +528,7 @@ def _build(
         fb = candidates(fx_rows)
         if fb["t"].numel():
             a_, b_, t_ = fb["a"], fb["b"], fb["t"]
-            xa, ya = _augmented(xc, sq, a_, b_, t_, mu0, fb["var"], fb["logc"], kdt)
+            xa, ya = _augmented(xc, a_, b_, t_, mu0, fb["var"], fb["logc"], kdt)
             _, c, _ = _scan(xa, ya, Wall[a_, t_].unsqueeze(1), Wall[b_, t_].unsqueeze(1), kdt, None)
             passes = max(passes, 1)
             cx = c[:, 0].to(wdt)
