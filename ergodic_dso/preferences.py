@@ -89,7 +89,6 @@ def log_cross_kernel(a: Components, b: Components, extra_var: float | Tensor = 0
     if extra.dim() == 1:
         extra = extra[:, None, None]
     if a.kind == "iso" and b.kind == "iso":
-        var = a.cov[:, :, None] + b.cov[:, None, :] + extra  # (T, Ka', Kb')
         d = a.means.shape[-1]
         # |m - n|^2 expanded, about a common centre: the shift leaves the differences (and the
         # gradients) unchanged but keeps the expansion from cancelling catastrophically when
@@ -98,11 +97,26 @@ def log_cross_kernel(a: Components, b: Components, extra_var: float | Tensor = 0
             a.means.detach().mean(1, keepdim=True) + b.means.detach().mean(1, keepdim=True)
         )
         am, bm = a.means - centre, b.means - centre
-        sq = (
-            (am * am).sum(-1)[:, :, None]
-            + (bm * bm).sum(-1)[:, None, :]
-            - 2.0 * am @ bm.transpose(-1, -2)
-        ).clamp_min(0.0)
+        # (squared norms summed over the d coordinates one by one: a reduction over a last
+        # axis of 2 is slow)
+        na = sum(am[..., k] * am[..., k] for k in range(d))  # (T, Ka)
+        nb = sum(bm[..., k] * bm[..., k] for k in range(d))
+        ca, cb = a.cov, b.cov
+        grad = torch.is_grad_enabled() and any(
+            x.requires_grad for x in (a.means, b.means, ca, cb)
+        )
+        if not grad and bool((ca == ca[:, :1]).all()) and bool((cb == cb[:, :1]).all()):
+            # one variance per step (particles of a common bandwidth) and no graph: the
+            # same operations as below, in place on one (T, Ka, Kb) buffer (fresh buffers
+            # of this size cost as much in page faults as the arithmetic)
+            var_t = (ca[:, 0] + cb[:, 0] + (extra[:, 0, 0] if extra.dim() else extra))[
+                :, None, None
+            ]
+            out = na[:, :, None] + nb[:, None, :]
+            out.baddbmm_(2.0 * am, bm.transpose(-1, -2), alpha=-1.0).clamp_min_(0.0).div_(var_t)
+            return out.add_(d * (math.log(2 * math.pi) + torch.log(var_t))).mul_(-0.5)
+        sq = (na[:, :, None] + nb[:, None, :] - 2.0 * am @ bm.transpose(-1, -2)).clamp_min(0.0)
+        var = ca[:, :, None] + cb[:, None, :] + extra  # (T, Ka', Kb')
         return -0.5 * (d * (math.log(2 * math.pi) + torch.log(var)) + sq / var)
     d = a.means.shape[-1]
     eye = torch.eye(d, dtype=a.means.dtype, device=a.means.device)

@@ -786,9 +786,11 @@ class CouplingProblem:
             from ergodic_dso.preferences import log_cross_kernel
 
             extra = 0.0 if self.collision_width is None else self.collision_width**2
-            lk = log_cross_kernel(a.components(), b.components(), extra).detach()
-            c = lk.flatten(1).amax(-1)
-            self._cache[key] = (torch.exp(lk - c[:, None, None]), c)
+            with torch.no_grad():  # (positions do not move: no gradient through them)
+                lk = log_cross_kernel(a.components(), b.components(), extra)
+                c = lk.flatten(1).amax(-1)
+                # in place: fresh buffers of this size cost as much in page faults as exp
+                self._cache[key] = (lk.sub_(c[:, None, None]).exp_(), c)
         K, c = self._cache[key]
         kv = (K @ b.log_weights.exp().unsqueeze(-1)).squeeze(-1)
         inner = (a.log_weights.exp() * kv).sum(-1)

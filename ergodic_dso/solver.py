@@ -1088,8 +1088,9 @@ def _solve_ibr(
     the problem's pairs. The kernel ``K_ij`` is the overlap kernel of the problem; dividing
     by the bound makes ``beta`` dimensionless. Walls and the bounds as constraints are
     ignored. Each pair's ``(T, N, N)`` table is built once, into the problem's cache (the
-    final evaluation reuses it), and a transposed copy serves the products for the pair's
-    second agent as row-vector products (``w^T K``), the fast form on the CPU.
+    final evaluation reuses it); the iteration reads float32 copies of it and of its
+    transpose, so that every product is a row-vector product (``w^T K``, the fast form on
+    the CPU).
     """
     t0 = time.perf_counter()
     warm_prefs = warm_start.preferences if isinstance(warm_start, SolveResult) else warm_start
@@ -1099,22 +1100,29 @@ def _solve_ibr(
             raise ValueError("ibr needs every free agent to be particles with mode 'weights'")
     prefs = list(prob.init)
     with torch.no_grad():
-        # (T, N_j, N_i) tables, scaled so that row-vector products give sum_j K_ij w_j / b_ij
-        left: dict[int, list[tuple[Tensor, int]]] = {i: [] for i in range(prob.A)}
+        # (T, N_j, N_i) tables and per-step scales (T, 1) such that the row-vector products
+        # give sum_j K_ij w_j / b_ij: the cached table for the pair's second agent, a
+        # transposed copy for its first
+        # in float32 (the products are bounded by memory traffic; entries in [0, 1], the
+        # costs to about 1e-7 relative)
+        kdt = torch.float32
+        left: dict[int, list[tuple[Tensor, Tensor, int]]] = {i: [] for i in range(prob.A)}
         for i, j in prob.pairs:
             prob._log_pair_overlap(prefs, i, j)  # builds the cached (exp(lk - c), c)
-            K, c = prob._cache[("K", i, j)]
-            scale = torch.exp(c - prob._log_bounds[(i, j)])[:, None, None]
-            Kij = K * scale  # (T, N_i, N_j)
-            left[j].append((Kij, i))  # agent j's cost: w_i^T K_ij
-            left[i].append((Kij.transpose(-1, -2).contiguous(), j))  # agent i's: w_j^T K_ij^T
+            K, c = prob._cache[("K", i, j)]  # (T, N_i, N_j)
+            scale = torch.exp(c - prob._log_bounds[(i, j)]).unsqueeze(-1)
+            K32 = K.to(kdt)
+            left[j].append((K32, scale, i))  # agent j's cost: w_i^T K_ij
+            if i in prob.free_agents:  # agent i's: w_j^T K_ij^T
+                left[i].append((K32.transpose(-1, -2).contiguous(), scale, j))
         lw = {i: prefs[i].log_weights.clone() for i in range(prob.A)}
         ref = {i: prob.references[i].log_weights for i in prob.free_agents}
         for _ in range(n_iters):
             for i in prob.free_agents:
                 cost = torch.zeros_like(lw[i])
-                for table, j in left[i]:
-                    cost += (lw[j].exp().unsqueeze(-2) @ table).squeeze(-2)
+                for table, scale, j in left[i]:
+                    wj = lw[j].exp().to(kdt).unsqueeze(-2)
+                    cost += scale * (wj @ table).squeeze(-2).to(cost.dtype)
                 new = ref[i] - beta * cost
                 lw[i] = new - torch.logsumexp(new, -1, keepdim=True)
         out = [prefs[i].with_weights(lw[i]) if i in ref else prefs[i] for i in range(prob.A)]

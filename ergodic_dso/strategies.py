@@ -98,6 +98,10 @@ class PlannerConfig:
         solver at most
     ibr_iters, ibr_beta : settings of ``ibr``
     warm_start : bool, warm-start each call from the previous solution shifted by a step
+    particle_warm_start : bool, whether ``dsc-particle`` also starts from the previous call's
+        weights and multipliers (off by default: in the case study, planning from the prior
+        weights found a lower objective in 55 of 60 calls and had the shorter tail, 78 ms
+        against 127 ms at worst; ``benchmarks/README.md``)
     seed : int, seed of the particle draws
     dtype : torch dtype of the planning problem
     """
@@ -126,6 +130,7 @@ class PlannerConfig:
     ibr_iters: int = 20
     ibr_beta: float = 1.0
     warm_start: bool = True
+    particle_warm_start: bool = False
     seed: int = 0
     dtype: torch.dtype = torch.float64
 
@@ -428,16 +433,20 @@ class ParticleDSC(Strategy):
     """``dsc-particle``: log-weights of trajectory samples of every agent's prior.
 
     The particles are redrawn from the new priors at every call with the same seed, so
-    particle ``n`` keeps its noise draw; the previous weights warm-start the next call.
+    particle ``n`` keeps its noise draw; each call plans from the priors' weights unless
+    ``PlannerConfig.particle_warm_start`` reuses the previous call's weights.
     """
 
     name = "dsc-particle"
     shift_warm_start = False
 
     def solve(self, problem: CouplingProblem, warm: list[Preference] | None) -> SolveResult:
-        """The exact-dual solver (:func:`ergodic_dso.dual.solve_dual`), warm-started from the
-        previous call's weights and multipliers."""
+        """The exact-dual solver (:func:`ergodic_dso.dual.solve_dual`) from the priors'
+        weights, or, with ``particle_warm_start``, from the previous call's weights and
+        multipliers."""
         cfg = self.config
+        if not cfg.particle_warm_start:
+            warm = None
         last = self._last if warm is not None and cfg.warm_start else None
         multipliers = None
         if last is not None and last.multipliers.numel():

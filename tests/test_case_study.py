@@ -84,10 +84,22 @@ def test_warm_start_off_plans_cold_every_call(plans, planner, name):
     first, second = cold.plan(state), cold.plan(state)
     assert second.diagnostics["evaluations"] == first.diagnostics["evaluations"]
     torch.testing.assert_close(second.robot.mean(), first.robot.mean(), rtol=0, atol=0)
-    warm = make_strategy(name, planner)
+    # dsc-particle reuses weights only with particle_warm_start (off by default)
+    extra = {"particle_warm_start": True} if name == "dsc-particle" else {}
+    warm = make_strategy(name, planner, **extra)
     warm.plan(state)
     again = warm.plan(state)
     assert again.diagnostics["evaluations"] < first.diagnostics["evaluations"]
+
+
+def test_dsc_particle_plans_from_the_priors_by_default(plans, planner):
+    """Without ``particle_warm_start`` a second call on the same state repeats the first."""
+    scene, _ = plans
+    state = _state(scene, planner)
+    s = make_strategy("dsc-particle", planner)
+    first, second = s.plan(state), s.plan(state)
+    assert second.diagnostics["evaluations"] == first.diagnostics["evaluations"]
+    torch.testing.assert_close(second.robot.mean(), first.robot.mean(), rtol=0, atol=0)
 
 
 def test_unknown_strategy(planner):
