@@ -846,3 +846,37 @@ def test_figure4_script(tmp_path):
         np.testing.assert_allclose(_np(p.covariance()), _np(q.covariance()), rtol=1e-12)
     assert any(float((p.flexibility() < 0.9 * q.flexibility()).sum()) > 0
                for p, q in zip(dsc.preferences, module.priors(), strict=True))
+
+
+def test_ibr_matches_its_update_in_float64():
+    """ibr against its update written out in numpy, float64: per step ``log w_i = log wbar_i
+    - beta sum_j K_ij w_j / b_ij`` with ``K_ij[n, m] = N(x_n - y_m; 0, (h_i^2 + h_j^2 + rho^2)
+    I)``, agents in turn. The library iterates on float32 tables (products to about 1e-7
+    relative); measured: log-weights within 3.1e-6 absolute, 1.2e-7 relative (the large
+    negative ones, where the cost is large, carry the absolute error)."""
+    priors = head_on()
+    g = torch.Generator().manual_seed(5)
+    init = [eds.ParticlePreference.from_preference(p, 64, generator=g) for p in priors]
+    problem = eds.CouplingProblem(priors, init=init, collision_probability=P_COLL,
+                                  radius=RADIUS)
+    n_iters, beta = 7, 0.8
+    res = eds.solve(problem, method="ibr", n_iters=n_iters, beta=beta)
+    x = [_np(q.particles) for q in init]  # (T, N, 2)
+    h2 = [_np(q.bandwidth) ** 2 for q in init]  # (T,)
+    rho2 = 0.0 if problem.collision_width is None else float(problem.collision_width) ** 2
+    var = h2[0] + h2[1] + rho2  # (T,)
+    sq = ((x[0][:, :, None, :] - x[1][:, None, :, :]) ** 2).sum(-1)  # (T, N, N)
+    K = np.exp(-0.5 * sq / var[:, None, None]) / (2 * np.pi * var[:, None, None])
+    K = K / _np(problem.bound(0, 1))[:, None, None]
+    ref = [_np(problem.references[a].log_weights) for a in range(2)]
+    lw = [_np(q.log_weights) for q in init]
+    for _ in range(n_iters):
+        for a in range(2):
+            other = np.exp(lw[1 - a])
+            cost = np.einsum("tnm,tm->tn", K, other) if a == 0 else np.einsum(
+                "tnm,tn->tm", K, other)
+            new = ref[a] - beta * cost
+            lw[a] = new - np.log(np.exp(new).sum(-1, keepdims=True))
+    for a in range(2):
+        np.testing.assert_allclose(_np(res.preferences[a].log_weights), lw[a], rtol=1e-6,
+                                   atol=1e-6)
