@@ -619,6 +619,35 @@ def bench_batched(args, device, dtype) -> dict:
 # ------------------------------------------------------------------- case-study closed loop
 
 
+def machine_stalls(seconds: float) -> dict:
+    """How long this machine holds up a fixed small workload: the same 20 matrix-vector
+    products (about 0.2 ms) repeated for ``seconds`` of wall time, each timed. A shared
+    virtual machine stalls the process now and then (the thread's CPU time grows with the
+    wall time, so the guest cannot tell); a planning call that meets such a stall takes that
+    much longer whatever the planner does."""
+    rng = np.random.default_rng(0)
+    a = rng.random((300, 300))
+    col = a[:, :1]
+    ts = []
+    end = time.perf_counter() + seconds
+    while time.perf_counter() < end:
+        t = time.perf_counter()
+        for _ in range(20):
+            float((a @ col).sum())
+        ts.append(time.perf_counter() - t)
+    ms = np.array(ts) * 1e3
+    med = float(np.median(ms))
+    return {
+        "seconds": seconds,
+        "runs": int(ms.size),
+        "median_ms": med,
+        "p999_ms": float(np.percentile(ms, 99.9)),
+        "max_ms": float(ms.max()),
+        "stalls_over_10ms": int((ms > 10.0).sum()),
+    }
+
+
+
 def bench_case_study(args) -> dict:
     """The case study's closed loop: each strategy drives the robot through the bottleneck
     against the cooperative person (``simulate`` on its defaults, ``--case-study-time``
@@ -632,6 +661,8 @@ def bench_case_study(args) -> dict:
     torch.set_num_threads(args.threads)
     scene = bottleneck()
     out = {"scene": scene.name, "max_time": args.case_study_time, "strategies": {}}
+    if args.stall_probe > 0:
+        out["stalls"] = machine_stalls(args.stall_probe)
     for name in args.case_study_strategies:
         t0 = time.perf_counter()
         ep = simulate(scene, name, "cooperative", SimulationConfig(max_time=args.case_study_time))
@@ -846,6 +877,14 @@ def print_report(res: dict) -> None:
             "<100ms: share of the calls after the first under 100 ms; evals: median objective "
             "evaluations (dual: passes over the kernel tables); unconv: calls not converged"
         )
+        st = c.get("stalls")
+        if st:
+            print(
+                f"machine stalls (measured just before): a fixed {st['median_ms']:.2f} ms "
+                f"workload repeated for {st['seconds']:g} s ({st['runs']} runs) took at most "
+                f"{st['max_ms']:.1f} ms (99.9th percentile {st['p999_ms']:.2f} ms; "
+                f"{st['stalls_over_10ms']} runs over 10 ms)"
+            )
     if "batched" in res:
         b = res["batched"]
         print()
@@ -897,6 +936,12 @@ def main(argv=None) -> None:
         "--case-study", action="store_true", help="also time the case study's closed loop"
     )
     ap.add_argument("--case-study-time", type=float, default=20.0, help="simulated seconds")
+    ap.add_argument(
+        "--stall-probe",
+        type=float,
+        default=10.0,
+        help="seconds of the machine-stall probe run before the case study (0: none)",
+    )
     ap.add_argument(
         "--case-study-strategies",
         nargs="+",
