@@ -231,6 +231,136 @@ def run_distnav_subprocess(args, sizes) -> dict | None:
             return json.load(f)
 
 
+def _distnav_server(args) -> None:
+    """A DistNav timing server (torch never imported): after the warm-up it reads requests
+    ``{"A", "N", "T", "repeats"}`` (JSON lines on stdin) and answers each with the seconds
+    of that many calls (JSON lines on the original stdout; DistNav's own prints go to
+    stderr). Lets the parent alternate DistNav's calls with ours."""
+    import numba
+
+    proto = os.fdopen(os.dup(1), "w")
+    os.dup2(2, 1)  # DistNav prints 'preparation finished.' on stdout
+    sys.stdout = sys.stderr
+    warm = da.warm_up(args.width)
+    info = {"numba": numba.__version__, "threads": numba.config.NUMBA_NUM_THREADS}
+    proto.write(json.dumps({"ready": True, "warm_up_s": warm, **info}) + "\n")
+    proto.flush()
+    cache = {}
+    for line in sys.stdin:
+        req = json.loads(line)
+        if req.get("quit"):
+            break
+        key = (req["A"], req["N"], req["T"])
+        if key not in cache:
+            cache[key] = da.make_test_particles(*key, args.seed)
+        ts = []
+        for _ in range(req["repeats"]):
+            _, sec, _ = da.run_distnav(cache[key], args.width, args.iters, return_info=True)
+            ts.append(sec)
+        proto.write(json.dumps({"seconds": ts}) + "\n")
+        proto.flush()
+
+
+class _DistNavServer:
+    """The parent's end of :func:`_distnav_server`."""
+
+    def __init__(self, args):
+        cmd = [sys.executable, os.path.abspath(__file__), "--distnav-server"]
+        cmd += ["--width", str(args.width), "--iters", str(args.iters), "--seed", str(args.seed)]
+        threads = args.threads if args.distnav_threads is None else args.distnav_threads
+        env = dict(os.environ, NUMBA_NUM_THREADS=str(threads))
+        self.proc = subprocess.Popen(
+            cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env
+        )
+        self.info = json.loads(self.proc.stdout.readline())
+
+    def time(self, A: int, N: int, T: int, repeats: int) -> list[float]:
+        req = {"A": A, "N": N, "T": T, "repeats": repeats}
+        self.proc.stdin.write(json.dumps(req) + "\n")
+        self.proc.stdin.flush()
+        return json.loads(self.proc.stdout.readline())["seconds"]
+
+    def close(self) -> None:
+        try:
+            self.proc.stdin.write(json.dumps({"quit": True}) + "\n")
+            self.proc.stdin.flush()
+        except (BrokenPipeError, OSError):
+            pass
+        self.proc.wait(timeout=60)
+
+
+def bench_paired(args, sizes, device, dtype) -> dict | None:
+    """dsc-particle against DistNav, interleaved: ``--paired-rounds`` rounds, each timing
+    ``--paired-calls`` DistNav calls (in a persistent subprocess, warmed up once) and then as
+    many of ours, per size. Both see the same state of a shared machine, so the ratio of the
+    medians (and the median of the per-round ratios) is less exposed to its drifts than two
+    blocks timed minutes apart."""
+    try:
+        import distnav  # noqa: F401
+        import numba  # noqa: F401
+    except ImportError:
+        return None
+    import ergodic_dso as eds
+
+    torch = _torch()
+    h = args.width / math.sqrt(2.0)
+    # the same resources for both, and no idle OpenMP threads of ours spinning on the cores
+    # while DistNav runs: torch on --threads threads for the whole comparison
+    saved = torch.get_num_threads()
+    torch.set_num_threads(args.threads)
+    server = _DistNavServer(args)
+    try:
+        setup = {}
+        for A, N, T in sizes:
+            parts = particle_priors(da.make_test_particles(A, N, T, args.seed), h, dtype, device)
+            bound = args.bound_fraction * prior_max_overlap(parts)
+            setup[(A, N, T)] = (parts, bound)
+            server.time(A, N, T, 1)  # warm-up of this size
+        out = {key: {"distnav": [], "ours": [], "round_ratios": []} for key in setup}
+        k = args.paired_calls
+        for _ in range(args.paired_rounds):
+            for key, (parts, bound) in setup.items():
+                dn = server.time(*key, k)
+                _, _, ours, res = time_calls(
+                    lambda parts=parts, bound=bound: build_particle_problem(parts, bound),
+                    lambda p: eds.solve(p, threads=args.threads, **closed_loop("dsc-particle")),
+                    k,
+                    device,
+                )
+                o = out[key]
+                o["distnav"] += dn
+                o["ours"] += ours
+                o["round_ratios"].append(statistics.median(dn) / statistics.median(ours))
+                o["max_violation"] = res.max_violation
+    finally:
+        server.close()
+        torch.set_num_threads(saved)
+    rows = []
+    for (A, N, T), o in out.items():
+        dn, ours = statistics.median(o["distnav"]), statistics.median(o["ours"])
+        rows.append(
+            {
+                "A": A,
+                "N": N,
+                "T": T,
+                "calls": len(o["ours"]),
+                "dsc_particle_ms": 1e3 * ours,
+                "distnav_ms": 1e3 * dn,
+                "ratio": dn / ours,
+                "round_ratio_median": statistics.median(o["round_ratios"]),
+                "round_ratio_min": min(o["round_ratios"]),
+                "round_ratio_max": max(o["round_ratios"]),
+                "max_violation": o["max_violation"],
+            }
+        )
+        print(
+            f"  paired ({A}, {N}, {T}): dsc-particle {1e3 * ours:.1f} ms, DistNav "
+            f"{1e3 * dn:.1f} ms, {dn / ours:.2f}x",
+            flush=True,
+        )
+    return {"rounds": args.paired_rounds, "calls_per_round": k, "rows": rows}
+
+
 # -------------------------------------------------------------------------- our solvers
 
 
@@ -851,6 +981,27 @@ def print_report(res: dict) -> None:
                 f"  {label:<21} {x['ms']:8.1f} ms (min {x['ms_min']:.1f}), evaluations "
                 f"{x['evaluations']}, max_violation {x['max_violation']:.2g}, {x['status']}"
             )
+    pr = res.get("paired")
+    if pr:
+        print()
+        print(
+            f"dsc-particle against DistNav, interleaved: {pr['rounds']} rounds, each "
+            f"{pr['calls_per_round']} DistNav calls then {pr['calls_per_round']} of ours per "
+            "size (DistNav in a persistent subprocess); medians over all calls, ms"
+        )
+        hdr = (
+            f"{'(A, N, T)':<15}{'calls':>6}{'dsc-particle':>13}{'DistNav':>9}{'DN/part':>9}"
+            f"{'per-round ratio: median':>25}{'min':>7}{'max':>7}{'viol':>9}"
+        )
+        print(hdr)
+        print("-" * len(hdr))
+        for r in pr["rows"]:
+            size = f"({r['A']}, {r['N']}, {r['T']})"
+            print(
+                f"{size:<15}{r['calls']:>6}{r['dsc_particle_ms']:>13.1f}{r['distnav_ms']:>9.1f}"
+                f"{r['ratio']:>9.2f}{r['round_ratio_median']:>25.2f}{r['round_ratio_min']:>7.2f}"
+                f"{r['round_ratio_max']:>7.2f}{r['max_violation']:>9.2g}"
+            )
     if "case_study" in res:
         c = res["case_study"]
         print()
@@ -947,11 +1098,22 @@ def main(argv=None) -> None:
         nargs="+",
         default=["ptp", "tsc", "dsc-gaussian", "dsc-particle", "ibr"],
     )
+    ap.add_argument(
+        "--paired-rounds",
+        type=int,
+        default=5,
+        help="rounds of the interleaved dsc-particle / DistNav comparison (0: none)",
+    )
+    ap.add_argument("--paired-calls", type=int, default=3, help="calls per solver per round")
     ap.add_argument("--distnav-worker", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--distnav-server", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--memory-worker", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.distnav_worker:
         _distnav_worker(args)
+        return
+    if args.distnav_server:
+        _distnav_server(args)
         return
     if args.memory_worker:
         _memory_worker(args)
@@ -983,6 +1145,9 @@ def main(argv=None) -> None:
             w = np.asarray(distnav["sizes"][key]["weights"])
             r["distnav_eval"] = evaluate_trajectory_weights(parts, r["bound"], w)
             r["distnav_ms"] = 1e3 * statistics.median(distnav["sizes"][key]["seconds"])
+    if not (args.no_distnav or args.no_sizes) and args.paired_rounds > 0:
+        print("paired comparison with DistNav (interleaved) ...", flush=True)
+        res["paired"] = bench_paired(args, sizes, args.device, dtype)
     if not args.no_closed_loop:
         res["closed_loop"] = bench_closed_loop(args, args.device, dtype)
     if args.batched:
