@@ -8,10 +8,10 @@ Run from the repository root::
 
 For each size ``(A, N, T)`` it draws ``make_test_particles(A, N, T, seed)`` (agents on a
 circle walking to antipodal points, see ``distnav_adapter``) and times one planning call,
-the median of ``--repeats`` calls after one warm-up call, each call on a fresh problem
+the median of ``--repeats`` calls after a warm-up of 0.5 s, each call on a fresh problem
 (kernels cached inside a call count, none carry over between calls), of
 
-* ``dsc-particle``: ``solve(method="al")``, particles fixed at the samples, per-step
+* ``dsc-particle``: ``solve(method="dual")``, particles fixed at the samples, per-step
   log-weights optimised, KL to the uniform prior weights, per-step overlap constraints;
 * ``dsc-gaussian``: Gaussian priors moment-matched to the particles' kernel density
   surrogates, means and covariances optimised, the same bound;
@@ -26,7 +26,11 @@ squares), measures peak memory (the peak RSS of one solve above the RSS before i
 fresh process: ``VmHWM`` reset through ``/proc/self/clear_refs``),
 times ``dsc-gaussian`` with 2 agents and ``T = 25`` under the closed-loop settings of
 ``PlannerConfig`` (cold, warm-started from its own solution, and receding horizon), and
-with ``--batched`` times ``solve_batch`` against one-by-one solves.
+with ``--batched`` times ``solve_batch`` against one-by-one solves. ``dsc-particle`` is also
+compared with DistNav interleaved (``--paired-rounds``: both timed in alternating blocks,
+DistNav in a persistent subprocess), so that a shared machine's drifts hit both alike;
+``--case-study`` times every planning call of the closed loop, after a probe of how long
+the machine stalls a fixed small workload.
 """
 
 from __future__ import annotations
@@ -162,11 +166,30 @@ def _sync(device: str) -> None:
         _torch().cuda.synchronize()
 
 
+WARM_UP_S = 0.5  # warm-up: calls until this much wall time has passed (at least one)
+
+
+def warm_up(call, seconds: float = WARM_UP_S) -> int:
+    """Call ``call()`` until ``seconds`` of wall time have passed, at least once; returns
+    the number of calls. On this shared machine the first few calls of a size can run at
+    half speed for a while (measured: 7 calls at 18-20 ms, then 11 ms), so one warm-up
+    call is not enough; the same rule applies to DistNav and to ours."""
+    n, end = 0, time.perf_counter() + seconds
+    while n == 0 or time.perf_counter() < end:
+        call()
+        n += 1
+    return n
+
+
 def time_calls(build, run, repeats: int, device: str = "cpu"):
-    """Median wall time (s) of ``run(build())`` over ``repeats`` calls after one warm-up;
-    returns (median, min, list of seconds, last result)."""
-    run(build())
-    _sync(device)
+    """Median wall time (s) of ``run(build())`` over ``repeats`` calls after the warm-up
+    (:func:`warm_up`); returns (median, min, list of seconds, last result)."""
+
+    def once():
+        run(build())
+        _sync(device)
+
+    warm_up(once)
     ts, res = [], None
     for _ in range(repeats):
         t0 = time.perf_counter()
@@ -193,16 +216,17 @@ def _distnav_worker(args) -> None:
     for A, N, T in _parse_sizes(args.sizes):
         p = da.make_test_particles(A, N, T, args.seed)
         ts, prep, opt, w = [], [], [], None
-        for _ in range(args.repeats + 1):  # the first call is the warm-up, dropped
+        warm_up(lambda p=p: da.run_distnav(p, args.width, args.iters))
+        for _ in range(args.repeats):
             w, s, info = da.run_distnav(p, args.width, args.iters, return_info=True)
             ts.append(s)
             prep.append(info["prepare_s"])
             opt.append(info["optimize_s"])
         table = da.collision_table(p, args.width)
         out["sizes"][f"{A},{N},{T}"] = {
-            "seconds": ts[1:],
-            "prepare_s": statistics.median(prep[1:]),
-            "optimize_s": statistics.median(opt[1:]),
+            "seconds": ts,
+            "prepare_s": statistics.median(prep),
+            "optimize_s": statistics.median(opt),
             "weights": w.tolist(),
             "E_uniform": da.expected_collision(table),
             "E_distnav": da.expected_collision(table, w),
@@ -253,6 +277,11 @@ def _distnav_server(args) -> None:
         key = (req["A"], req["N"], req["T"])
         if key not in cache:
             cache[key] = da.make_test_particles(*key, args.seed)
+        if req.get("warm_up"):
+            warm_up(lambda p=cache[key]: da.run_distnav(p, args.width, args.iters))
+            proto.write(json.dumps({"seconds": []}) + "\n")
+            proto.flush()
+            continue
         ts = []
         for _ in range(req["repeats"]):
             _, sec, _ = da.run_distnav(cache[key], args.width, args.iters, return_info=True)
@@ -274,8 +303,8 @@ class _DistNavServer:
         )
         self.info = json.loads(self.proc.stdout.readline())
 
-    def time(self, A: int, N: int, T: int, repeats: int) -> list[float]:
-        req = {"A": A, "N": N, "T": T, "repeats": repeats}
+    def time(self, A: int, N: int, T: int, repeats: int, warm: bool = False) -> list[float]:
+        req = {"A": A, "N": N, "T": T, "repeats": repeats, "warm_up": warm}
         self.proc.stdin.write(json.dumps(req) + "\n")
         self.proc.stdin.flush()
         return json.loads(self.proc.stdout.readline())["seconds"]
@@ -315,11 +344,11 @@ def bench_paired(args, sizes, device, dtype) -> dict | None:
             parts = particle_priors(da.make_test_particles(A, N, T, args.seed), h, dtype, device)
             bound = args.bound_fraction * prior_max_overlap(parts)
             setup[(A, N, T)] = (parts, bound)
-            server.time(A, N, T, 1)  # warm-up of this size
         out = {key: {"distnav": [], "ours": [], "round_ratios": []} for key in setup}
         k = args.paired_calls
         for _ in range(args.paired_rounds):
             for key, (parts, bound) in setup.items():
+                server.time(*key, 0, warm=True)  # each block warmed up, as time_calls does
                 dn = server.time(*key, k)
                 _, _, ours, res = time_calls(
                     lambda parts=parts, bound=bound: build_particle_problem(parts, bound),
@@ -863,8 +892,9 @@ def print_report(res: dict) -> None:
         "solver settings (as the strategies call solve in the closed loop): dsc-particle "
         f"{closed_loop('dsc-particle')}; dsc-gaussian {closed_loop('dsc-gaussian')}; "
         f"dsc-particle-al (reference) {closed_loop('dsc-particle-al')}; ibr and distnav: "
-        f"{args['iters']} sweeps. Times: median of {args['repeats']} calls after 1 warm-up "
-        "(fresh problem each call, kernel tables built inside the call), milliseconds."
+        f"{args['iters']} sweeps. Times: median of {args['repeats']} calls after a "
+        f"{WARM_UP_S:g} s warm-up (fresh problem each call, kernel tables built inside the "
+        "call), milliseconds."
     )
     if res["sizes"]:
         print()
@@ -1124,6 +1154,7 @@ def main(argv=None) -> None:
         args.no_scaling = args.no_memory = True
         args.batched_scenes = min(args.batched_scenes, 4)
         args.scaling_repeats = 1
+        args.paired_rounds = min(args.paired_rounds, 2)
     args.sizes = [f"{a},{n},{t}" for a, n, t in sizes]
 
     # DistNav first, in its own process, before this one loads torch.
