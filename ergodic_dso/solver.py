@@ -773,6 +773,9 @@ BLOCK_QUASI_NEWTON = True
 #: to a quarter of the previous one (a violation stalled between ``tol`` and this many times
 #: ``tol`` never raises it; 1 fixes such stalls in the closed loop but not every test).
 PENALTY_FLOOR = 10.0
+#: Also raise the penalty when the inner solve stalls (at most one step) with the violation
+#: between ``tol`` and ``PENALTY_FLOOR tol`` (see :func:`_solve_al`).
+STALL_PENALTY = True
 #: Restart from steepest descent when a quasi-Newton step fails (see :func:`_lbfgs`).
 RESTART = True
 #: Stop on the KKT conditions as well as on the settled objective (see :func:`_solve_al`).
@@ -979,7 +982,12 @@ def _solve_al(
                 else "iterations; the best feasible iterate"
             )
             break
-        if C and viol > max(0.25 * prev_viol, PENALTY_FLOOR * tol):
+        # the penalty grows while the violation stays well above tol, and also when it is
+        # between tol and PENALTY_FLOOR tol but the inner solve no longer moves (at most one
+        # step, the violation down by less than half): the multiplier steps mu g are then
+        # too small to make progress at this penalty
+        stalled = STALL_PENALTY and inner <= 1 and viol > tol and viol > 0.5 * prev_viol
+        if C and (viol > max(0.25 * prev_viol, PENALTY_FLOOR * tol) or stalled):
             if mu >= max_penalty:
                 status = "infeasible"
                 message = (

@@ -214,3 +214,26 @@ def test_receding_candidates_and_warm_solve():
     assert again.objective == pytest.approx(res.objective, rel=1e-3)
     with pytest.raises(ValueError, match="candidates"):
         eds.solve(problem, candidates=cands, multipliers=res.multipliers, **OPTIONS)
+
+
+def test_closed_loop_door_plans_meet_the_bound():
+    """The first 8.6 s of the bottleneck case study with ``dsc-gaussian``: every plan meets
+    the collision and wall bounds to ``tol``. At the re-plan of 8.2 s (call 41) the
+    augmented Lagrangian used to stall: a violation of 3.3 %, between ``tol`` and
+    ``PENALTY_FLOOR tol``, with inner solves of one step that no longer moved and a penalty
+    that never grew, so it stopped at ``max_outer`` unconverged (measured: 8 outer
+    iterations, 91 evaluations). Raising the penalty when the inner solve stalls
+    (``STALL_PENALTY``) converges there in 4 (measured: 101 evaluations); with it off this
+    test fails (checked)."""
+    from ergodic_dso.scenes import bottleneck
+    from ergodic_dso.simulation import SimulationConfig, simulate
+
+    ep = simulate(bottleneck(), "dsc-gaussian", "cooperative", SimulationConfig(max_time=8.6))
+    from ergodic_dso.strategies import PlannerConfig
+
+    tol = PlannerConfig().tol
+    statuses = [p.diagnostics["status"] for p in ep.plans]
+    violations = [p.diagnostics["max_violation"] for p in ep.plans]
+    assert len(ep.plans) >= 42
+    assert max(violations) <= tol, (max(violations), statuses)
+    assert all(s == "converged" for s in statuses), statuses
