@@ -98,10 +98,11 @@ class PlannerConfig:
         solver at most
     ibr_iters, ibr_beta : settings of ``ibr``
     warm_start : bool, warm-start each call from the previous solution shifted by a step
-    particle_warm_start : bool, whether ``dsc-particle`` also starts from the previous call's
-        weights and multipliers (off by default: in the case study, planning from the prior
-        weights found a lower objective in 55 of 60 calls and had the shorter tail, 78 ms
-        against 127 ms at worst; ``benchmarks/README.md``)
+    particle_warm_start : bool, whether ``dsc-particle`` starts each call from the previous
+        call's weights shifted by a step (with ``warm_start``; else from the priors'
+        weights). Measured on the 60 calls of the case study: the same objectives as
+        planning from the priors (229.60 against 229.65 summed) in 18 % fewer passes; the
+        previous weights *unshifted* were worse (240.5, and a longer tail)
     seed : int, seed of the particle draws
     dtype : torch dtype of the planning problem
     """
@@ -130,7 +131,7 @@ class PlannerConfig:
     ibr_iters: int = 20
     ibr_beta: float = 1.0
     warm_start: bool = True
-    particle_warm_start: bool = False
+    particle_warm_start: bool = True
     seed: int = 0
     dtype: torch.dtype = torch.float64
 
@@ -433,31 +434,35 @@ class ParticleDSC(Strategy):
     """``dsc-particle``: log-weights of trajectory samples of every agent's prior.
 
     The particles are redrawn from the new priors at every call with the same seed, so
-    particle ``n`` keeps its noise draw; each call plans from the priors' weights unless
-    ``PlannerConfig.particle_warm_start`` reuses the previous call's weights.
+    particle ``n`` keeps its noise draw. With ``PlannerConfig.particle_warm_start`` (and
+    ``warm_start``) each call starts from the previous call's weights shifted by a step
+    (step ``t`` takes the old step ``t + 1``, the last step repeated), like the Gaussian
+    plans; otherwise from the priors' weights.
     """
 
     name = "dsc-particle"
     shift_warm_start = False
 
     def solve(self, problem: CouplingProblem, warm: list[Preference] | None) -> SolveResult:
-        """The exact-dual solver (:func:`ergodic_dso.dual.solve_dual`) from the priors'
-        weights, or, with ``particle_warm_start``, from the previous call's weights and
-        multipliers."""
+        """The exact-dual solver (:func:`ergodic_dso.dual.solve_dual`), from the previous
+        call's weights shifted by a step (see the class) or from the priors' weights.
+        Multipliers are not carried over (measured: no faster)."""
         cfg = self.config
-        if not cfg.particle_warm_start:
-            warm = None
         last = self._last if warm is not None and cfg.warm_start else None
-        multipliers = None
-        if last is not None and last.multipliers.numel():
-            multipliers = last.multipliers
+        start = None
+        if cfg.particle_warm_start and last is not None and len(last.preferences) == problem.A:
+            start = []
+            for p in last.preferences:
+                if isinstance(p, ParticlePreference) and p.T == problem.T:
+                    lw = p.log_weights
+                    p = p.with_weights(torch.cat([lw[1:], lw[-1:]], 0))
+                start.append(p)
         return solve(
             problem,
             method="dual",
             tol=cfg.tol,
             max_iter=cfg.dual_max_iter,
-            warm_start=warm,
-            multipliers=multipliers,
+            warm_start=start,
         )
 
     def _particles(self, priors: list[Preference]) -> list[ParticlePreference]:

@@ -84,20 +84,40 @@ def test_warm_start_off_plans_cold_every_call(plans, planner, name):
     first, second = cold.plan(state), cold.plan(state)
     assert second.diagnostics["evaluations"] == first.diagnostics["evaluations"]
     torch.testing.assert_close(second.robot.mean(), first.robot.mean(), rtol=0, atol=0)
-    # dsc-particle reuses weights only with particle_warm_start (off by default)
-    extra = {"particle_warm_start": True} if name == "dsc-particle" else {}
-    warm = make_strategy(name, planner, **extra)
+    warm = make_strategy(name, planner)
     warm.plan(state)
     again = warm.plan(state)
-    assert again.diagnostics["evaluations"] < first.diagnostics["evaluations"]
+    if name == "dsc-gaussian":  # (the particles' warm start is shifted: not for a repeat)
+        assert again.diagnostics["evaluations"] < first.diagnostics["evaluations"]
 
 
-def test_dsc_particle_plans_from_the_priors_by_default(plans, planner):
-    """Without ``particle_warm_start`` a second call on the same state repeats the first."""
+def test_dsc_particle_warm_start_is_the_previous_weights_shifted(plans, planner, monkeypatch):
+    """``dsc-particle`` starts a call from the previous call's weights shifted by a step
+    (step t from the old step t + 1, the last repeated); with ``particle_warm_start=False``
+    from the priors (a second call on the same state then repeats the first exactly)."""
+    import ergodic_dso.strategies as strategies_mod
+
     scene, _ = plans
     state = _state(scene, planner)
+    seen = []
+    real = strategies_mod.solve
+
+    def spy(problem, **kw):
+        seen.append(kw.get("warm_start"))
+        return real(problem, **kw)
+
+    monkeypatch.setattr(strategies_mod, "solve", spy)
     s = make_strategy("dsc-particle", planner)
-    first, second = s.plan(state), s.plan(state)
+    s.plan(state)
+    prev = s._last.preferences
+    s.plan(state)
+    assert seen[0] is None and seen[1] is not None
+    for old, new in zip(prev, seen[1], strict=True):  # (with_weights renormalises: 1e-15)
+        torch.testing.assert_close(new.log_weights[:-1], old.log_weights[1:], rtol=0, atol=1e-12)
+        torch.testing.assert_close(new.log_weights[-1], old.log_weights[-1], rtol=0, atol=1e-12)
+    cold = make_strategy("dsc-particle", planner, particle_warm_start=False)
+    first, second = cold.plan(state), cold.plan(state)
+    assert seen[-1] is None and seen[-2] is None
     assert second.diagnostics["evaluations"] == first.diagnostics["evaluations"]
     torch.testing.assert_close(second.robot.mean(), first.robot.mean(), rtol=0, atol=0)
 
