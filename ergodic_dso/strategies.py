@@ -100,9 +100,12 @@ class PlannerConfig:
     warm_start : bool, warm-start each call from the previous solution shifted by a step
     particle_warm_start : bool, whether ``dsc-particle`` starts each call from the previous
         call's weights shifted by a step (with ``warm_start``; else from the priors'
-        weights). Measured on the 60 calls of the case study: the same objectives as
-        planning from the priors (229.60 against 229.65 summed) in 18 % fewer passes; the
-        previous weights *unshifted* were worse (240.5, and a longer tail)
+        weights). Off by default. Measured: on the 60 calls of the case study the same
+        objectives as planning from the priors (229.60 against 229.65 summed) in 18 % fewer
+        passes, but in the batch experiments and on the recorded pedestrians it kept the
+        robot closer to people (door-width sweep, stiff person: 0.07 to 0.10 m of
+        clearance against 0.16 to 0.18 m; ETH: 2 contacts within 0.2 m against none). The
+        previous weights *unshifted* were worse still (objectives 240.5)
     seed : int, seed of the particle draws
     dtype : torch dtype of the planning problem
     """
@@ -131,7 +134,7 @@ class PlannerConfig:
     ibr_iters: int = 20
     ibr_beta: float = 1.0
     warm_start: bool = True
-    particle_warm_start: bool = True
+    particle_warm_start: bool = False
     seed: int = 0
     dtype: torch.dtype = torch.float64
 

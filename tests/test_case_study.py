@@ -87,14 +87,15 @@ def test_warm_start_off_plans_cold_every_call(plans, planner, name):
     warm = make_strategy(name, planner)
     warm.plan(state)
     again = warm.plan(state)
-    if name == "dsc-gaussian":  # (the particles' warm start is shifted: not for a repeat)
+    if name == "dsc-gaussian":  # (dsc-particle plans from its priors by default, see below)
         assert again.diagnostics["evaluations"] < first.diagnostics["evaluations"]
 
 
 def test_dsc_particle_warm_start_is_the_previous_weights_shifted(plans, planner, monkeypatch):
-    """``dsc-particle`` starts a call from the previous call's weights shifted by a step
-    (step t from the old step t + 1, the last repeated); with ``particle_warm_start=False``
-    from the priors (a second call on the same state then repeats the first exactly)."""
+    """With ``particle_warm_start`` ``dsc-particle`` starts a call from the previous call's
+    weights shifted by a step (step t from the old step t + 1, the last repeated); by
+    default from the priors (a second call on the same state then repeats the first
+    exactly)."""
     import ergodic_dso.strategies as strategies_mod
 
     scene, _ = plans
@@ -107,7 +108,7 @@ def test_dsc_particle_warm_start_is_the_previous_weights_shifted(plans, planner,
         return real(problem, **kw)
 
     monkeypatch.setattr(strategies_mod, "solve", spy)
-    s = make_strategy("dsc-particle", planner)
+    s = make_strategy("dsc-particle", planner, particle_warm_start=True)
     s.plan(state)
     prev = s._last.preferences
     s.plan(state)
@@ -115,7 +116,7 @@ def test_dsc_particle_warm_start_is_the_previous_weights_shifted(plans, planner,
     for old, new in zip(prev, seen[1], strict=True):  # (with_weights renormalises: 1e-15)
         torch.testing.assert_close(new.log_weights[:-1], old.log_weights[1:], rtol=0, atol=1e-12)
         torch.testing.assert_close(new.log_weights[-1], old.log_weights[-1], rtol=0, atol=1e-12)
-    cold = make_strategy("dsc-particle", planner, particle_warm_start=False)
+    cold = make_strategy("dsc-particle", planner)
     first, second = cold.plan(state), cold.plan(state)
     assert seen[-1] is None and seen[-2] is None
     assert second.diagnostics["evaluations"] == first.diagnostics["evaluations"]
