@@ -454,12 +454,7 @@ class ParticleDSC(Strategy):
         last = self._last if warm is not None and cfg.warm_start else None
         start = None
         if cfg.particle_warm_start and last is not None and len(last.preferences) == problem.A:
-            start = []
-            for p in last.preferences:
-                if isinstance(p, ParticlePreference) and p.T == problem.T:
-                    lw = p.log_weights
-                    p = p.with_weights(torch.cat([lw[1:], lw[-1:]], 0))
-                start.append(p)
+            start = [shift_preference(p) for p in last.preferences]  # (the solver uses weights)
         return solve(
             problem,
             method="dual",

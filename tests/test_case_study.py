@@ -113,9 +113,9 @@ def test_dsc_particle_warm_start_is_the_previous_weights_shifted(plans, planner,
     prev = s._last.preferences
     s.plan(state)
     assert seen[0] is None and seen[1] is not None
-    for old, new in zip(prev, seen[1], strict=True):  # (with_weights renormalises: 1e-15)
-        torch.testing.assert_close(new.log_weights[:-1], old.log_weights[1:], rtol=0, atol=1e-12)
-        torch.testing.assert_close(new.log_weights[-1], old.log_weights[-1], rtol=0, atol=1e-12)
+    for old, new in zip(prev, seen[1], strict=True):
+        torch.testing.assert_close(new.log_weights[:-1], old.log_weights[1:], rtol=0, atol=0)
+        torch.testing.assert_close(new.log_weights[-1], old.log_weights[-1], rtol=0, atol=0)
     cold = make_strategy("dsc-particle", planner)
     first, second = cold.plan(state), cold.plan(state)
     assert seen[-1] is None and seen[-2] is None
