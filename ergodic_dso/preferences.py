@@ -106,18 +106,17 @@ def log_cross_kernel(a: Components, b: Components, extra_var: float | Tensor = 0
             x.requires_grad for x in (a.means, b.means, ca, cb)
         )
         if not grad and bool((ca == ca[:, :1]).all()) and bool((cb == cb[:, :1]).all()):
-            # one variance per step (particles of a common bandwidth) and no graph: the
-            # same operations as below, in place on one (T, Ka, Kb) buffer (fresh buffers
-            # of this size cost as much in page faults as the arithmetic)
-            var_t = (ca[:, 0] + cb[:, 0] + (extra[:, 0, 0] if extra.dim() else extra))[
-                :, None, None
-            ]
-            out = na[:, :, None] + nb[:, None, :]
-            out.baddbmm_(2.0 * am, bm.transpose(-1, -2), alpha=-1.0).clamp_min_(0.0).div_(var_t)
-            return out.add_(d * (math.log(2 * math.pi) + torch.log(var_t))).mul_(-0.5)
-        sq = (na[:, :, None] + nb[:, None, :] - 2.0 * am @ bm.transpose(-1, -2)).clamp_min(0.0)
-        var = ca[:, :, None] + cb[:, None, :] + extra  # (T, Ka', Kb')
-        return -0.5 * (d * (math.log(2 * math.pi) + torch.log(var)) + sq / var)
+            var = ca[:, :1, None] + cb[:, None, :1] + extra  # one per step: (T, 1, 1)
+        else:
+            var = ca[:, :, None] + cb[:, None, :] + extra  # (T, Ka', Kb')
+        sq = na[:, :, None] + nb[:, None, :]
+        if grad:
+            sq = (sq - 2.0 * am @ bm.transpose(-1, -2)).clamp_min(0.0)
+            return -0.5 * (d * (math.log(2 * math.pi) + torch.log(var)) + sq / var)
+        # no graph: the same operations in place on the one (T, Ka, Kb) buffer (fresh
+        # buffers of this size cost as much in page faults as the arithmetic)
+        sq.baddbmm_(2.0 * am, bm.transpose(-1, -2), alpha=-1.0).clamp_min_(0.0).div_(var)
+        return sq.add_(d * (math.log(2 * math.pi) + torch.log(var))).mul_(-0.5)
     d = a.means.shape[-1]
     eye = torch.eye(d, dtype=a.means.dtype, device=a.means.device)
     cov = a.full_cov()[:, :, None] + b.full_cov()[:, None, :]
