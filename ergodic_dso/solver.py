@@ -1128,7 +1128,8 @@ def _solve_ibr(
             steps = torch.nonzero(scale > _IBR_SKIP).squeeze(-1)
             if steps.numel() == 0:
                 continue
-            K32 = K[steps].to(kdt)
+            # (no float64 copy of the whole table on the way)
+            K32 = K.to(kdt) if steps.numel() == K.shape[0] else K[steps].to(kdt)
             sc = scale[steps].unsqueeze(-1)
             left[j].append((K32, sc, steps, i))  # agent j's cost: w_i^T K_ij
             if i in prob.free_agents:  # agent i's: w_j^T K_ij^T
