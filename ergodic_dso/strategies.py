@@ -238,8 +238,8 @@ class Strategy(ABC):
     """A planner: ``plan(state) -> Plan``; keeps its own warm start between calls."""
 
     name: str = ""
-    #: whether the warm start is shifted by a step in time (Gaussian plans are; particle
-    #: weights belong to freshly drawn particles and are reused as they are)
+    #: whether the warm start is shifted by a step in time (by :meth:`solve`; ``dsc-particle``
+    #: overrides it with its own, see :class:`ParticleDSC`)
     shift_warm_start: bool = True
     #: initial augmented-Lagrangian penalty of the Gaussian strategies (``dsc-particle``
     #: uses the dual solver, ``ibr`` no penalty)
@@ -444,7 +444,6 @@ class ParticleDSC(Strategy):
     """
 
     name = "dsc-particle"
-    shift_warm_start = False
 
     def solve(self, problem: CouplingProblem, warm: list[Preference] | None) -> SolveResult:
         """The exact-dual solver (:func:`ergodic_dso.dual.solve_dual`), from the previous
