@@ -169,7 +169,7 @@ def _sync(device: str) -> None:
 WARM_UP_S = 0.5  # warm-up: calls until this much wall time has passed (at least one)
 
 
-def warm_up(call, seconds: float = WARM_UP_S) -> int:
+def warm_up_calls(call, seconds: float = WARM_UP_S) -> int:
     """Call ``call()`` until ``seconds`` of wall time have passed, at least once; returns
     the number of calls. On this shared machine the first few calls of a size can run at
     half speed for a while (measured: 7 calls at 18-20 ms, then 11 ms), so one warm-up
@@ -183,13 +183,13 @@ def warm_up(call, seconds: float = WARM_UP_S) -> int:
 
 def time_calls(build, run, repeats: int, device: str = "cpu"):
     """Median wall time (s) of ``run(build())`` over ``repeats`` calls after the warm-up
-    (:func:`warm_up`); returns (median, min, list of seconds, last result)."""
+    (:func:`warm_up_calls`); returns (median, min, list of seconds, last result)."""
 
     def once():
         run(build())
         _sync(device)
 
-    warm_up(once)
+    warm_up_calls(once)
     ts, res = [], None
     for _ in range(repeats):
         t0 = time.perf_counter()
@@ -216,7 +216,7 @@ def _distnav_worker(args) -> None:
     for A, N, T in _parse_sizes(args.sizes):
         p = da.make_test_particles(A, N, T, args.seed)
         ts, prep, opt, w = [], [], [], None
-        warm_up(lambda p=p: da.run_distnav(p, args.width, args.iters))
+        warm_up_calls(lambda p=p: da.run_distnav(p, args.width, args.iters))
         for _ in range(args.repeats):
             w, s, info = da.run_distnav(p, args.width, args.iters, return_info=True)
             ts.append(s)
@@ -278,7 +278,7 @@ def _distnav_server(args) -> None:
         if key not in cache:
             cache[key] = da.make_test_particles(*key, args.seed)
         if req.get("warm_up"):
-            warm_up(lambda p=cache[key]: da.run_distnav(p, args.width, args.iters))
+            warm_up_calls(lambda p=cache[key]: da.run_distnav(p, args.width, args.iters))
             proto.write(json.dumps({"seconds": []}) + "\n")
             proto.flush()
             continue
