@@ -94,6 +94,7 @@ _PROMOTE = 0.95  # a checked block above this fraction joins the passes
 _DUAL_REL = 0.03  # dual tolerance relative to the violation (inexact early)
 _MIX = 1e-9  # share of the reference mixed into a warm start (keeps its support)
 _SHRINK = 0.6  # rebuild the layout when the live steps fall to this fraction of it
+_SHRINK_MIN = 4096  # ... and the frozen steps hold this many gradient entries (F S N each)
 _GTOL_FLOOR = 0.1  # the stationarity tolerance of a step is at least this share of gtol
 _STALL = 8  # iterations a violated step may stay put before it is declared infeasible
 _CHECK_EVERY = 4  # outer iterations between checks of the blocks left out of the passes
@@ -311,7 +312,7 @@ def _scan(
     dev = xa.device
     scratch = None
     if table is None:
-        scratch = torch.empty(min(ch, B), N, N, dtype=kdt, device=dev)
+        scratch = _workspace(min(ch, B) * N * N, kdt, dev, "scratch").view(-1, N, N)
     k = wj.shape[1]
     c = torch.empty(B, k, N, dtype=kdt, device=dev)
     d = torch.empty(B, k, N, dtype=kdt, device=dev)
@@ -850,27 +851,30 @@ def _dual_scalar(
     (sum_i Var_{w_i}[g_i] / (1 + tau)))`` converge without a line search (the mean of ``g``
     under the tilted weights is a convex function of ``lam`` in the cases met here, and the
     outer iteration tolerates an inexact solve).
+
+    Row ``f * Tl + j`` can only hold the constraint of its step ``j``, so the rows are
+    viewed as ``(F, Tl, N)`` and the sums over agents are sums over the first axis (rows
+    without a constraint contribute zero).
     """
     T = lay.Tl
-    k = 1.0 + tau
-    ik = 1.0 / k
-    gflat = lay.gcon.view(-1)
-    zero = lam.new_zeros(1)
+    F = g.shape[0] // max(T, 1)
+    ik = 1.0 / (1.0 + tau)
+    g3 = g.view(F, T, -1)
+    b3 = base.view(F, T, -1) * ik
+    gk = g3 * ik
     reg = 1e-12 if base.dtype == torch.float64 else 1e-7
     steps = 0
     while True:
-        z = (base - torch.cat([lam, zero])[gflat].unsqueeze(-1) * g) * ik
-        lz = torch.logsumexp(z, -1, keepdim=True)
-        w = torch.exp(z - lz)
-        gw = g * w
-        m = gw.sum(-1)  # (F*Tl,)
-        grad = lam.new_zeros(T + 1).index_add_(0, gflat, m)[:-1] - r
-        pg = grad * ((lam > 0) | (grad > 0))
+        z = torch.addcmul(b3, lam.view(1, T, 1), gk, value=-1.0)
+        w = torch.softmax(z, -1)
+        gw = g3 * w
+        m = gw.sum(-1)  # (F, Tl)
+        grad = m.sum(0) - r
+        pg = torch.where(lam > 0, grad, grad.clamp_min(0.0))
         if steps >= max_newton or not bool((pg.abs() > dual_tol).any()):
-            return z - lz, lam, steps
+            return torch.log_softmax(z, -1).view(F * T, -1), lam, steps
         steps += 1
-        var = (gw * g).sum(-1) - m * m
-        h = lam.new_zeros(T + 1).index_add_(0, gflat, var)[:-1] * ik
+        h = ((gw * gk).sum(-1) - m * m * ik).sum(0)
         lam = (lam + pg / (h + reg * (h.max() + 1e-30))).clamp_min(0.0)
 
 
@@ -932,7 +936,7 @@ def _dual_solve(
             gw = g1 * w
             m = gw.sum(-1, keepdim=True)  # (FT, 1)
         else:
-            m = torch.bmm(G, w.unsqueeze(-1)).squeeze(-1)  # (FT, S)
+            m = (G * w.unsqueeze(1)).sum(-1)  # (FT, S)
         grad = torch.zeros(nE + 1, dtype=dt, device=dev).index_add_(0, gflat, m.view(-1))
         grad = grad[:-1] - r
         freev = (lam > 0) | (grad > 0)
@@ -1019,49 +1023,45 @@ def _model_step(
     ``w'``.
     """
     T, F = lay.Tl, len(tb.free)
-    m = Dw.shape[1]
-    dt, dev = w.dtype, w.device
+    dt = w.dtype
     nb = lay.blk.numel()
     tiny = torch.finfo(dt).tiny
+    # (batched products with a single column are slow on the CPU: products and sums here)
     winv = (w > 0) / w.clamp_min(tiny)
-    gf = torch.bmm(Dw, lr.unsqueeze(-1)).view(F, T, m).sum(0)  # (T, m)
-    Hf = torch.bmm(Dw * winv.unsqueeze(1), Dw.transpose(1, 2)).view(F, T, m, m).sum(0)
-    Dwi = Dw.index_select(0, lay.bi)  # (nb, m, N)
-    a_ff = (
-        torch.bmm(Dwi, c.unsqueeze(-1)) + torch.bmm(Dc, w.index_select(0, lay.bi).unsqueeze(-1))
-    ).squeeze(-1)
-    Bq = torch.bmm(Dwi, Dc.transpose(1, 2))  # (nb, m, m)
-    Bq = 0.5 * (Bq + Bq.transpose(1, 2))
+    gf = (Dw * lr.unsqueeze(1)).sum(-1).view(F, T, 2).sum(0)  # (T, 2)
+    Hf = torch.bmm(Dw * winv.unsqueeze(1), Dw.transpose(1, 2)).view(F, T, 2, 2).sum(0)
+    Dwi = Dw.index_select(0, lay.bi)  # (nb, 2, N)
+    a_ff = (Dwi * c.unsqueeze(1) + Dc * w.index_select(0, lay.bi).unsqueeze(1)).sum(-1)
+    Bq = torch.bmm(Dwi, Dc.transpose(1, 2))  # (nb, 2, 2)
     parts = [a_ff]
     if lay.cx.shape[0]:
-        parts.append(torch.bmm(Dw.index_select(0, lay.xi), lay.cx.unsqueeze(-1)).squeeze(-1))
+        parts.append((Dw.index_select(0, lay.xi) * lay.cx.unsqueeze(1)).sum(-1))
     if lay.mw.shape[0]:
-        parts.append(torch.bmm(Dw.index_select(0, lay.wi), lay.mw.unsqueeze(-1)).squeeze(-1))
-    a = torch.cat(parts) if len(parts) > 1 else a_ff  # (Cl, m)
+        parts.append((Dw.index_select(0, lay.wi) * lay.mw.unsqueeze(1)).sum(-1))
+    a = torch.cat(parts) if len(parts) > 1 else a_ff  # (Cl, 2)
     act = ((lam_e > 0) | (s > 1.0)).to(dt)
     coef = lam_e + rho * act * (s - 1.0)
     g = gf.index_add(0, lay.con_t, a * coef.unsqueeze(-1))
     H = Hf.index_add(0, lay.con_t, (rho * act)[:, None, None] * a.unsqueeze(-1) * a.unsqueeze(1))
-    if nb:
-        H = H.index_add(0, lay.bt, 2.0 * lam_e[:nb, None, None] * Bq)
-    one = torch.zeros(T, 2, dtype=dt, device=dev)
-    one[:, 0] = 1.0
-    det = H[:, 0, 0] * H[:, 1, 1] - H[:, 0, 1] * H[:, 1, 0]
-    ok = (H[:, 0, 0] > 0) & (det > 1e-12 * H[:, 0, 0] * H[:, 1, 1])
+    if nb:  # lam_e (B + B^T) / 2, twice
+        H = H.index_add(0, lay.bt, lam_e[:nb, None, None] * (Bq + Bq.transpose(1, 2)))
+    h00, h01, h10, h11 = H.view(T, 4).unbind(1)
+    g0, g1 = g.unbind(1)
+    det = h00 * h11 - h01 * h10
+    ok = (h00 > 0) & (det > 1e-12 * h00 * h11)
     dd = det + (~ok).to(dt)
-    u = torch.stack(
-        [-(H[:, 1, 1] * g[:, 0] - H[:, 0, 1] * g[:, 1]) / dd,
-         -(H[:, 0, 0] * g[:, 1] - H[:, 1, 0] * g[:, 0]) / dd], -1
-    )  # fmt: skip
-    ok = ok & torch.isfinite(u).all(-1)
-    u = torch.where(ok.unsqueeze(-1), u, one)
-    u = torch.stack([u[:, 0].clamp(0.25, 4.0), u[:, 1].clamp(-0.5, 2.0)], -1)
+    # v = u - (1, 0): the departure from the subproblem's solution
+    v0 = (h01 * g1 - h11 * g0) / dd - 1.0
+    v1 = (h10 * g0 - h00 * g1) / dd
+    ok = ok & torch.isfinite(v0) & torch.isfinite(v1)
+    v0 = torch.where(ok, v0, 0.0).clamp(0.25 - 1.0, 4.0 - 1.0)
+    v = torch.stack([v0, torch.where(ok, v1, 0.0).clamp(-0.5, 2.0)], -1)
     # positivity: w' + theta * delta >= w' / 10, delta the departure from w'
-    delta = torch.bmm((u - one)[lay.rowstep].unsqueeze(1), Dw).squeeze(1)  # (F*Tl, N)
+    delta = torch.bmm(v[lay.rowstep].unsqueeze(1), Dw).squeeze(1)  # (F*Tl, N)
     need = (-delta).clamp_min(0.0) / (0.9 * wt + tiny)  # above 1 where too long
     theta = 1.0 / need.amax(-1).view(F, T).amax(0).clamp_min(1.0)
-    u = one + theta.unsqueeze(-1) * (u - one)
-    return u
+    v = theta.unsqueeze(-1) * v
+    return torch.stack([v[:, 0] + 1.0, v[:, 1]], -1)
 
 
 # ------------------------------------------------------------------------------ solve
@@ -1269,6 +1269,13 @@ def _solve(
     if multipliers is not None:
         lam_e = _lam_from_al(problem, tb, multipliers, s)
     live = has_con.clone()
+    # a step whose blocks are all cold (below _HOT of their bound at the start) and whose
+    # weights start at the reference is solved: the reference is its optimum, feasible
+    only_cold = has_con.clone()
+    only_cold[torch.cat([tb.hot.bt, tb.xt, tb.wt])] = False
+    if bool(only_cold.any()):
+        at_ref = (l == lv).all(-1).view(F, T).all(0)
+        live = live & ~(only_cold & at_ref)
     history: list[dict] = []
     status, message = "max_iterations", ""
     inner = 0
@@ -1281,12 +1288,15 @@ def _solve(
     # a weight that underflowed may grow again (half the exponent range: no subnormals)
     floor = 0.5 * math.log(torch.finfo(wdt).tiny)
     full = {"l": l, "w": w, "c": c, "d": d, "s": s, "lam": lam_e, "prev": None}
-    stall = torch.zeros(T, dtype=torch.long, device=dev)  # iterations stuck, per step
-    stuck = torch.zeros(T, dtype=torch.bool, device=dev)  # steps given up as infeasible
-    vprev = torch.full((T,), -1.0, dtype=wdt, device=dev)  # last violation, per step
+    # per-step bookkeeping in Python lists (a few dozen steps: cheaper than tensor ops)
+    stall = [0] * T  # iterations stuck, per step
+    stuck = [False] * T  # steps given up as infeasible
+    vprev_t = torch.full((T,), -1.0, dtype=wdt, device=dev)  # last violation, per step
     if C:
         con_t = torch.cat([tb.hot.bt, tb.xt, tb.wt])
-        vprev = vprev.scatter_reduce(0, con_t, s - 1.0, "amax")
+        vprev_t = vprev_t.scatter_reduce(0, con_t, s - 1.0, "amax")
+    vprev = vprev_t.tolist()
+    live_py = live.tolist()
 
     def enter(live_mask):
         """Layout of the live steps and the local copies of the state."""
@@ -1296,6 +1306,7 @@ def _solve(
         st["c"], st["d"] = full["c"][lay.blk], full["d"][lay.blk]
         st["s"], st["lam"] = full["s"][lay.cons], full["lam"][lay.cons]
         st["lv"] = lv[lay.rows]
+        st["steps"] = lay.steps.tolist()
         if full["prev"] is not None:
             pw, pc, pd = full["prev"]
             st["prev"] = (pw[lay.rows], pc[lay.blk], pd[lay.blk])
@@ -1327,14 +1338,16 @@ def _solve(
     lay, st, rest_obj, rest_viol = enter(live)
     for it in range(max_iter):
         l_l, w_l, c_l, d_l, s_l, lam_l = (st[k] for k in ("l", "w", "c", "d", "s", "lam"))
-        lv_l = st["lv"]
+        lv_l, steps_l = st["lv"], st["steps"]
         Tl, E = lay.Tl, lay.E
         grid = s_l.new_zeros(Tl * E)
         r = 1.0 + lay.both * grid.index_copy(0, lay.flatpos, s_l)
         lam = grid.index_copy(0, lay.flatpos, lam_l)
         G = torch.cat([c_l, d_l, lay.cx, lay.mw, c_l.new_zeros(1, N)])[lay.gsrc]  # (F*Tl,S,N)
         # per step: inexact while far from feasible, as accurate as needed close to it
-        dtol = (_DUAL_REL * vprev[lay.steps]).clamp_min(0.1 * tol)
+        dtol = torch.tensor(
+            [max(_DUAL_REL * vprev[t], 0.1 * tol) for t in steps_l], dtype=wdt, device=dev
+        )
         base = lv_l + tau * l_l
         if E == 1:
             lt, lam, ns = _dual_scalar(lay, G[:, 0], base, r, lam, tau, dtol, max_newton)
@@ -1350,20 +1363,27 @@ def _solve(
             viol_t = viol_t.scatter_reduce(0, lay.con_t, s_l - 1.0, "amax")
         # stationarity relative to the step's objective where that is small
         kl_t = (w_l * (l_l - lv_l)).sum(-1).view(F, Tl).sum(0)
-        gt = (gtol * (2.0 * kl_t.clamp_min(0.0)).sqrt()).clamp(min=_GTOL_FLOOR * gtol, max=gtol)
-        done_t = (viol_t <= tol) & (res_t <= gt)
-        # a violated step whose weights no longer move cannot be repaired: its linearised
-        # constraints have no solution (the multipliers grow without bound)
-        stuck_t = (viol_t > tol) & (res_t <= gt) & (viol_t >= 0.99 * vprev[lay.steps])
-        vprev[lay.steps] = viol_t
-        stall[lay.steps] = torch.where(stuck_t, stall[lay.steps] + 1, 0)
-        gave_up = stall[lay.steps] >= _STALL
-        if bool(gave_up.any()):
-            stuck[lay.steps[gave_up]] = True
-            done_t = done_t | gave_up
-        stats = torch.stack([viol_t.max(), res_t.max(), kl_t.sum()]).tolist()
-        viol = max(stats[0], rest_viol, 0.0)
-        res, obj = stats[1], stats[2] + rest_obj
+        viol_p, res_p, kl_p = torch.stack([viol_t, res_t, kl_t]).tolist()
+        done_steps = []
+        for j, t in enumerate(steps_l):
+            v, rs = viol_p[j], res_p[j]
+            gt = min(max(gtol * math.sqrt(max(2.0 * kl_p[j], 0.0)), _GTOL_FLOOR * gtol), gtol)
+            # a violated step whose weights no longer move cannot be repaired: its
+            # linearised constraints have no solution (the multipliers grow without bound)
+            if v > tol and rs <= gt and v >= 0.99 * vprev[t]:
+                stall[t] += 1
+            else:
+                stall[t] = 0
+            vprev[t] = v
+            if stall[t] >= _STALL:
+                stuck[t] = True
+            if (v <= tol and rs <= gt) or stall[t] >= _STALL:
+                done_steps.append(t)
+        viol = max(max(viol_p, default=-1.0), rest_viol, 0.0)
+        obj = math.fsum(kl_p) + rest_obj
+        res = max(res_p, default=0.0)
+        if not all(math.isfinite(x) for x in res_p):
+            res = math.nan
         history.append(
             {
                 "outer": it,
@@ -1372,7 +1392,7 @@ def _solve(
                 "stationarity": res,
                 "dual_steps": ns,
                 "passes": n_pass,
-                "live_steps": int(live.sum()),
+                "live_steps": sum(live_py),
             }
         )
         if bar is not None:
@@ -1381,10 +1401,11 @@ def _solve(
         if not (math.isfinite(obj) and math.isfinite(res)):
             status, message = "failed", "non-finite weights or multipliers"
             break
-        if bool(done_t.any()):
-            live = live.clone()
-            live[lay.steps[done_t]] = False
-        done = not bool(live.any())
+        if done_steps:
+            for t in done_steps:
+                live_py[t] = False
+            live = torch.tensor(live_py, dtype=torch.bool, device=dev)
+        done = not any(live_py)
         since_check += 1
         last = done or it == max_iter - 1
         if tb.cold.bt.numel() and (last or since_check >= _CHECK_EVERY):
@@ -1397,6 +1418,7 @@ def _solve(
                 leave(lay, st)
                 live = live.clone()
                 live[torch.unique(tb.cold.bt[up])] = True
+                live_py = live.tolist()
                 n_old = tb.hot.bt.numel()
                 _promote(tb, up)
                 n_new = tb.hot.bt.numel() - n_old
@@ -1416,8 +1438,8 @@ def _solve(
                 continue
         if done:
             status = "converged"
-            if bool(stuck.any()):
-                bad = torch.nonzero(stuck).squeeze(-1).tolist()
+            if any(stuck):
+                bad = [t for t in range(T) if stuck[t]]
                 status = "infeasible"
                 message = (
                     f"the bounds cannot be met together at steps {bad}: the violation "
@@ -1431,12 +1453,13 @@ def _solve(
             break
         if it == max_iter - 1:
             break
-        live_l = live[lay.steps]
-        if not bool(live_l.all()):  # the steps done now stay as they are
+        all_live = all(live_py[t] for t in steps_l)
+        live_l = None if all_live else live[lay.steps]
+        if not all_live:  # the steps done now stay as they are
             lt = torch.where(live_l[lay.rowstep].unsqueeze(-1), lt, l_l)
         wt_l = lt.exp()
         D1 = wt_l - w_l
-        if bool(live_l.all()):
+        if all_live:
             ct, dtt = _pass_local(tb, lay, torch.stack([wt_l, D1]))
         else:  # the blocks of the frozen steps keep their fields
             zc = torch.zeros_like(c_l)
@@ -1460,7 +1483,8 @@ def _solve(
         else:
             u = torch.zeros(Tl, Dw.shape[1], dtype=wdt, device=dev)
             u[:, 0] = 1.0
-        u = u * live_l.unsqueeze(-1)  # frozen steps stay
+        if not all_live:
+            u = u * live_l.unsqueeze(-1)  # frozen steps stay
         urow = u[lay.rowstep]  # (F*Tl, m)
         ublk = u[lay.bt]  # (nbl, m)
         # w + sum_k u_k D_k; its fields anchored on the fresh ones at w' = w + D_1
@@ -1475,7 +1499,9 @@ def _solve(
         st["w"], st["l"] = w_new, torch.log(w_new).clamp_min(floor) + lay.dead
         st["c"], st["d"] = c_next, d_next
         st["s"] = _values_local(lay, w_new, c_next)
-        if int(live.sum()) <= _SHRINK * Tl:  # a smaller layout pays off
+        n_live = sum(live_py)
+        frozen = (Tl - n_live) * lay.gsrc.numel() // max(Tl, 1) * N  # entries (F S N)
+        if n_live <= _SHRINK * Tl and frozen >= _SHRINK_MIN:  # a smaller layout pays off
             leave(lay, st)
             lay, st, rest_obj, rest_viol = enter(live)
     if bar is not None:
