@@ -929,6 +929,7 @@ def _dual_solve(
 
     z, lz = primal(lam)
     cur = value(lz, lam)
+    failed = torch.zeros(T, dtype=torch.bool, device=dev)  # line search found no ascent
     steps = 0
     while True:
         w = torch.exp(z - lz.unsqueeze(-1))
@@ -942,7 +943,7 @@ def _dual_solve(
         freev = (lam > 0) | (grad > 0)
         pg = grad * freev
         pg_t = pg.abs() if E == 1 else pg.abs().view(T, E).amax(-1)
-        live = pg_t > dual_tol  # (T,) steps whose subproblem is not solved yet
+        live = (pg_t > dual_tol) & ~failed  # (T,) steps whose subproblem is not solved yet
         if steps >= max_newton or not bool(live.any()):
             break
         steps += 1
@@ -970,12 +971,18 @@ def _dual_solve(
             delta = torch.cholesky_solve(pg.view(T, E, 1), L).view(-1)
         livef = live.to(dt)
         alpha = livef  # per step: 0 for the solved ones (left as they are)
+        # the rounding of the value is relative to its terms (each log-normaliser to about
+        # eps (1 + |lse|): its weighty entries lie within a few units of it), not to their
+        # cancelling sum; a gain below it cannot be seen, and the Newton step is then taken
+        lr_ = (lam * r).abs()
+        lr_ = lr_ if E == 1 else lr_.view(T, E).sum(-1)
+        slack = tiny * (k * (1.0 + lz.abs()).view(-1, T).sum(0) + lr_)
         for _ in range(8):  # shorten the step where the dual value would fall
             a_e = alpha if E == 1 else alpha.repeat_interleave(E)
             cand = (lam + a_e * delta).clamp_min(0.0)
             zc, lzc = primal(cand)
             vc = value(lzc, cand)
-            ok = vc >= cur - tiny * cur.abs()
+            ok = vc >= cur - slack
             if bool(ok.all()):
                 break
             alpha = alpha * (0.3 + 0.7 * ok.to(dt))
@@ -983,6 +990,10 @@ def _dual_solve(
         if bool(ok.all()):
             lam, z, lz, cur = cand, zc, lzc, vc
             continue
+        # a step whose every try lowered the dual value is left as it is: its gain is below
+        # the rounding of the value (a tiny projected gradient), and the next Newton step
+        # from the same multipliers would be the same
+        failed = failed | ~ok
         lam = lam + (okf if E == 1 else okf.repeat_interleave(E)) * (cand - lam)
         okr = okf.repeat(FT // T)
         z = z + okr.unsqueeze(-1) * (zc - z)

@@ -450,3 +450,41 @@ def test_non_particle_agent():
 def test_bad_options(kw, match):
     with pytest.raises(ValueError, match=match):
         solve_dual(_small_problem(), **kw)
+
+
+def test_closed_loop_dual_subproblems_are_solved(monkeypatch):
+    """The first 2.5 s of the case study with ``dsc-particle`` (robot and person reweighted,
+    walls, float32): every Newton solve of a subproblem's dual ends with its projected
+    gradient at most its tolerance (recomputed in float64 from the returned weights) before
+    ``max_newton``. The dual values of these subproblems cancel to about 1e-3 while their
+    terms are of order 1, so an acceptance test relative to the value alone rejected
+    Newton steps whose gain (about 1e-8) lay below float32 rounding, and 10 identical
+    steps followed (measured: plans 1 to 7 each had such a solve); the slack is now
+    relative to the terms. With the old test this fails (checked)."""
+    from ergodic_dso import dual
+    from ergodic_dso.scenes import bottleneck
+    from ergodic_dso.simulation import SimulationConfig, simulate
+
+    calls = []
+    inner = dual._dual_solve
+
+    def recorded(lay, G, base, r, lam, tau, dual_tol, max_newton):
+        out = inner(lay, G, base, r, lam, tau, dual_tol, max_newton)
+        lw, lam_out, steps = out
+        w = lw.double().exp()
+        m = (G.double() * w.unsqueeze(1)).sum(-1)  # (F*Tl, S)
+        grad = torch.zeros(lay.Tl * lay.E + 1, dtype=F64).index_add_(
+            0, lay.gcon.reshape(-1), m.reshape(-1)
+        )[:-1] - r.double()
+        pg = grad * ((lam_out > 0) | (grad > 0))
+        pg_t = pg.abs().view(lay.Tl, lay.E).amax(-1)
+        calls.append((steps, max_newton, float((pg_t / dual_tol.double()).max())))
+        return out
+
+    monkeypatch.setattr(dual, "_dual_solve", recorded)
+    ep = simulate(bottleneck(), "dsc-particle", "cooperative", SimulationConfig(max_time=2.5))
+    assert len(ep.plans) >= 5 and len(calls) >= 10
+    assert all(s < mx for s, mx, _ in calls), [c for c in calls if c[0] >= c[1]]
+    # the float32 weights give the gradient to about 1e-5: 5 % of the smallest tolerance
+    assert max(q for _, _, q in calls) <= 1.05, max(calls, key=lambda c: c[2])
+    assert all(p.diagnostics["status"] == "converged" for p in ep.plans)
