@@ -56,8 +56,10 @@ pass (both products on a chunk of tables while it sits in cache):
   w0_j,m`` bounds their overlap without the table; a cold block is rebuilt only when that
   bound exceeds 0.95 (checked every few iterations) or 1 (at the end, for the report), and
   joins the passes if its overlap does;
-* a step is *frozen* once it meets ``tol`` and ``gtol``; passes, dual and model steps run on
-  the live steps only.
+* a step is *frozen* once it meets ``tol`` and ``gtol``, and from the start if its blocks
+  are all cold and its weights start at the reference (its optimum); passes, dual and model
+  steps run on the live steps only (their layout is rebuilt when they fall to 0.6 of it
+  and the frozen steps hold enough entries to pay for the rebuild).
 
 The tables live in a reusable per-thread workspace (:func:`release_workspace` frees it):
 on the CPU, fresh memory of tens of megabytes costs as much in page faults as building
@@ -898,8 +900,10 @@ def _dual_solve(
 
     The Newton step solves ``sum_i Cov_{w_i}(g) / (1 + tau) delta = grad D`` on the free set
     (``lam > 0`` or ``grad > 0``); it is shortened, per step, until the dual value does not
-    decrease. Stops when the projected gradient (the linearised constraints' violation and
-    the complementarity) is at most ``dual_tol``. Returns ``(log w'(lam), lam, steps)``.
+    decrease by more than its rounding (relative to its terms), and a step where no try
+    succeeds is left as it is. Stops when the projected gradient (the linearised
+    constraints' violation and the complementarity) is at most ``dual_tol``. Returns
+    ``(log w'(lam), lam, steps)``.
     """
     T, E = lay.Tl, lay.E
     k = 1.0 + tau
