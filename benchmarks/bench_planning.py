@@ -43,7 +43,6 @@ import platform
 import statistics
 import subprocess
 import sys
-import tempfile
 import time
 
 import numpy as np
@@ -202,71 +201,47 @@ def time_calls(build, run, repeats: int, device: str = "cpu"):
 # -------------------------------------------------------------------- DistNav (no torch)
 
 
-def _distnav_worker(args) -> None:
-    """Time DistNav in this process (torch is never imported here); write JSON."""
-    import numba
-
-    out = {
-        "numba": numba.__version__,
-        "threads": numba.config.NUMBA_NUM_THREADS,
-        "layer": numba.config.THREADING_LAYER,
-        "warm_up_s": da.warm_up(args.width),
-        "sizes": {},
-    }
-    for A, N, T in _parse_sizes(args.sizes):
-        p = da.make_test_particles(A, N, T, args.seed)
-        ts, prep, opt, w = [], [], [], None
-        warm_up_calls(lambda p=p: da.run_distnav(p, args.width, args.iters))
-        for _ in range(args.repeats):
-            w, s, info = da.run_distnav(p, args.width, args.iters, return_info=True)
-            ts.append(s)
-            prep.append(info["prepare_s"])
-            opt.append(info["optimize_s"])
-        table = da.collision_table(p, args.width)
-        out["sizes"][f"{A},{N},{T}"] = {
-            "seconds": ts,
-            "prepare_s": statistics.median(prep),
-            "optimize_s": statistics.median(opt),
-            "weights": w.tolist(),
-            "E_uniform": da.expected_collision(table),
-            "E_distnav": da.expected_collision(table, w),
-        }
-    with open(args.distnav_worker, "w") as f:
-        json.dump(out, f)
-
-
 def run_distnav_subprocess(args, sizes) -> dict | None:
+    """DistNav's calls at every size, timed by :func:`_distnav_server` (a process that never
+    imports torch) after the same warm-up as ours: the seconds of ``--repeats`` calls, the
+    medians of their prepare/optimise split, the last call's weights and the expected
+    collision cost of uniform and of DistNav's weights."""
     try:
         import distnav  # noqa: F401
         import numba  # noqa: F401
     except ImportError as exc:
         print(f"DistNav not available ({exc}); skipped")
         return None
-    with tempfile.TemporaryDirectory() as tmp:
-        path = os.path.join(tmp, "distnav.json")
-        cmd = [sys.executable, os.path.abspath(__file__), "--distnav-worker", path]
-        cmd += ["--sizes", *[f"{a},{n},{t}" for a, n, t in sizes]]
-        cmd += ["--repeats", str(args.repeats), "--width", str(args.width)]
-        cmd += ["--iters", str(args.iters), "--seed", str(args.seed)]
-        threads = args.threads if args.distnav_threads is None else args.distnav_threads
-        env = dict(os.environ, NUMBA_NUM_THREADS=str(threads))
-        subprocess.run(cmd, check=True, env=env)
-        with open(path) as f:
-            return json.load(f)
+    server = _DistNavServer(args)
+    try:
+        out = {k: server.info[k] for k in ("numba", "threads", "layer", "warm_up_s")}
+        out["sizes"] = {}
+        for A, N, T in sizes:
+            server.time(A, N, T, 0, warm=True)
+            out["sizes"][f"{A},{N},{T}"] = server.request(A, N, T, args.repeats, details=True)
+    finally:
+        server.close()
+    return out
 
 
 def _distnav_server(args) -> None:
     """A DistNav timing server (torch never imported): after the warm-up it reads requests
-    ``{"A", "N", "T", "repeats"}`` (JSON lines on stdin) and answers each with the seconds
-    of that many calls (JSON lines on the original stdout; DistNav's own prints go to
-    stderr). Lets the parent alternate DistNav's calls with ours."""
+    ``{"A", "N", "T", "repeats"}`` (JSON lines on stdin; ``"warm_up"``: call for 0.5 s
+    first, as :func:`time_calls` does; ``"details"``: add the prepare/optimise split, the
+    weights and the expected collision costs) and answers each with the seconds of that
+    many calls (JSON lines on the original stdout; DistNav's own prints go to stderr). Lets
+    the parent alternate DistNav's calls with ours."""
     import numba
 
     proto = os.fdopen(os.dup(1), "w")
     os.dup2(2, 1)  # DistNav prints 'preparation finished.' on stdout
     sys.stdout = sys.stderr
     warm = da.warm_up(args.width)
-    info = {"numba": numba.__version__, "threads": numba.config.NUMBA_NUM_THREADS}
+    info = {
+        "numba": numba.__version__,
+        "threads": numba.config.NUMBA_NUM_THREADS,
+        "layer": numba.config.THREADING_LAYER,
+    }
     proto.write(json.dumps({"ready": True, "warm_up_s": warm, **info}) + "\n")
     proto.flush()
     cache = {}
@@ -277,16 +252,29 @@ def _distnav_server(args) -> None:
         key = (req["A"], req["N"], req["T"])
         if key not in cache:
             cache[key] = da.make_test_particles(*key, args.seed)
+        p = cache[key]
         if req.get("warm_up"):
-            warm_up_calls(lambda p=cache[key]: da.run_distnav(p, args.width, args.iters))
+            warm_up_calls(lambda p=p: da.run_distnav(p, args.width, args.iters))
             proto.write(json.dumps({"seconds": []}) + "\n")
             proto.flush()
             continue
-        ts = []
+        ts, prep, opt, w = [], [], [], None
         for _ in range(req["repeats"]):
-            _, sec, _ = da.run_distnav(cache[key], args.width, args.iters, return_info=True)
+            w, sec, info = da.run_distnav(p, args.width, args.iters, return_info=True)
             ts.append(sec)
-        proto.write(json.dumps({"seconds": ts}) + "\n")
+            prep.append(info["prepare_s"])
+            opt.append(info["optimize_s"])
+        ans = {"seconds": ts}
+        if req.get("details"):
+            table = da.collision_table(p, args.width)
+            ans.update(
+                prepare_s=statistics.median(prep),
+                optimize_s=statistics.median(opt),
+                weights=w.tolist(),
+                E_uniform=da.expected_collision(table),
+                E_distnav=da.expected_collision(table, w),
+            )
+        proto.write(json.dumps(ans) + "\n")
         proto.flush()
 
 
@@ -303,11 +291,16 @@ class _DistNavServer:
         )
         self.info = json.loads(self.proc.stdout.readline())
 
-    def time(self, A: int, N: int, T: int, repeats: int, warm: bool = False) -> list[float]:
-        req = {"A": A, "N": N, "T": T, "repeats": repeats, "warm_up": warm}
+    def request(self, A: int, N: int, T: int, repeats: int, **flags) -> dict:
+        """One request (see :func:`_distnav_server`); its answer."""
+        req = {"A": A, "N": N, "T": T, "repeats": repeats, **flags}
         self.proc.stdin.write(json.dumps(req) + "\n")
         self.proc.stdin.flush()
-        return json.loads(self.proc.stdout.readline())["seconds"]
+        return json.loads(self.proc.stdout.readline())
+
+    def time(self, A: int, N: int, T: int, repeats: int, warm: bool = False) -> list[float]:
+        """The seconds of ``repeats`` calls (none, after a warm-up, with ``warm``)."""
+        return self.request(A, N, T, repeats, warm_up=warm)["seconds"]
 
     def close(self) -> None:
         try:
@@ -1135,13 +1128,9 @@ def main(argv=None) -> None:
         help="rounds of the interleaved dsc-particle / DistNav comparison (0: none)",
     )
     ap.add_argument("--paired-calls", type=int, default=3, help="calls per solver per round")
-    ap.add_argument("--distnav-worker", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--distnav-server", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--memory-worker", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
-    if args.distnav_worker:
-        _distnav_worker(args)
-        return
     if args.distnav_server:
         _distnav_server(args)
         return
