@@ -1014,7 +1014,6 @@ def _model_step(
     lay: _Layout,
     w: Tensor,
     lr: Tensor,
-    lv: Tensor,
     wt: Tensor,
     c: Tensor,
     s: Tensor,
@@ -1025,7 +1024,7 @@ def _model_step(
 ) -> Tensor:
     """Per-step coefficients ``u (Tl, 2)`` of the step ``u_1 D_1 + u_2 D_2``.
 
-    On the steps of ``lay``: ``w, lr = log w - log v, lv, wt = w' (F*Tl, N)``, ``Dw (F*Tl,
+    On the steps of ``lay``: ``w, lr = log w - log v, wt = w' (F*Tl, N)``, ``Dw (F*Tl,
     2, N)`` the directions (``D_1 = w' - w``, ``D_2`` the previous step), ``c (nbl, N)`` the
     blocks' fields ``tilde K w_j``, ``Dc (nbl, 2, N)`` their change along the directions,
     ``s, lam_e (Cl,)``. Along the directions ``s_b(u) = s_b + u . a_b + u^T B_b u`` exactly,
@@ -1311,11 +1310,11 @@ def _solve(
         con_t = torch.cat([tb.hot.bt, tb.xt, tb.wt])
         vprev_t = vprev_t.scatter_reduce(0, con_t, s - 1.0, "amax")
     vprev = vprev_t.tolist()
-    live_py = live.tolist()
+    live = live.tolist()  # (T,) the steps still iterated
 
-    def enter(live_mask):
+    def enter(live):
         """Layout of the live steps and the local copies of the state."""
-        lay = _make_layout(tb, live_mask)
+        lay = _make_layout(tb, torch.tensor(live, dtype=torch.bool, device=dev))
         st = {k: None for k in full}
         st["l"], st["w"] = full["l"][lay.rows], full["w"][lay.rows]
         st["c"], st["d"] = full["c"][lay.blk], full["d"][lay.blk]
@@ -1407,7 +1406,7 @@ def _solve(
                 "stationarity": res,
                 "dual_steps": ns,
                 "passes": n_pass,
-                "live_steps": sum(live_py),
+                "live_steps": sum(live),
             }
         )
         if bar is not None:
@@ -1416,11 +1415,9 @@ def _solve(
         if not (math.isfinite(obj) and math.isfinite(res)):
             status, message = "failed", "non-finite weights or multipliers"
             break
-        if done_steps:
-            for t in done_steps:
-                live_py[t] = False
-            live = torch.tensor(live_py, dtype=torch.bool, device=dev)
-        done = not any(live_py)
+        for t in done_steps:
+            live[t] = False
+        done = not any(live)
         since_check += 1
         last = done or it == max_iter - 1
         if tb.cold.bt.numel() and (last or since_check >= _CHECK_EVERY):
@@ -1431,9 +1428,8 @@ def _solve(
             up = (tb.s_cold > _PROMOTE) & tb.cold_alive
             if bool(up.any()):
                 leave(lay, st)
-                live = live.clone()
-                live[torch.unique(tb.cold.bt[up])] = True
-                live_py = live.tolist()
+                for t in torch.unique(tb.cold.bt[up]).tolist():
+                    live[t] = True
                 n_old = tb.hot.bt.numel()
                 _promote(tb, up)
                 n_new = tb.hot.bt.numel() - n_old
@@ -1468,8 +1464,9 @@ def _solve(
             break
         if it == max_iter - 1:
             break
-        all_live = all(live_py[t] for t in steps_l)
-        live_l = None if all_live else live[lay.steps]
+        keep = [live[t] for t in steps_l]
+        all_live = all(keep)
+        live_l = None if all_live else torch.tensor(keep, dtype=torch.bool, device=dev)
         if not all_live:  # the steps done now stay as they are
             lt = torch.where(live_l[lay.rowstep].unsqueeze(-1), lt, l_l)
         wt_l = lt.exp()
@@ -1494,7 +1491,7 @@ def _solve(
         else:
             Dw, Dc = D1.unsqueeze(1), Dc1.unsqueeze(1)
         if accelerate and prev is not None:  # (the first step has nothing to combine)
-            u = _model_step(tb, lay, w_l, l_l - lv_l, lv_l, wt_l, c_l, s_l, lam_l, rho, Dw, Dc)
+            u = _model_step(tb, lay, w_l, l_l - lv_l, wt_l, c_l, s_l, lam_l, rho, Dw, Dc)
         else:
             u = torch.zeros(Tl, Dw.shape[1], dtype=wdt, device=dev)
             u[:, 0] = 1.0
@@ -1514,7 +1511,7 @@ def _solve(
         st["w"], st["l"] = w_new, torch.log(w_new).clamp_min(floor) + lay.dead
         st["c"], st["d"] = c_next, d_next
         st["s"] = _values_local(lay, w_new, c_next)
-        n_live = sum(live_py)
+        n_live = sum(live)
         frozen = (Tl - n_live) * lay.gsrc.numel() // max(Tl, 1) * N  # entries (F S N)
         if n_live <= _SHRINK * Tl and frozen >= _SHRINK_MIN:  # a smaller layout pays off
             leave(lay, st)
