@@ -941,7 +941,8 @@ def _dual_solve(
             gw = g1 * w
             m = gw.sum(-1, keepdim=True)  # (FT, 1)
         else:
-            m = (G * w.unsqueeze(1)).sum(-1)  # (FT, S)
+            gw = G * w.unsqueeze(1)  # (FT, S, N)
+            m = gw.sum(-1)  # (FT, S)
         grad = torch.zeros(nE + 1, dtype=dt, device=dev).index_add_(0, gflat, m.view(-1))
         grad = grad[:-1] - r
         freev = (lam > 0) | (grad > 0)
@@ -959,14 +960,14 @@ def _dual_solve(
             else:
                 delta = pg / (h + reg * h.view(T, E).amax(-1).clamp_min(1e-30).repeat_interleave(E))
         else:
-            cov = torch.bmm(G * w.unsqueeze(1), G.transpose(1, 2))
+            cov = torch.bmm(gw, G.transpose(1, 2))
             cov = cov - m.unsqueeze(-1) * m.unsqueeze(1)
             H = torch.zeros(T * (E + 1) * (E + 1), dtype=dt, device=dev)
             H = H.index_add_(0, lay.hidx, cov.view(-1)).view(T, E + 1, E + 1)[:, :E, :E]
             fr = freev.view(T, E).to(dt)
             Hm = H * (fr.unsqueeze(-1) * fr.unsqueeze(1)) * ik
             scale = torch.diagonal(Hm, dim1=-2, dim2=-1).amax(-1, keepdim=True).clamp_min(1e-30)
-            Hm = Hm + torch.diag_embed((1.0 - fr) + reg * scale)
+            Hm.diagonal(dim1=-2, dim2=-1).add_((1.0 - fr) + reg * scale)  # Hm is fresh
             L, info = torch.linalg.cholesky_ex(Hm)
             if bool(info.any()):
                 L, _ = torch.linalg.cholesky_ex(
