@@ -1284,10 +1284,11 @@ def _solve(
     if multipliers is not None:
         lam_e = _lam_from_al(problem, tb, multipliers, s)
     live = has_con.clone()
+    con_t = torch.cat([tb.hot.bt, tb.xt, tb.wt])  # step of every constraint in the passes
     # a step whose blocks are all cold (below _HOT of their bound at the start) and whose
     # weights start at the reference is solved: the reference is its optimum, feasible
     only_cold = has_con.clone()
-    only_cold[torch.cat([tb.hot.bt, tb.xt, tb.wt])] = False
+    only_cold[con_t] = False
     if bool(only_cold.any()):
         at_ref = (l == lv).all(-1).view(F, T).all(0)
         live = live & ~(only_cold & at_ref)
@@ -1308,7 +1309,6 @@ def _solve(
     stuck = [False] * T  # steps given up as infeasible
     vprev_t = torch.full((T,), -1.0, dtype=wdt, device=dev)  # last violation, per step
     if C:
-        con_t = torch.cat([tb.hot.bt, tb.xt, tb.wt])
         vprev_t = vprev_t.scatter_reduce(0, con_t, s - 1.0, "amax")
     vprev = vprev_t.tolist()
     live = live.tolist()  # (T,) the steps still iterated
