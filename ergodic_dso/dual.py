@@ -194,6 +194,12 @@ def _check_problem(problem: CouplingProblem) -> None:
             "solve_dual: problem.smoothness must be 0 (the steps are solved independently), "
             f"got {problem.smoothness}"
         )
+    if problem.motion is not None:
+        raise ValueError(
+            "solve_dual: problem.motion must be None (the steps are solved independently); "
+            "plans that are motions use optimize='trajectory-weights' with "
+            "method='trajectory-dual'"
+        )
     for i, q in enumerate(problem.init):
         if not isinstance(q, ParticlePreference):
             raise ValueError(

@@ -400,14 +400,20 @@ class GaussianPreference(Preference):
         )
 
     def to(self, dtype=None, device=None) -> GaussianPreference:
+        chol = None if self._chol is None else self._chol.to(dtype=dtype, device=device)
         return GaussianPreference(
             self._mean.to(dtype=dtype, device=device),
             self._cov.to(dtype=dtype, device=device),
             validate=False,
+            _chol=chol,
         )
 
     def detach(self) -> GaussianPreference:
-        return GaussianPreference(self._mean.detach(), self._cov.detach(), validate=False)
+        # the factor is kept: a spread narrowed to ~1e-8 m has a covariance whose Cholesky
+        # factorisation fails to rounding, while its factor is exact
+        chol = None if self._chol is None else self._chol.detach()
+        return GaussianPreference(self._mean.detach(), self._cov.detach(), validate=False,
+                                  _chol=chol)
 
 
 class ParticlePreference(Preference):

@@ -15,8 +15,9 @@ What is optimised, per agent (``optimize``):
 
 * Gaussian agents: ``"mean+cov"`` (distribution space coupling: intent and flexibility),
   ``"mean"`` (trajectory space coupling: the spread stays at the prior's), or ``"fixed"``;
-* particle agents: ``"weights"`` (log-weights of fixed prior samples), ``"weights+positions"``,
-  or ``"fixed"``.
+* particle agents: ``"weights"`` (per-step log-weights of fixed prior samples),
+  ``"trajectory-weights"`` (one log-weight per trajectory sample, shared by every step),
+  ``"weights+positions"``, or ``"fixed"``.
 
 Constraint functions, all dimensionless and ``<= 0`` when met:
 
@@ -24,7 +25,10 @@ Constraint functions, all dimensionless and ``<= 0`` when met:
   tens of orders of magnitude);
 * walls: ``P_i^t(W) / p_wall - 1``;
 * aggregated (the paper's single constraint, ``aggregate=True``):
-  ``(sum_{t,i<j} <P_i^t, P_j^t> / b_ij + sum_{t,i} P_i^t(W) / p_wall) / budget - 1``.
+  ``(sum_{t,i<j} <P_i^t, P_j^t> / b_ij + sum_{t,i} P_i^t(W) / p_wall) / budget - 1``;
+* with ``motion`` (:class:`~ergodic_dso.motion.Motion`, plans that are motions), after
+  those: the speed of every free agent's intent, then the pairs and the walls at the
+  interpolated sub-steps (rows of ``T`` each, see :mod:`ergodic_dso.motion`).
 """
 
 from __future__ import annotations
@@ -39,6 +43,7 @@ import torch
 from torch import Tensor
 
 from ergodic_dso.divergences import DIVERGENCES, kl_gaussian
+from ergodic_dso.motion import Motion, interpolate, speed_rows
 from ergodic_dso.preferences import (
     GaussianMixturePreference,
     GaussianPreference,
@@ -66,7 +71,9 @@ from ergodic_dso.safety import (
 __all__ = ["CouplingProblem", "ProblemState"]
 
 GAUSSIAN_MODES = ("mean+cov", "mean", "fixed")
-PARTICLE_MODES = ("weights", "weights+positions", "fixed")
+PARTICLE_MODES = ("weights", "trajectory-weights", "weights+positions", "fixed")
+#: particle modes whose positions do not move (kernel tables can be computed once)
+FIXED_POSITION_MODES = ("weights", "trajectory-weights", "fixed")
 
 
 @dataclass
@@ -511,6 +518,10 @@ class CouplingProblem:
     pairs : sequence of (i, j), optional
         The agent pairs that carry a collision constraint (default: every pair). Agents in
         independent scenes solved as one problem have no pair across scenes.
+    motion : Motion, optional
+        Temporal coupling (:mod:`ergodic_dso.motion`): every free agent's intent moves at
+        most ``motion.max_step`` per step from ``motion.start``, and the pair and wall
+        constraints also hold at ``motion.substeps`` interpolated instants per step.
     """
 
     priors: Sequence[Preference]
@@ -529,6 +540,7 @@ class CouplingProblem:
     collision_width: float | None = None
     trajectory_wall_std: float | None = None
     pairs: Sequence[tuple[int, int]] | None = None
+    motion: Motion | None = None
     _cache: dict = field(default_factory=dict, init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -618,6 +630,10 @@ class CouplingProblem:
             raise ValueError(f"smoothness must be non-negative, got {self.smoothness}")
         if self.budget is not None and not self.budget > 0:
             raise ValueError(f"budget must be positive, got {self.budget}")
+        if self.motion is not None:
+            if not isinstance(self.motion, Motion):
+                raise TypeError(f"motion must be a Motion, got {type(self.motion).__name__}")
+            self.motion = self.motion.checked(A, self.d, self.dtype, self.device)
         # Particle references: weights-only particles measure KL to their own prior samples.
         self.references = [self._reference(i) for i in range(A)]
         # The stacked all-Gaussian evaluation, built at first use (see _gaussian_stack).
@@ -704,7 +720,8 @@ class CouplingProblem:
 
         Gaussian ``"mean+cov"``: mean ``(T, d)`` and the log-diagonal Cholesky factor
         ``(T, d, d)``; ``"mean"``: the mean; particles ``"weights"``: log-weights ``(T, N)``;
-        ``"weights+positions"``: log-weights and positions ``(T, N, d)``.
+        ``"trajectory-weights"``: log-weights ``(N,)``; ``"weights+positions"``: log-weights
+        and positions ``(T, N, d)``.
         """
         prefs = list(self.init if prefs is None else prefs)
         out: list[Tensor] = []
@@ -715,6 +732,15 @@ class CouplingProblem:
                 if m == "mean+cov":
                     out.append(_tril_raw_from_chol(q.cholesky.detach()).clone())
             elif isinstance(q, ParticlePreference):
+                if m == "trajectory-weights":
+                    lw = q.log_weights.detach()
+                    if q.T > 1 and not bool((lw == lw[:1]).all()):
+                        raise ValueError(
+                            f"init[{i}] must have the same weights at every step for "
+                            "optimize='trajectory-weights'"
+                        )
+                    out.append(lw[0].clone())
+                    continue
                 out.append(q.log_weights.detach().clone())
                 if m == "weights+positions":
                     out.append(q.particles.detach().clone())
@@ -746,6 +772,8 @@ class CouplingProblem:
                 assert isinstance(q, ParticlePreference)
                 lw = next(it)
                 lw = lw - torch.logsumexp(lw, -1, keepdim=True)
+                if m == "trajectory-weights":
+                    lw = lw.expand(q.T, -1)
                 x = next(it) if m == "weights+positions" else q.particles
                 prefs.append(ParticlePreference(x, lw, q.bandwidth, validate=False))
         return prefs
@@ -773,8 +801,8 @@ class CouplingProblem:
         fixed_pos = (
             isinstance(a, ParticlePreference)
             and isinstance(b, ParticlePreference)
-            and self.modes[i] in ("weights", "fixed")
-            and self.modes[j] in ("weights", "fixed")
+            and self.modes[i] in FIXED_POSITION_MODES
+            and self.modes[j] in FIXED_POSITION_MODES
         )
         if not fixed_pos:
             return log_overlap(a, b, self.collision_width)
@@ -881,7 +909,7 @@ class CouplingProblem:
             if mode == "fixed":
                 rows.append(torch.zeros(self.T, dtype=self.dtype, device=self.device))
                 continue
-            if isinstance(p, ParticlePreference) and mode in ("weights", "fixed"):
+            if isinstance(p, ParticlePreference) and mode in FIXED_POSITION_MODES:
                 # Fixed particles: the mass of each particle's kernel is computed once.
                 key = ("wall", i)
                 if key not in self._cache:
@@ -911,7 +939,7 @@ class CouplingProblem:
         st = self._gaussian_stack()
         if st is None or len(variables) != st.n_vars:
             return self.evaluate_loop(variables)
-        return self._evaluate_gaussian(variables, st)
+        return self._with_motion(self._evaluate_gaussian(variables, st), variables)
 
     def evaluate_loop(self, variables: Sequence[Tensor]) -> ProblemState:
         """:meth:`evaluate` agent by agent and pair by pair, for every representation (the
@@ -926,7 +954,123 @@ class CouplingProblem:
                     obj = obj + self.smoothness * (acc * acc).sum()
         lo = self._pair_log_overlaps_loop(prefs) if self.pairs else None
         W = self._wall_masses_loop(prefs) if self.walls is not None else None
-        return ProblemState(obj, self._assemble_constraints(lo, W), prefs)
+        g = self._assemble_constraints(lo, W)
+        if self.motion is not None:
+            g = torch.cat([g, self.motion_values(prefs)])
+        return ProblemState(obj, g, prefs)
+
+    # -- plans that are motions --------------------------------------------------------
+    def motion_rows(self) -> list[tuple[str, int]]:
+        """The motion constraints' families and their numbers of rows of ``T``, in order:
+        ``("speed", F)`` (free agents with a finite step bound), ``("substep_overlap",
+        k P)``, ``("substep_wall", k A)`` (with walls); empty without ``motion``."""
+        if self.motion is None:
+            return []
+        k = self.motion.substeps
+        rows = [("speed", len(self._speed_agents()))]
+        if k and self.pairs:
+            rows.append(("substep_overlap", k * len(self.pairs)))
+        if k and self.walls is not None:
+            rows.append(("substep_wall", k * self.A))
+        return [r for r in rows if r[1]]
+
+    def _speed_agents(self) -> list[int]:
+        steps = self.motion.max_step
+        return [i for i in self.free_agents if bool(torch.isfinite(steps[i]))]
+
+    def motion_values(self, prefs: Sequence[Preference]) -> Tensor:
+        """The motion constraints ``g (R T,)`` at ``prefs`` in the order of
+        :meth:`motion_rows`: ``|mu_i^t - mu_i^{t-1}|^2 / l_i^2 - 1`` for the speed, then
+        ``log <P_i^s, P_j^s> - log b_ij^t`` and ``P_i^s(W) / p_wall - 1`` at the sub-steps
+        ``s`` of the interval ending at step ``t`` (:func:`~ergodic_dso.motion.interpolate`).
+        """
+        mo = self.motion
+        out = []
+        agents = self._speed_agents()
+        if agents:
+            M = torch.stack([prefs[i].mean() for i in agents])
+            out.append(speed_rows(M, mo.start[agents], mo.max_step[agents]).flatten())
+        k = mo.substeps
+        if k and (self.pairs or self.walls is not None):
+            sub = [interpolate(p, mo.start[i], k) for i, p in enumerate(prefs)]
+            if self.pairs:
+                if all(type(p) is GaussianPreference for p in sub):
+                    lo = _gauss_log_overlaps(sub, self.pairs, self.collision_width)
+                else:
+                    lo = torch.stack(
+                        [log_overlap(sub[i], sub[j], self.collision_width) for i, j in self.pairs]
+                    )
+                lo = lo.view(len(self.pairs), k, self.T) - self._pair_lb()[:, None, :]
+                out.append(self._skip_first_interval(lo).flatten())
+            if self.walls is not None:
+                W = (self._substep_walls(sub) / self.max_wall_mass - 1.0).view(self.A, k, self.T)
+                out.append(self._skip_first_interval(W).flatten())
+        if not out:
+            return torch.zeros(0, dtype=self.dtype, device=self.device)
+        return torch.cat(out)
+
+    def _skip_first_interval(self, g: Tensor) -> Tensor:
+        """``g (R, k, T)`` with the interval from the current positions to step 0 set to -1
+        (met): the plan cannot move the current positions, and an agent that stands within
+        a wall's inflation or touches another would otherwise make every plan infeasible.
+        Step 0 itself is checked, and the interval is at most ``v dt`` long."""
+        keep = torch.ones(g.shape[-1], dtype=torch.bool, device=g.device)
+        keep[0] = False
+        return torch.where(keep, g, torch.full_like(g, -1.0))
+
+    def _substep_walls(self, sub: Sequence[Preference]) -> Tensor:
+        """Wall masses at the sub-steps ``(A, k T)`` (fixed agents 0; trajectory points of
+        ``"mean"`` agents with ``trajectory_wall_std`` as in :meth:`wall_masses`)."""
+        rows = []
+        for i, p in enumerate(sub):
+            mode = self.modes[i]
+            if mode == "fixed":
+                rows.append(torch.zeros(p.T, dtype=self.dtype, device=self.device))
+            elif (
+                self.trajectory_wall_std is not None
+                and isinstance(p, GaussianPreference)
+                and mode == "mean"
+            ):
+                s = torch.full_like(p.mean(), self.trajectory_wall_std)
+                rows.append(_box_mass_diag(p.mean().unsqueeze(0), s.unsqueeze(0),
+                                           self.walls.cells)[0])
+            else:
+                rows.append(wall_mass(p, self.walls))
+        return torch.stack(rows)
+
+    def _with_motion(self, state: ProblemState, variables: Sequence[Tensor]) -> ProblemState:
+        if self.motion is None:
+            return state
+        g = torch.cat([state.constraints, self.motion_values(self.preferences(variables))])
+        return ProblemState(state.objective, g, state.preferences)
+
+    def log_rows(self) -> Tensor:
+        """Which constraint values are log-ratios (pair overlaps), ``(C,)`` bool; their
+        relative violation is ``exp(g) - 1``, the others' ``g``."""
+        T = self.T
+        if self.aggregate:
+            flags = [torch.zeros(1 if (self.pairs or self.walls is not None) else 0,
+                                 dtype=torch.bool)]
+        else:
+            flags = [torch.ones(len(self.pairs) * T, dtype=torch.bool)]
+            if self.walls is not None:
+                flags.append(torch.zeros(self.A * T, dtype=torch.bool))
+        for name, n in self.motion_rows():
+            flags.append(torch.full((n * T,), name == "substep_overlap", dtype=torch.bool))
+        return torch.cat(flags).to(self.device)
+
+    def relative_violation(self, g: Tensor) -> Tensor:
+        """Relative violations ``max(value / bound - 1, 0)`` from constraint values ``g (C,)``
+        (``exp(g) - 1`` for log-ratios)."""
+        if g.numel() == 0:
+            return g
+        key = ("log_rows", g.numel())
+        mask = self._cache.get(key)
+        if mask is None:
+            mask = self._cache[key] = self.log_rows()
+        if mask.numel() != g.numel():
+            raise ValueError(f"g must hold {mask.numel()} constraint values, got {g.numel()}")
+        return torch.where(mask, torch.expm1(g), g).clamp_min(0.0)
 
     def variable_shapes(self) -> list[torch.Size]:
         """Shapes of the tensors :meth:`variables` returns, in order (without building them)."""
@@ -941,6 +1085,8 @@ class CouplingProblem:
                 out.append(torch.Size((T, d)))
                 if m == "mean+cov":
                     out.append(torch.Size((T, d, d)))
+            elif m == "trajectory-weights":
+                out.append(torch.Size((q.N,)))
             else:
                 out.append(torch.Size((T, q.N)))
                 if m == "weights+positions":
@@ -986,10 +1132,35 @@ class CouplingProblem:
                 weights.append(w_c.to(state.constraints))
             if not outs:
                 return torch.zeros_like(x)
-            (grad,) = torch.autograd.grad(outs, leaf, weights, allow_unused=True)
+            (grad,) = torch.autograd.grad(outs, leaf, weights, allow_unused=True, retain_graph=True)
             return torch.zeros_like(x) if grad is None else grad
 
         return state, vjp
+
+    def _motion_vjp(self, x: Tensor, state: ProblemState, vjp: VJP) -> tuple[ProblemState, VJP]:
+        """Append the motion constraints (by autograd) to a state and VJP of the per-step
+        constraints."""
+        shapes = self.variable_shapes()
+        sizes = [math.prod(sh) for sh in shapes]
+        with torch.enable_grad():
+            leaf = x.detach().requires_grad_(True)
+            variables = [v.view(sh) for v, sh in zip(leaf.split(sizes), shapes, strict=True)]
+            gm = self.motion_values(self.preferences(variables))
+        C0 = state.constraints.numel()
+        g = torch.cat([state.constraints.detach(), gm.detach()])
+        base = state
+
+        def vjp_all(w_obj: float, w_c: Tensor) -> Tensor:
+            out = vjp(w_obj, w_c[:C0])
+            if gm.numel() and gm.requires_grad:
+                (gr,) = torch.autograd.grad(
+                    gm, leaf, w_c[C0:].to(gm), retain_graph=True, allow_unused=True
+                )
+                if gr is not None:
+                    out = out + gr
+            return out
+
+        return _LazyState(base.objective, g, lambda: base.preferences), vjp_all
 
     def _gauss2_vjp(self, x: Tensor, st: _GaussianStack) -> tuple[ProblemState, VJP]:
         """:meth:`evaluate_vjp` of a 2-D Gaussian problem with the KL: the kernels of
@@ -1037,6 +1208,11 @@ class CouplingProblem:
                 obj = obj + self.smoothness * (acc * acc).sum()
             lo_t = to_torch(lo) if self.pairs else None
             g = self._assemble_constraints(lo_t, None if W is None else to_torch(W))
+            mot = None
+            if self.motion is not None:
+                mot_values, mot = self._motion2_vjp(ops, numpy, arr, st, M, l0, l1, l2, w2)
+                g = torch.cat([g, to_torch(mot_values)])
+            C0 = g.numel() if mot is None else g.numel() - mot_values.shape[0]
 
         def make_prefs() -> list[Preference]:
             prefs: list[Preference] = []
@@ -1065,7 +1241,8 @@ class CouplingProblem:
         P = len(self.pairs)
         n_vars = len(shapes)
 
-        def vjp(w_obj: float, w_c: Tensor) -> Tensor:
+        def vjp(w_obj: float, w_c_all: Tensor) -> Tensor:
+            w_c = w_c_all[:C0]
             with torch.no_grad(), np.errstate(over="ignore", invalid="ignore", divide="ignore"):
                 g_lo = g_W = None
                 if self.aggregate:
@@ -1087,6 +1264,13 @@ class CouplingProblem:
                 g_M = g_l0 = g_l1 = g_l2 = None
                 if g_W is not None:
                     g_M, g_l0, g_l1, g_l2 = wall(g_W)
+                if mot is not None:
+                    w_m = w_c_all[C0:]
+                    parts = mot(w_m.cpu().numpy() if numpy else w_m)
+                    g_M, g_l0, g_l1, g_l2 = (
+                        q if p is None else (p if q is None else p + q)
+                        for p, q in zip((g_M, g_l0, g_l1, g_l2), parts, strict=True)
+                    )
                 if acc is not None:
                     ga = (2.0 * self.smoothness * w_obj) * acc
                     gm = ops.zeros(acc.shape[:1] + (T, 2), acc)
@@ -1109,10 +1293,120 @@ class CouplingProblem:
 
         return state, vjp
 
-    def _walls2_vjp(self, ops, arr: _CoreArrays, st: _GaussianStack, M, l0, l1, l2):
+    def _motion2_consts(self, numpy: bool, st: _GaussianStack) -> dict:
+        """Constants of :meth:`_motion2_vjp` (cached per array namespace)."""
+        key = ("motion2", numpy)
+        c = self._cache.get(key)
+        if c is not None:
+            return c
+        mo, T, k = self.motion, self.T, self.motion.substeps
+        agents = self._speed_agents()
+        s = torch.arange(1, k + 1, dtype=self.dtype, device=self.device) / (k + 1)
+        c = {
+            "start": mo.start,
+            "idx": torch.tensor(agents, dtype=torch.long, device=self.device) if agents else None,
+            "step2": mo.max_step[agents] ** 2 if agents else None,
+            "s": s,
+            "lb": self._pair_lb() if self.pairs else None,
+            "I": st.I,
+            "J": st.J,
+            "sub_std": None,
+            # zero weight on the unchecked first interval (_skip_first_interval)
+            "first_mask": (torch.arange(T, device=self.device) > 0).to(self.dtype),
+        }
+        if self.walls is not None and st.const and k:
+            rows = []
+            for n, i in enumerate(st.const):
+                std = st.const_std[n]  # (T, 2)
+                if self.modes[i] == "mean" and self.trajectory_wall_std is not None:
+                    rows.append(std.expand(k, T, 2).reshape(k * T, 2))
+                else:  # a fixed diagonal spread, interpolated like the factor
+                    prev = torch.cat([torch.zeros_like(std[:1]), std[:-1]])
+                    a = s[:, None, None]
+                    rows.append(((1 - a) * prev + a * std).reshape(k * T, 2))
+            c["sub_std"] = torch.stack(rows)
+        if numpy:
+            c = {n: (v.detach().cpu().numpy() if isinstance(v, Tensor) else v)
+                 for n, v in c.items()}
+        self._cache[key] = c
+        return c
+
+    def _motion2_vjp(self, ops, numpy: bool, arr, st, M, l0, l1, l2, w2):
+        """The motion constraints of a 2-D all-Gaussian problem (:meth:`motion_values`,
+        written out on the stacked arrays) and their VJP ``w (R T,) -> (g_M, g_l0, g_l1,
+        g_l2)``."""
+        from ergodic_dso import motion as mk
+
+        c = self._motion2_consts(numpy, st)
+        A, T, k, P = self.A, self.T, self.motion.substeps, len(self.pairs)
+        values, saved = [], {}
+        if c["idx"] is not None:
+            gs, D = mk.speed_rows2(ops, M[c["idx"]], c["start"][c["idx"]], c["step2"])
+            values.append(gs.reshape(-1))
+            saved["speed"] = D
+        sub = None
+        if k and (P or self.walls is not None):
+            sub = mk.interpolate2(ops, M, l0, l1, l2, c["start"], c["s"])
+            if P:
+                lo, sv = mk.pair_log_overlaps2(ops, *sub, c["I"], c["J"], w2)
+                lo = lo.reshape((P, k, T)) - c["lb"][:, None, :]
+                lo[..., 0] = -1.0  # the first interval is not checked (_skip_first_interval)
+                values.append(lo.reshape(-1))
+                saved["pairs"] = sv
+            if self.walls is not None:
+                W, wvjp = self._walls2_vjp(ops, arr, st, *sub, const_std=c["sub_std"])
+                W = (W / self.max_wall_mass - 1.0).reshape((A, k, T))
+                W[..., 0] = -1.0
+                values.append(W.reshape(-1))
+                saved["walls"] = wvjp
+        out = (np.concatenate(values) if numpy else torch.cat(values)) if values else (
+            ops.zeros((0,), M)
+        )
+
+        def vjp(w):
+            gM = ops.zeros(M.shape, M)
+            g0, g1, g2 = (ops.zeros(l0.shape, l0) for _ in range(3))
+            off = 0
+            if "speed" in saved:
+                n = len(c["idx"]) * T
+                gm = mk.speed_rows2_vjp(ops, saved["speed"], c["step2"],
+                                        w[off : off + n].reshape((-1, T)))
+                gM = ops.index_add(gM, c["idx"], gm)
+                off += n
+            if sub is not None:
+                gMs = ops.zeros(sub[0].shape, M)
+                gs = [ops.zeros(sub[1].shape, M) for _ in range(3)]
+                if "pairs" in saved:
+                    n = P * k * T
+                    wp = w[off : off + n].reshape((P, k, T)) * c["first_mask"]
+                    parts = mk.pair_log_overlaps2_vjp(
+                        ops, saved["pairs"], wp.reshape((P, k * T)), *sub[1:], c["I"], c["J"],
+                    )
+                    gMs = gMs + parts[0]
+                    gs = [a + b for a, b in zip(gs, parts[1:], strict=True)]
+                    off += n
+                if "walls" in saved:
+                    n = A * k * T
+                    ww = w[off : off + n].reshape((A, k, T)) * c["first_mask"]
+                    parts = saved["walls"](ww.reshape((A, k * T)) / self.max_wall_mass)
+                    gMs = gMs + parts[0]
+                    gs = [a if b is None else a + b for a, b in zip(gs, parts[1:], strict=True)]
+                    off += n
+                dM, d0, d1, d2 = mk.deinterpolate2(ops, gMs, *gs, c["s"], T)
+                gM, g0, g1, g2 = gM + dM, g0 + d0, g1 + d1, g2 + d2
+            return gM, g0, g1, g2
+
+        return out, vjp
+
+    def _walls2_vjp(
+        self, ops, arr: _CoreArrays, st: _GaussianStack, M, l0, l1, l2, const_std=None
+    ):
         """Wall masses ``(A, T)`` of :meth:`_walls2` and their vector-Jacobian product
-        ``g_W (A, T) -> (g_M (A, T, 2), g_l0, g_l1, g_l2 (A, T))``, without autograd."""
-        A, T = self.A, self.T
+        ``g_W (A, T) -> (g_M (A, T, 2), g_l0, g_l1, g_l2 (A, T))``, without autograd.
+        ``T`` is read off ``M`` (the sub-steps of a motion have ``k T``), ``const_std``
+        (default the stack's) is the constant-spread group's per-axis std ``(n, T, 2)``."""
+        A, T = self.A, M.shape[1]
+        const_std = arr.const_std if const_std is None else const_std
         cells = arr.cells
         rows = []
         genz = diag = None
@@ -1136,7 +1430,7 @@ class CouplingProblem:
                 genz = (saved, b, B, n)
             rows.append(flat.reshape((n, T)))
         if st.const:
-            value, diag = _box_mass_diag_vjp(M[arr.const], arr.const_std, cells, ops)
+            value, diag = _box_mass_diag_vjp(M[arr.const], const_std, cells, ops)
             rows.append(value)
         n_fixed = A - len(st.moving) - len(st.const)
         if n_fixed:
@@ -1461,7 +1755,10 @@ class CouplingProblem:
         a single value with ``aggregate``."""
         lo = self.pair_log_overlaps(prefs) if self.pairs else None
         W = self.wall_masses(prefs) if self.walls is not None else None
-        return self._assemble_constraints(lo, W)
+        g = self._assemble_constraints(lo, W)
+        if self.motion is not None:
+            g = torch.cat([g, self.motion_values(prefs)])
+        return g
 
     def violation_report(self, prefs: Sequence[Preference]) -> dict[str, Tensor]:
         """Relative violations ``max(value / bound - 1, 0)`` per constraint family.
@@ -1479,8 +1776,22 @@ class CouplingProblem:
             if self.walls is not None:
                 out["wall"] = (self.wall_masses(prefs) / self.max_wall_mass - 1.0).clamp_min(0.0)
             if self.aggregate:
-                out["aggregate"] = self.constraint_values(prefs).clamp_min(0.0)
+                out["aggregate"] = self.constraint_values(prefs)[:1].clamp_min(0.0)
+            if self.motion is not None:
+                gm = self.motion_values(prefs)
+                off = 0
+                for name, n in self.motion_rows():
+                    rows = gm[off : off + n * self.T].view(n, self.T)
+                    off += n * self.T
+                    rel = torch.expm1(rows) if name == "substep_overlap" else rows
+                    out[name] = rel.clamp_min(0.0)
             return out
+
+    def with_motion(self, motion: Motion | None) -> CouplingProblem:
+        """The same problem with other temporal coupling (``None``: the steps alone)."""
+        kwargs = {f.name: getattr(self, f.name) for f in fields(self) if f.init}
+        kwargs["motion"] = motion
+        return CouplingProblem(**kwargs)
 
     def with_init(self, init: Sequence[Preference]) -> CouplingProblem:
         """The same problem started from other preferences.
