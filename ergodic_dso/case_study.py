@@ -75,6 +75,7 @@ def _state(scene: Scene, cfg: PlannerConfig) -> PlanningState:
         humans_radius=scene.radii[1:].double().numpy(),
         walls=scene.walls.double().numpy(),
         speed_limit=float(scene.speed_limits[0]),
+        humans_speed_limit=scene.speed_limits[1:].detach().cpu().double().numpy(),
     )
 
 
@@ -135,7 +136,8 @@ def run_case_study(
     Writes ``out/summary.json`` (keyed by strategy; with several human models, the first
     model's metrics at the top level and all of them under ``"by_human_model"``),
     ``out/episodes/<strategy>__<human>.{npz,json}`` and the figures ``fig1_preferences.png``,
-    ``fig2_strategies.png``, ``fig3_evolution.png``, ``fig3_evolution.gif``,
+    ``fig2_strategies.png``, ``fig_intents.png`` (the planned intents' lateral offsets and
+    spreads at the door), ``fig3_evolution.png``, ``fig3_evolution.gif``,
     ``metrics.png`` and ``flexibility.png``.
 
     Returns the summary dict.
@@ -215,6 +217,9 @@ def _figures(
         {"robot": first.robot, "human": first.humans[0]}, scene, path=out / "fig1_preferences.png"
     )
     plotting.figure_strategies(plans, scene, path=out / "fig2_strategies.png")
+    plotting.figure_intents(
+        plans, planner.dt, scene.starts, door_x=0.0, path=out / "fig_intents.png"
+    )
     dsc = episodes.get("dsc-gaussian") or next(iter(episodes.values()), None)
     if dsc is not None:
         plotting.figure_evolution(dsc, path=out / "fig3_evolution.png")

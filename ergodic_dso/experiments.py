@@ -360,6 +360,7 @@ def initial_planning_state(
         humans_radius=radii[1:],
         walls=scene.walls.detach().cpu().double().numpy(),
         speed_limit=float(scene.speed_limits[0]),
+        humans_speed_limit=scene.speed_limits[1:].detach().cpu().double().numpy(),
     )
 
 

@@ -53,6 +53,7 @@ __all__ = [
     "draw_trajectory",
     "figure_evolution",
     "figure_flexibility",
+    "figure_intents",
     "figure_metrics",
     "figure_preferences",
     "figure_strategies",
@@ -810,6 +811,74 @@ def figure_strategies(
     handles[0].set_label("robot: start, planned trajectory")
     handles[1].set_label("human: start, predicted trajectory")
     _legend_below(fig, handles, ncol=len(handles))
+    return save_figure(fig, path)
+
+
+def _door_step(means: np.ndarray, start: np.ndarray, door_x: float) -> float | None:
+    """The (fractional) planned step at which an intent crosses ``x = door_x``, from
+    ``start``; ``None`` if it does not within the horizon."""
+    path = np.vstack([start[None], means])
+    side = np.sign(path[:, 0] - door_x)
+    for t in range(1, len(path)):
+        if side[t] != side[0] and side[t] != 0:
+            a, b = path[t - 1, 0] - door_x, path[t, 0] - door_x
+            return t - 1 + a / (a - b) if a != b else float(t)
+    return None
+
+
+def figure_intents(
+    plans: Mapping[str, Any],
+    dt: float,
+    starts: Any,
+    door_x: float = 0.0,
+    path: str | Path | None = None,
+    titles: Mapping[str, str] | None = None,
+) -> Figure:
+    """The planned intents of robot and person from the start, side by side per strategy:
+    the lateral offset ``y`` of each intent (top) and its spread ``sqrt(tr Sigma / 2)``
+    (bottom) against the planned time, with the time at which each intent crosses the door
+    (``x = door_x``) as a dotted line and the lateral offset there in the legend.
+
+    Parameters
+    ----------
+    plans : dict[str, Plan], strategy name to its first plan
+    dt : float, the plans' step (s)
+    starts : array (A, 2), the agents' positions when the plans were made
+    door_x : float, the door's ``x``
+    """
+    if not plans:
+        raise ValueError("plans must hold at least one plan")
+    st = _np(starts).reshape(-1, 2)
+    n = len(plans)
+    fig = _new_figure((3.4 * n, 4.8))
+    axes = fig.subplots(2, n, sharex=True, sharey="row", squeeze=False)
+    for j, (name, plan) in enumerate(plans.items()):
+        top, bottom = axes[0, j], axes[1, j]
+        for k, (pref, color, who) in enumerate(
+            [(plan.robot, ROBOT_COLOR, "robot"), (plan.humans[0], HUMAN_COLOR, "person")]
+        ):
+            m = _np(pref.mean())
+            spread = np.sqrt(np.maximum(_np(pref.flexibility()), 0.0) / m.shape[1])
+            t = dt * np.arange(1, len(m) + 1)
+            cross = _door_step(m, st[k], door_x)
+            label = who
+            if cross is not None:
+                y_door = float(np.interp(cross, np.arange(len(m) + 1),
+                                         np.concatenate([[st[k, 1]], m[:, 1]])))
+                label = f"{who}: door at {cross * dt:.1f} s, y = {y_door:+.2f} m"
+            top.plot(np.concatenate([[0.0], t]), np.concatenate([[st[k, 1]], m[:, 1]]),
+                     color=color, lw=1.6, label=label)
+            bottom.plot(t, spread, color=color, lw=1.6)
+            if cross is not None:
+                for ax in (top, bottom):
+                    ax.axvline(cross * dt, color=color, ls=":", lw=1.1)
+        top.axhline(0.0, color="0.6", lw=0.6)
+        top.set_title(_strategy_title(name, titles), fontsize=9)
+        top.legend(fontsize=7, loc="best")
+        bottom.set_xlabel("planned time [s]", fontsize=9)
+        if j == 0:
+            top.set_ylabel("lateral offset y [m]", fontsize=9)
+            bottom.set_ylabel("spread [m]", fontsize=9)
     return save_figure(fig, path)
 
 

@@ -12,22 +12,17 @@ from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
-import torch
 
 from ergodic_dso import metrics as M
 from ergodic_dso.humans import HumanModel, WorldState, make_human_model
-from ergodic_dso.problem import CouplingProblem
 from ergodic_dso.records import Episode
 from ergodic_dso.scenes import Scene
-from ergodic_dso.solver import solve
 from ergodic_dso.strategies import (
+    GaussianDSC,
     PlannerConfig,
     PlanningState,
     Strategy,
-    inflate_walls,
     make_strategy,
-    nudge_right,
-    receding_warm_starts,
     straight_line_prior,
 )
 
@@ -39,9 +34,10 @@ class Cooperative(HumanModel):
     point of view, with its own true flexibility, and walks to the first step of its intent.
 
     The human assumes the robot follows the robot's open-space prior (it does not see the
-    robot's plan), plans both preferences jointly, and executes its own. Its realised
-    flexibility is the trace of its planned covariance at the first step
-    (:attr:`last_flexibility`).
+    robot's plan), plans both preferences jointly with the same planner as the robot's
+    ``dsc-gaussian`` (motions, passing sides, warm starts), with speed limits of 1.5 times
+    each agent's preferred speed, and executes its own intent. Its realised flexibility is
+    the trace of its planned covariance at the first step (:attr:`last_flexibility`).
 
     Parameters
     ----------
@@ -60,12 +56,14 @@ class Cooperative(HumanModel):
         self.config = config or PlannerConfig()
         self.true_std = true_std
         self.robot_speed = robot_speed
-        self._last = None
+        self._planner = GaussianDSC(self.config)
         self.last_flexibility: np.ndarray | None = None
+        self.last_plan = None
 
     def reset(self, state: WorldState) -> None:
-        self._last = None
+        self._planner.reset()
         self.last_flexibility = None
+        self.last_plan = None
 
     def step(self, state: WorldState) -> np.ndarray:
         cfg = self.config
@@ -79,51 +77,44 @@ class Cooperative(HumanModel):
             else robot_goal
         )
         priors = [
-            straight_line_prior(state.robot_pos, robot_goal, max(self.robot_speed, 1e-3), cfg)
-        ]
-        for h in range(H):
-            priors.append(
-                straight_line_prior(
-                    state.humans_pos[h],
-                    state.humans_goal[h],
-                    float(state.humans_speed[h]),
-                    cfg,
-                    std=self.true_std,
-                )
+            straight_line_prior(
+                state.humans_pos[h],
+                state.humans_goal[h],
+                float(state.humans_speed[h]),
+                cfg,
+                std=self.true_std,
             )
-        radii = [state.robot_radius] + list(map(float, state.humans_radius))
-        walls = inflate_walls(state.walls, max(radii))
-        if walls is not None:
-            walls = walls.near(torch.cat([p.mean() for p in priors]), cfg.wall_margin)
-        problem = CouplingProblem(
-            priors,
-            collision_probability=cfg.collision_probability,
-            radius=radii,
-            walls=walls,
-            max_wall_mass=cfg.max_wall_mass,
-            divergence=cfg.divergence,
+            for h in range(H)
+        ]
+        robot_speed = max(self.robot_speed, 1e-3)
+        view = PlanningState(
+            t=state.t,
+            robot_pos=np.asarray(state.robot_pos, dtype=np.float64),
+            robot_vel=np.asarray(state.robot_vel, dtype=np.float64),
+            robot_goal=np.asarray(robot_goal, dtype=np.float64),
+            robot_speed=robot_speed,
+            robot_radius=float(state.robot_radius),
+            humans_pos=np.asarray(state.humans_pos, dtype=np.float64),
+            humans_vel=np.asarray(state.humans_vel, dtype=np.float64),
+            human_priors=priors,
+            humans_radius=np.asarray(state.humans_radius, dtype=np.float64),
+            walls=state.walls,
+            speed_limit=1.5 * robot_speed,
+            humans_speed_limit=1.5 * np.asarray(state.humans_speed, dtype=np.float64),
         )
-        opts = cfg.solver_options()
-        if self._last is None:
-            # people keep right too (the same tie-break as the robot's)
-            warm = nudge_right(problem.init, cfg.keep_right) if cfg.keep_right > 0 else None
-            res = solve(problem, warm_start=warm, **opts)
-        else:
-            # the previous plan shifted by a step and as it was, the better one per step
-            cands = receding_warm_starts(self._last, problem.T, cfg.keep_right)
-            res = solve(problem, candidates=cands, **opts)
-        self._last = res
+        plan = self._planner.plan(view)
         vel = np.zeros((H, 2))
         flex = np.zeros(H)
         for h in range(H):
-            p = res.preferences[h + 1]
+            p = plan.humans[h]
             target = p.mean()[0].detach().double().numpy()
             v = (target - state.humans_pos[h]) / cfg.dt
-            limit = 1.5 * float(state.humans_speed[h])
+            limit = float(view.humans_speed_limit[h])
             s = float(np.linalg.norm(v))
             vel[h] = v if s <= limit else v * limit / s
             flex[h] = float(p.flexibility()[0])
         self.last_flexibility = flex
+        self.last_plan = plan
         return vel
 
 
@@ -246,6 +237,7 @@ def simulate(
             humans_radius=radii[1:],
             walls=walls,
             speed_limit=float(limits[0]),
+            humans_speed_limit=limits[1:],
         )
         if np.linalg.norm(robot - goals[0]) <= config.goal_tolerance:
             # Arrived: stay put (a plan is still recorded for the predictions).

@@ -283,6 +283,11 @@ def _init_for(problem: CouplingProblem, warm: Sequence[Preference] | None) -> li
                 if w.N != q.N:
                     continue
                 init[i] = q.with_weights(w.log_weights.to(q.dtype), normalize=True)
+            elif problem.modes[i] == "trajectory-weights":
+                if w.N != q.N:
+                    continue
+                lw = w.log_weights[:1].to(q.dtype).expand(q.T, -1)
+                init[i] = q.with_weights(lw, normalize=True)
             else:
                 init[i] = ParticlePreference(
                     w.particles, w.log_weights, q.bandwidth, validate=False
@@ -294,13 +299,7 @@ def _init_for(problem: CouplingProblem, warm: Sequence[Preference] | None) -> li
 
 def _flat_violation(problem: CouplingProblem, g: Tensor) -> Tensor:
     """Relative violation from constraint values: log-overlap constraints ``exp(g) - 1``."""
-    if g.numel() == 0:
-        return g
-    if problem.aggregate:
-        return g.clamp_min(0.0)
-    n_pair = len(problem.pairs) * problem.T
-    pair = torch.expm1(g[:n_pair]).clamp_min(0.0)
-    return torch.cat([pair, g[n_pair:].clamp_min(0.0)])
+    return problem.relative_violation(g)
 
 
 class _LBFGSMemory:
@@ -793,7 +792,9 @@ def _step_blocks(prob: CouplingProblem, shapes: Sequence[torch.Size]) -> Tensor 
     Every variable's first axis is time (:meth:`CouplingProblem.variables`); block ``t``
     gathers ``v[t]`` of every variable ``v``.
     """
-    if prob.aggregate or prob.smoothness > 0 or not shapes:
+    if prob.aggregate or prob.smoothness > 0 or prob.motion is not None or not shapes:
+        # (a motion couples each step to its neighbours: measured, the per-step blocks then
+        # take more iterations than L-BFGS)
         return None
     T = prob.T
     if any(sh[0] != T for sh in shapes):
@@ -921,7 +922,9 @@ def _solve_al(
     blocks = _step_blocks(prob, shapes) if BLOCK_QUASI_NEWTON else None
     memory = _BlockBFGS(blocks) if blocks is not None else _LBFGSMemory(history_size)
     if candidates:
-        x, multipliers, curvature, used = _select_warm(prob, candidates, blocks, mu)
+        # per step only where the steps are independent (a motion's steps are coupled)
+        sel_blocks = blocks if prob.motion is None else None
+        x, multipliers, curvature, used = _select_warm(prob, candidates, sel_blocks, mu)
         n_eval += used
     if curvature is not None and blocks is not None:
         memory.warm(curvature)
@@ -1107,8 +1110,14 @@ def _solve_ibr(
     warm_prefs = warm_start.preferences if isinstance(warm_start, SolveResult) else warm_start
     prob = problem.with_init(_init_for(problem, warm_prefs)) if warm_prefs else problem
     for i in prob.free_agents:
-        if not isinstance(prob.init[i], ParticlePreference) or prob.modes[i] != "weights":
-            raise ValueError("ibr needs every free agent to be particles with mode 'weights'")
+        if not isinstance(prob.init[i], ParticlePreference) or prob.modes[i] not in (
+            "weights",
+            "trajectory-weights",
+        ):
+            raise ValueError(
+                "ibr needs every free agent to be particles with mode 'weights' or "
+                "'trajectory-weights'"
+            )
     prefs = list(prob.init)
     with torch.no_grad():
         # (T', N_j, N_i) tables and per-step scales (T', 1) such that the row-vector
@@ -1143,6 +1152,9 @@ def _solve_ibr(
                     wj = lw[j][steps].exp().to(kdt).unsqueeze(-2)
                     prod = sc * (wj @ table).squeeze(-2).to(cost.dtype)
                     cost = cost.index_add(0, steps, prod)
+                if prob.modes[i] == "trajectory-weights":
+                    # one weight per trajectory: the cost summed over the steps
+                    cost = cost.sum(0, keepdim=True).expand_as(cost)
                 new = ref[i] - beta * cost
                 lw[i] = new - torch.logsumexp(new, -1, keepdim=True)
         out = [prefs[i].with_weights(lw[i]) if i in ref else prefs[i] for i in range(prob.A)]
@@ -1170,7 +1182,20 @@ def _solve_dual(problem: CouplingProblem, **options) -> SolveResult:
     return solve_dual(problem, **options)
 
 
-SOLVERS = {"al": _solve_al, "ibr": _solve_ibr, "dual": _solve_dual}
+def _solve_trajectory_dual(problem: CouplingProblem, **options) -> SolveResult:
+    """Trajectory-weight particle problems (plans that are motions):
+    :func:`ergodic_dso.trajectory_solver.solve_trajectory_dual`."""
+    from ergodic_dso.trajectory_solver import solve_trajectory_dual
+
+    return solve_trajectory_dual(problem, **options)
+
+
+SOLVERS = {
+    "al": _solve_al,
+    "ibr": _solve_ibr,
+    "dual": _solve_dual,
+    "trajectory-dual": _solve_trajectory_dual,
+}
 
 
 def solve(problem: CouplingProblem, method: str = "al", **options) -> SolveResult:
@@ -1179,10 +1204,12 @@ def solve(problem: CouplingProblem, method: str = "al", **options) -> SolveResul
     Parameters
     ----------
     problem : CouplingProblem
-    method : {"al", "dual", "ibr"}
+    method : {"al", "dual", "trajectory-dual", "ibr"}
         Augmented Lagrangian (default, every problem), the dual solver for weights-only
-        particle problems (:func:`ergodic_dso.dual.solve_dual`; much faster there), or
-        iterative best response (particles only, no constraint).
+        particle problems (:func:`ergodic_dso.dual.solve_dual`; much faster there), the
+        dual solver for trajectory-weight particle problems with motion constraints
+        (:func:`ergodic_dso.trajectory_solver.solve_trajectory_dual`), or iterative best
+        response (particles only, no constraint).
     **options
         ``"al"``: ``warm_start`` (a :class:`SolveResult` or preferences; multipliers are
         reused from a result), ``tol`` (relative violation, default ``1e-4``), ``ftol``,

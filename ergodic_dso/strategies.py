@@ -29,6 +29,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from ergodic_dso.motion import Motion, project_trajectories
+from ergodic_dso.passing import passing_starts
 from ergodic_dso.preferences import (
     GaussianMixturePreference,
     GaussianPreference,
@@ -54,6 +56,7 @@ __all__ = [
     "Strategy",
     "inflate_walls",
     "nudge_right",
+    "plan_motion",
     "make_strategy",
     "receding_warm_starts",
     "straight_line_prior",
@@ -108,6 +111,20 @@ class PlannerConfig:
         previous weights *unshifted* were worse still (objectives 240.5)
     seed : int, seed of the particle draws
     dtype : torch dtype of the planning problem
+    motion : bool, plans are motions (:mod:`ergodic_dso.motion`): every free agent's intent
+        moves at most its speed limit per step from its current position, and the overlap
+        and wall bounds also hold at ``substeps`` interpolated instants per step
+    substeps : int, interpolated instants checked between steps (see :mod:`ergodic_dso.motion`
+        for why one is enough at the case study's speeds)
+    human_speed_limit : float, a person's speed limit (m/s) when the planning state gives
+        none; a prediction is never held below the speed of its own prior
+    passing_sides : bool, solve from a start in each passing basin (left, right, yield) of
+        the pairs that meet (:mod:`ergodic_dso.passing`) and keep the best feasible plan;
+        with a warm start the basins are tried again every ``side_check_every`` plans while
+        an encounter lies ahead, and whenever the warm-started solve does not converge
+    side_check_every : int, plans between two passing-side searches of a warm-started plan
+    stop_violation : float or None, a plan whose relative violation exceeds this is not
+        executed: the robot holds its position for the step (``None``: always execute)
     """
 
     horizon: int = 25
@@ -137,6 +154,12 @@ class PlannerConfig:
     particle_warm_start: bool = False
     seed: int = 0
     dtype: torch.dtype = torch.float64
+    motion: bool = True
+    substeps: int = 1
+    human_speed_limit: float = 1.8
+    passing_sides: bool = True
+    side_check_every: int = 10
+    stop_violation: float | None = 0.1
 
     def __post_init__(self) -> None:
         if self.horizon < 2:
@@ -153,6 +176,14 @@ class PlannerConfig:
             raise ValueError(f"n_particles must be at least 2, got {self.n_particles}")
         if self.time_limit is not None and not self.time_limit > 0:
             raise ValueError(f"time_limit must be positive or None, got {self.time_limit}")
+        if not self.human_speed_limit > 0:
+            raise ValueError(
+                f"human_speed_limit must be positive, got {self.human_speed_limit}"
+            )
+        if self.substeps < 0:
+            raise ValueError(f"substeps must be non-negative, got {self.substeps}")
+        if self.side_check_every < 1:
+            raise ValueError(f"side_check_every must be at least 1, got {self.side_check_every}")
 
     def solver_options(self) -> dict[str, Any]:
         """The augmented Lagrangian's settings of a closed-loop planning call, as keyword
@@ -185,6 +216,8 @@ class PlanningState:
     walls : np.ndarray (R, 2, 2) or None
     speed_limit : float, the robot's maximum speed (m/s)
     robot_prior : Preference, optional; default the straight line to the goal
+    humans_speed_limit : np.ndarray (H,), optional, the humans' speed limits (m/s); default
+        ``PlannerConfig.human_speed_limit``
     """
 
     t: float
@@ -201,6 +234,7 @@ class PlanningState:
     speed_limit: float
     robot_prior: Preference | None = None
     extra: dict = field(default_factory=dict)
+    humans_speed_limit: np.ndarray | None = None
 
 
 def straight_line_prior(
@@ -248,10 +282,15 @@ class Strategy(ABC):
     def __init__(self, config: PlannerConfig | None = None, **overrides: Any) -> None:
         self.config = replace(config or PlannerConfig(), **overrides)
         self._last: SolveResult | None = None
+        self._passing: dict | None = None
+        self._plans_since_sides = 0
+        self._plan_motion: Motion | None = None
 
     def reset(self) -> None:
         """Forget the warm start (a new episode)."""
         self._last = None
+        self._passing = None
+        self._plans_since_sides = 0
 
     def plan(self, state: PlanningState) -> Plan:
         """Plan from ``state``; returns the robot's plan, the predicted humans, the command."""
@@ -268,14 +307,24 @@ class Strategy(ABC):
         if walls is not None:
             # Only the wall cells near the priors matter (and cost time).
             walls = walls.near(torch.cat([p.mean() for p in priors]), cfg.wall_margin)
+        # (the particle strategies read the motion to make their samples speed-feasible)
+        self._plan_motion = plan_motion(state, priors, cfg) if cfg.motion else None
         problem = self.build_problem(priors, radii, walls)
+        if self._plan_motion is not None and problem.motion is None:
+            problem = problem.with_motion(self._plan_motion)
         warm = self._warm_start(problem)
-        if cfg.keep_right > 0:
+        if cfg.keep_right > 0 and problem.motion is None:
             warm = nudge_right(warm if warm is not None else problem.init, cfg.keep_right)
+        self._passing = None
         result = self.solve(problem, warm)
         self._last = result
         robot = result.preferences[0]
         command = self.command(robot, state)
+        unsafe = cfg.stop_violation is not None and result.max_violation > cfg.stop_violation
+        if unsafe:
+            # no plan meets the safety bounds: hold the position (always a motion) rather
+            # than execute a plan through a wall or a person
+            command = np.zeros_like(command)
         diag = {
             "status": result.status,
             "objective": result.objective,
@@ -285,7 +334,11 @@ class Strategy(ABC):
             "evaluations": result.evaluations,
             "seconds": time.perf_counter() - t0,
             "solver_seconds": result.seconds,
+            "stopped": bool(unsafe),
         }
+        if self._passing is not None:
+            diag["passing"] = self._passing["chosen"]
+            diag["passing_starts"] = self._passing["starts"]
         return Plan(self.name, robot, result.preferences[1:], command, diag, result)
 
     @abstractmethod
@@ -295,6 +348,8 @@ class Strategy(ABC):
         """The coupling problem this strategy solves."""
 
     def solve(self, problem: CouplingProblem, warm: list[Preference] | None) -> SolveResult:
+        if problem.motion is not None:
+            return self._solve_motion(problem, warm)
         cfg = self.config
         opts = dict(cfg.solver_options(), penalty=self.penalty)
         last = self._last if cfg.warm_start else None
@@ -315,6 +370,45 @@ class Strategy(ABC):
             if self.shift_warm_start and not problem.aggregate:
                 multipliers = shift_multipliers(multipliers, problem.T)
         return solve(problem, warm_start=warm, multipliers=multipliers, **opts)
+
+    def _solve_motion(self, problem: CouplingProblem, warm: list[Preference] | None
+                      ) -> SolveResult:
+        """A plan that is a motion: from the previous plan shifted by a step (with its
+        multipliers and curvature) and, where pairs meet, from a start in each passing
+        basin (:func:`~ergodic_dso.passing.passing_starts`); the feasible result of least
+        objective is kept (else the least violating one). Records the choice in
+        ``self._passing``."""
+        cfg = self.config
+        opts = dict(cfg.solver_options(), penalty=max(self.penalty, MOTION_PENALTY))
+        last = self._last if cfg.warm_start else None
+        tried: list[tuple[str, SolveResult]] = []
+        if warm is not None and last is not None and len(last.preferences) == problem.A:
+            shifted = receding_candidates(last, problem.T)[0]
+            tried.append(("warm", solve(problem, candidates=[shifted], **opts)))
+        self._plans_since_sides += 1
+        search = cfg.passing_sides and (
+            not tried
+            or not tried[0][1].converged
+            or self._plans_since_sides >= cfg.side_check_every
+        )
+        if search:
+            free = [m != "fixed" for m in problem.modes]
+            contact = [float(problem.radii[i] + problem.radii[j]) for i, j in problem.pairs]
+            base = tried[0][1].preferences if tried else problem.init
+            starts = passing_starts(base, problem.motion.start, free, problem.pairs, contact)
+            if starts:
+                self._plans_since_sides = 0
+            for st in starts:
+                tried.append((st.name, solve(problem, warm_start=st.preferences, **opts)))
+        if not tried:
+            tried.append(("prior", solve(problem, **opts)))
+        name, best = _best_result(tried, cfg.tol)
+        self._passing = {
+            "chosen": name,
+            "starts": {n: {"objective": r.objective, "max_violation": r.max_violation,
+                           "status": r.status} for n, r in tried},
+        }
+        return best
 
     def _warm_start(self, problem: CouplingProblem) -> list[Preference] | None:
         if not self.config.warm_start or self._last is None:
@@ -343,6 +437,56 @@ class Strategy(ABC):
             "divergence": cfg.divergence,
             "collision_width": _collision_width(cfg.collision_width, radii),
         }
+
+
+#: initial augmented-Lagrangian penalty of a plan that is a motion: measured in the case
+#: study, warm-started re-plans at 1 stall between 1 and 3 % violation for 8 outer
+#: iterations (the multiplier steps are too small), at 10 they converge in 2 to 5
+MOTION_PENALTY = 10.0
+
+#: objectives within this relative distance of the least are ties, which go to the earlier
+#: start (the warm start, then right, left, yield: the keep-right convention): mirror-image
+#: plans have equal objectives up to the solver's tolerance, and a tie broken by that would
+#: flip with the CPU, or differ between the robot and a person planning the same encounter
+TIE_RTOL = 0.02
+
+
+def _best_result(tried: list[tuple[str, SolveResult]], tol: float) -> tuple[str, SolveResult]:
+    """The feasible result (relative violation at most ``tol``) of least objective, else the
+    least violating one; ties (:data:`TIE_RTOL`) go to the earlier start."""
+    feasible = [(n, r) for n, r in tried if r.max_violation <= tol and r.status != "failed"
+                and np.isfinite(r.objective)]
+    if not feasible:
+        return min(tried, key=lambda item: item[1].max_violation)
+    least = min(r.objective for _, r in feasible)
+    for n, r in feasible:
+        if r.objective <= least + TIE_RTOL * (1.0 + abs(least)):
+            return n, r
+    raise AssertionError("unreachable")
+
+
+def plan_motion(state: PlanningState, priors: list[Preference], config: PlannerConfig
+                ) -> Motion:
+    """The temporal coupling of a planning call: every agent's current position and its
+    step bound ``v dt / sqrt(1 + tol)`` (so that a plan within the solver's tolerance moves
+    at most ``v``), ``v`` the robot's speed limit and the humans' (``state.humans_speed_limit``
+    or ``config.human_speed_limit``, raised to the speed of a human's own prior where that
+    is faster: a prediction is never held below what its prior says)."""
+    H = len(state.human_priors)
+    start = np.concatenate(
+        [np.asarray(state.robot_pos, dtype=np.float64).reshape(1, 2),
+         np.asarray(state.humans_pos, dtype=np.float64).reshape(H, 2)]
+    )
+    limits = [float(state.speed_limit)]
+    given = state.humans_speed_limit
+    for h in range(H):
+        v = config.human_speed_limit if given is None else float(np.asarray(given)[h])
+        m = priors[1 + h].mean().detach().double().cpu()
+        prev = torch.cat([torch.as_tensor(start[1 + h]).reshape(1, 2), m[:-1]])
+        own = float(torch.linalg.vector_norm(m - prev, dim=-1).max()) / config.dt
+        limits.append(max(v, own * (1 + 1e-3)))
+    step = torch.as_tensor(limits, dtype=torch.float64) * config.dt / np.sqrt(1 + config.tol)
+    return Motion(torch.as_tensor(start), step, config.substeps)
 
 
 def _collision_width(width: Any, radii: list[float]) -> float | None:
@@ -456,7 +600,7 @@ class ParticleDSC(Strategy):
             start = [shift_preference(p) for p in last.preferences]  # (the solver uses weights)
         return solve(
             problem,
-            method="dual",
+            method="trajectory-dual" if problem.motion is not None else "dual",
             tol=cfg.tol,
             max_iter=cfg.dual_max_iter,
             warm_start=start,
@@ -484,8 +628,25 @@ class ParticleDSC(Strategy):
 
     def build_problem(self, priors, radii, walls):
         parts = self._particles(priors)
+        motion = self._plan_motion
+        if motion is None:
+            return CouplingProblem(
+                priors, init=parts, optimize=["weights"] * len(parts),
+                **self._common(radii, walls)
+            )
+        # plans that are motions: one weight per trajectory sample, the samples made
+        # speed-feasible from each agent's current position (see ergodic_dso.trajectory_solver)
+        feasible = [
+            ParticlePreference(
+                project_trajectories(p.particles, motion.start[i].to(p.particles),
+                                     float(motion.max_step[i])),
+                p.log_weights, p.bandwidth, validate=False,
+            )
+            for i, p in enumerate(parts)
+        ]
         return CouplingProblem(
-            priors, init=parts, optimize=["weights"] * len(parts), **self._common(radii, walls)
+            priors, init=feasible, optimize=["trajectory-weights"] * len(parts),
+            motion=motion, **self._common(radii, walls)
         )
 
     def _warm_start(self, problem):

@@ -194,9 +194,54 @@ def test_case_study_command_end_to_end(tmp_path):
         assert name in summary
         for key in SUMMARY_KEYS:
             assert key in summary[name], (name, key)
-    for fig in ("fig1_preferences.png", "fig2_strategies.png", "fig3_evolution.png", "metrics.png"):
+    for fig in ("fig1_preferences.png", "fig2_strategies.png", "fig_intents.png",
+                "fig3_evolution.png", "metrics.png"):
         assert (out / fig).stat().st_size > 0
     assert (out / "episodes" / "dsc-gaussian__cooperative.npz").exists()
     # strict JSON: no NaN or Infinity tokens
     text = (out / "summary.json").read_text()
     assert "NaN" not in text and "Infinity" not in text
+
+
+def _outcome(summary: dict) -> dict:
+    """A summary without its planning times (the only machine-dependent numbers)."""
+    return {
+        name: {k: v for k, v in m.items() if not k.startswith("plan_time")}
+        for name, m in summary.items()
+        if name != "_meta"
+    }
+
+
+def test_case_study_twice_gives_the_same_summary(tmp_path):
+    """Deterministic: no time limit, seeded particles, a fixed order of passing starts."""
+    args = ["--max-time", "1.6", "--horizon", "8", "--n-particles", "32",
+            "--strategies", "ptp,dsc-gaussian,dsc-particle", "--no-figures", "--no-progress"]
+    runs = []
+    for k in range(2):
+        out = tmp_path / f"cs{k}"
+        assert main(["case-study", "--out", str(out), *args]) == 0
+        runs.append(json.loads((out / "summary.json").read_text()))
+    assert _outcome(runs[0]) == _outcome(runs[1])
+
+
+@pytest.mark.parametrize("name", ["ptp", "tsc", "dsc-gaussian", "dsc-particle", "ibr"])
+def test_closed_loop_plans_are_motions(scene, planner, name):
+    """Every plan of every strategy moves within the speed limits from the agents' current
+    positions (the robot's 1.5 m/s, the person's 1.8 m/s as predicted), and the robot's and
+    person's intents stay apart between the steps (linear interpolation of the means)."""
+    from ergodic_dso.motion import max_planned_speed
+
+    s = scene.with_(starts=torch.tensor([[-1.6, 0.0], [1.6, 0.0]], dtype=torch.float64))
+    ep = simulate(s, name, "constant-velocity", SimulationConfig(max_time=1.2), planner)
+    for k, plan in enumerate(ep.plans):
+        r0 = torch.as_tensor(ep.robot_path[k])
+        h0 = torch.as_tensor(ep.human_paths[0, k])
+        assert max_planned_speed(plan.robot.mean().double(), r0, planner.dt) <= 1.5 + 1e-6
+        if name not in ("ptp", "ibr"):  # (ptp and ibr do not predict a reacting person)
+            assert max_planned_speed(plan.humans[0].mean().double(), h0, planner.dt) <= 1.8 + 1e-6
+        if name != "ibr":  # (ibr enforces no bound)
+            rm = torch.cat([r0[None], plan.robot.mean().double()])
+            hm = torch.cat([h0[None], plan.humans[0].mean().double()])
+            a = torch.linspace(0, 1, 11, dtype=torch.float64)[:, None, None]
+            gap = ((1 - a) * (rm[:-1] - hm[:-1]) + a * (rm[1:] - hm[1:])).norm(dim=-1)
+            assert float(gap[:, 1:].min()) >= 0.6, (k, float(gap.min()))

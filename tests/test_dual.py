@@ -453,8 +453,8 @@ def test_bad_options(kw, match):
 
 
 def test_closed_loop_dual_subproblems_are_solved(monkeypatch):
-    """The first 2.5 s of the case study with ``dsc-particle`` (robot and person reweighted,
-    walls, float32): every Newton solve of a subproblem's dual ends with its projected
+    """The first 2.5 s of the per-step case study with ``dsc-particle`` (robot and person
+    reweighted, walls, float32): every Newton solve of a subproblem's dual ends with its projected
     gradient at most its tolerance (recomputed in float64 from the returned weights) before
     ``max_newton``. The dual values of these subproblems cancel to about 1e-3 while their
     terms are of order 1, so an acceptance test relative to the value alone rejected
@@ -481,8 +481,12 @@ def test_closed_loop_dual_subproblems_are_solved(monkeypatch):
         calls.append((steps, max_newton, float((pg_t / dual_tol.double()).max())))
         return out
 
+    from ergodic_dso.strategies import PlannerConfig
+
     monkeypatch.setattr(dual, "_dual_solve", recorded)
-    ep = simulate(bottleneck(), "dsc-particle", "cooperative", SimulationConfig(max_time=2.5))
+    # the per-step problem (motion=False): what method="dual" solves
+    ep = simulate(bottleneck(), "dsc-particle", "cooperative", SimulationConfig(max_time=2.5),
+                  PlannerConfig(motion=False))
     assert len(ep.plans) >= 5 and len(calls) >= 10
     assert all(s < mx for s, mx, _ in calls), [c for c in calls if c[0] >= c[1]]
     # the float32 weights give the gradient to about 1e-5: 5 % of the smallest tolerance

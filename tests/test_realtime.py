@@ -217,7 +217,7 @@ def test_receding_candidates_and_warm_solve():
 
 
 def test_closed_loop_door_plans_meet_the_bound():
-    """The first 8.6 s of the bottleneck case study with ``dsc-gaussian``: every plan meets
+    """The first 8.6 s of the per-step bottleneck case study with ``dsc-gaussian``: every plan meets
     the collision and wall bounds to ``tol``. At the re-plan of 8.2 s (call 41) the
     augmented Lagrangian used to stall: a violation of 3.3 %, between ``tol`` and
     ``PENALTY_FLOOR tol``, with inner solves of one step that no longer moved and a penalty
@@ -227,11 +227,13 @@ def test_closed_loop_door_plans_meet_the_bound():
     test fails (checked)."""
     from ergodic_dso.scenes import bottleneck
     from ergodic_dso.simulation import SimulationConfig, simulate
-
-    ep = simulate(bottleneck(), "dsc-gaussian", "cooperative", SimulationConfig(max_time=8.6))
     from ergodic_dso.strategies import PlannerConfig
 
-    tol = PlannerConfig().tol
+    # the per-step problem (motion=False), where the stall was found
+    planner = PlannerConfig(motion=False)
+    ep = simulate(bottleneck(), "dsc-gaussian", "cooperative", SimulationConfig(max_time=8.6),
+                  planner)
+    tol = planner.tol
     statuses = [p.diagnostics["status"] for p in ep.plans]
     violations = [p.diagnostics["max_violation"] for p in ep.plans]
     assert len(ep.plans) >= 42
