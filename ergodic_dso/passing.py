@@ -29,7 +29,7 @@ from torch import Tensor
 
 from ergodic_dso.preferences import GaussianPreference, Preference
 
-__all__ = ["Encounter", "PassingStart", "encounters", "passing_starts", "waiting"]
+__all__ = ["Encounter", "PassingStart", "encounters", "particle_sides", "passing_starts", "waiting"]
 
 #: pairs whose intents come within this multiple of the contact distance meet
 REACH = 2.0
@@ -154,3 +154,44 @@ def waiting(p: GaussianPreference, position: Tensor) -> GaussianPreference:
     a start that is a motion whatever the speed limit, and that crosses no wall."""
     mean = position.to(p.mean()).expand_as(p.mean()).clone()
     return GaussianPreference(mean, p.covariance(), validate=False, _chol=p.cholesky)
+
+
+def particle_sides(
+    prefs: Sequence[Preference],
+    free: Sequence[bool],
+    pairs: Sequence[tuple[int, int]],
+    contact: Sequence[float] | Tensor,
+    start: Tensor,
+) -> list[tuple[str, dict[int, Tensor]]]:
+    """The passing basins of particle plans: for the pairs that meet, which trajectory
+    samples of each free agent pass the other on its right, and which on its left.
+
+    A sample of agent ``i`` passes ``j`` on its right when, at the meeting step ``t*``, it
+    lies to the right of ``i``'s motion as seen from ``j``'s intent: ``u_i x (x_n - mu_j) <
+    0`` with ``u_i`` the direction from ``i``'s current position to its intent at ``t*``.
+    Returns ``[("right", {agent: mask (N,)}), ("left", ...)]`` (empty if nobody meets); an
+    agent in several meeting pairs keeps the samples on the chosen side of all of them.
+    """
+    meet = encounters(prefs, pairs, contact)
+    if not meet or prefs[0].d != 2:
+        return []
+    out = []
+    for name, sign in (("right", -1.0), ("left", 1.0)):
+        masks: dict[int, Tensor] = {}
+        for e in meet:
+            for a, b in ((e.i, e.j), (e.j, e.i)):
+                p = prefs[a]
+                if not free[a] or not hasattr(p, "particles"):
+                    continue
+                mean = p.mean()
+                ahead = mean[e.step] - start[a].to(mean)
+                n = float(torch.linalg.vector_norm(ahead))
+                if n < 1e-6:
+                    continue
+                u = ahead / n
+                rel = p.particles[e.step] - prefs[b].mean()[e.step]  # (N, 2)
+                cross = u[0] * rel[:, 1] - u[1] * rel[:, 0]
+                side = sign * cross > 0
+                masks[a] = side if a not in masks else masks[a] & side
+        out.append((name, masks))
+    return out

@@ -21,6 +21,7 @@ step of its planned intent, limited to the speed limit.
 
 from __future__ import annotations
 
+import math
 import time
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field, replace
@@ -30,7 +31,7 @@ import numpy as np
 import torch
 
 from ergodic_dso.motion import Motion, project_trajectories
-from ergodic_dso.passing import passing_starts
+from ergodic_dso.passing import particle_sides, passing_starts
 from ergodic_dso.preferences import (
     GaussianMixturePreference,
     GaussianPreference,
@@ -598,13 +599,28 @@ class ParticleDSC(Strategy):
         start = None
         if cfg.particle_warm_start and last is not None and len(last.preferences) == problem.A:
             start = [shift_preference(p) for p in last.preferences]  # (the solver uses weights)
-        return solve(
-            problem,
-            method="trajectory-dual" if problem.motion is not None else "dual",
-            tol=cfg.tol,
-            max_iter=cfg.dual_max_iter,
-            warm_start=start,
-        )
+        opts = {"tol": cfg.tol, "max_iter": cfg.dual_max_iter, "warm_start": start}
+        if problem.motion is None:
+            return solve(problem, method="dual", **opts)
+        sides = []
+        if cfg.passing_sides:
+            free = [m != "fixed" for m in problem.modes]
+            contact = [float(problem.radii[i] + problem.radii[j]) for i, j in problem.pairs]
+            sides = particle_sides(problem.init, free, problem.pairs, contact,
+                                   problem.motion.start)
+        if not sides:
+            self._passing = None
+            return solve(problem, method="trajectory-dual", **opts)
+        # a mixture of samples on both sides of a person has its mean (the intent the robot
+        # walks to) between them: solve on each side's samples and keep the better plan
+        tried = [(name, _solve_on_samples(problem, masks, opts)) for name, masks in sides]
+        name, best = _best_result(tried, cfg.tol)
+        self._passing = {
+            "chosen": name,
+            "starts": {n: {"objective": r.objective, "max_violation": r.max_violation,
+                           "status": r.status} for n, r in tried},
+        }
+        return best
 
     def _particles(self, priors: list[Preference]) -> list[ParticlePreference]:
         cfg = self.config
@@ -653,6 +669,45 @@ class ParticleDSC(Strategy):
         if not self.config.warm_start or self._last is None:
             return None
         return self._last.preferences
+
+
+def _solve_on_samples(problem: CouplingProblem, masks: dict, opts: dict) -> SolveResult:
+    """Solve ``problem`` with each agent in ``masks`` restricted to its samples where the
+    mask ``(N,)`` holds (the others weigh 0), by the trajectory-weight dual; the objective
+    is the KL to the full prior (``+ T log(N / N_kept)`` per restricted agent). An agent left
+    with fewer than two samples keeps them all."""
+    init = list(problem.init)
+    kept: dict[int, torch.Tensor] = {}
+    for a, m in masks.items():
+        if int(m.sum()) >= 2:
+            idx = torch.nonzero(m).squeeze(-1)
+            q = init[a]
+            init[a] = ParticlePreference(q.particles[:, idx], q.log_weights[:, idx], q.bandwidth,
+                                         validate=False, normalize=True)
+            kept[a] = idx
+    sub = problem.with_init(init)
+    warm = opts.get("warm_start")
+    if warm is not None:
+        warm = [w if a not in kept else ParticlePreference(
+            w.particles[:, kept[a]], w.log_weights[:, kept[a]], w.bandwidth, validate=False,
+            normalize=True) for a, w in enumerate(warm)]
+    res = solve(sub, method="trajectory-dual", **{**opts, "warm_start": warm})
+    prefs = list(res.preferences)
+    extra = 0.0
+    for a, idx in kept.items():
+        q = problem.init[a]
+        lw = torch.full_like(q.log_weights, _ZERO_LOG_WEIGHT)
+        lw[:, idx] = prefs[a].log_weights
+        prefs[a] = q.with_weights(lw, normalize=False)
+        extra += problem.T * math.log(q.N / idx.numel())
+    res.preferences = prefs
+    res.objective = res.objective + extra
+    return res
+
+
+#: the log-weight of a sample left out of a side (finite: exp underflows to 0 in float32 and
+#: float64, and differences of log-weights stay finite)
+_ZERO_LOG_WEIGHT = -1e4
 
 
 class IterativeBestResponse(ParticleDSC):

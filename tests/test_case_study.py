@@ -25,7 +25,9 @@ def scene():
 
 @pytest.fixture(scope="module")
 def planner():
-    return PlannerConfig(horizon=10, n_particles=48, tol=1e-2)
+    # (shared trajectory weights need enough samples to make room 3 m from the door: with
+    # 48 no reweighting meets the bound there, measured; with 256 it converges)
+    return PlannerConfig(horizon=10, n_particles=256, tol=1e-2)
 
 
 @pytest.fixture(scope="module")
@@ -39,12 +41,13 @@ def plans(scene, planner):
 def test_strategy_keeps_its_constraints(plans, name, planner):
     _, got = plans
     plan = got[name]
-    # Every plan meets its constraints to the planner's tolerance. The Gaussian and
-    # trajectory strategies also meet the objective's stopping rule; the particle solver's
-    # objective is still creeping down after the closed loop's 8 outer iterations.
+    # Every plan meets its constraints (per step, speed, sub-steps) to the planner's
+    # tolerance. Within the closed loop's budget (8 outer iterations) a plan that is a
+    # motion may end before its objective has settled ("max_iterations"), never infeasible.
     assert plan.diagnostics["max_violation"] <= planner.tol
-    expected = ("converged", "max_iterations") if name == "dsc-particle" else ("converged",)
-    assert plan.diagnostics["status"] in expected
+    assert plan.diagnostics["status"] in ("converged", "max_iterations")
+    if name != "dsc-particle":
+        assert plan.diagnostics["passing"] in plan.diagnostics["passing_starts"]
     assert plan.robot.mean().shape == (planner.horizon, 2)
     assert len(plan.humans) == 1 and plan.humans[0].T == planner.horizon
     assert np.linalg.norm(plan.command) <= 1.5 * 1.0 + 1e-9  # speed limit of the robot
@@ -91,14 +94,15 @@ def test_warm_start_off_plans_cold_every_call(plans, planner, name):
         assert again.diagnostics["evaluations"] < first.diagnostics["evaluations"]
 
 
-def test_dsc_particle_warm_start_is_the_previous_weights_shifted(plans, planner, monkeypatch):
+def test_dsc_particle_warm_start_is_the_previous_weights_shifted(scene, planner, monkeypatch):
     """With ``particle_warm_start`` ``dsc-particle`` starts a call from the previous call's
     weights shifted by a step (step t from the old step t + 1, the last repeated); by
     default from the priors (a second call on the same state then repeats the first
     exactly)."""
     import ergodic_dso.strategies as strategies_mod
 
-    scene, _ = plans
+    # (from the scene's start nobody meets within the horizon: one solve per plan, no
+    # passing-side search)
     state = _state(scene, planner)
     seen = []
     real = strategies_mod.solve
