@@ -4,6 +4,8 @@ The whole public API, re-exported on purpose.
 """
 
 from ergodic_dso.divergences import DIVERGENCES, ergodic_metric, kl, wasserstein2
+from ergodic_dso.motion import Motion, project_trajectories
+from ergodic_dso.passing import passing_starts
 from ergodic_dso.preferences import (
     GaussianMixturePreference,
     GaussianPreference,
@@ -29,6 +31,9 @@ __version__ = "0.1.0"
 
 __all__ = [
     "CouplingProblem",
+    "Motion",
+    "passing_starts",
+    "project_trajectories",
     "ProblemState",
     "SOLVERS",
     "SolveResult",

@@ -19,3 +19,8 @@ def test_readme_example_runs(capsys):
     assert result.max_violation <= 1e-4  # solve()'s default tol
     out = capsys.readouterr().out
     assert "SolveResult(status='converged'" in out
+    # the motion part: a start per passing side, each solved to a feasible motion
+    names = [st.name for st in scope["starts"]]
+    assert names == ["right", "left", "yield"]
+    for plan in scope["plans"]:
+        assert plan.max_violation <= 1e-4, plan
