@@ -318,6 +318,8 @@ class Strategy(ABC):
             warm = nudge_right(warm if warm is not None else problem.init, cfg.keep_right)
         self._passing = None
         result = self.solve(problem, warm)
+        if problem.motion is not None:
+            result = _within_speed(problem, result, cfg.tol)
         self._last = result
         robot = result.preferences[0]
         command = self.command(robot, state)
@@ -464,6 +466,39 @@ def _best_result(tried: list[tuple[str, SolveResult]], tol: float) -> tuple[str,
         if r.objective <= least + TIE_RTOL * (1.0 + abs(least)):
             return n, r
     raise AssertionError("unreachable")
+
+
+def _within_speed(problem: CouplingProblem, result: SolveResult, tol: float) -> SolveResult:
+    """``result`` with every free Gaussian intent that steps faster than its speed limit
+    (``max_step sqrt(1 + tol)``, see :func:`plan_motion`; a plan that ends within the
+    solver's tolerance never does) projected onto it
+    (:func:`~ergodic_dso.motion.project_trajectories`, spreads kept), and its objective and
+    violations evaluated again: the recorded and executed plan is a motion."""
+    mo = problem.motion
+    prefs = list(result.preferences)
+    changed = False
+    for i in problem._speed_agents():
+        p = prefs[i]
+        if not isinstance(p, GaussianPreference):
+            continue
+        limit = float(mo.max_step[i]) * math.sqrt(1 + tol)
+        m = p.mean()
+        prev = torch.cat([mo.start[i].to(m).unsqueeze(0), m[:-1]])
+        if float(torch.linalg.vector_norm(m - prev, dim=-1).max()) <= limit:
+            continue
+        proj = project_trajectories(m.unsqueeze(1), mo.start[i].to(m), limit).squeeze(1)
+        prefs[i] = GaussianPreference(proj, p.covariance(), validate=False, _chol=p.cholesky)
+        changed = True
+    if not changed:
+        return result
+    with torch.no_grad():
+        viol = problem.violation_report(prefs)
+        objective = float(problem.divergence_terms(prefs).sum())
+    result.preferences = prefs
+    result.violations = viol
+    result.max_violation = max((float(v.max()) for v in viol.values() if v.numel()), default=0.0)
+    result.objective = objective
+    return result
 
 
 def plan_motion(state: PlanningState, priors: list[Preference], config: PlannerConfig
