@@ -43,7 +43,7 @@ import torch
 from torch import Tensor
 
 from ergodic_dso.divergences import DIVERGENCES, kl_gaussian
-from ergodic_dso.motion import Motion, interpolate, speed_rows
+from ergodic_dso.motion import Motion, interpolate, pair_log_overlaps2, speed_rows
 from ergodic_dso.preferences import (
     GaussianMixturePreference,
     GaussianPreference,
@@ -302,17 +302,7 @@ def _core2_forward(
     lo = None
     saved_pair = None
     if arr.I is not None:
-        I, J = arr.I, arr.J
-        s0, s1, s2 = c00[I] + c00[J], c01[I] + c01[J], c11[I] + c11[J]
-        if w2 is not None:
-            s0, s2 = s0 + w2, s2 + w2
-        D = M[I] - M[J]
-        dx, dy = D[..., 0], D[..., 1]
-        det = s0 * s2 - s1 * s1
-        idet = 1.0 / det
-        v0, v1 = (s2 * dx - s1 * dy) * idet, (s0 * dy - s1 * dx) * idet
-        lo = -0.5 * (2.0 * _LOG_2PI + ops.log(det) + (dx * v0 + dy * v1))
-        saved_pair = (s0, s1, s2, idet, v0, v1)
+        lo, saved_pair = pair_log_overlaps2(ops, M, l0, l1, l2, arr.I, arr.J, w2)
     shape = (*l0.shape, 2, 2)
     if factors:
         C = ops.stack([c00, c01, c01, c11], -1).reshape(shape)

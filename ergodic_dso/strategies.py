@@ -406,11 +406,7 @@ class Strategy(ABC):
         if not tried:
             tried.append(("prior", solve(problem, **opts)))
         name, best = _best_result(tried, cfg.tol)
-        self._passing = {
-            "chosen": name,
-            "starts": {n: {"objective": r.objective, "max_violation": r.max_violation,
-                           "status": r.status} for n, r in tried},
-        }
+        self._passing = _passing_record(name, tried)
         return best
 
     def _warm_start(self, problem: CouplingProblem) -> list[Preference] | None:
@@ -452,6 +448,16 @@ MOTION_PENALTY = 10.0
 #: plans have equal objectives up to the solver's tolerance, and a tie broken by that would
 #: flip with the CPU, or differ between the robot and a person planning the same encounter
 TIE_RTOL = 0.02
+
+
+def _passing_record(chosen: str, tried: list[tuple[str, SolveResult]]) -> dict:
+    """What the plan's diagnostics say of the passing-side search: the start chosen and what
+    each start reached."""
+    return {
+        "chosen": chosen,
+        "starts": {n: {"objective": r.objective, "max_violation": r.max_violation,
+                       "status": r.status} for n, r in tried},
+    }
 
 
 def _best_result(tried: list[tuple[str, SolveResult]], tol: float) -> tuple[str, SolveResult]:
@@ -650,11 +656,7 @@ class ParticleDSC(Strategy):
         # walks to) between them: solve on each side's samples and keep the better plan
         tried = [(name, _solve_on_samples(problem, masks, opts)) for name, masks in sides]
         name, best = _best_result(tried, cfg.tol)
-        self._passing = {
-            "chosen": name,
-            "starts": {n: {"objective": r.objective, "max_violation": r.max_violation,
-                           "status": r.status} for n, r in tried},
-        }
+        self._passing = _passing_record(name, tried)
         return best
 
     def _particles(self, priors: list[Preference]) -> list[ParticlePreference]:
