@@ -1127,31 +1127,6 @@ class CouplingProblem:
 
         return state, vjp
 
-    def _motion_vjp(self, x: Tensor, state: ProblemState, vjp: VJP) -> tuple[ProblemState, VJP]:
-        """Append the motion constraints (by autograd) to a state and VJP of the per-step
-        constraints."""
-        shapes = self.variable_shapes()
-        sizes = [math.prod(sh) for sh in shapes]
-        with torch.enable_grad():
-            leaf = x.detach().requires_grad_(True)
-            variables = [v.view(sh) for v, sh in zip(leaf.split(sizes), shapes, strict=True)]
-            gm = self.motion_values(self.preferences(variables))
-        C0 = state.constraints.numel()
-        g = torch.cat([state.constraints.detach(), gm.detach()])
-        base = state
-
-        def vjp_all(w_obj: float, w_c: Tensor) -> Tensor:
-            out = vjp(w_obj, w_c[:C0])
-            if gm.numel() and gm.requires_grad:
-                (gr,) = torch.autograd.grad(
-                    gm, leaf, w_c[C0:].to(gm), retain_graph=True, allow_unused=True
-                )
-                if gr is not None:
-                    out = out + gr
-            return out
-
-        return _LazyState(base.objective, g, lambda: base.preferences), vjp_all
-
     def _gauss2_vjp(self, x: Tensor, st: _GaussianStack) -> tuple[ProblemState, VJP]:
         """:meth:`evaluate_vjp` of a 2-D Gaussian problem with the KL: the kernels of
         :class:`_Gauss2Core` and :class:`~ergodic_dso.safety._Genz2` and the exact CDF
