@@ -93,7 +93,8 @@ class PlannerConfig:
     keep_right : float, lateral offset (m) to the right of each agent's motion applied to the
         solver's starting point: head-on agents on one line sit at a saddle of the overlap
         (zero gradient across the line), and this breaks the tie by the keep-right
-        convention; 0 disables it
+        convention; 0 disables it. Only for the per-step problem (``motion=False``): plans
+        that are motions choose their side by the passing-side search instead
     tol, ftol, gtol, max_outer, max_inner : solver settings (``tol``: relative violation)
     time_limit : float, optional, a real-time budget per planning call (s): the solver
         returns its best iterate when it is spent (status ``"time_limit"``, not converged;
@@ -377,7 +378,7 @@ class Strategy(ABC):
     def _solve_motion(self, problem: CouplingProblem, warm: list[Preference] | None
                       ) -> SolveResult:
         """A plan that is a motion: from the previous plan shifted by a step (with its
-        multipliers and curvature) and, where pairs meet, from a start in each passing
+        multipliers) and, where pairs meet, from a start in each passing
         basin (:func:`~ergodic_dso.passing.passing_starts`); the feasible result of least
         objective is kept (else the least violating one). Records the choice in
         ``self._passing``."""
