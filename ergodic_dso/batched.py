@@ -241,6 +241,11 @@ def _check_batch(problems: Sequence[CouplingProblem]) -> None:
                 f"problems[{k}] uses the aggregated constraint, which sums over all pairs and "
                 "is not separable by scene: solve it on its own"
             )
+        if p.motion is not None:
+            raise ValueError(
+                f"problems[{k}] has motion constraints, which this batch does not merge: "
+                "solve it on its own"
+            )
     p0 = problems[0]
     for k, p in enumerate(problems[1:], start=1):
         for name, a, b in (

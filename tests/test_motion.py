@@ -252,3 +252,11 @@ def test_bad_motion_is_refused():
     with pytest.raises(TypeError, match="motion must be a Motion"):
         eds.CouplingProblem([p, p], motion=(1, 2), **problem_args)
     assert [f.name for f in fields(Motion)] == ["start", "max_step", "substeps"]
+
+
+def test_batch_refuses_motion_problems():
+    from ergodic_dso.batched import solve_batch
+
+    problem = _problem(["mean+cov", "mean"])
+    with pytest.raises(ValueError, match="motion constraints"):
+        solve_batch([problem, problem])
