@@ -42,6 +42,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ergodic_dso import motion as mk
 from ergodic_dso.divergences import DIVERGENCES, kl_gaussian
 from ergodic_dso.motion import Motion, interpolate, pair_log_overlaps2, speed_rows
 from ergodic_dso.preferences import (
@@ -1300,8 +1301,6 @@ class CouplingProblem:
         """The motion constraints of a 2-D all-Gaussian problem (:meth:`motion_values`,
         written out on the stacked arrays) and their VJP ``w (R T,) -> (g_M, g_l0, g_l1,
         g_l2)``."""
-        from ergodic_dso import motion as mk
-
         c = self._motion2_consts(numpy, st)
         A, T, k, P = self.A, self.T, self.motion.substeps, len(self.pairs)
         values, saved = [], {}

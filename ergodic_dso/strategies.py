@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from ergodic_dso.motion import Motion, project_trajectories
+from ergodic_dso.motion import Motion, max_planned_speed, project_trajectories
 from ergodic_dso.passing import particle_sides, passing_starts
 from ergodic_dso.preferences import (
     GaussianMixturePreference,
@@ -469,10 +469,8 @@ def _best_result(tried: list[tuple[str, SolveResult]], tol: float) -> tuple[str,
     if not feasible:
         return min(tried, key=lambda item: item[1].max_violation)
     least = min(r.objective for _, r in feasible)
-    for n, r in feasible:
-        if r.objective <= least + TIE_RTOL * (1.0 + abs(least)):
-            return n, r
-    raise AssertionError("unreachable")
+    # the first start within the tie margin of the least (the least itself qualifies)
+    return next((n, r) for n, r in feasible if r.objective <= least + TIE_RTOL * (1.0 + abs(least)))
 
 
 def _within_speed(problem: CouplingProblem, result: SolveResult, tol: float) -> SolveResult:
@@ -490,8 +488,7 @@ def _within_speed(problem: CouplingProblem, result: SolveResult, tol: float) -> 
             continue
         limit = float(mo.max_step[i]) * math.sqrt(1 + tol)
         m = p.mean()
-        prev = torch.cat([mo.start[i].to(m).unsqueeze(0), m[:-1]])
-        if float(torch.linalg.vector_norm(m - prev, dim=-1).max()) <= limit:
+        if max_planned_speed(m, mo.start[i], 1.0) <= limit:  # (the longest step, dt = 1)
             continue
         proj = project_trajectories(m.unsqueeze(1), mo.start[i].to(m), limit).squeeze(1)
         prefs[i] = GaussianPreference(proj, p.covariance(), validate=False, _chol=p.cholesky)

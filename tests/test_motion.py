@@ -164,7 +164,6 @@ def test_project_trajectories_is_feasible_and_keeps_feasible_paths():
 
 def _head_on(motion: bool, lateral: float = 0.0, T: int = 20):
     """Two agents head-on on ``y = 0`` (the case study's speeds and sizes)."""
-    cfg = eds.PlannerConfig(horizon=T) if hasattr(eds, "PlannerConfig") else None
     from ergodic_dso.strategies import PlannerConfig, straight_line_prior
 
     cfg = PlannerConfig(horizon=T)
