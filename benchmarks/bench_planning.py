@@ -69,7 +69,7 @@ def closed_loop(kind: str) -> dict:
     and ``dsc-particle-al`` (the augmented Lagrangian on the particle problem, for
     reference) the PlannerConfig settings plus the initial penalty (``Strategy.penalty``;
     10 for particles, what the particle strategy used with the AL)."""
-    from ergodic_dso.strategies import STRATEGIES, PlannerConfig
+    from ergodic_dso.navigation.strategies import STRATEGIES, PlannerConfig
 
     cfg = PlannerConfig()
     if kind == "dsc-particle":
@@ -711,7 +711,7 @@ def _shift_multipliers(lam, T: int):
 def bench_batched(args, device, dtype) -> dict:
     """S independent scenes: S one-by-one solves against one solve_batch call."""
     import ergodic_dso as eds
-    from ergodic_dso.batched import solve_batch
+    from ergodic_dso.solvers.batched import solve_batch
 
     S = args.batched_scenes
     h = args.width / math.sqrt(2.0)
@@ -807,8 +807,8 @@ def bench_case_study(args) -> dict:
     (``Plan.diagnostics["seconds"]``: priors, problem construction and solve), so the
     target "replanning at 10 Hz" reads as every call under 100 ms."""
     torch = _torch()
-    from ergodic_dso.scenes import bottleneck
-    from ergodic_dso.simulation import SimulationConfig, simulate
+    from ergodic_dso.navigation.scenes import bottleneck
+    from ergodic_dso.navigation.simulation import SimulationConfig, simulate
 
     torch.set_num_threads(args.threads)
     scene = bottleneck()

@@ -3,10 +3,7 @@
 The whole public API, re-exported on purpose.
 """
 
-from ergodic_dso.divergences import DIVERGENCES, ergodic_metric, kl, wasserstein2
-from ergodic_dso.motion import Motion, project_trajectories
-from ergodic_dso.passing import passing_starts
-from ergodic_dso.preferences import (
+from ergodic_dso.distributions.preferences import (
     GaussianMixturePreference,
     GaussianPreference,
     ParticlePreference,
@@ -15,8 +12,8 @@ from ergodic_dso.preferences import (
     gaussian_process_noise,
     straight_line_intent,
 )
-from ergodic_dso.problem import CouplingProblem, ProblemState
-from ergodic_dso.safety import (
+from ergodic_dso.measures.divergences import DIVERGENCES, ergodic_metric, kl, wasserstein2
+from ergodic_dso.measures.safety import (
     Walls,
     ball_volume,
     log_overlap,
@@ -25,9 +22,48 @@ from ergodic_dso.safety import (
     probability_to_overlap,
     wall_mass,
 )
-from ergodic_dso.solver import SOLVERS, SolveResult, shift_multipliers, shift_preference, solve
+from ergodic_dso.navigation.passing import passing_starts
+from ergodic_dso.problem.coupling import CouplingProblem, ProblemState
+from ergodic_dso.problem.motion import Motion, project_trajectories
+from ergodic_dso.solvers.al import SOLVERS, SolveResult, shift_multipliers, shift_preference, solve
 
 __version__ = "0.1.0"
+
+# The modules of the flat layout, reachable as attributes for one release (with a warning).
+_MOVED = (
+    "batched",
+    "case_study",
+    "cli",
+    "crowd_eval",
+    "divergences",
+    "dual",
+    "experiments",
+    "humans",
+    "metrics",
+    "motion",
+    "passing",
+    "pedestrians",
+    "plotting",
+    "preferences",
+    "records",
+    "safety",
+    "scenes",
+    "simulation",
+    "solver",
+    "strategies",
+    "sweep",
+    "trajectory_dual",
+    "trajectory_solver",
+)
+
+
+def __getattr__(name: str):
+    if name in _MOVED:
+        import importlib
+
+        return importlib.import_module(f"ergodic_dso.{name}")
+    raise AttributeError(f"module 'ergodic_dso' has no attribute {name!r}")
+
 
 __all__ = [
     "CouplingProblem",

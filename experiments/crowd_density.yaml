@@ -4,7 +4,7 @@
 # itself with its 3 nearest people at each step (max_humans); the others are predicted by
 # their open-space prior. Cooperative people would make this far too slow.
 #
-#   python -m ergodic_dso.sweep experiments/crowd_density.yaml --out results/experiments/crowd_density
+#   ergodic-dso sweep experiments/crowd_density.yaml --out results/experiments/crowd_density
 name: crowd_density
 description: open room crowd density x strategies (ORCA crowd, 3 nearest people coupled)
 run: ergodic_dso.experiments:run_episode

@@ -7,7 +7,7 @@
 # true_std != 0.3 is a pacing mismatch. Deterministic (one seed): no part of these runs is
 # random.
 #
-#   python -m ergodic_dso.sweep experiments/door_width.yaml --out results/experiments/door_width
+#   ergodic-dso sweep experiments/door_width.yaml --out results/experiments/door_width
 name: door_width
 description: bottleneck door width x cooperative human's true flexibility x strategies
 run: ergodic_dso.experiments:run_episode

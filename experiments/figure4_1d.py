@@ -35,7 +35,7 @@ from matplotlib.figure import Figure
 
 import ergodic_dso as eds
 
-# Colours of the library's figures (ergodic_dso.plotting).
+# Colours of the library's figures (ergodic_dso.studies.plotting).
 ROBOT_COLOR = "#1f5fa8"
 HUMAN_COLOR = "#e8780c"
 

@@ -8,7 +8,7 @@
 # moment-matched Gaussian (mean between the doors, a wide lateral spread). The person is an
 # ORCA agent (cheap and reactive); seeds jitter its start (start_noise) and the particles.
 #
-#   python -m ergodic_dso.sweep experiments/multimodal.yaml --out results/experiments/multimodal
+#   ergodic-dso sweep experiments/multimodal.yaml --out results/experiments/multimodal
 name: multimodal
 description: two-door room, mixture prior weights x strategies (ORCA human through the robot's door)
 run: ergodic_dso.experiments:run_episode

@@ -36,8 +36,8 @@ import torch
 from IPython.display import display
 
 import ergodic_dso as eds
-from ergodic_dso.plotting import figure_preferences
-from ergodic_dso.scenes import make_scene
+from ergodic_dso.navigation.scenes import make_scene
+from ergodic_dso.studies.plotting import figure_preferences
 
 SMALL = os.environ.get("ERGODIC_DSO_SMALL", "1") == "1"
 N_PARTICLES = 128 if SMALL else 1024  # particles per preference

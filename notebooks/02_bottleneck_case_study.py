@@ -37,15 +37,15 @@ import time
 import numpy as np
 from IPython.display import display
 
-from ergodic_dso.experiments import episode_record, initial_planning_state, simulate_episode
-from ergodic_dso.plotting import (
+from ergodic_dso.navigation.scenes import make_scene
+from ergodic_dso.navigation.strategies import PlannerConfig, make_strategy
+from ergodic_dso.studies.episodes import episode_record, initial_planning_state, simulate_episode
+from ergodic_dso.studies.plotting import (
     figure_evolution,
     figure_flexibility,
     figure_metrics,
     figure_strategies,
 )
-from ergodic_dso.scenes import make_scene
-from ergodic_dso.strategies import PlannerConfig, make_strategy
 
 SMALL = os.environ.get("ERGODIC_DSO_SMALL", "1") == "1"
 HORIZON = 15 if SMALL else 25  # planning horizon of the single calls (steps of 0.2 s)

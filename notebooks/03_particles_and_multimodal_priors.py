@@ -32,10 +32,10 @@ import torch
 from IPython.display import display
 
 import ergodic_dso as eds
-from ergodic_dso.experiments import ExperimentStrategy, initial_planning_state, via_point_prior
-from ergodic_dso.plotting import HUMAN_COLOR, ROBOT_COLOR, draw_preference, draw_scene
-from ergodic_dso.scenes import make_scene
-from ergodic_dso.strategies import PlannerConfig, make_strategy
+from ergodic_dso.navigation.scenes import make_scene
+from ergodic_dso.navigation.strategies import PlannerConfig, make_strategy
+from ergodic_dso.studies.episodes import ExperimentStrategy, initial_planning_state, via_point_prior
+from ergodic_dso.studies.plotting import HUMAN_COLOR, ROBOT_COLOR, draw_preference, draw_scene
 
 SMALL = os.environ.get("ERGODIC_DSO_SMALL", "1") == "1"
 HORIZON = 12 if SMALL else 20
@@ -49,7 +49,7 @@ N_PARTICLES = 64 if SMALL else 256
 # wall, so that both reach the wall within the planning horizon. Mode $k$ of the
 # person's prior follows the two-segment path start $\to$ door $k$ $\to$ goal at its
 # preferred speed, with the open-space spread
-# (`ergodic_dso.experiments.via_point_prior`); the weights say how likely each door is.
+# (`ergodic_dso.studies.episodes.via_point_prior`); the weights say how likely each door is.
 
 # %%
 scene = make_scene(

@@ -30,7 +30,7 @@ from pathlib import Path
 
 from IPython.display import display
 
-from ergodic_dso.sweep import (
+from ergodic_dso.studies.sweep import (
     aggregate,
     expand_config,
     format_table,
@@ -46,13 +46,13 @@ tmp = Path(tempfile.mkdtemp(prefix="ergodic_dso_sweep_"))
 # %% [markdown]
 # ## A toy sweep
 #
-# ``ergodic_dso.sweep:_toy_run`` stands in for an experiment: ``y = scale * x^2`` plus
+# ``ergodic_dso.studies.sweep:_toy_run`` stands in for an experiment: ``y = scale * x^2`` plus
 # seeded noise. The config is a plain dict here; in a YAML file it has the same keys.
 
 # %%
 toy = {
     "name": "toy",
-    "run": "ergodic_dso.sweep:_toy_run",
+    "run": "ergodic_dso.studies.sweep:_toy_run",
     "grid": {"x": [0.0, 0.5, 1.0, 1.5, 2.0], "scale": [1.0, 2.0]},
     "seeds": [0, 1, 2],
 }
@@ -88,14 +88,14 @@ display(plot_sweep(records, x="x", y="y", hue="scale"))
 # %% [markdown]
 # ## A two-run real sweep
 #
-# The experiments' run function, ``ergodic_dso.experiments:run_episode``: two strategies
+# The experiments' run function, ``ergodic_dso.studies.episodes:run_episode``: two strategies
 # in the bottleneck against an ORCA person (cheap), over a very short episode. Dotted keys
 # (``scene_kwargs.door_width``) address nested params, in the grid as in ``base``.
 
 # %%
 real = {
     "name": "tiny_bottleneck",
-    "run": "ergodic_dso.experiments:run_episode",
+    "run": "ergodic_dso.studies.episodes:run_episode",
     "base": {
         "scene": "bottleneck",
         "human": "orca",
@@ -128,7 +128,7 @@ display(plot_sweep(res.records, x="strategy", y="min_separation", hue=None))
 # %% [markdown]
 # ## The experiments' results, if they are here
 #
-# ``python -m ergodic_dso.sweep experiments/NAME.yaml --out results/experiments/NAME``
+# ``python -m ergodic_dso.studies.sweep experiments/NAME.yaml --out results/experiments/NAME``
 # writes the records this cell reads (they are not part of the repository).
 
 # %%

@@ -1,0 +1,185 @@
+"""Divergences of a preference to its prior, per time step, ``(T,)``.
+
+* :func:`kl`: Kullback-Leibler ``KL(P || Q) = E_P[log p - log q]``; closed form for two
+  Gaussians, a sample estimate otherwise.
+* :func:`ergodic_metric`: the kernel ergodic metric, the squared L2 distance of the densities
+  ``<p, p> - 2 <p, q> + <q, q>``, closed form for every representation.
+* :func:`wasserstein2`: the squared 2-Wasserstein distance ``W_2^2``; Bures closed form for
+  Gaussians, exact optimal transport (POT) between point sets otherwise.
+
+``DIVERGENCES`` maps the names used by :class:`~ergodic_dso.CouplingProblem` to them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Literal
+
+import torch
+from torch import Tensor
+
+from ergodic_dso._validation import check_same_space
+from ergodic_dso.distributions.preferences import GaussianPreference, ParticlePreference, Preference
+from ergodic_dso.measures.safety import overlap
+
+__all__ = ["DIVERGENCES", "ergodic_metric", "kl", "kl_gaussian", "wasserstein2"]
+
+_SEED = 0
+
+
+def kl_gaussian(p: GaussianPreference, q: GaussianPreference) -> Tensor:
+    """Closed-form ``KL(N(m_p, S_p) || N(m_q, S_q))`` per step, ``(T,)``.
+
+    .. math:: \\tfrac12 [\\mathrm{tr}(S_q^{-1} S_p) + (m_q - m_p)^\\top S_q^{-1} (m_q - m_p)
+              - d + \\log|S_q| - \\log|S_p|]
+    """
+    Lq, Lp = q.cholesky, p.cholesky
+    d = p.d
+    A = torch.linalg.solve_triangular(Lq, Lp, upper=False)  # Lq^{-1} Lp
+    trace = (A * A).sum((-2, -1))
+    diff = (q.mean() - p.mean()).unsqueeze(-1)
+    z = torch.linalg.solve_triangular(Lq, diff, upper=False).squeeze(-1)
+    maha = (z * z).sum(-1)
+    logdet_q = 2 * torch.log(torch.diagonal(Lq, dim1=-2, dim2=-1)).sum(-1)
+    logdet_p = 2 * torch.log(torch.diagonal(Lp, dim1=-2, dim2=-1)).sum(-1)
+    return 0.5 * (trace + maha - d + logdet_q - logdet_p)
+
+
+def _same_support(p: ParticlePreference, q: ParticlePreference) -> bool:
+    return p.particles is q.particles or (
+        p.particles.shape == q.particles.shape and bool(torch.equal(p.particles, q.particles))
+    )
+
+
+def kl(
+    p: Preference,
+    q: Preference,
+    method: Literal["auto", "closed", "weights", "plugin", "sample"] = "auto",
+    n_samples: int = 512,
+) -> Tensor:
+    """Kullback-Leibler divergence ``KL(P^t || Q^t)`` per step, ``(T,)``.
+
+    Methods (``"auto"`` picks the first that applies):
+
+    * ``"closed"``: two Gaussians, :func:`kl_gaussian`;
+    * ``"weights"``: two particle sets on the *same* particles (``P`` reweights ``Q``'s
+      samples, the importance-weight form): ``sum_n w_n (log w_n - log v_n)``;
+    * ``"plugin"``: ``P`` is a particle set that has moved: the KDE plug-in estimate
+      ``sum_n w_n (log p(x_n) - log q(x_n))`` with ``p`` the kernel density surrogate;
+    * ``"sample"``: ``P`` Gaussian or mixture, ``Q`` anything: Monte Carlo with
+      ``n_samples`` reparameterised draws of a fixed seed,
+      ``mean_s (log p(x_s) - log q(x_s))`` (deterministic and differentiable).
+
+    Raises
+    ------
+    ValueError
+        If the spaces differ or the requested method does not apply.
+    """
+    check_same_space("p", p, "q", q)
+    gauss = isinstance(p, GaussianPreference) and isinstance(q, GaussianPreference)
+    parts = isinstance(p, ParticlePreference)
+    if method == "auto":
+        if gauss:
+            method = "closed"
+        elif parts and isinstance(q, ParticlePreference) and _same_support(p, q):
+            method = "weights"
+        elif parts:
+            method = "plugin"
+        else:
+            method = "sample"
+    if method == "closed":
+        if not gauss:
+            raise ValueError("kl method 'closed' needs two GaussianPreference arguments")
+        return kl_gaussian(p, q)  # type: ignore[arg-type]
+    if method == "weights":
+        if not (parts and isinstance(q, ParticlePreference) and _same_support(p, q)):
+            raise ValueError(
+                "kl method 'weights' needs two ParticlePreference on the same particles"
+            )
+        lw, lv = p.log_weights, q.log_weights
+        w = lw.exp()
+        # Mask the log-ratio, not the product: 0 * (-inf) in the unused branch of a where
+        # would still send NaN into the gradient.
+        ratio = torch.where(w > 0, lw - lv, torch.zeros_like(w))
+        return (w * ratio).sum(-1)
+    if method == "plugin":
+        if not parts:
+            raise ValueError("kl method 'plugin' needs p to be a ParticlePreference")
+        x = p.particles
+        return (p.weights * (p.log_prob(x) - q.log_prob(x))).sum(-1)
+    if method == "sample":
+        if parts:
+            raise ValueError("kl method 'sample' needs p to be Gaussian or a mixture; use 'plugin'")
+        g = torch.Generator().manual_seed(_SEED)
+        x = p.sample(n_samples, generator=g)
+        return (p.log_prob(x) - q.log_prob(x)).mean(-1)
+    raise ValueError(
+        f"method must be one of 'auto', 'closed', 'weights', 'plugin', 'sample'; got {method!r}"
+    )
+
+
+def ergodic_metric(p: Preference, q: Preference) -> Tensor:
+    """Kernel ergodic metric: squared L2 distance of the densities per step, ``(T,)``.
+
+    .. math:: \\| p - q \\|^2 = \\langle p, p \\rangle - 2 \\langle p, q \\rangle
+              + \\langle q, q \\rangle
+
+    Closed form through :func:`~ergodic_dso.overlap` for every pair of representations.
+    """
+    check_same_space("p", p, "q", q)
+    return overlap(p, p) - 2.0 * overlap(p, q) + overlap(q, q)
+
+
+def _points(p: Preference, n_samples: int) -> tuple[Tensor, Tensor]:
+    if isinstance(p, ParticlePreference):
+        return p.particles, p.weights
+    g = torch.Generator().manual_seed(_SEED)
+    x = p.sample(n_samples, generator=g)
+    return x, torch.full(x.shape[:-1], 1.0 / n_samples, dtype=x.dtype, device=x.device)
+
+
+def _bures_trace(Sp: Tensor, Lq: Tensor) -> Tensor:
+    # tr (Sq^{1/2} Sp Sq^{1/2})^{1/2} = sum sqrt(eig(Lq^T Sp Lq)), a similar matrix; only the
+    # eigenvalues are differentiated, which stays finite for repeated eigenvalues.
+    M = Lq.transpose(-1, -2) @ Sp @ Lq
+    M = 0.5 * (M + M.transpose(-1, -2))
+    return torch.linalg.eigvalsh(M).clamp_min(0.0).sqrt().sum(-1)
+
+
+def wasserstein2(p: Preference, q: Preference, n_samples: int = 256) -> Tensor:
+    """Squared 2-Wasserstein distance ``W_2^2(P^t, Q^t)`` per step, ``(T,)``.
+
+    * Two Gaussians (Bures):
+      ``|m_p - m_q|^2 + tr S_p + tr S_q - 2 tr (S_q^{1/2} S_p S_q^{1/2})^{1/2}``.
+    * Otherwise exact optimal transport (``ot.emd2``) between the weighted point sets, with
+      squared Euclidean cost; Gaussians and mixtures enter as ``n_samples`` fixed-seed
+      draws. For particles this is the distance between the point sets, an upper bound on
+      that between their kernel surrogates when both use the same bandwidth.
+      Differentiable in the weights and positions.
+    """
+    check_same_space("p", p, "q", q)
+    if isinstance(p, GaussianPreference) and isinstance(q, GaussianPreference):
+        mean_term = ((p.mean() - q.mean()) ** 2).sum(-1)
+        tr = torch.diagonal(p.covariance() + q.covariance(), dim1=-2, dim2=-1).sum(-1)
+        return (mean_term + tr - 2.0 * _bures_trace(p.covariance(), q.cholesky)).clamp_min(0.0)
+    import ot  # POT, imported lazily: it is slow to import
+
+    xp, wp = _points(p, n_samples)
+    xq, wq = _points(q, n_samples)
+    out = []
+    for t in range(p.T):
+        M = torch.cdist(xp[t], xq[t]) ** 2
+        a = wp[t] / wp[t].sum()
+        b = wq[t] / wq[t].sum()
+        # POT's default cap of 1e5 network-simplex iterations stops short of the optimum (with
+        # only a warning) from a few thousand points on; the cap only bounds the work.
+        n_iter = max(100_000, 10 * M.shape[0] * M.shape[1])
+        out.append(ot.emd2(a, b, M, numItermax=n_iter))
+    return torch.stack(out)
+
+
+DIVERGENCES: dict[str, Callable[[Preference, Preference], Tensor]] = {
+    "kl": kl,
+    "ergodic": ergodic_metric,
+    "wasserstein": wasserstein2,
+}

@@ -1,0 +1,1 @@
+"""Robot navigation among people: scenes, person models, strategies, the closed loop."""

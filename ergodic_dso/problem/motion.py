@@ -1,0 +1,298 @@
+"""Plans that are motions: the temporal coupling of a :class:`~ergodic_dso.CouplingProblem`.
+
+The per-step problem has no term linking step ``t`` to step ``t + 1``; :class:`Motion` adds
+three families of constraints (``g <= 0`` when met, rows of ``T``):
+
+* **speed of the intent**, for every free agent ``i`` and step ``t = 0..T-1``:
+
+  .. math:: g = \\frac{|\\mu_i^t - \\mu_i^{t-1}|^2}{\\ell_i^2} - 1 \\le 0,
+            \\qquad \\mu_i^{-1} = x_i^{now}, \\quad \\ell_i = v_i\\, dt
+
+  (a second-order cone in the means; for particles ``mu`` is the weighted mean
+  ``sum_n w_n x_n``);
+* **safety between the steps**: the pair overlaps ``log <P_i, P_j> - log b_ij`` and the wall
+  masses ``P_i(W) / p_wall - 1`` also at ``k = substeps`` interpolated instants
+  ``s = 1/(k+1) .. k/(k+1)`` of every interval ``(t - 1, t)``, the first from the agents'
+  current positions (see :func:`interpolate`).
+
+Why the sub-steps suffice: with the speed bound two agents move at most ``(v_i + v_j) dt``
+relative to each other per step, so between two checked instants their relative intent moves
+at most ``(v_i + v_j) dt / (k + 1)``. With ``k = 1`` in the bottleneck case study that is
+``(1.5 + 1.8) 0.2 / 2 = 0.33 m``, below the contact distance of ``0.6 m``: the two intents
+cannot pass through each other between checks without a checked instant at which they
+are closer than half the contact distance, where the overlap bound fails. The same holds
+for a wall thicker than ``v_i dt / (k + 1)`` plus the inflation radius.
+
+The interpolation is that of sample paths: a Gaussian ``x = mu + L z`` with ``z`` held fixed
+moves on a straight line, so the interpolated preference is ``N((1-s) mu^{t-1} + s mu^t,
+L_s L_s^T)`` with ``L_s = (1-s) L^{t-1} + s L^t``; particles move on straight lines between
+their positions (kernel widths interpolated the same way), keeping the weights of step
+``t``. The current position is a point (``L = 0``, width 0).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from ergodic_dso.distributions.preferences import GaussianPreference, ParticlePreference, Preference
+
+__all__ = ["Motion", "interpolate", "max_planned_speed", "project_trajectories"]
+
+
+@dataclass(frozen=True)
+class Motion:
+    """The temporal coupling of a plan.
+
+    Attributes
+    ----------
+    start : Tensor (A, d)
+        Every agent's current position (the intent's step ``-1``).
+    max_step : Tensor (A,)
+        The longest step of each agent's intent, ``v_i dt`` (m); ``inf`` leaves an agent's
+        speed unbounded (its sub-step safety is still checked).
+    substeps : int
+        Interpolated instants checked between consecutive steps (0: steps only).
+    """
+
+    start: Tensor
+    max_step: Tensor
+    substeps: int = 1
+
+    @classmethod
+    def from_speeds(
+        cls,
+        start: Tensor | Sequence,
+        speed_limit: float | Sequence[float],
+        dt: float,
+        substeps: int = 1,
+    ) -> Motion:
+        """``Motion(start, speed_limit * dt, substeps)``.
+
+        Parameters
+        ----------
+        start : (A, d) current positions
+        speed_limit : float or (A,), the agents' speed limits (m/s)
+        dt : float, step length (s)
+        """
+        if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):
+            raise ValueError(f"dt must be a positive finite number, got {dt!r}")
+        start = torch.as_tensor(start, dtype=torch.float64)
+        if start.dim() != 2:
+            raise ValueError(f"start must be (A, d), got shape {tuple(start.shape)}")
+        v = torch.as_tensor(speed_limit, dtype=torch.float64)
+        if v.dim() == 0:
+            v = v.expand(start.shape[0])
+        return cls(start, v * dt, substeps)
+
+    def checked(self, A: int, d: int, dtype: torch.dtype, device: torch.device) -> Motion:
+        """This motion validated for ``A`` agents in ``d`` dimensions, on ``dtype``/``device``."""
+        start = torch.as_tensor(self.start)
+        if start.shape != (A, d):
+            raise ValueError(
+                f"motion.start must be (A, d) = {(A, d)}, got {tuple(start.shape)}"
+            )
+        if not bool(torch.isfinite(start).all()):
+            raise ValueError("motion.start must be finite")
+        step = torch.as_tensor(self.max_step, dtype=torch.float64)
+        if step.dim() == 0:
+            step = step.expand(A)
+        if step.shape != (A,) or bool(torch.isnan(step).any()) or bool((step <= 0).any()):
+            raise ValueError(
+                f"motion.max_step must be positive (inf: unbounded), one per agent ({A}), "
+                f"got {step.tolist()}"
+            )
+        k = self.substeps
+        if isinstance(k, bool) or not isinstance(k, int) or k < 0:
+            raise ValueError(f"motion.substeps must be a non-negative int, got {k!r}")
+        return Motion(start.to(dtype=dtype, device=device), step.to(dtype=dtype, device=device), k)
+
+
+def _fractions(k: int, dtype: torch.dtype, device: torch.device) -> Tensor:
+    return torch.arange(1, k + 1, dtype=dtype, device=device) / (k + 1)
+
+
+def interpolate(p: Preference, start: Tensor, k: int) -> Preference:
+    """The preference at ``k`` interpolated instants of every interval, ``T' = k T`` steps.
+
+    Step ``j T + t`` of the result lies at fraction ``s_j = (j + 1) / (k + 1)`` of the way
+    from step ``t - 1`` to step ``t`` of ``p`` (step ``-1`` is the point ``start``), so that
+    its values reshape to ``(k, T)`` rows like the per-step constraints.
+
+    Parameters
+    ----------
+    p : GaussianPreference or ParticlePreference with ``T`` steps in ``d`` dimensions
+    start : Tensor (d,), the agent's current position
+    k : int >= 1
+
+    Returns
+    -------
+    Preference of the same kind with ``k T`` steps: Gaussian ``N(mu_s, L_s L_s^T)``,
+    ``mu_s = (1 - s) mu^{t-1} + s mu^t``, ``L_s = (1 - s) L^{t-1} + s L^t``; particles at
+    ``(1 - s) x^{t-1} + s x^t`` with width ``(1 - s) h^{t-1} + s h^t`` and step ``t``'s
+    weights.
+    """
+    s = _fractions(k, p.dtype, p.device)
+    start = start.to(dtype=p.dtype, device=p.device)
+    if isinstance(p, GaussianPreference):
+        mu = p.mean()
+        L = p.cholesky
+        mu_prev = torch.cat([start.unsqueeze(0), mu[:-1]])
+        L_prev = torch.cat([torch.zeros_like(L[:1]), L[:-1]])
+        a = s[:, None, None]
+        mean = ((1 - a) * mu_prev + a * mu).reshape(-1, p.d)
+        chol = ((1 - a[..., None]) * L_prev + a[..., None] * L).reshape(-1, p.d, p.d)
+        return GaussianPreference.from_cholesky(mean, chol)
+    if isinstance(p, ParticlePreference):
+        x, h, lw = p.particles, p.bandwidth, p.log_weights
+        x_prev = torch.cat([start.expand(1, x.shape[1], -1), x[:-1]])
+        h_prev = torch.cat([torch.zeros_like(h[:1]), h[:-1]])
+        a = s[:, None, None, None]
+        xs = ((1 - a) * x_prev + a * x).reshape(-1, x.shape[1], x.shape[2])
+        hs = ((1 - s[:, None]) * h_prev + s[:, None] * h).reshape(-1)
+        lws = lw.expand(k, -1, -1).reshape(-1, lw.shape[-1])
+        return ParticlePreference(xs, lws, hs, validate=False)
+    raise ValueError(f"cannot interpolate a {type(p).__name__} (Gaussian or particles only)")
+
+
+def speed_rows(means: Tensor, start: Tensor, max_step: Tensor) -> Tensor:
+    """``|mu^t - mu^{t-1}|^2 / l^2 - 1`` for intents ``means (F, T, d)``, ``start (F, d)``,
+    ``max_step (F,)``; returns ``(F, T)``."""
+    prev = torch.cat([start.unsqueeze(1), means[:, :-1]], 1)
+    step = means - prev
+    return (step * step).sum(-1) / (max_step * max_step)[:, None] - 1.0
+
+
+def project_trajectories(paths: Tensor, start: Tensor, max_step: float) -> Tensor:
+    """Trajectories made speed-feasible: ``y^t = y^{t-1} + clip(x^t - y^{t-1}, max_step)``.
+
+    Every step of the result is at most ``max_step`` long, the first from ``start``; a path
+    that is already feasible is returned unchanged. With one weight per trajectory the
+    weighted mean of feasible trajectories is feasible (the set ``{|y^t - y^{t-1}| <= l}`` is
+    convex), whatever the weights.
+
+    Parameters
+    ----------
+    paths : Tensor (T, N, d), trajectory samples (step-major, as ``ParticlePreference``)
+    start : Tensor (d,)
+    max_step : float > 0
+    """
+    if not max_step > 0:
+        raise ValueError(f"max_step must be positive, got {max_step}")
+    out = torch.empty_like(paths)
+    prev = start.to(paths).expand(paths.shape[1], -1)
+    for t in range(paths.shape[0]):
+        step = paths[t] - prev
+        n = torch.linalg.vector_norm(step, dim=-1, keepdim=True)
+        scale = torch.clamp(max_step / n.clamp_min(1e-300), max=1.0)
+        prev = prev + step * scale
+        out[t] = prev
+    return out
+
+
+def max_planned_speed(means: Tensor, start: Tensor, dt: float) -> float:
+    """The largest speed (m/s) of an intent ``means (T, d)`` from ``start (d,)``."""
+    prev = torch.cat([start.reshape(1, -1).to(means), means[:-1]])
+    return float(torch.linalg.vector_norm(means - prev, dim=-1).max()) / dt
+
+
+# ---------------------------------------------------------------- 2-D written-out kernels
+# The motion constraints of an all-Gaussian 2-D problem on the entries of the stacked means
+# ``M (A, T, 2)`` and Cholesky factors ``L = [[l0, 0], [l1, l2]] (A, T)``, in an array
+# namespace ``ops`` (NumPy or torch, see ergodic_dso.measures.safety), with their vector-Jacobian
+# products: the fast path of CouplingProblem.evaluate_vjp, tested against autograd.
+
+
+def _shift_in(ops, x, first):
+    """``x`` one step later along axis 1, ``first`` in front: ``out[:, 0] = first``."""
+    out = ops.zeros(x.shape, x)
+    out[:, 1:] = x[:, :-1]
+    if first is not None:
+        out[:, 0] = first
+    return out
+
+
+def interpolate2(ops, M, l0, l1, l2, start, s):
+    """Interpolated means ``(A, k T, 2)`` and factor entries ``(A, k T)`` at the fractions
+    ``s (k,)`` (index ``j T + t`` between steps ``t - 1`` and ``t``, step ``-1`` the point
+    ``start (A, 2)``)."""
+    A, T = l0.shape
+    k = s.shape[0]
+    a = s.reshape((1, k, 1))
+    Mp = _shift_in(ops, M, start)
+    Ms = ((1 - a)[..., None] * Mp[:, None] + a[..., None] * M[:, None]).reshape((A, k * T, 2))
+    out = [Ms]
+    for e in (l0, l1, l2):
+        ep = _shift_in(ops, e, None)
+        out.append(((1 - a) * ep[:, None] + a * e[:, None]).reshape((A, k * T)))
+    return out
+
+
+def deinterpolate2(ops, gMs, g0s, g1s, g2s, s, T):
+    """The transpose of :func:`interpolate2`: gradients at the sub-steps to the steps."""
+    A = gMs.shape[0]
+    k = s.shape[0]
+    a = s.reshape((1, k, 1))
+    out = []
+    for g, extra in ((gMs, (2,)), (g0s, ()), (g1s, ()), (g2s, ())):
+        gk = g.reshape((A, k, T, *extra))
+        w_now = a.reshape((1, k, 1, *([1] * len(extra))))
+        now = (w_now * gk).sum(1)
+        prev = ((1 - w_now) * gk).sum(1)
+        res = now.copy() if hasattr(now, "copy") else now.clone()
+        res[:, :-1] = res[:, :-1] + prev[:, 1:]
+        out.append(res)
+    return out
+
+
+def pair_log_overlaps2(ops, M, l0, l1, l2, I, J, w2):
+    """``log N(m_i - m_j; 0, S_i + S_j + w2 I)`` for the pairs ``(I, J)``, ``(P, T')``, and
+    the intermediates of :func:`pair_log_overlaps2_vjp`."""
+    c00, c01, c11 = l0 * l0, l0 * l1, l1 * l1 + l2 * l2
+    s0, s1, s2 = c00[I] + c00[J], c01[I] + c01[J], c11[I] + c11[J]
+    if w2 is not None:
+        s0, s2 = s0 + w2, s2 + w2
+    D = M[I] - M[J]
+    dx, dy = D[..., 0], D[..., 1]
+    det = s0 * s2 - s1 * s1
+    idet = 1.0 / det
+    v0, v1 = (s2 * dx - s1 * dy) * idet, (s0 * dy - s1 * dx) * idet
+    lo = -0.5 * (2.0 * math.log(2.0 * math.pi) + ops.log(det) + (dx * v0 + dy * v1))
+    return lo, (s0, s1, s2, idet, v0, v1)
+
+
+def pair_log_overlaps2_vjp(ops, saved, g_lo, l0, l1, l2, I, J):
+    """Gradients ``(g_M (A, T', 2), g_l0, g_l1, g_l2 (A, T'))`` of ``sum g_lo * lo``."""
+    s0, s1, s2, idet, v0, v1 = saved
+    shape = l0.shape
+    hs = ops.stack(
+        [
+            -0.5 * g_lo * (s2 * idet - v0 * v0),
+            g_lo * (s1 * idet + v0 * v1),
+            -0.5 * g_lo * (s0 * idet - v1 * v1),
+        ],
+        -1,
+    )
+    gv = ops.stack([-g_lo * v0, -g_lo * v1], -1)
+    gM = ops.index_add(ops.index_add(ops.zeros((*shape, 2), l0), I, gv), J, -gv)
+    Gc = ops.index_add(ops.index_add(ops.zeros((*shape, 3), l0), I, hs), J, hs)
+    gc00, gc01, gc11 = Gc[..., 0], Gc[..., 1], Gc[..., 2]
+    return gM, 2.0 * l0 * gc00 + l1 * gc01, l0 * gc01 + 2.0 * l1 * gc11, 2.0 * l2 * gc11
+
+
+def speed_rows2(ops, M, start, step2):
+    """:func:`speed_rows` on arrays: ``(F, T)`` values and the steps ``D (F, T, 2)``."""
+    D = M - _shift_in(ops, M, start)
+    return (D * D).sum(-1) / step2.reshape((-1, 1)) - 1.0, D
+
+
+def speed_rows2_vjp(ops, D, step2, g):
+    """Gradient ``(F, T, 2)`` in the means of ``sum g * speed_rows2``."""
+    gD = 2.0 * g[..., None] * D / step2.reshape((-1, 1, 1))
+    gM = gD.copy() if hasattr(gD, "copy") else gD.clone()
+    gM[:, :-1] = gM[:, :-1] - gD[:, 1:]
+    return gM

@@ -1,0 +1,221 @@
+"""``solve(problem, method="trajectory-dual")``: particle plans that are motions.
+
+A :class:`~ergodic_dso.CouplingProblem` whose particle agents are optimised with one weight
+per trajectory sample (``optimize="trajectory-weights"``, as DistNav and BRNE do) and whose
+``motion`` asks for the speed bound and the sub-step checks is a problem in one weight vector
+per agent with constraints at ``S = T + k (T - 1)`` check times: the steps and the sub-steps
+of every interval after the first (:mod:`ergodic_dso.problem.motion`). It is handed to
+:func:`~ergodic_dso.solvers.trajectory_dual.solve_trajectory_weights`.
+
+**Why the speed bound needs no constraint.** The weighted mean ``sum_n w_n x_n^t`` of
+trajectories that each move at most ``l`` per step moves at most ``l`` per step, for any
+weights (the set of such paths is convex). So the samples of every free agent must be
+speed-feasible (:func:`~ergodic_dso.problem.motion.project_trajectories` makes them so); this is
+checked, and the speed of the planned means is reported like every other constraint.
+
+**Why shared weights.** Per-step weights that change freely from step to step let the
+surrogate's mean jump between samples on either side of a person; one weight per sample
+keeps each plan a mixture of whole trajectories, so its mean is a motion whatever the
+weights, and the particles move on straight lines between the steps (the sub-step checks
+see the same weights).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import torch
+from torch import Tensor
+
+from ergodic_dso.distributions.preferences import ParticlePreference
+from ergodic_dso.measures.safety import _box_mass_iso
+from ergodic_dso.problem.coupling import CouplingProblem
+from ergodic_dso.problem.motion import interpolate
+from ergodic_dso.solvers.al import SolveResult
+from ergodic_dso.solvers.trajectory_dual import TrajectoryWeightsProblem, solve_trajectory_weights
+
+__all__ = ["solve_trajectory_dual"]
+
+
+def _check(problem: CouplingProblem) -> None:
+    if problem.divergence != "kl":
+        raise ValueError("method='trajectory-dual' needs divergence='kl', got "
+                         f"{problem.divergence!r}")
+    if problem.aggregate:
+        raise ValueError("method='trajectory-dual' needs per-step constraints (aggregate=False)")
+    if problem.smoothness != 0:
+        raise ValueError("method='trajectory-dual' needs smoothness=0 (whole trajectories are "
+                         "weighted: the mean is as smooth as the samples)")
+    for i, (q, m) in enumerate(zip(problem.init, problem.modes, strict=True)):
+        if not isinstance(q, ParticlePreference):
+            raise ValueError(f"method='trajectory-dual': init[{i}] must be particles, got "
+                             f"{type(q).__name__}")
+        if m not in ("trajectory-weights", "fixed"):
+            raise ValueError(f"method='trajectory-dual': optimize[{i}] must be "
+                             f"'trajectory-weights' or 'fixed', got {m!r}")
+        if m == "fixed" and not bool((q.log_weights == q.log_weights[:1]).all()):
+            raise ValueError(f"method='trajectory-dual': the fixed agent {i} must have the same "
+                             "weights at every step")
+
+
+def _check_feasible_samples(problem: CouplingProblem, tol: float) -> None:
+    mo = problem.motion
+    if mo is None:
+        return
+    for i in problem.free_agents:
+        step = float(mo.max_step[i])
+        if step == float("inf"):
+            continue
+        x = problem.init[i].particles
+        prev = torch.cat([mo.start[i].to(x).expand(1, x.shape[1], -1), x[:-1]])
+        longest = float(torch.linalg.vector_norm(x - prev, dim=-1).max())
+        if longest > step * (1 + tol) ** 0.5:
+            raise ValueError(
+                f"method='trajectory-dual': agent {i}'s samples move up to {longest:.3g} per "
+                f"step, beyond motion.max_step {step:.3g}; make them speed-feasible with "
+                "ergodic_dso.problem.motion.project_trajectories"
+            )
+
+
+def check_times(problem: CouplingProblem, p: ParticlePreference, i: int
+                ) -> tuple[Tensor, Tensor]:
+    """Agent ``i``'s particle positions ``(S, N, d)`` and widths ``(S,)`` at the check
+    times: the ``T`` steps, then the sub-steps of the intervals ``t = 1..T-1`` (``j``-major,
+    as :func:`~ergodic_dso.problem.motion.interpolate` orders them)."""
+    mo = problem.motion
+    T = problem.T
+    if mo is None or not mo.substeps:
+        return p.particles, p.bandwidth
+    k = mo.substeps
+    sub = interpolate(p, mo.start[i], k)
+    xs = sub.particles.view(k, T, *p.particles.shape[1:])[:, 1:].reshape(-1, *p.particles.shape[1:])
+    hs = sub.bandwidth.view(k, T)[:, 1:].reshape(-1)
+    return torch.cat([p.particles, xs]), torch.cat([p.bandwidth, hs])
+
+
+def solve_trajectory_dual(
+    problem: CouplingProblem,
+    tol: float = 1e-2,
+    max_iter: int = 200,
+    warm_start=None,
+) -> SolveResult:
+    """Solve a trajectory-weight particle problem (see the module docstring).
+
+    Parameters
+    ----------
+    problem : CouplingProblem with particle agents in ``"trajectory-weights"`` or ``"fixed"``
+        mode (``motion`` optional: without it the steps alone are checked)
+    tol : float, allowed relative violation
+    max_iter : int, iterations of the sequential convex programme
+    warm_start : list of Preference, optional: start weights (step 0's of each free agent)
+    """
+    t0 = time.perf_counter()
+    if not isinstance(problem, CouplingProblem):
+        raise ValueError(f"problem must be a CouplingProblem, got {type(problem).__name__}")
+    _check(problem)
+    _check_feasible_samples(problem, tol)
+    A, T = problem.A, problem.T
+    k = 0 if problem.motion is None else problem.motion.substeps
+    xs, hs = zip(*(check_times(problem, p, i) for i, p in enumerate(problem.init)), strict=True)
+    S = xs[0].shape[0]
+    log_ref = [problem.references[i].log_weights[0] if problem.modes[i] != "fixed"
+               else problem.init[i].log_weights[0] for i in range(A)]
+    log_init = [q.log_weights[0] for q in problem.init]
+    if warm_start is not None:
+        for i in problem.free_agents:
+            w = warm_start[i]
+            if isinstance(w, ParticlePreference) and w.N == problem.init[i].N:
+                # a share of the reference keeps the warm start's support whole
+                mixed = torch.logaddexp(w.log_weights[0].to(log_init[i]) + math.log1p(-1e-9),
+                                        log_ref[i] + math.log(1e-9))
+                log_init[i] = mixed - torch.logsumexp(mixed, 0)
+    pairs = list(problem.pairs)
+    if pairs:
+        lb = problem._pair_lb()  # (P, T)
+        sub = lb[:, 1:].repeat(1, k) if k else lb[:, :0]
+        log_bounds = torch.cat([lb, sub], 1)
+    else:
+        log_bounds = torch.zeros(0, S, dtype=problem.dtype, device=problem.device)
+    wall_mass = None
+    if problem.walls is not None:
+        cells = problem.walls.cells
+        wall_mass = [
+            _box_mass_iso(xs[i], hs[i].unsqueeze(-1), cells).clamp(0.0, 1.0)
+            if problem.modes[i] != "fixed" else None
+            for i in range(A)
+        ]
+    tw = TrajectoryWeightsProblem(
+        particles=list(xs),
+        log_ref=[r - torch.logsumexp(r, 0) for r in log_ref],
+        bandwidth=list(hs),
+        free=[m != "fixed" for m in problem.modes],
+        pairs=pairs,
+        log_bounds=log_bounds,
+        extra_var=0.0 if problem.collision_width is None else float(problem.collision_width) ** 2,
+        wall_mass=wall_mass,
+        max_wall_mass=problem.max_wall_mass,
+        weight=float(T),
+        log_init=[r - torch.logsumexp(r, 0) for r in log_init],
+    )
+    res = solve_trajectory_weights(tw, tol=tol, max_iter=max_iter)
+    prefs = [
+        q.with_weights(lw.to(q.dtype).expand(T, -1)) if problem.modes[i] != "fixed" else q
+        for i, (q, lw) in enumerate(zip(problem.init, res.log_weights, strict=True))
+    ]
+    violations = _report(problem, prefs, res, k)
+    maxv = max((float(v.max()) for v in violations.values() if v.numel()), default=0.0)
+    status = res.status
+    if status == "converged" and maxv > tol:
+        status = "max_iterations"
+    return SolveResult(
+        preferences=[p.detach() for p in prefs],
+        objective=float(res.objective),
+        max_violation=maxv,
+        converged=status == "converged",
+        status=status,
+        violations=violations,
+        multipliers=torch.zeros(0, dtype=problem.dtype),
+        penalty=0.0,
+        history=[],
+        iterations=res.iterations,
+        inner_iterations=0,
+        evaluations=res.iterations,
+        seconds=time.perf_counter() - t0,
+        message=f"trajectory-weight dual: {res.status}",
+    )
+
+
+def _report(problem: CouplingProblem, prefs, res, k: int) -> dict[str, Tensor]:
+    """Relative violations per family from the solver's ratios (exact on the blocks it
+    built; pruned blocks are provably below their bound) and the planned means' speeds."""
+    T = problem.T
+    out: dict[str, Tensor] = {}
+    if problem.pairs:
+        ratio = res.overlaps.to(torch.float64)
+        out["overlap"] = (ratio[:, :T] - 1.0).clamp_min(0.0)
+        if k:
+            sub = (ratio[:, T:] - 1.0).clamp_min(0.0).view(len(problem.pairs), k, T - 1)
+            full = torch.zeros(len(problem.pairs), k, T, dtype=torch.float64)
+            full[..., 1:] = sub
+            out["substep_overlap"] = full.flatten(0, 1)
+    if problem.walls is not None and res.wall_ratio is not None:
+        wr = res.wall_ratio.to(torch.float64)
+        free = torch.tensor([m != "fixed" for m in problem.modes])
+        rel = (wr - 1.0).clamp_min(0.0) * free[:, None]
+        out["wall"] = rel[:, :T]
+        if k:
+            sub = rel[:, T:].view(problem.A, k, T - 1)
+            full = torch.zeros(problem.A, k, T, dtype=torch.float64)
+            full[..., 1:] = sub
+            out["substep_wall"] = full.flatten(0, 1)
+    if problem.motion is not None:
+        rows = [n for n, _ in problem.motion_rows()]
+        if "speed" in rows:
+            from ergodic_dso.problem.motion import speed_rows
+
+            agents = problem._speed_agents()
+            M = torch.stack([prefs[i].mean() for i in agents])
+            mo = problem.motion
+            out["speed"] = speed_rows(M, mo.start[agents], mo.max_step[agents]).clamp_min(0.0)
+    return out

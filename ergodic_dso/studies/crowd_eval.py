@@ -1,0 +1,1078 @@
+"""The robot in place of a recorded pedestrian (DESIGN.md, section 5).
+
+One *episode* replaces pedestrian ``pid`` of an ETH / UCY recording by the robot:
+
+* the robot starts where and when the person was first seen, heads for the person's last
+  position, prefers the person's own mean speed (clamped to ``[0.3, 2.0]`` m/s) and may
+  go at most 1.5 times that;
+* it plans at the recording's rate (the planner's ``dt`` is ``recording.dt``, 0.4 s) and
+  executes one speed-limited step per plan (single integrator);
+* everybody else is replayed as recorded: they do not react to the robot;
+* at each planning time ``t`` the robot sees the others present at ``t``
+  (:meth:`~ergodic_dso.studies.pedestrians.Track.present_at`) whose last observed position is
+  within ``sensing_radius``, the nearest ``max_others`` of them, and predicts each from
+  :meth:`Recording.history(other, t) <ergodic_dso.studies.pedestrians.Recording.history>` alone
+  with :func:`~ergodic_dso.studies.pedestrians.constant_velocity_prior` (positions only; the
+  recorded velocity columns are not used). Nothing recorded after ``t`` reaches a plan;
+* there are no walls; the episode ends when the robot is within ``goal_tol`` of the goal
+  or after ``time_limit_factor`` times the person's duration.
+
+The metrics compare the robot with the person it replaced (the *human reference*, the
+same figures computed on the recorded path): contact events at two centre-distance
+thresholds (0.2 m: contact; 0.6 m: two 0.3 m bodies), the minimum centre distance to any
+other, the path-length ratio (robot path over the person's path), the time to goal, the
+number of freezing episodes (below 10 % of the preferred speed for at least 1 s, before
+the goal) and the planning time.
+
+Two choices of this module, both on by default and both switchable:
+
+* ``pairs="robot"``: the planning problem constrains only the robot-person pairs. The
+  replayed people are not coupled with one another (their mutual spacing is already in
+  the data, and groups walking 0.5 m apart would make the people-people constraints
+  infeasible from the start for ``ptp``, whose people are fixed). ``pairs="all"`` keeps
+  DESIGN.md's every-pair problem.
+* ``relevance_distance=3.0``: a seen person whose predicted mean path stays farther than
+  this from the robot's straight-line prior at every step is left out of the planning
+  problem (their collision constraint is far from active: at 3 m the overlap is below a
+  tenth of the bound at the last step); they still count in every metric. ``None``
+  keeps every seen person.
+
+The command line is :func:`main_pedestrians` (``ergodic-dso pedestrians``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import importlib
+import json
+import math
+import os
+import sys
+import time
+import traceback
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from ergodic_dso.distributions.preferences import GaussianPreference, straight_line_intent
+from ergodic_dso.navigation import metrics as M
+from ergodic_dso.navigation.strategies import (
+    STRATEGIES,
+    PlannerConfig,
+    PlanningState,
+    make_strategy,
+)
+from ergodic_dso.studies.pedestrians import (
+    TIME_TOL,
+    Recording,
+    Track,
+    constant_velocity_prior,
+    load_obsmat,
+    select_episodes,
+)
+
+__all__ = [
+    "COLLISION_THRESHOLDS",
+    "DEFAULT_STRATEGIES",
+    "EPISODE_METRIC_KEYS",
+    "SUMMARY_KEYS",
+    "PedestrianEpisode",
+    "default_planner",
+    "evaluate_sequence",
+    "main_pedestrians",
+    "observe_others",
+    "run_pedestrian_episode",
+    "simulate_pedestrian_episode",
+    "summarize",
+]
+
+#: Centre-distance thresholds (m) of the contact counts: contact, and two 0.3 m bodies.
+COLLISION_THRESHOLDS = (0.2, 0.6)
+#: Strategies evaluated by default.
+DEFAULT_STRATEGIES = ("ptp", "tsc", "dsc-gaussian", "dsc-particle")
+#: Preferred-speed clamp (m/s) and the speed limit as a multiple of the preferred speed.
+SPEED_RANGE = (0.3, 2.0)
+SPEED_LIMIT_FACTOR = 1.5
+#: Freezing: slower than this fraction of the preferred speed for at least this long (s).
+FREEZE_FRAC, FREEZE_DURATION = 0.1, 1.0
+
+#: Metric keys of every episode record (robot and human reference alike; ``None`` where a
+#: figure does not exist, e.g. planning times of the human).
+EPISODE_METRIC_KEYS = (
+    "collisions_0.2",
+    "collisions_0.6",
+    "min_distance",
+    "path_length",
+    "path_length_ratio",
+    "time_to_goal",
+    "success",
+    "freezing",
+    "freezing_time",
+    "plan_time_mean",
+    "plan_time_max",
+)
+
+#: Keys of each entry of ``summary.json``.
+SUMMARY_KEYS = (
+    "n_episodes",
+    "n_failed",
+    "collisions_0.2",
+    "collisions_0.6",
+    "episodes_with_collision_0.2",
+    "episodes_with_collision_0.6",
+    "min_distance_mean",
+    "min_distance_min",
+    "path_length_ratio_mean",
+    "time_to_goal_mean",
+    "success_rate",
+    "freezing",
+    "freezing_time",
+    "plan_time_mean",
+    "plan_time_max",
+)
+
+
+# --------------------------------------------------------------------------- settings
+def default_planner(dt: float = 0.4, **overrides: Any) -> PlannerConfig:
+    """The planner settings of this evaluation: ``horizon=12`` (4.8 s at 0.4 s),
+    ``n_particles=128``, ``dt`` the recording's; anything else as :class:`PlannerConfig`."""
+    kw: dict[str, Any] = {"horizon": 12, "n_particles": 128, "dt": float(dt)}
+    kw.update(overrides)
+    return PlannerConfig(**kw)
+
+
+def _preferred_speed(track: Track) -> float:
+    lo, hi = SPEED_RANGE
+    return float(min(max(track.mean_speed, lo), hi))
+
+
+# --------------------------------------------------------------------------- perception
+def observe_others(
+    recording: Recording,
+    pid: int,
+    t: float,
+    robot_pos: np.ndarray,
+    sensing_radius: float = 6.0,
+    max_others: int = 6,
+) -> list[Track]:
+    """What the robot sees at time ``t``: the histories of the nearest others.
+
+    The candidates are the people other than ``pid`` present at ``t``; each is seen as
+    ``recording.history(other, t)`` (observations up to ``t`` only), at the distance of
+    its last observed position from ``robot_pos``. Those within ``sensing_radius`` are
+    kept, the nearest ``max_others`` of them, returned in ascending id order (a stable
+    agent order for warm starts).
+
+    Returns
+    -------
+    list[Track]
+        The histories, each ending at or before ``t``.
+    """
+    robot_pos = np.asarray(robot_pos, dtype=np.float64)
+    seen: list[tuple[float, Track]] = []
+    for other, track in recording.tracks.items():
+        if other == pid or not track.present_at(t):
+            continue
+        hist = recording.history(other, t)
+        dist = float(np.linalg.norm(hist.positions[-1] - robot_pos))
+        if dist <= sensing_radius:
+            seen.append((dist, hist))
+    seen.sort(key=lambda item: (item[0], item[1].pid))
+    nearest = [h for _, h in seen[: max(int(max_others), 0)]]
+    return sorted(nearest, key=lambda h: h.pid)
+
+
+# --------------------------------------------------------------------------- closed loop
+@dataclass
+class PedestrianEpisode:
+    """The closed-loop record of one robot-for-pedestrian episode.
+
+    Attributes
+    ----------
+    sequence : str, recording name
+    pid : int, the replaced pedestrian
+    strategy : str
+    t0 : float, start time in the recording (s)
+    times : np.ndarray (K,), absolute times of the robot's samples
+    robot_path : np.ndarray (K, 2)
+    start, goal : np.ndarray (2,)
+    preferred_speed, speed_limit, time_limit : float
+    reached : bool, within ``goal_tol`` of the goal before the time limit
+    plan_times : list[float], ``diagnostics["seconds"]`` of each plan
+    commands : list[np.ndarray (2,)], each plan's command
+    seen_ids : list[tuple[int, ...]], the others seen at each planning time
+    planned_ids : list[tuple[int, ...]], those put into the planning problem
+    prior_means : list[dict[int, np.ndarray (T, 2)]], the constant-velocity predictions
+    predicted_means : list[dict[int, np.ndarray (T, 2)]], the strategy's predicted
+        (possibly coupled) means of the planned people
+    plan_status : list[str], solver status of each plan
+    max_violation : list[float]
+    status : str, ``"ok"`` or ``"failed"``
+    error : str or None
+    """
+
+    sequence: str
+    pid: int
+    strategy: str
+    t0: float
+    times: np.ndarray
+    robot_path: np.ndarray
+    start: np.ndarray
+    goal: np.ndarray
+    preferred_speed: float
+    speed_limit: float
+    time_limit: float
+    reached: bool = False
+    plan_times: list = field(default_factory=list)
+    commands: list = field(default_factory=list)
+    seen_ids: list = field(default_factory=list)
+    planned_ids: list = field(default_factory=list)
+    prior_means: list = field(default_factory=list)
+    predicted_means: list = field(default_factory=list)
+    plan_status: list = field(default_factory=list)
+    max_violation: list = field(default_factory=list)
+    status: str = "ok"
+    error: str | None = None
+
+
+def _restrict_to_robot_pairs(strategy: Any) -> None:
+    """Make ``strategy`` constrain only the robot-person pairs ``(0, j)``.
+
+    The strategies pass their :class:`~ergodic_dso.CouplingProblem` options through
+    ``_common(radii, walls)``; this wraps that method on the instance to add ``pairs``
+    (a strategy without it is left alone).
+    """
+    base = getattr(strategy, "_common", None)
+    if base is None:
+        return
+
+    def _common(radii, walls):
+        opts = base(radii, walls)
+        opts["pairs"] = [(0, j) for j in range(1, len(radii))]
+        return opts
+
+    strategy._common = _common
+
+
+def _make_strategy(name: str, planner: PlannerConfig, pairs: str):
+    if pairs not in ("robot", "all"):
+        raise ValueError(f"pairs must be 'robot' or 'all', got {pairs!r}")
+    strategy = make_strategy(name, planner)
+    if pairs == "robot":
+        _restrict_to_robot_pairs(strategy)
+    strategy.reset()
+    return strategy
+
+
+def simulate_pedestrian_episode(
+    recording: Recording,
+    pid: int,
+    strategy: str,
+    planner: PlannerConfig | None = None,
+    max_others: int = 6,
+    sensing_radius: float = 6.0,
+    time_limit_factor: float = 2.0,
+    goal_tol: float = 0.3,
+    robot_radius: float = 0.3,
+    human_radius: float = 0.3,
+    human_std: float | None = None,
+    human_diffusion: float = 0.1,
+    pairs: str = "robot",
+    relevance_distance: float | None = 3.0,
+    max_steps: int | None = None,
+) -> PedestrianEpisode:
+    """Run the robot in place of pedestrian ``pid`` (see the module docstring).
+
+    Parameters
+    ----------
+    recording : Recording
+    pid : int, the pedestrian the robot replaces
+    strategy : str, a name of :data:`~ergodic_dso.navigation.strategies.STRATEGIES`
+    planner : PlannerConfig, optional; default :func:`default_planner`. Its ``dt`` is
+        replaced by ``recording.dt`` (the robot plans at the recording's rate).
+    max_others, sensing_radius : what the robot sees (:func:`observe_others`)
+    time_limit_factor : the episode stops after this many times the person's duration
+    goal_tol : arrival radius (m)
+    robot_radius, human_radius : radii (m) given to the planner's collision constraint
+    human_std, human_diffusion : ``base_std`` (default the planner's ``prior_std``) and
+        ``diffusion`` (m^2/s) of the constant-velocity predictions
+    pairs : ``"robot"`` (robot-person constraints only) or ``"all"``
+    relevance_distance : people whose predicted means stay farther than this from the
+        robot's straight-line prior are left out of the plan (``None``: keep all seen)
+    max_steps : stop after this many plans (tests); ``None``: the time limit alone
+
+    Returns
+    -------
+    PedestrianEpisode
+        With ``status="failed"`` and ``error`` if the strategy raised (the path then ends
+        where the failure happened).
+    """
+    if pid not in recording.tracks:
+        raise KeyError(f"{recording.name}: no pedestrian with id {pid}")
+    if strategy not in STRATEGIES:
+        raise ValueError(f"strategy must be one of {sorted(STRATEGIES)}, got {strategy!r}")
+    dt = float(recording.dt)
+    planner = default_planner(dt) if planner is None else replace(planner, dt=dt)
+    T = planner.horizon
+    track = recording.tracks[pid]
+    start, goal = track.start, track.goal
+    v_pref = _preferred_speed(track)
+    v_max = SPEED_LIMIT_FACTOR * v_pref
+    t0 = float(track.times[0])
+    time_limit = float(time_limit_factor) * track.duration
+    n_max = int(math.ceil(time_limit / dt - 1e-9))
+    if max_steps is not None:
+        n_max = min(n_max, int(max_steps))
+    base_std = planner.prior_std if human_std is None else float(human_std)
+
+    ep = PedestrianEpisode(
+        sequence=recording.name,
+        pid=int(pid),
+        strategy=strategy,
+        t0=t0,
+        times=np.array([t0]),
+        robot_path=start[None].copy(),
+        start=start,
+        goal=goal,
+        preferred_speed=v_pref,
+        speed_limit=v_max,
+        time_limit=time_limit,
+    )
+    times, path = [t0], [start.copy()]
+    robot = start.copy()
+    robot_vel = np.zeros(2)
+    last_ids: tuple[int, ...] | None = None
+    try:
+        planner_obj = _make_strategy(strategy, planner, pairs)
+        for k in range(n_max):
+            if np.linalg.norm(robot - goal) <= goal_tol:
+                break
+            t = t0 + k * dt
+            seen = observe_others(recording, pid, t, robot, sensing_radius, max_others)
+            priors: dict[int, tuple[np.ndarray, np.ndarray]] = {
+                h.pid: constant_velocity_prior(
+                    h, T, dt, base_std=base_std, diffusion=human_diffusion, t_now=t
+                )
+                for h in seen
+            }
+            planned = [h.pid for h in seen]
+            if relevance_distance is not None and planned:
+                nominal = (
+                    straight_line_intent(
+                        torch.as_tensor(robot.copy()), torch.as_tensor(goal), v_pref, dt, T
+                    )
+                    .double()
+                    .numpy()
+                )
+                planned = [
+                    o
+                    for o in planned
+                    if float(np.linalg.norm(priors[o][0] - nominal, axis=1).min())
+                    < relevance_distance
+                ]
+            ids = tuple(planned)
+            if ids != last_ids:
+                # A warm start is only valid for the same people in the same order.
+                planner_obj.reset()
+                last_ids = ids
+            hist = {h.pid: h for h in seen}
+            prefs = [
+                GaussianPreference(
+                    torch.as_tensor(priors[o][0], dtype=planner.dtype),
+                    torch.as_tensor(priors[o][1], dtype=planner.dtype),
+                )
+                for o in ids
+            ]
+            humans_pos = np.array([hist[o].positions[-1] for o in ids]).reshape(-1, 2)
+            humans_vel = np.array([(priors[o][0][1] - priors[o][0][0]) / dt for o in ids]).reshape(
+                -1, 2
+            )
+            state = PlanningState(
+                t=t,
+                robot_pos=robot.copy(),
+                robot_vel=robot_vel.copy(),
+                robot_goal=goal.copy(),
+                robot_speed=v_pref,
+                robot_radius=float(robot_radius),
+                humans_pos=humans_pos,
+                humans_vel=humans_vel,
+                human_priors=prefs,
+                humans_radius=np.full(len(ids), float(human_radius)),
+                walls=None,
+                speed_limit=v_max,
+            )
+            plan = planner_obj.plan(state)
+            command = np.asarray(plan.command, dtype=np.float64).reshape(2)
+            ep.plan_times.append(float(plan.diagnostics.get("seconds", math.nan)))
+            ep.commands.append(command.copy())
+            ep.seen_ids.append(tuple(h.pid for h in seen))
+            ep.planned_ids.append(ids)
+            ep.prior_means.append({o: priors[o][0] for o in priors})
+            ep.predicted_means.append(
+                {
+                    o: p.mean().detach().cpu().double().numpy()
+                    for o, p in zip(ids, plan.humans, strict=True)
+                }
+            )
+            ep.plan_status.append(str(plan.diagnostics.get("status", "")))
+            ep.max_violation.append(float(plan.diagnostics.get("max_violation", math.nan)))
+            robot_vel = command
+            robot = robot + command * dt
+            times.append(t0 + (k + 1) * dt)
+            path.append(robot.copy())
+    except Exception as exc:  # noqa: BLE001 - any strategy failure is recorded
+        ep.status = "failed"
+        ep.error = f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=6)}"
+    ep.times = np.asarray(times, dtype=np.float64)
+    ep.robot_path = np.asarray(path, dtype=np.float64)
+    ep.reached = bool(np.linalg.norm(ep.robot_path[-1] - goal) <= goal_tol)
+    return ep
+
+
+# --------------------------------------------------------------------------- metrics
+def _others_on_grid(
+    recording: Recording, pid: int, times: np.ndarray
+) -> list[tuple[int, slice, np.ndarray]]:
+    """Each other person present during ``times``: its id, the slice of ``times`` when it
+    is present and its recorded positions there, linearly interpolated ``(k, 2)``."""
+    out = []
+    for other, track in recording.tracks.items():
+        if other == pid:
+            continue
+        inside = np.flatnonzero(
+            (times >= track.times[0] - TIME_TOL) & (times <= track.times[-1] + TIME_TOL)
+        )
+        if inside.size == 0:
+            continue
+        sl = slice(int(inside[0]), int(inside[-1]) + 1)
+        tq = np.clip(times[sl], track.times[0], track.times[-1])
+        pos = np.stack(
+            [
+                np.interp(tq, track.times, track.positions[:, 0]),
+                np.interp(tq, track.times, track.positions[:, 1]),
+            ],
+            axis=1,
+        )
+        out.append((other, sl, pos))
+    return out
+
+
+def _interaction_metrics(
+    recording: Recording, pid: int, times: np.ndarray, path: np.ndarray
+) -> dict[str, float]:
+    """Contacts at :data:`COLLISION_THRESHOLDS` and the minimum centre distance of an
+    agent moving on ``path`` at ``times`` to every other recorded person (linear motion
+    between samples; only while the other person is present)."""
+    counts = dict.fromkeys(COLLISION_THRESHOLDS, 0)
+    dmin = math.inf
+    for _, sl, pos in _others_on_grid(recording, pid, times):
+        own = path[sl]
+        dmin = min(dmin, M.min_separation(own, pos))
+        for thr in COLLISION_THRESHOLDS:
+            counts[thr] += M.collisions(own, pos, thr)
+    out = {f"collisions_{thr:g}": float(counts[thr]) for thr in COLLISION_THRESHOLDS}
+    out["min_distance"] = dmin
+    return out
+
+
+def human_reference(recording: Recording, pid: int) -> dict[str, Any]:
+    """The figures of the recorded person itself, on the ``dt`` grid from its start.
+
+    Its path is the track linearly interpolated at ``t0 + k dt``; path-length ratio 1,
+    time to goal its duration, success 1, freezing on the recorded samples against its own
+    (clamped) mean speed; no planning times.
+    """
+    track = recording.tracks[pid]
+    dt = recording.dt
+    n = max(int(round(track.duration / dt)), 0)
+    times = track.times[0] + dt * np.arange(n + 1)
+    tq = np.clip(times, track.times[0], track.times[-1])
+    path = np.stack(
+        [
+            np.interp(tq, track.times, track.positions[:, 0]),
+            np.interp(tq, track.times, track.positions[:, 1]),
+        ],
+        axis=1,
+    )
+    out: dict[str, Any] = _interaction_metrics(recording, pid, times, path)
+    v_pref = _preferred_speed(track)
+    out.update(
+        path_length=track.path_length,
+        path_length_ratio=1.0,
+        time_to_goal=track.duration,
+        success=1.0,
+        freezing=float(
+            M.freezing(track.times, track.positions, v_pref, FREEZE_FRAC, FREEZE_DURATION)
+        ),
+        freezing_time=M.freezing_time(
+            track.times, track.positions, v_pref, FREEZE_FRAC, FREEZE_DURATION
+        ),
+        plan_time_mean=None,
+        plan_time_max=None,
+        n_plans=0,
+    )
+    return out
+
+
+def _robot_metrics(recording: Recording, ep: PedestrianEpisode, goal_tol: float) -> dict[str, Any]:
+    track = recording.tracks[ep.pid]
+    out: dict[str, Any] = _interaction_metrics(recording, ep.pid, ep.times, ep.robot_path)
+    length = M.path_length(ep.robot_path)
+    ttg = M.time_to_goal(ep.times, ep.robot_path, ep.goal, goal_tol)
+    ttg = ttg if ttg <= ep.time_limit + 1e-9 else math.inf
+    until = ttg if math.isfinite(ttg) else None
+    out.update(
+        path_length=length,
+        path_length_ratio=length / track.path_length if track.path_length > 0 else math.nan,
+        time_to_goal=ttg,
+        success=float(ep.reached and math.isfinite(ttg)),
+        freezing=float(
+            M.freezing(
+                ep.times, ep.robot_path, ep.preferred_speed, FREEZE_FRAC, FREEZE_DURATION, until
+            )
+        ),
+        freezing_time=M.freezing_time(
+            ep.times, ep.robot_path, ep.preferred_speed, FREEZE_FRAC, FREEZE_DURATION, until
+        ),
+        plan_time_mean=float(np.mean(ep.plan_times)) if ep.plan_times else math.nan,
+        plan_time_max=float(np.max(ep.plan_times)) if ep.plan_times else math.nan,
+        n_plans=len(ep.plan_times),
+        unconverged_plans=sum(s not in ("converged", "unconstrained") for s in ep.plan_status),
+        max_plan_violation=float(np.nanmax(ep.max_violation)) if ep.max_violation else math.nan,
+        others_seen_mean=float(np.mean([len(s) for s in ep.seen_ids])) if ep.seen_ids else 0.0,
+        others_planned_mean=(
+            float(np.mean([len(s) for s in ep.planned_ids])) if ep.planned_ids else 0.0
+        ),
+    )
+    return out
+
+
+def run_pedestrian_episode(
+    recording: Recording,
+    pid: int,
+    strategy: str,
+    planner: PlannerConfig | None = None,
+    max_others: int = 6,
+    sensing_radius: float = 6.0,
+    time_limit_factor: float = 2.0,
+    goal_tol: float = 0.3,
+    **options: Any,
+) -> dict[str, Any]:
+    """One episode and its metrics, as a JSON-ready record.
+
+    Runs :func:`simulate_pedestrian_episode` (``options`` are passed on: radii,
+    ``human_std``, ``human_diffusion``, ``pairs``, ``relevance_distance``, ``max_steps``)
+    and returns
+
+    - ``sequence``, ``pid``, ``strategy``, ``status`` (``"ok"`` or ``"failed"``),
+      ``error`` (``None`` unless failed), ``t0``, ``duration`` (the person's), ``start``,
+      ``goal``, ``preferred_speed``, ``speed_limit``, ``time_limit``;
+    - the robot's :data:`EPISODE_METRIC_KEYS`: ``collisions_0.2`` / ``collisions_0.6``
+      (distinct events of the robot's centre within 0.2 / 0.6 m of another's, summed
+      over people), ``min_distance`` (m), ``path_length`` (m), ``path_length_ratio``
+      (robot / person), ``time_to_goal`` (s from the start, ``inf`` if not reached within
+      the limit), ``success`` (1.0 if reached within the limit, collisions reported
+      separately), ``freezing`` (episodes) and ``freezing_time`` (s), ``plan_time_mean``
+      and ``plan_time_max`` (s); plus ``n_plans``, ``unconverged_plans``,
+      ``max_plan_violation``, ``others_seen_mean``, ``others_planned_mean``. For a failed
+      episode these are ``None``;
+    - ``human``: the same figures for the recorded person (:func:`human_reference`);
+    - ``robot_path``: the robot's positions, one per ``dt`` from ``t0``.
+    """
+    ep = simulate_pedestrian_episode(
+        recording,
+        pid,
+        strategy,
+        planner=planner,
+        max_others=max_others,
+        sensing_radius=sensing_radius,
+        time_limit_factor=time_limit_factor,
+        goal_tol=goal_tol,
+        **options,
+    )
+    track = recording.tracks[pid]
+    record: dict[str, Any] = {
+        "sequence": recording.name,
+        "pid": int(pid),
+        "strategy": strategy,
+        "status": ep.status,
+        "error": ep.error,
+        "t0": ep.t0,
+        "duration": track.duration,
+        "start": ep.start.tolist(),
+        "goal": ep.goal.tolist(),
+        "preferred_speed": ep.preferred_speed,
+        "speed_limit": ep.speed_limit,
+        "time_limit": ep.time_limit,
+    }
+    if ep.status == "ok":
+        record.update(_robot_metrics(recording, ep, goal_tol))
+    else:
+        record.update(dict.fromkeys(EPISODE_METRIC_KEYS))
+    record["human"] = human_reference(recording, pid)
+    record["robot_path"] = np.round(ep.robot_path, 4).tolist()
+    return record
+
+
+# --------------------------------------------------------------------------- summary
+def _finite(values: Sequence[Any]) -> list[float]:
+    return [float(v) for v in values if v is not None and math.isfinite(float(v))]
+
+
+def _mean(values: Sequence[Any]) -> float | None:
+    vals = _finite(values)
+    return float(np.mean(vals)) if vals else None
+
+
+def _summary_entry(rows: list[dict[str, Any]], n_failed: int) -> dict[str, Any]:
+    n_total = len(rows) + n_failed
+    out: dict[str, Any] = {"n_episodes": n_total, "n_failed": n_failed}
+    for thr in COLLISION_THRESHOLDS:
+        key = f"collisions_{thr:g}"
+        out[key] = float(sum(r[key] for r in rows))
+        out[f"episodes_with_collision_{thr:g}"] = int(sum(r[key] > 0 for r in rows))
+    dists = _finite([r["min_distance"] for r in rows])
+    out["min_distance_mean"] = float(np.mean(dists)) if dists else None
+    out["min_distance_min"] = float(np.min(dists)) if dists else None
+    out["path_length_ratio_mean"] = _mean([r["path_length_ratio"] for r in rows])
+    out["time_to_goal_mean"] = _mean([r["time_to_goal"] for r in rows if r["success"]])
+    out["success_rate"] = float(sum(r["success"] for r in rows)) / n_total if n_total else None
+    out["freezing"] = float(sum(r["freezing"] for r in rows))
+    out["freezing_time"] = float(sum(r["freezing_time"] for r in rows))
+    n_plans = sum(r.get("n_plans", 0) for r in rows)
+    if n_plans:
+        pooled = sum(r["plan_time_mean"] * r["n_plans"] for r in rows if r["n_plans"])
+        out["plan_time_mean"] = pooled / n_plans
+        out["plan_time_max"] = float(max(r["plan_time_max"] for r in rows if r["n_plans"]))
+    else:
+        out["plan_time_mean"] = out["plan_time_max"] = None
+    return out
+
+
+def summarize(records: Sequence[dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """``summary.json``'s content: one entry per strategy and ``"human"``.
+
+    Each entry holds :data:`SUMMARY_KEYS`: ``n_episodes`` and ``n_failed``; totals of
+    ``collisions_0.2`` / ``collisions_0.6`` (events) and the number of episodes with any;
+    ``min_distance_mean`` and ``min_distance_min`` (m); ``path_length_ratio_mean``;
+    ``time_to_goal_mean`` (s, over the successful episodes); ``success_rate`` (over all
+    episodes, a failed one counting as unsuccessful); totals of ``freezing`` (episodes)
+    and ``freezing_time`` (s); ``plan_time_mean`` (pooled over every plan) and
+    ``plan_time_max`` (s; ``None`` for the human). Averages leave out failed episodes.
+    The human entry counts each episode once.
+    """
+    by_strategy: dict[str, list[dict[str, Any]]] = {}
+    humans: dict[tuple[str, int], dict[str, Any]] = {}
+    for rec in records:
+        by_strategy.setdefault(rec["strategy"], []).append(rec)
+        humans.setdefault((rec["sequence"], rec["pid"]), rec["human"])
+    summary = {}
+    for name, recs in by_strategy.items():
+        ok = [r for r in recs if r["status"] == "ok"]
+        summary[name] = _summary_entry(ok, len(recs) - len(ok))
+    summary["human"] = _summary_entry(list(humans.values()), 0)
+    return summary
+
+
+def _jsonable(obj: Any) -> Any:
+    """Strict-JSON form: numpy to Python, ``inf`` / ``nan`` to ``None``."""
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _jsonable(obj.tolist())
+    if isinstance(obj, (bool, np.bool_)):
+        return bool(obj)
+    if isinstance(obj, (int, np.integer)):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        value = float(obj)
+        return value if math.isfinite(value) else None
+    return obj
+
+
+def _dumps(obj: Any, **kw: Any) -> str:
+    return json.dumps(_jsonable(obj), allow_nan=False, **kw)
+
+
+# --------------------------------------------------------------------------- figures
+_COLOURS = {
+    "ptp": "tab:blue",
+    "tsc": "tab:orange",
+    "dsc-gaussian": "tab:green",
+    "dsc-particle": "tab:red",
+    "ibr": "tab:purple",
+    "human": "black",
+}
+
+
+def _colour(name: str, k: int) -> str:
+    return _COLOURS.get(name, f"C{k % 10}")
+
+
+def plot_episodes(
+    recording: Recording,
+    records: Sequence[dict[str, Any]],
+    path: str | os.PathLike[str],
+    max_panels: int = 4,
+) -> None:
+    """Figure of a few episodes: each panel one replaced person (dashed black), the robot
+    of every strategy, and the others' tracks during the episode (faint)."""
+    from matplotlib.figure import Figure
+
+    pids = list(dict.fromkeys(r["pid"] for r in records))[:max_panels]
+    if not pids:
+        return
+    strategies = list(dict.fromkeys(r["strategy"] for r in records))
+    fig = Figure(figsize=(4.2 * len(pids), 4.4), constrained_layout=True)
+    axes = fig.subplots(1, len(pids), squeeze=False)[0]
+    for ax, pid in zip(axes, pids, strict=True):
+        track = recording.tracks[pid]
+        recs = [r for r in records if r["pid"] == pid]
+        t_end = max(
+            [track.times[-1]] + [r["t0"] + recording.dt * (len(r["robot_path"]) - 1) for r in recs]
+        )
+        for other, tr in recording.tracks.items():
+            if other == pid:
+                continue
+            m = (tr.times >= track.times[0] - TIME_TOL) & (tr.times <= t_end + TIME_TOL)
+            if np.any(m):
+                ax.plot(tr.positions[m, 0], tr.positions[m, 1], color="0.6", lw=0.8, alpha=0.5)
+        ax.plot(track.positions[:, 0], track.positions[:, 1], "k--", lw=1.6, label="person")
+        for k, name in enumerate(strategies):
+            for r in recs:
+                if r["strategy"] != name or not r["robot_path"]:
+                    continue
+                p = np.asarray(r["robot_path"], dtype=float)
+                ls = "-" if r["status"] == "ok" else ":"
+                ax.plot(p[:, 0], p[:, 1], ls, color=_colour(name, k), lw=1.4, label=name)
+        ax.plot(*track.start, "ko", ms=5)
+        ax.plot(*track.goal, "k*", ms=10)
+        ax.set_title(f"{recording.name}, pedestrian {pid}")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("y (m)")
+    axes[0].legend(fontsize=7, loc="best")
+    fig.savefig(path, dpi=120)
+
+
+def plot_min_distance_hist(
+    summary_rows: dict[str, list[float]], path: str | os.PathLike[str]
+) -> None:
+    """Histogram of the per-episode minimum distances: side-by-side bars per bin, one
+    colour per strategy and the human, with the 0.2 m and 0.6 m thresholds marked."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(6.4, 4.0), constrained_layout=True)
+    ax = fig.subplots()
+    finite = [v for vals in summary_rows.values() for v in vals]
+    hi = max([1.0] + finite)
+    bins = np.linspace(0.0, hi * 1.05, 16)
+    width = (bins[1] - bins[0]) / (len(summary_rows) + 1)
+    for k, (name, vals) in enumerate(summary_rows.items()):
+        counts, _ = np.histogram(vals, bins=bins)
+        ax.bar(
+            bins[:-1] + (k + 0.5) * width,
+            counts,
+            width=width,
+            align="edge",
+            color=_colour(name, k),
+            label=f"{name} ({len(vals)})",
+        )
+    for thr in COLLISION_THRESHOLDS:
+        ax.axvline(thr, color="0.4", ls=":", lw=1)
+    ax.set_xlabel("minimum centre distance to another person (m)")
+    ax.set_ylabel("episodes")
+    ax.legend(fontsize=8)
+    fig.savefig(path, dpi=120)
+
+
+# --------------------------------------------------------------------------- batch
+_FINGERPRINTED = (
+    "crowd_eval",
+    "pedestrians",
+    "strategies",
+    "problem",
+    "solver",
+    "preferences",
+    "safety",
+    "divergences",
+    "metrics",
+)
+
+
+def code_fingerprint() -> dict[str, Any]:
+    """MD5 of the source files this evaluation runs through (as they are on disk now) and
+    the git commit, if any: a record of which code produced a result."""
+    digests = {}
+    for name in _FINGERPRINTED:
+        try:
+            mod = importlib.import_module(f"ergodic_dso.{name}")
+            digests[name] = hashlib.md5(Path(mod.__file__).read_bytes()).hexdigest()
+        except (ImportError, OSError, TypeError):
+            digests[name] = None
+    commit = None
+    try:
+        import subprocess
+
+        root = Path(__file__).resolve().parents[1]
+        commit = (
+            subprocess.run(
+                ["git", "-C", str(root), "rev-parse", "HEAD"],
+                capture_output=True,
+                text=True,
+                timeout=10,
+                check=True,
+            ).stdout.strip()
+            or None
+        )
+    except (OSError, subprocess.SubprocessError):
+        commit = None
+    return {"git_commit": commit, "md5": digests}
+
+
+def evaluate_sequence(
+    sequence_dir: str | os.PathLike[str],
+    strategies: Sequence[str] = DEFAULT_STRATEGIES,
+    max_episodes: int | None = 5,
+    seed: int = 0,
+    planner: PlannerConfig | None = None,
+    progress: bool = True,
+    out: str | os.PathLike[str] | None = None,
+    num_threads: int | None = 1,
+    **options: Any,
+) -> dict[str, Any]:
+    """Every strategy on sampled episodes of one sequence.
+
+    The episodes are :func:`~ergodic_dso.studies.pedestrians.select_episodes` with its defaults
+    (tracks of at least 4 s and 2 m start-to-goal) and ``max_episodes``/``seed``: a
+    uniform sample without replacement, ``np.random.default_rng(seed)`` over the sorted
+    qualifying ids (all of them when ``max_episodes`` is ``None`` or not smaller). Every
+    strategy runs on every episode (:func:`run_pedestrian_episode`, ``options`` passed
+    on); a strategy that raises leaves a ``"failed"`` record and the batch goes on.
+
+    Parameters
+    ----------
+    sequence_dir : the sequence folder (holding ``obsmat.txt``) or the file
+    strategies : names of :data:`~ergodic_dso.navigation.strategies.STRATEGIES`
+    max_episodes, seed : the sample of episodes
+    planner : PlannerConfig, optional (default :func:`default_planner`); ``dt`` is set to
+        the recording's
+    progress : tqdm bar over episode x strategy runs
+    out : folder for ``summary.json`` (keyed by strategy and ``"human"``, see
+        :func:`summarize`), ``episodes.jsonl`` (one record per episode x strategy),
+        ``run.json`` (settings, ids, wall time), ``episodes.png`` and
+        ``min_distance_hist.png``. JSON is strict (``inf``/``nan`` written as ``null``).
+    num_threads : torch intra-op threads during the run (restored after; ``None``: leave
+        as is). One is fastest for these small problems on a shared machine.
+
+    Returns
+    -------
+    dict with ``summary``, ``episodes`` (the records), ``pids``, ``sequence``,
+    ``seconds`` (wall time) and ``settings``.
+    """
+    strategies = list(strategies)
+    unknown = [s for s in strategies if s not in STRATEGIES]
+    if unknown:
+        raise ValueError(f"unknown strategies {unknown}; choose from {sorted(STRATEGIES)}")
+    recording = load_obsmat(sequence_dir)
+    planner = (
+        default_planner(recording.dt) if planner is None else replace(planner, dt=recording.dt)
+    )
+    pids = select_episodes(recording, max_episodes=max_episodes, seed=seed)
+    code = code_fingerprint()  # the code as it is when the run starts
+    jobs = [(pid, name) for pid in pids for name in strategies]
+    old_threads = torch.get_num_threads()
+    if num_threads is not None:
+        torch.set_num_threads(int(num_threads))
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=len(jobs), desc=f"pedestrians {recording.name}", unit="run")
+    records: list[dict[str, Any]] = []
+    t_start = time.perf_counter()
+    try:
+        for pid, name in jobs:
+            if bar is not None:
+                bar.set_postfix_str(f"pid {pid} {name}")
+            records.append(run_pedestrian_episode(recording, pid, name, planner=planner, **options))
+            if bar is not None:
+                bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
+        if num_threads is not None:
+            torch.set_num_threads(old_threads)
+    seconds = time.perf_counter() - t_start
+    summary = summarize(records)
+    settings = {
+        "sequence_dir": str(sequence_dir),
+        "strategies": strategies,
+        "max_episodes": max_episodes,
+        "seed": seed,
+        "planner": {k: (str(v) if k == "dtype" else v) for k, v in asdict(planner).items()},
+        "options": options,
+        "code": code,
+    }
+    result = {
+        "sequence": recording.name,
+        "pids": pids,
+        "summary": summary,
+        "episodes": records,
+        "seconds": seconds,
+        "settings": settings,
+    }
+    if out is not None:
+        write_outputs(recording, result, out)
+    return result
+
+
+def write_outputs(recording: Recording, result: dict[str, Any], out: str | os.PathLike) -> None:
+    """Write ``summary.json``, ``episodes.jsonl``, ``run.json`` and the two figures."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "summary.json").write_text(_dumps(result["summary"], indent=2) + "\n")
+    with open(out / "episodes.jsonl", "w", encoding="utf-8") as handle:
+        for rec in result["episodes"]:
+            handle.write(_dumps(rec) + "\n")
+    run = {k: result[k] for k in ("sequence", "pids", "seconds", "settings")}
+    (out / "run.json").write_text(_dumps(run, indent=2, default=str) + "\n")
+    write_figures(recording, result["episodes"], out)
+
+
+def write_figures(
+    recording: Recording, records: Sequence[dict[str, Any]], out: str | os.PathLike
+) -> None:
+    """``episodes.png`` and ``min_distance_hist.png`` from episode records (those of
+    :func:`run_pedestrian_episode`, or the lines of ``episodes.jsonl``)."""
+    out = Path(out)
+    plot_episodes(recording, records, out / "episodes.png")
+    dists: dict[str, list[float]] = {}
+    for rec in records:
+        if rec["status"] == "ok":
+            dists.setdefault(rec["strategy"], []).extend(_finite([rec["min_distance"]]))
+    seen = set()
+    human = []
+    for rec in records:
+        if rec["pid"] not in seen:
+            seen.add(rec["pid"])
+            human.extend(_finite([rec["human"]["min_distance"]]))
+    dists["human"] = human
+    plot_min_distance_hist(dists, out / "min_distance_hist.png")
+
+
+# --------------------------------------------------------------------------- command
+_TABLE = (
+    ("n", "n_episodes", "{:d}"),
+    ("fail", "n_failed", "{:d}"),
+    ("coll@0.2", "collisions_0.2", "{:.0f}"),
+    ("coll@0.6", "collisions_0.6", "{:.0f}"),
+    ("dmin mean", "min_distance_mean", "{:.2f}"),
+    ("dmin min", "min_distance_min", "{:.2f}"),
+    ("path ratio", "path_length_ratio_mean", "{:.3f}"),
+    ("ttg (s)", "time_to_goal_mean", "{:.1f}"),
+    ("success", "success_rate", "{:.2f}"),
+    ("freeze", "freezing", "{:.0f}"),
+    ("plan mean", "plan_time_mean", "{:.3f}"),
+    ("plan max", "plan_time_max", "{:.3f}"),
+)
+
+
+def format_table(summary: dict[str, dict[str, Any]]) -> str:
+    """The summary as a plain-text table, one row per strategy (``human`` last)."""
+    names = [n for n in summary if n != "human"] + (["human"] if "human" in summary else [])
+    header = ["strategy"] + [h for h, _, _ in _TABLE]
+    rows = []
+    for name in names:
+        entry = summary[name]
+        row = [name]
+        for _, key, fmt in _TABLE:
+            v = entry.get(key)
+            row.append("-" if v is None else fmt.format(v))
+        rows.append(row)
+    widths = [max(len(r[i]) for r in [header] + rows) for i in range(len(header))]
+    lines = [
+        "  ".join(
+            c.rjust(w) if i else c.ljust(w) for i, (c, w) in enumerate(zip(r, widths, strict=True))
+        )
+        for r in [header] + rows
+    ]
+    return "\n".join(lines)
+
+
+def main_pedestrians(argv: Sequence[str] | None = None) -> int:
+    """``ergodic-dso pedestrians``: the robot in place of recorded pedestrians."""
+    parser = argparse.ArgumentParser(
+        prog="ergodic-dso pedestrians",
+        description=(
+            "Replace sampled pedestrians of an ETH/UCY sequence by the robot (others "
+            "replayed, predictions from the past only) and compare every strategy with "
+            "the person it replaced. Writes OUT/summary.json (keyed by strategy and "
+            "'human'), OUT/episodes.jsonl, OUT/run.json, OUT/episodes.png and "
+            "OUT/min_distance_hist.png."
+        ),
+    )
+    parser.add_argument("--sequence", required=True, help="sequence folder (with obsmat.txt)")
+    parser.add_argument("--out", required=True, help="output folder")
+    parser.add_argument(
+        "--strategies",
+        default=",".join(DEFAULT_STRATEGIES),
+        help=f"comma-separated strategies (default {','.join(DEFAULT_STRATEGIES)}; "
+        f"available {','.join(STRATEGIES)})",
+    )
+    parser.add_argument("--max-episodes", type=int, default=5, help="episodes sampled (5)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the episode sample (0)")
+    parser.add_argument("--horizon", type=int, default=12, help="planning steps (12 = 4.8 s)")
+    parser.add_argument("--n-particles", type=int, default=128, help="particles (128)")
+    parser.add_argument("--max-others", type=int, default=6, help="people seen at most (6)")
+    parser.add_argument("--sensing-radius", type=float, default=6.0, help="metres (6)")
+    parser.add_argument(
+        "--pairs",
+        choices=("robot", "all"),
+        default="robot",
+        help="collision constraints on robot-person pairs only (default) or all pairs",
+    )
+    parser.add_argument(
+        "--max-steps", type=int, default=None, help="stop each episode after N plans (smoke tests)"
+    )
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    args = parser.parse_args(argv)
+
+    strategies = [s.strip() for s in args.strategies.split(",") if s.strip()]
+    unknown = [s for s in strategies if s not in STRATEGIES]
+    if not strategies or unknown:
+        parser.error(f"unknown strategies {unknown}; choose from {','.join(STRATEGIES)}")
+    if not Path(args.sequence).exists():
+        parser.error(f"sequence not found: {args.sequence}")
+    try:
+        planner = default_planner(horizon=args.horizon, n_particles=args.n_particles)
+    except ValueError as exc:
+        parser.error(str(exc))
+    result = evaluate_sequence(
+        args.sequence,
+        strategies=strategies,
+        max_episodes=args.max_episodes,
+        seed=args.seed,
+        planner=planner,
+        progress=not args.no_progress,
+        out=args.out,
+        max_others=args.max_others,
+        sensing_radius=args.sensing_radius,
+        pairs=args.pairs,
+        max_steps=args.max_steps,
+    )
+    print(
+        f"{result['sequence']}: {len(result['pids'])} episodes (pedestrians "
+        f"{', '.join(map(str, result['pids']))}), {result['seconds']:.0f} s"
+    )
+    print(format_table(result["summary"]))
+    print(f"wrote {Path(args.out) / 'summary.json'}")
+    sys.stdout.flush()
+    return 0

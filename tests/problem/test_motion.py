@@ -1,0 +1,261 @@
+"""Plans that are motions (:mod:`ergodic_dso.problem.motion`).
+
+* The written-out 2-D motion constraints (NumPy and torch) equal autograd through the
+  generic evaluation, values and vector-Jacobian products, to ``1e-10`` in float64.
+* Interpolation: sub-step preferences are those of straight sample paths (checked against a
+  Monte Carlo of ``mu + L z``), particles on straight lines between their positions.
+* On random problems (Gaussian and particles) every solved plan moves within its speed
+  bound (to the solver's tolerance) and meets the overlap bound at the sub-steps too;
+  without the motion constraints the same problems violate both (so the checks can fail).
+* A wall ring can no longer be crossed between steps.
+"""
+
+from __future__ import annotations
+
+from dataclasses import fields
+
+import pytest
+import torch
+
+import ergodic_dso as eds
+from ergodic_dso.navigation.passing import waiting
+from ergodic_dso.problem.motion import Motion, interpolate, max_planned_speed, project_trajectories
+
+F64 = torch.float64
+EXACT = 1e-10
+
+
+def _random_gaussian(T, d, g, shift):
+    m = 0.5 * torch.randn(T, d, generator=g, dtype=F64) + shift
+    A = torch.randn(T, d, d, generator=g, dtype=F64)
+    C = 0.3 * (0.4 * A @ A.mT / d + 0.6 * torch.eye(d, dtype=F64))
+    return m, C
+
+
+def _problem(modes, d=2, seed=0, walls=True, k=1, trajectory_wall_std=None, width=0.2,
+             dtype=F64, T=6):
+    g = torch.Generator().manual_seed(seed)
+    A = len(modes)
+    priors, init = [], []
+    for a in range(A):
+        m, C = _random_gaussian(T, d, g, 0.3 * a)
+        priors.append(eds.GaussianPreference(m.to(dtype), C.to(dtype)))
+    for a in range(A):
+        m, C = _random_gaussian(T, d, g, 0.3 * a)
+        init.append(eds.GaussianPreference(m.to(dtype), C.to(dtype)))
+    boxes = torch.tensor(
+        [[[-0.3] * d, [0.2] * d], [[0.4] + [-1.0] * (d - 1), [0.9] + [0.5] * (d - 1)]],
+        dtype=dtype,
+    )
+    start = 0.4 * torch.randn(A, d, generator=g, dtype=F64)
+    step = torch.tensor([0.3 + 0.1 * a for a in range(A)], dtype=F64)
+    if A > 1:
+        step[-1] = float("inf")  # an agent whose speed is free (sub-steps still checked)
+    return eds.CouplingProblem(
+        priors,
+        init=init,
+        optimize=modes,
+        max_overlap=0.05,
+        walls=boxes if walls else None,
+        collision_width=width,
+        trajectory_wall_std=trajectory_wall_std,
+        motion=Motion(start, step, k),
+    )
+
+
+MOTION_CASES = {
+    "mean+cov": dict(modes=["mean+cov"] * 2),
+    "mixed": dict(modes=["mean+cov", "mean", "fixed"]),
+    "points": dict(modes=["mean", "fixed", "mean+cov"], trajectory_wall_std=0.05),
+    "two-substeps-dirac": dict(modes=["mean+cov", "mean"], k=2, width=None),
+    "no-walls": dict(modes=["mean+cov", "mean+cov"], walls=False),
+    "steps-only": dict(modes=["mean+cov", "mean"], k=0),
+}
+
+
+@pytest.mark.parametrize("numpy", [True, False])
+@pytest.mark.parametrize("case", sorted(MOTION_CASES))
+def test_motion_vjp_equals_autograd(case, numpy, monkeypatch):
+    import ergodic_dso.problem.coupling as problem_module
+
+    monkeypatch.setattr(problem_module, "FAST_NUMPY", numpy)
+    problem = _problem(seed=3, **MOTION_CASES[case])
+    g = torch.Generator().manual_seed(4)
+    v = [(t + 0.1 * torch.randn(t.shape, generator=g, dtype=F64)).detach().requires_grad_(True)
+         for t in problem.variables()]
+    x = torch.cat([t.detach().reshape(-1) for t in v])
+    state, vjp = problem.evaluate_vjp(x)
+    ref = problem.evaluate_loop(v)
+    n_motion = sum(n for _, n in problem.motion_rows()) * problem.T
+    assert n_motion > 0
+    assert state.constraints.numel() == ref.constraints.numel()
+    torch.testing.assert_close(state.constraints.detach(), ref.constraints.detach(),
+                               rtol=0, atol=EXACT)
+    w = torch.linspace(0.5, 1.5, ref.constraints.numel(), dtype=F64)
+    got = vjp(0.7, w)
+    want = torch.autograd.grad(0.7 * ref.objective + (w * ref.constraints).sum(), v)
+    torch.testing.assert_close(got, torch.cat([t.reshape(-1) for t in want]), rtol=0,
+                               atol=EXACT)
+
+
+def test_motion_rows_layout_and_report():
+    problem = _problem(["mean+cov", "mean", "fixed"], k=2)
+    names = [n for n, _ in problem.motion_rows()]
+    assert names == ["speed", "substep_overlap", "substep_wall"]
+    rows = dict(problem.motion_rows())
+    assert rows["speed"] == 2  # free agents with a finite step bound (agent 2 is fixed)
+    assert rows["substep_overlap"] == 2 * len(problem.pairs)
+    first = problem.motion_values(problem.init)[2 * problem.T :].view(-1, problem.T)[:, 0]
+    assert bool((first == -1).all())  # the interval from the current positions: unchecked
+    g = problem.constraint_values(problem.init)
+    assert g.numel() == (len(problem.pairs) + problem.A + sum(rows.values())) * problem.T
+    report = problem.violation_report(problem.init)
+    assert set(report) >= {"overlap", "wall", "speed", "substep_overlap", "substep_wall"}
+    rel = problem.relative_violation(g)
+    assert float(rel.max()) == pytest.approx(max(float(r.max()) for r in report.values()))
+
+
+def test_gaussian_interpolation_is_that_of_sample_paths():
+    """``N((1-s) mu0 + s mu1, L_s L_s^T)``: the law of ``(1-s) (mu0 + L0 z) + s (mu1 + L1 z)``."""
+    g = torch.Generator().manual_seed(0)
+    m, C = _random_gaussian(2, 2, g, 0.0)
+    p = eds.GaussianPreference(m, C)
+    start = torch.tensor([0.3, -0.2], dtype=F64)
+    sub = interpolate(p, start, 3)  # (3 T,) index j T + t
+    assert sub.T == 6
+    z = torch.randn(200_000, 2, generator=g, dtype=F64)
+    L = p.cholesky
+    for j, s in enumerate([0.25, 0.5, 0.75]):
+        path = (1 - s) * (m[0] + z @ L[0].T) + s * (m[1] + z @ L[1].T)
+        torch.testing.assert_close(sub.mean()[j * 2 + 1], path.mean(0), atol=0.01, rtol=0)
+        torch.testing.assert_close(sub.covariance()[j * 2 + 1], path.T.cov(), atol=0.01, rtol=0)
+        # from the current position (a point) to step 0
+        torch.testing.assert_close(sub.mean()[j * 2], (1 - s) * start + s * m[0])
+        torch.testing.assert_close(sub.covariance()[j * 2], s * s * C[0])
+
+
+def test_particle_interpolation_moves_particles_on_straight_lines():
+    g = torch.Generator().manual_seed(1)
+    x = torch.randn(3, 5, 2, generator=g, dtype=F64)
+    lw = torch.log_softmax(torch.randn(3, 5, generator=g, dtype=F64), -1)
+    p = eds.ParticlePreference(x, lw, torch.tensor([0.1, 0.2, 0.3], dtype=F64))
+    start = torch.zeros(2, dtype=F64)
+    sub = interpolate(p, start, 1)
+    torch.testing.assert_close(sub.particles[1], 0.5 * (x[0] + x[1]))
+    torch.testing.assert_close(sub.particles[0], 0.5 * x[0])
+    torch.testing.assert_close(sub.bandwidth, torch.tensor([0.05, 0.15, 0.25], dtype=F64))
+    torch.testing.assert_close(sub.log_weights, lw)
+
+
+def test_project_trajectories_is_feasible_and_keeps_feasible_paths():
+    g = torch.Generator().manual_seed(2)
+    paths = torch.cumsum(0.5 * torch.randn(10, 40, 2, generator=g, dtype=F64), 0)
+    start = torch.zeros(2, dtype=F64)
+    out = project_trajectories(paths, start, 0.3)
+    prev = torch.cat([start.expand(1, 40, 2), out[:-1]])
+    assert float(torch.linalg.vector_norm(out - prev, dim=-1).max()) <= 0.3 + 1e-12
+    slow = torch.cumsum(0.01 * torch.ones(10, 4, 2, dtype=F64), 0)
+    torch.testing.assert_close(project_trajectories(slow, start, 0.3), slow)
+    # any convex combination of feasible paths is feasible
+    w = torch.softmax(torch.randn(40, generator=g, dtype=F64), 0)
+    mean = (w[None, :, None] * out).sum(1)
+    assert max_planned_speed(mean, start, 1.0) <= 0.3 + 1e-12
+
+
+def _head_on(motion: bool, lateral: float = 0.0, T: int = 20):
+    """Two agents head-on on ``y = 0`` (the case study's speeds and sizes)."""
+    from ergodic_dso.navigation.strategies import PlannerConfig, straight_line_prior
+
+    cfg = PlannerConfig(horizon=T)
+    r0, h0 = [-2.0, 0.0], [2.0, lateral]
+    pr = straight_line_prior(torch.tensor(r0), torch.tensor([5.0, 0.0]), 1.0, cfg)
+    ph = straight_line_prior(torch.tensor(h0), torch.tensor([-5.0, lateral]), 1.2, cfg)
+    mo = Motion.from_speeds([r0, h0], [1.5, 1.8], cfg.dt, 1) if motion else None
+    return eds.CouplingProblem([pr, ph], collision_probability=0.01, radius=0.3,
+                               collision_width=0.3, motion=mo), cfg
+
+
+@pytest.mark.parametrize("lateral", [0.05, -0.2])
+def test_solved_gaussian_plans_are_motions(lateral):
+    """With motion the plan moves within the speed limits and meets the bound at the
+    midpoints; without it the same problem's optimum teleports (the check can fail)."""
+    problem, cfg = _head_on(True, lateral)
+    res = eds.solve(problem, tol=1e-3, max_outer=30)
+    assert res.converged, res
+    start = problem.motion.start
+    for i, v in enumerate([1.5, 1.8]):
+        assert max_planned_speed(res.preferences[i].mean(), start[i], cfg.dt) <= v * 1.001
+    rep = problem.violation_report(res.preferences)
+    assert float(rep["substep_overlap"].max()) <= 1e-3
+    free, _ = _head_on(False, lateral)
+    res0 = eds.solve(free, tol=1e-3, max_outer=30)
+    speed0 = max_planned_speed(res0.preferences[0].mean(), start[0], cfg.dt)
+    assert speed0 > 1.5 * 1.2
+    assert float(problem.violation_report(res0.preferences)["substep_overlap"].max()) > 0.1
+
+
+def test_wall_ring_cannot_be_crossed():
+    """One agent inside a ring of walls, its prior's intent outside: without motion the plan
+    jumps through the wall between steps; with it every sub-step keeps off the wall."""
+    from ergodic_dso.navigation.strategies import PlannerConfig, straight_line_prior
+
+    cfg = PlannerConfig(horizon=15)
+    ring = torch.tensor(
+        [
+            [[-1.0, -1.0], [1.0, -0.8]],
+            [[-1.0, 0.8], [1.0, 1.0]],
+            [[-1.0, -1.0], [-0.8, 1.0]],
+            [[0.8, -1.0], [1.0, 1.0]],
+        ],
+        dtype=F64,
+    )
+    prior = straight_line_prior(torch.tensor([0.0, 0.0]), torch.tensor([3.0, 0.0]), 1.0, cfg,
+                                std=0.1)
+
+    def plan(motion, warm=None):
+        mo = Motion.from_speeds([[0.0, 0.0]], [1.5], cfg.dt, 1) if motion else None
+        prob = eds.CouplingProblem([prior], walls=ring, max_wall_mass=0.01, motion=mo)
+        return prob, eds.solve(prob, tol=1e-3, max_outer=30, penalty=10.0, warm_start=warm)
+
+    def inside(m):
+        return bool(((m[:, 0].abs() < 0.8) & (m[:, 1].abs() < 0.8)).all())
+
+    # from a start that waits (the passing search's "yield"), the plan stays in the ring
+    prob, res = plan(True, [waiting(prior, torch.zeros(2, dtype=F64))])
+    assert res.converged, res
+    means = res.preferences[0].mean()
+    assert inside(means) and inside(interpolate(res.preferences[0], prob.motion.start[0], 4).mean())
+    assert max_planned_speed(means, prob.motion.start[0], cfg.dt) <= 1.5 * 1.001
+    # from the prior, whose intent runs through the wall, no plan that crosses it is
+    # reported feasible (a local solver may end outside, but then violating the speed bound)
+    prob, res = plan(True)
+    crossed = not inside(res.preferences[0].mean())
+    assert not (crossed and res.max_violation <= 1e-3), res
+    # without the motion constraints the plan jumps through the wall, reported feasible
+    _, res0 = plan(False)
+    assert res0.converged and not inside(res0.preferences[0].mean())
+
+
+def test_bad_motion_is_refused():
+    problem_args = dict(collision_probability=0.01)
+    p = eds.GaussianPreference.straight_line(torch.zeros(2), torch.ones(2), 1.0, 0.2, 5)
+    with pytest.raises(ValueError, match="motion.start"):
+        eds.CouplingProblem([p, p], motion=Motion(torch.zeros(3, 2), torch.ones(2)),
+                            **problem_args)
+    with pytest.raises(ValueError, match="motion.max_step"):
+        eds.CouplingProblem([p, p], motion=Motion(torch.zeros(2, 2), torch.tensor([1.0, -1])),
+                            **problem_args)
+    with pytest.raises(ValueError, match="motion.substeps"):
+        eds.CouplingProblem([p, p], motion=Motion(torch.zeros(2, 2), torch.ones(2), -1),
+                            **problem_args)
+    with pytest.raises(TypeError, match="motion must be a Motion"):
+        eds.CouplingProblem([p, p], motion=(1, 2), **problem_args)
+    assert [f.name for f in fields(Motion)] == ["start", "max_step", "substeps"]
+
+
+def test_batch_refuses_motion_problems():
+    from ergodic_dso.solvers.batched import solve_batch
+
+    problem = _problem(["mean+cov", "mean"])
+    with pytest.raises(ValueError, match="motion constraints"):
+        solve_batch([problem, problem])

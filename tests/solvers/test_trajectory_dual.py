@@ -1,0 +1,366 @@
+"""Tests of the shared-weight (trajectory) coupling solver
+``ergodic_dso.solvers.trajectory_dual``."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from scipy.optimize import minimize
+
+from ergodic_dso.solvers.trajectory_dual import (
+    TrajectoryWeightsProblem,
+    TrajectoryWeightsResult,
+    solve_trajectory_weights,
+)
+
+
+def _tables(X, h, pairs, extra=0.0):
+    """Reference collision tables ``K_ij^s`` (float64) by the direct formula."""
+    out = []
+    for i, j in pairs:
+        xi, xj = X[i].double(), X[j].double()
+        var = (h[i].double() ** 2 + h[j].double() ** 2 + extra)[:, None, None]
+        d = xi.shape[-1]
+        sq = ((xi[:, :, None, :] - xj[:, None, :, :]) ** 2).sum(-1)
+        out.append(torch.exp(-0.5 * sq / var) / (2 * math.pi * var) ** (d / 2))
+    return out
+
+
+def _overlaps(X, h, pairs, lws, extra=0.0):
+    Ks = _tables(X, h, pairs, extra)
+    w = [lw.double().exp() for lw in lws]
+    return torch.stack(
+        [torch.einsum("n,snm,m->s", w[i], K, w[j]) for (i, j), K in zip(pairs, Ks, strict=True)]
+    )
+
+
+def _scene(A=2, N=20, S=3, d=2, seed=0, frac=0.4, free=None, dtype=torch.float64, sep=0.0):
+    """Agents whose sample clouds overlap; bounds at ``frac`` of the reference overlap."""
+    g = torch.Generator().manual_seed(seed)
+    steps = torch.arange(S, dtype=torch.float64)[:, None, None]
+    X = []
+    for a in range(A):  # trajectory samples: a start and a velocity each
+        start = 0.5 * torch.randn(N, d, generator=g, dtype=torch.float64)
+        vel = 0.1 * torch.randn(N, d, generator=g, dtype=torch.float64)
+        X.append((start + steps * vel + sep * a).to(dtype))
+    lr = []
+    for _ in range(A):
+        v = 0.3 * torch.randn(N, generator=g, dtype=torch.float64)
+        lr.append((v - torch.logsumexp(v, 0)).to(dtype))
+    h = [torch.full((S,), 0.3, dtype=dtype) for _ in range(A)]
+    pairs = [(i, j) for i in range(A) for j in range(i + 1, A)]
+    ov = _overlaps(X, h, pairs, lr)
+    lb = torch.log(frac * ov).to(dtype)
+    return TrajectoryWeightsProblem(
+        particles=X, log_ref=lr, bandwidth=h, free=free or [True] * A, pairs=pairs, log_bounds=lb
+    )
+
+
+def _kl(w, r):
+    return float(np.sum(w * (np.log(np.maximum(w, 1e-300)) - np.log(r))))
+
+
+def _check_feasible(pr: TrajectoryWeightsProblem, res: TrajectoryWeightsResult, tol: float):
+    ov = _overlaps(pr.particles, pr.bandwidth, pr.pairs, res.log_weights, pr.extra_var)
+    ratio = ov / pr.log_bounds.double().exp()
+    assert float(ratio.max()) <= 1 + tol
+    exact = res.overlap_exact
+    assert torch.allclose(res.overlaps.double()[exact], ratio[exact], rtol=1e-4, atol=1e-6)
+    assert bool((res.overlaps.double()[~exact] >= ratio[~exact] - 1e-6).all())  # upper bounds
+
+
+def test_one_free_agent_matches_scipy():
+    """Convex case (KL + linear constraints): compare with SLSQP on the simplex."""
+    pr = _scene(A=2, N=20, S=3, frac=0.5, free=[True, False])
+    res = solve_trajectory_weights(pr, tol=1e-4)
+    assert res.status == "converged"
+    _check_feasible(pr, res, 1e-4)
+    K = _tables(pr.particles, pr.bandwidth, pr.pairs)[0].numpy()  # (S, N, N)
+    b = pr.log_bounds.exp().numpy()[0]
+    wj = pr.log_ref[1].exp().numpy()
+    c = np.einsum("snm,m->sn", K, wj) / b[:, None]  # (S, N): constraint c_s . w <= 1
+    r = pr.log_ref[0].exp().numpy()
+    cons = [
+        {"type": "eq", "fun": lambda w: w.sum() - 1.0, "jac": lambda w: np.ones_like(w)},
+        {"type": "ineq", "fun": lambda w: 1.0 - c @ w, "jac": lambda w: -c},
+    ]
+    opt = minimize(
+        lambda w: _kl(w, r),
+        r.copy(),
+        jac=lambda w: np.log(np.maximum(w, 1e-300)) - np.log(r) + 1.0,
+        bounds=[(1e-12, 1.0)] * len(r),
+        constraints=cons,
+        method="SLSQP",
+        options={"ftol": 1e-14, "maxiter": 500},
+    )
+    assert opt.success
+    w = res.log_weights[0].exp().numpy()
+    assert abs(res.objective - opt.fun) <= 1e-4 * max(1.0, opt.fun) + 1e-6
+    assert np.abs(w - opt.x).sum() <= 5e-3
+    assert torch.allclose(res.log_weights[1], pr.log_ref[1])  # the fixed agent is untouched
+
+
+def _kkt_residual(pr, res):
+    """``max_i || w_i - softmax(log r_i - sum_e mu_e g_e / weight) ||_1`` from first principles."""
+    Ks = _tables(pr.particles, pr.bandwidth, pr.pairs)
+    b = pr.log_bounds.double().exp()
+    w = [lw.double().exp() for lw in res.log_weights]
+    mu = res.multipliers.double()
+    worst = 0.0
+    for a in range(len(w)):
+        if not pr.free[a]:
+            continue
+        field = torch.zeros_like(w[a])
+        for p, ((i, j), K) in enumerate(zip(pr.pairs, Ks, strict=True)):
+            Kt = K / b[p][:, None, None]
+            if i == a:
+                field += torch.einsum("s,snm,m->n", mu[p], Kt, w[j])
+            elif j == a:
+                field += torch.einsum("s,snm,n->m", mu[p], Kt, w[i])
+        star = torch.softmax(pr.log_ref[a].double() - field / pr.weight, 0)
+        worst = max(worst, float((w[a] - star).abs().sum()))
+    return worst
+
+
+@pytest.mark.parametrize("weight", [1.0, 5.0])
+def test_two_free_agents_kkt_and_scipy(weight):
+    pr = _scene(A=2, N=12, S=3, frac=0.4, seed=1)
+    pr.weight = weight
+    res = solve_trajectory_weights(pr, tol=1e-3, gtol=1e-4)
+    assert res.status == "converged"
+    _check_feasible(pr, res, 1e-3)
+    assert _kkt_residual(pr, res) <= 1e-3
+    ratio = res.overlaps.double()
+    # complementarity: multipliers only on (nearly) active constraints
+    assert float((res.multipliers.double() * (1 - ratio).clamp_min(0)).max()) <= 1e-3 * weight
+    # a generic solve of the joint problem from several starts is not better
+    K = [
+        k.numpy() / pr.log_bounds.exp().numpy()[0][:, None, None]
+        for k in _tables(pr.particles, pr.bandwidth, pr.pairs)
+    ][0]
+    r0, r1 = (lr.exp().numpy() for lr in pr.log_ref)
+    N = len(r0)
+
+    def f(z):
+        return weight * (_kl(z[:N], r0) + _kl(z[N:], r1))
+
+    cons = [
+        {"type": "eq", "fun": lambda z: z[:N].sum() - 1.0},
+        {"type": "eq", "fun": lambda z: z[N:].sum() - 1.0},
+        {"type": "ineq", "fun": lambda z: 1.0 - np.einsum("n,snm,m->s", z[:N], K, z[N:])},
+    ]
+    rng = np.random.default_rng(0)
+    best = math.inf
+    for k in range(4):
+        z0 = np.concatenate([r0, r1]) if k == 0 else rng.dirichlet(np.ones(2 * N))
+        if k:
+            z0[:N] /= z0[:N].sum()
+            z0[N:] /= z0[N:].sum()
+        opt = minimize(
+            f,
+            z0,
+            bounds=[(1e-12, 1.0)] * (2 * N),
+            constraints=cons,
+            method="SLSQP",
+            options={"ftol": 1e-12, "maxiter": 500},
+        )
+        viol = float(np.max(np.einsum("n,snm,m->s", opt.x[:N], K, opt.x[N:]))) - 1
+        if opt.success and viol <= 1e-3:
+            best = min(best, opt.fun)
+    assert math.isfinite(best)
+    assert res.objective <= best + 1e-3 * max(1.0, best)
+
+
+def test_many_agents_feasible_and_kkt():
+    pr = _scene(A=4, N=24, S=4, frac=0.7, seed=3, free=[True, True, False, True])
+    res = solve_trajectory_weights(pr, tol=1e-3, gtol=1e-4)
+    assert res.status == "converged"
+    _check_feasible(pr, res, 1e-3)
+    assert _kkt_residual(pr, res) <= 1e-3
+
+
+def test_pruning_far_apart_returns_reference():
+    pr = _scene(A=3, N=30, S=5, sep=100.0)
+    pr.log_bounds = torch.full((3, 5), math.log(1e-6), dtype=torch.float64)
+    res = solve_trajectory_weights(pr)
+    assert res.status == "converged"
+    assert res.objective == 0.0
+    assert res.hot_blocks == 0
+    assert res.max_violation == 0.0
+    for lw, lr in zip(res.log_weights, pr.log_ref, strict=True):
+        assert torch.allclose(lw.exp(), lr.exp(), atol=1e-8)
+    assert bool((res.overlaps <= 1).all())
+    _check_feasible(pr, res, 0.0)
+
+
+def test_infeasible_bound_detected():
+    pr = _scene(A=2, N=10, S=2, frac=0.4, free=[True, False])
+    # one check time where both clouds collapse on one point: every kernel entry is the peak
+    X0, X1 = pr.particles[0].clone(), pr.particles[1].clone()
+    X0[1] = 0.0
+    X1[1] = 0.0
+    pr.particles = [X0, X1]
+    res = solve_trajectory_weights(pr)
+    assert res.status == "infeasible"
+    assert res.iterations == 0
+    # two free agents, all samples at one place (detected up front)
+    pr2 = _scene(A=2, N=10, S=2, frac=0.4)
+    pr2.particles = [X0, X1]
+    assert solve_trajectory_weights(pr2).status == "infeasible"
+
+
+def test_jointly_infeasible_detected():
+    """Each check time alone is feasible, but no single weight vector meets all of them."""
+    g = torch.Generator().manual_seed(0)
+    N, S = 20, 3
+    X = [torch.randn(S, N, 2, generator=g, dtype=torch.float64) * 0.5 for _ in range(2)]
+    lr = [torch.full((N,), -math.log(N), dtype=torch.float64)] * 2
+    h = [torch.full((S,), 0.3, dtype=torch.float64)] * 2
+    pr = TrajectoryWeightsProblem(X, lr, h, [True, False], [(0, 1)], torch.zeros(1, S))
+    ov = _overlaps(X, h, [(0, 1)], lr)
+    K = _tables(X, h, [(0, 1)])[0]
+    c = torch.einsum("snm,m->sn", K, lr[1].exp())
+    # bounds between the per-step minimum and the minimax value over the simplex
+    lo = float((c.amin(1) / ov[0]).max())
+    pr.log_bounds = torch.log(max(lo * 1.05, 0.5) * ov)
+    assert bool((c.amin(1) < pr.log_bounds.exp()[0]).all())  # each step alone is feasible
+    res = solve_trajectory_weights(pr)
+    assert res.status == "infeasible"
+    assert res.max_violation > 1e-2
+
+
+def test_wall_constraint():
+    pr = _scene(A=2, N=16, S=3, frac=0.6, seed=4)
+    mass = torch.zeros(3, 16, dtype=torch.float64)
+    mass[:, :5] = 0.5  # five samples of agent 0 graze a wall
+    pr.wall_mass = [mass, None]
+    pr.max_wall_mass = 0.02
+    res = solve_trajectory_weights(pr, tol=1e-3)
+    assert res.status == "converged"
+    w0 = res.log_weights[0].double().exp()
+    assert float((mass @ w0).max()) <= 0.02 * (1 + 1e-3)
+    assert torch.allclose(res.wall_ratio[0].double(), mass @ w0 / 0.02, rtol=1e-5)
+    assert bool((res.wall_ratio[1] == 0).all())
+    assert float(res.wall_multipliers.max()) > 0
+    _check_feasible(pr, res, 1e-3)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("d", [1, 2])
+def test_dtypes_and_dimensions(dtype, d):
+    pr = _scene(A=2, N=32, S=4, d=d, frac=0.5, seed=2, dtype=dtype)
+    res = solve_trajectory_weights(pr, tol=1e-2)
+    assert res.status == "converged"
+    assert all(lw.dtype == dtype for lw in res.log_weights)
+    assert res.overlaps.dtype == dtype
+    for lw in res.log_weights:
+        assert abs(float(torch.logsumexp(lw.double(), 0))) < 1e-5
+    _check_feasible(pr, res, 1.2e-2)
+    ref = solve_trajectory_weights(_scene(A=2, N=32, S=4, d=d, frac=0.5, seed=2))
+    assert abs(res.objective - ref.objective) <= 2e-2 * max(ref.objective, 1e-3)
+
+
+def test_warm_start_and_determinism():
+    pr = _scene(A=2, N=20, S=3, frac=0.4, seed=5)
+    a = solve_trajectory_weights(pr, tol=1e-3)
+    b = solve_trajectory_weights(pr, tol=1e-3)
+    assert all(torch.equal(x, y) for x, y in zip(a.log_weights, b.log_weights, strict=True))
+    pr.log_init = a.log_weights
+    c = solve_trajectory_weights(pr, tol=1e-3)
+    assert c.status == "converged"
+    assert c.iterations <= a.iterations
+    assert abs(c.objective - a.objective) <= 1e-2 * a.objective
+
+
+def _bad(**changes):
+    pr = _scene(A=2, N=6, S=2)
+    for k, v in changes.items():
+        setattr(pr, k, v)
+    return pr
+
+
+@pytest.mark.parametrize(
+    ("changes", "name"),
+    [
+        (
+            {"particles": [torch.zeros(2, 6), torch.zeros(2, 6, 2, dtype=torch.float64)]},
+            "particles",
+        ),
+        ({"particles": [torch.full((2, 6, 2), math.nan, dtype=torch.float64)] * 2}, "particles"),
+        ({"log_ref": [torch.zeros(6, dtype=torch.float64)] * 2}, "log_ref"),
+        ({"log_ref": [torch.zeros(5, dtype=torch.float64)] * 2}, "log_ref"),
+        ({"bandwidth": [torch.zeros(2, dtype=torch.float64)] * 2}, "bandwidth"),
+        ({"bandwidth": [torch.ones(3, dtype=torch.float64)] * 2}, "bandwidth"),
+        ({"pairs": [(1, 0)]}, "pairs"),
+        (
+            {"pairs": [(0, 1), (0, 1)], "log_bounds": torch.zeros(2, 2, dtype=torch.float64)},
+            "pairs",
+        ),
+        ({"free": [False, False]}, "pairs"),
+        ({"log_bounds": torch.zeros(1, 3, dtype=torch.float64)}, "log_bounds"),
+        ({"log_bounds": torch.full((1, 2), math.nan, dtype=torch.float64)}, "log_bounds"),
+        ({"extra_var": -1.0}, "extra_var"),
+        ({"max_wall_mass": 0.0}, "max_wall_mass"),
+        ({"weight": 0.0}, "weight"),
+        ({"wall_mass": [torch.full((2, 6), 2.0, dtype=torch.float64), None]}, "wall_mass"),
+        ({"log_init": [torch.full((6,), -math.inf, dtype=torch.float64)] * 2}, "log_init"),
+    ],
+)
+def test_bad_input_raises(changes, name):
+    with pytest.raises(ValueError, match=name):
+        solve_trajectory_weights(_bad(**changes))
+
+
+def test_bad_solver_arguments():
+    pr = _scene(A=2, N=6, S=2)
+    with pytest.raises(ValueError, match="tol"):
+        solve_trajectory_weights(pr, tol=0.0)
+    with pytest.raises(ValueError, match="max_iter"):
+        solve_trajectory_weights(pr, max_iter=0)
+
+
+def _crossing(N=48, S=16, dtype=torch.float64, seed=0):
+    """Two agents walking head-on past each other; bounds at half the largest prior overlap."""
+    g = torch.Generator().manual_seed(seed)
+    t = torch.linspace(0.0, 5.0, S, dtype=torch.float64)
+    X = []
+    for a in range(2):
+        start = torch.tensor([4.0 if a == 0 else -4.0, 0.0], dtype=torch.float64)
+        u = -start / 4.0
+        nrm = torch.stack([-u[1], u[0]])
+        speed = 1.0 + 0.1 * torch.randn(N, 1, generator=g, dtype=torch.float64)
+        lat = 0.3 * torch.randn(N, 1, generator=g, dtype=torch.float64) * (t / 5.0)[None, :]
+        pos = start + (speed * t)[..., None] * u + lat[..., None] * nrm  # (N, S, 2)
+        X.append(pos.transpose(0, 1).contiguous().to(dtype))
+    lr = [torch.full((N,), -math.log(N), dtype=dtype)] * 2
+    h = [torch.full((S,), 0.2, dtype=dtype)] * 2
+    ov = _overlaps(X, h, [(0, 1)], lr)
+    lb = torch.log(0.5 * ov.amax(1, keepdim=True)).expand(-1, S).contiguous().to(dtype)
+    return TrajectoryWeightsProblem(X, lr, h, [True, True], [(0, 1)], lb)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_cold_blocks_same_result_as_without(monkeypatch, dtype):
+    """Blocks far below their bound are only checked; iterating on all of them agrees."""
+    import ergodic_dso.solvers.trajectory_dual as td
+
+    pr = _crossing(dtype=dtype)
+    fast = solve_trajectory_weights(pr, tol=1e-3, gtol=1e-4)
+    assert fast.info["cold_blocks"] > 0
+    monkeypatch.setattr(td, "_HOT", 0.0)  # every candidate block is iterated on
+    full = solve_trajectory_weights(pr, tol=1e-3, gtol=1e-4)
+    assert full.info["cold_blocks"] == 0
+    assert full.hot_blocks > fast.hot_blocks
+    assert fast.status == full.status == "converged"
+    _check_feasible(pr, fast, 1e-3)
+    _check_feasible(pr, full, 1e-3)
+    assert abs(fast.objective - full.objective) <= 2e-3 * full.objective
+    for a, b in zip(fast.log_weights, full.log_weights, strict=True):
+        assert float((a.double().exp() - b.double().exp()).abs().sum()) <= 2e-2
+    assert _kkt_residual(pr, fast) <= 2e-3
+    # where the pruned run reports bounds, they hold; where it is exact, both runs agree
+    ex = fast.overlap_exact
+    assert torch.allclose(fast.overlaps[ex].double(), full.overlaps[ex].double(), atol=1e-2)
