@@ -1,5 +1,5 @@
-"""Deprecated path of :mod:`ergodic_dso.distributions.preferences` (kept for one release)."""
+"""Deprecated path of :mod:`ergodic_dso.distributions` (kept for one release)."""
 
 from ergodic_dso._compat import moved
 
-moved(__name__, "ergodic_dso.distributions.preferences")
+moved(__name__, "ergodic_dso.distributions")

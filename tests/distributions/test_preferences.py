@@ -26,7 +26,7 @@ from scipy import integrate, stats
 
 import ergodic_dso as eds
 import kernels
-from ergodic_dso.distributions.preferences import Components, log_cross_kernel
+from ergodic_dso.distributions.components import Components, log_cross_kernel
 
 # One intra-op thread: thousands of tiny torch calls here, on a shared two-core machine
 # (see the ``single_thread`` fixture).

@@ -1,0 +1,237 @@
+"""The particle preference: a weighted particle set ``{(x_n^t, w_n^t)}`` per step with the
+kernel density surrogate ``p^t(x) = sum_n w_n^t N(x; x_n^t, h_t^2 I)``.
+
+Particle ``n`` at successive steps is one trajectory sample; weights are stored as
+log-weights. Shapes: ``T`` steps, ``N`` particles, ``d`` dimensions.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+import kernels
+from ergodic_dso._validation import as_float_tensor, check_finite, check_positive, check_shape
+from ergodic_dso.distributions.base import Preference
+from ergodic_dso.distributions.components import Components
+from ergodic_dso.distributions.priors import gaussian_process_noise
+
+__all__ = ["PRIOR_BANDWIDTH_FRACTION", "ParticlePreference"]
+
+# Default bandwidth of particle sets made from a prior, as a fraction of the prior's spread
+# sqrt(tr Cov / d). Scott's rule over-smooths and inflates every overlap, which limits how
+# well a preference can make room: 22 % above the exact optimum with Scott's bandwidth versus
+# 2 % at a tenth of the spread, on a 1-D reference problem.
+PRIOR_BANDWIDTH_FRACTION = 0.1
+
+
+class ParticlePreference(Preference):
+    """Weighted particle sets with a Gaussian kernel density surrogate.
+
+    .. math:: p^t(x) = \\sum_{n=1}^N w_n^t\\, N(x; x_n^t, h_t^2 I)
+
+    Parameters
+    ----------
+    particles : Tensor (T, N, d)
+        Particle ``n`` at successive steps is one trajectory sample.
+    log_weights : Tensor (T, N), optional
+        Log-weights; ``None`` means uniform. They must normalise
+        (``logsumexp = 0`` per step) unless ``normalize=True``. ``-inf`` (zero weight) is
+        allowed, NaN and ``+inf`` are not.
+    bandwidth : float, Tensor (T,), {"scott", "silverman"} or None
+        The kernel's standard deviation ``h_t``, one for all steps or one per step.
+        ``None`` uses Scott's rule with the effective sample size, per step.
+    normalize : bool
+        Normalise ``log_weights`` instead of checking them.
+    validate : bool
+        Run the checks (default ``True``).
+    """
+
+    def __init__(
+        self,
+        particles: Tensor,
+        log_weights: Tensor | None = None,
+        bandwidth: float | Tensor | str | None = None,
+        *,
+        normalize: bool = False,
+        validate: bool = True,
+    ) -> None:
+        x = as_float_tensor("particles", particles)
+        if validate:
+            check_shape("particles", x, (None, None, None), "(T, N, d)")
+            check_finite("particles", x)
+        T, N, _ = x.shape
+        if log_weights is None:
+            lw = torch.full((T, N), -math.log(N), dtype=x.dtype, device=x.device)
+        else:
+            lw = as_float_tensor("log_weights", log_weights, dtype=x.dtype, device=x.device)
+            if validate:
+                check_shape("log_weights", lw, (T, N), "(T, N)")
+                check_finite("log_weights", lw, allow_neg_inf=True)
+                if bool(torch.isneginf(lw).all(-1).any()):
+                    raise ValueError("log_weights must give each step at least one positive weight")
+            if normalize:
+                lw = lw - torch.logsumexp(lw, -1, keepdim=True)
+            elif validate:
+                tot = torch.logsumexp(lw, -1)
+                tol = 1e-4 if x.dtype in (torch.float32, torch.float16, torch.bfloat16) else 1e-8
+                if bool((tot.abs() > tol).any()):
+                    raise ValueError(
+                        "log_weights must normalise (weights sum to 1 per step); the worst "
+                        f"step sums to {float(tot.abs().max().exp()):.6g}. Pass normalize=True "
+                        "to normalise them."
+                    )
+        self._x = x
+        self._lw = lw
+        self._h = self._resolve_bandwidth(bandwidth, validate)
+
+    def _resolve_bandwidth(self, bandwidth, validate: bool) -> Tensor:
+        T = self._x.shape[0]
+        if bandwidth is None:
+            bandwidth = "scott"
+        if isinstance(bandwidth, str):
+            if bandwidth not in kernels.BANDWIDTH_RULES:
+                raise ValueError(
+                    f"bandwidth must be a number, a (T,) tensor or one of "
+                    f"{sorted(kernels.BANDWIDTH_RULES)}, got {bandwidth!r}"
+                )
+            h = kernels.BANDWIDTH_RULES[bandwidth](self._x.detach(), self._lw.detach())
+            # A degenerate step (all particles on one point) gets a tiny positive bandwidth.
+            return h.clamp_min(torch.finfo(self._x.dtype).eps ** 0.5)
+        h = as_float_tensor("bandwidth", bandwidth, dtype=self._x.dtype, device=self._x.device)
+        if h.dim() == 0:
+            h = h.expand(T)
+        if validate:
+            check_shape("bandwidth", h, (T,), "(T,)")
+            check_positive("bandwidth", h)
+        return h
+
+    @classmethod
+    def from_preference(
+        cls,
+        prior: Preference,
+        n: int,
+        generator: torch.Generator | None = None,
+        bandwidth: float | Tensor | str | None = "prior",
+        lengthscale: float | None = 1.0,
+        dt: float = 0.2,
+        kernel: str = "se",
+    ) -> ParticlePreference:
+        """Trajectory samples of a Gaussian or Gaussian-mixture prior.
+
+        Each particle picks one mixture component for its whole trajectory and follows
+        ``x_n^t = m_k^t + L_k^t z_n^t`` with ``L_k^t L_k^{tT} = C_k^t`` and standard normal
+        noise ``z_n`` correlated in time by a temporal kernel of length scale ``lengthscale``
+        seconds (``None``: independent steps). Every step's marginal is therefore the
+        prior's. The weights are uniform when the prior's mixture weights are the same at
+        every step (always so for a Gaussian); otherwise components are drawn by the
+        time-averaged weights ``pi_bar_k`` and weighted by ``pi_k^t / pi_bar_k`` per step.
+
+        Parameters
+        ----------
+        prior : GaussianPreference or GaussianMixturePreference
+        n : int, number of particles
+        generator : torch.Generator, optional, for reproducible draws
+        bandwidth : float, Tensor (T,), "prior", "scott", "silverman" or None
+            ``"prior"`` (default) is ``0.1 * sqrt(tr Cov(prior^t) / d)`` per step, a small
+            kernel that keeps overlaps close to those of the prior itself.
+        lengthscale : float or None, temporal correlation length (s)
+        dt : float, step length (s), used with ``lengthscale``
+        kernel : {"se", "matern52"}
+        """
+        if isinstance(prior, ParticlePreference):
+            raise ValueError("prior must be Gaussian or a Gaussian mixture to sample trajectories")
+        c = prior.components()
+        T, K, d = c.means.shape
+        full = c.full_cov().expand(T, K, d, d)
+        chol = torch.linalg.cholesky(full)
+        # One component per trajectory. With the same mixture weights at every step they are
+        # drawn by those weights and the particles are uniformly weighted; with weights that
+        # change over time they are drawn by the time-averaged weights pi_bar and particle n
+        # (component k) carries the importance weight pi_k^t / pi_bar_k at step t, so that
+        # every step's weighted marginal is still the prior's.
+        constant = bool((c.log_weights == c.log_weights[:1]).all())
+        w_bar = c.log_weights[0].exp() if constant else c.log_weights.exp().mean(0)
+        comp = torch.multinomial(w_bar.detach().cpu().float(), n, True, generator=generator)
+        comp = comp.to(prior.device)
+        lw = None if constant else (c.log_weights - torch.log(w_bar))[:, comp]
+        z = gaussian_process_noise(T, n, d, dt, lengthscale, kernel, generator, prior.dtype)
+        z = z.to(prior.device)
+        m = c.means[:, comp]  # (T, n, d)
+        L = chol[:, comp]  # (T, n, d, d)
+        x = m + (L @ z.unsqueeze(-1)).squeeze(-1)
+        if isinstance(bandwidth, str) and bandwidth == "prior":
+            bandwidth = PRIOR_BANDWIDTH_FRACTION * torch.sqrt(prior.flexibility() / d)
+        return cls(x, lw, bandwidth, normalize=lw is not None)
+
+    def components(self) -> Components:
+        return Components(self._x, self._lw, (self._h**2).unsqueeze(-1), "iso")
+
+    @property
+    def particles(self) -> Tensor:
+        """``(T, N, d)``"""
+        return self._x
+
+    @property
+    def log_weights(self) -> Tensor:
+        """Normalised log-weights ``(T, N)``."""
+        return self._lw
+
+    @property
+    def weights(self) -> Tensor:
+        """Weights ``(T, N)``, ``exp(log_weights)``."""
+        return self._lw.exp()
+
+    @property
+    def bandwidth(self) -> Tensor:
+        """Kernel standard deviation per step, ``(T,)``."""
+        return self._h
+
+    @property
+    def N(self) -> int:
+        return self._x.shape[1]
+
+    @property
+    def T(self) -> int:
+        return self._x.shape[0]
+
+    @property
+    def d(self) -> int:
+        return self._x.shape[2]
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self._x.dtype
+
+    @property
+    def device(self) -> torch.device:
+        return self._x.device
+
+    def effective_sample_size(self) -> Tensor:
+        """Kish's ``1 / sum_n w_n^2`` per step, ``(T,)``."""
+        return kernels.effective_sample_size(self._lw)
+
+    def with_weights(self, log_weights: Tensor, normalize: bool = True) -> ParticlePreference:
+        """Same particles and bandwidth, new log-weights ``(T, N)`` (normalised by default)."""
+        return ParticlePreference(
+            self._x, log_weights, self._h, normalize=normalize, validate=False
+        )
+
+    def _moment_sample(self) -> tuple[Tensor, Tensor]:
+        # Mardia's measures of the weighted point set (not of the kernel-smoothed surrogate).
+        return self._x, self._lw
+
+    def to(self, dtype=None, device=None) -> ParticlePreference:
+        return ParticlePreference(
+            self._x.to(dtype=dtype, device=device),
+            self._lw.to(dtype=dtype, device=device),
+            self._h.to(dtype=dtype, device=device),
+            validate=False,
+        )
+
+    def detach(self) -> ParticlePreference:
+        return ParticlePreference(
+            self._x.detach(), self._lw.detach(), self._h.detach(), validate=False
+        )
