@@ -1,5 +1,5 @@
-"""Deprecated path of :mod:`ergodic_dso.measures.safety` (kept for one release)."""
+"""Deprecated path of :mod:`ergodic_dso.measures` (kept for one release)."""
 
 from ergodic_dso._compat import moved
 
-moved(__name__, "ergodic_dso.measures.safety")
+moved(__name__, "ergodic_dso.measures")

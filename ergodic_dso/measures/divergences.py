@@ -19,12 +19,18 @@ import torch
 from torch import Tensor
 
 from ergodic_dso._validation import check_same_space
-from ergodic_dso.distributions.preferences import GaussianPreference, ParticlePreference, Preference
-from ergodic_dso.measures.safety import overlap
+from ergodic_dso.distributions.base import Preference
+from ergodic_dso.distributions.gaussian import GaussianPreference
+from ergodic_dso.distributions.particles import ParticlePreference
+from ergodic_dso.measures._support import same_support
+from ergodic_dso.measures.overlaps import overlap
 
 __all__ = ["DIVERGENCES", "ergodic_metric", "kl", "kl_gaussian", "wasserstein2"]
 
 _SEED = 0
+
+# ``solvers.batched`` imports the predicate from this module under this name.
+_same_support = same_support
 
 
 def kl_gaussian(p: GaussianPreference, q: GaussianPreference) -> Tensor:
@@ -43,12 +49,6 @@ def kl_gaussian(p: GaussianPreference, q: GaussianPreference) -> Tensor:
     logdet_q = 2 * torch.log(torch.diagonal(Lq, dim1=-2, dim2=-1)).sum(-1)
     logdet_p = 2 * torch.log(torch.diagonal(Lp, dim1=-2, dim2=-1)).sum(-1)
     return 0.5 * (trace + maha - d + logdet_q - logdet_p)
-
-
-def _same_support(p: ParticlePreference, q: ParticlePreference) -> bool:
-    return p.particles is q.particles or (
-        p.particles.shape == q.particles.shape and bool(torch.equal(p.particles, q.particles))
-    )
 
 
 def kl(
@@ -81,7 +81,7 @@ def kl(
     if method == "auto":
         if gauss:
             method = "closed"
-        elif parts and isinstance(q, ParticlePreference) and _same_support(p, q):
+        elif parts and isinstance(q, ParticlePreference) and same_support(p, q):
             method = "weights"
         elif parts:
             method = "plugin"
@@ -92,7 +92,7 @@ def kl(
             raise ValueError("kl method 'closed' needs two GaussianPreference arguments")
         return kl_gaussian(p, q)  # type: ignore[arg-type]
     if method == "weights":
-        if not (parts and isinstance(q, ParticlePreference) and _same_support(p, q)):
+        if not (parts and isinstance(q, ParticlePreference) and same_support(p, q)):
             raise ValueError(
                 "kl method 'weights' needs two ParticlePreference on the same particles"
             )

@@ -1,0 +1,94 @@
+"""Pairwise safety as inner products of distributions.
+
+With a Dirac delta collision function (paper, Remark 1) the expected collision of two agents
+at step ``t`` is
+
+.. math:: E[S] = \\langle P_i^t, P_j^t \\rangle = \\int p_i(x) p_j(x) dx
+
+in closed form for every pair of representations, since all are Gaussian mixtures:
+``sum_{k,l} w_k v_l N(m_k - n_l; 0, C_k + D_l)``. An optional Gaussian collision kernel of
+width ``rho`` adds ``rho^2 I`` to each covariance sum. The collision probability
+``V_d(rho) <P_i, P_j>`` (``pi rho^2 <P_i, P_j>`` in 2-D) approximates the probability that the
+agents' centres are closer than ``rho`` (the sum of the radii).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+from ergodic_dso._validation import check_same_space
+from ergodic_dso.distributions.base import Preference
+from ergodic_dso.distributions.components import log_cross_kernel
+
+__all__ = [
+    "ball_volume",
+    "log_overlap",
+    "overlap",
+    "overlap_to_probability",
+    "probability_to_overlap",
+]
+
+
+def log_overlap(p: Preference, q: Preference, collision_width: float | None = None) -> Tensor:
+    """``log <P^t, Q^t>`` per step, ``(T,)``, computed with ``logsumexp`` (see :func:`overlap`)."""
+    check_same_space("p", p, "q", q)
+    a, b = p.components(), q.components()
+    extra = 0.0
+    if collision_width is not None:
+        if not collision_width > 0:
+            raise ValueError(f"collision_width must be positive, got {collision_width}")
+        extra = collision_width**2
+    lk = log_cross_kernel(a, b, extra)
+    return torch.logsumexp(
+        (a.log_weights[:, :, None] + b.log_weights[:, None, :] + lk).flatten(1), -1
+    )
+
+
+def overlap(p: Preference, q: Preference, collision_width: float | None = None) -> Tensor:
+    """Inner product of two preferences' densities per step, ``(T,)``, in density units.
+
+    .. math:: \\langle P^t, Q^t \\rangle = \\sum_{k,l} w_k^t v_l^t
+              N(m_k^t - n_l^t; 0, C_k^t + D_l^t + \\rho^2 I)
+
+    Gaussian and Gaussian: ``N(mu_p - mu_q; 0, Sigma_p + Sigma_q)``; particles and particles:
+    ``sum_{n,m} w_n v_m N(x_n - y_m; 0, (h_p^2 + h_q^2) I)``; Gaussian and particles:
+    ``sum_m v_m N(mu - y_m; 0, Sigma + h^2 I)``; mixtures likewise.
+
+    Parameters
+    ----------
+    p, q : Preference
+        Same ``T``, ``d`` and dtype.
+    collision_width : float, optional
+        Width ``rho`` of a Gaussian collision kernel ``N(x_p - x_q; 0, rho^2 I)``; ``None``
+        is the Dirac delta of the paper.
+
+    Returns
+    -------
+    Tensor (T,)
+    """
+    return log_overlap(p, q, collision_width).exp()
+
+
+def ball_volume(radius: float, d: int) -> float:
+    """Volume of the ``d``-ball, ``pi^{d/2} r^d / Gamma(d/2 + 1)``.
+
+    ``2 r`` in 1-D, ``pi r^2`` in 2-D.
+    """
+    if not radius > 0:
+        raise ValueError(f"radius must be positive, got {radius}")
+    return math.pi ** (d / 2) * radius**d / math.gamma(d / 2 + 1)
+
+
+def overlap_to_probability(overlap_value: Tensor | float, radius: float, d: int = 2):
+    """Collision probability ``V_d(rho) <P, Q>`` from an overlap in density units."""
+    return overlap_value * ball_volume(radius, d)
+
+
+def probability_to_overlap(probability: Tensor | float, radius: float, d: int = 2):
+    """Overlap bound in density units for a collision probability ``p``: ``p / V_d(rho)``."""
+    if isinstance(probability, (int, float)) and not 0 < probability < 1:
+        raise ValueError(f"probability must lie in (0, 1), got {probability}")
+    return probability / ball_volume(radius, d)
