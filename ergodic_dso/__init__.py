@@ -25,7 +25,7 @@ from ergodic_dso.measures.safety import (
 from ergodic_dso.navigation.passing import passing_starts
 from ergodic_dso.problem.coupling import CouplingProblem, ProblemState
 from ergodic_dso.problem.motion import Motion, project_trajectories
-from ergodic_dso.solvers.al import SOLVERS, SolveResult, shift_multipliers, shift_preference, solve
+from ergodic_dso.solvers import SOLVERS, SolveResult, shift_multipliers, shift_preference, solve
 
 __version__ = "0.1.0"
 

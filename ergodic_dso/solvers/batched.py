@@ -37,7 +37,9 @@ from torch import Tensor
 from ergodic_dso.distributions.preferences import ParticlePreference, log_cross_kernel
 from ergodic_dso.measures.divergences import _same_support
 from ergodic_dso.problem.coupling import CouplingProblem, ProblemState
-from ergodic_dso.solvers.al import SolveResult, _init_for, solve
+from ergodic_dso.solvers._front import solve
+from ergodic_dso.solvers.result import SolveResult, Status, build_result, max_violation
+from ergodic_dso.solvers.warm import init_for
 
 __all__ = ["BatchLayout", "StackedProblem", "merge_problems", "solve_batch", "split_result"]
 
@@ -455,36 +457,34 @@ def split_result(
         with torch.no_grad():
             viol = p.violation_report(prefs)
             objective = float(p.evaluate(p.variables(prefs)).objective)
-        maxv = max((float(v.max()) for v in viol.values() if v.numel()), default=0.0)
+        maxv = max_violation(viol)
         status, message = result.status, result.message
-        if status in ("infeasible", "max_iterations") and maxv <= tol:
-            status = "max_iterations"
+        if status in (Status.INFEASIBLE, Status.MAX_ITERATIONS) and maxv <= tol:
+            status = Status.MAX_ITERATIONS
             message = (
                 f"this scene's constraints are met (max violation {maxv:.3g}); the batch "
-                f"stopped with status {result.status!r}"
+                f"stopped with status {result.status.value!r}"
             )
         if result.multipliers.numel():
             lam = _scene_multipliers(p, result.multipliers, layout.constraint_index[s])
         else:
             lam = torch.zeros(0, dtype=p.dtype, device=p.device)
-        out.append(
-            SolveResult(
-                preferences=prefs,
-                objective=objective,
-                max_violation=maxv,
-                converged=status == "converged",
-                status=status,
-                violations=viol,
-                multipliers=lam,
-                penalty=result.penalty,
-                history=list(result.history),
-                iterations=result.iterations,
-                inner_iterations=result.inner_iterations,
-                evaluations=result.evaluations,
-                seconds=result.seconds,
-                message=message,
-            )
+        scene = build_result(
+            prefs,
+            objective,
+            viol,
+            lam,
+            status=status,
+            seconds=result.seconds,
+            penalty=result.penalty,
+            history=list(result.history),
+            iterations=result.iterations,
+            inner_iterations=result.inner_iterations,
+            evaluations=result.evaluations,
+            message=message,
         )
+        scene.method = result.method
+        out.append(scene)
     return out
 
 
@@ -511,7 +511,8 @@ def solve_batch(
         Evaluate the merged problem with :class:`StackedProblem` (default), one set of
         tensor operations for all scenes; ``False`` uses the plain per-agent loop.
     **solve_options
-        Passed to :func:`~ergodic_dso.solve` (``method``, ``tol``, ``max_outer``, ...).
+        Passed to :func:`~ergodic_dso.solve` (``method``, here ``"al"`` unless given,
+        ``tol``, ``max_outer``, ...).
         ``warm_start`` and ``multipliers`` are per scene: sequences of length ``S`` whose
         entries are a :class:`SolveResult`, a list of preferences, or ``None``.
         ``method="ibr"`` solves the scenes one by one (its update runs over every agent
@@ -537,7 +538,7 @@ def solve_batch(
             raise ValueError(f"{name} must be a sequence with one entry per problem ({S})")
     warm = [None] * S if warm is None else list(warm)
     mults = [None] * S if mults is None else list(mults)
-    method = solve_options.get("method", "al")
+    method = solve_options.setdefault("method", "al")
     if method == "ibr":
         return [
             solve(p, warm_start=w, **solve_options) for p, w in zip(problems, warm, strict=True)
@@ -546,7 +547,7 @@ def solve_batch(
     init, lams = [], []
     for p, w, m in zip(problems, warm, mults, strict=True):
         prefs = w.preferences if isinstance(w, SolveResult) else w
-        init.append(_init_for(p, prefs) if prefs is not None else None)
+        init.append(init_for(p, prefs) if prefs is not None else None)
         if m is None and isinstance(w, SolveResult):
             m = w.multipliers
         lams.append(m)

@@ -32,37 +32,43 @@ from ergodic_dso.distributions.preferences import ParticlePreference
 from ergodic_dso.measures.safety import _box_mass_iso
 from ergodic_dso.problem.coupling import CouplingProblem
 from ergodic_dso.problem.motion import interpolate
-from ergodic_dso.solvers.al import SolveResult
+from ergodic_dso.solvers.result import SolveResult, Status, build_result, max_violation
 from ergodic_dso.solvers.trajectory_dual import TrajectoryWeightsProblem, solve_trajectory_weights
 
 __all__ = ["solve_trajectory_dual"]
 
 
-def _check(problem: CouplingProblem) -> None:
+def problem_error(problem: CouplingProblem, tol: float = 1e-2) -> str | None:
+    """Why :func:`solve_trajectory_dual` does not take ``problem`` at ``tol`` (``None``
+    where it does): the structure (particles, ``"trajectory-weights"`` or ``"fixed"``, the
+    KL, per-step constraints, no smoothness term) and speed-feasible samples."""
+    if not isinstance(problem, CouplingProblem):
+        return f"problem must be a CouplingProblem, got {type(problem).__name__}"
     if problem.divergence != "kl":
-        raise ValueError("method='trajectory-dual' needs divergence='kl', got "
-                         f"{problem.divergence!r}")
+        return f"method='trajectory-dual' needs divergence='kl', got {problem.divergence!r}"
     if problem.aggregate:
-        raise ValueError("method='trajectory-dual' needs per-step constraints (aggregate=False)")
+        return "method='trajectory-dual' needs per-step constraints (aggregate=False)"
     if problem.smoothness != 0:
-        raise ValueError("method='trajectory-dual' needs smoothness=0 (whole trajectories are "
-                         "weighted: the mean is as smooth as the samples)")
+        return ("method='trajectory-dual' needs smoothness=0 (whole trajectories are "
+                "weighted: the mean is as smooth as the samples)")
     for i, (q, m) in enumerate(zip(problem.init, problem.modes, strict=True)):
         if not isinstance(q, ParticlePreference):
-            raise ValueError(f"method='trajectory-dual': init[{i}] must be particles, got "
-                             f"{type(q).__name__}")
+            return (f"method='trajectory-dual': init[{i}] must be particles, got "
+                    f"{type(q).__name__}")
         if m not in ("trajectory-weights", "fixed"):
-            raise ValueError(f"method='trajectory-dual': optimize[{i}] must be "
-                             f"'trajectory-weights' or 'fixed', got {m!r}")
+            return (f"method='trajectory-dual': optimize[{i}] must be "
+                    f"'trajectory-weights' or 'fixed', got {m!r}")
         if m == "fixed" and not bool((q.log_weights == q.log_weights[:1]).all()):
-            raise ValueError(f"method='trajectory-dual': the fixed agent {i} must have the same "
-                             "weights at every step")
+            return (f"method='trajectory-dual': the fixed agent {i} must have the same "
+                    "weights at every step")
+    return _samples_error(problem, tol)
 
 
-def _check_feasible_samples(problem: CouplingProblem, tol: float) -> None:
+def _samples_error(problem: CouplingProblem, tol: float) -> str | None:
+    """Why the free agents' samples are not speed-feasible (``None`` where they are)."""
     mo = problem.motion
     if mo is None:
-        return
+        return None
     for i in problem.free_agents:
         step = float(mo.max_step[i])
         if step == float("inf"):
@@ -71,11 +77,12 @@ def _check_feasible_samples(problem: CouplingProblem, tol: float) -> None:
         prev = torch.cat([mo.start[i].to(x).expand(1, x.shape[1], -1), x[:-1]])
         longest = float(torch.linalg.vector_norm(x - prev, dim=-1).max())
         if longest > step * (1 + tol) ** 0.5:
-            raise ValueError(
+            return (
                 f"method='trajectory-dual': agent {i}'s samples move up to {longest:.3g} per "
                 f"step, beyond motion.max_step {step:.3g}; make them speed-feasible with "
                 "ergodic_dso.problem.motion.project_trajectories"
             )
+    return None
 
 
 def check_times(problem: CouplingProblem, p: ParticlePreference, i: int
@@ -108,13 +115,13 @@ def solve_trajectory_dual(
         mode (``motion`` optional: without it the steps alone are checked)
     tol : float, allowed relative violation
     max_iter : int, iterations of the sequential convex programme
-    warm_start : list of Preference, optional: start weights (step 0's of each free agent)
+    warm_start : list of Preference or SolveResult, optional: start weights (step 0's of each
+        free agent; a result's preferences)
     """
     t0 = time.perf_counter()
-    if not isinstance(problem, CouplingProblem):
-        raise ValueError(f"problem must be a CouplingProblem, got {type(problem).__name__}")
-    _check(problem)
-    _check_feasible_samples(problem, tol)
+    error = problem_error(problem, tol)
+    if error is not None:
+        raise ValueError(error)
     A, T = problem.A, problem.T
     k = 0 if problem.motion is None else problem.motion.substeps
     xs, hs = zip(*(check_times(problem, p, i) for i, p in enumerate(problem.init)), strict=True)
@@ -122,6 +129,8 @@ def solve_trajectory_dual(
     log_ref = [problem.references[i].log_weights[0] if problem.modes[i] != "fixed"
                else problem.init[i].log_weights[0] for i in range(A)]
     log_init = [q.log_weights[0] for q in problem.init]
+    if isinstance(warm_start, SolveResult):
+        warm_start = warm_start.preferences
     if warm_start is not None:
         for i in problem.free_agents:
             w = warm_start[i]
@@ -164,24 +173,18 @@ def solve_trajectory_dual(
         for i, (q, lw) in enumerate(zip(problem.init, res.log_weights, strict=True))
     ]
     violations = _report(problem, prefs, res, k)
-    maxv = max((float(v.max()) for v in violations.values() if v.numel()), default=0.0)
-    status = res.status
-    if status == "converged" and maxv > tol:
-        status = "max_iterations"
-    return SolveResult(
-        preferences=[p.detach() for p in prefs],
-        objective=float(res.objective),
-        max_violation=maxv,
-        converged=status == "converged",
+    status = Status(res.status)
+    if status is Status.CONVERGED and max_violation(violations) > tol:
+        status = Status.MAX_ITERATIONS
+    return build_result(
+        [p.detach() for p in prefs],
+        float(res.objective),
+        violations,
+        torch.zeros(0, dtype=problem.dtype),
         status=status,
-        violations=violations,
-        multipliers=torch.zeros(0, dtype=problem.dtype),
-        penalty=0.0,
-        history=[],
+        started=t0,
         iterations=res.iterations,
-        inner_iterations=0,
         evaluations=res.iterations,
-        seconds=time.perf_counter() - t0,
         message=f"trajectory-weight dual: {res.status}",
     )
 

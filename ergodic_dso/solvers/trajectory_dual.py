@@ -89,6 +89,8 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
+from ergodic_dso.solvers.result import Status
+
 __all__ = [
     "TrajectoryWeightsProblem",
     "TrajectoryWeightsResult",
@@ -160,7 +162,7 @@ class TrajectoryWeightsResult:
     wall_ratio : Tensor ``(A, S)`` or None: ``w_i^T m_i^s / p_wall`` (exact; rows of agents
         without walls 0; fixed agents are reported but not constrained); None without walls.
     iterations : int, outer (SCP) iterations.
-    status : ``"converged"``, ``"infeasible"`` or ``"max_iterations"``.
+    status : Status, ``"converged"``, ``"infeasible"`` or ``"max_iterations"``.
     multipliers : Tensor ``(n_pairs, S)`` or None: pair multipliers ``mu`` in objective units
         per ratio unit (0 for pruned blocks).
     wall_multipliers : Tensor ``(A, S)`` or None: the same for the wall constraints.
@@ -179,7 +181,7 @@ class TrajectoryWeightsResult:
     overlaps: Tensor
     wall_ratio: Tensor | None
     iterations: int
-    status: str
+    status: Status
     multipliers: Tensor | None
     wall_multipliers: Tensor | None = None
     overlap_exact: Tensor | None = None
@@ -844,7 +846,7 @@ def solve_trajectory_weights(
         comp = float((lam_ * (1.0 - vals).clamp_min(0.0)).max()) if st["E"] else 0.0
         return res, comp
 
-    status = "max_iterations"
+    status = Status.MAX_ITERATIONS
     it = 0
     accel = _Anderson(support[fl] if Fn else support[:0], _AA_MEMORY)
     tau = _TAU0 if st["Eff"] else 0.0
@@ -856,21 +858,21 @@ def solve_trajectory_weights(
     best_viol, best_it = viol, 0
     newton_total = 0
     if infeasible:
-        status = "infeasible"
+        status = Status.INFEASIBLE
         res, comp = stationarity(logw, lam, vals)
     else:
         while True:
             res, comp = stationarity(logw, lam, vals)
             if viol <= tol and res <= gtol and comp <= gtol:
-                status = "converged"
+                status = Status.CONVERGED
                 break
             if it >= max_iter:
                 break
             if st["E"] and float(lam.max()) >= 0.99 * _LAM_CAP and viol > tol:
-                status = "infeasible"
+                status = Status.INFEASIBLE
                 break
             if viol > tol and (it - best_it > _STALL or step < _STEP_STALL):
-                status = "infeasible"
+                status = Status.INFEASIBLE
                 break
             it += 1
             Eff = st["Eff"]

@@ -1,0 +1,131 @@
+"""The front door of the solvers: :func:`solve` and the registry :data:`SOLVERS`.
+
+Every solver lives in a module of its own and knows nothing of this one; this module
+imports them all and dispatches by name. ``method="auto"`` (the default) picks the fastest
+exact method that takes the problem (:data:`AUTO`, in order), else the augmented
+Lagrangian, which takes every problem.
+"""
+
+from __future__ import annotations
+
+import inspect
+from collections.abc import Callable
+
+import torch
+
+from ergodic_dso.problem.coupling import CouplingProblem
+from ergodic_dso.solvers import dual, trajectory
+from ergodic_dso.solvers.al import solve_al
+from ergodic_dso.solvers.dual import solve_dual
+from ergodic_dso.solvers.ibr import solve_ibr
+from ergodic_dso.solvers.result import SolveResult
+from ergodic_dso.solvers.trajectory import solve_trajectory_dual
+
+__all__ = ["AUTO", "SOLVERS", "pick_method", "solve"]
+
+#: The methods of :func:`solve` by name: ``solver(problem, **options) -> SolveResult``.
+SOLVERS: dict[str, Callable[..., SolveResult]] = {
+    "al": solve_al,
+    "ibr": solve_ibr,
+    "dual": solve_dual,
+    "trajectory-dual": solve_trajectory_dual,
+}
+
+
+def _dual_error(problem: CouplingProblem, options: dict) -> str | None:
+    return dual.problem_error(problem)
+
+
+def _trajectory_error(problem: CouplingProblem, options: dict) -> str | None:
+    if problem.motion is None:
+        return "no motion constraints"
+    return trajectory.problem_error(problem, options.get("tol", 1e-2))
+
+
+#: What ``method="auto"`` tries, in order: ``(method, why_not)`` with ``why_not(problem,
+#: options)`` the reason the method does not take the problem (``None``: it does). The
+#: first that takes it runs, the augmented Lagrangian where none does.
+AUTO: list[tuple[str, Callable[[CouplingProblem, dict], str | None]]] = [
+    ("dual", _dual_error),  # weights-only particles, no motion
+    ("trajectory-dual", _trajectory_error),  # trajectory-weight particles with a motion
+]
+
+
+def pick_method(problem: CouplingProblem, **options) -> str:
+    """The method ``solve(problem, method="auto", **options)`` runs: the first of
+    :data:`AUTO` that takes the problem and every option given, else ``"al"``."""
+    for name, why_not in AUTO:
+        params = inspect.signature(SOLVERS[name]).parameters
+        if any(k not in params for k in options):
+            continue
+        if why_not(problem, options) is None:
+            return name
+    return "al"
+
+
+def solve(problem: CouplingProblem, method: str = "auto", **options) -> SolveResult:
+    """Solve a coupling problem.
+
+    Parameters
+    ----------
+    problem : CouplingProblem
+    method : {"auto", "al", "dual", "trajectory-dual", "ibr"}
+        ``"auto"`` (default): the fastest exact method that takes the problem and the
+        options given (:func:`pick_method`): ``"dual"`` for weights-only particle problems
+        without motion, ``"trajectory-dual"`` for trajectory-weight particle problems with
+        motion constraints, else ``"al"``. ``"al"``: the augmented Lagrangian, every
+        problem (:func:`~ergodic_dso.solvers.al.solve_al`); ``"dual"``: the dual solver for
+        weights-only particle problems (:func:`~ergodic_dso.solvers.dual.solve_dual`; much
+        faster there); ``"trajectory-dual"``: the dual solver for trajectory-weight particle
+        problems (:func:`~ergodic_dso.solvers.trajectory.solve_trajectory_dual`);
+        ``"ibr"``: iterative best response (particles only, no constraint,
+        :func:`~ergodic_dso.solvers.ibr.solve_ibr`). Any other key of :data:`SOLVERS`.
+    **options
+        ``"al"``: ``warm_start`` (a :class:`SolveResult` or preferences; multipliers are
+        reused from a result), ``tol`` (relative violation, default ``1e-4``), ``ftol``,
+        ``max_outer``, ``max_inner``, ``penalty``, ``penalty_growth``, ``max_penalty``,
+        ``multipliers``, ``history_size`` (L-BFGS pairs, where the per-step BFGS model does
+        not apply), ``progress``, ``gtol`` (the inner gradient tolerance, max-norm),
+        ``time_limit`` (a real-time budget in seconds: the best iterate so far, status
+        ``"time_limit"``), ``curvature``, ``candidates``. Every method: ``threads``
+        (intra-op CPU threads during the solve, default 1; ``None`` leaves torch's setting).
+        ``"ibr"``: ``warm_start``, ``n_iters``, ``beta``. The dual solvers: see theirs.
+
+    Returns
+    -------
+    SolveResult
+        ``method`` names the method that ran.
+
+    Raises
+    ------
+    ValueError
+        Unknown method or options, or a safety bound that fixed particles cannot meet.
+    """
+    if not isinstance(problem, CouplingProblem):
+        raise ValueError(f"problem must be a CouplingProblem, got {type(problem).__name__}")
+    if method != "auto" and method not in SOLVERS:
+        raise ValueError(f"method must be 'auto' or one of {sorted(SOLVERS)}, got {method!r}")
+    threads = options.pop("threads", 1)
+    if method == "auto":
+        method = pick_method(problem, **options)
+    # Weights that drift below exp(-708) become subnormal floats, whose arithmetic is
+    # 10-20x slower on x86; flush them to zero during the solve (restored afterwards).
+    flushed = torch.set_flush_denormal(True)
+    # Planning problems are many small tensor operations: extra intra-op threads only add
+    # synchronisation (a small batched Cholesky is ~1000x slower with 2 threads on a busy
+    # machine), so the solve runs single-threaded on the CPU unless told otherwise.
+    saved = torch.get_num_threads()
+    if threads is not None and problem.device.type == "cpu":
+        torch.set_num_threads(int(threads))
+    try:
+        result = SOLVERS[method](problem, **options)
+    except TypeError as exc:
+        if "unexpected keyword" in str(exc):
+            raise ValueError(f"solve(method={method!r}): {exc}") from exc
+        raise
+    finally:
+        torch.set_num_threads(saved)
+        if flushed:
+            torch.set_flush_denormal(False)
+    result.method = method
+    return result

@@ -1,0 +1,454 @@
+"""The outer iteration of the dual solver on its tables (:mod:`ergodic_dso.solvers.dual`):
+subproblem duals, frozen steps, passes, model steps and the checks of the cold blocks."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import torch
+from torch import Tensor
+
+from ergodic_dso.problem.coupling import CouplingProblem
+from ergodic_dso.solvers.dual._newton import dual_scalar, dual_solve, model_step
+from ergodic_dso.solvers.dual._passes import (
+    Layout,
+    cold_check,
+    make_layout,
+    pass_all,
+    pass_local,
+    values,
+    values_local,
+)
+from ergodic_dso.solvers.dual._tables import Tables, promote
+from ergodic_dso.solvers.result import Status
+
+_PROMOTE = 0.95  # a checked block above this fraction joins the passes
+_DUAL_REL = 0.03  # dual tolerance relative to the violation (inexact early)
+_SHRINK = 0.6  # rebuild the layout when the live steps fall to this fraction of it
+_SHRINK_MIN = 4096  # ... and the frozen steps hold this many gradient entries (F S N each)
+_GTOL_FLOOR = 0.1  # the stationarity tolerance of a step is at least this share of gtol
+_STALL = 8  # iterations a violated step may stay put before it is declared infeasible
+_CHECK_EVERY = 4  # outer iterations between checks of the blocks left out of the passes
+
+
+@dataclass
+class _State:
+    """The iterate of the loop, on the rows, blocks and constraints of a layout (all of
+    them: the full state; the live steps': its local copy, :class:`_Local`)."""
+
+    # the weights, (rows, N)
+    l: Tensor  # log-weights
+    w: Tensor  # weights, exp(l)
+    # the fields of the hot blocks, (blocks, N)
+    c: Tensor  # tilde K w_j
+    d: Tensor  # tilde K^T w_i
+    # the constraints, (constraints,)
+    s: Tensor  # values (hot blocks, fixed-partner blocks, walls)
+    lam: Tensor  # multipliers
+    # the previous step (weights, c, d changes), for the model step; None after a restart
+    prev: tuple[Tensor, Tensor, Tensor] | None
+
+
+@dataclass
+class _Local(_State):
+    """The state of the live steps, in local rows (see :class:`Layout`)."""
+
+    lv: Tensor | None = None  # (F*Tl, N) the reference log-weights of the local rows
+    steps: list[int] | None = None  # the steps
+
+
+class LoopOptions(NamedTuple):
+    """The options of the loop (see :func:`~ergodic_dso.solvers.dual.solve_dual`)."""
+
+    tol: float  # largest relative violation accepted
+    max_iter: int  # outer iterations
+    progress: bool  # a tqdm bar
+    gtol: float  # stationarity tolerance
+    tau: float  # weight of the proximal term
+    rho: float  # weight of the penalty in the merit of the model step
+    accelerate: bool  # take the two-direction model step
+    max_newton: int  # projected Newton steps on the dual per outer iteration
+
+
+class Outcome(NamedTuple):
+    """Where the loop of :func:`run_loop` ends."""
+
+    # the solution, in the working dtype
+    l: Tensor  # (F*T, N) log-weights
+    s: Tensor  # (C,) constraint values (hot blocks, fixed-partner blocks, walls)
+    lam_e: Tensor  # (C,) multipliers, one per constraint
+    # the record
+    history: list[dict]  # one entry per outer iteration
+    iterations: int  # outer iterations
+    inner_iterations: int  # Newton steps on the dual
+    passes: int  # passes over the kernel tables
+    status: Status
+    message: str
+
+
+def run_loop(
+    problem: CouplingProblem, tb: Tables, multipliers: Tensor | None, opts: LoopOptions
+) -> Outcome:
+    """The outer iteration on the tables ``tb`` (see the module docstring).
+
+    Per iteration, on the live steps (local copies of the state, written back when the
+    layout shrinks): the subproblem's dual at the current weights ``w`` gives ``w'``; the
+    steps that meet ``tol`` and their stationarity tolerance are frozen; one pass at ``w'``
+    (and at ``w' - w``) gives the fields there; the model step combines ``w' - w`` with the
+    previous step; the fields follow by linearity. The cold blocks are checked every few
+    iterations and at the end.
+    """
+    tol, max_iter, gtol, tau = opts.tol, opts.max_iter, opts.gtol, opts.tau
+    T, N = tb.T, tb.N
+    F = len(tb.free)
+    wdt, dev = tb.wdt, tb.lv.device
+    lv = tb.lv
+    n_pass = tb.passes
+    C = tb.hot.bt.numel() + tb.xt.numel() + tb.wt.numel()
+    if tb.ref_ok:  # the reference meets every constraint: it is the optimum
+        z = lv.new_zeros(C)
+        tb.s_cold = tb.s_cold.new_zeros(tb.s_cold.shape)
+        return Outcome(
+            l=lv,
+            s=z,
+            lam_e=z,
+            history=[],
+            iterations=0,
+            inner_iterations=0,
+            passes=n_pass,
+            status=Status.CONVERGED,
+            message="the reference weights meet every constraint",
+        )
+    full, live, vprev, n_pass = _start(problem, tb, multipliers)
+    history: list[dict] = []
+    status, message = Status.MAX_ITERATIONS, ""
+    inner = 0
+    bar = None
+    if opts.progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=max_iter, desc="dual SCP", leave=False)
+    since_check, cold_reads = 0, 0
+    # a weight that underflowed may grow again (half the exponent range: no subnormals)
+    floor = 0.5 * math.log(torch.finfo(wdt).tiny)
+    # per-step bookkeeping in Python lists (a few dozen steps: cheaper than tensor ops)
+    stall = [0] * T  # iterations stuck, per step
+    stuck = [False] * T  # steps given up as infeasible
+
+    lay, st, rest_obj, rest_viol = _enter(tb, full, live)
+    for it in range(max_iter):
+        l_l, w_l, c_l, d_l, s_l, lam_l = st.l, st.w, st.c, st.d, st.s, st.lam
+        lv_l, steps_l = st.lv, st.steps
+        Tl, E = lay.Tl, lay.E
+        grid = s_l.new_zeros(Tl * E)
+        r = 1.0 + lay.both * grid.index_copy(0, lay.flatpos, s_l)
+        lam = grid.index_copy(0, lay.flatpos, lam_l)
+        G = torch.cat([c_l, d_l, lay.cx, lay.mw, c_l.new_zeros(1, N)])[lay.gsrc]  # (F*Tl,S,N)
+        # per step: inexact while far from feasible, as accurate as needed close to it
+        dtol = torch.tensor(
+            [max(_DUAL_REL * vprev[t], 0.1 * tol) for t in steps_l], dtype=wdt, device=dev
+        )
+        base = lv_l + tau * l_l
+        if E == 1:
+            lt, lam, ns = dual_scalar(lay, G[:, 0], base, r, lam, tau, dtol, opts.max_newton)
+        else:
+            lt, lam, ns = dual_solve(lay, G, base, r, lam, tau, dtol, opts.max_newton)
+        inner += ns
+        lam_l = lam[lay.flatpos]
+        st.lam = lam_l
+        dl = lt - l_l
+        res_t = (1.0 + tau) * (w_l * dl * dl).sum(-1).view(F, Tl).sum(0).sqrt()  # (Tl,)
+        viol_t = torch.full((Tl,), -1.0, dtype=wdt, device=dev)
+        if s_l.numel():
+            viol_t = viol_t.scatter_reduce(0, lay.con_t, s_l - 1.0, "amax")
+        # stationarity relative to the step's objective where that is small
+        kl_t = (w_l * (l_l - lv_l)).sum(-1).view(F, Tl).sum(0)
+        viol_p, res_p, kl_p = torch.stack([viol_t, res_t, kl_t]).tolist()
+        done_steps = []
+        for j, t in enumerate(steps_l):
+            v, rs = viol_p[j], res_p[j]
+            gt = min(max(gtol * math.sqrt(max(2.0 * kl_p[j], 0.0)), _GTOL_FLOOR * gtol), gtol)
+            # a violated step whose weights no longer move cannot be repaired: its
+            # linearised constraints have no solution (the multipliers grow without bound)
+            if v > tol and rs <= gt and v >= 0.99 * vprev[t]:
+                stall[t] += 1
+            else:
+                stall[t] = 0
+            vprev[t] = v
+            if stall[t] >= _STALL:
+                stuck[t] = True
+            if (v <= tol and rs <= gt) or stall[t] >= _STALL:
+                done_steps.append(t)
+        viol = max(max(viol_p, default=-1.0), rest_viol, 0.0)
+        obj = math.fsum(kl_p) + rest_obj
+        res = max(res_p, default=0.0)
+        if not all(math.isfinite(x) for x in res_p):
+            res = math.nan
+        history.append(
+            {
+                "outer": it,
+                "objective": obj,
+                "max_violation": viol,
+                "stationarity": res,
+                "dual_steps": ns,
+                "passes": n_pass,
+                "live_steps": sum(live),
+            }
+        )
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(objective=f"{obj:.4g}", violation=f"{viol:.2g}")
+        if not (math.isfinite(obj) and math.isfinite(res)):
+            status, message = Status.FAILED, "non-finite weights or multipliers"
+            break
+        for t in done_steps:
+            live[t] = False
+        done = not any(live)
+        since_check += 1
+        last = done or it == max_iter - 1
+        if tb.cold.bt.numel() and (last or since_check >= _CHECK_EVERY):
+            # the blocks left out of the passes: those close to their bound join them
+            since_check = 0
+            tb.s_cold, read = cold_check(tb, full.w.index_copy(0, lay.rows, w_l), _PROMOTE)
+            cold_reads += read
+            up = (tb.s_cold > _PROMOTE) & tb.cold_alive
+            if bool(up.any()):
+                _leave(full, lay, st)
+                for t in torch.unique(tb.cold.bt[up]).tolist():
+                    live[t] = True
+                cold_reads += _take_cold(tb, full, up)
+                lay, st, rest_obj, rest_viol = _enter(tb, full, live)
+                continue
+        if done:
+            status = Status.CONVERGED
+            if any(stuck):
+                bad = [t for t in range(T) if stuck[t]]
+                status = Status.INFEASIBLE
+                message = (
+                    f"the bounds cannot be met together at steps {bad}: the violation "
+                    "stays while the weights no longer move"
+                )
+            break
+        if float(lam_l.max()) > 1e12:
+            bad = torch.unique(lay.steps[lay.con_t[lam_l > 1e12]]).tolist()
+            status = Status.INFEASIBLE
+            message = f"the multipliers diverge: the bounds cannot be met together at steps {bad}"
+            break
+        if it == max_iter - 1:
+            break
+        keep = [live[t] for t in steps_l]
+        all_live = all(keep)
+        live_l = None if all_live else torch.tensor(keep, dtype=torch.bool, device=dev)
+        if not all_live:  # the steps done now stay as they are
+            lt = torch.where(live_l[lay.rowstep].unsqueeze(-1), lt, l_l)
+        wt_l = lt.exp()
+        D1 = wt_l - w_l
+        if all_live:
+            ct, dtt = pass_local(tb, lay, torch.stack([wt_l, D1]))
+        else:  # the blocks of the frozen steps keep their fields
+            zc = torch.zeros_like(c_l)
+            ct, dtt = pass_local(
+                tb,
+                lay,
+                torch.stack([wt_l, D1]),
+                live_l[lay.bt],
+                (torch.stack([c_l, zc], 1), torch.stack([d_l, zc], 1)),
+            )
+        n_pass += 1
+        c_new, Dc1, d_new, Dd1 = ct[:, 0], ct[:, 1], dtt[:, 0], dtt[:, 1]
+        prev = st.prev
+        if prev is not None:
+            Dw = torch.stack([D1, prev[0]], 1)  # (F*Tl, 2, N)
+            Dc = torch.stack([Dc1, prev[1]], 1)  # (nbl, 2, N)
+        else:
+            Dw, Dc = D1.unsqueeze(1), Dc1.unsqueeze(1)
+        if opts.accelerate and prev is not None:  # (the first step has nothing to combine)
+            u = model_step(tb, lay, w_l, l_l - lv_l, wt_l, c_l, s_l, lam_l, opts.rho, Dw, Dc)
+        else:
+            u = torch.zeros(Tl, Dw.shape[1], dtype=wdt, device=dev)
+            u[:, 0] = 1.0
+        if not all_live:
+            u = u * live_l.unsqueeze(-1)  # frozen steps stay
+        urow = u[lay.rowstep]  # (F*Tl, m)
+        ublk = u[lay.bt]  # (nbl, m)
+        # w + sum_k u_k D_k; its fields anchored on the fresh ones at w' = w + D_1
+        step_w = torch.bmm(urow.unsqueeze(1), Dw).squeeze(1)
+        c_next = c_new + (ublk[:, :1] - 1.0) * Dc1
+        d_next = d_new + (ublk[:, :1] - 1.0) * Dd1
+        if prev is not None:
+            c_next = c_next + ublk[:, 1:] * prev[1]
+            d_next = d_next + ublk[:, 1:] * prev[2]
+        w_new = (w_l + step_w).clamp_min(0.0)
+        st.prev = (step_w, c_next - c_l, d_next - d_l)
+        st.w, st.l = w_new, torch.log(w_new).clamp_min(floor) + lay.dead
+        st.c, st.d = c_next, d_next
+        st.s = values_local(lay, w_new, c_next)
+        n_live = sum(live)
+        frozen = (Tl - n_live) * lay.gsrc.numel() // max(Tl, 1) * N  # entries (F S N)
+        if n_live <= _SHRINK * Tl and frozen >= _SHRINK_MIN:  # a smaller layout pays off
+            _leave(full, lay, st)
+            lay, st, rest_obj, rest_viol = _enter(tb, full, live)
+    if bar is not None:
+        bar.close()
+    _leave(full, lay, st)
+    if tb.cold.bt.numel():  # the report needs them at the final weights, exact above 1
+        tb.s_cold, read = cold_check(tb, full.w, 1.0)
+        cold_reads += read
+    # tables of cold blocks read one by one count as (a fraction of) passes
+    stored = tb.hot.bt.numel() + int(tb.cold_alive.sum())
+    n_pass += math.ceil(cold_reads / stored) if cold_reads else 0
+    return Outcome(
+        l=full.l,
+        s=full.s,
+        lam_e=full.lam,
+        history=history,
+        iterations=len(history),
+        inner_iterations=inner,
+        passes=n_pass,
+        status=status,
+        message=message,
+    )
+
+
+
+def _start(
+    problem: CouplingProblem, tb: Tables, multipliers: Tensor | None
+) -> tuple[_State, list[bool], list[float], int]:
+    """The starting state: weights, fields, constraint values and multipliers; the steps
+    to iterate; the violation per step; the passes made so far."""
+    T = tb.T
+    F = len(tb.free)
+    wdt, dev = tb.wdt, tb.lv.device
+    lv = tb.lv
+    n_pass = tb.passes
+    nh, nx = tb.hot.bt.numel(), tb.xt.numel()
+    C = nh + nx + tb.wt.numel()
+    # an agent without any constraint at a step keeps its reference there (its optimum);
+    # steps without constraints and converged steps are left out of the iteration
+    has_con = torch.zeros(T, dtype=torch.bool, device=dev)
+    has_con[torch.cat([tb.hot.bt, tb.cold.bt, tb.xt, tb.wt])] = True
+    has_row = torch.zeros(F * T, dtype=torch.bool, device=dev)
+    has_row[torch.cat([tb.hot.bi, tb.hot.bj, tb.cold.bi, tb.cold.bj, tb.xi, tb.wi])] = True
+    l = torch.where(has_row.unsqueeze(-1), tb.start, lv)
+    w = l.exp()
+    if tb.c0 is None:  # blocks joined the passes while building: fields at the start
+        c, d = pass_all(tb, w.unsqueeze(0))
+        c, d = c[:, 0], d[:, 0]
+        n_pass += 1 if nh else 0
+    else:  # they came with the tables (steps without constraints hold no block)
+        c, d = tb.c0, tb.d0
+    s = values(tb, w, c)
+    lam_e = torch.zeros(C, dtype=wdt, device=dev)  # one multiplier per constraint
+    if multipliers is not None:
+        lam_e = _lam_from_al(problem, tb, multipliers, s)
+    live = has_con.clone()
+    con_t = torch.cat([tb.hot.bt, tb.xt, tb.wt])  # step of every constraint in the passes
+    # a step whose blocks are all cold (below HOT of their bound at the start) and whose
+    # weights start at the reference is solved: the reference is its optimum, feasible
+    only_cold = has_con.clone()
+    only_cold[con_t] = False
+    if bool(only_cold.any()):
+        at_ref = (l == lv).all(-1).view(F, T).all(0)
+        live = live & ~(only_cold & at_ref)
+    full = _State(l=l, w=w, c=c, d=d, s=s, lam=lam_e, prev=None)
+    vprev_t = torch.full((T,), -1.0, dtype=wdt, device=dev)  # last violation, per step
+    if C:
+        vprev_t = vprev_t.scatter_reduce(0, con_t, s - 1.0, "amax")
+    return full, live.tolist(), vprev_t.tolist(), n_pass
+
+
+def _enter(
+    tb: Tables, full: _State, live: list[bool]
+) -> tuple[Layout, _Local, float, float]:
+    """The layout of the ``live`` steps, the local copy of the state there, and the
+    objective and largest violation of the other steps."""
+    T, F, dev, lv = tb.T, len(tb.free), tb.lv.device, tb.lv
+    lay = make_layout(tb, torch.tensor(live, dtype=torch.bool, device=dev))
+    prev = None
+    if full.prev is not None:
+        pw, pc, pd = full.prev
+        prev = (pw[lay.rows], pc[lay.blk], pd[lay.blk])
+    st = _Local(
+        l=full.l[lay.rows],
+        w=full.w[lay.rows],
+        c=full.c[lay.blk],
+        d=full.d[lay.blk],
+        s=full.s[lay.cons],
+        lam=full.lam[lay.cons],
+        prev=prev,
+        lv=lv[lay.rows],
+        steps=lay.steps.tolist(),
+    )
+    # the objective and the violations of the steps outside the layout
+    out = torch.ones(T * F, dtype=torch.bool, device=dev)
+    out[lay.rows] = False
+    rest_obj = float((full.w[out] * (full.l[out] - lv[out])).sum())
+    outc = torch.ones(full.s.numel(), dtype=torch.bool, device=dev)
+    outc[lay.cons] = False
+    rest_viol = float((full.s[outc] - 1.0).max()) if bool(outc.any()) else -1.0
+    return lay, st, rest_obj, rest_viol
+
+
+def _leave(full: _State, lay: Layout, st: _Local) -> None:
+    """Write the local state ``st`` of ``lay`` back into ``full``."""
+    full.l = full.l.index_copy(0, lay.rows, st.l)
+    full.w = full.w.index_copy(0, lay.rows, st.w)
+    full.c = full.c.index_copy(0, lay.blk, st.c)
+    full.d = full.d.index_copy(0, lay.blk, st.d)
+    full.s = full.s.index_copy(0, lay.cons, st.s)
+    full.lam = full.lam.index_copy(0, lay.cons, st.lam)
+    if st.prev is not None:
+        pw = torch.zeros_like(full.w).index_copy_(0, lay.rows, st.prev[0])
+        pc = torch.zeros_like(full.c).index_copy_(0, lay.blk, st.prev[1])
+        pd = torch.zeros_like(full.d).index_copy_(0, lay.blk, st.prev[2])
+        full.prev = (pw, pc, pd)
+    else:
+        full.prev = None
+
+
+def _take_cold(tb: Tables, full: _State, up: Tensor) -> int:
+    """Move the cold blocks ``up`` into the passes: their multipliers start at 0, their
+    fields at the current weights; returns the tables read."""
+    wdt = tb.wdt
+    n_old = tb.hot.bt.numel()
+    promote(tb, up)
+    n_new = tb.hot.bt.numel() - n_old
+    lm = full.lam
+    full.lam = torch.cat([lm[:n_old], lm.new_zeros(n_new), lm[n_old:]])
+    # the fields of the new blocks (the others are up to date)
+    Kn, hb = tb.hot.K[n_old:], tb.hot
+    Wk = full.w.to(tb.kdt)
+    cn = torch.bmm(Wk[hb.bj[n_old:]].unsqueeze(1), Kn.transpose(1, 2)).squeeze(1)
+    dn = torch.bmm(Wk[hb.bi[n_old:]].unsqueeze(1), Kn).squeeze(1)
+    full.c = torch.cat([full.c, cn.to(wdt)])
+    full.d = torch.cat([full.d, dn.to(wdt)])
+    full.s = values(tb, full.w, full.c)
+    full.prev = None
+    return n_new
+
+
+def _lam_from_al(problem: CouplingProblem, tb: Tables, multipliers: Tensor, s: Tensor) -> Tensor:
+    """Multipliers in the augmented Lagrangian's layout and convention, one per constraint.
+
+    The AL multiplier ``mu`` of ``log s <= 0`` enters stationarity as ``mu grad s / s``, so
+    ``lam = mu / s`` (``s`` at the start, at least 0.1); walls share the convention."""
+    T = tb.T
+    P = len(problem.pairs)
+    n_w = problem.A * T if problem.walls is not None else 0
+    mu = multipliers.detach().to(dtype=tb.wdt, device=tb.lv.device).reshape(-1)
+    if mu.numel() != P * T + n_w:
+        raise ValueError(
+            f"multipliers must hold {P * T + n_w} values (pairs x steps"
+            f"{', then agents x steps' if n_w else ''}), got {mu.numel()}"
+        )
+    if not bool(torch.isfinite(mu).all()):
+        raise ValueError("multipliers must be finite")
+    mu = mu.clamp_min(0.0)
+    pair_mu = mu[: P * T].reshape(P, T)
+    parts = [pair_mu[tb.hot.bpair, tb.hot.bt], pair_mu[tb.xpair, tb.xt]]
+    parts.append(mu[P * T :].reshape(problem.A, T)[tb.wagent, tb.wt] if n_w else mu[:0])
+    lam_e = torch.cat(parts)
+    nb = tb.hot.bt.numel() + tb.xt.numel()
+    return lam_e / torch.cat([s[:nb].clamp_min(0.1), s.new_ones(s.numel() - nb)])

@@ -1,0 +1,237 @@
+"""``solve_dual``: the options, the tables, the loop and its :class:`SolveResult`
+(:mod:`ergodic_dso.solvers.dual`)."""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor
+
+from ergodic_dso.distributions.preferences import ParticlePreference, Preference
+from ergodic_dso.problem.coupling import CouplingProblem
+from ergodic_dso.solvers.dual._loop import LoopOptions, Outcome, run_loop
+from ergodic_dso.solvers.dual._tables import NEG, Tables, build_tables, check_problem
+from ergodic_dso.solvers.result import SolveResult, Status, build_result, max_violation
+
+
+def _init_weights(problem: CouplingProblem, warm) -> list[Tensor | None]:
+    """Starting log-weights per agent: free agents from the warm start where it has the
+    same number of particles (as :func:`ergodic_dso.solve` does), else ``None``."""
+    out: list[Tensor | None] = [None] * problem.A
+    prefs = warm.preferences if isinstance(warm, SolveResult) else warm
+    if prefs is None:
+        return out
+    prefs = list(prefs)
+    if len(prefs) != problem.A:
+        raise ValueError(f"warm_start must hold {problem.A} preferences, got {len(prefs)}")
+    for i in problem.free_agents:
+        w, q = prefs[i], problem.init[i]
+        if isinstance(w, ParticlePreference) and (w.T, w.N) == (q.T, q.N):
+            lw = w.log_weights.detach().to(dtype=q.dtype, device=q.device)
+            out[i] = lw - torch.logsumexp(lw, -1, keepdim=True)
+    return out
+
+
+def solve_dual(
+    problem: CouplingProblem,
+    warm_start: SolveResult | Sequence[Preference] | None = None,
+    multipliers: Tensor | None = None,
+    tol: float = 1e-4,
+    max_iter: int = 200,
+    dtype: torch.dtype | None = None,
+    progress: bool = False,
+    gtol: float | None = None,
+    tau: float = 0.5,
+    penalty: float = 10.0,
+    accelerate: bool = True,
+    max_newton: int = 10,
+) -> SolveResult:
+    """Solve a weights-only particle coupling problem by exact-dual SCP (module docstring).
+
+    Parameters
+    ----------
+    problem : CouplingProblem
+        Every agent a :class:`ParticlePreference` with ``optimize`` ``"weights"`` or
+        ``"fixed"`` (free agents on their reference's particles), ``divergence="kl"``,
+        ``aggregate=False``, ``smoothness=0``.
+    warm_start : SolveResult or sequence of Preference, optional
+        Starting weights for the free agents (same particles; others are ignored, as by
+        ``solve``); a result's multipliers are reused, when they have this problem's layout,
+        unless ``multipliers`` is given.
+    multipliers : Tensor (C,), optional
+        Starting multipliers in the layout of :meth:`CouplingProblem.constraint_values`
+        (pairs x steps, then agents x steps for walls) and the augmented Lagrangian's
+        convention (for ``log <P_i, P_j> - log b`` and ``P_i(W) / p_wall - 1``), i.e.
+        :attr:`SolveResult.multipliers` of this solver or of ``method="al"``.
+    tol : float
+        Largest relative violation ``max(value / bound - 1)`` accepted.
+    max_iter : int
+        Outer iterations; each costs one pass over the kernel tables.
+    dtype : torch.dtype, optional
+        Working precision, of the kernel tables and of the iteration: ``torch.float32``
+        (default for ``tol >= 1e-5``; an overlap to about ``1e-6`` relative) or
+        ``torch.float64`` (default for smaller ``tol``). The result has the problem's dtype.
+    progress : bool
+        Show a tqdm bar.
+    gtol : float, optional
+        Stationarity tolerance, default ``sqrt(tol)``, on ``r_t = sqrt(sum_i sum_n w_n ((1 +
+        tau) (log w'_n - log w_n))^2)`` per step: the Fisher norm of the undamped subproblem
+        step, zero exactly at a KKT point. Step ``t`` is done (and left alone) when its
+        violation is at most ``tol`` and ``r_t <= gtol min(1, max(0.1, sqrt(2 KL_t)))``,
+        ``KL_t`` its objective (relative where that is small).
+    tau : float
+        Weight of the proximal term ``tau KL(w' || w)`` (damping, > 0).
+    penalty : float
+        Weight ``rho`` of the quadratic penalty in the merit of the accelerated step.
+    accelerate : bool
+        Take the two-direction model step (default) instead of the subproblem's solution.
+    max_newton : int
+        Projected Newton steps on the dual per outer iteration, at most.
+
+    Returns
+    -------
+    SolveResult
+        ``evaluations`` counts passes over the kernel tables (one pass computes ``tilde K
+        w_j`` and ``tilde K^T w_i`` for the blocks in the iteration, or checks the overlaps
+        of the others), ``iterations`` the outer iterations, ``inner_iterations`` the Newton
+        steps on the dual, ``multipliers`` the augmented Lagrangian's convention (``lam s``
+        for a pair, ``lam`` for a wall).
+
+    Raises
+    ------
+    ValueError
+        For an unsupported problem or bad options (naming them), or a bound that the fixed
+        particles cannot meet at some step (naming the agents and the step).
+    """
+    t0 = time.perf_counter()
+    check_problem(problem)
+    if isinstance(tol, bool) or not (isinstance(tol, (int, float)) and 0 < tol < 1):
+        raise ValueError(f"tol must be a number in (0, 1), got {tol!r}")
+    if isinstance(max_iter, bool) or not (isinstance(max_iter, int) and max_iter >= 1):
+        raise ValueError(f"max_iter must be a positive integer, got {max_iter!r}")
+    if dtype not in (None, torch.float32, torch.float64):
+        raise ValueError(f"dtype must be None, torch.float32 or torch.float64, got {dtype!r}")
+    if isinstance(tau, bool) or not (isinstance(tau, (int, float)) and tau > 0):
+        raise ValueError(f"tau must be a positive number, got {tau!r}")
+    if isinstance(penalty, bool) or not (isinstance(penalty, (int, float)) and penalty >= 0):
+        raise ValueError(f"penalty must be a non-negative number, got {penalty!r}")
+    if gtol is None:
+        gtol = math.sqrt(tol)
+    if isinstance(gtol, bool) or not (isinstance(gtol, (int, float)) and gtol > 0):
+        raise ValueError(f"gtol must be a positive number, got {gtol!r}")
+    if isinstance(max_newton, bool) or not (isinstance(max_newton, int) and max_newton >= 1):
+        raise ValueError(f"max_newton must be a positive integer, got {max_newton!r}")
+    if multipliers is not None and not isinstance(multipliers, Tensor):
+        raise ValueError(f"multipliers must be a Tensor, got {type(multipliers).__name__}")
+    wdt = dtype if dtype is not None else (torch.float32 if tol >= 1e-5 else torch.float64)
+    if multipliers is None and isinstance(warm_start, SolveResult):
+        n = len(problem.pairs) * problem.T + (problem.A * problem.T if problem.walls else 0)
+        if warm_start.multipliers.numel() == n:  # a result of another layout: ignored
+            multipliers = warm_start.multipliers
+    l0 = _init_weights(problem, warm_start)
+    if not problem.free_agents:
+        return _evaluate_only(problem, tol, t0)
+    # subnormal weights make CPU arithmetic 10-20x slower: flush them (as solve() does)
+    flushed = problem.device.type == "cpu" and torch.set_flush_denormal(True)
+    try:
+        # the iteration runs in inference mode (less per-op overhead than no_grad); the
+        # result is built outside it, so that its tensors are ordinary ones
+        with torch.inference_mode():
+            tb = build_tables(problem, wdt, wdt, l0)
+            opts = LoopOptions(
+                tol=float(tol),
+                max_iter=max_iter,
+                progress=progress,
+                gtol=float(gtol),
+                tau=float(tau),
+                rho=float(penalty),
+                accelerate=bool(accelerate),
+                max_newton=max_newton,
+            )
+            out = run_loop(problem, tb, multipliers, opts)
+        with torch.no_grad():
+            return _finish(problem, tb, out, t0)
+    finally:
+        if flushed:
+            torch.set_flush_denormal(False)
+
+
+def _evaluate_only(problem: CouplingProblem, tol: float, t0: float) -> SolveResult:
+    """No free agent: the constraints are constants, evaluated by the problem itself."""
+    prefs = [q.detach() for q in problem.init]
+    with torch.no_grad():
+        viol = problem.violation_report(prefs)
+    n = len(problem.pairs) * problem.T + (problem.A * problem.T if problem.walls else 0)
+    return build_result(
+        prefs,
+        0.0,
+        viol,
+        torch.zeros(n, dtype=problem.dtype, device=problem.device),
+        status=Status.CONVERGED if max_violation(viol) <= tol else Status.INFEASIBLE,
+        started=t0,
+        message="no free agent; constraints evaluated only",
+    )
+
+
+def _finish(problem: CouplingProblem, tb: Tables, out: Outcome, t0: float) -> SolveResult:
+    """The :class:`SolveResult` of the loop's outcome ``out``: preferences, the KL objective
+    as the problem computes it, violations and multipliers in the problem's layout (cold
+    blocks from their last check, pruned blocks exactly 0)."""
+    l, s, lam_e = out.l, out.s, out.lam_e
+    T, F, A = tb.T, len(tb.free), problem.A
+    pdt, dev = problem.dtype, tb.lv.device
+    l3 = torch.where(tb.usable & (l > 0.5 * NEG), l, -math.inf).reshape(F, T, -1)
+    prefs: list[Preference] = []
+    for a, q in enumerate(problem.init):
+        if a in tb.free:
+            lw = l3[tb.free.index(a), :, : q.N].to(torch.float64)
+            lw = (lw - torch.logsumexp(lw, -1, keepdim=True)).to(q.dtype)
+            prefs.append(
+                ParticlePreference(q.particles.detach(), lw, q.bandwidth.detach(), validate=False)
+            )
+        else:
+            prefs.append(q.detach())
+    obj = float(problem.divergence_terms(prefs).sum()) if F else 0.0
+    P = len(problem.pairs)
+    nh, nx = tb.hot.bt.numel(), tb.xt.numel()
+    s = s.to(pdt)
+    lam_e = lam_e.to(pdt)
+    rel = (s - 1.0).clamp_min(0.0)
+    violations: dict[str, Tensor] = {}
+    parts = []
+    if P:
+        ov = torch.zeros(P, T, dtype=pdt, device=dev)
+        ov[tb.hot.bpair, tb.hot.bt] = rel[:nh]
+        alive = tb.cold_alive
+        cold_rel = (tb.s_cold[alive].to(pdt) - 1.0).clamp_min(0.0)
+        ov[tb.cold.bpair[alive], tb.cold.bt[alive]] = cold_rel
+        ov[tb.xpair, tb.xt] = rel[nh : nh + nx]
+        violations["overlap"] = ov
+        mp = torch.zeros(P, T, dtype=pdt, device=dev)
+        mp[tb.hot.bpair, tb.hot.bt] = lam_e[:nh] * s[:nh]
+        mp[tb.xpair, tb.xt] = lam_e[nh : nh + nx] * s[nh : nh + nx]
+        parts.append(mp.reshape(-1))
+    if problem.walls is not None:
+        wv = torch.zeros(A, T, dtype=pdt, device=dev)
+        wv[tb.wagent, tb.wt] = rel[nh + nx :]
+        violations["wall"] = wv
+        mw = torch.zeros(A, T, dtype=pdt, device=dev)
+        mw[tb.wagent, tb.wt] = lam_e[nh + nx :]
+        parts.append(mw.reshape(-1))
+    mult = torch.cat(parts) if parts else torch.zeros(0, dtype=pdt, device=dev)
+    return build_result(
+        prefs,
+        obj,
+        violations,
+        mult,
+        status=out.status,
+        started=t0,
+        history=out.history,
+        iterations=out.iterations,
+        inner_iterations=out.inner_iterations,
+        evaluations=out.passes,
+        message=out.message,
+    )

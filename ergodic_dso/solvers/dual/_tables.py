@@ -1,0 +1,534 @@
+"""The kernel tables of a dual solve (:mod:`ergodic_dso.solvers.dual`): the checks of
+the problem, the exact pruning of blocks that cannot be violated, the hot and cold blocks,
+the fixed-partner fields and the wall masses, in a reusable per-thread workspace."""
+
+from __future__ import annotations
+
+import math
+import threading
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from ergodic_dso.distributions.preferences import ParticlePreference
+from ergodic_dso.problem.coupling import CouplingProblem
+
+NEG = -1e30  # log of a zero weight (finite, so that differences of logs stay finite)
+
+
+HOT = 0.9  # blocks starting below this fraction of their bound are only checked
+
+
+_MIX = 1e-9  # share of the reference mixed into a warm start (keeps its support)
+
+
+_CHUNK_BYTES = 1 << 21  # table bytes per chunk of a pass (about the L2 cache)
+
+
+EXP_FLOOR = {torch.float32: -87.0, torch.float64: -700.0}  # exp below: (sub)normal, slow
+
+
+_local = threading.local()
+
+
+def _workspace(numel: int, dtype: torch.dtype, device: torch.device, name: str) -> Tensor:
+    """A flat buffer of at least ``numel`` elements, reused across solves (per thread)."""
+    key = (name, dtype, str(device))
+    store = getattr(_local, "buffers", None)
+    if store is None:
+        store = _local.buffers = {}
+    buf = store.get(key)
+    if buf is None or buf.numel() < numel:
+        store.pop(key, None)
+        buf = torch.empty(max(numel, 1), dtype=dtype, device=device)
+        store[key] = buf
+    return buf[:numel]
+
+
+def release_workspace() -> None:
+    """Free the kernel-table workspace that :func:`solve_dual` keeps in this thread."""
+    _local.buffers = {}
+
+
+@dataclass
+class _Blocks:
+    """Free-free (pair, step) blocks: tables and where they sit (rows ``f * T + t``)."""
+
+    K: Tensor | None  # (n, N, N) tilde K, rows are the first agent's particles
+    bi: Tensor  # (n,) row of the first agent
+    bj: Tensor  # (n,) row of the second agent
+    bt: Tensor  # (n,) step
+    bpair: Tensor  # (n,) index into problem.pairs
+
+
+@dataclass
+class Tables:
+    """What one solve needs. ``F`` free agents; weights are ``(F*T, N)``, row ``f*T + t``."""
+
+    free: list[int]
+    T: int
+    N: int
+    wdt: torch.dtype  # working dtype (weights, multipliers, dual)
+    kdt: torch.dtype  # kernel tables
+    lv: Tensor  # (F*T, N) reference log-weights, NEG on unusable particles
+    usable: Tensor  # (F*T, N) bool
+    start: Tensor  # (F*T, N) starting log-weights
+    ref_ok: bool  # the reference weights meet every constraint
+    hot: _Blocks  # blocks in the passes, in step order
+    cold: _Blocks  # blocks only checked
+    s_cold: Tensor  # (n_cold,) their overlaps (or upper bounds, see cold_check)
+    cold_alive: Tensor  # (n_cold,) bool, False once moved into the passes
+    cold_c0: Tensor  # (n_cold, N) their fields tilde K w_j at the start weights
+    cold_d0: Tensor  # (n_cold, N) and tilde K^T w_i
+    cold_wi0: Tensor  # (n_cold, N) the reference weights of those fields (first agent)
+    cold_wj0: Tensor  # (n_cold, N) (second agent)
+    cold_xa: Tensor  # (n_cold, N, d+2) their augmented coordinates (tables not stored)
+    cold_ya: Tensor  # (n_cold, d+2, N)
+    table: Tensor | None  # (B0, N, N) buffer holding the hot tables at its front
+    c0: Tensor  # (nh, N) fields tilde K w_j of the hot blocks at the start
+    d0: Tensor  # (nh, N) fields tilde K^T w_i
+    cx: Tensor  # (X, N) fixed-partner blocks: the fixed field tilde K w_fixed
+    xi: Tensor  # (X,) row of the free agent
+    xt: Tensor
+    xpair: Tensor
+    mw: Tensor  # (W, N) walls that can be violated: per-particle mass / p_wall
+    wi: Tensor
+    wt: Tensor
+    wagent: Tensor  # (W,) agent (problem numbering)
+    passes: int  # passes over the tables made while building them
+
+
+def problem_error(problem: CouplingProblem) -> str | None:
+    """Why :func:`solve_dual` does not take ``problem`` (``None`` where it does)."""
+    if not isinstance(problem, CouplingProblem):
+        return f"problem must be a CouplingProblem, got {type(problem).__name__}"
+    if problem.divergence != "kl":
+        return (
+            "solve_dual: problem.divergence must be 'kl' (the importance-weight KL), got "
+            f"{problem.divergence!r}"
+        )
+    if problem.aggregate:
+        return "solve_dual: problem.aggregate must be False (per-step constraints)"
+    if problem.smoothness != 0:
+        return (
+            "solve_dual: problem.smoothness must be 0 (the steps are solved independently), "
+            f"got {problem.smoothness}"
+        )
+    if problem.motion is not None:
+        return (
+            "solve_dual: problem.motion must be None (the steps are solved independently); "
+            "plans that are motions use optimize='trajectory-weights' with "
+            "method='trajectory-dual'"
+        )
+    for i, q in enumerate(problem.init):
+        if not isinstance(q, ParticlePreference):
+            return (
+                f"solve_dual: problem.init[{i}] must be a ParticlePreference, got "
+                f"{type(q).__name__}"
+            )
+        mode = problem.modes[i]
+        if mode not in ("weights", "fixed"):
+            return (
+                f"solve_dual: optimize[{i}] must be 'weights' or 'fixed' (positions fixed), "
+                f"got {mode!r}"
+            )
+        if mode == "weights":
+            ref = problem.references[i]
+            same = isinstance(ref, ParticlePreference) and (
+                ref.particles is q.particles
+                or (
+                    ref.particles.shape == q.particles.shape
+                    and bool(torch.equal(ref.particles, q.particles))
+                )
+            )
+            if not same:
+                return (
+                    f"solve_dual: agent {i} must be reweighted on its reference's particles "
+                    "(problem.references[i] holds other particles than problem.init[i])"
+                )
+    return None
+
+
+def check_problem(problem: CouplingProblem) -> None:
+    error = problem_error(problem)
+    if error is not None:
+        raise ValueError(error)
+
+
+def _pad(x: Tensor, n: int, value: float) -> Tensor:
+    """Pad axis 1 (the particles of a ``(T, N, ...)`` tensor) to ``n`` with ``value``."""
+    k = x.shape[1]
+    if k == n:
+        return x
+    shape = list(x.shape)
+    shape[1] = n - k
+    return torch.cat([x, x.new_full(shape, value)], 1)
+
+
+def _wall_mass(x: Tensor, h: Tensor, cells: Tensor) -> Tensor:
+    """Mass of ``N(x_n, h^2 I)`` in disjoint boxes ``cells (R, 2, d)``: ``sum_r prod_k
+    [Phi((hi - x) / h) - Phi((lo - x) / h)]`` for ``x (T, N, d)``, ``h (T,)``, ``(T, N)``
+    (each difference of CDFs on the side of the origin that avoids cancellation)."""
+    s = h[:, None, None, None]
+    m = x.unsqueeze(-2)
+    a = (cells[:, 0] - m) / s
+    b = (cells[:, 1] - m) / s
+    sign = torch.where(a > 0, -1.0, 1.0).to(a.dtype)
+    return (sign * (torch.special.ndtr(sign * b) - torch.special.ndtr(sign * a))).prod(-1).sum(-1)
+
+
+def chunk(N: int, kdt: torch.dtype) -> int:
+    """Blocks per chunk of a pass."""
+    return max(1, _CHUNK_BYTES // (N * N * (torch.finfo(kdt).bits // 8)))
+
+
+def _augmented(
+    xc: Tensor,
+    ia: Tensor,
+    ja: Tensor,
+    t: Tensor,
+    mu: Tensor,
+    var: Tensor,
+    logc: Tensor,
+    kdt: torch.dtype,
+) -> tuple[Tensor, Tensor]:
+    """Coordinates ``(B, N, d + 2)`` and ``(B, d + 2, N)`` whose product is the exponent
+    ``logc - |x_n - y_m|^2 / (2 var)`` of each block.
+
+    With ``x = mu_i + x'``, ``y = mu_j + y'`` (``xc`` the centred particles ``(A, T, d, N)``)
+    and ``D = mu_i - mu_j``: ``|x - y|^2 = |x' + D|^2 + |y' - D|^2 - |D|^2 - 2 x'.y'``, so the
+    exponent is ``x'/var . y' + a_n + b_m`` with ``a_n = logc - |x'_n + D|^2 / (2 var)`` and
+    ``b_m = (|D|^2 - |y'_m - D|^2) / (2 var)``. (The first is a transposed view.)
+    """
+    B, d, N = ia.numel(), xc.shape[2], xc.shape[3]
+    # coordinate-major (B, d, N): elementwise work runs along N (a last axis of d = 2
+    # defeats vectorisation)
+    xi, xj = xc[ia, t], xc[ja, t]
+    D = (mu[ia, t] - mu[ja, t]).unsqueeze(-1)  # (B, d, 1)
+    h = (0.5 / var).unsqueeze(-1)  # (B, 1)
+    ei, ej = xi + D, xj - D  # |x'|^2 + 2 D.x' + |D|^2 = |x' + D|^2, likewise for y'
+    xt = torch.empty(B, d + 2, N, dtype=kdt, device=xc.device)  # xa, transposed
+    ya = torch.empty(B, d + 2, N, dtype=kdt, device=xc.device)
+    xt[:, :d] = xi * (2.0 * h).unsqueeze(-1)
+    xt[:, d] = logc.unsqueeze(-1) - h * sum(ei[:, k] * ei[:, k] for k in range(d))
+    xt[:, d + 1] = 1.0
+    ya[:, :d] = xj
+    ya[:, d] = 1.0
+    ya[:, d + 1] = h * ((D * D).sum(1) - sum(ej[:, k] * ej[:, k] for k in range(d)))
+    return xt.transpose(1, 2), ya
+
+
+def _scan(
+    xa: Tensor, ya: Tensor, wi: Tensor, wj: Tensor, kdt: torch.dtype, table: Tensor | None
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Build blocks chunk by chunk and read them while they are in cache.
+
+    ``xa (B, N, d+2)``, ``ya (B, d+2, N)`` augmented coordinates, ``wi, wj (B, k, N)`` the
+    weights of the blocks' two agents. Returns ``s (B, k) = w_i^T tilde K w_j``, ``c (B, k,
+    N) = tilde K w_j`` and ``d (B, k, N) = tilde K^T w_i``; with ``table (B, N, N)`` the
+    blocks are written into it, else built in a scratch buffer and dropped.
+    """
+    B, N = xa.shape[0], xa.shape[1]
+    ch = chunk(N, kdt)
+    floor = EXP_FLOOR[kdt]
+    dev = xa.device
+    scratch = None
+    if table is None:
+        scratch = _workspace(min(ch, B) * N * N, kdt, dev, "scratch").view(-1, N, N)
+    k = wj.shape[1]
+    c = torch.empty(B, k, N, dtype=kdt, device=dev)
+    d = torch.empty(B, k, N, dtype=kdt, device=dev)
+    wjk, wik = wj.to(kdt), wi.to(kdt)
+    for s0 in range(0, B, ch):
+        e = min(B, s0 + ch)
+        sc = table[s0:e] if table is not None else scratch[: e - s0]
+        torch.bmm(xa[s0:e], ya[s0:e], out=sc)
+        sc.clamp_(min=floor).exp_()
+        torch.bmm(wjk[s0:e], sc.transpose(1, 2), out=c[s0:e])
+        torch.bmm(wik[s0:e], sc, out=d[s0:e])
+    return (wik * c).sum(-1), c, d
+
+
+def _moments(xt: Tensor, w: Tensor) -> tuple[Tensor, Tensor]:
+    """Weighted mean ``(..., d)`` and covariance ``(..., d, d)`` of the particles ``xt (...,
+    d, N)`` (coordinate-major) with weights ``w (..., N)``."""
+    mu = (xt * w.unsqueeze(-2)).sum(-1)
+    xc = xt - mu.unsqueeze(-1)
+    return mu, (xc * w.unsqueeze(-2)) @ xc.transpose(-1, -2)
+
+
+def _gauss_overlap(mi, ci, mj, cj, var, logb) -> Tensor:
+    """``N(mu_i - mu_j; 0, C_i + C_j + var I) / b``: the overlap of moment-matched
+    Gaussians, a cheap estimate of a block's overlap, used only to order the blocks."""
+    d = mi.shape[-1]
+    eye = torch.eye(d, dtype=mi.dtype, device=mi.device)
+    L = torch.linalg.cholesky(ci + cj + var[..., None, None] * eye)
+    z = torch.linalg.solve_triangular(L, (mi - mj).unsqueeze(-1), upper=False).squeeze(-1)
+    logdet = 2.0 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)
+    return torch.exp(-0.5 * (d * math.log(2 * math.pi) + logdet + (z * z).sum(-1)) - logb)
+
+
+def _raise_pair(a: int, b: int, t: int, bound: float) -> None:
+    a, b = min(a, b), max(a, b)
+    raise ValueError(
+        f"solve_dual: infeasible safety bound for agents ({a}, {b}) at step {t}: every pair "
+        f"of their particles overlaps more than the bound {bound:.3g}, so no reweighting "
+        "can meet it; raise the bound, sample more particles or let positions move"
+    )
+
+
+def build_tables(
+    problem: CouplingProblem, kdt: torch.dtype, wdt: torch.dtype, l0: list[Tensor | None]
+) -> Tables:
+    """Check the bounds and build the tables, the fields and the index maps.
+
+    ``l0`` holds starting log-weights per agent (``None``: the problem's init). Geometry
+    is computed in float64 whatever the working dtype.
+    """
+    A, T, d = problem.A, problem.T, problem.d
+    dev = problem.device
+    gdt = torch.float64
+    init = problem.init
+    free = problem.free_agents
+    F = len(free)
+    N = max(q.N for q in init)
+    X = torch.stack([_pad(q.particles.detach(), N, 0.0) for q in init]).to(gdt)  # (A,T,N,d)
+    h2 = torch.stack([q.bandwidth.detach() ** 2 for q in init]).to(gdt)  # (A, T)
+    LW = torch.stack(
+        [
+            _pad(
+                (problem.references[a] if problem.modes[a] != "fixed" else q)
+                .log_weights.detach()
+                .to(gdt),
+                N,
+                -math.inf,
+            )
+            for a, q in enumerate(init)
+        ]
+    )  # (A, T, N): the references of free agents, the weights of fixed ones
+    usable = LW > -math.inf
+    first_ok = usable.to(torch.int64).argmax(-1)  # (A, T) a usable particle
+    if not bool(usable.all()):
+        x0 = torch.gather(X, 2, first_ok[..., None, None].expand(A, T, 1, d))
+        X = torch.where(usable.unsqueeze(-1), X, x0)  # unusable particles sit on a usable one
+    afree = torch.full((A,), -1, dtype=torch.long, device=dev)
+    fidx = torch.tensor(free, dtype=torch.long, device=dev)
+    afree[fidx] = torch.arange(F, device=dev)
+    lv = LW[fidx].reshape(F * T, N).clamp_min(NEG)
+    umask = usable[fidx].reshape(F * T, N)
+    rows = []
+    for a in free:
+        lw = l0[a] if l0[a] is not None else init[a].log_weights.detach()
+        rows.append(_pad(lw.to(gdt), N, -math.inf))
+    start = torch.stack(rows).reshape(F * T, N) if F else lv.clone()
+    start = torch.where(umask, start, -math.inf)
+    lse = torch.logsumexp(start, -1, keepdim=True)
+    start = torch.where(torch.isfinite(lse), start - lse, lv)
+    if any(x is not None for x in l0):  # keep the reference's support: (1 - eps) w + eps v
+        start = torch.logaddexp(start + math.log1p(-_MIX), lv + math.log(_MIX))
+    start = start.clamp_min(NEG)
+    start_is_ref = bool(torch.equal(start, lv))
+    Wall = LW.exp()  # (A, T, N)
+    Wstart = Wall.clone()
+    if F:
+        Wstart[fidx] = start.exp().reshape(F, T, N)
+    # per agent and step: bounding boxes, centred particles and moments
+    # (coordinate-major (A, T, d, N): reductions and elementwise work run along N)
+    XT = X.transpose(-1, -2).contiguous()
+    big = torch.finfo(gdt).max
+    um = usable.unsqueeze(-2)
+    lo = torch.where(um, XT, big).amin(-1)  # (A, T, d)
+    hi = torch.where(um, XT, -big).amax(-1)
+    mom = [_moments(XT, Wall)] + ([] if start_is_ref else [_moments(XT, Wstart)])
+    mu0 = mom[0][0]
+    xc = XT - mu0.unsqueeze(-1)  # (A, T, d, N)
+    extra = 0.0 if problem.collision_width is None else float(problem.collision_width) ** 2
+    pairs = list(problem.pairs)
+    fset = set(free)
+    el = torch.zeros(0, dtype=torch.long, device=dev)
+
+    def candidates(rows):
+        """(pair, step) blocks that may hold an entry above the bound (box test), the hot
+        ones by the Gaussian estimate of their overlap first, each group in step order."""
+        pidx = torch.tensor([r[0] for r in rows], dtype=torch.long, device=dev)
+        ia = torch.tensor([r[1] for r in rows], dtype=torch.long, device=dev)
+        ja = torch.tensor([r[2] for r in rows], dtype=torch.long, device=dev)
+        logb = torch.stack([problem._log_bounds[pairs[p]] for p in pidx.tolist()]).to(gdt)
+        var = h2[ia] + h2[ja] + extra  # (P, T)
+        logc = -logb - 0.5 * d * torch.log(2.0 * math.pi * var)
+        thr = 2.0 * var * logc  # an entry exceeds 1 below this squared distance
+        gap = torch.clamp(torch.maximum(lo[ja] - hi[ia], lo[ia] - hi[ja]), min=0.0)
+        span = torch.maximum(hi[ja] - lo[ia], hi[ia] - lo[ja])
+        dmin, dmax = (gap * gap).sum(-1), (span * span).sum(-1)
+        cand = dmin < thr
+        bad = dmax < thr  # every entry above 1
+        if bool(bad.any()):
+            p, t = (int(v) for v in torch.nonzero(bad)[0])
+            _raise_pair(int(ia[p]), int(ja[p]), t, float(logb[p, t].exp()))
+        # where the boxes cannot rule out that every entry is above 1, a lower bound on
+        # the largest distance (to one particle of the other cloud) nearly always can;
+        # what is left is checked exactly
+        y0 = XT[ja].gather(3, first_ok[ja][..., None, None].expand(-1, -1, d, 1))
+        dx = XT[ia] - y0  # (P, T, d, N)
+        far = torch.where(usable[ia], sum(dx[:, :, k] ** 2 for k in range(d)), -big).amax(-1)
+        unsure = (far < thr) & cand
+        if bool(unsure.any()):
+            pu, tu = torch.nonzero(unsure, as_tuple=True)
+            xi, xj = X[ia[pu], tu], X[ja[pu], tu]
+            ok = usable[ia[pu], tu].unsqueeze(-1) & usable[ja[pu], tu].unsqueeze(-2)
+            sqd = ((xi.unsqueeze(-2) - xj.unsqueeze(-3)) ** 2).sum(-1)
+            hit = torch.where(ok, sqd, -big).flatten(1).amax(-1) < thr[pu, tu]
+            if bool(hit.any()):
+                q = int(torch.nonzero(hit)[0])
+                _raise_pair(
+                    int(ia[pu[q]]), int(ja[pu[q]]), int(tu[q]), float(logb[pu[q], tu[q]].exp())
+                )
+        est = torch.stack(
+            [_gauss_overlap(m_[ia], c_[ia], m_[ja], c_[ja], var, logb) for m_, c_ in mom]
+        ).amax(0)  # (P, T)
+        hot_est = cand & (est >= 0.8 * HOT)
+        groups = []
+        for sel in (hot_est, cand & ~hot_est):
+            t, p = torch.nonzero(sel.transpose(0, 1), as_tuple=True)  # step-major
+            groups.append((p, t))
+        p = torch.cat([groups[0][0], groups[1][0]])
+        t = torch.cat([groups[0][1], groups[1][1]])
+        return {
+            "pair": pidx[p],
+            "a": ia[p],
+            "b": ja[p],
+            "t": t,
+            "var": var[p, t],
+            "logc": logc[p, t],
+            "logb": logb[p, t],
+            "n_hot": groups[0][0].numel(),
+        }
+
+    passes = 0
+    ref_ok = True
+    table = None
+    empty = _Blocks(torch.zeros(0, N, N, dtype=kdt, device=dev), el, el, el, el)
+    hot, cold = empty, empty
+    s_cold = torch.zeros(0, dtype=wdt, device=dev)
+    c0 = d0 = cold_c0 = cold_d0 = torch.zeros(0, N, dtype=wdt, device=dev)
+    cold_xa = torch.zeros(0, N, d + 2, dtype=kdt, device=dev)
+    cold_ya = torch.zeros(0, d + 2, N, dtype=kdt, device=dev)
+    ff_rows = [(p, i, j) for p, (i, j) in enumerate(pairs) if i in fset and j in fset]
+    if ff_rows:
+        blk = candidates(ff_rows)
+        B0 = blk["t"].numel()
+        if B0:
+            a_, b_, t_ = blk["a"], blk["b"], blk["t"]
+            nh = blk["n_hot"]
+            xa, ya = _augmented(xc, a_, b_, t_, mu0, blk["var"], blk["logc"], kdt)
+            cols = [Wall] if start_is_ref else [Wall, Wstart]
+            wi = torch.stack([W[a_, t_] for W in cols], 1)  # (B0, k, N)
+            wj = torch.stack([W[b_, t_] for W in cols], 1)
+            table = _workspace(B0 * N * N, kdt, dev, "hot").view(B0, N, N)
+            sh, ch_, dh = _scan(xa[:nh], ya[:nh], wi[:nh], wj[:nh], kdt, table[:nh])
+            # the cold blocks are not stored: rebuilt from their coordinates when needed
+            sc, cc_, dc_ = _scan(xa[nh:], ya[nh:], wi[nh:], wj[nh:], kdt, None)
+            cold_c0, cold_d0 = cc_[:, -1].to(wdt), dc_[:, -1].to(wdt)
+            passes = 1
+            ref_ok = bool((sh[:, 0] <= 1.0).all()) and bool((sc[:, 0] <= 1.0).all())
+            bi_all = afree[a_] * T + t_
+            bj_all = afree[b_] * T + t_
+            pr = blk["pair"]
+            hot = _Blocks(table[:nh], bi_all[:nh], bj_all[:nh], t_[:nh], pr[:nh])
+            cold = _Blocks(None, bi_all[nh:], bj_all[nh:], t_[nh:], pr[nh:])
+            cold_xa, cold_ya = xa[nh:], ya[nh:]
+            s_cold = sc[:, -1].to(wdt)
+            c0, d0 = ch_[:, -1].to(wdt), dh[:, -1].to(wdt)
+    # fixed-partner blocks: the field K w_fixed on the free agent; tables dropped
+    cx = torch.zeros(0, N, dtype=wdt, device=dev)
+    xt = xi = xpair = el
+    fx_rows = [
+        (p, i, j) if i in fset else (p, j, i)
+        for p, (i, j) in enumerate(pairs)
+        if not (i in fset and j in fset)
+    ]  # (pair, free agent, fixed agent)
+    if fx_rows:
+        fb = candidates(fx_rows)
+        if fb["t"].numel():
+            a_, b_, t_ = fb["a"], fb["b"], fb["t"]
+            xa, ya = _augmented(xc, a_, b_, t_, mu0, fb["var"], fb["logc"], kdt)
+            _, c, _ = _scan(xa, ya, Wall[a_, t_].unsqueeze(1), Wall[b_, t_].unsqueeze(1), kdt, None)
+            passes = max(passes, 1)
+            cx = c[:, 0].to(wdt)
+            # with the partner fixed, the least overlap is the smallest entry of its field
+            best = torch.where(usable[a_, t_], cx, math.inf).amin(-1)
+            if bool((best > 1.0).any()):
+                q = int(torch.nonzero(best > 1.0)[0])
+                a, b = int(a_[q]), int(b_[q])
+                raise ValueError(
+                    f"solve_dual: infeasible safety bound for agents ({min(a, b)}, "
+                    f"{max(a, b)}) at step {int(t_[q])}: agent {b} is fixed and every "
+                    f"particle of agent {a} overlaps it more than the bound "
+                    f"{float(fb['logb'][q].exp()):.3g}; raise the bound or sample more "
+                    "particles"
+                )
+            xt = t_
+            xi = afree[a_] * T + xt
+            xpair = fb["pair"]
+            ref_ok = ref_ok and bool(((Wall[a_, t_] * cx).sum(-1) <= 1.0).all())
+    # walls
+    mw = torch.zeros(0, N, dtype=wdt, device=dev)
+    wi_ = wt = wagent = el
+    if problem.walls is not None and F:
+        cells = problem.walls.cells.to(dtype=gdt, device=dev)
+        m = torch.stack([_wall_mass(X[a], h2[a].sqrt(), cells) for a in free])
+        msk = umask.reshape(F, T, N)
+        m = torch.where(msk, m / float(problem.max_wall_mass), 0.0)
+        mmin = torch.where(msk, m, math.inf).amin(-1)
+        if bool((mmin > 1.0).any()):
+            f, t = (int(v) for v in torch.nonzero(mmin > 1.0)[0])
+            raise ValueError(
+                f"solve_dual: infeasible wall bound for agent {free[f]} at step {t}: every "
+                f"particle's kernel puts more than max_wall_mass = {problem.max_wall_mass} "
+                "of its mass inside the walls"
+            )
+        wf, wt = torch.nonzero(m.amax(-1) > 1.0, as_tuple=True)
+        mw = m[wf, wt]
+        wi_ = wf * T + wt
+        wagent = fidx[wf]
+        if mw.shape[0]:
+            ref_ok = ref_ok and bool(((Wall[fidx[wf], wt] * mw).sum(-1) <= 1.0).all())
+        mw = mw.to(wdt)
+    tb = Tables(
+        free=free, T=T, N=N, wdt=wdt, kdt=kdt, lv=lv.to(wdt), usable=umask,
+        start=start.to(wdt), ref_ok=ref_ok, hot=hot, cold=cold, s_cold=s_cold, table=table,
+        cold_alive=torch.ones(cold.bt.numel(), dtype=torch.bool, device=dev),
+        cold_c0=cold_c0, cold_d0=cold_d0, cold_xa=cold_xa, cold_ya=cold_ya,
+        cold_wi0=start.exp().to(wdt)[cold.bi], cold_wj0=start.exp().to(wdt)[cold.bj],
+        c0=c0, d0=d0, cx=cx, xi=xi, xt=xt, xpair=xpair, mw=mw, wi=wi_, wt=wt, wagent=wagent,
+        passes=passes,
+    )  # fmt: skip
+    # cold blocks that start close to their bound join the passes at once
+    if tb.cold.bt.numel():
+        up = tb.s_cold >= HOT
+        if bool(up.any()):
+            tb.c0 = tb.d0 = None  # type: ignore[assignment]  # fields to recompute
+            promote(tb, up)
+    return tb
+
+
+def promote(tb: Tables, sel: Tensor) -> None:
+    """Move the cold blocks ``sel`` (bool mask over the cold blocks) into the passes, after
+    the hot ones in the table buffer (it has room: it was sized for every block)."""
+    idx = torch.nonzero(sel & tb.cold_alive).squeeze(-1)
+    h, nh, n = tb.hot, tb.hot.bt.numel(), idx.numel()
+    if n == 0:
+        return
+    torch.bmm(tb.cold_xa[idx], tb.cold_ya[idx], out=tb.table[nh : nh + n])
+    tb.table[nh : nh + n].clamp_(min=EXP_FLOOR[tb.kdt]).exp_()
+    c = tb.cold
+    tb.hot = _Blocks(
+        tb.table[: nh + n],
+        torch.cat([h.bi, c.bi[idx]]),
+        torch.cat([h.bj, c.bj[idx]]),
+        torch.cat([h.bt, c.bt[idx]]),
+        torch.cat([h.bpair, c.bpair[idx]]),
+    )
+    tb.cold_alive = tb.cold_alive.clone()
+    tb.cold_alive[idx] = False

@@ -1,0 +1,107 @@
+"""``solve(problem, method="ibr")``: the iterative best response of earlier sample-based
+work (DistNav), a baseline on particle problems.
+
+Multiplicative weight updates ``w_i <- wbar_i exp(-beta sum_j K_ij w_j / b_ij)``, normalised,
+agent by agent, with no constraint.
+
+Reference: Sun, Baldini, Trautman, Murphey, *Move Beyond Trajectories: Distribution Space
+Coupling for Crowd Navigation*, RSS 2021.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor
+
+from ergodic_dso.distributions.preferences import ParticlePreference, Preference
+from ergodic_dso.problem.coupling import CouplingProblem
+from ergodic_dso.solvers.result import SolveResult, Status, result_from_state
+from ergodic_dso.solvers.warm import init_for
+
+__all__ = ["solve_ibr"]
+
+_IBR_SKIP = 1e-7  # ibr leaves out steps whose scaled kernel entries all lie below this
+
+
+def solve_ibr(
+    problem: CouplingProblem,
+    warm_start: Sequence[Preference] | SolveResult | None = None,
+    n_iters: int = 20,
+    beta: float = 1.0,
+) -> SolveResult:
+    """Multiplicative weights: ``log w_i = log wbar_i - beta sum_j (K_ij w_j) / b_ij``.
+
+    Agents are updated in turn (Gauss-Seidel) from their reference weights ``wbar_i``, over
+    the problem's pairs. The kernel ``K_ij`` is the overlap kernel of the problem; dividing
+    by the bound makes ``beta`` dimensionless. Walls and the bounds as constraints are
+    ignored. Each pair's ``(T, N, N)`` table is built once, into the problem's cache (the
+    final evaluation reuses it); the iteration reads float32 copies of it and of its
+    transpose, so that every product is a row-vector product (``w^T K``, the fast form on
+    the CPU), and skips the steps where every entry of ``K_ij / b_ij`` is below 1e-7.
+    """
+    t0 = time.perf_counter()
+    warm_prefs = warm_start.preferences if isinstance(warm_start, SolveResult) else warm_start
+    prob = problem.with_init(init_for(problem, warm_prefs)) if warm_prefs else problem
+    for i in prob.free_agents:
+        if not isinstance(prob.init[i], ParticlePreference) or prob.modes[i] not in (
+            "weights",
+            "trajectory-weights",
+        ):
+            raise ValueError(
+                "ibr needs every free agent to be particles with mode 'weights' or "
+                "'trajectory-weights'"
+            )
+    prefs = list(prob.init)
+    with torch.no_grad():
+        # (T', N_j, N_i) tables and per-step scales (T', 1) such that the row-vector
+        # products give sum_j K_ij w_j / b_ij: the cached table for the pair's second
+        # agent, a transposed copy for its first, in float32 (the products are bounded by
+        # memory traffic; entries in [0, 1], the costs to about 1e-7 relative). Steps where
+        # every scaled entry is below _IBR_SKIP are left out: their cost, at most that, is
+        # below the float32 resolution of an O(1) cost.
+        kdt = torch.float32
+        left: dict[int, list[tuple[Tensor, Tensor, Tensor, int]]] = {
+            i: [] for i in range(prob.A)
+        }
+        for i, j in prob.pairs:
+            prob._log_pair_overlap(prefs, i, j)  # builds the cached (exp(lk - c), c)
+            K, c = prob._cache[("K", i, j)]  # (T, N_i, N_j), largest entry 1 per step
+            scale = torch.exp(c - prob._log_bounds[(i, j)])
+            steps = torch.nonzero(scale > _IBR_SKIP).squeeze(-1)
+            if steps.numel() == 0:
+                continue
+            # (no float64 copy of the whole table on the way)
+            K32 = K.to(kdt) if steps.numel() == K.shape[0] else K[steps].to(kdt)
+            sc = scale[steps].unsqueeze(-1)
+            left[j].append((K32, sc, steps, i))  # agent j's cost: w_i^T K_ij
+            if i in prob.free_agents:  # agent i's: w_j^T K_ij^T
+                left[i].append((K32.transpose(-1, -2).contiguous(), sc, steps, j))
+        lw = {i: prefs[i].log_weights.clone() for i in range(prob.A)}
+        ref = {i: prob.references[i].log_weights for i in prob.free_agents}
+        for _ in range(n_iters):
+            for i in prob.free_agents:
+                cost = torch.zeros_like(lw[i])
+                for table, sc, steps, j in left[i]:
+                    wj = lw[j][steps].exp().to(kdt).unsqueeze(-2)
+                    prod = sc * (wj @ table).squeeze(-2).to(cost.dtype)
+                    cost = cost.index_add(0, steps, prod)
+                if prob.modes[i] == "trajectory-weights":
+                    # one weight per trajectory: the cost summed over the steps
+                    cost = cost.sum(0, keepdim=True).expand_as(cost)
+                new = ref[i] - beta * cost
+                lw[i] = new - torch.logsumexp(new, -1, keepdim=True)
+        out = [prefs[i].with_weights(lw[i]) if i in ref else prefs[i] for i in range(prob.A)]
+        state = prob.evaluate(prob.variables(out))
+    return result_from_state(
+        prob,
+        state,
+        torch.zeros(0, dtype=prob.dtype),
+        status=Status.UNCONSTRAINED,
+        started=t0,
+        iterations=n_iters,
+        evaluations=n_iters,
+        message="iterative best response: constraints not enforced",
+    )
