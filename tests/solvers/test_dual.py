@@ -46,7 +46,7 @@ def _max_overlap(prefs):
 
 
 def _al_tight(prob):
-    return eds.solve(prob, tol=1e-7, ftol=1e-12, max_outer=60, max_inner=300)
+    return eds.solve(prob, tol=1e-7, ftol=1e-12, max_outer=60, max_inner=300, method="al")
 
 
 def _kkt_residual(prob, res):
@@ -370,7 +370,9 @@ def test_result_warm_starts_the_augmented_lagrangian():
     parts = _crossing(2, 40, 3, seed=0)
     prob = eds.CouplingProblem(parts, max_overlap=0.4 * _max_overlap(parts))
     res = solve_dual(prob, tol=1e-8, dtype=F64, max_iter=500)
-    al = eds.solve(prob, warm_start=res, tol=1e-6, ftol=1e-10, max_outer=20, max_inner=100)
+    al = eds.solve(
+        prob, method="al", warm_start=res, tol=1e-6, ftol=1e-10, max_outer=20, max_inner=100
+    )
     assert al.converged
     assert al.objective == pytest.approx(res.objective, rel=1e-5)
     assert al.evaluations < _al_tight(prob).evaluations
@@ -463,10 +465,10 @@ def test_closed_loop_dual_subproblems_are_solved(monkeypatch):
     relative to the terms. With the old test this fails (checked)."""
     from ergodic_dso.navigation.scenes import bottleneck
     from ergodic_dso.navigation.simulation import SimulationConfig, simulate
-    from ergodic_dso.solvers import dual
+    from ergodic_dso.solvers.dual import _loop
 
     calls = []
-    inner = dual._dual_solve
+    inner = _loop.dual_solve
 
     def recorded(lay, G, base, r, lam, tau, dual_tol, max_newton):
         out = inner(lay, G, base, r, lam, tau, dual_tol, max_newton)
@@ -483,7 +485,7 @@ def test_closed_loop_dual_subproblems_are_solved(monkeypatch):
 
     from ergodic_dso.navigation.strategies import PlannerConfig
 
-    monkeypatch.setattr(dual, "_dual_solve", recorded)
+    monkeypatch.setattr(_loop, "dual_solve", recorded)
     # the per-step problem (motion=False): what method="dual" solves
     ep = simulate(bottleneck(), "dsc-particle", "cooperative", SimulationConfig(max_time=2.5),
                   PlannerConfig(motion=False))

@@ -7,20 +7,23 @@
 * The KKT stopping rule: a converged solve meets stationarity ``|grad f + J^T lam|_inf <=
   gtol`` at the returned multipliers and the complementarity gap ``|lam^T g| <= ftol (1 +
   |f|)``, or stopped on the settled objective; either way near the optimum.
-* :class:`~ergodic_dso.solvers.al._BlockBFGS` in NumPy (the CPU path) is its torch arithmetic.
+* :class:`~ergodic_dso.solvers.quasi_newton.BlockBFGS` in NumPy (the CPU path) is its torch
+  arithmetic.
 """
 
 from __future__ import annotations
 
 import itertools
+import time
 
 import numpy as np
 import pytest
 import torch
 
 import ergodic_dso as eds
-import ergodic_dso.solvers.al as solver_mod
-from ergodic_dso.solvers.al import _BlockBFGS
+from ergodic_dso.solvers import warm
+from ergodic_dso.solvers.al import step_blocks
+from ergodic_dso.solvers.quasi_newton import BlockBFGS
 
 F64 = torch.float64
 
@@ -85,7 +88,7 @@ class _Clock:
 def test_time_limit_returns_best_iterate(monkeypatch, budget):
     """The returned iterate is the feasible inner end point of least objective (else the
     least violating one), whatever the last one was."""
-    monkeypatch.setattr(solver_mod.time, "perf_counter", _Clock())
+    monkeypatch.setattr(time, "perf_counter", _Clock())
     problem = door_problem()
     res = eds.solve(problem, time_limit=float(budget), **dict(OPTIONS, ftol=0.0, gtol=0.0))
     assert res.status == "time_limit" and not res.converged
@@ -127,7 +130,7 @@ def test_kkt_stopping_rule():
 def test_block_bfgs_numpy_equals_torch():
     T, B = 9, 6
     index = torch.arange(T * B).reshape(B, T).T.contiguous()
-    fast, ref = _BlockBFGS(index), _BlockBFGS(index)
+    fast, ref = BlockBFGS(index), BlockBFGS(index)
     ref._np = False  # the torch arithmetic
     g = torch.Generator().manual_seed(0)
     for k in range(15):
@@ -159,18 +162,17 @@ def _perturbed_prefs(prefs, steps, amount=0.3):
 
 def test_shift_curvature():
     H = torch.arange(4 * 9, dtype=F64).reshape(4, 3, 3)
-    out = eds.solvers.al.shift_curvature(H)
+    out = eds.solvers.shift_curvature(H)
     assert out.shape == H.shape
     torch.testing.assert_close(out[:3], H[1:])
     torch.testing.assert_close(out[3], H[3])
-    assert eds.solvers.al.shift_curvature(None) is None
-    assert eds.solvers.al.shift_curvature(H, 0) is H
+    assert eds.solvers.shift_curvature(None) is None
+    assert eds.solvers.shift_curvature(H, 0) is H
 
 
 def test_select_warm_takes_each_step_from_the_better_candidate():
     """Two warm starts, each the solution spoiled on half of the steps: the assembled warm
     start is the solution on every step (with its multipliers and curvature)."""
-    from ergodic_dso.solvers.al import WarmStart, _select_warm, _step_blocks
 
     problem = door_problem()
     res = eds.solve(problem, **dict(OPTIONS, max_inner=200, max_outer=30))
@@ -179,19 +181,19 @@ def test_select_warm_takes_each_step_from_the_better_candidate():
     early, late = list(range(T // 2)), list(range(T // 2, T))
     prob = problem.with_init(res.preferences)
     shapes = [v.shape for v in prob.variables()]
-    blocks = _step_blocks(prob, shapes)
+    blocks = step_blocks(prob, shapes)
     junk_lam = torch.zeros_like(res.multipliers)
     junk_H = torch.eye(res.curvature.shape[-1], dtype=F64).expand_as(res.curvature).clone()
-    a = WarmStart(_perturbed_prefs(res.preferences, early), res.multipliers, res.curvature)
-    b = WarmStart(_perturbed_prefs(res.preferences, late), res.multipliers, res.curvature)
-    x, lam, H, used = _select_warm(prob, [a, b], blocks, 1.0)
+    a = warm.WarmStart(_perturbed_prefs(res.preferences, early), res.multipliers, res.curvature)
+    b = warm.WarmStart(_perturbed_prefs(res.preferences, late), res.multipliers, res.curvature)
+    x, lam, H, used = warm.select_warm(prob, [a, b], blocks, 1.0)
     want = torch.cat([v.detach().reshape(-1) for v in prob.variables(res.preferences)])
     torch.testing.assert_close(x, want, rtol=0, atol=1e-12)
     assert used == 2
     # multipliers and curvature travel with the step's variables
-    c = WarmStart(_perturbed_prefs(res.preferences, list(range(T))), junk_lam, junk_H)
-    d = WarmStart(res.preferences, res.multipliers, res.curvature)
-    x, lam, H, _ = _select_warm(prob, [c, d], blocks, 1.0)
+    c = warm.WarmStart(_perturbed_prefs(res.preferences, list(range(T))), junk_lam, junk_H)
+    d = warm.WarmStart(res.preferences, res.multipliers, res.curvature)
+    x, lam, H, _ = warm.select_warm(prob, [c, d], blocks, 1.0)
     torch.testing.assert_close(x, want, rtol=0, atol=1e-12)
     torch.testing.assert_close(lam, res.multipliers, rtol=0, atol=0)
     torch.testing.assert_close(H, res.curvature, rtol=0, atol=0)
@@ -200,7 +202,7 @@ def test_select_warm_takes_each_step_from_the_better_candidate():
 def test_receding_candidates_and_warm_solve():
     problem = door_problem()
     res = eds.solve(problem, **OPTIONS)
-    cands = eds.solvers.al.receding_candidates(res, problem.T)
+    cands = eds.solvers.receding_candidates(res, problem.T)
     assert len(cands) == 2
     shifted, same = cands
     torch.testing.assert_close(shifted.preferences[0].mean()[:-1], res.preferences[0].mean()[1:])

@@ -250,7 +250,7 @@ def _bound_1d():
 @functools.cache
 def gaussian_solve_1d():
     p1, p2 = gauss_1d([M1], [S1]), gauss_1d([M2], [S2])
-    return eds.solve(eds.CouplingProblem([p1, p2], max_overlap=_bound_1d()))
+    return eds.solve(eds.CouplingProblem([p1, p2], max_overlap=_bound_1d()), method="al")
 
 
 def quantile_particles_1d(m, s, n, bandwidth):
@@ -278,7 +278,7 @@ def particle_solve_1d(kind: str, bandwidth, seed: int = 0, n: int = 2000):
         init = [quantile_particles_1d(m, s, n, bandwidth if bandwidth == "scott" else
                                       bandwidth * s) for m, s in ((M1, S1), (M2, S2))]
     t0 = time.perf_counter()
-    res = eds.solve(eds.CouplingProblem([p1, p2], init=init, max_overlap=_bound_1d()))
+    res = eds.solve(eds.CouplingProblem([p1, p2], init=init, max_overlap=_bound_1d()), method="al")
     return res, time.perf_counter() - t0
 
 
@@ -294,7 +294,7 @@ def test_gaussian_solver_matches_slsqp_1d(T):
     p1, p2 = gauss_1d([M1] * T, [S1] * T), gauss_1d(m2s, s2s)
     bounds = [FRACTION * overlap_gauss_1d(M1, S1, m, s) for m, s in zip(m2s, s2s, strict=True)]
     np.testing.assert_allclose(_np(eds.overlap(p1, p2)) * FRACTION, bounds, rtol=1e-12)
-    res = eds.solve(eds.CouplingProblem([p1, p2], max_overlap=torch.tensor(bounds)))
+    res = eds.solve(eds.CouplingProblem([p1, p2], max_overlap=torch.tensor(bounds)), method="al")
     assert res.converged and res.max_violation <= TOL
     rng = np.random.default_rng(0)
     want = recomputed = 0.0
@@ -431,7 +431,7 @@ def test_particle_solver_tight_bound_with_unit_initial_penalty():
     """A tighter bound (0.05 x the priors' overlap): with ``penalty=1`` the solution is a
     KKT point of the particle problem (measured: exact, in ~360 evaluations)."""
     problem, bound = _tight_problem_1d()
-    _assert_kkt(eds.solve(problem, penalty=1.0), bound)
+    _assert_kkt(eds.solve(problem, penalty=1.0, method="al"), bound)
 
 
 @pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
@@ -442,7 +442,7 @@ def test_particle_solver_tight_bound_with_unit_initial_penalty():
     "1.50). penalty=1 reaches it exactly"))
 def test_particle_solver_tight_bound_with_penalty_10():
     problem, bound = _tight_problem_1d()
-    _assert_kkt(eds.solve(problem, penalty=10.0), bound)
+    _assert_kkt(eds.solve(problem, penalty=10.0, method="al"), bound)
 
 
 # -- 2. two dimensions -------------------------------------------------------------------
@@ -522,12 +522,14 @@ def test_particle_solver_agrees_with_gaussian_solver_2d():
     approximates, and (ii) the Gaussian solver's plan, within the gap between the exact
     unrestricted and Gaussian optima (measured here on the grid) plus the particle error."""
     priors = head_on()
-    gauss = eds.solve(eds.CouplingProblem(priors, collision_probability=P_COLL, radius=RADIUS))
+    gauss = eds.solve(
+        eds.CouplingProblem(priors, collision_probability=P_COLL, radius=RADIUS), method="al"
+    )
     assert gauss.converged and gauss.max_violation <= TOL
     init = [sobol_particles(p, 256, seed=i) for i, p in enumerate(priors)]
     t0 = time.perf_counter()
     part = eds.solve(eds.CouplingProblem(priors, init=init, collision_probability=P_COLL,
-                                         radius=RADIUS))
+                                         radius=RADIUS), method="al")
     seconds = time.perf_counter() - t0
     assert part.converged and part.max_violation <= TOL
     bound = P_COLL / (math.pi * (2 * RADIUS) ** 2) * np.ones(priors[0].T)
@@ -603,7 +605,7 @@ def test_constraints_met(case):
     walls = corridor() if c.pop("walls", False) else None
     problem = eds.CouplingProblem(priors, init=init, collision_probability=P_COLL,
                                   radius=RADIUS, walls=walls, **c)
-    res = eds.solve(problem)
+    res = eds.solve(problem, method="al")
     _report(case=case, status=res.status, objective=res.objective,
             max_violation=res.max_violation, iterations=res.iterations,
             evaluations=res.evaluations, seconds=res.seconds)
@@ -622,13 +624,13 @@ def test_infeasible_fixed_particles_raise():
     init = [eds.ParticlePreference.from_preference(p, 50, generator=g, bandwidth=1.0)
             for p in (p1, p2)]
     with pytest.raises(ValueError, match="infeasible safety bound"):
-        eds.solve(eds.CouplingProblem([p1, p2], init=init, max_overlap=0.1))
+        eds.solve(eds.CouplingProblem([p1, p2], init=init, max_overlap=0.1), method="al")
 
 
 def test_infeasible_fixed_gaussians_reported():
     priors = head_on()
     res = eds.solve(eds.CouplingProblem(priors, collision_probability=P_COLL, radius=RADIUS,
-                                        free=[False, False]))
+                                        free=[False, False]), method="al")
     assert res.status == "infeasible" and not res.converged
     assert res.max_violation > TOL
 
@@ -641,7 +643,7 @@ def test_infeasible_squeezed_by_walls_and_other_agent():
     walls = eds.Walls(torch.tensor([[[-5.0], [-1.0]], [[1.0], [5.0]]], dtype=F64))
     problem = eds.CouplingProblem([robot, human], max_overlap=0.1, walls=walls,
                                   free=[True, False])
-    res = eds.solve(problem)
+    res = eds.solve(problem, method="al")
     _report(status=res.status, max_violation=res.max_violation, penalty=res.penalty,
             iterations=res.iterations, message=res.message)
     assert res.status == "infeasible" and not res.converged
@@ -672,14 +674,14 @@ def test_warm_start_from_shifted_solution():
     (142). With both shifted: 1."""
     T = 8
     first = eds.solve(eds.CouplingProblem(head_on(T), collision_probability=P_COLL,
-                                          radius=RADIUS))
+                                          radius=RADIUS), method="al")
     assert first.converged
     nxt = eds.CouplingProblem(head_on(T, step=1), collision_probability=P_COLL,
                               radius=RADIUS)
-    cold = eds.solve(nxt)
+    cold = eds.solve(nxt, method="al")
     shifted = [eds.shift_preference(p) for p in first.preferences]
     warm = eds.solve(nxt, warm_start=shifted,
-                     multipliers=shift_multipliers(first.multipliers, nxt))
+                     multipliers=shift_multipliers(first.multipliers, nxt), method="al")
     _report(cold_inner=cold.inner_iterations, warm_inner=warm.inner_iterations,
             cold_evals=cold.evaluations, warm_evals=warm.evaluations,
             cold_obj=cold.objective, warm_obj=warm.objective)
@@ -709,7 +711,7 @@ def test_float32_agrees_with_float64():
     for dtype in (torch.float32, F64):
         res[dtype] = eds.solve(eds.CouplingProblem(head_on(dtype=dtype),
                                                    collision_probability=P_COLL,
-                                                   radius=RADIUS))
+                                                   radius=RADIUS), method="al")
         assert res[dtype].converged and res[dtype].max_violation <= TOL
         assert all(p.dtype == dtype for p in res[dtype].preferences)
     a, b = res[torch.float32], res[F64]
@@ -739,7 +741,7 @@ def test_results_stay_on_device_and_finite(device, rep):
         init[0] = init[0].with_weights(lw)
     problem = eds.CouplingProblem(priors, init=init, collision_probability=P_COLL,
                                   radius=RADIUS)
-    res = eds.solve(problem)
+    res = eds.solve(problem, method="al")
     assert res.converged and res.max_violation <= TOL
     for p in res.preferences:
         assert p.device.type == device
@@ -800,7 +802,7 @@ def test_bad_solve_arguments_raise():
     with pytest.raises(ValueError, match="method"):
         eds.solve(problem, method="newton")
     with pytest.raises(ValueError, match="no_such_option"):
-        eds.solve(problem, no_such_option=1)
+        eds.solve(problem, no_such_option=1, method="al")
     with pytest.raises(ValueError, match="tol"):
         eds.solve(problem, method="ibr", tol=1e-3)
 
@@ -813,7 +815,7 @@ def test_divergence_variants_solve(divergence):
     priors = head_on(T=3, step=3)  # the three steps around the crossing
     problem = eds.CouplingProblem(priors, collision_probability=P_COLL, radius=RADIUS,
                                   divergence=divergence)
-    res = eds.solve(problem)
+    res = eds.solve(problem, method="al")
     _report(divergence=divergence, objective=res.objective, status=res.status,
             evaluations=res.evaluations)
     assert res.converged and res.max_violation <= TOL
