@@ -77,6 +77,7 @@ def closed_loop(kind: str) -> dict:
     opts = {k: getattr(cfg, k) for k in CLOSED_LOOP}
     if kind == "dsc-particle-al":
         opts["penalty"] = 10.0
+        opts["method"] = "al"
     else:
         opts["penalty"] = float(STRATEGIES[kind].penalty)
     return opts
