@@ -41,7 +41,7 @@ from ergodic_dso.navigation.passing import particle_sides, passing_starts
 from ergodic_dso.navigation.records import Plan
 from ergodic_dso.problem.coupling import CouplingProblem
 from ergodic_dso.problem.motion import Motion, max_planned_speed, project_trajectories
-from ergodic_dso.solvers.al import (
+from ergodic_dso.solvers import (
     SolveResult,
     WarmStart,
     receding_candidates,
@@ -559,7 +559,7 @@ def nudge_right(prefs: list[Preference], offset: float) -> list[Preference]:
 
 
 def receding_warm_starts(result: SolveResult, T: int, keep_right: float) -> list[WarmStart]:
-    """:func:`~ergodic_dso.solvers.al.receding_candidates` of the previous ``result`` (shifted
+    """:func:`~ergodic_dso.solvers.receding_candidates` of the previous ``result`` (shifted
     by a step and as it was), each nudged ``keep_right`` to the right of its motion like
     every other start point of the strategies (:func:`nudge_right`; 0: none)."""
     cands = receding_candidates(result, T)

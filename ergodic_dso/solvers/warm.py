@@ -76,7 +76,7 @@ def shift_curvature(curvature: Tensor | None, steps: int = 1) -> Tensor | None:
 
 
 class WarmStart(NamedTuple):
-    """One candidate warm start of :func:`solve` (option ``candidates``).
+    """One candidate warm start of :func:`~ergodic_dso.solve` (option ``candidates``).
 
     Attributes
     ----------

@@ -72,6 +72,15 @@ class LoopOptions(NamedTuple):
     max_newton: int  # projected Newton steps on the dual per outer iteration
 
 
+@dataclass
+class _Steps:
+    """Per-step bookkeeping, in Python lists (a few dozen steps: cheaper than tensor ops)."""
+
+    vprev: list[float]  # the last violation
+    stall: list[int]  # iterations stuck
+    stuck: list[bool]  # given up as infeasible
+
+
 class Outcome(NamedTuple):
     """Where the loop of :func:`run_loop` ends."""
 
@@ -133,31 +142,15 @@ def run_loop(
     since_check, cold_reads = 0, 0
     # a weight that underflowed may grow again (half the exponent range: no subnormals)
     floor = 0.5 * math.log(torch.finfo(wdt).tiny)
-    # per-step bookkeeping in Python lists (a few dozen steps: cheaper than tensor ops)
-    stall = [0] * T  # iterations stuck, per step
-    stuck = [False] * T  # steps given up as infeasible
+    steps = _Steps(vprev=vprev, stall=[0] * T, stuck=[False] * T)
 
     lay, st, rest_obj, rest_viol = _enter(tb, full, live)
     for it in range(max_iter):
-        l_l, w_l, c_l, d_l, s_l, lam_l = st.l, st.w, st.c, st.d, st.s, st.lam
-        lv_l, steps_l = st.lv, st.steps
-        Tl, E = lay.Tl, lay.E
-        grid = s_l.new_zeros(Tl * E)
-        r = 1.0 + lay.both * grid.index_copy(0, lay.flatpos, s_l)
-        lam = grid.index_copy(0, lay.flatpos, lam_l)
-        G = torch.cat([c_l, d_l, lay.cx, lay.mw, c_l.new_zeros(1, N)])[lay.gsrc]  # (F*Tl,S,N)
-        # per step: inexact while far from feasible, as accurate as needed close to it
-        dtol = torch.tensor(
-            [max(_DUAL_REL * vprev[t], 0.1 * tol) for t in steps_l], dtype=wdt, device=dev
-        )
-        base = lv_l + tau * l_l
-        if E == 1:
-            lt, lam, ns = dual_scalar(lay, G[:, 0], base, r, lam, tau, dtol, opts.max_newton)
-        else:
-            lt, lam, ns = dual_solve(lay, G, base, r, lam, tau, dtol, opts.max_newton)
+        l_l, w_l, s_l, lv_l, steps_l = st.l, st.w, st.s, st.lv, st.steps
+        Tl = lay.Tl
+        lt, ns = _subproblem(tb, lay, st, steps.vprev, opts)
         inner += ns
-        lam_l = lam[lay.flatpos]
-        st.lam = lam_l
+        lam_l = st.lam
         dl = lt - l_l
         res_t = (1.0 + tau) * (w_l * dl * dl).sum(-1).view(F, Tl).sum(0).sqrt()  # (Tl,)
         viol_t = torch.full((Tl,), -1.0, dtype=wdt, device=dev)
@@ -166,21 +159,7 @@ def run_loop(
         # stationarity relative to the step's objective where that is small
         kl_t = (w_l * (l_l - lv_l)).sum(-1).view(F, Tl).sum(0)
         viol_p, res_p, kl_p = torch.stack([viol_t, res_t, kl_t]).tolist()
-        done_steps = []
-        for j, t in enumerate(steps_l):
-            v, rs = viol_p[j], res_p[j]
-            gt = min(max(gtol * math.sqrt(max(2.0 * kl_p[j], 0.0)), _GTOL_FLOOR * gtol), gtol)
-            # a violated step whose weights no longer move cannot be repaired: its
-            # linearised constraints have no solution (the multipliers grow without bound)
-            if v > tol and rs <= gt and v >= 0.99 * vprev[t]:
-                stall[t] += 1
-            else:
-                stall[t] = 0
-            vprev[t] = v
-            if stall[t] >= _STALL:
-                stuck[t] = True
-            if (v <= tol and rs <= gt) or stall[t] >= _STALL:
-                done_steps.append(t)
+        done_steps = _judge(steps, steps_l, viol_p, res_p, kl_p, tol, gtol)
         viol = max(max(viol_p, default=-1.0), rest_viol, 0.0)
         obj = math.fsum(kl_p) + rest_obj
         res = max(res_p, default=0.0)
@@ -223,8 +202,8 @@ def run_loop(
                 continue
         if done:
             status = Status.CONVERGED
-            if any(stuck):
-                bad = [t for t in range(T) if stuck[t]]
+            if any(steps.stuck):
+                bad = [t for t in range(T) if steps.stuck[t]]
                 status = Status.INFEASIBLE
                 message = (
                     f"the bounds cannot be met together at steps {bad}: the violation "
@@ -238,53 +217,8 @@ def run_loop(
             break
         if it == max_iter - 1:
             break
-        keep = [live[t] for t in steps_l]
-        all_live = all(keep)
-        live_l = None if all_live else torch.tensor(keep, dtype=torch.bool, device=dev)
-        if not all_live:  # the steps done now stay as they are
-            lt = torch.where(live_l[lay.rowstep].unsqueeze(-1), lt, l_l)
-        wt_l = lt.exp()
-        D1 = wt_l - w_l
-        if all_live:
-            ct, dtt = pass_local(tb, lay, torch.stack([wt_l, D1]))
-        else:  # the blocks of the frozen steps keep their fields
-            zc = torch.zeros_like(c_l)
-            ct, dtt = pass_local(
-                tb,
-                lay,
-                torch.stack([wt_l, D1]),
-                live_l[lay.bt],
-                (torch.stack([c_l, zc], 1), torch.stack([d_l, zc], 1)),
-            )
+        _advance(tb, lay, st, lt, [live[t] for t in steps_l], opts, floor)
         n_pass += 1
-        c_new, Dc1, d_new, Dd1 = ct[:, 0], ct[:, 1], dtt[:, 0], dtt[:, 1]
-        prev = st.prev
-        if prev is not None:
-            Dw = torch.stack([D1, prev[0]], 1)  # (F*Tl, 2, N)
-            Dc = torch.stack([Dc1, prev[1]], 1)  # (nbl, 2, N)
-        else:
-            Dw, Dc = D1.unsqueeze(1), Dc1.unsqueeze(1)
-        if opts.accelerate and prev is not None:  # (the first step has nothing to combine)
-            u = model_step(tb, lay, w_l, l_l - lv_l, wt_l, c_l, s_l, lam_l, opts.rho, Dw, Dc)
-        else:
-            u = torch.zeros(Tl, Dw.shape[1], dtype=wdt, device=dev)
-            u[:, 0] = 1.0
-        if not all_live:
-            u = u * live_l.unsqueeze(-1)  # frozen steps stay
-        urow = u[lay.rowstep]  # (F*Tl, m)
-        ublk = u[lay.bt]  # (nbl, m)
-        # w + sum_k u_k D_k; its fields anchored on the fresh ones at w' = w + D_1
-        step_w = torch.bmm(urow.unsqueeze(1), Dw).squeeze(1)
-        c_next = c_new + (ublk[:, :1] - 1.0) * Dc1
-        d_next = d_new + (ublk[:, :1] - 1.0) * Dd1
-        if prev is not None:
-            c_next = c_next + ublk[:, 1:] * prev[1]
-            d_next = d_next + ublk[:, 1:] * prev[2]
-        w_new = (w_l + step_w).clamp_min(0.0)
-        st.prev = (step_w, c_next - c_l, d_next - d_l)
-        st.w, st.l = w_new, torch.log(w_new).clamp_min(floor) + lay.dead
-        st.c, st.d = c_next, d_next
-        st.s = values_local(lay, w_new, c_next)
         n_live = sum(live)
         frozen = (Tl - n_live) * lay.gsrc.numel() // max(Tl, 1) * N  # entries (F S N)
         if n_live <= _SHRINK * Tl and frozen >= _SHRINK_MIN:  # a smaller layout pays off
@@ -311,6 +245,128 @@ def run_loop(
         message=message,
     )
 
+
+
+
+
+def _subproblem(
+    tb: Tables, lay: Layout, st: _Local, vprev: list[float], opts: LoopOptions
+) -> tuple[Tensor, int]:
+    """The linearised subproblem at the live steps' state ``st``, solved through its dual
+    (warm-started from ``st.lam``, which takes the new multipliers): its solution ``log w'
+    (F*Tl, N)`` and the Newton steps made."""
+    l_l, c_l, d_l, s_l, lam_l, lv_l = st.l, st.c, st.d, st.s, st.lam, st.lv
+    Tl, E, N, tau = lay.Tl, lay.E, tb.N, opts.tau
+    grid = s_l.new_zeros(Tl * E)
+    r = 1.0 + lay.both * grid.index_copy(0, lay.flatpos, s_l)
+    lam = grid.index_copy(0, lay.flatpos, lam_l)
+    G = torch.cat([c_l, d_l, lay.cx, lay.mw, c_l.new_zeros(1, N)])[lay.gsrc]  # (F*Tl,S,N)
+    # per step: inexact while far from feasible, as accurate as needed close to it
+    dtol = torch.tensor(
+        [max(_DUAL_REL * vprev[t], 0.1 * opts.tol) for t in st.steps],
+        dtype=tb.wdt,
+        device=tb.lv.device,
+    )
+    base = lv_l + tau * l_l
+    if E == 1:
+        lt, lam, ns = dual_scalar(lay, G[:, 0], base, r, lam, tau, dtol, opts.max_newton)
+    else:
+        lt, lam, ns = dual_solve(lay, G, base, r, lam, tau, dtol, opts.max_newton)
+    st.lam = lam[lay.flatpos]
+    return lt, ns
+
+
+def _judge(
+    rec: _Steps,
+    steps: list[int],
+    viol: list[float],
+    res: list[float],
+    kl: list[float],
+    tol: float,
+    gtol: float,
+) -> list[int]:
+    """The steps done: those within ``tol`` and their stationarity tolerance, and those
+    stalled while violated (marked stuck in ``rec``, which is updated). Per local step
+    ``j`` (step ``steps[j]``): its violation, stationarity and objective."""
+    vprev, stall, stuck = rec.vprev, rec.stall, rec.stuck
+    done = []
+    for j, t in enumerate(steps):
+        v, rs = viol[j], res[j]
+        gt = min(max(gtol * math.sqrt(max(2.0 * kl[j], 0.0)), _GTOL_FLOOR * gtol), gtol)
+        # a violated step whose weights no longer move cannot be repaired: its
+        # linearised constraints have no solution (the multipliers grow without bound)
+        if v > tol and rs <= gt and v >= 0.99 * vprev[t]:
+            stall[t] += 1
+        else:
+            stall[t] = 0
+        vprev[t] = v
+        if stall[t] >= _STALL:
+            stuck[t] = True
+        if (v <= tol and rs <= gt) or stall[t] >= _STALL:
+            done.append(t)
+    return done
+
+
+def _advance(
+    tb: Tables,
+    lay: Layout,
+    st: _Local,
+    lt: Tensor,
+    keep: list[bool],
+    opts: LoopOptions,
+    floor: float,
+) -> None:
+    """One step of the live steps' state ``st`` from its weights ``w`` towards the
+    subproblem's solution ``w' = exp(lt)``: a pass at ``w'`` and along ``w' - w``, the
+    model step combining ``w' - w`` with the previous step (``keep``: the local steps still
+    live; the others stay), the fields by linearity. One pass over the tables."""
+    l_l, w_l, c_l, d_l, s_l, lam_l, lv_l = st.l, st.w, st.c, st.d, st.s, st.lam, st.lv
+    Tl, wdt, dev = lay.Tl, tb.wdt, tb.lv.device
+    all_live = all(keep)
+    live_l = None if all_live else torch.tensor(keep, dtype=torch.bool, device=dev)
+    if not all_live:  # the steps done now stay as they are
+        lt = torch.where(live_l[lay.rowstep].unsqueeze(-1), lt, l_l)
+    wt_l = lt.exp()
+    D1 = wt_l - w_l
+    if all_live:
+        ct, dtt = pass_local(tb, lay, torch.stack([wt_l, D1]))
+    else:  # the blocks of the frozen steps keep their fields
+        zc = torch.zeros_like(c_l)
+        ct, dtt = pass_local(
+            tb,
+            lay,
+            torch.stack([wt_l, D1]),
+            live_l[lay.bt],
+            (torch.stack([c_l, zc], 1), torch.stack([d_l, zc], 1)),
+        )
+    c_new, Dc1, d_new, Dd1 = ct[:, 0], ct[:, 1], dtt[:, 0], dtt[:, 1]
+    prev = st.prev
+    if prev is not None:
+        Dw = torch.stack([D1, prev[0]], 1)  # (F*Tl, 2, N)
+        Dc = torch.stack([Dc1, prev[1]], 1)  # (nbl, 2, N)
+    else:
+        Dw, Dc = D1.unsqueeze(1), Dc1.unsqueeze(1)
+    if opts.accelerate and prev is not None:  # (the first step has nothing to combine)
+        u = model_step(tb, lay, w_l, l_l - lv_l, wt_l, c_l, s_l, lam_l, opts.rho, Dw, Dc)
+    else:
+        u = torch.zeros(Tl, Dw.shape[1], dtype=wdt, device=dev)
+        u[:, 0] = 1.0
+    if not all_live:
+        u = u * live_l.unsqueeze(-1)  # frozen steps stay
+    urow = u[lay.rowstep]  # (F*Tl, m)
+    ublk = u[lay.bt]  # (nbl, m)
+    # w + sum_k u_k D_k; its fields anchored on the fresh ones at w' = w + D_1
+    step_w = torch.bmm(urow.unsqueeze(1), Dw).squeeze(1)
+    c_next = c_new + (ublk[:, :1] - 1.0) * Dc1
+    d_next = d_new + (ublk[:, :1] - 1.0) * Dd1
+    if prev is not None:
+        c_next = c_next + ublk[:, 1:] * prev[1]
+        d_next = d_next + ublk[:, 1:] * prev[2]
+    w_new = (w_l + step_w).clamp_min(0.0)
+    st.prev = (step_w, c_next - c_l, d_next - d_l)
+    st.w, st.l = w_new, torch.log(w_new).clamp_min(floor) + lay.dead
+    st.c, st.d = c_next, d_next
+    st.s = values_local(lay, w_new, c_next)
 
 
 def _start(

@@ -7,6 +7,7 @@ from __future__ import annotations
 import math
 import threading
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 from torch import Tensor
@@ -47,7 +48,8 @@ def _workspace(numel: int, dtype: torch.dtype, device: torch.device, name: str) 
 
 
 def release_workspace() -> None:
-    """Free the kernel-table workspace that :func:`solve_dual` keeps in this thread."""
+    """Free the kernel-table workspace that :func:`~ergodic_dso.solvers.dual.solve_dual`
+    keeps in this thread."""
     _local.buffers = {}
 
 
@@ -100,7 +102,8 @@ class Tables:
 
 
 def problem_error(problem: CouplingProblem) -> str | None:
-    """Why :func:`solve_dual` does not take ``problem`` (``None`` where it does)."""
+    """Why :func:`~ergodic_dso.solvers.dual.solve_dual` does not take ``problem`` (``None``
+    where it does)."""
     if not isinstance(problem, CouplingProblem):
         return f"problem must be a CouplingProblem, got {type(problem).__name__}"
     if problem.divergence != "kl":
@@ -278,6 +281,87 @@ def _raise_pair(a: int, b: int, t: int, bound: float) -> None:
     )
 
 
+@dataclass
+class _Geometry:
+    """What the blocks of one solve are built from, per agent and step (float64)."""
+
+    # the particles, (A, T, N, d); unusable ones moved onto a usable one
+    X: Tensor
+    XT: Tensor  # (A, T, d, N), coordinate-major
+    h2: Tensor  # (A, T) squared bandwidths
+    usable: Tensor  # (A, T, N) bool
+    first_ok: Tensor  # (A, T) a usable particle
+    # bounding boxes and moments
+    lo: Tensor  # (A, T, d)
+    hi: Tensor  # (A, T, d)
+    mom: list[tuple[Tensor, Tensor]]  # means and covariances at Wall (and at Wstart)
+    mu0: Tensor  # (A, T, d) the means at Wall
+    xc: Tensor  # (A, T, d, N) the particles centred on them
+    # the weights, (A, T, N)
+    Wall: Tensor  # the references of free agents, the weights of fixed ones
+    Wstart: Tensor  # the starting weights
+    start_is_ref: bool  # the free agents start at their references
+    # the free agents' rows (F*T, N)
+    afree: Tensor  # (A,) position of each agent among the free ones (-1: fixed)
+    lv: Tensor  # reference log-weights, NEG on unusable particles
+    umask: Tensor  # bool, the usable particles
+    start: Tensor  # starting log-weights
+    extra: float  # rho^2, the extra variance of the collision kernel
+
+
+class _Candidates(NamedTuple):
+    """(pair, step) blocks that may be violated: the hot ones first (``n_hot``), each
+    group in step order; per block ``(n,)``."""
+
+    pair: Tensor  # index into problem.pairs
+    a: Tensor  # first agent (the free one for a fixed partner)
+    b: Tensor  # second agent
+    t: Tensor  # step
+    var: Tensor  # kernel variance h_a^2 + h_b^2 + rho^2
+    logc: Tensor  # log of the kernel's normaliser over the bound
+    logb: Tensor  # log of the bound
+    n_hot: int
+
+
+class _PairBlocks(NamedTuple):
+    """The free-free blocks: tables of the hot ones, coordinates and fields of the cold
+    ones (see :class:`Tables`)."""
+
+    hot: _Blocks
+    cold: _Blocks
+    table: Tensor | None
+    s_cold: Tensor
+    c0: Tensor
+    d0: Tensor
+    cold_c0: Tensor
+    cold_d0: Tensor
+    cold_xa: Tensor
+    cold_ya: Tensor
+    ref_ok: bool  # the reference weights meet these constraints
+    passes: int
+
+
+class _FixedBlocks(NamedTuple):
+    """The fixed-partner blocks, reduced to the fields ``tilde K w_fixed`` (``(X, N)``)."""
+
+    cx: Tensor
+    xi: Tensor
+    xt: Tensor
+    xpair: Tensor
+    ref_ok: bool
+    passes: int
+
+
+class _WallRows(NamedTuple):
+    """The walls that can be violated: per-particle masses over ``p_wall`` (``(W, N)``)."""
+
+    mw: Tensor
+    wi: Tensor
+    wt: Tensor
+    wagent: Tensor
+    ref_ok: bool
+
+
 def build_tables(
     problem: CouplingProblem, kdt: torch.dtype, wdt: torch.dtype, l0: list[Tensor | None]
 ) -> Tables:
@@ -286,6 +370,34 @@ def build_tables(
     ``l0`` holds starting log-weights per agent (``None``: the problem's init). Geometry
     is computed in float64 whatever the working dtype.
     """
+    geo = _geometry(problem, l0)
+    free, T, N = problem.free_agents, problem.T, geo.X.shape[2]
+    dev = problem.device
+    pb = _pair_blocks(problem, geo, kdt, wdt)
+    fx = _fixed_blocks(problem, geo, kdt, wdt)
+    wr = _wall_rows(problem, geo, wdt)
+    cold, start = pb.cold, geo.start
+    tb = Tables(
+        free=free, T=T, N=N, wdt=wdt, kdt=kdt, lv=geo.lv.to(wdt), usable=geo.umask,
+        start=start.to(wdt), ref_ok=pb.ref_ok and fx.ref_ok and wr.ref_ok, hot=pb.hot,
+        cold=cold, s_cold=pb.s_cold, table=pb.table,
+        cold_alive=torch.ones(cold.bt.numel(), dtype=torch.bool, device=dev),
+        cold_c0=pb.cold_c0, cold_d0=pb.cold_d0, cold_xa=pb.cold_xa, cold_ya=pb.cold_ya,
+        cold_wi0=start.exp().to(wdt)[cold.bi], cold_wj0=start.exp().to(wdt)[cold.bj],
+        c0=pb.c0, d0=pb.d0, cx=fx.cx, xi=fx.xi, xt=fx.xt, xpair=fx.xpair, mw=wr.mw, wi=wr.wi,
+        wt=wr.wt, wagent=wr.wagent, passes=max(pb.passes, fx.passes),
+    )  # fmt: skip
+    # cold blocks that start close to their bound join the passes at once
+    if tb.cold.bt.numel():
+        up = tb.s_cold >= HOT
+        if bool(up.any()):
+            tb.c0 = tb.d0 = None  # type: ignore[assignment]  # fields to recompute
+            promote(tb, up)
+    return tb
+
+
+def _geometry(problem: CouplingProblem, l0: list[Tensor | None]) -> _Geometry:
+    """Particles, weights, bounding boxes and moments of every agent and step."""
     A, T, d = problem.A, problem.T, problem.d
     dev = problem.device
     gdt = torch.float64
@@ -344,67 +456,91 @@ def build_tables(
     mu0 = mom[0][0]
     xc = XT - mu0.unsqueeze(-1)  # (A, T, d, N)
     extra = 0.0 if problem.collision_width is None else float(problem.collision_width) ** 2
+    return _Geometry(
+        X=X, XT=XT, h2=h2, usable=usable, first_ok=first_ok, lo=lo, hi=hi, mom=mom, mu0=mu0,
+        xc=xc, Wall=Wall, Wstart=Wstart, start_is_ref=start_is_ref, afree=afree, lv=lv,
+        umask=umask, start=start, extra=extra,
+    )  # fmt: skip
+
+
+def _candidates(
+    problem: CouplingProblem, geo: _Geometry, rows: list[tuple[int, int, int]]
+) -> _Candidates:
+    """(pair, step) blocks of the pairs ``rows`` ``(pair, a, b)`` that may hold an entry
+    above the bound (box test), the hot ones by the Gaussian estimate of their overlap
+    first, each group in step order."""
+    d, dev, gdt = problem.d, problem.device, torch.float64
     pairs = list(problem.pairs)
-    fset = set(free)
+    X, XT, h2, usable, first_ok = geo.X, geo.XT, geo.h2, geo.usable, geo.first_ok
+    lo, hi, mom, extra = geo.lo, geo.hi, geo.mom, geo.extra
+    big = torch.finfo(gdt).max
+    pidx = torch.tensor([r[0] for r in rows], dtype=torch.long, device=dev)
+    ia = torch.tensor([r[1] for r in rows], dtype=torch.long, device=dev)
+    ja = torch.tensor([r[2] for r in rows], dtype=torch.long, device=dev)
+    logb = torch.stack([problem._log_bounds[pairs[p]] for p in pidx.tolist()]).to(gdt)
+    var = h2[ia] + h2[ja] + extra  # (P, T)
+    logc = -logb - 0.5 * d * torch.log(2.0 * math.pi * var)
+    thr = 2.0 * var * logc  # an entry exceeds 1 below this squared distance
+    gap = torch.clamp(torch.maximum(lo[ja] - hi[ia], lo[ia] - hi[ja]), min=0.0)
+    span = torch.maximum(hi[ja] - lo[ia], hi[ia] - lo[ja])
+    dmin, dmax = (gap * gap).sum(-1), (span * span).sum(-1)
+    cand = dmin < thr
+    bad = dmax < thr  # every entry above 1
+    if bool(bad.any()):
+        p, t = (int(v) for v in torch.nonzero(bad)[0])
+        _raise_pair(int(ia[p]), int(ja[p]), t, float(logb[p, t].exp()))
+    # where the boxes cannot rule out that every entry is above 1, a lower bound on
+    # the largest distance (to one particle of the other cloud) nearly always can;
+    # what is left is checked exactly
+    y0 = XT[ja].gather(3, first_ok[ja][..., None, None].expand(-1, -1, d, 1))
+    dx = XT[ia] - y0  # (P, T, d, N)
+    far = torch.where(usable[ia], sum(dx[:, :, k] ** 2 for k in range(d)), -big).amax(-1)
+    unsure = (far < thr) & cand
+    if bool(unsure.any()):
+        pu, tu = torch.nonzero(unsure, as_tuple=True)
+        xi, xj = X[ia[pu], tu], X[ja[pu], tu]
+        ok = usable[ia[pu], tu].unsqueeze(-1) & usable[ja[pu], tu].unsqueeze(-2)
+        sqd = ((xi.unsqueeze(-2) - xj.unsqueeze(-3)) ** 2).sum(-1)
+        hit = torch.where(ok, sqd, -big).flatten(1).amax(-1) < thr[pu, tu]
+        if bool(hit.any()):
+            q = int(torch.nonzero(hit)[0])
+            _raise_pair(
+                int(ia[pu[q]]), int(ja[pu[q]]), int(tu[q]), float(logb[pu[q], tu[q]].exp())
+            )
+    est = torch.stack(
+        [_gauss_overlap(m_[ia], c_[ia], m_[ja], c_[ja], var, logb) for m_, c_ in mom]
+    ).amax(0)  # (P, T)
+    hot_est = cand & (est >= 0.8 * HOT)
+    groups = []
+    for sel in (hot_est, cand & ~hot_est):
+        t, p = torch.nonzero(sel.transpose(0, 1), as_tuple=True)  # step-major
+        groups.append((p, t))
+    p = torch.cat([groups[0][0], groups[1][0]])
+    t = torch.cat([groups[0][1], groups[1][1]])
+    return _Candidates(
+        pair=pidx[p],
+        a=ia[p],
+        b=ja[p],
+        t=t,
+        var=var[p, t],
+        logc=logc[p, t],
+        logb=logb[p, t],
+        n_hot=groups[0][0].numel(),
+    )
+
+
+def _pair_blocks(
+    problem: CouplingProblem, geo: _Geometry, kdt: torch.dtype, wdt: torch.dtype
+) -> _PairBlocks:
+    """The free-free blocks: the hot ones built into the workspace, the cold ones scanned
+    (their overlaps and fields at the start) and dropped."""
+    T, d, N = problem.T, problem.d, geo.X.shape[2]
+    dev = problem.device
+    fset = set(problem.free_agents)
+    pairs = list(problem.pairs)
     el = torch.zeros(0, dtype=torch.long, device=dev)
-
-    def candidates(rows):
-        """(pair, step) blocks that may hold an entry above the bound (box test), the hot
-        ones by the Gaussian estimate of their overlap first, each group in step order."""
-        pidx = torch.tensor([r[0] for r in rows], dtype=torch.long, device=dev)
-        ia = torch.tensor([r[1] for r in rows], dtype=torch.long, device=dev)
-        ja = torch.tensor([r[2] for r in rows], dtype=torch.long, device=dev)
-        logb = torch.stack([problem._log_bounds[pairs[p]] for p in pidx.tolist()]).to(gdt)
-        var = h2[ia] + h2[ja] + extra  # (P, T)
-        logc = -logb - 0.5 * d * torch.log(2.0 * math.pi * var)
-        thr = 2.0 * var * logc  # an entry exceeds 1 below this squared distance
-        gap = torch.clamp(torch.maximum(lo[ja] - hi[ia], lo[ia] - hi[ja]), min=0.0)
-        span = torch.maximum(hi[ja] - lo[ia], hi[ia] - lo[ja])
-        dmin, dmax = (gap * gap).sum(-1), (span * span).sum(-1)
-        cand = dmin < thr
-        bad = dmax < thr  # every entry above 1
-        if bool(bad.any()):
-            p, t = (int(v) for v in torch.nonzero(bad)[0])
-            _raise_pair(int(ia[p]), int(ja[p]), t, float(logb[p, t].exp()))
-        # where the boxes cannot rule out that every entry is above 1, a lower bound on
-        # the largest distance (to one particle of the other cloud) nearly always can;
-        # what is left is checked exactly
-        y0 = XT[ja].gather(3, first_ok[ja][..., None, None].expand(-1, -1, d, 1))
-        dx = XT[ia] - y0  # (P, T, d, N)
-        far = torch.where(usable[ia], sum(dx[:, :, k] ** 2 for k in range(d)), -big).amax(-1)
-        unsure = (far < thr) & cand
-        if bool(unsure.any()):
-            pu, tu = torch.nonzero(unsure, as_tuple=True)
-            xi, xj = X[ia[pu], tu], X[ja[pu], tu]
-            ok = usable[ia[pu], tu].unsqueeze(-1) & usable[ja[pu], tu].unsqueeze(-2)
-            sqd = ((xi.unsqueeze(-2) - xj.unsqueeze(-3)) ** 2).sum(-1)
-            hit = torch.where(ok, sqd, -big).flatten(1).amax(-1) < thr[pu, tu]
-            if bool(hit.any()):
-                q = int(torch.nonzero(hit)[0])
-                _raise_pair(
-                    int(ia[pu[q]]), int(ja[pu[q]]), int(tu[q]), float(logb[pu[q], tu[q]].exp())
-                )
-        est = torch.stack(
-            [_gauss_overlap(m_[ia], c_[ia], m_[ja], c_[ja], var, logb) for m_, c_ in mom]
-        ).amax(0)  # (P, T)
-        hot_est = cand & (est >= 0.8 * HOT)
-        groups = []
-        for sel in (hot_est, cand & ~hot_est):
-            t, p = torch.nonzero(sel.transpose(0, 1), as_tuple=True)  # step-major
-            groups.append((p, t))
-        p = torch.cat([groups[0][0], groups[1][0]])
-        t = torch.cat([groups[0][1], groups[1][1]])
-        return {
-            "pair": pidx[p],
-            "a": ia[p],
-            "b": ja[p],
-            "t": t,
-            "var": var[p, t],
-            "logc": logc[p, t],
-            "logb": logb[p, t],
-            "n_hot": groups[0][0].numel(),
-        }
-
+    Wall, Wstart, start_is_ref = geo.Wall, geo.Wstart, geo.start_is_ref
+    xc, mu0, afree = geo.xc, geo.mu0, geo.afree
     passes = 0
     ref_ok = True
     table = None
@@ -416,12 +552,12 @@ def build_tables(
     cold_ya = torch.zeros(0, d + 2, N, dtype=kdt, device=dev)
     ff_rows = [(p, i, j) for p, (i, j) in enumerate(pairs) if i in fset and j in fset]
     if ff_rows:
-        blk = candidates(ff_rows)
-        B0 = blk["t"].numel()
+        blk = _candidates(problem, geo, ff_rows)
+        B0 = blk.t.numel()
         if B0:
-            a_, b_, t_ = blk["a"], blk["b"], blk["t"]
-            nh = blk["n_hot"]
-            xa, ya = _augmented(xc, a_, b_, t_, mu0, blk["var"], blk["logc"], kdt)
+            a_, b_, t_ = blk.a, blk.b, blk.t
+            nh = blk.n_hot
+            xa, ya = _augmented(xc, a_, b_, t_, mu0, blk.var, blk.logc, kdt)
             cols = [Wall] if start_is_ref else [Wall, Wstart]
             wi = torch.stack([W[a_, t_] for W in cols], 1)  # (B0, k, N)
             wj = torch.stack([W[b_, t_] for W in cols], 1)
@@ -434,12 +570,29 @@ def build_tables(
             ref_ok = bool((sh[:, 0] <= 1.0).all()) and bool((sc[:, 0] <= 1.0).all())
             bi_all = afree[a_] * T + t_
             bj_all = afree[b_] * T + t_
-            pr = blk["pair"]
+            pr = blk.pair
             hot = _Blocks(table[:nh], bi_all[:nh], bj_all[:nh], t_[:nh], pr[:nh])
             cold = _Blocks(None, bi_all[nh:], bj_all[nh:], t_[nh:], pr[nh:])
             cold_xa, cold_ya = xa[nh:], ya[nh:]
             s_cold = sc[:, -1].to(wdt)
             c0, d0 = ch_[:, -1].to(wdt), dh[:, -1].to(wdt)
+    return _PairBlocks(
+        hot=hot, cold=cold, table=table, s_cold=s_cold, c0=c0, d0=d0, cold_c0=cold_c0,
+        cold_d0=cold_d0, cold_xa=cold_xa, cold_ya=cold_ya, ref_ok=ref_ok, passes=passes,
+    )  # fmt: skip
+
+
+def _fixed_blocks(
+    problem: CouplingProblem, geo: _Geometry, kdt: torch.dtype, wdt: torch.dtype
+) -> _FixedBlocks:
+    """The blocks of a free agent with a fixed partner, reduced to their fields."""
+    T, N = problem.T, geo.X.shape[2]
+    dev = problem.device
+    fset = set(problem.free_agents)
+    pairs = list(problem.pairs)
+    el = torch.zeros(0, dtype=torch.long, device=dev)
+    Wall, usable, xc, mu0, afree = geo.Wall, geo.usable, geo.xc, geo.mu0, geo.afree
+    passes, ref_ok = 0, True
     # fixed-partner blocks: the field K w_fixed on the free agent; tables dropped
     cx = torch.zeros(0, N, dtype=wdt, device=dev)
     xt = xi = xpair = el
@@ -449,12 +602,12 @@ def build_tables(
         if not (i in fset and j in fset)
     ]  # (pair, free agent, fixed agent)
     if fx_rows:
-        fb = candidates(fx_rows)
-        if fb["t"].numel():
-            a_, b_, t_ = fb["a"], fb["b"], fb["t"]
-            xa, ya = _augmented(xc, a_, b_, t_, mu0, fb["var"], fb["logc"], kdt)
+        fb = _candidates(problem, geo, fx_rows)
+        if fb.t.numel():
+            a_, b_, t_ = fb.a, fb.b, fb.t
+            xa, ya = _augmented(xc, a_, b_, t_, mu0, fb.var, fb.logc, kdt)
             _, c, _ = _scan(xa, ya, Wall[a_, t_].unsqueeze(1), Wall[b_, t_].unsqueeze(1), kdt, None)
-            passes = max(passes, 1)
+            passes = 1
             cx = c[:, 0].to(wdt)
             # with the partner fixed, the least overlap is the smallest entry of its field
             best = torch.where(usable[a_, t_], cx, math.inf).amin(-1)
@@ -465,14 +618,25 @@ def build_tables(
                     f"solve_dual: infeasible safety bound for agents ({min(a, b)}, "
                     f"{max(a, b)}) at step {int(t_[q])}: agent {b} is fixed and every "
                     f"particle of agent {a} overlaps it more than the bound "
-                    f"{float(fb['logb'][q].exp()):.3g}; raise the bound or sample more "
+                    f"{float(fb.logb[q].exp()):.3g}; raise the bound or sample more "
                     "particles"
                 )
             xt = t_
             xi = afree[a_] * T + xt
-            xpair = fb["pair"]
-            ref_ok = ref_ok and bool(((Wall[a_, t_] * cx).sum(-1) <= 1.0).all())
-    # walls
+            xpair = fb.pair
+            ref_ok = bool(((Wall[a_, t_] * cx).sum(-1) <= 1.0).all())
+    return _FixedBlocks(cx=cx, xi=xi, xt=xt, xpair=xpair, ref_ok=ref_ok, passes=passes)
+
+
+def _wall_rows(problem: CouplingProblem, geo: _Geometry, wdt: torch.dtype) -> _WallRows:
+    """The (agent, step) wall constraints that can be violated."""
+    free, T, N = problem.free_agents, problem.T, geo.X.shape[2]
+    F = len(free)
+    dev, gdt = problem.device, torch.float64
+    X, h2, umask, Wall = geo.X, geo.h2, geo.umask, geo.Wall
+    fidx = torch.tensor(free, dtype=torch.long, device=dev)
+    el = torch.zeros(0, dtype=torch.long, device=dev)
+    ref_ok = True
     mw = torch.zeros(0, N, dtype=wdt, device=dev)
     wi_ = wt = wagent = el
     if problem.walls is not None and F:
@@ -493,24 +657,9 @@ def build_tables(
         wi_ = wf * T + wt
         wagent = fidx[wf]
         if mw.shape[0]:
-            ref_ok = ref_ok and bool(((Wall[fidx[wf], wt] * mw).sum(-1) <= 1.0).all())
+            ref_ok = bool(((Wall[fidx[wf], wt] * mw).sum(-1) <= 1.0).all())
         mw = mw.to(wdt)
-    tb = Tables(
-        free=free, T=T, N=N, wdt=wdt, kdt=kdt, lv=lv.to(wdt), usable=umask,
-        start=start.to(wdt), ref_ok=ref_ok, hot=hot, cold=cold, s_cold=s_cold, table=table,
-        cold_alive=torch.ones(cold.bt.numel(), dtype=torch.bool, device=dev),
-        cold_c0=cold_c0, cold_d0=cold_d0, cold_xa=cold_xa, cold_ya=cold_ya,
-        cold_wi0=start.exp().to(wdt)[cold.bi], cold_wj0=start.exp().to(wdt)[cold.bj],
-        c0=c0, d0=d0, cx=cx, xi=xi, xt=xt, xpair=xpair, mw=mw, wi=wi_, wt=wt, wagent=wagent,
-        passes=passes,
-    )  # fmt: skip
-    # cold blocks that start close to their bound join the passes at once
-    if tb.cold.bt.numel():
-        up = tb.s_cold >= HOT
-        if bool(up.any()):
-            tb.c0 = tb.d0 = None  # type: ignore[assignment]  # fields to recompute
-            promote(tb, up)
-    return tb
+    return _WallRows(mw=mw, wi=wi_, wt=wt, wagent=wagent, ref_ok=ref_ok)
 
 
 def promote(tb: Tables, sel: Tensor) -> None:
