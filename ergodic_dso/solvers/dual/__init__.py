@@ -61,8 +61,9 @@ pass (both products on a chunk of tables while it sits in cache):
   steps run on the live steps only (their layout is rebuilt when they fall to 0.6 of it
   and the frozen steps hold enough entries to pay for the rebuild).
 
-The package: ``_tables`` (checks, pruning, building; the workspace), ``_passes`` (passes
-over the tables, the layout of the live steps), ``_newton`` (the dual and the model step),
+The package: ``_check`` (the problems taken), ``_kernels`` (building and scanning blocks;
+the workspace), ``_tables`` (pruning and the tables of one solve), ``_passes`` (passes over
+the tables, the layout of the live steps), ``_newton`` (the dual and the model step),
 ``_loop`` (the outer iteration), ``_solver`` (:func:`solve_dual`).
 
 The tables live in a reusable per-thread workspace (:func:`release_workspace` frees it):
@@ -76,7 +77,8 @@ Optimization*, 2nd ed., chapters 5 (conjugate directions) and 18 (sequential qua
 programming).
 """
 
+from ergodic_dso.solvers.dual._check import problem_error
+from ergodic_dso.solvers.dual._kernels import release_workspace
 from ergodic_dso.solvers.dual._solver import solve_dual
-from ergodic_dso.solvers.dual._tables import problem_error, release_workspace
 
 __all__ = ["problem_error", "release_workspace", "solve_dual"]

@@ -10,7 +10,8 @@ from types import SimpleNamespace
 import torch
 from torch import Tensor
 
-from ergodic_dso.solvers.dual._tables import EXP_FLOOR, NEG, Tables, chunk
+from ergodic_dso.solvers.dual._kernels import EXP_FLOOR, chunk
+from ergodic_dso.solvers.dual._tables import NEG, Tables
 
 
 def _rank_in_group(key: Tensor, groups: int) -> tuple[Tensor, int]:

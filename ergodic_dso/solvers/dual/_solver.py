@@ -12,8 +12,9 @@ from torch import Tensor
 
 from ergodic_dso.distributions.preferences import ParticlePreference, Preference
 from ergodic_dso.problem.coupling import CouplingProblem
+from ergodic_dso.solvers.dual._check import check_problem
 from ergodic_dso.solvers.dual._loop import LoopOptions, Outcome, run_loop
-from ergodic_dso.solvers.dual._tables import NEG, Tables, build_tables, check_problem
+from ergodic_dso.solvers.dual._tables import NEG, Tables, build_tables
 from ergodic_dso.solvers.result import SolveResult, Status, build_result, max_violation
 
 

@@ -1,56 +1,22 @@
-"""The kernel tables of a dual solve (:mod:`ergodic_dso.solvers.dual`): the checks of
-the problem, the exact pruning of blocks that cannot be violated, the hot and cold blocks,
-the fixed-partner fields and the wall masses, in a reusable per-thread workspace."""
+"""The kernel tables of a dual solve (:mod:`ergodic_dso.solvers.dual`): the exact pruning
+of blocks that cannot be violated, the hot and cold blocks, the fixed-partner fields and
+the wall masses, and the move of cold blocks into the passes."""
 
 from __future__ import annotations
 
 import math
-import threading
 from dataclasses import dataclass
 from typing import NamedTuple
 
 import torch
 from torch import Tensor
 
-from ergodic_dso.distributions.preferences import ParticlePreference
 from ergodic_dso.problem.coupling import CouplingProblem
+from ergodic_dso.solvers.dual._kernels import EXP_FLOOR, augmented, scan, workspace
 
 NEG = -1e30  # log of a zero weight (finite, so that differences of logs stay finite)
-
-
 HOT = 0.9  # blocks starting below this fraction of their bound are only checked
-
-
 _MIX = 1e-9  # share of the reference mixed into a warm start (keeps its support)
-
-
-_CHUNK_BYTES = 1 << 21  # table bytes per chunk of a pass (about the L2 cache)
-
-
-EXP_FLOOR = {torch.float32: -87.0, torch.float64: -700.0}  # exp below: (sub)normal, slow
-
-
-_local = threading.local()
-
-
-def _workspace(numel: int, dtype: torch.dtype, device: torch.device, name: str) -> Tensor:
-    """A flat buffer of at least ``numel`` elements, reused across solves (per thread)."""
-    key = (name, dtype, str(device))
-    store = getattr(_local, "buffers", None)
-    if store is None:
-        store = _local.buffers = {}
-    buf = store.get(key)
-    if buf is None or buf.numel() < numel:
-        store.pop(key, None)
-        buf = torch.empty(max(numel, 1), dtype=dtype, device=device)
-        store[key] = buf
-    return buf[:numel]
-
-
-def release_workspace() -> None:
-    """Free the kernel-table workspace that :func:`~ergodic_dso.solvers.dual.solve_dual`
-    keeps in this thread."""
-    _local.buffers = {}
 
 
 @dataclass
@@ -101,64 +67,6 @@ class Tables:
     passes: int  # passes over the tables made while building them
 
 
-def problem_error(problem: CouplingProblem) -> str | None:
-    """Why :func:`~ergodic_dso.solvers.dual.solve_dual` does not take ``problem`` (``None``
-    where it does)."""
-    if not isinstance(problem, CouplingProblem):
-        return f"problem must be a CouplingProblem, got {type(problem).__name__}"
-    if problem.divergence != "kl":
-        return (
-            "solve_dual: problem.divergence must be 'kl' (the importance-weight KL), got "
-            f"{problem.divergence!r}"
-        )
-    if problem.aggregate:
-        return "solve_dual: problem.aggregate must be False (per-step constraints)"
-    if problem.smoothness != 0:
-        return (
-            "solve_dual: problem.smoothness must be 0 (the steps are solved independently), "
-            f"got {problem.smoothness}"
-        )
-    if problem.motion is not None:
-        return (
-            "solve_dual: problem.motion must be None (the steps are solved independently); "
-            "plans that are motions use optimize='trajectory-weights' with "
-            "method='trajectory-dual'"
-        )
-    for i, q in enumerate(problem.init):
-        if not isinstance(q, ParticlePreference):
-            return (
-                f"solve_dual: problem.init[{i}] must be a ParticlePreference, got "
-                f"{type(q).__name__}"
-            )
-        mode = problem.modes[i]
-        if mode not in ("weights", "fixed"):
-            return (
-                f"solve_dual: optimize[{i}] must be 'weights' or 'fixed' (positions fixed), "
-                f"got {mode!r}"
-            )
-        if mode == "weights":
-            ref = problem.references[i]
-            same = isinstance(ref, ParticlePreference) and (
-                ref.particles is q.particles
-                or (
-                    ref.particles.shape == q.particles.shape
-                    and bool(torch.equal(ref.particles, q.particles))
-                )
-            )
-            if not same:
-                return (
-                    f"solve_dual: agent {i} must be reweighted on its reference's particles "
-                    "(problem.references[i] holds other particles than problem.init[i])"
-                )
-    return None
-
-
-def check_problem(problem: CouplingProblem) -> None:
-    error = problem_error(problem)
-    if error is not None:
-        raise ValueError(error)
-
-
 def _pad(x: Tensor, n: int, value: float) -> Tensor:
     """Pad axis 1 (the particles of a ``(T, N, ...)`` tensor) to ``n`` with ``value``."""
     k = x.shape[1]
@@ -179,78 +87,6 @@ def _wall_mass(x: Tensor, h: Tensor, cells: Tensor) -> Tensor:
     b = (cells[:, 1] - m) / s
     sign = torch.where(a > 0, -1.0, 1.0).to(a.dtype)
     return (sign * (torch.special.ndtr(sign * b) - torch.special.ndtr(sign * a))).prod(-1).sum(-1)
-
-
-def chunk(N: int, kdt: torch.dtype) -> int:
-    """Blocks per chunk of a pass."""
-    return max(1, _CHUNK_BYTES // (N * N * (torch.finfo(kdt).bits // 8)))
-
-
-def _augmented(
-    xc: Tensor,
-    ia: Tensor,
-    ja: Tensor,
-    t: Tensor,
-    mu: Tensor,
-    var: Tensor,
-    logc: Tensor,
-    kdt: torch.dtype,
-) -> tuple[Tensor, Tensor]:
-    """Coordinates ``(B, N, d + 2)`` and ``(B, d + 2, N)`` whose product is the exponent
-    ``logc - |x_n - y_m|^2 / (2 var)`` of each block.
-
-    With ``x = mu_i + x'``, ``y = mu_j + y'`` (``xc`` the centred particles ``(A, T, d, N)``)
-    and ``D = mu_i - mu_j``: ``|x - y|^2 = |x' + D|^2 + |y' - D|^2 - |D|^2 - 2 x'.y'``, so the
-    exponent is ``x'/var . y' + a_n + b_m`` with ``a_n = logc - |x'_n + D|^2 / (2 var)`` and
-    ``b_m = (|D|^2 - |y'_m - D|^2) / (2 var)``. (The first is a transposed view.)
-    """
-    B, d, N = ia.numel(), xc.shape[2], xc.shape[3]
-    # coordinate-major (B, d, N): elementwise work runs along N (a last axis of d = 2
-    # defeats vectorisation)
-    xi, xj = xc[ia, t], xc[ja, t]
-    D = (mu[ia, t] - mu[ja, t]).unsqueeze(-1)  # (B, d, 1)
-    h = (0.5 / var).unsqueeze(-1)  # (B, 1)
-    ei, ej = xi + D, xj - D  # |x'|^2 + 2 D.x' + |D|^2 = |x' + D|^2, likewise for y'
-    xt = torch.empty(B, d + 2, N, dtype=kdt, device=xc.device)  # xa, transposed
-    ya = torch.empty(B, d + 2, N, dtype=kdt, device=xc.device)
-    xt[:, :d] = xi * (2.0 * h).unsqueeze(-1)
-    xt[:, d] = logc.unsqueeze(-1) - h * sum(ei[:, k] * ei[:, k] for k in range(d))
-    xt[:, d + 1] = 1.0
-    ya[:, :d] = xj
-    ya[:, d] = 1.0
-    ya[:, d + 1] = h * ((D * D).sum(1) - sum(ej[:, k] * ej[:, k] for k in range(d)))
-    return xt.transpose(1, 2), ya
-
-
-def _scan(
-    xa: Tensor, ya: Tensor, wi: Tensor, wj: Tensor, kdt: torch.dtype, table: Tensor | None
-) -> tuple[Tensor, Tensor, Tensor]:
-    """Build blocks chunk by chunk and read them while they are in cache.
-
-    ``xa (B, N, d+2)``, ``ya (B, d+2, N)`` augmented coordinates, ``wi, wj (B, k, N)`` the
-    weights of the blocks' two agents. Returns ``s (B, k) = w_i^T tilde K w_j``, ``c (B, k,
-    N) = tilde K w_j`` and ``d (B, k, N) = tilde K^T w_i``; with ``table (B, N, N)`` the
-    blocks are written into it, else built in a scratch buffer and dropped.
-    """
-    B, N = xa.shape[0], xa.shape[1]
-    ch = chunk(N, kdt)
-    floor = EXP_FLOOR[kdt]
-    dev = xa.device
-    scratch = None
-    if table is None:
-        scratch = _workspace(min(ch, B) * N * N, kdt, dev, "scratch").view(-1, N, N)
-    k = wj.shape[1]
-    c = torch.empty(B, k, N, dtype=kdt, device=dev)
-    d = torch.empty(B, k, N, dtype=kdt, device=dev)
-    wjk, wik = wj.to(kdt), wi.to(kdt)
-    for s0 in range(0, B, ch):
-        e = min(B, s0 + ch)
-        sc = table[s0:e] if table is not None else scratch[: e - s0]
-        torch.bmm(xa[s0:e], ya[s0:e], out=sc)
-        sc.clamp_(min=floor).exp_()
-        torch.bmm(wjk[s0:e], sc.transpose(1, 2), out=c[s0:e])
-        torch.bmm(wik[s0:e], sc, out=d[s0:e])
-    return (wik * c).sum(-1), c, d
 
 
 def _moments(xt: Tensor, w: Tensor) -> tuple[Tensor, Tensor]:
@@ -557,14 +393,14 @@ def _pair_blocks(
         if B0:
             a_, b_, t_ = blk.a, blk.b, blk.t
             nh = blk.n_hot
-            xa, ya = _augmented(xc, a_, b_, t_, mu0, blk.var, blk.logc, kdt)
+            xa, ya = augmented(xc, a_, b_, t_, mu0, blk.var, blk.logc, kdt)
             cols = [Wall] if start_is_ref else [Wall, Wstart]
             wi = torch.stack([W[a_, t_] for W in cols], 1)  # (B0, k, N)
             wj = torch.stack([W[b_, t_] for W in cols], 1)
-            table = _workspace(B0 * N * N, kdt, dev, "hot").view(B0, N, N)
-            sh, ch_, dh = _scan(xa[:nh], ya[:nh], wi[:nh], wj[:nh], kdt, table[:nh])
+            table = workspace(B0 * N * N, kdt, dev, "hot").view(B0, N, N)
+            sh, ch_, dh = scan(xa[:nh], ya[:nh], wi[:nh], wj[:nh], kdt, table[:nh])
             # the cold blocks are not stored: rebuilt from their coordinates when needed
-            sc, cc_, dc_ = _scan(xa[nh:], ya[nh:], wi[nh:], wj[nh:], kdt, None)
+            sc, cc_, dc_ = scan(xa[nh:], ya[nh:], wi[nh:], wj[nh:], kdt, None)
             cold_c0, cold_d0 = cc_[:, -1].to(wdt), dc_[:, -1].to(wdt)
             passes = 1
             ref_ok = bool((sh[:, 0] <= 1.0).all()) and bool((sc[:, 0] <= 1.0).all())
@@ -605,8 +441,8 @@ def _fixed_blocks(
         fb = _candidates(problem, geo, fx_rows)
         if fb.t.numel():
             a_, b_, t_ = fb.a, fb.b, fb.t
-            xa, ya = _augmented(xc, a_, b_, t_, mu0, fb.var, fb.logc, kdt)
-            _, c, _ = _scan(xa, ya, Wall[a_, t_].unsqueeze(1), Wall[b_, t_].unsqueeze(1), kdt, None)
+            xa, ya = augmented(xc, a_, b_, t_, mu0, fb.var, fb.logc, kdt)
+            _, c, _ = scan(xa, ya, Wall[a_, t_].unsqueeze(1), Wall[b_, t_].unsqueeze(1), kdt, None)
             passes = 1
             cx = c[:, 0].to(wdt)
             # with the partner fixed, the least overlap is the smallest entry of its field
