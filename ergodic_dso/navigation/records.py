@@ -1,15 +1,15 @@
-"""Plain records passed between strategies, the simulator, metrics and plots."""
+"""Plain records passed between strategies, the closed loop, metrics and plots."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from ergodic_dso.distributions.preferences import Preference
 
-__all__ = ["Episode", "Plan"]
+__all__ = ["Episode", "Observation", "Plan", "Robot"]
 
 
 @dataclass
@@ -43,19 +43,61 @@ class Plan:
     solution: Any = None
 
 
+@dataclass(frozen=True)
+class Robot:
+    """The robot's task in a closed loop.
+
+    Attributes
+    ----------
+    start, goal : np.ndarray (2,), where it starts and where it heads (m)
+    speed : float, its preferred speed (m/s)
+    speed_limit : float, its maximum speed (m/s)
+    radius : float, its body radius (m)
+    """
+
+    start: np.ndarray
+    goal: np.ndarray
+    speed: float
+    speed_limit: float
+    radius: float
+
+
+class Observation(NamedTuple):
+    """What the robot senses of the people at one planning time.
+
+    ``H`` is the number of people in the planning problem, in a fixed order (``ids``); the
+    strategy's warm start is only valid while ``ids`` stays the same.
+    """
+
+    # the people the robot plans with
+    ids: tuple[int, ...]  # their ids, (H,)
+    positions: np.ndarray  # (H, 2), last observed positions (m)
+    velocities: np.ndarray  # (H, 2), m/s
+    priors: list  # H Preferences, the robot's open-space predictions over the horizon
+    radii: np.ndarray  # (H,), body radii (m)
+    speed_limits: np.ndarray | None  # (H,) m/s, or None: the planner's default
+    # everything sensed (for the record)
+    seen: tuple[int, ...]  # ids of every person sensed, planned or not
+    prior_means: dict  # id -> (T, 2), the prediction's mean of every person sensed
+
+
 @dataclass
 class Episode:
     """A closed-loop run.
 
     Attributes
     ----------
-    scene : Scene
+    scene : Scene or None
+        The scene (``None`` where the surroundings are a recording).
     strategy : str
     human_model : str
+        The people's model (``"cooperative"``, ...; ``"replayed"`` for recorded people).
     times : np.ndarray (K,)
-        Simulation times, ``times[0] = 0``.
+        Simulation times (s), ``times[0]`` the start.
     robot_path : np.ndarray (K, 2)
     human_paths : np.ndarray (H, K, 2)
+        The simulated people's paths; ``(0, 0, 2)`` where there are none (recorded people
+        are in their recording).
     plans : list[Plan]
         The plan made at each of the first ``K - 1`` times (``plans[k]`` at ``times[k]``).
     human_flex : np.ndarray (H, K) or None
@@ -63,7 +105,17 @@ class Episode:
         None.
     metrics : dict[str, float]
     status : str
-        ``"reached"`` (everyone at their goal), ``"timeout"`` or ``"failed: ..."``.
+        ``"reached"`` (everyone at their goal), ``"timeout"`` or ``"failed"`` (the strategy
+        raised; the paths end where it did).
+    robot : Robot or None
+        The robot's task.
+    observations : list[Observation]
+        What the robot sensed for each plan (``observations[k]`` for ``plans[k]``).
+    error : str or None
+        The exception and its traceback of a failed episode.
+    source : dict
+        Where the episode comes from beyond the scene (e.g. a recording's name and the
+        replaced person).
     """
 
     scene: Any
@@ -76,3 +128,7 @@ class Episode:
     human_flex: np.ndarray | None = None
     metrics: dict = field(default_factory=dict)
     status: str = "timeout"
+    robot: Robot | None = None
+    observations: list[Observation] = field(default_factory=list)
+    error: str | None = None
+    source: dict = field(default_factory=dict)

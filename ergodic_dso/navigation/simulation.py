@@ -1,5 +1,6 @@
-"""Receding-horizon closed loop: the robot plans, executes one speed-limited step, the
-humans move by their model, and the next plan is warm-started from the last one.
+"""The closed loop in a scene with simulated people: the robot plans, executes one
+speed-limited step, the humans move by their model, and the next plan is warm-started from
+the last (:func:`~ergodic_dso.navigation.loop.closed_loop` in a :class:`SimulatedWorld`).
 
 The robot's prediction of each human is the human's open-space prior from its *current*
 position to its goal at its preferred speed (DESIGN.md, section 3: a perfect prior, an
@@ -8,115 +9,25 @@ imperfect model of how the prior changes during the interaction).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from ergodic_dso.navigation import metrics as M
 from ergodic_dso.navigation.humans import HumanModel, WorldState, make_human_model
-from ergodic_dso.navigation.records import Episode
+from ergodic_dso.navigation.humans.cooperative import Cooperative  # noqa: F401 (importable here for one release)
+from ergodic_dso.navigation.loop import World, closed_loop
+from ergodic_dso.navigation.records import Episode, Observation, Robot
 from ergodic_dso.navigation.scenes import Scene
 from ergodic_dso.navigation.strategies import (
-    GaussianDSC,
     PlannerConfig,
-    PlanningState,
     Strategy,
     make_strategy,
     straight_line_prior,
 )
 
-__all__ = ["Cooperative", "SimulationConfig", "simulate"]
-
-
-class Cooperative(HumanModel):
-    """A cooperative human: solves the same Gaussian distribution space coupling from its own
-    point of view, with its own true flexibility, and walks to the first step of its intent.
-
-    The human assumes the robot follows the robot's open-space prior (it does not see the
-    robot's plan), plans both preferences jointly with the same planner as the robot's
-    ``dsc-gaussian`` (motions, passing sides, warm starts), with speed limits of 1.5 times
-    each agent's preferred speed, and executes its own intent. Its realised flexibility is
-    the trace of its planned covariance at the first step (:attr:`last_flexibility`).
-
-    Parameters
-    ----------
-    config : PlannerConfig, the human's planner settings (horizon, bounds)
-    true_std : float, optional, the human's own open-space spread (default the config's)
-    """
-
-    name = "cooperative"
-
-    def __init__(
-        self,
-        config: PlannerConfig | None = None,
-        true_std: float | None = None,
-        robot_speed: float = 1.0,
-    ) -> None:
-        self.config = config or PlannerConfig()
-        self.true_std = true_std
-        self.robot_speed = robot_speed
-        self._planner = GaussianDSC(self.config)
-        self.last_flexibility: np.ndarray | None = None
-        self.last_plan = None
-
-    def reset(self, state: WorldState) -> None:
-        self._planner.reset()
-        self.last_flexibility = None
-        self.last_plan = None
-
-    def step(self, state: WorldState) -> np.ndarray:
-        cfg = self.config
-        H = state.n_humans
-        if H == 0:
-            return np.zeros((0, 2))
-        robot_goal = state.extra.get("robot_goal") if hasattr(state, "extra") else None
-        robot_goal = (
-            state.robot_pos + state.robot_vel * cfg.horizon * cfg.dt
-            if robot_goal is None
-            else robot_goal
-        )
-        priors = [
-            straight_line_prior(
-                state.humans_pos[h],
-                state.humans_goal[h],
-                float(state.humans_speed[h]),
-                cfg,
-                std=self.true_std,
-            )
-            for h in range(H)
-        ]
-        robot_speed = max(self.robot_speed, 1e-3)
-        view = PlanningState(
-            t=state.t,
-            robot_pos=np.asarray(state.robot_pos, dtype=np.float64),
-            robot_vel=np.asarray(state.robot_vel, dtype=np.float64),
-            robot_goal=np.asarray(robot_goal, dtype=np.float64),
-            robot_speed=robot_speed,
-            robot_radius=float(state.robot_radius),
-            humans_pos=np.asarray(state.humans_pos, dtype=np.float64),
-            humans_vel=np.asarray(state.humans_vel, dtype=np.float64),
-            human_priors=priors,
-            humans_radius=np.asarray(state.humans_radius, dtype=np.float64),
-            walls=state.walls,
-            speed_limit=1.5 * robot_speed,
-            humans_speed_limit=1.5 * np.asarray(state.humans_speed, dtype=np.float64),
-        )
-        plan = self._planner.plan(view)
-        vel = np.zeros((H, 2))
-        flex = np.zeros(H)
-        for h in range(H):
-            p = plan.humans[h]
-            target = p.mean()[0].detach().double().numpy()
-            v = (target - state.humans_pos[h]) / cfg.dt
-            limit = float(view.humans_speed_limit[h])
-            s = float(np.linalg.norm(v))
-            vel[h] = v if s <= limit else v * limit / s
-            flex[h] = float(p.flexibility()[0])
-        self.last_flexibility = flex
-        self.last_plan = plan
-        return vel
-
+__all__ = ["SimulatedWorld", "SimulationConfig", "episode_summary", "scene_robot", "simulate"]
 
 @dataclass
 class SimulationConfig:
@@ -134,15 +45,123 @@ class SimulationConfig:
     human_std: float | None = None
 
 
-def _human_model(
-    name: str | HumanModel, planner: PlannerConfig, robot_speed: float, **kwargs: Any
-) -> HumanModel:
-    if isinstance(name, HumanModel):
-        return name
-    if name == "cooperative":
-        cfg = replace(planner, **{k: v for k, v in kwargs.items() if hasattr(planner, k)})
-        return Cooperative(cfg, true_std=kwargs.get("true_std"), robot_speed=robot_speed)
-    return make_human_model(name, **kwargs)
+def _np(x: Any) -> np.ndarray:
+    return x.detach().cpu().double().numpy()
+
+
+def scene_robot(scene: Scene) -> Robot:
+    """The robot's task of a scene: agent 0's start, goal, speed, speed limit and radius."""
+    return Robot(
+        start=_np(scene.starts)[0],
+        goal=_np(scene.goals)[0],
+        speed=float(_np(scene.speeds)[0]),
+        speed_limit=float(_np(scene.speed_limits)[0]),
+        radius=float(_np(scene.radii)[0]),
+    )
+
+
+class SimulatedWorld(World):
+    """The people of a scene (agents 1..), moved by a :class:`HumanModel`, and its walls.
+
+    The robot senses every person, in scene order, with the straight-line prior from their
+    current position to their goal at their preferred speed
+    (:func:`~ergodic_dso.navigation.strategies.straight_line_prior`, spread ``human_std``)
+    and their speed limits. Each step the model returns the people's velocities ``v`` for
+    the coming ``dt`` and the world integrates ``x <- x + v dt``.
+
+    Parameters
+    ----------
+    scene : Scene (agent 0 the robot, agents 1.. humans)
+    model : HumanModel
+    config : PlannerConfig, the robot's planner settings (the priors' horizon, step, dtype)
+    human_std : float, optional, the priors' spread (default the config's ``prior_std``)
+    """
+
+    def __init__(
+        self,
+        scene: Scene,
+        model: HumanModel,
+        config: PlannerConfig,
+        human_std: float | None = None,
+    ) -> None:
+        self.scene = scene
+        self.model = model
+        self.name = model.name
+        self.config = config
+        self.human_std = human_std
+        self.walls = _np(scene.walls)
+        starts = _np(scene.starts)
+        self._goals = _np(scene.goals)
+        self._radii = _np(scene.radii)
+        self._speeds = _np(scene.speeds)
+        self._limits = _np(scene.speed_limits)
+        self._H = scene.n_humans
+        self._humans = starts[1:].copy()
+        self._humans_vel = np.zeros((self._H, 2))
+        self._paths = [self._humans.copy()]
+        self._flex: list[np.ndarray] = []
+
+    def world_state(self, t: float, robot_pos: np.ndarray, robot_vel: np.ndarray) -> WorldState:
+        """The :class:`WorldState` handed to the model at time ``t``."""
+        return WorldState(
+            t=t,
+            dt=self.config.dt,
+            humans_pos=self._humans,
+            humans_vel=self._humans_vel,
+            humans_goal=self._goals[1:],
+            humans_speed=self._speeds[1:],
+            humans_radius=self._radii[1:],
+            robot_pos=robot_pos,
+            robot_vel=robot_vel,
+            robot_radius=float(self._radii[0]),
+            walls=self.walls,
+            robot_goal=self._goals[0],
+        )
+
+    def reset(self, t: float, robot_pos: np.ndarray, robot_vel: np.ndarray) -> None:
+        self.model.reset(self.world_state(t, robot_pos, robot_vel))
+
+    def observe(self, t: float, robot_pos: np.ndarray, robot_vel: np.ndarray) -> Observation:
+        H, goals, speeds = self._H, self._goals, self._speeds
+        priors = [
+            straight_line_prior(
+                self._humans[h], goals[1 + h], float(speeds[1 + h]), self.config,
+                std=self.human_std,
+            )
+            for h in range(H)
+        ]
+        ids = tuple(range(H))
+        return Observation(
+            ids=ids,
+            positions=self._humans.copy(),
+            velocities=self._humans_vel.copy(),
+            priors=priors,
+            radii=self._radii[1:],
+            speed_limits=self._limits[1:],
+            seen=ids,
+            prior_means={h: _np(p.mean()) for h, p in enumerate(priors)},
+        )
+
+    def step(self, t: float, dt: float, robot_pos: np.ndarray, robot_vel: np.ndarray) -> None:
+        H = self._H
+        new_vel = self.model.step(self.world_state(t, robot_pos, robot_vel)) if H else None
+        flex = getattr(self.model, "last_flexibility", None)
+        self._flex.append(np.full(H, np.nan) if flex is None else np.asarray(flex, dtype=float))
+        if H:
+            self._humans_vel = np.asarray(new_vel, dtype=float).reshape(H, 2)
+            self._humans = self._humans + self._humans_vel * dt
+        self._paths.append(self._humans.copy())
+
+    def arrived(self, tol: float) -> bool:
+        return all(
+            np.linalg.norm(self._humans[h] - self._goals[1 + h]) <= tol for h in range(self._H)
+        )
+
+    def human_paths(self) -> np.ndarray:
+        return np.stack(self._paths, 1) if self._H else np.zeros((0, 0, 2))
+
+    def human_flex(self) -> np.ndarray | None:
+        return _flex_record(self._flex, self._H)
 
 
 def simulate(
@@ -154,18 +173,22 @@ def simulate(
     human_kwargs: dict | None = None,
     progress: bool = False,
 ) -> Episode:
-    """Run one closed-loop episode.
+    """Run one closed-loop episode in ``scene``.
 
     Parameters
     ----------
     scene : Scene (agent 0 the robot, agents 1.. humans)
     strategy : a strategy name (see
         :data:`~ergodic_dso.navigation.strategies.STRATEGIES`) or instance
-    human_model : "cooperative", "social-force", "orca", "constant-velocity" or an instance
+    human_model : a name of :data:`~ergodic_dso.navigation.humans.HUMAN_MODELS`
+        (``"cooperative"``, ``"social-force"``, ``"orca"``, ``"constant-velocity"``) or an
+        instance
     config : SimulationConfig
     planner : PlannerConfig for the robot (and a cooperative human); ``dt`` and ``horizon``
         default to the scene's
-    human_kwargs : options of the human model (e.g. ``true_std`` of a cooperative human)
+    human_kwargs : options of the human model
+        (:func:`~ergodic_dso.navigation.humans.make_human_model`: ``true_std`` and
+        PlannerConfig fields of a cooperative human, ``robot_speed`` to override the robot's)
     progress : show a progress bar
 
     Returns
@@ -176,107 +199,21 @@ def simulate(
     planner = planner or PlannerConfig(dt=scene.dt, horizon=scene.horizon)
     if isinstance(strategy, str):
         strategy = make_strategy(strategy, planner)
-    strategy.reset()
     dt = strategy.config.dt
-    starts = scene.starts.detach().cpu().double().numpy()
-    goals = scene.goals.detach().cpu().double().numpy()
-    radii = scene.radii.detach().cpu().double().numpy()
-    speeds = scene.speeds.detach().cpu().double().numpy()
-    limits = scene.speed_limits.detach().cpu().double().numpy()
-    walls = scene.walls.detach().cpu().double().numpy()
-    H = scene.n_humans
-    model = _human_model(human_model, strategy.config, float(speeds[0]), **(human_kwargs or {}))
-    robot = starts[0].copy()
-    robot_vel = np.zeros(2)
-    humans = starts[1:].copy()
-    humans_vel = np.zeros((H, 2))
-    times, rpath, hpath, plans, hflex = [0.0], [robot.copy()], [humans.copy()], [], []
+    robot = scene_robot(scene)
+    if isinstance(human_model, HumanModel):
+        model = human_model
+    else:
+        options = dict(human_kwargs or {})
+        speed = options.pop("robot_speed", robot.speed)
+        model = make_human_model(
+            human_model, planner=strategy.config, robot_speed=speed, **options
+        )
+    world = SimulatedWorld(scene, model, strategy.config, config.human_std)
     n_steps = int(round(config.max_time / dt))
-
-    def world(t: float) -> WorldState:
-        ws = WorldState(
-            t=t,
-            dt=dt,
-            humans_pos=humans,
-            humans_vel=humans_vel,
-            humans_goal=goals[1:],
-            humans_speed=speeds[1:],
-            humans_radius=radii[1:],
-            robot_pos=robot,
-            robot_vel=robot_vel,
-            robot_radius=float(radii[0]),
-            walls=walls,
-        )
-        ws.extra = {"robot_goal": goals[0]}
-        return ws
-
-    model.reset(world(0.0))
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=n_steps, desc=f"{strategy.name} vs {model.name}", leave=False)
-    status = "timeout"
-    for k in range(n_steps):
-        t = k * dt
-        priors = [
-            straight_line_prior(
-                humans[h], goals[1 + h], float(speeds[1 + h]), strategy.config, std=config.human_std
-            )
-            for h in range(H)
-        ]
-        state = PlanningState(
-            t=t,
-            robot_pos=robot.copy(),
-            robot_vel=robot_vel.copy(),
-            robot_goal=goals[0],
-            robot_speed=float(speeds[0]),
-            robot_radius=float(radii[0]),
-            humans_pos=humans.copy(),
-            humans_vel=humans_vel.copy(),
-            human_priors=priors,
-            humans_radius=radii[1:],
-            walls=walls,
-            speed_limit=float(limits[0]),
-            humans_speed_limit=limits[1:],
-        )
-        if np.linalg.norm(robot - goals[0]) <= config.goal_tolerance:
-            # Arrived: stay put (a plan is still recorded for the predictions).
-            plan = strategy.plan(state)
-            plan.command = np.zeros(2)
-        else:
-            plan = strategy.plan(state)
-        plans.append(plan)
-        new_vel = model.step(world(t)) if H else np.zeros((0, 2))
-        flex = getattr(model, "last_flexibility", None)
-        hflex.append(np.full(H, np.nan) if flex is None else np.asarray(flex, dtype=float))
-        robot_vel = np.asarray(plan.command, dtype=float)
-        robot = robot + robot_vel * dt
-        humans_vel = np.asarray(new_vel, dtype=float).reshape(H, 2)
-        humans = humans + humans_vel * dt
-        times.append((k + 1) * dt)
-        rpath.append(robot.copy())
-        hpath.append(humans.copy())
-        if bar is not None:
-            bar.update(1)
-        arrived = np.linalg.norm(robot - goals[0]) <= config.goal_tolerance and all(
-            np.linalg.norm(humans[h] - goals[1 + h]) <= config.goal_tolerance for h in range(H)
-        )
-        if arrived:
-            status = "reached"
-            break
-    if bar is not None:
-        bar.close()
-    ep = Episode(
-        scene=scene,
-        strategy=strategy.name,
-        human_model=model.name,
-        times=np.array(times),
-        robot_path=np.array(rpath),
-        human_paths=np.stack(hpath, 1) if H else np.zeros((0, 0, 2)),
-        plans=plans,
-        human_flex=_flex_record(hflex, H),
-        status=status,
+    ep = closed_loop(
+        strategy, robot, world, dt, n_steps, goal_tolerance=config.goal_tolerance,
+        progress=progress,
     )
     ep.metrics = episode_summary(ep, config)
     return ep

@@ -51,6 +51,7 @@ from ergodic_dso.solvers.al import (
 )
 
 __all__ = [
+    "PAIRS",
     "STRATEGIES",
     "PlannerConfig",
     "PlanningState",
@@ -62,6 +63,10 @@ __all__ = [
     "receding_warm_starts",
     "straight_line_prior",
 ]
+
+
+#: Values of :attr:`PlannerConfig.pairs`: every pair, or the robot's pairs only.
+PAIRS = ("all", "robot")
 
 
 @dataclass
@@ -128,6 +133,9 @@ class PlannerConfig:
     side_check_every : int, plans between two passing-side searches of a warm-started plan
     stop_violation : float or None, a plan whose relative violation exceeds this is not
         executed: the robot holds its position for the step (``None``: always execute)
+    pairs : ``"all"`` or ``"robot"``, the agent pairs with a collision constraint: every
+        pair, or only the robot's pairs ``(0, j)`` with each person (people replayed from a
+        recording keep their own spacing, which need not meet the bound)
     """
 
     horizon: int = 25
@@ -163,6 +171,7 @@ class PlannerConfig:
     passing_sides: bool = True
     side_check_every: int = 10
     stop_violation: float | None = 0.1
+    pairs: str = "all"
 
     def __post_init__(self) -> None:
         if self.horizon < 2:
@@ -187,6 +196,8 @@ class PlannerConfig:
             raise ValueError(f"substeps must be non-negative, got {self.substeps}")
         if self.side_check_every < 1:
             raise ValueError(f"side_check_every must be at least 1, got {self.side_check_every}")
+        if self.pairs not in PAIRS:
+            raise ValueError(f"pairs must be one of {PAIRS}, got {self.pairs!r}")
 
     def solver_options(self) -> dict[str, Any]:
         """The augmented Lagrangian's settings of a closed-loop planning call, as keyword
@@ -429,8 +440,10 @@ class Strategy(ABC):
         return v
 
     def _common(self, radii: list[float], walls: Walls | None) -> dict[str, Any]:
+        """The :class:`~ergodic_dso.CouplingProblem` options every strategy shares (with
+        ``pairs`` only when :attr:`PlannerConfig.pairs` is ``"robot"``)."""
         cfg = self.config
-        return {
+        opts = {
             "collision_probability": cfg.collision_probability,
             "radius": [r for r in radii],
             "walls": walls,
@@ -438,6 +451,9 @@ class Strategy(ABC):
             "divergence": cfg.divergence,
             "collision_width": _collision_width(cfg.collision_width, radii),
         }
+        if cfg.pairs == "robot":
+            opts["pairs"] = [(0, j) for j in range(1, len(radii))]
+        return opts
 
 
 #: initial augmented-Lagrangian penalty of a plan that is a motion: measured in the case

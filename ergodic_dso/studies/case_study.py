@@ -7,7 +7,6 @@ human model, with the summary, the episode records and the figures.
 from __future__ import annotations
 
 import json
-import math
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -25,6 +24,7 @@ from ergodic_dso.navigation.strategies import (
     make_strategy,
     straight_line_prior,
 )
+from ergodic_dso.studies._json import to_jsonable
 
 __all__ = ["CASE_STUDY_STRATEGIES", "initial_plans", "run_case_study", "to_jsonable"]
 
@@ -44,21 +44,6 @@ SUMMARY_KEYS = (
     "plan_time_mean",
     "plan_time_max",
 )
-
-
-def to_jsonable(x: Any) -> Any:
-    """Strict JSON: NaN and infinities become ``null``; numpy and torch scalars become floats."""
-    if isinstance(x, dict):
-        return {str(k): to_jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [to_jsonable(v) for v in x]
-    if isinstance(x, (np.floating, np.integer)):
-        x = x.item()
-    if isinstance(x, torch.Tensor) and x.numel() == 1:
-        x = x.item()
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
 
 
 def _state(scene: Scene, cfg: PlannerConfig) -> PlanningState:

@@ -2,7 +2,7 @@
 
 :func:`run_episode` is the run function of the configs in ``experiments/*.yaml``
 (``run: ergodic_dso.studies.episodes:run_episode``): it builds a scene, a planner and a human
-model from plain parameters, runs
+model from plain parameters (an :class:`EpisodeSpec`), runs
 :func:`~ergodic_dso.navigation.simulation.simulate` and returns the
 episode's metrics as a flat dict of floats (plus ``status``).
 
@@ -19,8 +19,8 @@ wrapping the strategy and the human model:
   nearest people at each step; the others are predicted by their open-space prior.
 
 The true human can be sent through one of the via points (``prior["true_mode"]`` or
-``human_via``): :class:`ViaPointHuman` hands any human model the via point as the goal
-until the human has passed it.
+``human_via``): :class:`~ergodic_dso.navigation.humans.ViaPointHuman` hands any human model
+the via point as the goal until the human has passed it.
 
 Example::
 
@@ -35,6 +35,7 @@ import dataclasses
 import inspect
 import math
 from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -45,10 +46,10 @@ from ergodic_dso.distributions.preferences import (
     GaussianPreference,
     Preference,
 )
-from ergodic_dso.navigation.humans import HumanModel, WorldState, make_human_model
+from ergodic_dso.navigation.humans import ViaPointHuman, make_human_model
 from ergodic_dso.navigation.records import Episode, Plan
 from ergodic_dso.navigation.scenes import SCENES, Scene, make_scene
-from ergodic_dso.navigation.simulation import Cooperative, SimulationConfig, simulate
+from ergodic_dso.navigation.simulation import SimulationConfig, simulate
 from ergodic_dso.navigation.strategies import (
     PlannerConfig,
     PlanningState,
@@ -58,10 +59,10 @@ from ergodic_dso.navigation.strategies import (
 )
 
 __all__ = [
+    "EpisodeSpec",
     "ExperimentStrategy",
     "HumanPriorFn",
     "PRIOR_KINDS",
-    "ViaPointHuman",
     "episode_record",
     "initial_planning_state",
     "make_human_prior_fn",
@@ -82,7 +83,6 @@ HumanPriorFn = Callable[[int, np.ndarray, np.ndarray, float, PlannerConfig], Pre
 _PRIOR_KEYS = ("kind", "offsets", "via", "weights", "anchor", "axis", "std", "true_mode")
 _PLANNER_FIELDS = {f.name for f in dataclasses.fields(PlannerConfig)}
 _SIM_FIELDS = {f.name for f in dataclasses.fields(SimulationConfig)}
-_COOPERATIVE_KEYS = {"true_std", "robot_speed"}
 
 
 # --------------------------------------------------------------------------- priors
@@ -369,85 +369,122 @@ def initial_planning_state(
     )
 
 
-# --------------------------------------------------------------------------- humans
+# --------------------------------------------------------------------------- one run
 
 
-class ViaPointHuman(HumanModel):
-    """A human model whose people first walk to a via point, then to their goal.
+@dataclass
+class EpisodeSpec:
+    """One closed-loop episode of the experiments, from plain parameters (those of
+    :func:`run_episode`, see there).
 
-    Human ``h`` with a via point is handed ``vias[h]`` as its goal until it has passed it
-    (it is within ``tolerance`` of it, or beyond it: ``(pos - via) . (goal - via) > 0``),
-    and its true goal from then on. People without a via point are left alone.
-
-    Parameters
-    ----------
-    base : HumanModel
-    vias : dict[int, (2,)], human index to via point
-    tolerance : float, distance (m) at which a via point counts as reached
+    :meth:`from_params` builds it from a flat mapping (a sweep run's params), with every key
+    that is not a field collected in :attr:`flat`; :func:`simulate_episode` runs it.
     """
 
-    def __init__(
-        self, base: HumanModel, vias: Mapping[int, Sequence[float]], tolerance: float = 0.4
-    ) -> None:
-        self.base = base
-        self.name = base.name
-        self.vias = {int(h): np.asarray(v, dtype=np.float64) for h, v in vias.items()}
-        self.tolerance = float(tolerance)
-        self._passed: set[int] = set()
+    # what meets what
+    scene: str = "bottleneck"
+    strategy: str = "dsc-gaussian"
+    human: str = "cooperative"
+    seed: int = 0
+    # the loop and the planner's size
+    max_time: float = 6.0
+    horizon: int = 12
+    n_particles: int = 64
+    # options of the scene factory, the robot's prior of the people, the planner, the people
+    scene_kwargs: dict | None = None
+    prior: dict | None = None
+    planner: dict | None = None
+    human_kwargs: dict | None = None
+    # the experiments' additions: via points of the true people, crowds, start noise
+    human_via: list | None = None
+    max_humans: int | None = None
+    start_noise: float = 0.0
+    # torch intra-op threads (None: leave them)
+    threads: int | None = 1
+    # any other key, routed by name (see :meth:`routed`)
+    flat: dict = field(default_factory=dict)
 
-    @property
-    def last_flexibility(self):
-        return getattr(self.base, "last_flexibility", None)
+    @classmethod
+    def from_params(cls, **params: Any) -> EpisodeSpec:
+        """The spec of ``params``: fields by name, anything else into :attr:`flat`."""
+        names = {f.name for f in dataclasses.fields(cls)} - {"flat"}
+        known = {k: v for k, v in params.items() if k in names}
+        return cls(**known, flat={k: v for k, v in params.items() if k not in names})
 
-    def _update(self, state: WorldState) -> None:
-        for h, v in self.vias.items():
-            if h >= state.n_humans or h in self._passed:
-                continue
-            pos, goal = state.humans_pos[h], state.humans_goal[h]
-            if np.linalg.norm(pos - v) <= self.tolerance or np.dot(pos - v, goal - v) > 0:
-                self._passed.add(h)
+    def routed(self) -> tuple[dict, dict, dict, dict]:
+        """``(scene_kwargs, planner, human_kwargs, simulation)`` options, each flat key
+        added by name: a PlannerConfig field, a parameter of the scene factory, a
+        SimulationConfig field (not ``max_time``) or ``true_std`` (the human's); anything
+        else is a ValueError."""
+        scene_kw = dict(self.scene_kwargs or {})
+        planner_kw = dict(self.planner or {})
+        human_kw = dict(self.human_kwargs or {})
+        sim_kw: dict[str, Any] = {}
+        scene_params = _scene_params(self.scene)
+        for key, value in self.flat.items():
+            if key in _PLANNER_FIELDS:
+                planner_kw[key] = value
+            elif key in scene_params:
+                scene_kw[key] = value
+            elif key in _SIM_FIELDS and key != "max_time":
+                sim_kw[key] = value
+            elif key == "true_std":
+                human_kw[key] = value
+            else:
+                raise ValueError(
+                    f"run_episode: unknown parameter {key!r}: not a PlannerConfig field, a "
+                    f"parameter of scene {self.scene!r} ({', '.join(sorted(scene_params))}), "
+                    "a SimulationConfig field or true_std"
+                )
+        return scene_kw, planner_kw, human_kw, sim_kw
 
-    def _redirected(self, state: WorldState) -> WorldState:
-        goals = state.humans_goal.copy()
-        for h, v in self.vias.items():
-            if h < state.n_humans and h not in self._passed:
-                goals[h] = v
-        new = dataclasses.replace(state, humans_goal=goals)
-        if hasattr(state, "extra"):
-            new.extra = state.extra
-        return new
+    def make_scene(self, scene_kw: dict) -> Scene:
+        """The scene (``seed`` and ``horizon`` by default the spec's), its humans' starts
+        jittered by ``start_noise``."""
+        scene_kw = dict(scene_kw)
+        if "seed" in _scene_params(self.scene):
+            scene_kw.setdefault("seed", int(self.seed))
+        scene_kw.setdefault("horizon", int(self.horizon))
+        sc = make_scene(self.scene, **scene_kw)
+        return _jitter(sc, float(self.start_noise), int(self.seed))
 
-    def reset(self, state: WorldState) -> None:
-        self._passed = set()
-        self._update(state)
-        self.base.reset(self._redirected(state))
+    def make_planner(self, planner_kw: dict, scene: Scene) -> PlannerConfig:
+        """The PlannerConfig: ``planner_kw``, with ``seed``, ``n_particles``, ``horizon``
+        the spec's and ``dt`` the scene's by default."""
+        planner_kw = dict(planner_kw)
+        planner_kw.setdefault("seed", int(self.seed))
+        planner_kw.setdefault("n_particles", int(self.n_particles))
+        planner_kw.setdefault("dt", float(scene.dt))
+        planner_kw["horizon"] = int(planner_kw.get("horizon", self.horizon))
+        return PlannerConfig(**planner_kw)
 
-    def step(self, state: WorldState) -> np.ndarray:
-        self._update(state)
-        return self.base.step(self._redirected(state))
-
-
-def _make_human(
-    human: str, planner: PlannerConfig, robot_speed: float, kwargs: Mapping[str, Any]
-) -> HumanModel:
-    if human == "cooperative":
-        fields = {k: v for k, v in kwargs.items() if k in _PLANNER_FIELDS}
-        unknown = [k for k in kwargs if k not in _PLANNER_FIELDS and k not in _COOPERATIVE_KEYS]
-        if unknown:
-            raise ValueError(
-                f"human_kwargs {unknown} are not options of the cooperative human "
-                f"(true_std, robot_speed or PlannerConfig fields)"
-            )
-        cfg = dataclasses.replace(planner, **fields)
-        return Cooperative(
-            cfg,
-            true_std=kwargs.get("true_std"),
-            robot_speed=float(kwargs.get("robot_speed", robot_speed)),
-        )
-    return make_human_model(human, **dict(kwargs))
-
-
-# --------------------------------------------------------------------------- one run
+    def human_vias(self, prior: dict, prior_fn: HumanPriorFn | None, H: int) -> dict:
+        """Via points of the true people: ``prior["true_mode"]``'s mode, or ``human_via``
+        (one point for everybody, or one per human with ``None`` to skip)."""
+        vias: dict[int, np.ndarray] = {}
+        if prior.get("true_mode") is not None:
+            if prior["kind"] != "mixture":
+                raise ValueError("prior.true_mode needs a mixture prior")
+            k = int(prior["true_mode"])
+            for h in range(H):
+                pts = prior_fn.vias[h]  # type: ignore[union-attr]
+                if not 0 <= k < len(pts):
+                    raise ValueError(f"prior.true_mode must lie in [0, {len(pts) - 1}], got {k}")
+                vias[h] = pts[k]
+        if self.human_via is not None:
+            if vias:
+                raise ValueError("give prior.true_mode or human_via, not both")
+            human_via = self.human_via
+            pts = np.asarray(human_via, dtype=object)
+            if pts.ndim == 1 and len(pts) == 2 and all(isinstance(v, (int, float)) for v in pts):
+                vias = {h: np.asarray(human_via, dtype=np.float64) for h in range(H)}
+            else:
+                vias = {
+                    h: np.asarray(v, dtype=np.float64)
+                    for h, v in enumerate(human_via)
+                    if v is not None
+                }
+        return vias
 
 
 def _scene_params(name: str) -> set[str]:
@@ -482,31 +519,20 @@ def _progress(path: np.ndarray, goal: np.ndarray) -> float:
 
 
 def run_episode(
-    scene: str = "bottleneck",
-    strategy: str = "dsc-gaussian",
-    human: str = "cooperative",
-    seed: int = 0,
-    max_time: float = 6.0,
-    horizon: int = 12,
-    n_particles: int = 64,
-    scene_kwargs: dict | None = None,
-    prior: dict | None = None,
-    planner: dict | None = None,
-    human_kwargs: dict | None = None,
-    human_via: list | None = None,
-    max_humans: int | None = None,
-    start_noise: float = 0.0,
-    threads: int | None = 1,
-    **flat: Any,
+    scene: str = EpisodeSpec.scene,
+    strategy: str = EpisodeSpec.strategy,
+    human: str = EpisodeSpec.human,
+    **params: Any,
 ) -> dict[str, Any]:
     """Run one closed-loop episode and return its metrics (the run function of the sweeps).
 
-    Parameters
+    Parameters (the fields of :class:`EpisodeSpec`)
     ----------
     scene : a name of :data:`~ergodic_dso.navigation.scenes.SCENES` (``bottleneck``, ``open_room``,
         ``corridor``, ``two_door_room``, ``pillar_room``)
     strategy : ``ptp``, ``tsc``, ``dsc-gaussian``, ``dsc-particle`` or ``ibr``
-    human : ``cooperative``, ``social-force``, ``orca`` or ``constant-velocity``
+    human : a name of :data:`~ergodic_dso.navigation.humans.HUMAN_MODELS` (``cooperative``,
+        ``social-force``, ``orca`` or ``constant-velocity``)
     seed : int; seeds the particle draws (``PlannerConfig.seed``), the people of
         ``open_room`` (unless ``scene_kwargs`` sets ``seed``) and ``start_noise``
     max_time : float, episode length (s)
@@ -527,9 +553,9 @@ def run_episode(
     start_noise : float, std (m) of a seeded perturbation of the humans' starts
     threads : int, torch intra-op threads for this process (``None`` leaves it alone);
         one is fastest for these small problems on a busy machine
-    **flat : a flat key is routed by name to the PlannerConfig, the scene factory, the
+    **flat : any other key is routed by name to the PlannerConfig, the scene factory, the
         SimulationConfig (``goal_tolerance``, ``human_std``) or, for ``true_std``, the
-        human model; anything else is a ValueError
+        human model (:meth:`EpisodeSpec.routed`); anything else is a ValueError
 
     Returns
     -------
@@ -538,25 +564,8 @@ def run_episode(
     the end, robot and first human), ``n_humans``, ``steps`` (planning calls) and
     ``status`` (``"reached"``: everyone at their goal, or ``"timeout"``).
     """
-    ep = simulate_episode(
-        scene=scene,
-        strategy=strategy,
-        human=human,
-        seed=seed,
-        max_time=max_time,
-        horizon=horizon,
-        n_particles=n_particles,
-        scene_kwargs=scene_kwargs,
-        prior=prior,
-        planner=planner,
-        human_kwargs=human_kwargs,
-        human_via=human_via,
-        max_humans=max_humans,
-        start_noise=start_noise,
-        threads=threads,
-        **flat,
-    )
-    return episode_record(ep)
+    spec = EpisodeSpec.from_params(scene=scene, strategy=strategy, human=human, **params)
+    return episode_record(simulate_episode(spec))
 
 
 def episode_record(ep: Episode) -> dict[str, Any]:
@@ -575,96 +584,37 @@ def episode_record(ep: Episode) -> dict[str, Any]:
     return out
 
 
-def simulate_episode(
-    scene: str = "bottleneck",
-    strategy: str = "dsc-gaussian",
-    human: str = "cooperative",
-    seed: int = 0,
-    max_time: float = 6.0,
-    horizon: int = 12,
-    n_particles: int = 64,
-    scene_kwargs: dict | None = None,
-    prior: dict | None = None,
-    planner: dict | None = None,
-    human_kwargs: dict | None = None,
-    human_via: list | None = None,
-    max_humans: int | None = None,
-    start_noise: float = 0.0,
-    threads: int | None = 1,
-    **flat: Any,
-) -> Episode:
-    """Build and run one closed-loop episode from plain parameters; returns the
+def simulate_episode(spec: EpisodeSpec | None = None, /, **params: Any) -> Episode:
+    """Build and run one closed-loop episode; returns the
     :class:`~ergodic_dso.navigation.records.Episode` (with its plans, for figures).
 
-    Takes the parameters of :func:`run_episode`, which returns the metrics instead.
+    Takes an :class:`EpisodeSpec` or the parameters of :func:`run_episode` (which returns
+    the metrics instead).
     """
-    if threads is not None:
-        torch.set_num_threads(int(threads))
-    scene_kw = dict(scene_kwargs or {})
-    planner_kw = dict(planner or {})
-    human_kw = dict(human_kwargs or {})
-    sim_kw: dict[str, Any] = {}
-    scene_params = _scene_params(scene)
-    for key, value in flat.items():
-        if key in _PLANNER_FIELDS:
-            planner_kw[key] = value
-        elif key in scene_params:
-            scene_kw[key] = value
-        elif key in _SIM_FIELDS and key != "max_time":
-            sim_kw[key] = value
-        elif key == "true_std":
-            human_kw[key] = value
-        else:
-            raise ValueError(
-                f"run_episode: unknown parameter {key!r}: not a PlannerConfig field, a "
-                f"parameter of scene {scene!r} ({', '.join(sorted(scene_params))}), a "
-                "SimulationConfig field or true_std"
-            )
-    if "seed" in scene_params:
-        scene_kw.setdefault("seed", int(seed))
-    scene_kw.setdefault("horizon", int(horizon))
-    sc = make_scene(scene, **scene_kw)
-    sc = _jitter(sc, float(start_noise), int(seed))
+    if spec is None:
+        spec = EpisodeSpec.from_params(**params)
+    elif params:
+        raise TypeError("simulate_episode takes an EpisodeSpec or parameters, not both")
+    if spec.threads is not None:
+        torch.set_num_threads(int(spec.threads))
+    scene_kw, planner_kw, human_kw, sim_kw = spec.routed()
+    sc = spec.make_scene(scene_kw)
+    cfg = spec.make_planner(planner_kw, sc)
 
-    planner_kw.setdefault("seed", int(seed))
-    planner_kw.setdefault("n_particles", int(n_particles))
-    planner_kw.setdefault("dt", float(sc.dt))
-    planner_kw["horizon"] = int(planner_kw.get("horizon", horizon))
-    cfg = PlannerConfig(**planner_kw)
-
-    spec = _check_prior(prior)
-    prior_fn = make_human_prior_fn(spec, sc)
-    H = sc.n_humans
+    prior = _check_prior(spec.prior)
+    prior_fn = make_human_prior_fn(prior, sc)
     goals = sc.goals[1:].detach().cpu().double().numpy()
     speeds = sc.speeds.detach().cpu().double().numpy()
-    inner = make_strategy(strategy, cfg)
-    strat = ExperimentStrategy(inner, goals, speeds[1:], prior_fn, max_humans)
+    inner = make_strategy(spec.strategy, cfg)
+    strat = ExperimentStrategy(inner, goals, speeds[1:], prior_fn, spec.max_humans)
 
-    vias: dict[int, np.ndarray] = {}
-    if spec.get("true_mode") is not None:
-        if spec["kind"] != "mixture":
-            raise ValueError("prior.true_mode needs a mixture prior")
-        k = int(spec["true_mode"])
-        for h in range(H):
-            pts = prior_fn.vias[h]  # type: ignore[union-attr]
-            if not 0 <= k < len(pts):
-                raise ValueError(f"prior.true_mode must lie in [0, {len(pts) - 1}], got {k}")
-            vias[h] = pts[k]
-    if human_via is not None:
-        if vias:
-            raise ValueError("give prior.true_mode or human_via, not both")
-        pts = np.asarray(human_via, dtype=object)
-        if pts.ndim == 1 and len(pts) == 2 and all(isinstance(v, (int, float)) for v in pts):
-            vias = {h: np.asarray(human_via, dtype=np.float64) for h in range(H)}
-        else:
-            vias = {
-                h: np.asarray(v, dtype=np.float64) for h, v in enumerate(human_via) if v is not None
-            }
-    model = _make_human(human, cfg, float(speeds[0]), human_kw)
+    vias = spec.human_vias(prior, prior_fn, sc.n_humans)
+    speed = float(human_kw.pop("robot_speed", speeds[0]))
+    model = make_human_model(spec.human, planner=cfg, robot_speed=speed, **human_kw)
     if vias:
         model = ViaPointHuman(model, vias)
-
-    return simulate(sc, strat, model, SimulationConfig(max_time=float(max_time), **sim_kw))
+    sim = SimulationConfig(max_time=float(spec.max_time), **sim_kw)
+    return simulate(sc, strat, model, sim)
 
 
 # --------------------------------------------------------------------------- reports

@@ -19,10 +19,12 @@ from ergodic_dso.navigation.humans import (
     HUMAN_MODELS,
     ORCA,
     ConstantVelocity,
+    Cooperative,
     HumanModel,
     WorldState,
     make_human_model,
 )
+from ergodic_dso.navigation.strategies import PlannerConfig
 
 REPO = Path(__file__).resolve().parents[2]
 DT = 0.2
@@ -126,8 +128,8 @@ def first_arrival(traj: np.ndarray, goal: np.ndarray, tol: float = 0.1 + 1e-6) -
 
 
 def test_registry_and_factory() -> None:
-    assert set(HUMAN_MODELS) == set(MODELS)
-    for name in MODELS:
+    assert set(HUMAN_MODELS) == {"cooperative", *MODELS}
+    for name in HUMAN_MODELS:
         model = make_human_model(name)
         assert isinstance(model, HUMAN_MODELS[name]) and model.name == name
     assert make_human_model("orca", time_horizon=1.0).time_horizon == 1.0
@@ -159,7 +161,7 @@ def test_world_state_converts_and_checks() -> None:
 def test_missing_libraries_raise_import_error_with_hint(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setitem(sys.modules, "pyrvo", None)
     monkeypatch.setitem(sys.modules, "pysocialforce", None)
-    monkeypatch.setattr(humans, "_PSF", None)
+    monkeypatch.setattr(humans.social_force, "_PSF", None)
     with pytest.raises(ImportError, match="pip install pyrvo"):
         ORCA()
     with pytest.raises(ImportError, match="pip install pysocialforce"):
@@ -189,6 +191,21 @@ def test_social_force_import_leaves_logging_alone(tmp_path: Path) -> None:
     )
     assert done.returncode == 0, done.stderr
     assert "DEBUG" not in done.stderr
+
+
+def test_cooperative_is_built_from_the_robots_planner() -> None:
+    planner = PlannerConfig(horizon=7, dt=0.25)
+    model = make_human_model(
+        "cooperative", planner=planner, robot_speed=1.1, true_std=0.4, prior_std=0.2
+    )
+    assert isinstance(model, Cooperative)
+    assert (model.config.horizon, model.config.dt, model.config.prior_std) == (7, 0.25, 0.2)
+    assert model.true_std == 0.4 and model.robot_speed == 1.1
+    assert planner.prior_std == 0.3  # the robot's own settings are left alone
+    # the library models ignore what the simulator knows of the robot
+    assert make_human_model("constant-velocity", planner=planner, robot_speed=1.1).name
+    with pytest.raises(ValueError, match="not options of the cooperative human"):
+        make_human_model("cooperative", planner=planner, wall_sigma=0.1)
 
 
 # --------------------------------------------------------------------------------------------

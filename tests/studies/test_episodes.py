@@ -15,13 +15,13 @@ from ergodic_dso.distributions.preferences import (
     GaussianPreference,
     ParticlePreference,
 )
-from ergodic_dso.navigation.humans import HumanModel, WorldState
+from ergodic_dso.navigation.humans import HumanModel, ViaPointHuman, WorldState
 from ergodic_dso.navigation.metrics import EPISODE_KEYS
 from ergodic_dso.navigation.scenes import make_scene
 from ergodic_dso.navigation.strategies import PlannerConfig, make_strategy
 from ergodic_dso.studies.episodes import (
+    EpisodeSpec,
     ExperimentStrategy,
-    ViaPointHuman,
     initial_planning_state,
     make_human_prior_fn,
     run_episode,
@@ -113,6 +113,20 @@ def test_flat_params_are_routed():
     assert ep.plans[0].diagnostics["planned_humans"] == 1
     with pytest.raises(ValueError, match="unknown parameter 'door_wdith'"):
         run_episode("bottleneck", "ptp", "constant-velocity", door_wdith=1.2, **TINY)
+
+
+def test_episode_spec_from_flat_params():
+    spec = EpisodeSpec.from_params(scene="bottleneck", horizon=5, door_width=1.2, true_std=0.4)
+    assert (spec.scene, spec.horizon, spec.strategy) == ("bottleneck", 5, "dsc-gaussian")
+    assert spec.flat == {"door_width": 1.2, "true_std": 0.4}
+    scene_kw, planner_kw, human_kw, sim_kw = spec.routed()
+    assert scene_kw == {"door_width": 1.2} and human_kw == {"true_std": 0.4}
+    assert planner_kw == {} and sim_kw == {}
+    a = simulate_episode(EpisodeSpec.from_params(strategy="ptp", human="constant-velocity", **TINY))
+    b = simulate_episode(strategy="ptp", human="constant-velocity", **TINY)
+    np.testing.assert_array_equal(a.robot_path, b.robot_path)
+    with pytest.raises(TypeError, match="not both"):
+        simulate_episode(EpisodeSpec(), strategy="ptp")
 
 
 @pytest.mark.parametrize(
