@@ -17,6 +17,9 @@ One *episode* replaces pedestrian ``pid`` of an ETH / UCY recording by the robot
 * there are no walls; the episode ends when the robot is within ``goal_tol`` of the goal
   or after ``time_limit_factor`` times the person's duration.
 
+The loop is the navigation layer's
+(:func:`~ergodic_dso.navigation.loop.closed_loop`), among :class:`ReplayedPeople`.
+
 The metrics compare the robot with the person it replaced (the *human reference*, the
 same figures computed on the recorded path): contact events at two centre-distance
 thresholds (0.2 m: contact; 0.6 m: two 0.3 m bodies), the minimum centre distance to any
@@ -45,14 +48,13 @@ from __future__ import annotations
 import argparse
 import hashlib
 import importlib
-import json
 import math
 import os
 import sys
 import time
-import traceback
+import warnings
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
@@ -61,12 +63,10 @@ import torch
 
 from ergodic_dso.distributions.preferences import GaussianPreference, straight_line_intent
 from ergodic_dso.navigation import metrics as M
-from ergodic_dso.navigation.strategies import (
-    STRATEGIES,
-    PlannerConfig,
-    PlanningState,
-    make_strategy,
-)
+from ergodic_dso.navigation.loop import World, closed_loop
+from ergodic_dso.navigation.records import Episode, Observation, Robot
+from ergodic_dso.navigation.strategies import STRATEGIES, PlannerConfig, make_strategy
+from ergodic_dso.studies._json import dumps
 from ergodic_dso.studies.pedestrians import (
     TIME_TOL,
     Recording,
@@ -82,10 +82,12 @@ __all__ = [
     "EPISODE_METRIC_KEYS",
     "SUMMARY_KEYS",
     "PedestrianEpisode",
+    "ReplayedPeople",
     "default_planner",
     "evaluate_sequence",
     "main_pedestrians",
     "observe_others",
+    "pedestrian_robot",
     "run_pedestrian_episode",
     "simulate_pedestrian_episode",
     "summarize",
@@ -188,85 +190,134 @@ def observe_others(
 
 
 # --------------------------------------------------------------------------- closed loop
-@dataclass
-class PedestrianEpisode:
-    """The closed-loop record of one robot-for-pedestrian episode.
+#: The episode record of this study: the closed loop's.
+PedestrianEpisode = Episode
 
-    Attributes
+
+class ReplayedPeople(World):
+    """The recorded people other than ``pid``, replayed as recorded (they do not react to
+    the robot), as the robot senses them.
+
+    At time ``t`` the robot sees :func:`observe_others` and predicts each seen person by
+    :func:`~ergodic_dso.studies.pedestrians.constant_velocity_prior` from their history up
+    to ``t``; the people in the planning problem are those seen whose predicted mean comes
+    within ``relevance_distance`` of the robot's straight-line intent at some step (all
+    seen when ``None``), in ascending id order, with radius ``human_radius``. There are no
+    walls.
+
+    Parameters
     ----------
-    sequence : str, recording name
-    pid : int, the replaced pedestrian
-    strategy : str
-    t0 : float, start time in the recording (s)
-    times : np.ndarray (K,), absolute times of the robot's samples
-    robot_path : np.ndarray (K, 2)
-    start, goal : np.ndarray (2,)
-    preferred_speed, speed_limit, time_limit : float
-    reached : bool, within ``goal_tol`` of the goal before the time limit
-    plan_times : list[float], ``diagnostics["seconds"]`` of each plan
-    commands : list[np.ndarray (2,)], each plan's command
-    seen_ids : list[tuple[int, ...]], the others seen at each planning time
-    planned_ids : list[tuple[int, ...]], those put into the planning problem
-    prior_means : list[dict[int, np.ndarray (T, 2)]], the constant-velocity predictions
-    predicted_means : list[dict[int, np.ndarray (T, 2)]], the strategy's predicted
-        (possibly coupled) means of the planned people
-    plan_status : list[str], solver status of each plan
-    max_violation : list[float]
-    status : str, ``"ok"`` or ``"failed"``
-    error : str or None
+    recording : Recording
+    pid : int, the replaced person
+    robot : Robot, the robot's task (its goal and preferred speed give the straight line)
+    config : PlannerConfig (``dt``, ``horizon``, ``dtype``)
+    sensing_radius, max_others : what the robot sees (:func:`observe_others`)
+    human_radius : float (m)
+    base_std, diffusion : the predictions' spread at the first step (m) and its growth
+        (m^2/s)
+    relevance_distance : float or None (m)
     """
 
-    sequence: str
-    pid: int
-    strategy: str
-    t0: float
-    times: np.ndarray
-    robot_path: np.ndarray
-    start: np.ndarray
-    goal: np.ndarray
-    preferred_speed: float
-    speed_limit: float
-    time_limit: float
-    reached: bool = False
-    plan_times: list = field(default_factory=list)
-    commands: list = field(default_factory=list)
-    seen_ids: list = field(default_factory=list)
-    planned_ids: list = field(default_factory=list)
-    prior_means: list = field(default_factory=list)
-    predicted_means: list = field(default_factory=list)
-    plan_status: list = field(default_factory=list)
-    max_violation: list = field(default_factory=list)
-    status: str = "ok"
-    error: str | None = None
+    name = "replayed"
+
+    def __init__(
+        self,
+        recording: Recording,
+        pid: int,
+        robot: Robot,
+        config: PlannerConfig,
+        sensing_radius: float,
+        max_others: int,
+        human_radius: float,
+        base_std: float,
+        diffusion: float,
+        relevance_distance: float | None,
+    ) -> None:
+        self.recording = recording
+        self.pid = int(pid)
+        self.robot = robot
+        self.config = config
+        self.sensing_radius = sensing_radius
+        self.max_others = max_others
+        self.human_radius = float(human_radius)
+        self.base_std = base_std
+        self.diffusion = diffusion
+        self.relevance_distance = relevance_distance
+
+    def _relevant(self, planned: list[int], priors: dict, robot_pos: np.ndarray) -> list[int]:
+        """The ids among ``planned`` whose predicted mean comes within
+        ``relevance_distance`` of the robot's straight-line intent."""
+        cfg, robot = self.config, self.robot
+        nominal = (
+            straight_line_intent(
+                torch.as_tensor(robot_pos.copy()),
+                torch.as_tensor(robot.goal),
+                robot.speed,
+                cfg.dt,
+                cfg.horizon,
+            )
+            .double()
+            .numpy()
+        )
+        return [
+            o
+            for o in planned
+            if float(np.linalg.norm(priors[o][0] - nominal, axis=1).min())
+            < self.relevance_distance
+        ]
+
+    def observe(self, t: float, robot_pos: np.ndarray, robot_vel: np.ndarray) -> Observation:
+        cfg = self.config
+        dt = cfg.dt
+        seen = observe_others(
+            self.recording, self.pid, t, robot_pos, self.sensing_radius, self.max_others
+        )
+        priors: dict[int, tuple[np.ndarray, np.ndarray]] = {
+            h.pid: constant_velocity_prior(
+                h, cfg.horizon, dt, base_std=self.base_std, diffusion=self.diffusion, t_now=t
+            )
+            for h in seen
+        }
+        planned = [h.pid for h in seen]
+        if self.relevance_distance is not None and planned:
+            planned = self._relevant(planned, priors, robot_pos)
+        ids = tuple(planned)
+        hist = {h.pid: h for h in seen}
+        prefs = [
+            GaussianPreference(
+                torch.as_tensor(priors[o][0], dtype=cfg.dtype),
+                torch.as_tensor(priors[o][1], dtype=cfg.dtype),
+            )
+            for o in ids
+        ]
+        positions = np.array([hist[o].positions[-1] for o in ids]).reshape(-1, 2)
+        velocities = np.array([(priors[o][0][1] - priors[o][0][0]) / dt for o in ids]).reshape(
+            -1, 2
+        )
+        return Observation(
+            ids=ids,
+            positions=positions,
+            velocities=velocities,
+            priors=prefs,
+            radii=np.full(len(ids), self.human_radius),
+            speed_limits=None,
+            seen=tuple(h.pid for h in seen),
+            prior_means={o: priors[o][0] for o in priors},
+        )
 
 
-def _restrict_to_robot_pairs(strategy: Any) -> None:
-    """Make ``strategy`` constrain only the robot-person pairs ``(0, j)``.
-
-    The strategies pass their :class:`~ergodic_dso.CouplingProblem` options through
-    ``_common(radii, walls)``; this wraps that method on the instance to add ``pairs``
-    (a strategy without it is left alone).
-    """
-    base = getattr(strategy, "_common", None)
-    if base is None:
-        return
-
-    def _common(radii, walls):
-        opts = base(radii, walls)
-        opts["pairs"] = [(0, j) for j in range(1, len(radii))]
-        return opts
-
-    strategy._common = _common
-
-
-def _make_strategy(name: str, planner: PlannerConfig, pairs: str):
-    if pairs not in ("robot", "all"):
-        raise ValueError(f"pairs must be 'robot' or 'all', got {pairs!r}")
-    strategy = make_strategy(name, planner)
-    if pairs == "robot":
-        _restrict_to_robot_pairs(strategy)
-    strategy.reset()
-    return strategy
+def pedestrian_robot(recording: Recording, pid: int, robot_radius: float = 0.3) -> Robot:
+    """The robot's task in place of pedestrian ``pid``: the person's first and last
+    positions, their clamped mean speed and :data:`SPEED_LIMIT_FACTOR` times that."""
+    track = recording.tracks[pid]
+    v_pref = _preferred_speed(track)
+    return Robot(
+        start=track.start,
+        goal=track.goal,
+        speed=v_pref,
+        speed_limit=SPEED_LIMIT_FACTOR * v_pref,
+        radius=float(robot_radius),
+    )
 
 
 def simulate_pedestrian_episode(
@@ -285,8 +336,9 @@ def simulate_pedestrian_episode(
     pairs: str = "robot",
     relevance_distance: float | None = 3.0,
     max_steps: int | None = None,
-) -> PedestrianEpisode:
-    """Run the robot in place of pedestrian ``pid`` (see the module docstring).
+) -> Episode:
+    """Run the robot in place of pedestrian ``pid`` (see the module docstring): the closed
+    loop (:func:`~ergodic_dso.navigation.loop.closed_loop`) among :class:`ReplayedPeople`.
 
     Parameters
     ----------
@@ -294,7 +346,8 @@ def simulate_pedestrian_episode(
     pid : int, the pedestrian the robot replaces
     strategy : str, a name of :data:`~ergodic_dso.navigation.strategies.STRATEGIES`
     planner : PlannerConfig, optional; default :func:`default_planner`. Its ``dt`` is
-        replaced by ``recording.dt`` (the robot plans at the recording's rate).
+        replaced by ``recording.dt`` (the robot plans at the recording's rate) and its
+        ``pairs`` by ``pairs``.
     max_others, sensing_radius : what the robot sees (:func:`observe_others`)
     time_limit_factor : the episode stops after this many times the person's duration
     goal_tol : arrival radius (m)
@@ -302,15 +355,17 @@ def simulate_pedestrian_episode(
     human_std, human_diffusion : ``base_std`` (default the planner's ``prior_std``) and
         ``diffusion`` (m^2/s) of the constant-velocity predictions
     pairs : ``"robot"`` (robot-person constraints only) or ``"all"``
+        (:attr:`PlannerConfig.pairs <ergodic_dso.navigation.strategies.PlannerConfig>`)
     relevance_distance : people whose predicted means stay farther than this from the
         robot's straight-line prior are left out of the plan (``None``: keep all seen)
     max_steps : stop after this many plans (tests); ``None``: the time limit alone
 
     Returns
     -------
-    PedestrianEpisode
-        With ``status="failed"`` and ``error`` if the strategy raised (the path then ends
-        where the failure happened).
+    Episode
+        Its ``source`` holds ``sequence``, ``pid`` and ``time_limit`` (s). With
+        ``status="failed"`` and ``error`` if the strategy raised (the path then ends where
+        the failure happened).
     """
     if pid not in recording.tracks:
         raise KeyError(f"{recording.name}: no pedestrian with id {pid}")
@@ -318,119 +373,26 @@ def simulate_pedestrian_episode(
         raise ValueError(f"strategy must be one of {sorted(STRATEGIES)}, got {strategy!r}")
     dt = float(recording.dt)
     planner = default_planner(dt) if planner is None else replace(planner, dt=dt)
-    T = planner.horizon
+    planner = replace(planner, pairs=pairs)
     track = recording.tracks[pid]
-    start, goal = track.start, track.goal
-    v_pref = _preferred_speed(track)
-    v_max = SPEED_LIMIT_FACTOR * v_pref
+    robot = pedestrian_robot(recording, pid, robot_radius)
     t0 = float(track.times[0])
     time_limit = float(time_limit_factor) * track.duration
     n_max = int(math.ceil(time_limit / dt - 1e-9))
     if max_steps is not None:
         n_max = min(n_max, int(max_steps))
+    if np.linalg.norm(robot.start - robot.goal) <= goal_tol:
+        n_max = 0  # already there: no plan
     base_std = planner.prior_std if human_std is None else float(human_std)
-
-    ep = PedestrianEpisode(
-        sequence=recording.name,
-        pid=int(pid),
-        strategy=strategy,
-        t0=t0,
-        times=np.array([t0]),
-        robot_path=start[None].copy(),
-        start=start,
-        goal=goal,
-        preferred_speed=v_pref,
-        speed_limit=v_max,
-        time_limit=time_limit,
+    people = ReplayedPeople(
+        recording, pid, robot, planner, sensing_radius, max_others, human_radius,
+        base_std, human_diffusion, relevance_distance,
     )
-    times, path = [t0], [start.copy()]
-    robot = start.copy()
-    robot_vel = np.zeros(2)
-    last_ids: tuple[int, ...] | None = None
-    try:
-        planner_obj = _make_strategy(strategy, planner, pairs)
-        for k in range(n_max):
-            if np.linalg.norm(robot - goal) <= goal_tol:
-                break
-            t = t0 + k * dt
-            seen = observe_others(recording, pid, t, robot, sensing_radius, max_others)
-            priors: dict[int, tuple[np.ndarray, np.ndarray]] = {
-                h.pid: constant_velocity_prior(
-                    h, T, dt, base_std=base_std, diffusion=human_diffusion, t_now=t
-                )
-                for h in seen
-            }
-            planned = [h.pid for h in seen]
-            if relevance_distance is not None and planned:
-                nominal = (
-                    straight_line_intent(
-                        torch.as_tensor(robot.copy()), torch.as_tensor(goal), v_pref, dt, T
-                    )
-                    .double()
-                    .numpy()
-                )
-                planned = [
-                    o
-                    for o in planned
-                    if float(np.linalg.norm(priors[o][0] - nominal, axis=1).min())
-                    < relevance_distance
-                ]
-            ids = tuple(planned)
-            if ids != last_ids:
-                # A warm start is only valid for the same people in the same order.
-                planner_obj.reset()
-                last_ids = ids
-            hist = {h.pid: h for h in seen}
-            prefs = [
-                GaussianPreference(
-                    torch.as_tensor(priors[o][0], dtype=planner.dtype),
-                    torch.as_tensor(priors[o][1], dtype=planner.dtype),
-                )
-                for o in ids
-            ]
-            humans_pos = np.array([hist[o].positions[-1] for o in ids]).reshape(-1, 2)
-            humans_vel = np.array([(priors[o][0][1] - priors[o][0][0]) / dt for o in ids]).reshape(
-                -1, 2
-            )
-            state = PlanningState(
-                t=t,
-                robot_pos=robot.copy(),
-                robot_vel=robot_vel.copy(),
-                robot_goal=goal.copy(),
-                robot_speed=v_pref,
-                robot_radius=float(robot_radius),
-                humans_pos=humans_pos,
-                humans_vel=humans_vel,
-                human_priors=prefs,
-                humans_radius=np.full(len(ids), float(human_radius)),
-                walls=None,
-                speed_limit=v_max,
-            )
-            plan = planner_obj.plan(state)
-            command = np.asarray(plan.command, dtype=np.float64).reshape(2)
-            ep.plan_times.append(float(plan.diagnostics.get("seconds", math.nan)))
-            ep.commands.append(command.copy())
-            ep.seen_ids.append(tuple(h.pid for h in seen))
-            ep.planned_ids.append(ids)
-            ep.prior_means.append({o: priors[o][0] for o in priors})
-            ep.predicted_means.append(
-                {
-                    o: p.mean().detach().cpu().double().numpy()
-                    for o, p in zip(ids, plan.humans, strict=True)
-                }
-            )
-            ep.plan_status.append(str(plan.diagnostics.get("status", "")))
-            ep.max_violation.append(float(plan.diagnostics.get("max_violation", math.nan)))
-            robot_vel = command
-            robot = robot + command * dt
-            times.append(t0 + (k + 1) * dt)
-            path.append(robot.copy())
-    except Exception as exc:  # noqa: BLE001 - any strategy failure is recorded
-        ep.status = "failed"
-        ep.error = f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=6)}"
-    ep.times = np.asarray(times, dtype=np.float64)
-    ep.robot_path = np.asarray(path, dtype=np.float64)
-    ep.reached = bool(np.linalg.norm(ep.robot_path[-1] - goal) <= goal_tol)
+    ep = closed_loop(
+        make_strategy(strategy, planner), robot, people, dt, n_max, t0=t0,
+        goal_tolerance=goal_tol, catch_errors=True,
+    )
+    ep.source = {"sequence": recording.name, "pid": int(pid), "time_limit": time_limit}
     return ep
 
 
@@ -519,35 +481,39 @@ def human_reference(recording: Recording, pid: int) -> dict[str, Any]:
     return out
 
 
-def _robot_metrics(recording: Recording, ep: PedestrianEpisode, goal_tol: float) -> dict[str, Any]:
-    track = recording.tracks[ep.pid]
-    out: dict[str, Any] = _interaction_metrics(recording, ep.pid, ep.times, ep.robot_path)
+def _robot_metrics(recording: Recording, ep: Episode, goal_tol: float) -> dict[str, Any]:
+    pid, robot = ep.source["pid"], ep.robot
+    track = recording.tracks[pid]
+    out: dict[str, Any] = _interaction_metrics(recording, pid, ep.times, ep.robot_path)
     length = M.path_length(ep.robot_path)
-    ttg = M.time_to_goal(ep.times, ep.robot_path, ep.goal, goal_tol)
-    ttg = ttg if ttg <= ep.time_limit + 1e-9 else math.inf
+    ttg = M.time_to_goal(ep.times, ep.robot_path, robot.goal, goal_tol)
+    ttg = ttg if ttg <= ep.source["time_limit"] + 1e-9 else math.inf
     until = ttg if math.isfinite(ttg) else None
+    reached = bool(np.linalg.norm(ep.robot_path[-1] - robot.goal) <= goal_tol)
+    diags = [p.diagnostics for p in ep.plans]
+    plan_times = [float(d.get("seconds", math.nan)) for d in diags]
+    violations = [float(d.get("max_violation", math.nan)) for d in diags]
+    statuses = [str(d.get("status", "")) for d in diags]
+    seen = [len(o.seen) for o in ep.observations]
+    planned = [len(o.ids) for o in ep.observations]
     out.update(
         path_length=length,
         path_length_ratio=length / track.path_length if track.path_length > 0 else math.nan,
         time_to_goal=ttg,
-        success=float(ep.reached and math.isfinite(ttg)),
+        success=float(reached and math.isfinite(ttg)),
         freezing=float(
-            M.freezing(
-                ep.times, ep.robot_path, ep.preferred_speed, FREEZE_FRAC, FREEZE_DURATION, until
-            )
+            M.freezing(ep.times, ep.robot_path, robot.speed, FREEZE_FRAC, FREEZE_DURATION, until)
         ),
         freezing_time=M.freezing_time(
-            ep.times, ep.robot_path, ep.preferred_speed, FREEZE_FRAC, FREEZE_DURATION, until
+            ep.times, ep.robot_path, robot.speed, FREEZE_FRAC, FREEZE_DURATION, until
         ),
-        plan_time_mean=float(np.mean(ep.plan_times)) if ep.plan_times else math.nan,
-        plan_time_max=float(np.max(ep.plan_times)) if ep.plan_times else math.nan,
-        n_plans=len(ep.plan_times),
-        unconverged_plans=sum(s not in ("converged", "unconstrained") for s in ep.plan_status),
-        max_plan_violation=float(np.nanmax(ep.max_violation)) if ep.max_violation else math.nan,
-        others_seen_mean=float(np.mean([len(s) for s in ep.seen_ids])) if ep.seen_ids else 0.0,
-        others_planned_mean=(
-            float(np.mean([len(s) for s in ep.planned_ids])) if ep.planned_ids else 0.0
-        ),
+        plan_time_mean=float(np.mean(plan_times)) if plan_times else math.nan,
+        plan_time_max=float(np.max(plan_times)) if plan_times else math.nan,
+        n_plans=len(plan_times),
+        unconverged_plans=sum(s not in ("converged", "unconstrained") for s in statuses),
+        max_plan_violation=float(np.nanmax(violations)) if violations else math.nan,
+        others_seen_mean=float(np.mean(seen)) if seen else 0.0,
+        others_planned_mean=float(np.mean(planned)) if planned else 0.0,
     )
     return out
 
@@ -596,21 +562,22 @@ def run_pedestrian_episode(
         **options,
     )
     track = recording.tracks[pid]
+    ok = ep.status != "failed"
     record: dict[str, Any] = {
         "sequence": recording.name,
         "pid": int(pid),
         "strategy": strategy,
-        "status": ep.status,
+        "status": "ok" if ok else "failed",
         "error": ep.error,
-        "t0": ep.t0,
+        "t0": float(track.times[0]),
         "duration": track.duration,
-        "start": ep.start.tolist(),
-        "goal": ep.goal.tolist(),
-        "preferred_speed": ep.preferred_speed,
-        "speed_limit": ep.speed_limit,
-        "time_limit": ep.time_limit,
+        "start": ep.robot.start.tolist(),
+        "goal": ep.robot.goal.tolist(),
+        "preferred_speed": ep.robot.speed,
+        "speed_limit": ep.robot.speed_limit,
+        "time_limit": ep.source["time_limit"],
     }
-    if ep.status == "ok":
+    if ok:
         record.update(_robot_metrics(recording, ep, goal_tol))
     else:
         record.update(dict.fromkeys(EPISODE_METRIC_KEYS))
@@ -679,41 +646,13 @@ def summarize(records: Sequence[dict[str, Any]]) -> dict[str, dict[str, Any]]:
     return summary
 
 
-def _jsonable(obj: Any) -> Any:
-    """Strict-JSON form: numpy to Python, ``inf`` / ``nan`` to ``None``."""
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _jsonable(obj.tolist())
-    if isinstance(obj, (bool, np.bool_)):
-        return bool(obj)
-    if isinstance(obj, (int, np.integer)):
-        return int(obj)
-    if isinstance(obj, (float, np.floating)):
-        value = float(obj)
-        return value if math.isfinite(value) else None
-    return obj
-
-
-def _dumps(obj: Any, **kw: Any) -> str:
-    return json.dumps(_jsonable(obj), allow_nan=False, **kw)
-
-
 # --------------------------------------------------------------------------- figures
-_COLOURS = {
-    "ptp": "tab:blue",
-    "tsc": "tab:orange",
-    "dsc-gaussian": "tab:green",
-    "dsc-particle": "tab:red",
-    "ibr": "tab:purple",
-    "human": "black",
-}
-
-
 def _colour(name: str, k: int) -> str:
-    return _COLOURS.get(name, f"C{k % 10}")
+    """The figures' palette (:mod:`ergodic_dso.studies.plotting`): a strategy's colour, and
+    the people's colour for the recorded person (``"human"``)."""
+    from ergodic_dso.studies import plotting
+
+    return plotting.HUMAN_COLOR if name == "human" else plotting.strategy_color(name, k)
 
 
 def plot_episodes(
@@ -722,8 +661,9 @@ def plot_episodes(
     path: str | os.PathLike[str],
     max_panels: int = 4,
 ) -> None:
-    """Figure of a few episodes: each panel one replaced person (dashed black), the robot
-    of every strategy, and the others' tracks during the episode (faint)."""
+    """Figure of a few episodes: each panel one replaced person (dashed, the people's
+    colour), the robot of every strategy, and the others' tracks during the episode
+    (faint)."""
     from matplotlib.figure import Figure
 
     pids = list(dict.fromkeys(r["pid"] for r in records))[:max_panels]
@@ -744,7 +684,10 @@ def plot_episodes(
             m = (tr.times >= track.times[0] - TIME_TOL) & (tr.times <= t_end + TIME_TOL)
             if np.any(m):
                 ax.plot(tr.positions[m, 0], tr.positions[m, 1], color="0.6", lw=0.8, alpha=0.5)
-        ax.plot(track.positions[:, 0], track.positions[:, 1], "k--", lw=1.6, label="person")
+        ax.plot(
+            track.positions[:, 0], track.positions[:, 1], "--", color=_colour("human", 0),
+            lw=1.6, label="person",
+        )
         for k, name in enumerate(strategies):
             for r in recs:
                 if r["strategy"] != name or not r["robot_path"]:
@@ -752,8 +695,8 @@ def plot_episodes(
                 p = np.asarray(r["robot_path"], dtype=float)
                 ls = "-" if r["status"] == "ok" else ":"
                 ax.plot(p[:, 0], p[:, 1], ls, color=_colour(name, k), lw=1.4, label=name)
-        ax.plot(*track.start, "ko", ms=5)
-        ax.plot(*track.goal, "k*", ms=10)
+        ax.plot(*track.start, "o", color=_colour("human", 0), ms=5)
+        ax.plot(*track.goal, "*", color=_colour("human", 0), ms=10)
         ax.set_title(f"{recording.name}, pedestrian {pid}")
         ax.set_aspect("equal", adjustable="datalim")
         ax.set_xlabel("x (m)")
@@ -797,6 +740,7 @@ def plot_min_distance_hist(
 _FINGERPRINTED = (
     "crowd_eval",
     "pedestrians",
+    "navigation.loop",
     "strategies",
     "problem",
     "solver",
@@ -813,7 +757,9 @@ def code_fingerprint() -> dict[str, Any]:
     digests = {}
     for name in _FINGERPRINTED:
         try:
-            mod = importlib.import_module(f"ergodic_dso.{name}")
+            with warnings.catch_warnings():  # (names of the flat layout)
+                warnings.simplefilter("ignore", DeprecationWarning)
+                mod = importlib.import_module(f"ergodic_dso.{name}")
             digests[name] = hashlib.md5(Path(mod.__file__).read_bytes()).hexdigest()
         except (ImportError, OSError, TypeError):
             digests[name] = None
@@ -917,7 +863,10 @@ def evaluate_sequence(
         "strategies": strategies,
         "max_episodes": max_episodes,
         "seed": seed,
-        "planner": {k: (str(v) if k == "dtype" else v) for k, v in asdict(planner).items()},
+        "planner": {
+            k: (str(v) if k == "dtype" else v)
+            for k, v in asdict(replace(planner, pairs=options.get("pairs", "robot"))).items()
+        },
         "options": options,
         "code": code,
     }
@@ -938,12 +887,12 @@ def write_outputs(recording: Recording, result: dict[str, Any], out: str | os.Pa
     """Write ``summary.json``, ``episodes.jsonl``, ``run.json`` and the two figures."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "summary.json").write_text(_dumps(result["summary"], indent=2) + "\n")
+    (out / "summary.json").write_text(dumps(result["summary"], indent=2) + "\n")
     with open(out / "episodes.jsonl", "w", encoding="utf-8") as handle:
         for rec in result["episodes"]:
-            handle.write(_dumps(rec) + "\n")
+            handle.write(dumps(rec) + "\n")
     run = {k: result[k] for k in ("sequence", "pids", "seconds", "settings")}
-    (out / "run.json").write_text(_dumps(run, indent=2, default=str) + "\n")
+    (out / "run.json").write_text(dumps(run, indent=2, default=str) + "\n")
     write_figures(recording, result["episodes"], out)
 
 

@@ -13,6 +13,7 @@ import torch
 from ergodic_dso.navigation.records import Plan
 from ergodic_dso.navigation.strategies import STRATEGIES, PlannerConfig
 from ergodic_dso.studies import crowd_eval as ce
+from ergodic_dso.studies._json import dumps
 from ergodic_dso.studies.pedestrians import Recording, Track, load_obsmat
 
 
@@ -205,27 +206,35 @@ def test_plans_use_no_future_observation(strategy):
     kw = dict(planner=TINY, max_steps=n_steps, relevance_distance=None)
     a = ce.simulate_pedestrian_episode(rec, pid, strategy, **kw)
     b = ce.simulate_pedestrian_episode(altered, pid, strategy, **kw)
-    assert a.status == b.status == "ok"
-    assert len(a.commands) == len(b.commands) == n_steps
-    assert all(len(s) > 0 for s in a.seen_ids[: n_cut + 1])
+    assert a.status == b.status != "failed" and a.error is None
+    assert len(a.plans) == len(b.plans) == n_steps
+    assert all(len(o.seen) > 0 for o in a.observations[: n_cut + 1])
+
+    def predicted(ep, k):
+        obs, plan = ep.observations[k], ep.plans[k]
+        pairs = zip(obs.ids, plan.humans, strict=True)
+        return {o: p.mean().detach().double().numpy() for o, p in pairs}
+
     # Plans at times <= t_cut saw the same past: identical commands and predictions.
     for k in range(n_cut + 1):
-        assert a.seen_ids[k] == b.seen_ids[k]
-        np.testing.assert_array_equal(a.commands[k], b.commands[k])
+        assert a.observations[k].seen == b.observations[k].seen
+        np.testing.assert_array_equal(a.plans[k].command, b.plans[k].command)
         for store_a, store_b in (
-            (a.prior_means, b.prior_means),
-            (a.predicted_means, b.predicted_means),
+            (a.observations[k].prior_means, b.observations[k].prior_means),
+            (predicted(a, k), predicted(b, k)),
         ):
-            assert store_a[k].keys() == store_b[k].keys()
-            for o in store_a[k]:
-                np.testing.assert_array_equal(store_a[k][o], store_b[k][o])
+            assert store_a.keys() == store_b.keys()
+            for o in store_a:
+                np.testing.assert_array_equal(store_a[o], store_b[o])
     np.testing.assert_array_equal(a.robot_path[: n_cut + 2], b.robot_path[: n_cut + 2])
     # The alteration is visible as soon as it is in the past (the test is sensitive).
     later = [
         any(
-            not np.array_equal(a.prior_means[k][o], b.prior_means[k][o])
-            for o in a.prior_means[k]
-            if o in b.prior_means[k]
+            not np.array_equal(
+                a.observations[k].prior_means[o], b.observations[k].prior_means[o]
+            )
+            for o in a.observations[k].prior_means
+            if o in b.observations[k].prior_means
         )
         for k in range(n_cut + 1, n_steps)
     ]
@@ -290,5 +299,5 @@ def test_command_end_to_end(tmp_path, capsys):
 
 
 def test_strict_json_writes_null():
-    text = ce._dumps({"a": math.inf, "b": [math.nan, 1.0], "c": np.float64(2.0), "d": True})
+    text = dumps({"a": math.inf, "b": [math.nan, 1.0], "c": np.float64(2.0), "d": True})
     assert _strict_load(text) == {"a": None, "b": [None, 1.0], "c": 2.0, "d": True}
