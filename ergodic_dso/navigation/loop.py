@@ -27,8 +27,8 @@ from typing import Any
 
 import numpy as np
 
+from ergodic_dso.navigation.planning import PlanningState
 from ergodic_dso.navigation.records import Episode, Observation, Robot
-from ergodic_dso.navigation.strategies import PlanningState
 
 __all__ = ["World", "closed_loop"]
 

@@ -18,14 +18,10 @@ from ergodic_dso.navigation import metrics as M
 from ergodic_dso.navigation.humans import HumanModel, WorldState, make_human_model
 from ergodic_dso.navigation.humans.cooperative import Cooperative  # noqa: F401 (importable here for one release)
 from ergodic_dso.navigation.loop import World, closed_loop
+from ergodic_dso.navigation.planning import PlannerConfig, straight_line_prior
 from ergodic_dso.navigation.records import Episode, Observation, Robot
 from ergodic_dso.navigation.scenes import Scene
-from ergodic_dso.navigation.strategies import (
-    PlannerConfig,
-    Strategy,
-    make_strategy,
-    straight_line_prior,
-)
+from ergodic_dso.navigation.strategies import Strategy, make_strategy
 
 __all__ = ["SimulatedWorld", "SimulationConfig", "episode_summary", "scene_robot", "simulate"]
 

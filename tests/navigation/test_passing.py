@@ -16,12 +16,11 @@ import pytest
 import torch
 
 import ergodic_dso as eds
+from ergodic_dso.navigation._side_search import TIE_RTOL, best_result
 from ergodic_dso.navigation.passing import encounters, passing_starts, waiting
 from ergodic_dso.navigation.strategies import (
-    TIE_RTOL,
     PlannerConfig,
     PlanningState,
-    _best_result,
     make_strategy,
     straight_line_prior,
 )
@@ -106,11 +105,11 @@ class _R:
 
 def test_ties_go_to_the_earlier_start():
     tried = [("right", _R(10.0 + 1e-6)), ("left", _R(10.0)), ("yield", _R(30.0))]
-    assert _best_result(tried, 1e-2)[0] == "right"
+    assert best_result(tried, 1e-2)[0] == "right"
     tried = [("right", _R(11.0)), ("left", _R(10.0)), ("yield", _R(30.0))]
-    assert _best_result(tried, 1e-2)[0] == "left"
+    assert best_result(tried, 1e-2)[0] == "left"
     # an infeasible start loses to any feasible one; if none is feasible, the least violating
     tried = [("right", _R(1.0, 0.5)), ("left", _R(10.0)), ("yield", _R(3.0, 0.2))]
-    assert _best_result(tried, 1e-2)[0] == "left"
+    assert best_result(tried, 1e-2)[0] == "left"
     tried = [("right", _R(1.0, 0.5)), ("yield", _R(3.0, 0.2))]
-    assert _best_result(tried, 1e-2)[0] == "yield"
+    assert best_result(tried, 1e-2)[0] == "yield"

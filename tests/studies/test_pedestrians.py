@@ -17,8 +17,18 @@ from ergodic_dso.studies.pedestrians import (
     select_episodes,
 )
 
-# The data live in ../shared next to the repository (see DESIGN.md).
-DATA = Path(__file__).resolve().parents[3] / "shared" / "data" / "pedestrians"
+# The data live in ../shared next to the repository (see DESIGN.md), or in /work/shared.
+DATA = next(
+    (
+        cand
+        for cand in (
+            Path(__file__).resolve().parents[3] / "shared" / "data" / "pedestrians",
+            Path("/work/shared/data/pedestrians"),
+        )
+        if cand.is_dir()
+    ),
+    Path(__file__).resolve().parents[3] / "shared" / "data" / "pedestrians",
+)
 SEQUENCES = ("eth", "hotel", "zara01")
 # Frame steps stated in the data README.
 README_STEPS = {"eth": 6, "hotel": 10, "zara01": 10}

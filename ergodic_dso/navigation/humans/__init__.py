@@ -34,7 +34,7 @@ from ergodic_dso.navigation.humans.cooperative import Cooperative
 from ergodic_dso.navigation.humans.orca import ORCA
 from ergodic_dso.navigation.humans.social_force import SocialForce
 from ergodic_dso.navigation.humans.via_point import ViaPointHuman
-from ergodic_dso.navigation.strategies import PlannerConfig
+from ergodic_dso.navigation.planning import PlannerConfig
 
 __all__ = [
     "HUMAN_MODELS",

@@ -9,12 +9,8 @@ from typing import Any
 import numpy as np
 
 from ergodic_dso.navigation.humans.base import HumanModel, WorldState
-from ergodic_dso.navigation.strategies import (
-    GaussianDSC,
-    PlannerConfig,
-    PlanningState,
-    straight_line_prior,
-)
+from ergodic_dso.navigation.planning import PlannerConfig, PlanningState, straight_line_prior
+from ergodic_dso.navigation.strategies import GaussianDSC
 
 __all__ = ["Cooperative"]
 
