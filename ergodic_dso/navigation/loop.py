@@ -30,7 +30,7 @@ import numpy as np
 from ergodic_dso.navigation.planning import PlanningState
 from ergodic_dso.navigation.records import Episode, Observation, Robot
 
-__all__ = ["World", "closed_loop"]
+__all__ = ["World", "closed_loop", "planning_state"]
 
 
 class World(ABC):
@@ -77,6 +77,34 @@ class World(ABC):
     def human_flex(self) -> np.ndarray | None:
         """The people's realised flexibility ``(H, K)``, where their model has one."""
         return None
+
+
+def planning_state(
+    t: float,
+    robot: Robot,
+    robot_pos: np.ndarray,
+    robot_vel: np.ndarray,
+    obs: Observation,
+    walls: np.ndarray | None,
+) -> PlanningState:
+    """The :class:`~ergodic_dso.navigation.planning.PlanningState` of the robot's task at
+    time ``t``, at ``robot_pos`` moving at ``robot_vel`` (both copied), with the people of
+    ``obs`` and the ``walls``."""
+    return PlanningState(
+        t=t,
+        robot_pos=robot_pos.copy(),
+        robot_vel=robot_vel.copy(),
+        robot_goal=robot.goal,
+        robot_speed=robot.speed,
+        robot_radius=robot.radius,
+        humans_pos=obs.positions,
+        humans_vel=obs.velocities,
+        human_priors=obs.priors,
+        humans_radius=obs.radii,
+        walls=walls,
+        speed_limit=robot.speed_limit,
+        humans_speed_limit=obs.speed_limits,
+    )
 
 
 def closed_loop(
@@ -131,21 +159,7 @@ def closed_loop(
             if obs.ids != last_ids:
                 strategy.reset()  # the warm start belongs to other people
                 last_ids = obs.ids
-            state = PlanningState(
-                t=t,
-                robot_pos=robot_pos.copy(),
-                robot_vel=robot_vel.copy(),
-                robot_goal=goal,
-                robot_speed=robot.speed,
-                robot_radius=robot.radius,
-                humans_pos=obs.positions,
-                humans_vel=obs.velocities,
-                human_priors=obs.priors,
-                humans_radius=obs.radii,
-                walls=world.walls,
-                speed_limit=robot.speed_limit,
-                humans_speed_limit=obs.speed_limits,
-            )
+            state = planning_state(t, robot, robot_pos, robot_vel, obs, world.walls)
             plan = strategy.plan(state)
             if np.linalg.norm(robot_pos - goal) <= goal_tolerance:
                 # Arrived: stay put (the plan is still recorded for its predictions).

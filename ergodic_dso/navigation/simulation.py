@@ -16,14 +16,22 @@ import numpy as np
 
 from ergodic_dso.navigation import metrics as M
 from ergodic_dso.navigation.humans import HumanModel, WorldState, make_human_model
+from ergodic_dso.navigation.humans.constant_velocity import ConstantVelocity
 from ergodic_dso.navigation.humans.cooperative import Cooperative  # noqa: F401 (importable here for one release)
-from ergodic_dso.navigation.loop import World, closed_loop
-from ergodic_dso.navigation.planning import PlannerConfig, straight_line_prior
+from ergodic_dso.navigation.loop import World, closed_loop, planning_state
+from ergodic_dso.navigation.planning import PlannerConfig, PlanningState, straight_line_prior
 from ergodic_dso.navigation.records import Episode, Observation, Robot
 from ergodic_dso.navigation.scenes import Scene
 from ergodic_dso.navigation.strategies import Strategy, make_strategy
 
-__all__ = ["SimulatedWorld", "SimulationConfig", "episode_summary", "scene_robot", "simulate"]
+__all__ = [
+    "SimulatedWorld",
+    "SimulationConfig",
+    "episode_summary",
+    "initial_planning_state",
+    "scene_robot",
+    "simulate",
+]
 
 @dataclass
 class SimulationConfig:
@@ -158,6 +166,20 @@ class SimulatedWorld(World):
 
     def human_flex(self) -> np.ndarray | None:
         return _flex_record(self._flex, self._H)
+
+
+def initial_planning_state(
+    scene: Scene, config: PlannerConfig, human_std: float | None = None
+) -> PlanningState:
+    """The robot's :class:`~ergodic_dso.navigation.planning.PlanningState` at ``t = 0`` of
+    ``scene``, as the closed loop builds it for its first plan (everyone at rest at their
+    start, each human predicted by its straight-line prior of spread ``human_std``), for
+    single planning calls (``strategy.plan(state)``)."""
+    robot = scene_robot(scene)
+    # (the people's model does not enter the first observation)
+    world = SimulatedWorld(scene, ConstantVelocity(), config, human_std)
+    obs = world.observe(0.0, robot.start, np.zeros(2))
+    return planning_state(0.0, robot, robot.start, np.zeros(2), obs, world.walls)
 
 
 def simulate(

@@ -17,13 +17,12 @@ import torch
 
 from ergodic_dso.navigation.records import Episode, Plan
 from ergodic_dso.navigation.scenes import Scene, bottleneck
-from ergodic_dso.navigation.simulation import SimulationConfig, simulate
-from ergodic_dso.navigation.strategies import (
-    PlannerConfig,
-    PlanningState,
-    make_strategy,
-    straight_line_prior,
+from ergodic_dso.navigation.simulation import (
+    SimulationConfig,
+    initial_planning_state,
+    simulate,
 )
+from ergodic_dso.navigation.strategies import PlannerConfig, make_strategy
 from ergodic_dso.studies._json import to_jsonable
 
 __all__ = ["CASE_STUDY_STRATEGIES", "initial_plans", "run_case_study", "to_jsonable"]
@@ -46,34 +45,14 @@ SUMMARY_KEYS = (
 )
 
 
-def _state(scene: Scene, cfg: PlannerConfig) -> PlanningState:
-    st = scene.starts.double().numpy()
-    go = scene.goals.double().numpy()
-    sp = scene.speeds.double().numpy()
-    H = scene.n_humans
-    priors = [straight_line_prior(st[1 + h], go[1 + h], float(sp[1 + h]), cfg) for h in range(H)]
-    return PlanningState(
-        t=0.0,
-        robot_pos=st[0],
-        robot_vel=np.zeros(2),
-        robot_goal=go[0],
-        robot_speed=float(sp[0]),
-        robot_radius=float(scene.radii[0]),
-        humans_pos=st[1:],
-        humans_vel=np.zeros((H, 2)),
-        human_priors=priors,
-        humans_radius=scene.radii[1:].double().numpy(),
-        walls=scene.walls.double().numpy(),
-        speed_limit=float(scene.speed_limits[0]),
-        humans_speed_limit=scene.speed_limits[1:].detach().cpu().double().numpy(),
-    )
-
-
 def initial_plans(
     scene: Scene, strategies: Sequence[str], planner: PlannerConfig
 ) -> dict[str, Plan]:
     """One planning call of each strategy from the scene's start (the paper's Figure 2)."""
-    return {name: make_strategy(name, planner).plan(_state(scene, planner)) for name in strategies}
+    return {
+        name: make_strategy(name, planner).plan(initial_planning_state(scene, planner))
+        for name in strategies
+    }
 
 
 def _save_episode(ep: Episode, path: Path) -> None:

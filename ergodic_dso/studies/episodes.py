@@ -50,6 +50,7 @@ from ergodic_dso.navigation.humans import ViaPointHuman, make_human_model
 from ergodic_dso.navigation.records import Episode, Plan
 from ergodic_dso.navigation.scenes import SCENES, Scene, make_scene
 from ergodic_dso.navigation.simulation import SimulationConfig, simulate
+from ergodic_dso.navigation.simulation import initial_planning_state as sim_initial_state
 from ergodic_dso.navigation.strategies import (
     PlannerConfig,
     PlanningState,
@@ -337,36 +338,20 @@ def initial_planning_state(
     human_prior_fn: HumanPriorFn | None = None,
     human_std: float | None = None,
 ) -> PlanningState:
-    """The robot's :class:`PlanningState` at ``t = 0`` of ``scene``, as the simulator builds
-    it (everyone at rest at their start; each human predicted by its straight-line prior, or
-    by ``human_prior_fn``), for single planning calls (``strategy.plan(state)``)."""
-    starts = scene.starts.detach().cpu().double().numpy()
+    """The robot's :class:`PlanningState` at ``t = 0`` of ``scene``, as the closed loop
+    builds it (:func:`~ergodic_dso.navigation.simulation.initial_planning_state`), with each
+    human predicted by ``human_prior_fn`` when given, for single planning calls
+    (``strategy.plan(state)``)."""
+    state = sim_initial_state(scene, config, human_std)
+    if human_prior_fn is None:
+        return state
     goals = scene.goals.detach().cpu().double().numpy()
     speeds = scene.speeds.detach().cpu().double().numpy()
-    radii = scene.radii.detach().cpu().double().numpy()
-    H = scene.n_humans
-    priors = []
-    for h in range(H):
-        pos, goal, v = starts[1 + h], goals[1 + h], float(speeds[1 + h])
-        if human_prior_fn is None:
-            priors.append(straight_line_prior(pos, goal, v, config, std=human_std))
-        else:
-            priors.append(human_prior_fn(h, pos, goal, v, config))
-    return PlanningState(
-        t=0.0,
-        robot_pos=starts[0].copy(),
-        robot_vel=np.zeros(2),
-        robot_goal=goals[0],
-        robot_speed=float(speeds[0]),
-        robot_radius=float(radii[0]),
-        humans_pos=starts[1:].copy(),
-        humans_vel=np.zeros((H, 2)),
-        human_priors=priors,
-        humans_radius=radii[1:],
-        walls=scene.walls.detach().cpu().double().numpy(),
-        speed_limit=float(scene.speed_limits[0]),
-        humans_speed_limit=scene.speed_limits[1:].detach().cpu().double().numpy(),
-    )
+    priors = [
+        human_prior_fn(h, state.humans_pos[h], goals[1 + h], float(speeds[1 + h]), config)
+        for h in range(scene.n_humans)
+    ]
+    return dataclasses.replace(state, human_priors=priors)
 
 
 # --------------------------------------------------------------------------- one run

@@ -10,14 +10,14 @@ import torch
 
 from ergodic_dso.navigation.records import Episode
 from ergodic_dso.navigation.scenes import bottleneck
-from ergodic_dso.navigation.simulation import SimulationConfig, simulate
+from ergodic_dso.navigation.simulation import SimulationConfig, initial_planning_state, simulate
 from ergodic_dso.navigation.strategies import (
     STRATEGIES,
     PlannerConfig,
     make_strategy,
     straight_line_prior,
 )
-from ergodic_dso.studies.case_study import SUMMARY_KEYS, _state, initial_plans
+from ergodic_dso.studies.case_study import SUMMARY_KEYS, initial_plans
 from ergodic_dso.studies.cli import main
 
 CONSTRAINED = ("ptp", "tsc", "dsc-gaussian", "dsc-particle")
@@ -87,7 +87,7 @@ def test_warm_start_off_plans_cold_every_call(plans, planner, name):
     priors again (no preferences, multipliers or curvature carried over), so it repeats the
     first call exactly; with warm starts the second call starts at the first's solution."""
     scene, _ = plans
-    state = _state(scene, planner)
+    state = initial_planning_state(scene, planner)
     cold = make_strategy(name, planner, warm_start=False)
     first, second = cold.plan(state), cold.plan(state)
     assert second.diagnostics["evaluations"] == first.diagnostics["evaluations"]
@@ -108,7 +108,7 @@ def test_dsc_particle_warm_start_is_the_previous_weights_shifted(scene, planner,
 
     # (from the scene's start nobody meets within the horizon: one solve per plan, no
     # passing-side search)
-    state = _state(scene, planner)
+    state = initial_planning_state(scene, planner)
     seen = []
     real = strategies_mod.solve
 
@@ -174,7 +174,7 @@ def test_constant_velocity_human_walks_straight(episode):
 
 
 def test_initial_state_matches_scene(scene, planner):
-    st = _state(scene, planner)
+    st = initial_planning_state(scene, planner)
     np.testing.assert_allclose(st.robot_pos, [-5.0, 0.0])
     np.testing.assert_allclose(st.humans_pos, [[5.0, 0.0]])
     assert st.human_priors[0].T == planner.horizon
