@@ -17,7 +17,7 @@ import numpy as np
 from ergodic_dso.navigation import metrics as M
 from ergodic_dso.navigation.humans import HumanModel, WorldState, make_human_model
 from ergodic_dso.navigation.humans.constant_velocity import ConstantVelocity
-from ergodic_dso.navigation.humans.cooperative import Cooperative  # noqa: F401 (importable here for one release)
+from ergodic_dso.navigation.humans.cooperative import Cooperative  # noqa: F401 (one release)
 from ergodic_dso.navigation.loop import World, closed_loop, planning_state
 from ergodic_dso.navigation.planning import PlannerConfig, PlanningState, straight_line_prior
 from ergodic_dso.navigation.records import Episode, Observation, Robot
@@ -32,6 +32,7 @@ __all__ = [
     "scene_robot",
     "simulate",
 ]
+
 
 @dataclass
 class SimulationConfig:

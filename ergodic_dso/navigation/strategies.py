@@ -40,7 +40,12 @@ from ergodic_dso.distributions.preferences import (
     Preference,
 )
 from ergodic_dso.measures.safety import Walls
-from ergodic_dso.navigation._side_search import best_result, passing_record, solve_on_samples
+from ergodic_dso.navigation._side_search import (  # noqa: F401 (TIE_RTOL: importable here)
+    TIE_RTOL,
+    best_result,
+    passing_record,
+    solve_on_samples,
+)
 from ergodic_dso.navigation.passing import particle_sides, passing_starts
 from ergodic_dso.navigation.planning import (
     PAIRS,
