@@ -1,7 +1,7 @@
 """The receding-horizon closed loop: the robot senses, plans, executes one speed-limited
 step, and the people around it move.
 
-Every step of length ``dt`` at time ``t = t0 + k dt``:
+Every step of length ``dt`` at time ``t = t0 + k dt`` (``t0`` the world's start time):
 
 1. the :class:`World` tells the robot what it senses (an
    :class:`~ergodic_dso.navigation.records.Observation`: the people it plans with, their
@@ -47,6 +47,8 @@ class World(ABC):
     scene: Any = None
     #: wall boxes ``(R, 2, 2)`` handed to the planner, or None
     walls: np.ndarray | None = None
+    #: the world's clock at the start of the episode (s), e.g. a recording's time
+    start_time: float = 0.0
 
     def reset(  # noqa: B027 (optional hook)
         self, t: float, robot_pos: np.ndarray, robot_vel: np.ndarray
@@ -113,7 +115,6 @@ def closed_loop(
     world: World,
     dt: float,
     n_steps: int,
-    t0: float = 0.0,
     goal_tolerance: float = 0.2,
     catch_errors: bool = False,
     progress: bool = False,
@@ -127,8 +128,7 @@ def closed_loop(
     robot : Robot, the robot's task
     world : World, its surroundings
     dt : float, step length (s)
-    n_steps : int, plans at most
-    t0 : float, the start time (s)
+    n_steps : int, plans at most (the times are ``world.start_time + k dt``)
     goal_tolerance : float, arrival radius (m)
     catch_errors : record an exception of the strategy or the world as status
         ``"failed"`` (with :attr:`Episode.error`) instead of raising it
@@ -139,6 +139,7 @@ def closed_loop(
     Episode with the robot's path, the plans and observations, the world's records and the
     status; ``metrics`` is left empty for the caller.
     """
+    t0 = world.start_time
     robot_pos = np.array(robot.start, dtype=np.float64)
     robot_vel = np.zeros(2)
     goal = robot.goal

@@ -198,7 +198,8 @@ class ReplayedPeople(World):
     """The recorded people other than ``pid``, replayed as recorded (they do not react to
     the robot), as the robot senses them.
 
-    At time ``t`` the robot sees :func:`observe_others` and predicts each seen person by
+    The episode starts when ``pid`` is first seen. At time ``t`` the robot sees
+    :func:`observe_others` and predicts each seen person by
     :func:`~ergodic_dso.studies.pedestrians.constant_velocity_prior` from their history up
     to ``t``; the people in the planning problem are those seen whose predicted mean comes
     within ``relevance_distance`` of the robot's straight-line intent at some step (all
@@ -235,6 +236,7 @@ class ReplayedPeople(World):
     ) -> None:
         self.recording = recording
         self.pid = int(pid)
+        self.start_time = float(recording.tracks[pid].times[0])
         self.robot = robot
         self.config = config
         self.sensing_radius = sensing_radius
@@ -376,7 +378,6 @@ def simulate_pedestrian_episode(
     planner = replace(planner, pairs=pairs)
     track = recording.tracks[pid]
     robot = pedestrian_robot(recording, pid, robot_radius)
-    t0 = float(track.times[0])
     time_limit = float(time_limit_factor) * track.duration
     n_max = int(math.ceil(time_limit / dt - 1e-9))
     if max_steps is not None:
@@ -389,8 +390,8 @@ def simulate_pedestrian_episode(
         base_std, human_diffusion, relevance_distance,
     )
     ep = closed_loop(
-        make_strategy(strategy, planner), robot, people, dt, n_max, t0=t0,
-        goal_tolerance=goal_tol, catch_errors=True,
+        make_strategy(strategy, planner), robot, people, dt, n_max, goal_tolerance=goal_tol,
+        catch_errors=True,
     )
     ep.source = {"sequence": recording.name, "pid": int(pid), "time_limit": time_limit}
     return ep
