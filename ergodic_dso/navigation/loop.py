@@ -16,7 +16,7 @@ Every step of length ``dt`` at time ``t = t0 + k dt`` (``t0`` the world's start 
    goals (``"reached"``) or after ``n_steps`` plans (``"timeout"``).
 
 :mod:`ergodic_dso.navigation.simulation` gives the world of a scene with simulated people;
-the pedestrian study (:mod:`ergodic_dso.studies.crowd_eval`) one of replayed recorded people.
+a world may as well replay recorded people (the pedestrian study's).
 """
 
 from __future__ import annotations

@@ -4,9 +4,12 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from ergodic_dso.navigation.planning import PlannerConfig
 
 __all__ = ["HumanModel", "WorldState"]
 
@@ -110,7 +113,10 @@ class HumanModel(ABC):
 
     @classmethod
     def from_options(
-        cls, planner: Any = None, robot_speed: float | None = None, **options: Any
+        cls,
+        planner: PlannerConfig | None = None,
+        robot_speed: float | None = None,
+        **options: Any,
     ) -> HumanModel:
         """The model built by :func:`~ergodic_dso.navigation.humans.make_human_model`.
 
