@@ -3,25 +3,20 @@
 The whole public API, re-exported on purpose.
 """
 
-from ergodic_dso.distributions.preferences import (
-    GaussianMixturePreference,
-    GaussianPreference,
-    ParticlePreference,
-    Preference,
-    flexibility,
-    gaussian_process_noise,
-    straight_line_intent,
-)
+from ergodic_dso.distributions.base import Preference, flexibility
+from ergodic_dso.distributions.gaussian import GaussianPreference
+from ergodic_dso.distributions.mixture import GaussianMixturePreference
+from ergodic_dso.distributions.particles import ParticlePreference
+from ergodic_dso.distributions.priors import gaussian_process_noise, straight_line_intent
 from ergodic_dso.measures.divergences import DIVERGENCES, ergodic_metric, kl, wasserstein2
-from ergodic_dso.measures.safety import (
-    Walls,
+from ergodic_dso.measures.overlaps import (
     ball_volume,
     log_overlap,
     overlap,
     overlap_to_probability,
     probability_to_overlap,
-    wall_mass,
 )
+from ergodic_dso.measures.walls import Walls, wall_mass
 from ergodic_dso.navigation.passing import passing_starts
 from ergodic_dso.problem.coupling import CouplingProblem, ProblemState
 from ergodic_dso.problem.motion import Motion, project_trajectories

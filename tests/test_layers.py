@@ -223,7 +223,7 @@ def test_the_checker_reads_every_module():
     # the packages' sources, their layers and the shims, as the checker sees them
     assert {"ergodic_dso", "kernels", "ergodic_dso.measures._gauss2"} <= set(SOURCES)
     assert all(_layer(m) is not None for m in SOURCES if m != FACE and m not in SHIMS)
-    assert SHIMS["ergodic_dso.solver"] == "ergodic_dso.solvers.al"
+    assert SHIMS["ergodic_dso.solver"] == "ergodic_dso.solvers"
     imports = _imports("ergodic_dso.measures.walls")
     assert ("ergodic_dso.measures._gauss2", "chol2") in {(i.target, i.name) for i in imports}
 

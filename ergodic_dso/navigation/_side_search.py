@@ -8,7 +8,7 @@ import math
 import numpy as np
 import torch
 
-from ergodic_dso.distributions.preferences import ParticlePreference
+from ergodic_dso.distributions.particles import ParticlePreference
 from ergodic_dso.problem.coupling import CouplingProblem
 from ergodic_dso.solvers import SolveResult, solve
 

@@ -27,7 +27,8 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from ergodic_dso.distributions.preferences import GaussianPreference, Preference
+from ergodic_dso.distributions.base import Preference
+from ergodic_dso.distributions.gaussian import GaussianPreference
 
 __all__ = ["Encounter", "PassingStart", "encounters", "particle_sides", "passing_starts", "waiting"]
 

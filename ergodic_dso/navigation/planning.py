@@ -15,7 +15,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from ergodic_dso.distributions.preferences import GaussianPreference, Preference
+from ergodic_dso.distributions.base import Preference
+from ergodic_dso.distributions.gaussian import GaussianPreference
 from ergodic_dso.problem.coupling import CouplingProblem
 from ergodic_dso.problem.motion import Motion, max_planned_speed, project_trajectories
 from ergodic_dso.solvers import SolveResult
@@ -154,9 +155,7 @@ class PlannerConfig:
         if self.time_limit is not None and not self.time_limit > 0:
             raise ValueError(f"time_limit must be positive or None, got {self.time_limit}")
         if not self.human_speed_limit > 0:
-            raise ValueError(
-                f"human_speed_limit must be positive, got {self.human_speed_limit}"
-            )
+            raise ValueError(f"human_speed_limit must be positive, got {self.human_speed_limit}")
         if self.substeps < 0:
             raise ValueError(f"substeps must be non-negative, got {self.substeps}")
         if self.side_check_every < 1:
@@ -268,8 +267,7 @@ def within_speed(problem: CouplingProblem, result: SolveResult, tol: float) -> S
     return result
 
 
-def plan_motion(state: PlanningState, priors: list[Preference], config: PlannerConfig
-                ) -> Motion:
+def plan_motion(state: PlanningState, priors: list[Preference], config: PlannerConfig) -> Motion:
     """The temporal coupling of a planning call: every agent's current position and its
     step bound ``v dt / sqrt(1 + tol)`` (so that a plan within the solver's tolerance moves
     at most ``v``), ``v`` the robot's speed limit and the humans' (``state.humans_speed_limit``
@@ -277,8 +275,10 @@ def plan_motion(state: PlanningState, priors: list[Preference], config: PlannerC
     is faster: a prediction is never held below what its prior says)."""
     H = len(state.human_priors)
     start = np.concatenate(
-        [np.asarray(state.robot_pos, dtype=np.float64).reshape(1, 2),
-         np.asarray(state.humans_pos, dtype=np.float64).reshape(H, 2)]
+        [
+            np.asarray(state.robot_pos, dtype=np.float64).reshape(1, 2),
+            np.asarray(state.humans_pos, dtype=np.float64).reshape(H, 2),
+        ]
     )
     limits = [float(state.speed_limit)]
     given = state.humans_speed_limit

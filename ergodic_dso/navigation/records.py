@@ -7,7 +7,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from ergodic_dso.distributions.preferences import Preference
+from ergodic_dso.distributions.base import Preference
 
 __all__ = ["Episode", "Observation", "Plan", "Robot"]
 

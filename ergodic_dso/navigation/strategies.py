@@ -33,13 +33,11 @@ from typing import Any
 import numpy as np
 import torch
 
-from ergodic_dso.distributions.preferences import (
-    GaussianMixturePreference,
-    GaussianPreference,
-    ParticlePreference,
-    Preference,
-)
-from ergodic_dso.measures.safety import Walls
+from ergodic_dso.distributions.base import Preference
+from ergodic_dso.distributions.gaussian import GaussianPreference
+from ergodic_dso.distributions.mixture import GaussianMixturePreference
+from ergodic_dso.distributions.particles import ParticlePreference
+from ergodic_dso.measures.walls import Walls
 from ergodic_dso.navigation._side_search import (  # noqa: F401 (TIE_RTOL: importable here)
     TIE_RTOL,
     best_result,

@@ -35,7 +35,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ergodic_dso.distributions.preferences import ParticlePreference, Preference, log_cross_kernel
+from ergodic_dso.distributions.base import Preference
+from ergodic_dso.distributions.components import log_cross_kernel
+from ergodic_dso.distributions.particles import ParticlePreference
 from ergodic_dso.problem.coupling import CouplingProblem, ProblemState
 from ergodic_dso.solvers.quasi_newton import BlockBFGS, LBFGSMemory, lbfgs
 from ergodic_dso.solvers.result import SolveResult, Status, result_from_state
@@ -89,7 +91,6 @@ def step_blocks(prob: CouplingProblem, shapes: Sequence[torch.Size]) -> Tensor |
     if index.shape[1] > MAX_BLOCK:
         return None
     return index.to(prob.device)
-
 
 
 class _Settings(NamedTuple):
@@ -455,8 +456,13 @@ _step_blocks = step_blocks
 _solve_al = solve_al
 
 _FRONT = ("SOLVERS", "solve")
-_WARM = ("WarmStart", "receding_candidates", "shift_curvature", "shift_multipliers",
-         "shift_preference")
+_WARM = (
+    "WarmStart",
+    "receding_candidates",
+    "shift_curvature",
+    "shift_multipliers",
+    "shift_preference",
+)
 
 
 def __getattr__(name: str):

@@ -16,7 +16,8 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
-from ergodic_dso.distributions.preferences import ParticlePreference, Preference
+from ergodic_dso.distributions.base import Preference
+from ergodic_dso.distributions.particles import ParticlePreference
 from ergodic_dso.problem.coupling import CouplingProblem
 from ergodic_dso.solvers.result import SolveResult, Status, result_from_state
 from ergodic_dso.solvers.warm import init_for
@@ -63,9 +64,7 @@ def solve_ibr(
         # every scaled entry is below _IBR_SKIP are left out: their cost, at most that, is
         # below the float32 resolution of an O(1) cost.
         kdt = torch.float32
-        left: dict[int, list[tuple[Tensor, Tensor, Tensor, int]]] = {
-            i: [] for i in range(prob.A)
-        }
+        left: dict[int, list[tuple[Tensor, Tensor, Tensor, int]]] = {i: [] for i in range(prob.A)}
         for i, j in prob.pairs:
             prob._log_pair_overlap(prefs, i, j)  # builds the cached (exp(lk - c), c)
             K, c = prob._cache[("K", i, j)]  # (T, N_i, N_j), largest entry 1 per step

@@ -10,7 +10,7 @@ from enum import Enum
 
 from torch import Tensor
 
-from ergodic_dso.distributions.preferences import Preference
+from ergodic_dso.distributions.base import Preference
 from ergodic_dso.problem.coupling import CouplingProblem, ProblemState
 
 __all__ = ["SolveResult", "Status", "build_result", "max_violation", "result_from_state"]

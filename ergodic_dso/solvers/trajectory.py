@@ -28,8 +28,8 @@ import time
 import torch
 from torch import Tensor
 
-from ergodic_dso.distributions.preferences import ParticlePreference
-from ergodic_dso.measures.safety import _box_mass_iso
+from ergodic_dso.distributions.particles import ParticlePreference
+from ergodic_dso.measures._boxes import box_mass_iso as _box_mass_iso
 from ergodic_dso.problem.coupling import CouplingProblem
 from ergodic_dso.problem.motion import interpolate
 from ergodic_dso.solvers.result import SolveResult, Status, build_result, max_violation

@@ -11,7 +11,9 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from ergodic_dso.distributions.preferences import GaussianPreference, ParticlePreference, Preference
+from ergodic_dso.distributions.base import Preference
+from ergodic_dso.distributions.gaussian import GaussianPreference
+from ergodic_dso.distributions.particles import ParticlePreference
 from ergodic_dso.problem.coupling import CouplingProblem
 from ergodic_dso.solvers.result import SolveResult
 
@@ -97,11 +99,15 @@ def receding_candidates(result: SolveResult, T: int, steps: int = 1) -> list[War
     :func:`shift_curvature`: the agents moved along the plan) and as it is (they did not:
     a stand-off)."""
     prefs = list(result.preferences)
-    shifted = [shift_preference(p, steps) if isinstance(p, GaussianPreference) else p
-               for p in prefs]
+    shifted = [
+        shift_preference(p, steps) if isinstance(p, GaussianPreference) else p for p in prefs
+    ]
     return [
-        WarmStart(shifted, shift_multipliers(result.multipliers, T, steps),
-                  shift_curvature(result.curvature, steps)),
+        WarmStart(
+            shifted,
+            shift_multipliers(result.multipliers, T, steps),
+            shift_curvature(result.curvature, steps),
+        ),
         WarmStart(prefs, result.multipliers, result.curvature),
     ]
 
@@ -197,4 +203,3 @@ def init_for(problem: CouplingProblem, warm: Sequence[Preference] | None) -> lis
         else:
             init[i] = w.to(dtype=q.dtype, device=q.device)
     return init
-

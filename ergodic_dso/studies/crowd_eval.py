@@ -61,7 +61,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from ergodic_dso.distributions.preferences import GaussianPreference, straight_line_intent
+from ergodic_dso.distributions.gaussian import GaussianPreference
+from ergodic_dso.distributions.priors import straight_line_intent
 from ergodic_dso.navigation import metrics as M
 from ergodic_dso.navigation.loop import World, closed_loop
 from ergodic_dso.navigation.records import Episode, Observation, Robot

@@ -41,11 +41,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from ergodic_dso.distributions.preferences import (
-    GaussianMixturePreference,
-    GaussianPreference,
-    Preference,
-)
+from ergodic_dso.distributions.base import Preference
+from ergodic_dso.distributions.gaussian import GaussianPreference
+from ergodic_dso.distributions.mixture import GaussianMixturePreference
 from ergodic_dso.navigation.humans import ViaPointHuman, make_human_model
 from ergodic_dso.navigation.records import Episode, Plan
 from ergodic_dso.navigation.scenes import SCENES, Scene, make_scene

@@ -40,11 +40,9 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Circle, Ellipse, Patch, Rectangle
 
-from ergodic_dso.distributions.preferences import (
-    GaussianMixturePreference,
-    ParticlePreference,
-    Preference,
-)
+from ergodic_dso.distributions.base import Preference
+from ergodic_dso.distributions.mixture import GaussianMixturePreference
+from ergodic_dso.distributions.particles import ParticlePreference
 
 __all__ = [
     "HUMAN_COLOR",
@@ -867,11 +865,17 @@ def figure_intents(
             cross = _door_step(m, st[k], door_x)
             label = who
             if cross is not None:
-                y_door = float(np.interp(cross, np.arange(len(m) + 1),
-                                         np.concatenate([[st[k, 1]], m[:, 1]])))
+                y_door = float(
+                    np.interp(cross, np.arange(len(m) + 1), np.concatenate([[st[k, 1]], m[:, 1]]))
+                )
                 label = f"{who}: door at {cross * dt:.1f} s, y = {y_door:+.2f} m"
-            top.plot(np.concatenate([[0.0], t]), np.concatenate([[st[k, 1]], m[:, 1]]),
-                     color=color, lw=1.6, label=label)
+            top.plot(
+                np.concatenate([[0.0], t]),
+                np.concatenate([[st[k, 1]], m[:, 1]]),
+                color=color,
+                lw=1.6,
+                label=label,
+            )
             bottom.plot(t, spread, color=color, lw=1.6)
             if cross is not None:
                 for ax in (top, bottom):

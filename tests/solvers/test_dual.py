@@ -14,7 +14,7 @@ import torch
 from scipy.optimize import brentq
 
 import ergodic_dso as eds
-from ergodic_dso.distributions.preferences import log_cross_kernel
+from ergodic_dso.distributions.components import log_cross_kernel
 from ergodic_dso.solvers.dual import release_workspace, solve_dual
 
 F64 = torch.float64
@@ -475,9 +475,12 @@ def test_closed_loop_dual_subproblems_are_solved(monkeypatch):
         lw, lam_out, steps = out
         w = lw.double().exp()
         m = (G.double() * w.unsqueeze(1)).sum(-1)  # (F*Tl, S)
-        grad = torch.zeros(lay.Tl * lay.E + 1, dtype=F64).index_add_(
-            0, lay.gcon.reshape(-1), m.reshape(-1)
-        )[:-1] - r.double()
+        grad = (
+            torch.zeros(lay.Tl * lay.E + 1, dtype=F64).index_add_(
+                0, lay.gcon.reshape(-1), m.reshape(-1)
+            )[:-1]
+            - r.double()
+        )
         pg = grad * ((lam_out > 0) | (grad > 0))
         pg_t = pg.abs().view(lay.Tl, lay.E).amax(-1)
         calls.append((steps, max_newton, float((pg_t / dual_tol.double()).max())))
@@ -487,8 +490,13 @@ def test_closed_loop_dual_subproblems_are_solved(monkeypatch):
 
     monkeypatch.setattr(_loop, "dual_solve", recorded)
     # the per-step problem (motion=False): what method="dual" solves
-    ep = simulate(bottleneck(), "dsc-particle", "cooperative", SimulationConfig(max_time=2.5),
-                  PlannerConfig(motion=False))
+    ep = simulate(
+        bottleneck(),
+        "dsc-particle",
+        "cooperative",
+        SimulationConfig(max_time=2.5),
+        PlannerConfig(motion=False),
+    )
     assert len(ep.plans) >= 5 and len(calls) >= 10
     assert all(s < mx for s, mx, _ in calls), [c for c in calls if c[0] >= c[1]]
     # the float32 weights give the gradient to about 1e-5: 5 % of the smallest tolerance

@@ -56,7 +56,7 @@ import torch
 from scipy import optimize, stats
 
 import ergodic_dso as eds
-from ergodic_dso.distributions.preferences import PRIOR_BANDWIDTH_FRACTION
+from ergodic_dso.distributions.particles import PRIOR_BANDWIDTH_FRACTION
 
 # One intra-op thread for the reference computations too (see the ``single_thread``
 # fixture); solve() itself runs single-threaded by default.

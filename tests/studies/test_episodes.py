@@ -10,11 +10,9 @@ import numpy as np
 import pytest
 import torch
 
-from ergodic_dso.distributions.preferences import (
-    GaussianMixturePreference,
-    GaussianPreference,
-    ParticlePreference,
-)
+from ergodic_dso.distributions.gaussian import GaussianPreference
+from ergodic_dso.distributions.mixture import GaussianMixturePreference
+from ergodic_dso.distributions.particles import ParticlePreference
 from ergodic_dso.navigation.humans import HumanModel, ViaPointHuman, WorldState
 from ergodic_dso.navigation.metrics import EPISODE_KEYS
 from ergodic_dso.navigation.scenes import make_scene

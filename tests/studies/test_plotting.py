@@ -18,11 +18,9 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Ellipse, Rectangle
 from PIL import Image
 
-from ergodic_dso.distributions.preferences import (
-    GaussianMixturePreference,
-    GaussianPreference,
-    ParticlePreference,
-)
+from ergodic_dso.distributions.gaussian import GaussianPreference
+from ergodic_dso.distributions.mixture import GaussianMixturePreference
+from ergodic_dso.distributions.particles import ParticlePreference
 from ergodic_dso.navigation.records import Episode, Plan
 from ergodic_dso.navigation.scenes import bottleneck
 from ergodic_dso.studies import plotting

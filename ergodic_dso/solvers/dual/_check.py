@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from ergodic_dso.distributions.preferences import ParticlePreference
+from ergodic_dso.distributions.particles import ParticlePreference
 from ergodic_dso.problem.coupling import CouplingProblem
 
 

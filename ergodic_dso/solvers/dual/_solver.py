@@ -10,7 +10,8 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
-from ergodic_dso.distributions.preferences import ParticlePreference, Preference
+from ergodic_dso.distributions.base import Preference
+from ergodic_dso.distributions.particles import ParticlePreference
 from ergodic_dso.problem.coupling import CouplingProblem
 from ergodic_dso.solvers.dual._check import check_problem
 from ergodic_dso.solvers.dual._loop import LoopOptions, Outcome, run_loop
