@@ -47,12 +47,10 @@ from __future__ import annotations
 
 import argparse
 import hashlib
-import importlib
 import math
 import os
 import sys
 import time
-import warnings
 from collections.abc import Sequence
 from dataclasses import asdict, replace
 from pathlib import Path
@@ -739,32 +737,25 @@ def plot_min_distance_hist(
 
 
 # --------------------------------------------------------------------------- batch
-_FINGERPRINTED = (
-    "crowd_eval",
-    "pedestrians",
-    "navigation.loop",
-    "strategies",
-    "problem",
-    "solver",
-    "preferences",
-    "safety",
-    "divergences",
-    "metrics",
-)
+_FINGERPRINTED = ("distributions", "measures", "problem", "solvers", "navigation", "studies")
 
 
 def code_fingerprint() -> dict[str, Any]:
-    """MD5 of the source files this evaluation runs through (as they are on disk now) and
-    the git commit, if any: a record of which code produced a result."""
+    """MD5 of the source files this evaluation runs through (as they are on disk now), one
+    digest per package of the library (its ``.py`` files in sorted order) and one for
+    ``kernels``, and the git commit, if any: a record of which code produced a result."""
+    import kernels
+
+    here = Path(__file__).resolve().parents[1]
+    folders = {name: here / name for name in _FINGERPRINTED}
+    folders["kernels"] = Path(kernels.__file__).resolve().parent
     digests = {}
-    for name in _FINGERPRINTED:
-        try:
-            with warnings.catch_warnings():  # (names of the flat layout)
-                warnings.simplefilter("ignore", DeprecationWarning)
-                mod = importlib.import_module(f"ergodic_dso.{name}")
-            digests[name] = hashlib.md5(Path(mod.__file__).read_bytes()).hexdigest()
-        except (ImportError, OSError, TypeError):
-            digests[name] = None
+    for name, folder in folders.items():
+        h = hashlib.md5()
+        for f in sorted(folder.rglob("*.py")):
+            h.update(f.relative_to(folder).as_posix().encode())
+            h.update(f.read_bytes())
+        digests[name] = h.hexdigest()
     commit = None
     try:
         import subprocess

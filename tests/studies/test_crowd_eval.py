@@ -293,7 +293,7 @@ def test_command_end_to_end(tmp_path, capsys):
     assert run["settings"]["planner"]["horizon"] == 6
     assert run["settings"]["planner"]["n_particles"] == 32
     assert run["settings"]["planner"]["dt"] == pytest.approx(0.4)
-    assert len(run["settings"]["code"]["md5"]["solver"]) == 32
+    assert len(run["settings"]["code"]["md5"]["solvers"]) == 32
     for fig in ("episodes.png", "min_distance_hist.png"):
         assert (out_dir / fig).stat().st_size > 1000
 
