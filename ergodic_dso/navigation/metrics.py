@@ -1,4 +1,4 @@
-"""Per-episode metrics of a robot's trajectory among people (DESIGN.md, section 3).
+"""Per-episode metrics of a robot's trajectory among people (docs/design.md, "Metrics").
 
 Numpy (or anything array-like, torch tensors included) in, Python floats out, SI units:
 metres, seconds, m/s^2, m/s^3. Paths are sampled on a time grid ``times`` of shape

@@ -222,7 +222,7 @@ def straight_line_prior(
     config: PlannerConfig,
     std: float | None = None,
 ) -> GaussianPreference:
-    """The open-space prior of DESIGN.md: straight line to the goal at the preferred speed,
+    """The open-space prior: straight line to the goal at the preferred speed,
     variance ``std^2 + diffusion (t + 1) dt`` per axis."""
     return GaussianPreference.straight_line(
         torch.as_tensor(pos, dtype=config.dtype),

@@ -14,7 +14,7 @@ Factories build the scenes of the experiments; every number is a keyword default
 
 ========================  ==============================================================
 ``bottleneck``            the paper's case study: a 12 m x 8 m room, a wall at ``x = 0``
-                          with one 1.8 m door (DESIGN.md, section 3)
+                          with one 1.8 m door (docs/design.md)
 ``open_room``             no inner walls, random people (seeded), optionally by density
 ``corridor``              a long narrow room, robot and person approach head on
 ``two_door_room``         a dividing wall with two doors (a bimodal "door A or door B")
@@ -581,7 +581,7 @@ def bottleneck(
     horizon: int = 25,
     max_speed_factor: float = 1.5,
 ) -> Scene:
-    """The paper's bottleneck case study (DESIGN.md, section 3).
+    """The paper's bottleneck case study (docs/design.md).
 
     A ``room[0]`` by ``room[1]`` room centred at the origin, split by a wall at ``x = 0`` of
     thickness ``wall_thickness`` with one door centred at ``y = 0``. Walls: 4 outer boxes

@@ -3,7 +3,7 @@ speed-limited step, the humans move by their model, and the next plan is warm-st
 the last (:func:`~ergodic_dso.navigation.loop.closed_loop` in a :class:`SimulatedWorld`).
 
 The robot's prediction of each human is the human's open-space prior from its *current*
-position to its goal at its preferred speed (DESIGN.md, section 3: a perfect prior, an
+position to its goal at its preferred speed (docs/design.md, the case study: a perfect prior, an
 imperfect model of how the prior changes during the interaction).
 """
 
@@ -246,7 +246,7 @@ def _flex_record(hflex: list[np.ndarray], H: int) -> np.ndarray | None:
 
 
 def episode_summary(ep: Episode, config: SimulationConfig | None = None) -> dict[str, float]:
-    """The metrics of DESIGN.md section 3 for the robot, plus planning times and the
+    """The metrics of the case study (docs/design.md) for the robot, plus planning times and the
     pacing-mismatch index (predicted vs realised human speed and flexibility, first human).
     """
     config = config or SimulationConfig()

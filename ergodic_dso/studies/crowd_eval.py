@@ -1,4 +1,4 @@
-"""The robot in place of a recorded pedestrian (DESIGN.md, section 5).
+"""The robot in place of a recorded pedestrian (docs/design.md).
 
 One *episode* replaces pedestrian ``pid`` of an ETH / UCY recording by the robot:
 
@@ -33,7 +33,7 @@ Two choices of this module, both on by default and both switchable:
   replayed people are not coupled with one another (their mutual spacing is already in
   the data, and groups walking 0.5 m apart would make the people-people constraints
   infeasible from the start for ``ptp``, whose people are fixed). ``pairs="all"`` keeps
-  DESIGN.md's every-pair problem.
+  the every-pair problem of docs/design.md.
 * ``relevance_distance=3.0``: a seen person whose predicted mean path stays farther than
   this from the robot's straight-line prior at every step is left out of the planning
   problem (their collision constraint is far from active: at 3 m the overlap is below a

@@ -244,10 +244,9 @@ def test_ibr_on_merged_problem_respects_pairs():
 
 
 def test_batch_with_shared_walls():
-    """Particle weights with binding walls (a known gap with torch's L-BFGS restarted at every
-    outer iteration, recorded as a strict xfail before: the batched and one-by-one solves
-    stopped 1.1e-5 apart). With the curvature kept across outer iterations both converge;
-    measured 1e-6 (relative objective) apart."""
+    """Particle weights with binding walls: the batched and one-by-one solves converge to
+    the same plan (the curvature is kept across outer iterations; measured 1e-6 apart in
+    relative objective)."""
     walls = eds.Walls(torch.tensor([[[-0.5, 0.35], [0.5, 2.0]]], dtype=torch.float64))
     problems = [
         eds.CouplingProblem(p.priors, init=p.init, max_overlap=p.bound(0, 1), walls=walls)

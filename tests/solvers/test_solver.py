@@ -21,7 +21,7 @@ Tolerances, and why:
 * particles against the unrestricted grid optimum, 1-D: the kernel bandwidth inflates every
   overlap, a bias of the representation, measured with noise-free (quantile) particles:
   +1.6 % at 0.05 x the prior's spread, +5.6 % at the library default 0.1, +29 % at Scott's
-  rule (1000 particles). DESIGN.md's 2 % holds at 0.05 x spread (asserted) but not at the
+  rule (1000 particles). The design notes' 2 % holds at 0.05 x spread (asserted) but not at the
   0.1 default (a strict xfail that records the gap). 2000 random prior samples add a
   sampling error of ~3-5 % per seed (sd over seeds), checked in the mean over three seeds;
 * 2-D, particles against the Gaussian solver: the unrestricted optimum is not Gaussian
@@ -367,7 +367,7 @@ def test_particle_solver_within_2pct_of_grid_optimum_at_half_default_bandwidth()
 
 
 @pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-    "DESIGN.md section 2 quotes 2 % above the exact optimum at 0.1 x the prior's spread; "
+    "docs/design.md quotes 2 % above the exact optimum at 0.1 x the prior's spread; "
     "with noise-free quantile particles the bandwidth alone costs +5.6 % (0.05 x spread: "
     "+1.6 %), so 2 % is not reached at the library's default PRIOR_BANDWIDTH_FRACTION = 0.1"))
 def test_particle_solver_within_2pct_of_grid_optimum_at_default_bandwidth():
@@ -383,7 +383,7 @@ def test_random_particles_against_grid_and_gaussian_optimum_1d():
       three standard errors of the mean;
     * no seed is worse than the Gaussian optimum by more than three sampling standard
       deviations (the particles represent more than Gaussians: they are far better);
-    * Scott's bandwidth, on the same samples, is markedly worse (DESIGN.md: ~22 % vs ~2 %).
+    * Scott's bandwidth, on the same samples, is markedly worse (docs/design.md: ~22 % vs ~2 %).
     """
     grid = grid_optimum_1d()[0]
     gauss = gaussian_solve_1d().objective

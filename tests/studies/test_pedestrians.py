@@ -17,7 +17,7 @@ from ergodic_dso.studies.pedestrians import (
     select_episodes,
 )
 
-# The data live in ../shared next to the repository (see DESIGN.md), or in /work/shared.
+# The recorded pedestrians live in ../shared/data next to the repository (or /work/shared).
 DATA = next(
     (
         cand
