@@ -1101,7 +1101,7 @@ def _solve_ibr(
     Agents are updated in turn (Gauss-Seidel) from their reference weights ``wbar_i``, over
     the problem's pairs. The kernel ``K_ij`` is the overlap kernel of the problem; dividing
     by the bound makes ``beta`` dimensionless. Walls and the bounds as constraints are
-    ignored. Each pair's ``(T, N, N)`` table is built once, into the problem's cache (the
+    ignored. Each pair's ``(T, N, N)`` table is built once, into the problem's tables (the
     final evaluation reuses it); the iteration reads float32 copies of it and of its
     transpose, so that every product is a row-vector product (``w^T K``, the fast form on
     the CPU), and skips the steps where every entry of ``K_ij / b_ij`` is below 1e-7.
@@ -1131,8 +1131,8 @@ def _solve_ibr(
             i: [] for i in range(prob.A)
         }
         for i, j in prob.pairs:
-            prob._log_pair_overlap(prefs, i, j)  # builds the cached (exp(lk - c), c)
-            K, c = prob._cache[("K", i, j)]  # (T, N_i, N_j), largest entry 1 per step
+            # (T, N_i, N_j), largest entry 1 per step, kept in the problem's tables
+            K, c = prob.particle_tables.kernel(i, j, prefs[i], prefs[j])
             scale = torch.exp(c - prob._log_bounds[(i, j)])
             steps = torch.nonzero(scale > _IBR_SKIP).squeeze(-1)
             if steps.numel() == 0:

@@ -157,7 +157,7 @@ class StackedProblem(CouplingProblem):
             extra = 0.0 if self.collision_width is None else self.collision_width**2
             Ks, cs = [], []
             for i, j in self.pairs:
-                cached = self._cache.get(("K", i, j))
+                cached = self.particle_tables.kernels.get((i, j))
                 if cached is None:
                     lk = log_cross_kernel(init[i].components(), init[j].components(), extra)
                     lk = lk.detach()
@@ -168,9 +168,9 @@ class StackedProblem(CouplingProblem):
             st["K"] = torch.stack(Ks)  # (P, T, N, N)
             st["Kt"] = st["K"].transpose(-1, -2).contiguous()
             st["c"] = torch.stack(cs)  # (P, T)
-            # the base class's cache holds views of the stack (kept for its methods)
+            # the problem's particle tables hold views of the stack (kept for its methods)
             for p, (i, j) in enumerate(self.pairs):
-                self._cache[("K", i, j)] = (st["K"][p], st["c"][p])
+                self.particle_tables.kernels[(i, j)] = (st["K"][p], st["c"][p])
         return st
 
     # -- evaluation ------------------------------------------------------------------
@@ -404,13 +404,10 @@ def _prime_cache(p: CouplingProblem, merged: CouplingProblem, offset: int) -> No
     its ``violation_report`` does not compute them again (same particles, dtype, device)."""
     if (merged.dtype, merged.device) != (p.dtype, p.device):
         return
-    cache = getattr(merged, "_cache", None)
-    target = getattr(p, "_cache", None)
-    if not isinstance(cache, dict) or not isinstance(target, dict):
-        return
-    for key, value in cache.items():
-        if not (isinstance(key, tuple) and key and key[0] in ("K", "wall")):
-            continue
+    source, target = merged.particle_tables, p.particle_tables
+    entries = [(("K", *pair), value, target.kernels) for pair, value in source.kernels.items()]
+    entries += [(("wall", i), value, target.wall_masses) for i, value in source.wall_masses.items()]
+    for key, value, table in entries:
         idx = [k - offset for k in key[1:]]
         if not all(isinstance(k, int) and 0 <= k < p.A for k in idx):
             continue
@@ -423,7 +420,7 @@ def _prime_cache(p: CouplingProblem, merged: CouplingProblem, offset: int) -> No
             for k in idx
         )
         if same:
-            target.setdefault((key[0], *idx), value)
+            table.setdefault(tuple(idx) if key[0] == "K" else idx[0], value)
 
 
 def split_result(

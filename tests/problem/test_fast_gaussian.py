@@ -2,7 +2,7 @@
 
 * :meth:`CouplingProblem.evaluate` stacks all-Gaussian problems (all agents ``(A, T, ...)``,
   all pairs ``(P, T, ...)``, closed forms in 2-D); :meth:`CouplingProblem.evaluate_loop` is
-  the agent-by-agent evaluation it replaced. Objective, constraints and gradients agree to
+  the agent-by-agent evaluation. Objective, constraints and gradients agree to
   ``1e-10`` in float64 (measured: ``3e-14``) on random problems with walls, fixed agents,
   ``"mean"`` agents, trajectory points, pair subsets, the aggregated constraint and another
   divergence, in ``d = 1, 2, 3``.
@@ -156,13 +156,16 @@ def test_stacked_equals_per_agent(case, d, seed):
     if problem.pairs:
         torch.testing.assert_close(
             problem.pair_log_overlaps(prefs),
-            problem._pair_log_overlaps_loop(prefs),
+            problem.evaluator.pair_log_overlaps_loop(prefs),
             rtol=0,
             atol=EXACT,
         )
     if problem.walls is not None:
         torch.testing.assert_close(
-            problem.wall_masses(prefs), problem._wall_masses_loop(prefs), rtol=0, atol=EXACT
+            problem.wall_masses(prefs),
+            problem.evaluator.wall_masses_loop(prefs),
+            rtol=0,
+            atol=EXACT,
         )
 
 
@@ -366,13 +369,11 @@ def test_closed_loop_settings_solve():
 @pytest.mark.parametrize("numpy", [True, False], ids=["numpy", "torch"])
 @pytest.mark.parametrize("d", [1, 2, 3])
 @pytest.mark.parametrize("case", list(CASES))
-def test_evaluate_vjp_equals_autograd(case, d, numpy, monkeypatch):
+def test_evaluate_vjp_equals_autograd(case, d, numpy):
     """The vector-Jacobian product of evaluate_vjp (written out in 2-D with the KL, in NumPy
     or in torch; autograd otherwise) against autograd through the per-agent evaluation."""
-    import ergodic_dso.problem.coupling as problem_module
-
-    monkeypatch.setattr(problem_module, "FAST_NUMPY", numpy)
     problem = make_problem(d, seed=3, **CASES[case])
+    problem.evaluator.numpy_on_cpu = numpy
     v = _perturbed(problem, 4)
     shapes = problem.variable_shapes()
     assert shapes == [x.shape for x in v]
@@ -476,14 +477,12 @@ def test_block_and_lbfgs_models_reach_the_same_plan(monkeypatch):
 
 
 @pytest.mark.parametrize("numpy", [True, False], ids=["numpy", "torch"])
-def test_evaluate_vjp_float32(numpy, monkeypatch):
+def test_evaluate_vjp_float32(numpy):
     """The written-out path in float32 against float64 (same tolerances as the stacked
     evaluation's)."""
-    import ergodic_dso.problem.coupling as problem_module
-
-    monkeypatch.setattr(problem_module, "FAST_NUMPY", numpy)
     p64 = make_problem(2, **CASES["points-pairs"])
     p32 = make_problem(2, dtype=torch.float32, **CASES["points-pairs"])
+    p64.evaluator.numpy_on_cpu = p32.evaluator.numpy_on_cpu = numpy
     x64 = torch.cat([t.detach().reshape(-1) for t in _perturbed(p64, 6)])
     s64, vjp64 = p64.evaluate_vjp(x64)
     s32, vjp32 = p32.evaluate_vjp(x64.float())

@@ -75,11 +75,9 @@ MOTION_CASES = {
 
 @pytest.mark.parametrize("numpy", [True, False])
 @pytest.mark.parametrize("case", sorted(MOTION_CASES))
-def test_motion_vjp_equals_autograd(case, numpy, monkeypatch):
-    import ergodic_dso.problem.coupling as problem_module
-
-    monkeypatch.setattr(problem_module, "FAST_NUMPY", numpy)
+def test_motion_vjp_equals_autograd(case, numpy):
     problem = _problem(seed=3, **MOTION_CASES[case])
+    problem.evaluator.numpy_on_cpu = numpy
     g = torch.Generator().manual_seed(4)
     v = [(t + 0.1 * torch.randn(t.shape, generator=g, dtype=F64)).detach().requires_grad_(True)
          for t in problem.variables()]
