@@ -11,9 +11,10 @@ With ``M (A, T, d)`` and ``L (A, T, d, d)`` every agent's means and Cholesky fac
   exact products of CDFs for a constant per-axis spread.
 
 :class:`GaussianEvaluator` is built once from the problem and holds the stack's constants
-(:class:`GaussianStack`, :class:`KLConstants`, the 2-D kernels' arrays and motion
-constants). In 2-D with the KL, :meth:`GaussianEvaluator.evaluate_vjp` chains the
-written-out kernels of :mod:`ergodic_dso.problem._gauss2` by hand, without autograd.
+(:mod:`ergodic_dso.problem._gauss_stack`: the stack, the KL's references, the 2-D kernels'
+arrays and motion constants). In 2-D with the KL, :meth:`GaussianEvaluator.evaluate_vjp`
+chains the written-out kernels of :mod:`ergodic_dso.problem._gauss2` by hand, without
+autograd.
 """
 
 from __future__ import annotations
@@ -21,7 +22,6 @@ from __future__ import annotations
 import itertools
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -33,11 +33,10 @@ from ergodic_dso.measures.safety import (
     _box_mass_chol2,
     _box_mass_diag,
     _box_mass_full,
-    _legendre,
     _NumpyOps,
     _TorchOps,
 )
-from ergodic_dso.problem._factors import LOG_2PI, factor2, raw_from_chol
+from ergodic_dso.problem._factors import LOG_2PI, factor2
 from ergodic_dso.problem._gauss2 import (
     CoreArrays,
     Gauss2Core,
@@ -47,266 +46,24 @@ from ergodic_dso.problem._gauss2 import (
     motion2_vjp,
     walls2_vjp,
 )
+from ergodic_dso.problem._gauss_stack import (
+    GaussianStack,
+    build_stack,
+    core_arrays,
+    motion2_constants,
+)
 from ergodic_dso.problem.reference import VJP, ReferenceEvaluator
 from ergodic_dso.problem.state import LazyState, ProblemState
 
 if TYPE_CHECKING:
     from ergodic_dso.problem.coupling import CouplingProblem
 
-__all__ = ["FAST_NUMPY", "GaussianEvaluator", "GaussianStack", "KLConstants"]
+__all__ = ["FAST_NUMPY", "GaussianEvaluator"]
 
 #: Default of :attr:`GaussianEvaluator.numpy_on_cpu`: run the written-out 2-D kernels of
 #: :meth:`GaussianEvaluator.evaluate_vjp` in NumPy on the CPU (``False``: in torch, as on
 #: other devices).
 FAST_NUMPY = True
-
-
-@dataclass
-class KLConstants:
-    """What the stacked KL needs of the free agents' references ``N(m_q, L_q L_q^T)``.
-
-    Attributes
-    ----------
-    F : int, number of free agents (0: no KL term)
-    mq : Tensor (F, T, d), their means
-    logdet_q : float, ``sum log |S_q|``
-    abc : tuple of Tensor (F, T), for ``d = 2`` the entries of
-        ``L_q^{-1} = [[a, 0], [b, c]] = [[1/q0, 0], [-q1/(q0 q2), 1/q2]]``
-    Lq_inv : Tensor (F, T, d, d), for other ``d`` the inverse factors
-    """
-
-    F: int
-    mq: Tensor | None = None
-    logdet_q: float = 0.0
-    abc: tuple | None = None
-    Lq_inv: Tensor | None = None
-
-
-def kl_constants(refs: Sequence[GaussianPreference], d: int) -> KLConstants:
-    """:class:`KLConstants` of the references ``refs``."""
-    Lq = torch.stack([r.cholesky.detach() for r in refs])  # (F, T, d, d)
-    out = KLConstants(
-        F=len(refs),
-        mq=torch.stack([r.mean().detach() for r in refs]),
-        logdet_q=float(2.0 * torch.log(torch.diagonal(Lq, dim1=-2, dim2=-1)).sum()),
-    )
-    if d == 2:
-        q0, q1, q2 = Lq[..., 0, 0], Lq[..., 1, 0], Lq[..., 1, 1]
-        out.abc = (1.0 / q0, -q1 / (q0 * q2), 1.0 / q2)
-    else:
-        eye = torch.eye(d, dtype=Lq.dtype, device=Lq.device).expand_as(Lq)
-        out.Lq_inv = torch.linalg.solve_triangular(Lq, eye, upper=False)
-    return out
-
-
-@dataclass
-class GaussianStack:
-    """Constants of the stacked evaluation of an all-Gaussian problem.
-
-    Every agent's mean and raw Cholesky factor (:func:`~ergodic_dso.problem._factors.
-    raw_from_chol`: strict lower triangle, log-diagonal) are stacked into ``M (A, T, d)`` and
-    ``R (A, T, d, d)``; a free agent contributes its variables, the others constants.
-
-    Attributes
-    ----------
-    n_vars : int, length of the variable list this stack evaluates
-    mean_slot, raw_slot : list[int], per agent the index of its mean / raw-factor variable,
-        ``-1`` for a constant
-    mean0, raw0 : list[Tensor | None], per agent the constant mean ``(T, d)`` / raw factor
-        ``(T, d, d)`` where there is no variable
-    fixed_prefs : list[Preference | None], per agent the preference returned as it is
-        (fixed agents) or the fixed spread of a ``"mean"`` agent (whose covariance and
-        Cholesky factor are reused)
-    free : Tensor (F,) or None, the free agents (``None``: all agents are free)
-    kl : KLConstants or None, the stacked KL's references (``None``: the objective is the
-        problem's ``divergence_terms`` on the preferences)
-    I, J : Tensor (P,) or None, the pairs' agents
-    moving : list[int], agents whose wall mass goes through Genz's cubature (a spread that is
-        optimised or correlated)
-    const : list[int], agents with a constant per-axis spread ``const_std (n, T, d)`` (a
-        trajectory point, or a fixed diagonal covariance): exact products of CDFs
-    wall_perm : Tensor (A,) or None, the agent order of ``cat([moving, const, fixed])`` rows
-    """
-
-    n_vars: int
-    mean_slot: list[int]
-    raw_slot: list[int]
-    mean0: list
-    raw0: list
-    fixed_prefs: list
-    free: Tensor | None
-    kl: KLConstants | None
-    I: Tensor | None = None
-    J: Tensor | None = None
-    moving: list = field(default_factory=list)
-    const: list = field(default_factory=list)
-    const_std: Tensor | None = None
-    wall_perm: Tensor | None = None
-
-
-def build_stack(pb: CouplingProblem) -> GaussianStack:
-    """The :class:`GaussianStack` of an all-Gaussian problem ``pb`` (every ``init``
-    Gaussian)."""
-    A, T, d = pb.A, pb.T, pb.d
-    dev, dt = pb.device, pb.dtype
-    mean_slot, raw_slot, mean0, raw0, fixed_prefs = [], [], [], [], []
-    k = 0
-    for i, (q, m) in enumerate(zip(pb.init, pb.modes, strict=True)):
-        if m == "fixed":
-            mean_slot.append(-1)
-            raw_slot.append(-1)
-            mean0.append(q.mean().detach())
-            raw0.append(raw_from_chol(q.cholesky.detach()))
-            fixed_prefs.append(q)
-        elif m == "mean":
-            # Trajectory space: the spread stays the prior's (as in preferences()).
-            fixed = pb.priors[i] if isinstance(pb.priors[i], GaussianPreference) else q
-            mean_slot.append(k)
-            raw_slot.append(-1)
-            k += 1
-            mean0.append(None)
-            raw0.append(raw_from_chol(fixed.cholesky.detach()))
-            fixed_prefs.append(fixed)
-        else:
-            mean_slot.append(k)
-            raw_slot.append(k + 1)
-            k += 2
-            mean0.append(None)
-            raw0.append(None)
-            fixed_prefs.append(None)
-    free = pb.free_agents
-    kl = None
-    if pb.divergence == "kl" and all(
-        isinstance(pb.references[i], GaussianPreference) for i in free
-    ):
-        kl = kl_constants([pb.references[i] for i in free], d) if free else KLConstants(F=0)
-    st = GaussianStack(
-        n_vars=k,
-        mean_slot=mean_slot,
-        raw_slot=raw_slot,
-        mean0=mean0,
-        raw0=raw0,
-        fixed_prefs=fixed_prefs,
-        free=None if len(free) == A else torch.tensor(free, dtype=torch.long, device=dev),
-        kl=kl,
-    )
-    if pb.pairs:
-        st.I = torch.tensor([i for i, _ in pb.pairs], dtype=torch.long, device=dev)
-        st.J = torch.tensor([j for _, j in pb.pairs], dtype=torch.long, device=dev)
-    if pb.walls is not None:
-        const_std = []
-        for i, m in enumerate(pb.modes):
-            if m == "fixed":
-                continue
-            if m == "mean" and pb.trajectory_wall_std is not None:
-                st.const.append(i)
-                s2 = torch.full((T, d), pb.trajectory_wall_std**2, dtype=dt, device=dev)
-                const_std.append(s2.sqrt())
-                continue
-            if m == "mean":
-                cov = fixed_prefs[i].covariance().detach()
-                diag = torch.diagonal(cov, dim1=-2, dim2=-1)
-                if not bool((cov - torch.diag_embed(diag)).abs().gt(0).any()):
-                    st.const.append(i)
-                    const_std.append(diag.sqrt())
-                    continue
-            st.moving.append(i)
-        if const_std:
-            st.const_std = torch.stack(const_std)
-        order = st.moving + st.const + [i for i in range(A) if pb.modes[i] == "fixed"]
-        if order != list(range(A)):
-            st.wall_perm = torch.tensor(
-                [order.index(i) for i in range(A)], dtype=torch.long, device=dev
-            )
-    return st
-
-
-def core_arrays(st: GaussianStack, cells: Tensor | None, numpy: bool) -> CoreArrays:
-    """:class:`~ergodic_dso.problem._gauss2.CoreArrays` of ``st`` with the walls' ``cells``,
-    torch tensors or NumPy arrays."""
-
-    def conv(x):
-        if x is None or not numpy:
-            return x
-        return x.detach().cpu().numpy()
-
-    A = len(st.mean_slot)
-    kl = st.kl if st.kl is not None else KLConstants(F=0)
-    dev = None if cells is None else cells.device
-    dtype = None if cells is None else cells.dtype
-    u = w = None
-    if cells is not None:
-        u, w = _legendre(24, dtype, dev)
-    moving = None
-    if st.moving and len(st.moving) < A:
-        moving = torch.tensor(st.moving, dtype=torch.long, device=dev)
-    const = torch.tensor(st.const, dtype=torch.long, device=dev) if st.const else None
-    return CoreArrays(
-        mean_slot=st.mean_slot,
-        raw_slot=st.raw_slot,
-        mean0=[conv(m) for m in st.mean0],
-        raw0=[conv(r) for r in st.raw0],
-        free=conv(st.free),
-        free_set=None if st.free is None else set(st.free.tolist()),
-        I=conv(st.I),
-        J=conv(st.J),
-        kl_F=kl.F,
-        abc=tuple(conv(t) for t in kl.abc) if kl.F else None,
-        mq=conv(kl.mq),
-        logdet_q=float(kl.logdet_q),
-        const=conv(const),
-        moving=conv(moving),
-        const_std=conv(st.const_std),
-        cells=conv(cells),
-        u=conv(u),
-        w=conv(w),
-        n_moving=len(st.moving),
-        n_const=len(st.const),
-        n_fixed=A - len(st.moving) - len(st.const),
-        wall_perm=conv(st.wall_perm),
-    )
-
-
-def motion2_constants(pb: CouplingProblem, st: GaussianStack, numpy: bool) -> Motion2Constants:
-    """:class:`~ergodic_dso.problem._gauss2.Motion2Constants` of ``pb`` (with ``motion``),
-    torch tensors or NumPy arrays."""
-    mo, T, k = pb.motion, pb.T, pb.motion.substeps
-    agents = pb.speed_agents()
-    s = torch.arange(1, k + 1, dtype=pb.dtype, device=pb.device) / (k + 1)
-    sub_std = None
-    if pb.walls is not None and st.const and k:
-        rows = []
-        for n, i in enumerate(st.const):
-            std = st.const_std[n]  # (T, 2)
-            if pb.modes[i] == "mean" and pb.trajectory_wall_std is not None:
-                rows.append(std.expand(k, T, 2).reshape(k * T, 2))
-            else:  # a fixed diagonal spread, interpolated like the factor
-                prev = torch.cat([torch.zeros_like(std[:1]), std[:-1]])
-                a = s[:, None, None]
-                rows.append(((1 - a) * prev + a * std).reshape(k * T, 2))
-        sub_std = torch.stack(rows)
-
-    def conv(v):
-        return v.detach().cpu().numpy() if numpy and isinstance(v, Tensor) else v
-
-    return Motion2Constants(
-        A=pb.A,
-        T=T,
-        k=k,
-        P=len(pb.pairs),
-        walls=pb.walls is not None,
-        max_wall_mass=pb.max_wall_mass,
-        start=conv(mo.start),
-        idx=conv(torch.tensor(agents, dtype=torch.long, device=pb.device) if agents else None),
-        step2=conv(mo.max_step[agents] ** 2 if agents else None),
-        s=conv(s),
-        lb=conv(pb.pair_log_bounds() if pb.pairs else None),
-        I=conv(st.I),
-        J=conv(st.J),
-        sub_std=conv(sub_std),
-        # zero weight on the unchecked first interval (CouplingProblem.skip_first_interval)
-        first_mask=conv((torch.arange(T, device=pb.device) > 0).to(pb.dtype)),
-    )
 
 
 class GaussianEvaluator(ReferenceEvaluator):
@@ -317,13 +74,14 @@ class GaussianEvaluator(ReferenceEvaluator):
     Attributes
     ----------
     stack : GaussianStack
+        Where each agent's mean and factor come from (:mod:`ergodic_dso.problem._gauss_stack`).
     numpy_on_cpu : bool
         Run the written-out 2-D kernels in NumPy on the CPU (default :data:`FAST_NUMPY`).
     """
 
     def __init__(self, problem: CouplingProblem):
         super().__init__(problem)
-        self.stack = build_stack(problem)
+        self.stack: GaussianStack = build_stack(problem)
         self.numpy_on_cpu = FAST_NUMPY
         # per array namespace (True: NumPy), built at first use
         self._arrays: dict[bool, CoreArrays] = {}
@@ -371,36 +129,18 @@ class GaussianEvaluator(ReferenceEvaluator):
         return super().evaluate_vjp(x)
 
     def evaluate_stacked(self, variables: Sequence[Tensor]) -> ProblemState:
-        """The stacked evaluation (without the motion rows).
+        """The stacked evaluation (see the module docstring), without the motion rows.
 
-        With ``M (A, T, d)`` and ``L (A, T, d, d)`` every agent's means and Cholesky factors
-        (``S = L L^T``):
-
-        * KL per free agent and step (the references ``N(m_q, L_q L_q^T)``):
-          ``0.5 [|L_q^{-1} L|_F^2 + |L_q^{-1} (m_q - m)|^2 - d + log|S_q| - log|S|]``;
-        * pairs ``(i, j)``: ``log N(m_i - m_j; 0, S_i + S_j + w^2 I)``;
-        * walls: ``P(W)`` by Genz's conditioning for agents whose spread moves (or is
-          correlated), exact products of CDFs for a constant per-axis spread.
-
-        For ``d = 2`` everything is written out on the entries of ``L = [[l0, 0], [l1, l2]]``
-        and ``S``: ``det S = s00 s11 - s01^2``, ``S^{-1} = [[s11, -s01], [-s01, s00]] / det``,
-        no batched linear algebra.
+        In 2-D everything is written out on the entries of ``L = [[l0, 0], [l1, l2]]`` and
+        ``S``: ``det S = s00 s11 - s01^2``, ``S^{-1} = [[s11, -s01], [-s01, s00]] / det``, no
+        batched linear algebra; with the KL the objective and the pairs are one autograd node
+        (:class:`~ergodic_dso.problem._gauss2.Gauss2Core`).
         """
         pb, st = self.problem, self.stack
-        A, T, d = pb.A, pb.T, pb.d
+        T = pb.T
         free = st.free
-        lo = W = None
-        Cfull = Lfull = None
-        fused = d == 2 and st.kl is not None
-        if fused:
-            # KL and pairs in one autograd node (_Gauss2Core); walls downstream
-            w2 = None if pb.collision_width is None else pb.collision_width**2
-            arr = self.arrays(False)
-            obj, lo, M, l0, l1, l2, Cfull, Lfull = Gauss2Core.apply(arr, w2, *variables)
-            if not pb.pairs:
-                lo = None
-            if pb.walls is not None:
-                W = self._walls2(M, l0, l1, l2)
+        if pb.d == 2 and st.kl is not None:
+            obj, lo, W, M, Cfull, Lfull = self._stacked2_kl(variables)
         else:
             M = torch.stack(
                 [variables[k] if k >= 0 else st.mean0[i] for i, k in enumerate(st.mean_slot)]
@@ -408,49 +148,90 @@ class GaussianEvaluator(ReferenceEvaluator):
             R = torch.stack(
                 [variables[k] if k >= 0 else st.raw0[i] for i, k in enumerate(st.raw_slot)]
             )
-        if fused:
-            pass
-        elif d == 2:  # another divergence: the objective from the preferences, below
-            l0, l1, l2, _ = factor2(R)  # (A, T) each
-            c00, c01, c11 = l0 * l0, l0 * l1, l1 * l1 + l2 * l2
-            obj = None
-            if pb.pairs:
-                CC = torch.stack([c00, c01, c11], -1)  # (A, T, 3)
-                S = CC[st.I] + CC[st.J]
-                if pb.collision_width is not None:
-                    w2 = pb.collision_width**2
-                    S = S + torch.tensor([w2, 0.0, w2], dtype=S.dtype, device=S.device)
-                s0, s1, s2 = S.unbind(-1)
-                dx, dy = (M[st.I] - M[st.J]).unbind(-1)
-                det = s0 * s2 - s1 * s1
-                quad = (s2 * dx * dx - 2.0 * s1 * dx * dy + s0 * dy * dy) / det
-                lo = -0.5 * (2.0 * LOG_2PI + torch.log(det) + quad)
-            if pb.walls is not None:
-                W = self._walls2(M, l0, l1, l2)
-            if any(m == "mean+cov" for m in pb.modes):
-                zero = torch.zeros_like(l0)
-                Cfull = torch.stack([c00, c01, c01, c11], -1).view(A, T, 2, 2)
-                Lfull = torch.stack([l0, zero, l1, l2], -1).view(A, T, 2, 2)
-        else:
-            diag = torch.diagonal(R, dim1=-2, dim2=-1)
-            L = torch.tril(R, -1) + torch.diag_embed(torch.exp(diag))
-            C = L @ L.transpose(-1, -2)
-            Cfull, Lfull = C, L
-            obj = self._kl_general(M, L, diag.sum(-1)) if st.kl is not None else None
-            if pb.pairs:
-                S = C[st.I] + C[st.J]
-                if pb.collision_width is not None:
-                    eye = torch.eye(d, dtype=S.dtype, device=S.device)
-                    S = S + pb.collision_width**2 * eye
-                diff = M[st.I] - M[st.J]
-                Ls = torch.linalg.cholesky(S)
-                z = torch.linalg.solve_triangular(Ls, diff.unsqueeze(-1), upper=False)
-                logdet = 2.0 * torch.log(torch.diagonal(Ls, dim1=-2, dim2=-1)).sum(-1)
-                lo = -0.5 * (d * LOG_2PI + logdet + (z * z).sum((-2, -1)))
-            if pb.walls is not None:
-                W = self._walls_general(M, L)
+            stacked = self._stacked2 if pb.d == 2 else self._stacked_general
+            obj, lo, W, Cfull, Lfull = stacked(M, R)
+        prefs = self._preferences(variables, Cfull, Lfull)
+        if obj is None:
+            obj = self.divergence_terms(prefs).sum()
+        if pb.smoothness > 0 and T >= 3 and pb.free_agents:
+            mu = M if free is None else M[free]
+            acc = mu[:, 2:] - 2 * mu[:, 1:-1] + mu[:, :-2]
+            obj = obj + pb.smoothness * (acc * acc).sum()
+        return ProblemState(obj, pb.assemble_constraints(lo, W), prefs)
+
+    def _stacked2_kl(self, variables: Sequence[Tensor]) -> tuple:
+        """2-D with the KL: ``obj, lo (P, T) or None, W (A, T) or None, M (A, T, 2), C, L (A,
+        T, 2, 2)``; the KL and the pairs in one autograd node, the walls downstream."""
+        pb = self.problem
+        w2 = None if pb.collision_width is None else pb.collision_width**2
+        arr = self.arrays(False)
+        obj, lo, M, l0, l1, l2, Cfull, Lfull = Gauss2Core.apply(arr, w2, *variables)
+        if not pb.pairs:
+            lo = None
+        W = None
+        if pb.walls is not None:
+            W = self._walls2(M, l0, l1, l2)
+        return obj, lo, W, M, Cfull, Lfull
+
+    def _stacked2(self, M: Tensor, R: Tensor) -> tuple:
+        """2-D with another divergence (the objective comes from the preferences, ``obj =
+        None``): ``obj, lo, W, C, L`` from ``M (A, T, 2)`` and raw factors ``R (A, T, 2,
+        2)``."""
+        pb, st = self.problem, self.stack
+        A, T = pb.A, pb.T
+        lo = W = Cfull = Lfull = None
+        l0, l1, l2, _ = factor2(R)  # (A, T) each
+        c00, c01, c11 = l0 * l0, l0 * l1, l1 * l1 + l2 * l2
+        if pb.pairs:
+            CC = torch.stack([c00, c01, c11], -1)  # (A, T, 3)
+            S = CC[st.I] + CC[st.J]
+            if pb.collision_width is not None:
+                w2 = pb.collision_width**2
+                S = S + torch.tensor([w2, 0.0, w2], dtype=S.dtype, device=S.device)
+            s0, s1, s2 = S.unbind(-1)
+            dx, dy = (M[st.I] - M[st.J]).unbind(-1)
+            det = s0 * s2 - s1 * s1
+            quad = (s2 * dx * dx - 2.0 * s1 * dx * dy + s0 * dy * dy) / det
+            lo = -0.5 * (2.0 * LOG_2PI + torch.log(det) + quad)
+        if pb.walls is not None:
+            W = self._walls2(M, l0, l1, l2)
+        if any(m == "mean+cov" for m in pb.modes):
+            zero = torch.zeros_like(l0)
+            Cfull = torch.stack([c00, c01, c01, c11], -1).view(A, T, 2, 2)
+            Lfull = torch.stack([l0, zero, l1, l2], -1).view(A, T, 2, 2)
+        return None, lo, W, Cfull, Lfull
+
+    def _stacked_general(self, M: Tensor, R: Tensor) -> tuple:
+        """Any ``d`` (batched linear algebra): ``obj (None without the KL), lo, W, C, L`` from
+        ``M (A, T, d)`` and raw factors ``R (A, T, d, d)``."""
+        pb, st = self.problem, self.stack
+        d = pb.d
+        lo = W = None
+        diag = torch.diagonal(R, dim1=-2, dim2=-1)
+        L = torch.tril(R, -1) + torch.diag_embed(torch.exp(diag))
+        C = L @ L.transpose(-1, -2)
+        obj = self._kl_general(M, L, diag.sum(-1)) if st.kl is not None else None
+        if pb.pairs:
+            S = C[st.I] + C[st.J]
+            if pb.collision_width is not None:
+                eye = torch.eye(d, dtype=S.dtype, device=S.device)
+                S = S + pb.collision_width**2 * eye
+            diff = M[st.I] - M[st.J]
+            Ls = torch.linalg.cholesky(S)
+            z = torch.linalg.solve_triangular(Ls, diff.unsqueeze(-1), upper=False)
+            logdet = 2.0 * torch.log(torch.diagonal(Ls, dim1=-2, dim2=-1)).sum(-1)
+            lo = -0.5 * (d * LOG_2PI + logdet + (z * z).sum((-2, -1)))
+        if pb.walls is not None:
+            W = self._walls_general(M, L)
+        return obj, lo, W, C, L
+
+    def _preferences(self, variables: Sequence, C, L) -> list[Preference]:
+        """The preferences of the stacked evaluation: fixed agents as they are, ``"mean"``
+        agents on their fixed spread, the others on the stacked covariances and factors
+        ``C, L (A, T, d, d)`` (``None`` without ``"mean+cov"`` agents)."""
+        st = self.stack
         prefs: list[Preference] = []
-        for i, m in enumerate(pb.modes):
+        for i, m in enumerate(self.problem.modes):
             if m == "fixed":
                 prefs.append(st.fixed_prefs[i])
                 continue
@@ -461,14 +242,8 @@ class GaussianEvaluator(ReferenceEvaluator):
                     GaussianPreference(mean, fp.covariance(), validate=False, _chol=fp.cholesky)
                 )
             else:
-                prefs.append(GaussianPreference(mean, Cfull[i], validate=False, _chol=Lfull[i]))
-        if obj is None:
-            obj = self.divergence_terms(prefs).sum()
-        if pb.smoothness > 0 and T >= 3 and pb.free_agents:
-            mu = M if free is None else M[free]
-            acc = mu[:, 2:] - 2 * mu[:, 1:-1] + mu[:, :-2]
-            obj = obj + pb.smoothness * (acc * acc).sum()
-        return ProblemState(obj, pb.assemble_constraints(lo, W), prefs)
+                prefs.append(GaussianPreference(mean, C[i], validate=False, _chol=L[i]))
+        return prefs
 
     def _kl_general(self, M, L, logdet_l) -> Tensor:
         """The stacked KL for any ``d`` (batched triangular products)."""
@@ -544,7 +319,7 @@ class GaussianEvaluator(ReferenceEvaluator):
         called directly and chained by hand; on the CPU in NumPy
         (:class:`~ergodic_dso.measures.safety._NumpyOps`, a third of torch's per-call
         overhead), on other devices in torch."""
-        pb, st = self.problem, self.stack
+        pb = self.problem
         A, T = pb.A, pb.T
         shapes = pb.variable_shapes()
         sizes = [math.prod(sh) for sh in shapes]
@@ -593,49 +368,21 @@ class GaussianEvaluator(ReferenceEvaluator):
             C0 = g.numel() if mot is None else g.numel() - mot_values.shape[0]
 
         def make_prefs() -> list[Preference]:
-            prefs: list[Preference] = []
             Cf_t = Lf_t = None
             if "mean+cov" in pb.modes:
                 shape = (A, T, 2, 2)
                 c00, c01, c11 = Cf
                 Cf_t = to_torch(ops.stack([c00, c01, c01, c11], -1).reshape(shape))
                 Lf_t = to_torch(ops.stack([l0, 0.0 * l1, l1, l2], -1).reshape(shape))
-            for i, m in enumerate(pb.modes):
-                if m == "fixed":
-                    prefs.append(st.fixed_prefs[i])
-                elif m == "mean":
-                    fp = st.fixed_prefs[i]
-                    mean = tvars[st.mean_slot[i]]
-                    prefs.append(
-                        GaussianPreference(mean, fp.covariance(), validate=False, _chol=fp.cholesky)
-                    )
-                else:
-                    mean = tvars[st.mean_slot[i]]
-                    prefs.append(GaussianPreference(mean, Cf_t[i], validate=False, _chol=Lf_t[i]))
-            return prefs
+            return self._preferences(tvars, Cf_t, Lf_t)
 
         obj_t = torch.as_tensor(obj, dtype=x.dtype, device=x.device)
         state = LazyState(obj_t, g, make_prefs)
-        P = len(pb.pairs)
         n_vars = len(shapes)
 
         def vjp(w_obj: float, w_c_all: Tensor) -> Tensor:
-            w_c = w_c_all[:C0]
             with torch.no_grad(), np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-                g_lo = g_W = None
-                if pb.aggregate:
-                    if w_c.numel():
-                        budget = float(T if pb.budget is None else pb.budget)
-                        wc = w_c.reshape(()) / budget
-                        if P:
-                            g_lo = wc * torch.exp(lo_t - pb.pair_log_bounds())
-                        if W is not None:
-                            g_W = (wc / pb.max_wall_mass).expand(A, T).contiguous()
-                else:
-                    if P:
-                        g_lo = w_c[: P * T].view(P, T)
-                    if W is not None:
-                        g_W = w_c[P * T :].view(A, T) / pb.max_wall_mass
+                g_lo, g_W = self._step_weights(w_c_all[:C0], lo_t, W is not None)
                 if numpy:
                     g_lo = None if g_lo is None else g_lo.cpu().numpy()
                     g_W = None if g_W is None else g_W.cpu().numpy()
@@ -650,11 +397,7 @@ class GaussianEvaluator(ReferenceEvaluator):
                         for p, q in zip((g_M, g_l0, g_l1, g_l2), parts, strict=True)
                     )
                 if acc is not None:
-                    ga = (2.0 * pb.smoothness * w_obj) * acc
-                    gm = ops.zeros(acc.shape[:1] + (T, 2), acc)
-                    gm[:, :-2] += ga
-                    gm[:, 1:-1] -= 2.0 * ga
-                    gm[:, 2:] += ga
+                    gm = _second_difference_vjp(ops, (2.0 * pb.smoothness * w_obj) * acc, T)
                     if g_M is None:
                         g_M = ops.zeros(M.shape, M)
                     g_M = g_M + gm if arr.free is None else ops.index_add(g_M, arr.free, gm)
@@ -670,3 +413,36 @@ class GaussianEvaluator(ReferenceEvaluator):
                 return torch.cat(flat)
 
         return state, vjp
+
+    def _step_weights(self, w_c: Tensor, lo: Tensor | None, walls: bool) -> tuple:
+        """The weights ``w_c`` of the pair and wall constraints as upstream gradients of the
+        log-overlaps ``lo (P, T)`` and the wall masses ``(A, T)`` (``None`` where there are
+        none): per step ``w_c`` itself (``/ p_wall`` for the walls); aggregated ``w exp(lo -
+        log b) / budget`` and ``w / (p_wall budget)``."""
+        pb = self.problem
+        A, T, P = pb.A, pb.T, len(pb.pairs)
+        g_lo = g_W = None
+        if pb.aggregate:
+            if w_c.numel():
+                budget = float(T if pb.budget is None else pb.budget)
+                wc = w_c.reshape(()) / budget
+                if P:
+                    g_lo = wc * torch.exp(lo - pb.pair_log_bounds())
+                if walls:
+                    g_W = (wc / pb.max_wall_mass).expand(A, T).contiguous()
+        else:
+            if P:
+                g_lo = w_c[: P * T].view(P, T)
+            if walls:
+                g_W = w_c[P * T :].view(A, T) / pb.max_wall_mass
+        return g_lo, g_W
+
+
+def _second_difference_vjp(ops, ga, T: int):
+    """The gradient ``(F, T, 2)`` of the means from upstream gradients ``ga (F, T - 2, 2)`` of
+    their second differences ``mu[2:] - 2 mu[1:-1] + mu[:-2]``."""
+    gm = ops.zeros(ga.shape[:1] + (T, 2), ga)
+    gm[:, :-2] += ga
+    gm[:, 1:-1] -= 2.0 * ga
+    gm[:, 2:] += ga
+    return gm
