@@ -198,7 +198,7 @@ class CouplingProblem:
         # The evaluator, built at first use (see the evaluator property).
         self._evaluator: ReferenceEvaluator | None = None
         self._shapes = self._variable_shapes()
-        self._log_row_mask = self.log_rows()
+        self._log_row_mask: Tensor | None = None  # log_rows(), at first use
 
     def _checked_init(self) -> list[Preference]:
         """``init`` (by default the priors), checked against the priors."""
@@ -616,6 +616,8 @@ class CouplingProblem:
         if g.numel() == 0:
             return g
         mask = self._log_row_mask
+        if mask is None:
+            mask = self._log_row_mask = self.log_rows()
         if mask.numel() != g.numel():
             raise ValueError(f"g must hold {mask.numel()} constraint values, got {g.numel()}")
         return torch.where(mask, torch.expm1(g), g).clamp_min(0.0)
