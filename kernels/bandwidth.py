@@ -12,7 +12,7 @@ in place of ``n``, and the sample's spread ``sigma = sqrt(tr(Cov) / d)``.
 
 These rules target density estimation (minimum mean integrated squared error). For the
 coupling problem they over-smooth: the kernel inflates every overlap, so the solver's
-default is a much smaller bandwidth (see ``ergodic_dso.distributions.preferences``).
+default is a much smaller bandwidth (see ``ergodic_dso.distributions.particles``).
 """
 
 from __future__ import annotations

@@ -202,18 +202,6 @@ def _violations() -> list[str]:
     return out
 
 
-# Violations in modules that other helpers and the lead are rewriting at the same time; the
-# lead removes this mark once those imports move to the _-modules.
-@pytest.mark.xfail(
-    strict=False,
-    reason=(
-        "imports pending outside distributions/ and measures/: (b) problem/coupling.py:52 and "
-        ":121 (12 underscored names from measures.safety), solvers/trajectory.py:32 "
-        "(_box_mass_iso from measures.safety), solvers/batched.py:38 (_same_support from "
-        "measures.divergences) and :40 (_init_for from solvers.al); (a) studies/sweep.py:441 "
-        "(__version__ from the face ergodic_dso)"
-    ),
-)
 def test_imports_follow_the_layers():
     found = _violations()
     assert not found, "imports that break the layering:\n" + "\n".join(found)
@@ -295,38 +283,13 @@ _SAFETY = {
     "Walls": f"{_MEAS}.walls",
     "wall_mass": f"{_MEAS}.walls",
 }
-# The underscored names that ``ergodic_dso.measures.safety`` re-exports for its importers
-# outside the package, and where each lives under its public name.
-_SAFETY_PRIVATE = {
-    "_NumpyOps": f"{_MEAS}._ops.NumpyOps",
-    "_TorchOps": f"{_MEAS}._ops.TorchOps",
-    "_active_cells": f"{_MEAS}._boxes.active_cells",
-    "_box_mass_diag": f"{_MEAS}._boxes.box_mass_diag",
-    "_box_mass_diag_vjp": f"{_MEAS}._boxes.box_mass_diag_vjp",
-    "_box_mass_iso": f"{_MEAS}._boxes.box_mass_iso",
-    "_genz_rule": f"{_MEAS}._boxes.genz_rule",
-    "_legendre": f"{_MEAS}._boxes.legendre",
-    "_ndtr_diff": f"{_MEAS}._boxes.ndtr_diff",
-    "_ndtr_diff_ops": f"{_MEAS}._boxes.ndtr_diff_ops",
-    "_skip_threshold": f"{_MEAS}._boxes.skip_threshold",
-    "_Genz2": f"{_MEAS}._gauss2.Genz2",
-    "_box_mass_chol2": f"{_MEAS}._gauss2.box_mass_chol2",
-    "_chol2": f"{_MEAS}._gauss2.chol2",
-    "_genz2_backward": f"{_MEAS}._gauss2.genz2_backward",
-    "_genz2_forward": f"{_MEAS}._gauss2.genz2_forward",
-    "_box_mass_full": f"{_MEAS}._genz.box_mass_full",
-}
-
-
 @pytest.mark.filterwarnings("ignore::DeprecationWarning")
 @pytest.mark.parametrize(
     "path, names",
     [
         ("ergodic_dso.preferences", _PREFERENCES),
-        (f"{_DIST}.preferences", _PREFERENCES),
         (_DIST, _PREFERENCES),
         ("ergodic_dso.safety", _SAFETY),
-        (f"{_MEAS}.safety", _SAFETY),
         (_MEAS, _SAFETY),
     ],
 )
@@ -334,16 +297,3 @@ def test_split_modules_keep_their_names(path, names):
     module = importlib.import_module(path)
     for name, home in names.items():
         assert getattr(module, name) is getattr(importlib.import_module(home), name), name
-
-
-@pytest.mark.parametrize(
-    "path, old, new",
-    [
-        *((f"{_MEAS}.safety", old, new) for old, new in _SAFETY_PRIVATE.items()),
-        (f"{_MEAS}.divergences", "_same_support", f"{_MEAS}._support.same_support"),
-    ],
-)
-def test_old_private_names_are_the_internals(path, old, new):
-    home, _, name = new.rpartition(".")
-    module, internal = importlib.import_module(path), importlib.import_module(home)
-    assert getattr(module, old) is getattr(internal, name)

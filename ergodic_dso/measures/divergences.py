@@ -29,9 +29,6 @@ __all__ = ["DIVERGENCES", "ergodic_metric", "kl", "kl_gaussian", "wasserstein2"]
 
 _SEED = 0
 
-# ``solvers.batched`` imports the predicate from this module under this name.
-_same_support = same_support
-
 
 def kl_gaussian(p: GaussianPreference, q: GaussianPreference) -> Tensor:
     """Closed-form ``KL(N(m_p, S_p) || N(m_q, S_q))`` per step, ``(T,)``.

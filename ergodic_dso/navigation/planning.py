@@ -244,7 +244,7 @@ def within_speed(problem: CouplingProblem, result: SolveResult, tol: float) -> S
     mo = problem.motion
     prefs = list(result.preferences)
     changed = False
-    for i in problem._speed_agents():
+    for i in problem.speed_agents():
         p = prefs[i]
         if not isinstance(p, GaussianPreference):
             continue

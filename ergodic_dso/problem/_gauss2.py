@@ -8,8 +8,8 @@ Every agent's mean ``M (A, T, 2)`` and Cholesky factor ``L = [[l0, 0], [l1, l2]]
 * the wall masses and their VJP (:func:`walls2_vjp`);
 * the motion constraints and their VJP (:func:`motion2_vjp`).
 
-Each runs in an array namespace ``ops`` (:class:`~ergodic_dso.measures.safety._TorchOps` or,
-on the CPU, :class:`~ergodic_dso.measures.safety._NumpyOps`) on the constants of
+Each runs in an array namespace ``ops`` (:class:`~ergodic_dso.measures._ops.TorchOps` or,
+on the CPU, :class:`~ergodic_dso.measures._ops.NumpyOps`) on the constants of
 :class:`CoreArrays` in the same namespace. The evaluator that chains them is
 :class:`~ergodic_dso.problem.gaussian.GaussianEvaluator`.
 """
@@ -22,14 +22,12 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ergodic_dso.measures.safety import (
-    _active_cells,
-    _box_mass_diag_vjp,
-    _genz2_backward,
-    _genz2_forward,
-    _NumpyOps,
-    _TorchOps,
-)
+from ergodic_dso.measures._boxes import active_cells as _active_cells
+from ergodic_dso.measures._boxes import box_mass_diag_vjp as _box_mass_diag_vjp
+from ergodic_dso.measures._gauss2 import genz2_backward as _genz2_backward
+from ergodic_dso.measures._gauss2 import genz2_forward as _genz2_forward
+from ergodic_dso.measures._ops import NumpyOps as _NumpyOps
+from ergodic_dso.measures._ops import TorchOps as _TorchOps
 from ergodic_dso.problem import motion as mk
 from ergodic_dso.problem.motion import pair_log_overlaps2
 
@@ -48,7 +46,7 @@ __all__ = [
 class CoreArrays:
     """The constants of a :class:`~ergodic_dso.problem.gaussian.GaussianStack` that the 2-D
     kernels read, as torch tensors or as NumPy arrays (for
-    :class:`~ergodic_dso.measures.safety._NumpyOps`)."""
+    :class:`~ergodic_dso.measures._ops.NumpyOps`)."""
 
     # variables: per agent the index of its mean / raw-factor variable (-1: the constant)
     mean_slot: list[int]

@@ -18,8 +18,8 @@ from typing import TYPE_CHECKING
 import torch
 from torch import Tensor
 
-from ergodic_dso.distributions.preferences import GaussianPreference
-from ergodic_dso.measures.safety import _legendre
+from ergodic_dso.distributions.gaussian import GaussianPreference
+from ergodic_dso.measures._boxes import legendre as _legendre
 from ergodic_dso.problem._factors import raw_from_chol
 from ergodic_dso.problem._gauss2 import CoreArrays, Motion2Constants
 

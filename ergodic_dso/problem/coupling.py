@@ -34,14 +34,13 @@ from dataclasses import dataclass, fields
 import torch
 from torch import Tensor
 
-from ergodic_dso.distributions.preferences import (
-    GaussianMixturePreference,
-    GaussianPreference,
-    ParticlePreference,
-    Preference,
-)
+from ergodic_dso.distributions.base import Preference
+from ergodic_dso.distributions.gaussian import GaussianPreference
+from ergodic_dso.distributions.mixture import GaussianMixturePreference
+from ergodic_dso.distributions.particles import ParticlePreference
 from ergodic_dso.measures.divergences import DIVERGENCES
-from ergodic_dso.measures.safety import Walls, ball_volume
+from ergodic_dso.measures.overlaps import ball_volume
+from ergodic_dso.measures.walls import Walls
 from ergodic_dso.problem._factors import chol_from_raw, raw_from_chol
 from ergodic_dso.problem.evaluators import evaluator_for
 from ergodic_dso.problem.gaussian import GaussianEvaluator
@@ -539,6 +538,12 @@ class CouplingProblem:
             return out
 
     # -- constraint layout -------------------------------------------------------------
+    @property
+    def log_bounds(self) -> LogBounds:
+        """The log bound of every pair, ``{(i, j): (T,)}`` (``log b_ij^t``, in density units);
+        :func:`~ergodic_dso.solvers.batched.merge_problems` writes per-step entries into it."""
+        return self._log_bounds
+
     def pair_log_bounds(self) -> Tensor:
         """The pairs' log bounds ``(P, T)``, stacked once (read at first use: merge_problems
         writes per-step bounds after construction)."""
@@ -590,10 +595,6 @@ class CouplingProblem:
         keep[0] = False
         return torch.where(keep, g, torch.full_like(g, -1.0))
 
-    # (the names the solvers and the navigation read)
-    _pair_lb = pair_log_bounds
-    _assemble_constraints = assemble_constraints
-    _speed_agents = speed_agents
 
     def log_rows(self) -> Tensor:
         """Which constraint values are log-ratios (pair overlaps), ``(C,)`` bool; their

@@ -28,14 +28,13 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ergodic_dso.distributions.preferences import GaussianPreference, Preference
-from ergodic_dso.measures.safety import (
-    _box_mass_chol2,
-    _box_mass_diag,
-    _box_mass_full,
-    _NumpyOps,
-    _TorchOps,
-)
+from ergodic_dso.distributions.base import Preference
+from ergodic_dso.distributions.gaussian import GaussianPreference
+from ergodic_dso.measures._boxes import box_mass_diag as _box_mass_diag
+from ergodic_dso.measures._gauss2 import box_mass_chol2 as _box_mass_chol2
+from ergodic_dso.measures._genz import box_mass_full as _box_mass_full
+from ergodic_dso.measures._ops import NumpyOps as _NumpyOps
+from ergodic_dso.measures._ops import TorchOps as _TorchOps
 from ergodic_dso.problem._factors import LOG_2PI, factor2
 from ergodic_dso.problem._gauss2 import (
     CoreArrays,
@@ -278,7 +277,7 @@ class GaussianEvaluator(ReferenceEvaluator):
         return _box_mass_diag(M[st.const], st.const_std, cells)
 
     def _walls2(self, M, l0, l1, l2) -> Tensor:
-        """Wall masses ``(A, T)`` in 2-D (:func:`~ergodic_dso.measures.safety._box_mass_chol2`
+        """Wall masses ``(A, T)`` in 2-D (:func:`~ergodic_dso.measures._gauss2.box_mass_chol2`
         on the factor's entries for the moving agents)."""
         pb, st = self.problem, self.stack
         moving = None
@@ -317,7 +316,7 @@ class GaussianEvaluator(ReferenceEvaluator):
         :mod:`~ergodic_dso.problem._gauss2` (:class:`~ergodic_dso.problem._gauss2.Gauss2Core`'s
         core, Genz's cubature and the exact CDF products of the walls, the motion rows)
         called directly and chained by hand; on the CPU in NumPy
-        (:class:`~ergodic_dso.measures.safety._NumpyOps`, a third of torch's per-call
+        (:class:`~ergodic_dso.measures._ops.NumpyOps`, a third of torch's per-call
         overhead), on other devices in torch."""
         pb = self.problem
         A, T = pb.A, pb.T

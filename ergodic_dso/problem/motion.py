@@ -39,7 +39,9 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from ergodic_dso.distributions.preferences import GaussianPreference, ParticlePreference, Preference
+from ergodic_dso.distributions.base import Preference
+from ergodic_dso.distributions.gaussian import GaussianPreference
+from ergodic_dso.distributions.particles import ParticlePreference
 
 __all__ = ["Motion", "interpolate", "max_planned_speed", "project_trajectories"]
 
@@ -203,7 +205,7 @@ def max_planned_speed(means: Tensor, start: Tensor, dt: float) -> float:
 # ---------------------------------------------------------------- 2-D written-out kernels
 # The motion constraints of an all-Gaussian 2-D problem on the entries of the stacked means
 # ``M (A, T, 2)`` and Cholesky factors ``L = [[l0, 0], [l1, l2]] (A, T)``, in an array
-# namespace ``ops`` (NumPy or torch, see ergodic_dso.measures.safety), with their vector-Jacobian
+# namespace ``ops`` (NumPy or torch, see ergodic_dso.measures._ops), with their vector-Jacobian
 # products: the fast path of CouplingProblem.evaluate_vjp, tested against autograd.
 
 

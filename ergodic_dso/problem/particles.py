@@ -20,15 +20,16 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from ergodic_dso.distributions.preferences import ParticlePreference, log_cross_kernel
-from ergodic_dso.measures.safety import Walls
+from ergodic_dso.distributions.components import log_cross_kernel
+from ergodic_dso.distributions.particles import ParticlePreference
+from ergodic_dso.measures.walls import Walls
 
 __all__ = ["ParticleTables", "per_particle_wall_mass"]
 
 
 def per_particle_wall_mass(p: ParticlePreference, walls: Walls) -> Tensor:
     """Mass of each particle's kernel inside the walls, ``(T, N)``."""
-    from ergodic_dso.measures.safety import _box_mass_iso
+    from ergodic_dso.measures._boxes import box_mass_iso as _box_mass_iso
 
     cells = walls.cells.to(dtype=p.dtype, device=p.device)
     return _box_mass_iso(p.particles, p.bandwidth.unsqueeze(-1), cells)

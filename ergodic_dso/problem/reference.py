@@ -6,9 +6,9 @@ For agents ``i``, pairs ``(i, j)`` and steps ``t``:
 
 * objective: ``sum_i sum_t D(P_i^t || Pbar_i^t)`` over the free agents, plus
   ``smoothness * sum_t |mu_{t+1} - 2 mu_t + mu_{t-1}|^2`` on their means;
-* pairs: ``log <P_i^t, P_j^t>`` (:func:`~ergodic_dso.measures.safety.log_overlap`; fixed
+* pairs: ``log <P_i^t, P_j^t>`` (:func:`~ergodic_dso.measures.overlaps.log_overlap`; fixed
   particles through their kernel tables, :class:`~ergodic_dso.problem.particles.ParticleTables`);
-* walls: ``P_i^t(W)`` (:func:`~ergodic_dso.measures.safety.wall_mass`; zero for fixed agents);
+* walls: ``P_i^t(W)`` (:func:`~ergodic_dso.measures.walls.wall_mass`; zero for fixed agents);
 * motion: the speed rows and the pairs and walls at the interpolated sub-steps.
 
 The constraint vector is assembled by the problem
@@ -24,20 +24,16 @@ from typing import TYPE_CHECKING
 import torch
 from torch import Tensor
 
-from ergodic_dso.distributions.preferences import (
-    GaussianPreference,
-    ParticlePreference,
-    Preference,
-)
+from ergodic_dso.distributions.base import Preference
+from ergodic_dso.distributions.gaussian import GaussianPreference
+from ergodic_dso.distributions.particles import ParticlePreference
+from ergodic_dso.measures._boxes import box_mass_diag as _box_mass_diag
+from ergodic_dso.measures._gauss2 import box_mass_chol2 as _box_mass_chol2
+from ergodic_dso.measures._gauss2 import chol2 as _chol2
+from ergodic_dso.measures._genz import box_mass_full as _box_mass_full
 from ergodic_dso.measures.divergences import DIVERGENCES, kl_gaussian
-from ergodic_dso.measures.safety import (
-    _box_mass_chol2,
-    _box_mass_diag,
-    _box_mass_full,
-    _chol2,
-    log_overlap,
-    wall_mass,
-)
+from ergodic_dso.measures.overlaps import log_overlap
+from ergodic_dso.measures.walls import wall_mass
 from ergodic_dso.problem._factors import LOG_2PI
 from ergodic_dso.problem.modes import FIXED_POSITION_MODES
 from ergodic_dso.problem.motion import interpolate, speed_rows
@@ -171,7 +167,7 @@ class ReferenceEvaluator:
 
     def pair_log_overlap(self, prefs: Sequence[Preference], i: int, j: int) -> Tensor:
         """``log <P_i^t, P_j^t>``, ``(T,)``: fixed particle pairs through their kernel
-        table, others by :func:`~ergodic_dso.measures.safety.log_overlap`."""
+        table, others by :func:`~ergodic_dso.measures.overlaps.log_overlap`."""
         pb = self.problem
         a, b = prefs[i], prefs[j]
         fixed_pos = (

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 from torch import Tensor
 
-from ergodic_dso.distributions.preferences import Preference
+from ergodic_dso.distributions.base import Preference
 
 __all__ = ["LazyState", "ProblemState"]
 

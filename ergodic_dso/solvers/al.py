@@ -433,7 +433,7 @@ def _check_particle_feasibility(prob: CouplingProblem) -> None:
             best = lk.flatten(1).amin(-1)
             if prob.modes[i] == "fixed" and prob.modes[j] == "fixed":
                 continue
-            lb = prob._log_bounds[(i, j)]
+            lb = prob.log_bounds[(i, j)]
             bad = best > lb
         if bool(bad.any()):
             t = int(torch.nonzero(bad)[0])

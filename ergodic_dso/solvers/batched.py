@@ -34,8 +34,9 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from ergodic_dso.distributions.preferences import ParticlePreference, log_cross_kernel
-from ergodic_dso.measures.divergences import _same_support
+from ergodic_dso.distributions.components import log_cross_kernel
+from ergodic_dso.distributions.particles import ParticlePreference
+from ergodic_dso.measures._support import same_support as _same_support
 from ergodic_dso.problem.coupling import CouplingProblem, ProblemState
 from ergodic_dso.solvers._front import solve
 from ergodic_dso.solvers.result import SolveResult, Status, build_result, max_violation
@@ -190,7 +191,7 @@ class StackedProblem(CouplingProblem):
                 acc = mus[:, 2:] - 2 * mus[:, 1:-1] + mus[:, :-2]
                 obj = obj + self.smoothness * (acc * acc).sum()
         W = self.wall_masses(prefs) if self.walls is not None else None
-        return ProblemState(obj, self._assemble_constraints(lo, W), prefs)
+        return ProblemState(obj, self.assemble_constraints(lo, W), prefs)
 
     def _evaluate_particles(self, variables):
         st = self._stack
@@ -347,7 +348,7 @@ def merge_problems(
         # per pair, so the per-step bounds are written into its table of log bounds. (They
         # would not survive ``with_init``; solve_batch never calls solve with a warm start
         # for that reason, it builds the merged problem from the warm start instead.)
-        log_bounds = getattr(merged, "_log_bounds", None)
+        log_bounds = merged.log_bounds
         if not isinstance(log_bounds, dict):
             raise ValueError("bounds that vary over time cannot be merged by this version")
         for key, b in varying.items():

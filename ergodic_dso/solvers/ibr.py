@@ -68,7 +68,7 @@ def solve_ibr(
         for i, j in prob.pairs:
             # (T, N_i, N_j), largest entry 1 per step, kept in the problem's tables
             K, c = prob.particle_tables.kernel(i, j, prefs[i], prefs[j])
-            scale = torch.exp(c - prob._log_bounds[(i, j)])
+            scale = torch.exp(c - prob.log_bounds[(i, j)])
             steps = torch.nonzero(scale > _IBR_SKIP).squeeze(-1)
             if steps.numel() == 0:
                 continue

@@ -141,7 +141,7 @@ def solve_trajectory_dual(
                 log_init[i] = mixed - torch.logsumexp(mixed, 0)
     pairs = list(problem.pairs)
     if pairs:
-        lb = problem._pair_lb()  # (P, T)
+        lb = problem.pair_log_bounds()  # (P, T)
         sub = lb[:, 1:].repeat(1, k) if k else lb[:, :0]
         log_bounds = torch.cat([lb, sub], 1)
     else:
@@ -217,7 +217,7 @@ def _report(problem: CouplingProblem, prefs, res, k: int) -> dict[str, Tensor]:
         if "speed" in rows:
             from ergodic_dso.problem.motion import speed_rows
 
-            agents = problem._speed_agents()
+            agents = problem.speed_agents()
             M = torch.stack([prefs[i].mean() for i in agents])
             mo = problem.motion
             out["speed"] = speed_rows(M, mo.start[agents], mo.max_step[agents]).clamp_min(0.0)

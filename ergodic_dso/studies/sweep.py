@@ -438,9 +438,12 @@ def _now() -> str:
 
 
 def _version() -> str:
-    from ergodic_dso import __version__
+    from importlib.metadata import PackageNotFoundError, version
 
-    return __version__
+    try:
+        return version("ergodic_dso")
+    except PackageNotFoundError:  # run from a source tree that is not installed
+        return "unknown"
 
 
 def _record(

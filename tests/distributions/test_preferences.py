@@ -1,4 +1,4 @@
-"""Tests for ergodic_dso.distributions.preferences: shapes, moments, densities, sampling,
+"""Tests for ergodic_dso.distributions: shapes, moments, densities, sampling,
 higher-order
 statistics, trajectory priors and argument validation.
 

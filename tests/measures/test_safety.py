@@ -1,5 +1,5 @@
-"""Tests for ergodic_dso.measures.safety: overlaps, collision probabilities and wall masses, against
-numerical integration, direct formulas and Monte Carlo, with gradient checks.
+"""Tests for ergodic_dso.measures (overlaps and walls): overlaps, collision probabilities and
+wall masses, against numerical integration, direct formulas and Monte Carlo, with gradient checks.
 
 Tolerances:
 

@@ -74,5 +74,5 @@ def test_pair_log_bounds_follow_a_written_bound():
     prob = eds.CouplingProblem(list(_gaussians()), max_overlap=0.2)
     first = prob.pair_log_bounds()
     assert first is prob.pair_log_bounds()  # stacked once
-    prob._log_bounds[(0, 1)] = torch.linspace(-2.0, -1.0, T, dtype=F64)
+    prob.log_bounds[(0, 1)] = torch.linspace(-2.0, -1.0, T, dtype=F64)
     torch.testing.assert_close(prob.pair_log_bounds()[0], torch.linspace(-2.0, -1.0, T, dtype=F64))

@@ -9,7 +9,7 @@
 * :meth:`CouplingProblem.evaluate_vjp` (the solver's evaluation: derivatives written out in
   2-D, in NumPy on the CPU or in torch) equals autograd through the per-agent evaluation to
   ``1e-10``; float32 against float64 within the stated tolerances.
-* The sparse Genz cubature of :func:`~ergodic_dso.measures.safety.wall_mass` equals the dense one it
+* The sparse Genz cubature of :func:`~ergodic_dso.measures.walls.wall_mass` equals the dense one it
   replaced (copied below) to ``1e-12``, values and gradients.
 * :class:`~ergodic_dso.solvers.al._LBFGSMemory` is the two-loop recursion of
   ``torch.optim.LBFGS`` in compact form; :class:`~ergodic_dso.solvers.al._BlockBFGS` (one BFGS
@@ -26,7 +26,8 @@ import pytest
 import torch
 
 import ergodic_dso as eds
-from ergodic_dso.measures.safety import _legendre, _ndtr_diff
+from ergodic_dso.measures._boxes import legendre as _legendre
+from ergodic_dso.measures._boxes import ndtr_diff as _ndtr_diff
 from ergodic_dso.solvers.al import _LBFGSMemory
 
 F64 = torch.float64
@@ -220,7 +221,7 @@ def test_stacked_problem_alias_and_with_init():
 
 
 def _dense_box_mass_full(means, chol, cells, nodes=24):
-    """The dense Genz cubature that :func:`ergodic_dso.measures.safety._box_mass_full` replaced
+    """The dense Genz cubature that :func:`ergodic_dso.measures._genz.box_mass_full` replaced
     (every point against every cell), copied as it was, as the reference."""
     B, d = means.shape
     dtype, device = means.dtype, means.device
@@ -277,7 +278,7 @@ def test_sparse_genz_equals_dense(d, seed):
 
 def test_genz_gradient_matches_finite_differences():
     """The written-out gradient of the 2-D cubature (``_Genz2``) by gradcheck."""
-    from ergodic_dso.measures.safety import _box_mass_chol2
+    from ergodic_dso.measures._gauss2 import box_mass_chol2 as _box_mass_chol2
 
     g = torch.Generator().manual_seed(3)
     B = 6

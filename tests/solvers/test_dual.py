@@ -62,7 +62,7 @@ def _kkt_residual(prob, res):
     comp = 0.0
     for p, (i, j) in enumerate(prob.pairs):
         lk = log_cross_kernel(prefs[i].components(), prefs[j].components(), width2)
-        K = torch.exp(lk - prob._log_bounds[(i, j)][:, None, None])
+        K = torch.exp(lk - prob.log_bounds[(i, j)][:, None, None])
         wi, wj = prefs[i].weights, prefs[j].weights
         s = torch.einsum("tn,tnm,tm->t", wi, K, wj)
         lam = mu[p] / s

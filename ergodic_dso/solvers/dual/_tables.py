@@ -313,7 +313,7 @@ def _candidates(
     pidx = torch.tensor([r[0] for r in rows], dtype=torch.long, device=dev)
     ia = torch.tensor([r[1] for r in rows], dtype=torch.long, device=dev)
     ja = torch.tensor([r[2] for r in rows], dtype=torch.long, device=dev)
-    logb = torch.stack([problem._log_bounds[pairs[p]] for p in pidx.tolist()]).to(gdt)
+    logb = torch.stack([problem.log_bounds[pairs[p]] for p in pidx.tolist()]).to(gdt)
     var = h2[ia] + h2[ja] + extra  # (P, T)
     logc = -logb - 0.5 * d * torch.log(2.0 * math.pi * var)
     thr = 2.0 * var * logc  # an entry exceeds 1 below this squared distance
