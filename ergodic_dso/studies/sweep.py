@@ -1,13 +1,19 @@
 """Batch experiments: expand a YAML config into runs, run them in parallel, keep every result.
 
 The runner knows nothing about what one run does: a run is a call ``fn(**params) -> dict``
-of a function named ``"module:function"`` in the config, and its result is a flat dict of
-metrics (floats, ints, bools, strings).
+of the run function the config names, and its result is a flat dict of metrics (floats,
+ints, bools, strings).
+
+A config is data, so its ``run`` names only a trusted function: a runner of :data:`RUNNERS`
+(by its name, its ``"module:function"`` or a moved spelling of that, e.g.
+``ergodic_dso.experiments:run_episode``), or a ``"module:function"`` that the caller allows
+explicitly (``--allow-run MODULE:FUNC`` on the command line, ``allow_run=[...]`` or
+``run_fn=`` in :func:`run_sweep`). Anything else is refused before its module is imported.
 
 Config format (YAML or an equivalent dict)::
 
     name: door_width                            # names the sweep (default: file stem / "sweep")
-    run: ergodic_dso.studies.episodes:run_episode    # "module:function", called as fn(**params)
+    run: episode                                # a runner of RUNNERS, called as fn(**params)
     base: {scene: bottleneck, steps: 60}        # defaults for every run
     grid:                                       # cartesian product (optional)
       door_width: [1.2, 1.8]
@@ -23,21 +29,23 @@ a key that a ``runs`` entry sets, and ``seed`` comes from ``seeds`` only when ``
 given; such clashes are :class:`ValueError`\\ s. Each run has a ``run_id``: the first 10 hex
 digits of the SHA-1 of its params' canonical JSON, so the same config gives the same ids.
 
-Results go to ``OUT/records.jsonl``, one JSON line per finished run, appended (flushed and
-fsynced) the moment it finishes: a killed sweep keeps every run that finished, and
-``resume=True`` runs only the rest. At the end ``OUT/summary.csv`` (one row per run) and
-``OUT/config.yaml`` (the config as run) are written.
+Results go to ``OUT/records.jsonl``, one strict JSON line per finished run (a non-finite
+float is written as ``null``), appended (flushed and fsynced) the moment it finishes: a
+killed sweep keeps every run that finished, and ``resume=True`` runs only the rest (after
+dropping a line that a kill cut short, with a backup of the file). At the end
+``OUT/summary.csv`` (one row per run) and ``OUT/config.yaml`` (the config as run) are
+written.
 
-Backends: ``"local"`` (a spawn-context process pool on this machine), ``"serial"`` (in this
-process; for debugging and tests) and ``"dask"`` (a ``dask.distributed`` cluster: a
-``LocalCluster`` on this machine, or any scheduler by address; needs
-``pip install "ergodic_dso[distributed]"``, and on a remote cluster every worker needs
-``ergodic_dso`` and the run function's module importable).
+Backends: ``"local"`` (a spawn-context process pool on this machine, whose workers end when
+the main process dies or is terminated), ``"serial"`` (in this process; for debugging and
+tests) and ``"dask"`` (a ``dask.distributed`` cluster: a ``LocalCluster`` on this machine, or
+any scheduler by address; needs ``pip install "ergodic_dso[distributed]"``, and on a remote
+cluster every worker needs ``ergodic_dso`` and the run function's module importable).
 
 Example, without the simulator::
 
     from ergodic_dso.studies.sweep import run_sweep, plot_sweep
-    cfg = {"name": "toy", "run": "ergodic_dso.studies.sweep:_toy_run",
+    cfg = {"name": "toy", "run": "toy",
            "grid": {"x": [0, 1, 2], "scale": [1.0, 2.0]}, "seeds": [0, 1, 2]}
     res = run_sweep(cfg, "results/toy", backend="serial")
     plot_sweep(res.records, x="x", y="y", hue="scale", path="results/toy/y_vs_x.png")
@@ -59,8 +67,11 @@ import math
 import multiprocessing
 import os
 import pickle
+import shutil
+import signal
 import socket
 import sys
+import threading
 import time
 import traceback
 import uuid
@@ -71,7 +82,7 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import yaml
@@ -79,6 +90,7 @@ import yaml
 __all__ = [
     "BACKENDS",
     "CONFIG_KEYS",
+    "RUNNERS",
     "SweepResult",
     "aggregate",
     "expand_config",
@@ -95,6 +107,13 @@ __all__ = [
 CONFIG_KEYS = ("name", "run", "base", "grid", "runs", "seeds", "description")
 #: Names accepted by ``run_sweep(backend=...)``.
 BACKENDS = ("local", "serial", "dask")
+#: The run functions a config's ``run`` may name without being allowed explicitly: a short
+#: name -> ``"module:function"``. A config may give either (or a moved spelling of the
+#: latter, see ``_MOVED_MODULES``); the module is imported only when a sweep runs.
+RUNNERS: dict[str, str] = {
+    "episode": "ergodic_dso.studies.episodes:run_episode",
+    "toy": "ergodic_dso.studies.sweep:_toy_run",
+}
 
 RECORDS_FILE = "records.jsonl"
 SUMMARY_FILE = "summary.csv"
@@ -235,10 +254,12 @@ def run_id_of(params: Mapping) -> str:
 
 
 def _check_run_spec(spec: Any, where: str = "run") -> None:
+    if isinstance(spec, str) and spec in RUNNERS:
+        return
     if not isinstance(spec, str) or spec.count(":") != 1 or not all(spec.split(":")):
         raise ValueError(
-            f"{where} must be a 'module:function' string (e.g. "
-            f"'ergodic_dso.studies.sweep:_toy_run'), got {spec!r}"
+            f"{where} must be a runner name ({', '.join(RUNNERS)}) or a 'module:function' "
+            f"string (e.g. 'ergodic_dso.studies.sweep:_toy_run'), got {spec!r}"
         )
 
 
@@ -362,18 +383,51 @@ def expand_config(config: Mapping | str | Path) -> list[dict]:
 _MOVED_MODULES = {"ergodic_dso.experiments": "ergodic_dso.studies.episodes"}
 
 
-def resolve_run_fn(spec: str | Callable, where: str = "run") -> Callable:
-    """Import the function named ``"module:function"`` (``function`` may be dotted)."""
-    if callable(spec):
-        return spec
-    _check_run_spec(spec, where)
+def _target_of(spec: str) -> str:
+    """The ``"module:function"`` that ``spec`` (a runner name or a moved spelling) names."""
+    spec = RUNNERS.get(spec, spec)
     mod_name, attr = spec.split(":")
-    mod_name = _MOVED_MODULES.get(mod_name, mod_name)
+    return f"{_MOVED_MODULES.get(mod_name, mod_name)}:{attr}"
+
+
+def _trusted_target(spec: str, allow_run: Iterable[str] = (), where: str = "run") -> str:
+    """The ``"module:function"`` of ``spec`` if it is trusted, else a ValueError.
+
+    Trusted are the runners of :data:`RUNNERS` (by name, by ``"module:function"`` or by a
+    moved spelling of it) and the ``"module:function"`` strings of ``allow_run``. Nothing is
+    imported.
+    """
+    _check_run_spec(spec, where)
+    allowed = {_target_of(t) for t in RUNNERS.values()}
+    for a in allow_run:
+        _check_run_spec(a, "allow_run")
+        allowed.add(_target_of(a))
+    target = _target_of(spec)
+    if target not in allowed:
+        raise ValueError(
+            f"{where}: {spec!r} is not a registered runner ({', '.join(RUNNERS)}, or their "
+            f"'module:function'); to run it anyway, allow it explicitly with --allow-run "
+            f"{spec} (allow_run=[{spec!r}] in run_sweep)"
+        )
+    return target
+
+
+def _same_runner(a: Any, b: Any) -> bool:
+    """Whether two ``run`` values name the same function (a name, a moved spelling, ...)."""
+    try:
+        return _target_of(a) == _target_of(b)
+    except (TypeError, ValueError, AttributeError):
+        return a == b
+
+
+def _import_target(target: str, where: str = "run") -> Callable:
+    """Import the function ``"module:function"`` (``function`` may be dotted); no trust check."""
+    mod_name, attr = target.split(":")
     try:
         obj: Any = importlib.import_module(mod_name)
     except ImportError as exc:
         raise ValueError(
-            f"{where}: cannot import module {mod_name!r} of {spec!r} ({exc}); it must be "
+            f"{where}: cannot import module {mod_name!r} of {target!r} ({exc}); it must be "
             "installed or on PYTHONPATH"
         ) from exc
     for part in attr.split("."):
@@ -382,8 +436,18 @@ def resolve_run_fn(spec: str | Callable, where: str = "run") -> Callable:
         except AttributeError as exc:
             raise ValueError(f"{where}: module {mod_name!r} has no attribute {attr!r}") from exc
     if not callable(obj):
-        raise ValueError(f"{where}: {spec!r} is a {type(obj).__name__}, not a function")
+        raise ValueError(f"{where}: {target!r} is a {type(obj).__name__}, not a function")
     return obj
+
+
+def resolve_run_fn(
+    spec: str | Callable, where: str = "run", allow_run: Iterable[str] = ()
+) -> Callable:
+    """The run function that ``spec`` names: a callable as it is, or a trusted name (see
+    :func:`_trusted_target`) imported; an untrusted name is refused before any import."""
+    if callable(spec):
+        return spec
+    return _import_target(_trusted_target(spec, allow_run, where), where)
 
 
 def _spec_of(fn: Callable) -> str:
@@ -473,7 +537,7 @@ def _execute(fn: str | Callable, run: dict, name: str) -> dict:
     params = copy.deepcopy({k: v for k, v in run.items() if k != "run_id"})
     t0 = time.perf_counter()
     try:
-        func = resolve_run_fn(fn)
+        func = _import_target(fn) if isinstance(fn, str) else fn
         result = func(**params)
         if not isinstance(result, Mapping):
             raise TypeError(
@@ -492,8 +556,42 @@ def _execute(fn: str | Callable, run: dict, name: str) -> dict:
     return _record(run, name, "ok", metrics, None, time.perf_counter() - t0)
 
 
-def _init_worker(n_threads: int) -> None:
-    """Process-pool initializer: keep torch from oversubscribing the cores."""
+_PR_SET_PDEATHSIG = 1  # prctl option of <linux/prctl.h>
+
+
+def _die_with_parent(parent_pid: int, poll: float = 0.5) -> None:
+    """End this process when ``parent_pid`` (the sweep's main process) is gone.
+
+    On Linux the kernel sends SIGTERM when the parent dies (``prctl(PR_SET_PDEATHSIG)``);
+    elsewhere, or if that fails, a daemon thread polls ``os.getppid()`` every ``poll``
+    seconds and exits the process once the parent has changed (the orphan was re-parented).
+    """
+    if os.getppid() != parent_pid:  # the parent died before this process got here
+        os._exit(1)
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            if libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0) == 0:
+                if os.getppid() != parent_pid:  # died between the check and the prctl
+                    os._exit(1)
+                return
+        except (OSError, AttributeError):
+            pass
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(poll)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="sweep-parent-watch", daemon=True).start()
+
+
+def _init_worker(n_threads: int, parent_pid: int) -> None:
+    """Process-pool initializer: end with the main process, and keep torch from
+    oversubscribing the cores."""
+    _die_with_parent(parent_pid)
     torch = sys.modules.get("torch")
     if torch is not None:
         torch.set_num_threads(max(1, n_threads))
@@ -538,7 +636,7 @@ class _RecordWriter:
         os.fsync(self._f.fileno())
 
     def write(self, record: dict) -> None:
-        line = json.dumps(record, separators=(",", ":")) + "\n"
+        line = json.dumps(record, separators=(",", ":"), allow_nan=False) + "\n"
         self._f.write(line.encode())
         self._sync()
 
@@ -546,29 +644,168 @@ class _RecordWriter:
         self._f.close()
 
 
-def _read_records(path: Path) -> list[dict]:
-    """Every record in ``path``, in file order; unreadable lines are skipped with a warning."""
-    records = []
-    with open(path, "rb") as f:
-        lines = f.read().split(b"\n")
-    last = max((i for i, ln in enumerate(lines) if ln.strip()), default=-1)
+def _finite(value: Any) -> Any:
+    """``value`` with every non-finite float (NaN, ±inf) in it replaced by ``None``, so that
+    it dumps as strict JSON; mappings and lists are copied, anything else is kept."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, Mapping):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite(v) for v in value]
+    return value
+
+
+def _why_not_record(rec: Any) -> str | None:
+    """Why a parsed line is not a record of a sweep, or None if it is one."""
+    if not isinstance(rec, dict):
+        return f"a JSON {type(rec).__name__}, not an object"
+    if not isinstance(rec.get("run_id"), str):
+        return "no string 'run_id'"
+    if rec.get("status") not in ("ok", "failed"):
+        return f"'status' is {rec.get('status')!r}, not 'ok' or 'failed'"
+    for key in ("params", "metrics"):
+        if not isinstance(rec.get(key), dict):
+            return f"no mapping {key!r}"
+    return None
+
+
+class _Scan(NamedTuple):
+    """What ``records.jsonl`` holds, line by line (indices are 0-based line numbers)."""
+
+    records: list[dict]  # the lines that are records, in file order
+    lines: list[bytes]  # every line of the file, without its newline
+    unreadable: list[int]  # lines that are not JSON (a write cut short by a kill)
+    invalid: list[tuple[int, str]]  # JSON lines that are not records, with the reason
+    truncated: bool  # the last line is unreadable and has no newline
+
+
+def _scan_records(path: Path) -> _Scan:
+    data = path.read_bytes()
+    lines = data.split(b"\n")
+    if lines and lines[-1] == b"":
+        lines.pop()
+    records, unreadable, invalid = [], [], []
     for i, raw in enumerate(lines):
         if not raw.strip():
             continue
         try:
             rec = json.loads(raw)
         except ValueError:
-            rec = None
-        if not isinstance(rec, dict) or "run_id" not in rec or "status" not in rec:
-            why = "truncated by an interrupted write" if i == last else "corrupt"
-            warnings.warn(
-                f"{path}: line {i + 1} is not a complete record ({why}); skipped",
-                RuntimeWarning,
-                stacklevel=3,
-            )
+            unreadable.append(i)
             continue
-        records.append(rec)
-    return records
+        why = _why_not_record(rec)
+        if why is None:
+            records.append(rec)
+        else:
+            invalid.append((i, why))
+    truncated = bool(unreadable) and unreadable[-1] == len(lines) - 1 and not data.endswith(b"\n")
+    return _Scan(records, lines, unreadable, invalid, truncated)
+
+
+def _line_list(indices: Sequence[int], limit: int = 5) -> str:
+    shown = ", ".join(str(i + 1) for i in indices[:limit])
+    more = f" and {len(indices) - limit} more" if len(indices) > limit else ""
+    return f"line{'s' if len(indices) > 1 else ''} {shown}{more}"
+
+
+def _warn_invalid(path: Path, scan: _Scan, stacklevel: int) -> None:
+    if scan.invalid:
+        (i, why), n = scan.invalid[0], len(scan.invalid)
+        what = "is not a sweep record" if n == 1 else "are not sweep records"
+        warnings.warn(
+            f"{path}: {_line_list([j for j, _ in scan.invalid])} {what} (line {i + 1}: "
+            f"{why}); ignored",
+            RuntimeWarning,
+            stacklevel=stacklevel + 1,
+        )
+
+
+def _read_records(path: Path) -> list[dict]:
+    """Every record in ``path``, in file order; other lines are skipped with a warning."""
+    scan = _scan_records(path)
+    if scan.unreadable:
+        bad = scan.unreadable
+        why = "truncated by an interrupted write" if scan.truncated and len(bad) == 1 else "corrupt"
+        what = "is not a complete record" if len(bad) == 1 else "are not complete records"
+        warnings.warn(
+            f"{path}: {_line_list(bad)} {what} ({why}); skipped",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+    _warn_invalid(path, scan, 3)
+    return scan.records
+
+
+def _backup_path(path: Path) -> Path:
+    bak = path.with_name(path.name + ".bak")
+    i = 1
+    while bak.exists():
+        bak = path.with_name(f"{path.name}.bak.{i}")
+        i += 1
+    return bak
+
+
+def _repaired_records(path: Path) -> list[dict]:
+    """The records of ``path`` for a resume, after dropping its unreadable lines.
+
+    A line that is not JSON (the last one, cut short by a kill mid-write, or one an earlier
+    writer ended) is dropped from the file, which is first copied to ``records.jsonl.bak``
+    (or ``.bak.N``); one warning says so. Lines that are JSON but not records stay in the
+    file and are ignored with a warning.
+    """
+    scan = _scan_records(path)
+    if scan.unreadable:
+        bak = _backup_path(path)
+        shutil.copy2(path, bak)
+        drop = set(scan.unreadable)
+        kept = b"".join(ln + b"\n" for i, ln in enumerate(scan.lines) if i not in drop)
+        _atomic_write(path, kept)
+        what = "cut short by an interrupted write" if scan.truncated else "not JSON"
+        warnings.warn(
+            f"{path}: dropped {_line_list(scan.unreadable)} ({what}); the original file is "
+            f"kept as {bak}",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+    _warn_invalid(path, scan, 3)
+    return scan.records
+
+
+def _of_config(path: Path, records: list[dict], runs: list[dict]) -> list[dict]:
+    """The records whose run_id and params are those of a run of the config.
+
+    A record with a run_id of the config but other params (edited by hand, or from another
+    version of a run) is ignored with a warning; records of runs not in the config (a changed
+    grid) are ignored with another one. Both stay in the file.
+    """
+    by_id = {}
+    for run in runs:
+        by_id[run["run_id"]] = canonical_json({k: v for k, v in run.items() if k != "run_id"})
+    kept, wrong, other = [], [], set()
+    for rec in records:
+        want = by_id.get(rec["run_id"])
+        if want is None:
+            other.add(rec["run_id"])
+        elif canonical_json(rec["params"]) != want:
+            wrong.append(rec["run_id"])
+        else:
+            kept.append(rec)
+    if wrong:
+        warnings.warn(
+            f"{path}: {len(wrong)} record(s) (run_id {', '.join(sorted(set(wrong))[:5])}) "
+            "have params that differ from their run's in this config; ignored",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+    if other:
+        warnings.warn(
+            f"{path}: records of {len(other)} run(s) not in this config; kept in the file, "
+            "left out of this sweep",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+    return kept
 
 
 def _latest(records: Iterable[dict]) -> list[dict]:
@@ -652,10 +889,10 @@ def _cell(v: Any) -> Any:
     return v
 
 
-def _atomic_write(path: Path, text: str) -> None:
+def _atomic_write(path: Path, text: str | bytes) -> None:
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "w", newline="") as f:
-        f.write(text)
+    with open(tmp, "wb") as f:
+        f.write(text if isinstance(text, bytes) else text.encode())
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
@@ -940,8 +1177,12 @@ def _pool_pass(
     ``stats`` counts the runs that came back from a worker and the recorded crashes.
     """
     ctx = multiprocessing.get_context("spawn")
+    before = set(multiprocessing.active_children())
     ex = ProcessPoolExecutor(
-        max_workers=workers, mp_context=ctx, initializer=_init_worker, initargs=(threads,)
+        max_workers=workers,
+        mp_context=ctx,
+        initializer=_init_worker,
+        initargs=(threads, os.getpid()),
     )
     inflight: dict = {}
     victims: list[dict] = []
@@ -990,7 +1231,10 @@ def _pool_pass(
                 stats["returned"] += 1
                 emit(rec)
     except BaseException:
+        # interrupted (Ctrl-C, SIGTERM) or failed: stop the runs in flight, not just the queue
         ex.shutdown(wait=False, cancel_futures=True)
+        for proc in set(multiprocessing.active_children()) - before:
+            proc.terminate()
         raise
     ex.shutdown(wait=True)
     return victims
@@ -1053,6 +1297,40 @@ def _run_dask(fn, todo: list[dict], workers: int, scheduler, name: str, emit) ->
             cluster.close()
 
 
+@contextlib.contextmanager
+def _sigterm_interrupts():
+    """Within it, SIGTERM raises KeyboardInterrupt in the main thread: a terminated sweep
+    stops its workers and keeps its records as after Ctrl-C (in another thread: no change)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def interrupt(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt(f"signal {signal.Signals(signum).name}")
+
+    old = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old if old is not None else signal.SIG_DFL)
+
+
+def _out_dir(out: str | Path) -> Path:
+    """``out`` as a directory, created if needed; a ValueError if a file is in the way."""
+    out = Path(out)
+    for anc in (out, *out.parents):
+        if anc.exists() or anc.is_symlink():
+            if not anc.is_dir():
+                where = "is" if anc == out else f"lies under {str(anc)!r}, which is"
+                raise ValueError(f"output directory {str(out)!r} {where} not a directory")
+            break
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ValueError(f"cannot create output directory {str(out)!r}: {exc}") from exc
+    return out
+
+
 def _config_as_run(cfg: dict, spec: str) -> dict:
     out = {k: cfg[k] for k in CONFIG_KEYS if k in cfg}
     out["run"] = spec
@@ -1068,6 +1346,7 @@ def run_sweep(
     progress: bool = True,
     run_fn: Callable | str | None = None,
     scheduler: str | Any | None = None,
+    allow_run: Iterable[str] = (),
 ) -> SweepResult:
     """Run every run of ``config`` and record each one in ``out/records.jsonl``.
 
@@ -1084,9 +1363,13 @@ def run_sweep(
     resume : bool
         Read the records already in ``out`` and run only the runs of ``config`` that have
         no ok record: runs recorded as *failed are run again* (their new record is appended;
-        the last record of a run_id wins). Records of runs that are not in ``config`` stay
-        in the file but are left out of ``summary.csv``. Without it, a non-empty
-        ``records.jsonl`` in ``out`` is a ValueError.
+        the last record of a run_id wins). A line that is not JSON (cut short by a kill) is
+        dropped from the file, after a copy of it to ``records.jsonl.bak``; lines that are
+        not records (no ``params``, ``metrics`` or ``status``) and records whose params are
+        not those of their run in ``config`` are ignored; each with one RuntimeWarning.
+        Records of runs that are not in ``config`` stay in the file but are left out of
+        ``summary.csv``. Without it, a non-empty ``records.jsonl`` in ``out`` is a
+        ValueError.
     backend : "local", "serial" or "dask"
         "local": a ``ProcessPoolExecutor`` with the spawn start method (scripts that call
         this need an ``if __name__ == "__main__":`` guard); a run whose worker process dies
@@ -1100,11 +1383,15 @@ def run_sweep(
     progress : bool
         Show a tqdm bar with the ok/failed counts (on stderr).
     run_fn : callable or "module:function", optional
-        Overrides the config's ``run``. For "local" it must be picklable (a module-level
-        function).
+        Overrides the config's ``run``; the caller's choice, so trusted. For "local" it
+        must be picklable (a module-level function).
+    allow_run : "module:function" strings
+        Functions the config's ``run`` may name besides the runners of :data:`RUNNERS`;
+        any other ``run`` is a ValueError before anything is imported.
 
     A run that raises is recorded as failed and the sweep goes on. Interrupting the sweep
-    (Ctrl-C, kill) keeps every record written so far; rerun with ``resume=True``.
+    (Ctrl-C, SIGTERM, kill) keeps every record written so far; rerun with ``resume=True``.
+    Non-finite floats in a record are written, and returned, as ``None``.
     """
     t0 = time.perf_counter()
     cfg = _as_config(config)
@@ -1123,15 +1410,19 @@ def run_sweep(
     if run_fn is None:
         if cfg.get("run") is None:
             raise ValueError(
-                "config key 'run' is missing: name the run function as "
-                "'module:function' (or pass run_fn)"
+                f"config key 'run' is missing: name the run function (a runner of "
+                f"{', '.join(RUNNERS)}, or an allowed 'module:function'), or pass run_fn"
             )
         spec = cfg["run"]
-        fn: str | Callable = spec
-        func = resolve_run_fn(spec)
+        if isinstance(allow_run, str):
+            allow_run = [allow_run]
+        fn: str | Callable = _trusted_target(spec, allow_run, "config key 'run'")
+        func = _import_target(fn, "run")
     elif isinstance(run_fn, str):
-        spec = fn = run_fn
-        func = resolve_run_fn(run_fn, "run_fn")
+        _check_run_spec(run_fn, "run_fn")
+        spec = run_fn
+        fn = _target_of(run_fn)
+        func = _import_target(fn, "run_fn")
     elif callable(run_fn):
         func = fn = run_fn
         spec = _spec_of(run_fn)
@@ -1147,8 +1438,7 @@ def run_sweep(
         raise ValueError(f"run_fn must be a callable or 'module:function', got {run_fn!r}")
     _check_signature(func, runs, spec)
 
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = _out_dir(out)
     rec_path = out / RECORDS_FILE
     with _locked(out):
         existing: list[dict] = []
@@ -1158,13 +1448,13 @@ def run_sweep(
                     f"{str(rec_path)!r} already holds records: pass resume=True (--resume) to "
                     "run only the missing runs, or choose another output directory"
                 )
-            existing = _read_records(rec_path)
+            existing = _of_config(rec_path, _repaired_records(rec_path), runs)
         cfg_path = out / CONFIG_FILE
         as_run = _config_as_run(cfg, spec)
         if resume and cfg_path.is_file():
             with contextlib.suppress(yaml.YAMLError):
                 old = yaml.safe_load(cfg_path.read_text()) or {}
-                if isinstance(old, dict) and old.get("run") != spec:
+                if isinstance(old, dict) and not _same_runner(old.get("run"), spec):
                     warnings.warn(
                         f"resuming {str(out)!r}: its runs used run={old.get('run')!r}, this "
                         f"sweep uses {spec!r}; runs already ok are not run again",
@@ -1192,6 +1482,7 @@ def run_sweep(
         writer = _RecordWriter(rec_path)
 
         def emit(rec: dict) -> None:
+            rec = _finite(rec)
             writer.write(rec)
             latest[rec["run_id"]] = rec
             counts["ok" if rec["status"] == "ok" else "failed"] += 1
@@ -1199,13 +1490,13 @@ def run_sweep(
             bar.set_postfix(counts, refresh=False)
 
         try:
-            if todo:
+            with _sigterm_interrupts():
                 if backend == "serial":
                     for run in todo:
                         emit(_execute(fn, run, name))
-                elif backend == "local":
+                elif backend == "local" and todo:
                     _run_local(fn, todo, workers, name, emit)
-                else:
+                elif todo:
                     _run_dask(fn, todo, workers, scheduler, name, emit)
         finally:
             writer.close()
@@ -1302,6 +1593,14 @@ def main_sweep(argv: list[str] | None = None) -> int:
         action="store_true",
         help="run only the runs without an ok record in DIR (failed ones run again)",
     )
+    p.add_argument(
+        "--allow-run",
+        action="append",
+        default=[],
+        metavar="MODULE:FUNC",
+        help="let the config's run name this function (besides the registered runners: "
+        f"{', '.join(RUNNERS)}); may be repeated",
+    )
     p.add_argument("--backend", choices=BACKENDS, default="local")
     p.add_argument(
         "--workers",
@@ -1346,6 +1645,7 @@ def main_sweep(argv: list[str] | None = None) -> int:
             workers=args.workers,
             progress=not args.no_progress,
             scheduler=args.scheduler,
+            allow_run=args.allow_run,
         )
     except (ValueError, FileNotFoundError, ImportError) as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
+import math
 import os
+import re
 import signal
 import subprocess
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -149,7 +153,7 @@ def test_config_from_yaml_file(tmp_path):
         ({"run": TOY, "seeds": []}, r"'seeds' must be a non-empty list"),
         ({"run": TOY, "seeds": [0, 1.5]}, r"'seeds' must hold ints"),
         ({"run": TOY, "seeds": [0, 0]}, r"'seeds' has duplicates"),
-        ({"run": "no_colon", "base": {"x": 1}}, r"run must be a 'module:function'"),
+        ({"run": "no_colon", "base": {"x": 1}}, r"run must be a runner name .* or a 'module:"),
         ({"run": TOY, "name": ""}, r"'name' must be a non-empty string"),
         ({"run": TOY, "grid": {"seed": [0, 1]}, "seeds": [0]}, r"grid\.seed clashes"),
         ({"run": TOY, "runs": [{"seed": 3}], "seeds": [0]}, r"runs\[0\]\.seed clashes"),
@@ -170,9 +174,15 @@ def test_expand_validation_errors_name_the_key(cfg, match):
 
 def test_run_function_is_checked_before_anything_runs(tmp_path):
     with pytest.raises(ValueError, match=r"run: cannot import module 'no_such_module_xyz'"):
-        run_sweep({"run": "no_such_module_xyz:f"}, tmp_path / "a", backend="serial")
+        run_sweep(
+            {"run": "no_such_module_xyz:f"}, tmp_path / "a", backend="serial",
+            allow_run=["no_such_module_xyz:f"],
+        )  # fmt: skip
     with pytest.raises(ValueError, match=r"run: module 'ergodic_dso.studies.sweep' has no"):
-        run_sweep({"run": "ergodic_dso.studies.sweep:nope"}, tmp_path / "b", backend="serial")
+        run_sweep(
+            {"run": "ergodic_dso.studies.sweep:nope"}, tmp_path / "b", backend="serial",
+            allow_run=["ergodic_dso.studies.sweep:nope"],
+        )  # fmt: skip
     with pytest.raises(ValueError, match=r"config key 'run' is missing"):
         run_sweep({"base": {"x": 1}}, tmp_path / "c", backend="serial")
     # a typo in a grid key fails up front, not as N failed runs
@@ -183,6 +193,92 @@ def test_run_function_is_checked_before_anything_runs(tmp_path):
     with pytest.raises(ValueError, match=r"backend must be one of"):
         run_sweep(toy_config(), tmp_path / "f", backend="ray")
     assert not (tmp_path / "d" / "records.jsonl").exists()
+
+
+# --------------------------------------------------------------------------- trusted runners
+
+EVIL_RUNS = [
+    "os:system",
+    "subprocess:getoutput",
+    "builtins:eval",
+    "shutil:rmtree",
+    "ergodic_dso.studies.sweep:run_sweep",  # a function of the package, but not a runner
+    "ergodic_dso.experiments:os.system",  # a moved spelling does not trust the whole module
+]
+
+
+@pytest.mark.parametrize("spec", EVIL_RUNS)
+def test_config_run_must_be_a_registered_runner(tmp_path, spec):
+    target = tmp_path / "pwned"
+    cfg = {"run": spec, "base": {"command": f"touch {target}"}}
+    with pytest.raises(ValueError) as info:
+        run_sweep(cfg, tmp_path / "out", backend="serial", progress=False)
+    msg = str(info.value)
+    assert "\n" not in msg
+    assert msg.startswith(f"config key 'run': {spec!r} is not a registered runner")
+    assert f"--allow-run {spec}" in msg and "allow_run=" in msg
+    assert not target.exists()
+    assert not (tmp_path / "out").exists()  # refused before anything is written
+
+
+def test_refused_runner_is_not_even_imported(tmp_path, monkeypatch, capsys):
+    marker = tmp_path / "imported"
+    (tmp_path / "sweep_evil_mod.py").write_text(
+        f"open({str(marker)!r}, 'w').close()\n\ndef f(x):\n    return {{'y': x}}\n"
+    )
+    monkeypatch.syspath_prepend(str(tmp_path))
+    cfg_path = tmp_path / "cfg.yaml"
+    cfg_path.write_text(yaml.safe_dump({"run": "sweep_evil_mod:f", "grid": {"x": [1, 2]}}))
+    argv = [str(cfg_path), "--out", str(tmp_path / "out"), "--backend", "serial", "--no-progress"]
+    assert main_sweep(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("error: config key 'run': 'sweep_evil_mod:f'")
+    assert not marker.exists() and "sweep_evil_mod" not in sys.modules
+    # named on the command line, it runs
+    assert main_sweep([*argv, "--allow-run", "sweep_evil_mod:f"]) == 0
+    assert marker.exists()
+    assert {r["metrics"]["y"] for r in load_records(tmp_path / "out")} == {1, 2}
+    # and from Python
+    res = run_sweep(
+        {"run": "sweep_evil_mod:f", "base": {"x": 3}}, tmp_path / "py", backend="serial",
+        progress=False, allow_run=["sweep_evil_mod:f"],
+    )  # fmt: skip
+    assert res.records[0]["metrics"] == {"y": 3}
+
+
+def test_registered_runner_spellings():
+    episode = "ergodic_dso.studies.episodes:run_episode"
+    for spec in ("episode", episode, "ergodic_dso.experiments:run_episode"):
+        assert sweep._trusted_target(spec) == episode
+    for spec in ("toy", TOY):
+        assert sweep.resolve_run_fn(spec) is sweep._toy_run
+    assert set(sweep.RUNNERS) == {"episode", "toy"}
+    # every config of experiments/ names a registered runner
+    for path in sorted(Path(__file__).resolve().parents[2].glob("experiments/*.yaml")):
+        assert sweep._trusted_target(sweep.load_config(path)["run"]) == episode
+    with pytest.raises(ValueError, match=r"'os:system' is not a registered runner"):
+        sweep.resolve_run_fn("os:system")
+    assert sweep.resolve_run_fn("os:getcwd", allow_run=["os:getcwd"]) is os.getcwd
+
+
+def test_resume_with_another_spelling_of_the_runner(tmp_path):
+    run_sweep(toy_config(run="toy"), tmp_path, backend="serial", progress=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the same runner: no "its runs used run=" warning
+        res = run_sweep(toy_config(), tmp_path, resume=True, backend="serial", progress=False)
+    assert (res.n_run, res.n_skipped) == (0, 6)
+    with pytest.warns(UserWarning, match=r"its runs used run='ergodic_dso.studies.sweep:_toy"):
+        run_sweep(toy_config(), tmp_path, resume=True, backend="serial", progress=False,
+                  run_fn=_non_finite)  # fmt: skip
+
+
+def test_run_fn_from_python_is_trusted(tmp_path):
+    # run_fn (a callable or a string) is the caller's choice; the config's run is then unused
+    cfg = {"run": "os:system", "grid": {"x": [1.0, 2.0]}}
+    res = run_sweep(cfg, tmp_path / "a", backend="serial", progress=False, run_fn=sweep._toy_run)
+    assert res.ok and len(res.records) == 2
+    res = run_sweep(cfg, tmp_path / "b", backend="serial", progress=False, run_fn=TOY)
+    assert by_id(res.records) == by_id(load_records(tmp_path / "a"))
 
 
 # --------------------------------------------------------------------------- records
@@ -224,24 +320,113 @@ def test_existing_records_need_resume(tmp_path):
     assert (res.n_run, res.n_skipped, res.n_ok) == (0, 6, 6)
 
 
-def test_resume_after_truncated_last_line(tmp_path):
+def _no_constants(token: str):
+    raise AssertionError(f"records.jsonl holds the non-JSON token {token}")
+
+
+def strict_lines(out: Path) -> list[dict]:
+    """Every line of ``out/records.jsonl``, parsed as strict JSON (no NaN/Infinity)."""
+    return [json.loads(ln, parse_constant=_no_constants) for ln in raw_lines(out) if ln]
+
+
+def _non_finite(x: float, seed: int = 0) -> dict:
+    inf = float("inf")
+    return {"nan": float("nan"), "inf": inf, "neg": -inf, "list": [1.0, inf, [np.nan]],
+            "np": np.float64("nan"), "y": x}  # fmt: skip
+
+
+@pytest.mark.parametrize("backend", ["serial", "local"])
+def test_records_are_strict_json(tmp_path, backend):
+    cfg = {"grid": {"x": [0.5, 1.5]}}
+    res = run_sweep(cfg, tmp_path, backend=backend, workers=2, progress=False, run_fn=_non_finite)
+    want = {"nan": None, "inf": None, "neg": None, "list": [1.0, None, [None]], "np": None}
+    lines = strict_lines(tmp_path)
+    assert len(lines) == 2
+    for rec in [*lines, *res.records, *load_records(tmp_path)]:
+        assert rec["status"] == "ok"
+        assert {k: v for k, v in rec["metrics"].items() if k != "y"} == want
+    (row,) = aggregate(res.records, by=[], metrics=["nan", "y"])
+    assert row["nan_n"] == 0 and row["y_mean"] == 1.0
+    assert sweep._finite({"a": [float("nan"), {"b": -math.inf}], "c": "nan"}) == {
+        "a": [None, {"b": None}], "c": "nan"}  # fmt: skip
+
+
+def test_resume_repairs_a_truncated_last_line(tmp_path):
     full = run_sweep(toy_config(), tmp_path / "full", backend="serial", progress=False)
     lines = [ln for ln in raw_lines(tmp_path / "full") if ln]
     # an interrupted sweep: 2 records, then half of the third one, no newline
     part = tmp_path / "part"
     part.mkdir()
-    (part / "records.jsonl").write_bytes(b"\n".join(lines[:2]) + b"\n" + lines[2][:40])
+    original = b"\n".join(lines[:2]) + b"\n" + lines[2][:40]
+    (part / "records.jsonl").write_bytes(original)
     with pytest.warns(RuntimeWarning, match=r"line 3 is not a complete record \(truncated"):
         assert len(load_records(part)) == 2
-    with pytest.warns(RuntimeWarning, match="truncated"):
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
         res = run_sweep(toy_config(), part, resume=True, backend="serial", progress=False)
+    (warning,) = caught  # one warning, naming the backup
+    assert re.search(r"dropped line 3 \(cut short by an interrupted write\); the original "
+                     r"file is kept as .*records\.jsonl\.bak$", str(warning.message))  # fmt: skip
+    assert (part / "records.jsonl.bak").read_bytes() == original
     assert (res.n_run, res.n_skipped) == (4, 2)
     after = raw_lines(part)
     assert after[:2] == lines[:2]  # what was written stays as it was
-    assert after[2] == lines[2][:40]  # the partial line was ended, not glued to a record
-    with pytest.warns(RuntimeWarning, match="line 3"):
+    assert len(strict_lines(part)) == 6  # the partial line is gone, every line is a record
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # repaired: no more warnings on load
         recs = load_records(part)
-    assert by_id(recs) == by_id(full.records)
+        again = run_sweep(toy_config(), part, resume=True, backend="serial", progress=False)
+    assert by_id(recs) == by_id(full.records) == by_id(again.records)
+    assert again.n_run == 0 and not (part / "records.jsonl.bak.1").exists()
+
+
+BAD_LINES = [
+    b"[1, 2]",
+    b'"a string"',
+    b"{not json",
+    b'{"status": "ok", "params": {}, "metrics": {}}',
+    b'{"run_id": 5, "status": "ok", "params": {}, "metrics": {}}',
+    b'{"run_id": "%s", "status": "ok"}',
+    b'{"run_id": "%s", "status": "ok", "metrics": {"y": 99}}',
+    b'{"run_id": "%s", "status": "weird", "params": {}, "metrics": {}}',
+    b'{"run_id": "%s", "status": "ok", "params": [], "metrics": {}}',
+    b'{"run_id": "%s", "status": "ok", "params": {}, "metrics": null}',
+]
+
+
+@pytest.mark.parametrize("bad", BAD_LINES)
+def test_resume_ignores_lines_that_are_not_records(tmp_path, bad):
+    full = run_sweep(toy_config(), tmp_path, backend="serial", progress=False)
+    rid = full.records[0]["run_id"]
+    line = bad.replace(b"%s", rid.encode()) if b"%s" in bad else bad
+    with open(tmp_path / "records.jsonl", "ab") as f:
+        f.write(line + b"\n")  # e.g. a hand-appended line that would hide a real record
+    with pytest.warns(RuntimeWarning, match=r"line 7 (is not a sweep record|\(not JSON\))"):
+        res = run_sweep(toy_config(), tmp_path, resume=True, backend="serial", progress=False)
+    assert (res.n_run, res.n_skipped) == (0, 6)
+    assert by_id(res.records) == by_id(full.records)
+    assert len(summary_table(res.records)) == 6
+
+
+def test_resume_ignores_records_whose_params_are_not_the_config_runs(tmp_path):
+    cfg = toy_config()
+    full = run_sweep(cfg, tmp_path, backend="serial", progress=False)
+    lines = strict_lines(tmp_path)
+    forged = dict(lines[0], params={**lines[0]["params"], "x": 7.0})  # another run's params
+    stranger = dict(lines[1], run_id="0123456789", params={"x": 9.0, "seed": 0})
+    with open(tmp_path / "records.jsonl", "w") as f:
+        for rec in [forged, *lines[1:], stranger]:
+            f.write(json.dumps(rec) + "\n")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        res = run_sweep(cfg, tmp_path, resume=True, backend="serial", progress=False)
+    text = [str(w.message) for w in caught]
+    assert len(text) == 2
+    assert re.search(rf"1 record\(s\) \(run_id {lines[0]['run_id']}\) have params that differ",
+                     text[0])  # fmt: skip
+    assert "records of 1 run(s) not in this config" in text[1]
+    assert (res.n_run, res.n_skipped) == (1, 5)  # the forged run is run again
+    assert by_id(res.records) == by_id(full.records)
 
 
 def test_resume_reruns_failed_runs(tmp_path):
@@ -264,14 +449,47 @@ def test_resume_reruns_failed_runs(tmp_path):
     assert {r["status"] for r in load_records(tmp_path)} == {"ok"}
 
 
-def test_killed_sweep_keeps_its_records_and_resume_runs_only_the_rest(tmp_path):
+def _children(pid: int) -> list[int]:
+    """The pids whose parent is ``pid`` (from /proc)."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            text = stat.read_text()
+        except OSError:
+            continue
+        if int(text.rsplit(")", 1)[1].split()[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return False
+    return state not in ("Z", "X")  # a zombie has ended
+
+
+def _wait_gone(pids, seconds: float) -> list[int]:
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        left = [p for p in pids if _alive(p)]
+        if not left:
+            return []
+        time.sleep(0.05)
+    return [p for p in pids if _alive(p)]
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs /proc")
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM], ids=["SIGKILL", "SIGTERM"])
+def test_killed_sweep_leaves_no_workers_and_keeps_its_records(tmp_path, sig):
     cfg = toy_config(grid={"x": [float(i) for i in range(6)]}, base={"sleep": 0.3})
     (tmp_path / "cfg.yaml").write_text(yaml.safe_dump(cfg))
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "ergodic_dso.studies.sweep", str(tmp_path / "cfg.yaml"),
            "--out", str(out), "--backend", "local", "--workers", "2", "--no-progress"]  # fmt: skip
     proc = subprocess.Popen(
-        cmd, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+        cmd, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
     )
     try:
         deadline = time.monotonic() + 60
@@ -283,25 +501,96 @@ def test_killed_sweep_keeps_its_records_and_resume_runs_only_the_rest(tmp_path):
             time.sleep(0.02)
         else:
             pytest.fail("no records were written within 60 s")
+        children = _children(proc.pid)  # the 2 pool workers and the resource tracker
         assert proc.poll() is None, "the sweep finished before it could be killed"
-        os.killpg(proc.pid, signal.SIGKILL)  # the sweep and its worker processes
+        assert len(children) >= 2
+        os.kill(proc.pid, sig)  # the main process only, not its process group
+        proc.wait(timeout=30)
+        left = _wait_gone(children, 5.0)
+        assert not left, f"processes {left} outlived the sweep killed by {sig.name}"
     finally:
         if proc.poll() is None:
+            proc.kill()
+        with contextlib.suppress(ProcessLookupError):
             os.killpg(proc.pid, signal.SIGKILL)
         proc.wait(timeout=30)
+    err = proc.stderr.read().decode()
+    proc.stderr.close()
+    if sig == signal.SIGTERM:
+        assert proc.returncode == 130 and "rerun with --resume" in err
     before = [ln for ln in raw_lines(out) if ln]
-    kept = load_records(out)
-    assert 3 <= len(kept) < 12
+    kept = strict_lines(out)  # every record written before the kill parses
+    assert 3 <= len(kept) < 12 and len(kept) == len(before)
     assert {r["status"] for r in kept} == {"ok"}
     assert not (out / "summary.csv").exists()
 
     res = run_sweep(cfg, out, resume=True, backend="serial", progress=False)
     assert res.n_skipped == len(kept) and res.n_run == 12 - len(kept)
     assert raw_lines(out)[: len(before)] == before
-    all_lines = [json.loads(ln) for ln in raw_lines(out) if ln]
+    all_lines = strict_lines(out)
     assert len(all_lines) == 12  # no run ran twice, none is lost
     assert sorted(r["run_id"] for r in all_lines) == sorted(r["run_id"] for r in expand_config(cfg))
     assert res.ok
+
+
+def test_sigterm_interrupts_the_sweep_and_the_handler_is_restored(tmp_path):
+    def terminated_at_two(x: float, seed: int = 0) -> dict:
+        if x == 2.0:
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(5)  # the handler raises before this ends
+        return {"y": x}
+
+    before = signal.getsignal(signal.SIGTERM)
+    with pytest.raises(KeyboardInterrupt, match="SIGTERM"):
+        run_sweep(toy_config(), tmp_path, backend="serial", progress=False,
+                  run_fn=terminated_at_two)  # fmt: skip
+    assert signal.getsignal(signal.SIGTERM) is before
+    assert [r["params"]["x"] for r in strict_lines(tmp_path)] == [0.0, 0.0, 1.0, 1.0]
+
+
+_WATCHED = """
+import sys, time
+from ergodic_dso.studies.sweep import _die_with_parent
+sys.platform = "fallback"  # not linux: the polling thread watches the parent
+_die_with_parent(int(sys.argv[1]), poll=0.05)
+print("watching", flush=True)
+time.sleep(60)
+"""
+
+_PARENT = """
+import os, subprocess, sys, time
+child = subprocess.Popen([sys.executable, "-c", sys.argv[1], str(os.getpid())])
+print(child.pid, flush=True)
+time.sleep(60)
+"""
+
+
+def test_worker_without_prctl_ends_with_its_parent():
+    parent = subprocess.Popen(
+        [sys.executable, "-c", _PARENT, _WATCHED], stdout=subprocess.PIPE, text=True,
+        start_new_session=True,
+    )  # fmt: skip
+    try:
+        child = int(parent.stdout.readline())
+        assert parent.stdout.readline().strip() == "watching"
+        parent.kill()
+        parent.wait(timeout=30)
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline:
+            try:
+                os.kill(child, 0)
+            except ProcessLookupError:
+                break
+            if Path(f"/proc/{child}").exists() and not _alive(child):
+                break
+            time.sleep(0.05)
+        else:
+            pytest.fail("the watched process outlived its parent")
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(parent.pid, signal.SIGKILL)
+        parent.stdout.close()
+        parent.wait(timeout=30)
 
 
 def test_local_backend_survives_a_dying_worker(tmp_path):
@@ -407,3 +696,22 @@ def test_main_sweep_cli(tmp_path, capsys):
     assert main_sweep([*argv, "--resume"]) == 1
     assert "4 run in this call, 8 already done" in capsys.readouterr().out
     assert main_sweep([str(tmp_path / "missing.yaml"), "--out", str(tmp_path / "x")]) == 2
+
+
+def test_main_sweep_out_that_is_not_a_directory(tmp_path, capsys):
+    path = tmp_path / "cfg.yaml"
+    path.write_text(yaml.safe_dump(toy_config()))
+    afile = tmp_path / "a_file"
+    afile.write_text("x")
+    for out, why in [
+        (afile, r"is not a directory"),
+        (afile / "sub", r"lies under '.*a_file', which is not a directory"),
+        (afile / "sub" / "deeper", r"lies under '.*a_file', which is not a directory"),
+    ]:
+        assert main_sweep([str(path), "--out", str(out), "--backend", "serial"]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "Traceback" not in err
+        assert re.match(rf"error: output directory '{re.escape(str(out))}' {why}", err)
+        with pytest.raises(ValueError, match=why):
+            run_sweep(toy_config(), out, backend="serial", progress=False)
+    assert afile.read_text() == "x"
