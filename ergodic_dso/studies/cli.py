@@ -2,6 +2,10 @@
 
 Subcommands: ``case-study`` (the paper's bottleneck, every strategy), ``sweep`` (a batch of
 runs from a YAML config) and ``pedestrians`` (the robot in place of a recorded person).
+
+A bad argument or input file is reported as one line on stderr,
+``ergodic-dso <command>: error: ...``, with exit status 2; a run whose every episode failed
+exits with status 1. ``--debug`` (before or after the command) shows the traceback instead.
 """
 
 from __future__ import annotations
@@ -10,58 +14,122 @@ import argparse
 import math
 import sys
 from collections.abc import Sequence
+from typing import Any
+
+from ergodic_dso.studies._cli import (
+    EXIT_USAGE,
+    OneLineParser,
+    RunFailed,
+    UsageError,
+    check_out_dir,
+    failure_summary,
+    finite_float,
+    integer,
+    names,
+    report,
+    run_command,
+)
+
+PROG = "ergodic-dso"
+#: What ``case-study`` writes into ``--out``: a folder holding any of these is another run's.
+CASE_STUDY_OUTPUTS = (
+    "summary.json",
+    "episodes",
+    "fig1_preferences.png",
+    "fig2_strategies.png",
+    "fig_intents.png",
+    "fig3_evolution.png",
+    "fig3_evolution.gif",
+    "metrics.png",
+    "flexibility.png",
+)
+_TABLE_KEYS = (
+    "time_to_goal",
+    "door_time_gap",
+    "min_separation",
+    "detour_ratio",
+    "collisions",
+    "freezing",
+    "pacing_mismatch",
+    "plan_time_mean",
+)
+
+
+def _case_study_setup(args: argparse.Namespace) -> dict[str, Any]:
+    """The checked inputs of ``case-study``: strategies, human models, scene, planner."""
+    from ergodic_dso.navigation.humans import HUMAN_MODELS, make_human_model
+    from ergodic_dso.navigation.scenes import bottleneck
+    from ergodic_dso.navigation.strategies import STRATEGIES, PlannerConfig
+
+    strategies = names("--strategies", args.strategies, STRATEGIES)
+    models = names("--human-models", args.human_models, HUMAN_MODELS)
+    check_out_dir(args.out, CASE_STUDY_OUTPUTS, args.force)
+    try:
+        scene = bottleneck(door_width=args.door_width, horizon=args.horizon)
+    except ValueError as exc:
+        raise UsageError(f"argument --door-width: {exc}") from exc
+    try:
+        planner = PlannerConfig(
+            dt=scene.dt,
+            horizon=args.horizon,
+            n_particles=args.n_particles,
+            divergence=args.divergence,
+        )
+    except ValueError as exc:
+        raise UsageError(f"invalid planner settings: {exc}") from exc
+    for model in models:  # a model whose optional library is missing fails every episode
+        try:
+            make_human_model(model, planner=planner)
+        except ImportError as exc:
+            raise UsageError(f"argument --human-models: {model!r}: {exc}") from exc
+    return {"strategies": strategies, "models": models, "scene": scene, "planner": planner}
+
+
+def _episode_statuses(summary: dict[str, Any], strategies: Sequence[str]) -> list[str]:
+    """The status of every episode of a case-study summary (all human models)."""
+    by_model = summary.get("by_human_model") or {None: summary}
+    return [str(rows[s].get("status", "")) for rows in by_model.values() for s in strategies]
 
 
 def _case_study(args: argparse.Namespace) -> int:
-    from ergodic_dso.navigation.scenes import bottleneck
     from ergodic_dso.navigation.simulation import SimulationConfig
-    from ergodic_dso.navigation.strategies import STRATEGIES, PlannerConfig
     from ergodic_dso.studies.case_study import run_case_study
 
-    strategies = [s.strip() for s in args.strategies.split(",") if s.strip()]
-    for s in strategies:
-        if s not in STRATEGIES:
-            print(
-                f"error: unknown strategy {s!r}; choose from {sorted(STRATEGIES)}", file=sys.stderr
-            )
-            return 2
-    models = [m.strip() for m in args.human_models.split(",") if m.strip()]
-    scene = bottleneck(door_width=args.door_width, horizon=args.horizon)
-    planner = PlannerConfig(
-        dt=scene.dt, horizon=args.horizon, n_particles=args.n_particles, divergence=args.divergence
-    )
+    setup = _case_study_setup(args)
+    strategies = setup["strategies"]
     summary = run_case_study(
         args.out,
         strategies,
-        models,
-        scene=scene,
-        planner=planner,
+        setup["models"],
+        scene=setup["scene"],
+        planner=setup["planner"],
         sim=SimulationConfig(max_time=args.max_time),
         figures=not args.no_figures,
         animation=not args.no_animation,
         progress=not args.no_progress,
     )
-    keys = (
-        "time_to_goal",
-        "door_time_gap",
-        "min_separation",
-        "detour_ratio",
-        "collisions",
-        "freezing",
-        "pacing_mismatch",
-        "plan_time_mean",
-    )
-    print(f"{'strategy':<14}" + "".join(f"{k:>16}" for k in keys))
+    print(f"{'strategy':<14}" + "".join(f"{k:>16}" for k in _TABLE_KEYS))
     for s in strategies:
         row = summary[s]
         cells = []
-        for k in keys:
+        for k in _TABLE_KEYS:
             v = row.get(k)
             cells.append(
                 f"{v:>16.3f}" if isinstance(v, float) and math.isfinite(v) else f"{str(v):>16}"
             )
         print(f"{s:<14}" + "".join(cells))
     print(f"wrote {args.out}/summary.json")
+    sys.stdout.flush()
+    statuses = _episode_statuses(summary, strategies)
+    failed = [s.removeprefix("failed: ") for s in statuses if s.startswith("failed")]
+    if failed and len(failed) == len(statuses):
+        raise RunFailed(f"all {len(statuses)} episodes failed: {failure_summary(failed)}")
+    if failed:
+        report(
+            f"{PROG} case-study",
+            f"{len(failed)} of {len(statuses)} episodes failed: {failure_summary(failed)}",
+            kind="warning",
+        )
     return 0
 
 
@@ -74,19 +142,33 @@ def _sweep(args: argparse.Namespace, rest: list[str]) -> int:
 def _pedestrians(args: argparse.Namespace, rest: list[str]) -> int:
     from ergodic_dso.studies.crowd_eval import main_pedestrians
 
-    return main_pedestrians(rest)
+    return main_pedestrians(rest, debug=args.debug)
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="ergodic-dso",
+    p = OneLineParser(
+        prog=PROG,
         description="Distribution space coupling for robots among people (ergodic_dso).",
+    )
+    p.add_argument(
+        "--debug",
+        dest="global_debug",
+        action="store_true",
+        help="on an error, show the traceback instead of the one-line message",
     )
     sub = p.add_subparsers(dest="command", required=True)
     c = sub.add_parser(
         "case-study", help="the bottleneck case study: every strategy in closed loop"
     )
-    c.add_argument("--out", required=True, help="output directory (summary.json, figures)")
+    c.add_argument(
+        "--out",
+        required=True,
+        help="output folder (summary.json, episodes/, figures); refused if it holds another "
+        "run's outputs, unless --force",
+    )
+    c.add_argument(
+        "--force", action="store_true", help="overwrite the outputs of another run in --out"
+    )
     c.add_argument(
         "--strategies",
         default="ptp,tsc,dsc-gaussian,dsc-particle",
@@ -95,26 +177,42 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument(
         "--human-models",
         default="cooperative",
-        help="comma-separated: cooperative, social-force, orca, constant-velocity",
+        help="comma-separated: cooperative, social-force, orca, constant-velocity "
+        "(default: %(default)s)",
     )
     c.add_argument(
         "--max-time",
-        type=float,
+        type=finite_float(0.0),
         default=20.0,
-        help="episode time limit (s, default %(default)s)",
+        help="episode time limit (s, > 0, default %(default)s)",
     )
-    c.add_argument("--horizon", type=int, default=25, help="planning horizon (steps)")
-    c.add_argument("--door-width", type=float, default=1.8, help="door width (m)")
+    c.add_argument(
+        "--horizon",
+        type=integer(1),
+        default=25,
+        help="planning horizon (steps, >= 1, default %(default)s)",
+    )
+    c.add_argument(
+        "--door-width",
+        type=finite_float(0.0),
+        default=1.8,
+        help="door width (m, 0 < width < 8, the room's height; default %(default)s)",
+    )
     c.add_argument(
         "--n-particles",
-        type=int,
+        type=integer(1),
         default=256,
-        help="particles for dsc-particle (default %(default)s)",
+        help="particles for dsc-particle (>= 1, default %(default)s)",
     )
     c.add_argument("--divergence", default="kl", choices=["kl", "ergodic", "wasserstein"])
     c.add_argument("--no-figures", action="store_true")
     c.add_argument("--no-animation", action="store_true")
     c.add_argument("--no-progress", action="store_true")
+    c.add_argument(
+        "--debug",
+        action="store_true",
+        help="on an error, show the traceback instead of the one-line message",
+    )
     sub.add_parser(
         "sweep", help="batch experiments from a YAML config (see `sweep --help`)", add_help=False
     )
@@ -127,14 +225,28 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run ``ergodic-dso`` with ``argv`` (default ``sys.argv[1:]``); returns the exit status."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    if argv and argv[0] in ("sweep", "pedestrians"):
-        ns = argparse.Namespace(command=argv[0])
-        return (_sweep if argv[0] == "sweep" else _pedestrians)(ns, argv[1:])
-    args = build_parser().parse_args(argv)
-    if args.command == "case-study":
-        return _case_study(args)
-    return 2
+    n_debug = 0
+    while n_debug < len(argv) and argv[n_debug] == "--debug":
+        n_debug += 1
+    if n_debug < len(argv) and argv[n_debug] in ("sweep", "pedestrians"):
+        command, rest = argv[n_debug], argv[n_debug + 1 :]
+        ns = argparse.Namespace(command=command, debug=n_debug > 0)
+        return (_sweep if command == "sweep" else _pedestrians)(ns, rest)
+    parser = build_parser()
+    try:
+        args, extras = parser.parse_known_args(argv)
+        if extras:  # reported by the command's parser, not the top-level one
+            prog = f"{PROG} {args.command}"
+            raise UsageError(
+                f"unrecognized arguments: {' '.join(extras)} (see {prog} --help)", prog=prog
+            )
+    except UsageError as exc:
+        report(exc.prog or PROG, str(exc))
+        return EXIT_USAGE
+    debug = args.global_debug or args.debug
+    return run_command(f"{PROG} {args.command}", lambda: _case_study(args), debug)
 
 
 if __name__ == "__main__":

@@ -65,8 +65,23 @@ from ergodic_dso.navigation import metrics as M
 from ergodic_dso.navigation.loop import World, closed_loop
 from ergodic_dso.navigation.records import Episode, Observation, Robot
 from ergodic_dso.navigation.strategies import STRATEGIES, PlannerConfig, make_strategy
+from ergodic_dso.studies._cli import (
+    EXIT_USAGE,
+    OneLineParser,
+    RunFailed,
+    UsageError,
+    check_out_dir,
+    failure_summary,
+    finite_float,
+    integer,
+    names,
+    report,
+    run_command,
+)
 from ergodic_dso.studies._json import dumps
 from ergodic_dso.studies.pedestrians import (
+    MIN_EPISODE_DISPLACEMENT,
+    MIN_EPISODE_DURATION,
     TIME_TOL,
     Recording,
     Track,
@@ -949,32 +964,68 @@ def format_table(summary: dict[str, dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
-def main_pedestrians(argv: Sequence[str] | None = None) -> int:
-    """``ergodic-dso pedestrians``: the robot in place of recorded pedestrians."""
-    parser = argparse.ArgumentParser(
+#: What ``pedestrians`` writes into ``--out``: a folder holding any of these is another run's.
+PEDESTRIANS_OUTPUTS = (
+    "summary.json",
+    "episodes.jsonl",
+    "run.json",
+    "episodes.png",
+    "min_distance_hist.png",
+)
+_DEBUG_HELP = "on an error, show the traceback instead of the one-line message"
+
+
+def pedestrians_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``ergodic-dso pedestrians`` (its errors raise a usage error)."""
+    parser = OneLineParser(
         prog="ergodic-dso pedestrians",
         description=(
             "Replace sampled pedestrians of an ETH/UCY sequence by the robot (others "
             "replayed, predictions from the past only) and compare every strategy with "
             "the person it replaced. Writes OUT/summary.json (keyed by strategy and "
             "'human'), OUT/episodes.jsonl, OUT/run.json, OUT/episodes.png and "
-            "OUT/min_distance_hist.png."
+            "OUT/min_distance_hist.png. A bad argument or file exits with status 2, a run "
+            "whose every episode failed with status 1."
         ),
     )
-    parser.add_argument("--sequence", required=True, help="sequence folder (with obsmat.txt)")
-    parser.add_argument("--out", required=True, help="output folder")
+    parser.add_argument(
+        "--sequence", required=True, help="sequence folder (with obsmat.txt), or the file"
+    )
+    parser.add_argument(
+        "--out",
+        required=True,
+        help="output folder; refused if it holds another run's outputs, unless --force",
+    )
+    parser.add_argument(
+        "--force", action="store_true", help="overwrite the outputs of another run in --out"
+    )
     parser.add_argument(
         "--strategies",
         default=",".join(DEFAULT_STRATEGIES),
         help=f"comma-separated strategies (default {','.join(DEFAULT_STRATEGIES)}; "
         f"available {','.join(STRATEGIES)})",
     )
-    parser.add_argument("--max-episodes", type=int, default=5, help="episodes sampled (5)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the episode sample (0)")
-    parser.add_argument("--horizon", type=int, default=12, help="planning steps (12 = 4.8 s)")
-    parser.add_argument("--n-particles", type=int, default=128, help="particles (128)")
-    parser.add_argument("--max-others", type=int, default=6, help="people seen at most (6)")
-    parser.add_argument("--sensing-radius", type=float, default=6.0, help="metres (6)")
+    parser.add_argument(
+        "--max-episodes", type=integer(1), default=5, help="episodes sampled (>= 1, default 5)"
+    )
+    parser.add_argument(
+        "--seed", type=integer(0), default=0, help="seed of the episode sample (>= 0, default 0)"
+    )
+    parser.add_argument(
+        "--horizon", type=integer(1), default=12, help="planning steps (>= 1, default 12 = 4.8 s)"
+    )
+    parser.add_argument(
+        "--n-particles", type=integer(1), default=128, help="particles (>= 1, default 128)"
+    )
+    parser.add_argument(
+        "--max-others", type=integer(0), default=6, help="people seen at most (>= 0, default 6)"
+    )
+    parser.add_argument(
+        "--sensing-radius",
+        type=finite_float(0.0),
+        default=6.0,
+        help="metres (> 0, default 6)",
+    )
     parser.add_argument(
         "--pairs",
         choices=("robot", "all"),
@@ -982,21 +1033,38 @@ def main_pedestrians(argv: Sequence[str] | None = None) -> int:
         help="collision constraints on robot-person pairs only (default) or all pairs",
     )
     parser.add_argument(
-        "--max-steps", type=int, default=None, help="stop each episode after N plans (smoke tests)"
+        "--max-steps",
+        type=integer(1),
+        default=None,
+        help="stop each episode after N >= 1 plans (smoke tests)",
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    args = parser.parse_args(argv)
+    parser.add_argument("--debug", action="store_true", help=_DEBUG_HELP)
+    return parser
 
-    strategies = [s.strip() for s in args.strategies.split(",") if s.strip()]
-    unknown = [s for s in strategies if s not in STRATEGIES]
-    if not strategies or unknown:
-        parser.error(f"unknown strategies {unknown}; choose from {','.join(STRATEGIES)}")
-    if not Path(args.sequence).exists():
-        parser.error(f"sequence not found: {args.sequence}")
+
+def _check_sequence(sequence: str, max_episodes: int, seed: int) -> None:
+    """A usage error unless ``sequence`` loads and has a track that makes an episode."""
+    try:
+        recording = load_obsmat(sequence)
+    except (OSError, ValueError) as exc:
+        raise UsageError(f"argument --sequence: {exc}") from exc
+    if not select_episodes(recording, max_episodes=max_episodes, seed=seed):
+        raise UsageError(
+            f"argument --sequence: none of the {len(recording.tracks)} tracks of "
+            f"{recording.name!r} makes an episode (at least {MIN_EPISODE_DURATION:g} s and "
+            f"{MIN_EPISODE_DISPLACEMENT:g} m from start to goal)"
+        )
+
+
+def _pedestrians(args: argparse.Namespace) -> int:
+    strategies = names("--strategies", args.strategies, STRATEGIES)
+    check_out_dir(args.out, PEDESTRIANS_OUTPUTS, args.force)
+    _check_sequence(args.sequence, args.max_episodes, args.seed)
     try:
         planner = default_planner(horizon=args.horizon, n_particles=args.n_particles)
     except ValueError as exc:
-        parser.error(str(exc))
+        raise UsageError(f"invalid planner settings: {exc}") from exc
     result = evaluate_sequence(
         args.sequence,
         strategies=strategies,
@@ -1017,4 +1085,30 @@ def main_pedestrians(argv: Sequence[str] | None = None) -> int:
     print(format_table(result["summary"]))
     print(f"wrote {Path(args.out) / 'summary.json'}")
     sys.stdout.flush()
+    errors = [str(r["error"]) for r in result["episodes"] if r["status"] == "failed"]
+    n_runs = len(result["episodes"])
+    if errors and len(errors) == n_runs:
+        raise RunFailed(f"all {n_runs} runs failed: {failure_summary(errors)}")
+    if errors:
+        report(
+            "ergodic-dso pedestrians",
+            f"{len(errors)} of {n_runs} runs failed: {failure_summary(errors)}",
+            kind="warning",
+        )
     return 0
+
+
+def main_pedestrians(argv: Sequence[str] | None = None, debug: bool = False) -> int:
+    """``ergodic-dso pedestrians``: the robot in place of recorded pedestrians.
+
+    Returns the exit status: 0, 2 for a bad argument or sequence file (one line on stderr
+    naming it), 1 when every run failed. ``debug`` (or ``--debug`` in ``argv``) lets the
+    exception propagate instead.
+    """
+    parser = pedestrians_parser()
+    try:
+        args = parser.parse_args(argv)
+    except UsageError as exc:
+        report(parser.prog, str(exc))
+        return EXIT_USAGE
+    return run_command(parser.prog, lambda: _pedestrians(args), debug or args.debug)

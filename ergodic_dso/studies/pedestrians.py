@@ -54,6 +54,10 @@ __all__ = [
 
 #: Absolute tolerance (seconds) used when comparing a query time with observation times.
 TIME_TOL = 1e-9
+#: An evaluation episode's track lasts at least this long (s) ...
+MIN_EPISODE_DURATION = 4.0
+#: ... and ends at least this far (m) from where it starts (:func:`select_episodes`).
+MIN_EPISODE_DISPLACEMENT = 2.0
 
 _COLUMNS = ("frame_number", "pedestrian_id", "pos_x", "pos_z", "pos_y", "v_x", "v_z", "v_y")
 
@@ -310,6 +314,8 @@ def _resolve_path(path: str | os.PathLike[str]) -> Path:
     p = Path(path)
     if p.is_dir():
         p = p / "obsmat.txt"
+    if p.is_dir():
+        raise IsADirectoryError(f"pedestrian file {p} is a folder, not a file")
     if not p.is_file():
         raise FileNotFoundError(f"pedestrian file not found: {p}")
     return p
@@ -327,6 +333,14 @@ def _parse_rows(file: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     line_numbers : np.ndarray (R,) int64
         1-based line number of each row in the file.
     """
+    try:
+        return _parse_text(file)
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{file}: not a UTF-8 text file ({exc.reason})") from None
+
+
+def _parse_text(file: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`_parse_rows` of a UTF-8 file (a UnicodeDecodeError otherwise)."""
     rows: list[list[float]] = []
     line_numbers: list[int] = []
     with open(file, encoding="utf-8") as handle:
@@ -402,11 +416,14 @@ def load_obsmat(
     ------
     FileNotFoundError
         If the file (or ``obsmat.txt`` in the directory) does not exist.
+    IsADirectoryError
+        If ``obsmat.txt`` in the directory is itself a directory.
     ValueError
         Naming the file and line: a row without exactly 8 columns, a non-numeric or
         non-finite value, a non-integer frame number or id, a duplicate
-        ``(frame, pedestrian)`` row, or a frame off the step grid; also an empty file, or
-        one with a single annotated frame (the step cannot be inferred).
+        ``(frame, pedestrian)`` row, or a frame off the step grid; also an empty file, one
+        that is not UTF-8 text, or one with a single annotated frame (the step cannot be
+        inferred).
 
     Notes
     -----
@@ -480,8 +497,8 @@ def load_obsmat(
 
 def select_episodes(
     recording: Recording,
-    min_duration: float = 4.0,
-    min_displacement: float = 2.0,
+    min_duration: float = MIN_EPISODE_DURATION,
+    min_displacement: float = MIN_EPISODE_DISPLACEMENT,
     max_episodes: int | None = None,
     seed: int = 0,
 ) -> list[int]:
