@@ -158,7 +158,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = p.add_subparsers(dest="command", required=True)
     c = sub.add_parser(
-        "case-study", help="the bottleneck case study: every strategy in closed loop"
+        "case-study",
+        help="the bottleneck case study: every strategy in closed loop",
+        description=(
+            "The bottleneck case study: every strategy in closed loop against every human "
+            "model. Writes OUT/summary.json, OUT/episodes/ and the figures. A bad argument "
+            "exits with status 2, a run whose every episode failed with status 1."
+        ),
     )
     c.add_argument(
         "--out",
@@ -205,9 +211,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="particles for dsc-particle (>= 1, default %(default)s)",
     )
     c.add_argument("--divergence", default="kl", choices=["kl", "ergodic", "wasserstein"])
-    c.add_argument("--no-figures", action="store_true")
-    c.add_argument("--no-animation", action="store_true")
-    c.add_argument("--no-progress", action="store_true")
+    c.add_argument("--no-figures", action="store_true", help="write no figures")
+    c.add_argument(
+        "--no-animation", action="store_true", help="write no animation (fig3_evolution.gif)"
+    )
+    c.add_argument("--no-progress", action="store_true", help="no progress bar")
     c.add_argument(
         "--debug",
         action="store_true",

@@ -329,12 +329,15 @@ def test_pedestrians_sequence_folder_is_a_folder(tmp_path, capsys):
     assert "is a folder" in _check_error(capsys, rc, "--sequence")
 
 
-def test_pedestrians_unreadable_file(tmp_path, capsys, sequence):
-    if os.geteuid() == 0:
-        pytest.skip("root reads any file")
-    (sequence / "obsmat.txt").chmod(0)
+def test_pedestrians_unreadable_file(tmp_path, capsys, monkeypatch, sequence):
+    from ergodic_dso.studies import pedestrians
+
+    def denied(file, *args, **kwargs):
+        raise PermissionError(13, "Permission denied", str(file))
+
+    monkeypatch.setattr(pedestrians, "open", denied, raising=False)  # as for mode 000
     rc = main(["pedestrians", "--sequence", str(sequence), "--out", str(tmp_path / "o")])
-    _check_error(capsys, rc, "--sequence")
+    assert "Permission denied" in _check_error(capsys, rc, "--sequence")
 
 
 @pytest.mark.parametrize(
