@@ -19,7 +19,8 @@ setup: $(BIN)/activate
 	$(BIN)/pip install -q -e ".[all]"
 
 case-study: setup
-	$(BIN)/ergodic-dso case-study --out $(OUT)
+	# --force: a repeat run replaces the outputs of the last one in $(OUT)
+	$(BIN)/ergodic-dso case-study --out $(OUT) --force
 
 test: setup
 	$(BIN)/ruff check ergodic_dso kernels tests experiments benchmarks notebooks
