@@ -538,17 +538,14 @@ def run_pedestrian_episode(
     pid: int,
     strategy: str,
     planner: PlannerConfig | None = None,
-    max_others: int = 6,
-    sensing_radius: float = 6.0,
-    time_limit_factor: float = 2.0,
     goal_tol: float = 0.3,
     **options: Any,
 ) -> dict[str, Any]:
     """One episode and its metrics, as a JSON-ready record.
 
-    Runs :func:`simulate_pedestrian_episode` (``options`` are passed on: radii,
-    ``human_std``, ``human_diffusion``, ``pairs``, ``relevance_distance``, ``max_steps``)
-    and returns
+    Runs :func:`simulate_pedestrian_episode` (``options`` are passed on: ``max_others``,
+    ``sensing_radius``, ``time_limit_factor``, radii, ``human_std``, ``human_diffusion``,
+    ``pairs``, ``relevance_distance``, ``max_steps``) and returns
 
     - ``sequence``, ``pid``, ``strategy``, ``status`` (``"ok"`` or ``"failed"``),
       ``error`` (``None`` unless failed), ``t0``, ``duration`` (the person's), ``start``,
@@ -570,9 +567,6 @@ def run_pedestrian_episode(
         pid,
         strategy,
         planner=planner,
-        max_others=max_others,
-        sensing_radius=sensing_radius,
-        time_limit_factor=time_limit_factor,
         goal_tol=goal_tol,
         **options,
     )

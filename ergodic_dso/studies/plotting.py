@@ -439,6 +439,18 @@ def draw_scene(
     return ax
 
 
+
+def _plan_agents(plan: Any, robot_state: Any, human_states: Any) -> list[tuple]:
+    """``(preference, colour, position or None)`` for the robot and each person of ``plan``;
+    ``human_states`` holds one position per person it knows (fewer than the plan's people
+    leaves the rest ``None``)."""
+    agents = [(plan.robot, ROBOT_COLOR, robot_state)]
+    agents += [
+        (h, HUMAN_COLOR, human_states[i] if i < len(human_states) else None)
+        for i, h in enumerate(plan.humans)
+    ]
+    return agents
+
 def draw_preference(
     ax: Axes,
     pref: Preference,
@@ -771,12 +783,7 @@ def figure_strategies(
     axes = [fig.add_subplot(nrows, ncols, j + 1) for j in range(n)]
     for j, (ax, (name, plan)) in enumerate(zip(axes, plans.items(), strict=True)):
         draw_scene(ax, scene, axis_labels=False, view=v)
-        agents = [(plan.robot, ROBOT_COLOR, st[0])]
-        agents += [
-            (h, HUMAN_COLOR, st[i + 1] if i + 1 < len(st) else None)
-            for i, h in enumerate(plan.humans)
-        ]
-        for pref, color, s in agents:
+        for pref, color, s in _plan_agents(plan, st[0], st[1:]):
             draw_preference(
                 ax,
                 pref,
@@ -936,12 +943,7 @@ def _draw_state(ax: Axes, episode: Any, k: int, every: int, n_std: float) -> Non
     radii = _np(scene.radii) if scene is not None else np.full(1 + len(humans), 0.3)
     if k < len(episode.plans):
         plan = episode.plans[k]
-        prefs = [(plan.robot, ROBOT_COLOR, robot[k])]
-        prefs += [
-            (h, HUMAN_COLOR, humans[i, k] if i < len(humans) else None)
-            for i, h in enumerate(plan.humans)
-        ]
-        for pref, color, now in prefs:
+        for pref, color, now in _plan_agents(plan, robot[k], humans[:, k]):
             draw_preference(
                 ax,
                 pref,
