@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from ergodic_dso.navigation.metrics import EPISODE_KEYS
 from ergodic_dso.navigation.records import Episode, Plan
 from ergodic_dso.navigation.scenes import Scene, bottleneck
 from ergodic_dso.navigation.simulation import (
@@ -28,17 +29,10 @@ from ergodic_dso.studies._json import to_jsonable
 __all__ = ["CASE_STUDY_STRATEGIES", "initial_plans", "run_case_study", "to_jsonable"]
 
 CASE_STUDY_STRATEGIES = ("ptp", "tsc", "dsc-gaussian", "dsc-particle")
+# The robot's episode metrics (less two that the summary leaves out), the pacing mismatch
+# and the planning times.
 SUMMARY_KEYS = (
-    "time_to_goal",
-    "path_length",
-    "detour_ratio",
-    "min_separation",
-    "collisions",
-    "wall_contacts",
-    "peak_accel",
-    "rms_jerk",
-    "door_time_gap",
-    "freezing",
+    *(k for k in EPISODE_KEYS if k not in ("reached_goal", "freezing_time")),
     "pacing_mismatch",
     "plan_time_mean",
     "plan_time_max",

@@ -40,16 +40,14 @@ Two choices of this module, both on by default and both switchable:
   tenth of the bound at the last step); they still count in every metric. ``None``
   keeps every seen person.
 
-The command line is :func:`main_pedestrians` (``ergodic-dso pedestrians``).
+The command line is ``ergodic-dso pedestrians`` (:func:`ergodic_dso.studies.cli.main_pedestrians`).
 """
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import math
 import os
-import sys
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, replace
@@ -65,23 +63,8 @@ from ergodic_dso.navigation import metrics as M
 from ergodic_dso.navigation.loop import World, closed_loop
 from ergodic_dso.navigation.records import Episode, Observation, Robot
 from ergodic_dso.navigation.strategies import STRATEGIES, PlannerConfig, make_strategy
-from ergodic_dso.studies._cli import (
-    EXIT_USAGE,
-    OneLineParser,
-    RunFailed,
-    UsageError,
-    check_out_dir,
-    failure_summary,
-    finite_float,
-    integer,
-    names,
-    report,
-    run_command,
-)
 from ergodic_dso.studies._json import dumps
 from ergodic_dso.studies.pedestrians import (
-    MIN_EPISODE_DISPLACEMENT,
-    MIN_EPISODE_DURATION,
     TIME_TOL,
     Recording,
     Track,
@@ -99,7 +82,6 @@ __all__ = [
     "ReplayedPeople",
     "default_planner",
     "evaluate_sequence",
-    "main_pedestrians",
     "observe_others",
     "pedestrian_robot",
     "run_pedestrian_episode",
@@ -956,153 +938,3 @@ def format_table(summary: dict[str, dict[str, Any]]) -> str:
         for r in [header] + rows
     ]
     return "\n".join(lines)
-
-
-#: What ``pedestrians`` writes into ``--out``: a folder holding any of these is another run's.
-PEDESTRIANS_OUTPUTS = (
-    "summary.json",
-    "episodes.jsonl",
-    "run.json",
-    "episodes.png",
-    "min_distance_hist.png",
-)
-_DEBUG_HELP = "on an error, show the traceback instead of the one-line message"
-
-
-def pedestrians_parser() -> argparse.ArgumentParser:
-    """The argument parser of ``ergodic-dso pedestrians`` (its errors raise a usage error)."""
-    parser = OneLineParser(
-        prog="ergodic-dso pedestrians",
-        description=(
-            "Replace sampled pedestrians of an ETH/UCY sequence by the robot (others "
-            "replayed, predictions from the past only) and compare every strategy with "
-            "the person it replaced. Writes OUT/summary.json (keyed by strategy and "
-            "'human'), OUT/episodes.jsonl, OUT/run.json, OUT/episodes.png and "
-            "OUT/min_distance_hist.png. A bad argument or file exits with status 2, a run "
-            "whose every episode failed with status 1."
-        ),
-    )
-    parser.add_argument(
-        "--sequence", required=True, help="sequence folder (with obsmat.txt), or the file"
-    )
-    parser.add_argument(
-        "--out",
-        required=True,
-        help="output folder; refused if it holds another run's outputs, unless --force",
-    )
-    parser.add_argument(
-        "--force", action="store_true", help="overwrite the outputs of another run in --out"
-    )
-    parser.add_argument(
-        "--strategies",
-        default=",".join(DEFAULT_STRATEGIES),
-        help=f"comma-separated strategies (default {','.join(DEFAULT_STRATEGIES)}; "
-        f"available {','.join(STRATEGIES)})",
-    )
-    parser.add_argument(
-        "--max-episodes", type=integer(1), default=5, help="episodes sampled (>= 1, default 5)"
-    )
-    parser.add_argument(
-        "--seed", type=integer(0), default=0, help="seed of the episode sample (>= 0, default 0)"
-    )
-    parser.add_argument(
-        "--horizon", type=integer(1), default=12, help="planning steps (>= 1, default 12 = 4.8 s)"
-    )
-    parser.add_argument(
-        "--n-particles", type=integer(1), default=128, help="particles (>= 1, default 128)"
-    )
-    parser.add_argument(
-        "--max-others", type=integer(0), default=6, help="people seen at most (>= 0, default 6)"
-    )
-    parser.add_argument(
-        "--sensing-radius",
-        type=finite_float(0.0),
-        default=6.0,
-        help="metres (> 0, default 6)",
-    )
-    parser.add_argument(
-        "--pairs",
-        choices=("robot", "all"),
-        default="robot",
-        help="collision constraints on robot-person pairs only (default) or all pairs",
-    )
-    parser.add_argument(
-        "--max-steps",
-        type=integer(1),
-        default=None,
-        help="stop each episode after N >= 1 plans (smoke tests)",
-    )
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    parser.add_argument("--debug", action="store_true", help=_DEBUG_HELP)
-    return parser
-
-
-def _check_sequence(sequence: str, max_episodes: int, seed: int) -> None:
-    """A usage error unless ``sequence`` loads and has a track that makes an episode."""
-    try:
-        recording = load_obsmat(sequence)
-    except (OSError, ValueError) as exc:
-        raise UsageError(f"argument --sequence: {exc}") from exc
-    if not select_episodes(recording, max_episodes=max_episodes, seed=seed):
-        raise UsageError(
-            f"argument --sequence: none of the {len(recording.tracks)} tracks of "
-            f"{recording.name!r} makes an episode (at least {MIN_EPISODE_DURATION:g} s and "
-            f"{MIN_EPISODE_DISPLACEMENT:g} m from start to goal)"
-        )
-
-
-def _pedestrians(args: argparse.Namespace) -> int:
-    strategies = names("--strategies", args.strategies, STRATEGIES)
-    check_out_dir(args.out, PEDESTRIANS_OUTPUTS, args.force)
-    _check_sequence(args.sequence, args.max_episodes, args.seed)
-    try:
-        planner = default_planner(horizon=args.horizon, n_particles=args.n_particles)
-    except ValueError as exc:
-        raise UsageError(f"invalid planner settings: {exc}") from exc
-    result = evaluate_sequence(
-        args.sequence,
-        strategies=strategies,
-        max_episodes=args.max_episodes,
-        seed=args.seed,
-        planner=planner,
-        progress=not args.no_progress,
-        out=args.out,
-        max_others=args.max_others,
-        sensing_radius=args.sensing_radius,
-        pairs=args.pairs,
-        max_steps=args.max_steps,
-    )
-    print(
-        f"{result['sequence']}: {len(result['pids'])} episodes (pedestrians "
-        f"{', '.join(map(str, result['pids']))}), {result['seconds']:.0f} s"
-    )
-    print(format_table(result["summary"]))
-    print(f"wrote {Path(args.out) / 'summary.json'}")
-    sys.stdout.flush()
-    errors = [str(r["error"]) for r in result["episodes"] if r["status"] == "failed"]
-    n_runs = len(result["episodes"])
-    if errors and len(errors) == n_runs:
-        raise RunFailed(f"all {n_runs} runs failed: {failure_summary(errors)}")
-    if errors:
-        report(
-            "ergodic-dso pedestrians",
-            f"{len(errors)} of {n_runs} runs failed: {failure_summary(errors)}",
-            kind="warning",
-        )
-    return 0
-
-
-def main_pedestrians(argv: Sequence[str] | None = None, debug: bool = False) -> int:
-    """``ergodic-dso pedestrians``: the robot in place of recorded pedestrians.
-
-    Returns the exit status: 0, 2 for a bad argument or sequence file (one line on stderr
-    naming it), 1 when every run failed. ``debug`` (or ``--debug`` in ``argv``) lets the
-    exception propagate instead.
-    """
-    parser = pedestrians_parser()
-    try:
-        args = parser.parse_args(argv)
-    except UsageError as exc:
-        report(parser.prog, str(exc))
-        return EXIT_USAGE
-    return run_command(parser.prog, lambda: _pedestrians(args), debug or args.debug)

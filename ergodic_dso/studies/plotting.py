@@ -451,6 +451,7 @@ def _plan_agents(plan: Any, robot_state: Any, human_states: Any) -> list[tuple]:
     ]
     return agents
 
+
 def draw_preference(
     ax: Axes,
     pref: Preference,

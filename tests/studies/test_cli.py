@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 from ergodic_dso.studies import case_study as cs
+from ergodic_dso.studies import cli
 from ergodic_dso.studies import crowd_eval as ce
 from ergodic_dso.studies.cli import main
 
@@ -393,7 +394,7 @@ def test_pedestrians_debug_reraises(tmp_path, sequence):
     with pytest.raises(Exception, match="non-numeric|columns"):
         main(["--debug", *argv])
     with pytest.raises(Exception, match="non-numeric|columns"):
-        ce.main_pedestrians(argv[1:], debug=True)
+        cli.main_pedestrians(argv[1:], debug=True)
 
 
 def test_pedestrians_help(capsys):

@@ -12,6 +12,7 @@ import torch
 
 from ergodic_dso.navigation.records import Plan
 from ergodic_dso.navigation.strategies import STRATEGIES, PlannerConfig
+from ergodic_dso.studies import cli
 from ergodic_dso.studies import crowd_eval as ce
 from ergodic_dso.studies._json import dumps
 from ergodic_dso.studies.pedestrians import Recording, Track, load_obsmat
@@ -259,7 +260,7 @@ def test_observe_others_nearest_within_radius():
 @needs_data
 def test_command_end_to_end(tmp_path, capsys):
     out_dir = tmp_path / "zara01"
-    rc = ce.main_pedestrians(
+    rc = cli.main_pedestrians(
         [
             "--sequence", str(DATA / "zara01"),
             "--out", str(out_dir),

@@ -68,33 +68,33 @@ def test_run_episode_mixture_prior(strategy):
     _check_metrics(m)
 
 
-def test_mixture_prior_reaches_the_strategies():
+@pytest.mark.parametrize(
+    "strategy, kind",
+    [
+        # dsc-particle samples the mixture: particles from both modes, apart laterally (the
+        # prior alone has a lateral variance of 0.09 + 0.02 t)
+        ("dsc-particle", ParticlePreference),
+        # ptp moment-matches it: one Gaussian, as wide as the two modes apart
+        ("ptp", GaussianPreference),
+    ],
+)
+def test_mixture_prior_reaches_the_strategies(strategy, kind):
     prior = {"kind": "mixture", "offsets": [-1.5, 1.5], "axis": [0.0, 1.0]}
     ep = simulate_episode(
         scene="two_door_room",
-        strategy="dsc-particle",
+        strategy=strategy,
         human="constant-velocity",
         scene_kwargs=TWO_DOORS,
         prior=prior,
         **TINY,
     )
-    # dsc-particle samples the mixture: particles from both modes, apart laterally (the
-    # prior alone has a lateral variance of 0.09 + 0.02 t)
     pred = ep.plans[0].humans[0]
-    assert isinstance(pred, ParticlePreference)
-    assert float(pred.particles[-1, :, 1].var()) > 0.2
-    ep = simulate_episode(
-        scene="two_door_room",
-        strategy="ptp",
-        human="constant-velocity",
-        scene_kwargs=TWO_DOORS,
-        prior=prior,
-        **TINY,
-    )
-    # ptp moment-matches it: one Gaussian, as wide as the two modes apart
-    pred = ep.plans[0].humans[0]
-    assert isinstance(pred, GaussianPreference)
-    assert float(pred.covariance()[-1, 1, 1]) > 0.2
+    assert isinstance(pred, kind)
+    if kind is ParticlePreference:
+        lateral = pred.particles[-1, :, 1].var()
+    else:
+        lateral = pred.covariance()[-1, 1, 1]
+    assert float(lateral) > 0.2
 
 
 def test_flat_params_are_routed():

@@ -200,32 +200,30 @@ def _assert_names(err: pytest.ExceptionInfo[BaseException], path: Path, *needles
         assert re.search(needle, message), (needle, message)
 
 
-def test_wrong_number_of_columns(tmp_path: Path) -> None:
+# (row index, the row written there, what the message must name)
+_BAD_ROWS = {
+    "wrong_number_of_columns": (2, "20 1 0.8 0 0.0 1.0 0", ("line 3", "8 .*columns", "found 7")),
+    "non_numeric_value": (
+        1,
+        "10 1 abc 0 0.0 1.0 0 0.0",
+        ("line 2", "non-numeric", "'abc'", "pos_x"),
+    ),
+    **{
+        f"non_finite_{bad}": (4, f"10 2 5.0 0 1.0 0.0 0 {bad}", ("line 5", "non-finite", "v_y"))
+        for bad in ("nan", "inf", "-Infinity")
+    },
+}
+
+
+@pytest.mark.parametrize("case", sorted(_BAD_ROWS))
+def test_bad_row_is_named(tmp_path: Path, case: str) -> None:
+    index, row, needles = _BAD_ROWS[case]
     lines = _good_lines()
-    lines[2] = "20 1 0.8 0 0.0 1.0 0"
+    lines[index] = row
     path = _write(tmp_path, lines)
     with pytest.raises(ValueError) as err:
         load_obsmat(path)
-    _assert_names(err, path, "line 3", "8 .*columns", "found 7")
-
-
-def test_non_numeric_value(tmp_path: Path) -> None:
-    lines = _good_lines()
-    lines[1] = "10 1 abc 0 0.0 1.0 0 0.0"
-    path = _write(tmp_path, lines)
-    with pytest.raises(ValueError) as err:
-        load_obsmat(path)
-    _assert_names(err, path, "line 2", "non-numeric", "'abc'", "pos_x")
-
-
-@pytest.mark.parametrize("bad", ["nan", "inf", "-Infinity"])
-def test_non_finite_value(tmp_path: Path, bad: str) -> None:
-    lines = _good_lines()
-    lines[4] = f"10 2 5.0 0 1.0 0.0 0 {bad}"
-    path = _write(tmp_path, lines)
-    with pytest.raises(ValueError) as err:
-        load_obsmat(path)
-    _assert_names(err, path, "line 5", "non-finite", "v_y")
+    _assert_names(err, path, *needles)
 
 
 def test_non_integer_frame(tmp_path: Path) -> None:
