@@ -7,7 +7,7 @@ BIN    := $(VENV)/bin
 OUT    ?= results/case_study
 TORCH  ?= torch==2.13.0
 
-.PHONY: setup case-study test lint bench clean
+.PHONY: setup case-study test test-other-cpu lint bench clean
 
 $(BIN)/activate:
 	$(PYTHON) -m venv $(VENV)
@@ -25,6 +25,12 @@ case-study: setup
 test: setup
 	$(BIN)/ruff check ergodic_dso kernels tests experiments benchmarks notebooks
 	$(BIN)/python -m pytest -q
+
+# the solver, problem and strategy tests again on another CPU's rounding (no AVX-512 or AVX2
+# kernels in torch, AVX2 in MKL): a test tied to one machine's iterates fails here
+test-other-cpu: setup
+	ATEN_CPU_CAPABILITY=default MKL_ENABLE_INSTRUCTIONS=AVX2 \
+		$(BIN)/python -m pytest -q tests/solvers tests/problem tests/navigation
 
 bench: setup
 	$(BIN)/pip install -q -e ".[bench]"
