@@ -45,6 +45,13 @@ CASE_STUDY_OUTPUTS = (
     "metrics.png",
     "flexibility.png",
 )
+#: The numeric options of ``case-study``: flag, checked type, default, help (unclosed).
+_CASE_STUDY_NUMBERS = (
+    ("--max-time", finite_float(0.0), 20.0, "episode time limit (s, > 0"),
+    ("--horizon", integer(1), 25, "planning horizon (steps, >= 1"),
+    ("--door-width", finite_float(0.0), 1.8, "door width (m, 0 < width < 8, the room's height"),
+    ("--n-particles", integer(1), 256, "particles for dsc-particle (>= 1"),
+)
 _TABLE_KEYS = (
     "time_to_goal",
     "door_time_gap",
@@ -348,30 +355,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="comma-separated: cooperative, social-force, orca, constant-velocity "
         "(default: %(default)s)",
     )
-    c.add_argument(
-        "--max-time",
-        type=finite_float(0.0),
-        default=20.0,
-        help="episode time limit (s, > 0, default %(default)s)",
-    )
-    c.add_argument(
-        "--horizon",
-        type=integer(1),
-        default=25,
-        help="planning horizon (steps, >= 1, default %(default)s)",
-    )
-    c.add_argument(
-        "--door-width",
-        type=finite_float(0.0),
-        default=1.8,
-        help="door width (m, 0 < width < 8, the room's height; default %(default)s)",
-    )
-    c.add_argument(
-        "--n-particles",
-        type=integer(1),
-        default=256,
-        help="particles for dsc-particle (>= 1, default %(default)s)",
-    )
+    for flag, kind, default, what in _CASE_STUDY_NUMBERS:
+        c.add_argument(flag, type=kind, default=default, help=f"{what}, default %(default)s)")
     c.add_argument("--divergence", default="kl", choices=["kl", "ergodic", "wasserstein"])
     c.add_argument("--no-figures", action="store_true", help="write no figures")
     c.add_argument(
