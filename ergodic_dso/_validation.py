@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import math
+import numbers
+from collections.abc import Callable, Sequence
 
 import torch
 from torch import Tensor
@@ -15,15 +17,23 @@ def as_float_tensor(
     device: torch.device | str | None = None,
 ) -> Tensor:
     """Convert ``value`` to a floating tensor; integers and lists become the default dtype."""
+    dtype = check_dtype("dtype", dtype)
+    device = check_device("device", device)
     if isinstance(value, Tensor):
         t = value
+        if t.is_complex():
+            raise ArgumentTypeError(f"{name} must be a real tensor, got {describe(t)}")
         if not (t.is_floating_point()):
             t = t.to(dtype or torch.get_default_dtype())
     else:
+        if isinstance(value, (str, bytes)) or value is None:
+            raise ArgumentTypeError(
+                f"{name} must be a tensor of numbers, got {type(value).__name__}"
+            )
         try:
             t = torch.as_tensor(value, dtype=dtype or torch.get_default_dtype())
         except (TypeError, ValueError, RuntimeError) as exc:
-            raise ValueError(
+            raise ArgumentTypeError(
                 f"{name} must be a tensor of numbers, got {type(value).__name__}"
             ) from exc
     if dtype is not None or device is not None:
@@ -66,12 +76,20 @@ def check_spd(name: str, cov: Tensor) -> Tensor:
     chol, info = torch.linalg.cholesky_ex(cov)
     if bool((info > 0).any()):
         idx = tuple(int(i) for i in torch.nonzero(info > 0)[0])
-        raise ValueError(f"{name} must be positive definite; the matrix at index {idx} is not")
+        least = float(torch.linalg.eigvalsh(cov[idx].detach().double()).min())
+        raise ValueError(
+            f"{name} must be positive definite; the matrix at index {idx} is not (got least "
+            f"eigenvalue {least:.3g})"
+        )
     return chol
 
 
 def check_same_space(name_p: str, p: object, name_q: str, q: object) -> None:
     """Two preferences must share T, d, dtype and device."""
+    if p.device != q.device:  # type: ignore[attr-defined]
+        raise ValueError(
+            f"{name_p} and {name_q} must be on the same device, got {p.device} and {q.device}"  # type: ignore[attr-defined]
+        )
     tp, tq = (p.T, p.d), (q.T, q.d)  # type: ignore[attr-defined]
     if tp != tq:
         raise ValueError(f"{name_p} and {name_q} must have the same (T, d), got {tp} and {tq}")
@@ -79,3 +97,149 @@ def check_same_space(name_p: str, p: object, name_q: str, q: object) -> None:
         raise ValueError(
             f"{name_p} and {name_q} must have the same dtype, got {p.dtype} and {q.dtype}"  # type: ignore[attr-defined]
         )
+
+
+class ArgumentTypeError(TypeError, ValueError):
+    """A wrong type: a ``TypeError`` that an ``except ValueError`` still catches (the library
+    raised ``ValueError`` for wrong types before it told the two apart)."""
+
+
+def describe(value: object) -> str:
+    """A short account of ``value`` for a message: its type, with the shape of a tensor."""
+    if isinstance(value, Tensor):
+        return f"a {value.dtype} tensor of shape {tuple(value.shape)} on {value.device}"
+    text = repr(value)
+    return f"{type(value).__name__} {text if len(text) <= 40 else text[:37] + '...'}"
+
+
+def check_instance(name: str, value: object, types: type | tuple[type, ...], what: str) -> None:
+    """Raise ``TypeError`` unless ``value`` is one of ``types``; ``what`` names the allowed."""
+    if not isinstance(value, types):
+        raise ArgumentTypeError(f"{name} must be {what}, got {describe(value)}")
+
+
+def check_real(
+    name: str,
+    value: object,
+    *,
+    low: float | None = None,
+    high: float | None = None,
+    low_open: bool = False,
+    high_open: bool = False,
+    allow_inf: bool = False,
+) -> float:
+    """``float(value)`` for a real number (a Python or NumPy number, or a one-element tensor)
+    in ``[low, high]`` (an end open when asked); ``TypeError`` for other types, ``ValueError``
+    for NaN, an infinity (unless ``allow_inf``) or a value out of range."""
+    if isinstance(value, bool) or not (
+        isinstance(value, numbers.Real) or (isinstance(value, Tensor) and value.numel() == 1
+                                            and not value.is_complex())
+    ):
+        raise ArgumentTypeError(f"{name} must be a real number, got {describe(value)}")
+    x = float(value)
+    if math.isnan(x):
+        raise ValueError(f"{name} must be a number, got nan")
+    if math.isinf(x) and not allow_inf:
+        raise ValueError(f"{name} must be finite, got {x}")
+    bad_low = low is not None and (x <= low if low_open else x < low)
+    bad_high = high is not None and (x >= high if high_open else x > high)
+    if bad_low or bad_high:
+        lo = "" if low is None else f"{'>' if low_open else '>='} {low:g}"
+        hi = "" if high is None else f"{'<' if high_open else '<='} {high:g}"
+        raise ValueError(f"{name} must be {' and '.join(s for s in (lo, hi) if s)}, got {x:g}")
+    return x
+
+
+def check_int(name: str, value: object, low: int | None = None) -> int:
+    """``int(value)`` for an integer (not a bool) of at least ``low``; ``TypeError`` for other
+    types (a float too), ``ValueError`` below ``low``."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise ArgumentTypeError(f"{name} must be an integer, got {describe(value)}")
+    n = int(value)
+    if low is not None and n < low:
+        raise ValueError(f"{name} must be an integer >= {low}, got {n}")
+    return n
+
+
+def check_device(name: str, device: object) -> torch.device | None:
+    """``torch.device(device)`` (``None`` passes); ``TypeError`` for a value that names no
+    device, ``ValueError`` for an unknown device or a CUDA device when CUDA is not available
+    (or its index is out of range)."""
+    if device is None:
+        return None
+    if isinstance(device, torch.device) and device.type == "cpu":
+        return device
+    if not isinstance(device, (str, torch.device)):
+        raise ArgumentTypeError(
+            f"{name} must be a torch.device or a string, got {describe(device)}"
+        )
+    try:
+        dev = torch.device(device)
+    except RuntimeError as exc:
+        raise ValueError(f"{name} must name a torch device, got {device!r}: {exc}") from exc
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError(
+                f"{name} must be a device of this machine, got {device!r}: CUDA is not "
+                "available here (torch.cuda.is_available() is False); use 'cpu'"
+            )
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise ValueError(
+                f"{name} must be a device of this machine, got {device!r}: only "
+                f"{torch.cuda.device_count()} CUDA device(s) here"
+            )
+    elif dev.type == "mps" and not torch.backends.mps.is_available():
+        raise ValueError(
+            f"{name} must be a device of this machine, got {device!r}: MPS is not available"
+        )
+    return dev
+
+
+def check_dtype(name: str, dtype: object) -> torch.dtype | None:
+    """A floating ``torch.dtype`` (``None`` passes); ``TypeError`` for a non-dtype,
+    ``ValueError`` for an integer, boolean or complex dtype."""
+    if dtype is None:
+        return None
+    if not isinstance(dtype, torch.dtype):
+        raise ArgumentTypeError(f"{name} must be a torch.dtype, got {describe(dtype)}")
+    if not dtype.is_floating_point:
+        raise ValueError(f"{name} must be a floating dtype (float32, float64, ...), got {dtype}")
+    return dtype
+
+
+def check_nonempty(name: str, t: Tensor, what: str) -> None:
+    """Every axis of ``t`` has at least one entry; ``what`` names the axes, e.g. ``"(T, d)"``."""
+    if t.numel() == 0:
+        axes = [a.strip() for a in what.strip("()").split(",")]
+        empty = [a for a, n in zip(axes, t.shape, strict=False) if n == 0]
+        raise ValueError(
+            f"{name} must have shape {what} with {', '.join(empty) or 'every axis'} >= 1, "
+            f"got {tuple(t.shape)}"
+        )
+
+
+#: A check of one named option, ``check(name, value)``: raises or returns nothing useful.
+OptionCheck = Callable[[str, object], object]
+
+
+def real_option(**bounds) -> OptionCheck:
+    """The check of a real option with :func:`check_real`'s ``bounds``."""
+    return lambda name, value: check_real(name, value, **bounds)
+
+
+def int_option(low: int) -> OptionCheck:
+    """The check of an integer option of at least ``low``."""
+    return lambda name, value: check_int(name, value, low)
+
+
+def optional(check: OptionCheck) -> OptionCheck:
+    """``check``, with ``None`` allowed."""
+    return lambda name, value: None if value is None else check(name, value)
+
+
+def check_options(checks: dict[str, OptionCheck], options: dict[str, object]) -> None:
+    """Run ``checks[name](name, value)`` for every option given that has a check."""
+    for name, value in options.items():
+        check = checks.get(name)
+        if check is not None:
+            check(name, value)

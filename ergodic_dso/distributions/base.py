@@ -16,10 +16,21 @@ from abc import ABC, abstractmethod
 import torch
 from torch import Tensor
 
-from ergodic_dso._validation import as_float_tensor, check_shape
+from ergodic_dso._validation import (
+    ArgumentTypeError,
+    as_float_tensor,
+    check_instance,
+    check_int,
+    check_shape,
+)
 from ergodic_dso.distributions.components import Components, log_cross_kernel
 
 __all__ = ["Preference", "flexibility"]
+
+#: The allowed types of a preference argument, as messages name them.
+PREFERENCE_TYPES = (
+    "a Preference (GaussianPreference, ParticlePreference or GaussianMixturePreference)"
+)
 
 
 class Preference(ABC):
@@ -145,8 +156,11 @@ class Preference(ABC):
         samples see :meth:`ParticlePreference.from_preference`. Uses ``generator`` (a CPU
         ``torch.Generator``) for every random draw, so fix its seed for reproducibility.
         """
-        if n < 1:
-            raise ValueError(f"n must be a positive integer, got {n}")
+        check_int("n", n, 1)
+        if generator is not None and not isinstance(generator, torch.Generator):
+            raise ArgumentTypeError(
+                f"generator must be a torch.Generator, got {type(generator).__name__}"
+            )
         c = self.components()
         T, K, d = c.means.shape
         idx = torch.multinomial(c.log_weights.exp().cpu().float(), n, True, generator=generator)
@@ -170,4 +184,10 @@ class Preference(ABC):
 
 def flexibility(p: Preference) -> Tensor:
     """Flexibility ``tr Cov(P^t)`` per step, ``(T,)`` (paper, Definition 3)."""
+    check_preference("p", p)
     return p.flexibility()
+
+
+def check_preference(name: str, value: object) -> None:
+    """Raise ``TypeError`` unless ``value`` is a :class:`Preference`."""
+    check_instance(name, value, Preference, PREFERENCE_TYPES)

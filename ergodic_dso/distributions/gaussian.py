@@ -9,7 +9,16 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from ergodic_dso._validation import as_float_tensor, check_finite, check_shape, check_spd
+from ergodic_dso._validation import (
+    as_float_tensor,
+    check_device,
+    check_dtype,
+    check_finite,
+    check_nonempty,
+    check_real,
+    check_shape,
+    check_spd,
+)
 from ergodic_dso.distributions.base import Preference
 from ergodic_dso.distributions.components import Components
 from ergodic_dso.distributions.priors import straight_line_intent
@@ -51,6 +60,7 @@ class GaussianPreference(Preference):
         if validate:
             _check_T_d("mean", mean, 2)
             check_shape("mean", mean, (None, None), "(T, d)")
+            check_nonempty("mean", mean, "(T, d)")
             T, d = mean.shape
             check_shape("cov", cov, (T, d, d), "(T, d, d)")
             check_finite("mean", mean)
@@ -92,10 +102,8 @@ class GaussianPreference(Preference):
         diffusion : float, growth of the variance per second (m^2/s), >= 0
         """
         mean = straight_line_intent(start, goal, speed, dt, T, dtype=dtype, device=device)
-        if std <= 0:
-            raise ValueError(f"std must be positive, got {std}")
-        if diffusion < 0:
-            raise ValueError(f"diffusion must be non-negative, got {diffusion}")
+        check_real("std", std, low=0.0, low_open=True)
+        check_real("diffusion", diffusion, low=0.0)
         d = mean.shape[-1]
         t = torch.arange(1, T + 1, dtype=mean.dtype, device=mean.device) * dt
         var = std**2 + diffusion * t
@@ -146,6 +154,7 @@ class GaussianPreference(Preference):
         )
 
     def to(self, dtype=None, device=None) -> GaussianPreference:
+        dtype, device = check_dtype("dtype", dtype), check_device("device", device)
         chol = None if self._chol is None else self._chol.to(dtype=dtype, device=device)
         return GaussianPreference(
             self._mean.to(dtype=dtype, device=device),

@@ -12,8 +12,12 @@ import torch
 from torch import Tensor
 
 from ergodic_dso._validation import (
+    ArgumentTypeError,
     as_float_tensor,
+    check_device,
+    check_dtype,
     check_finite,
+    check_nonempty,
     check_positive,
     check_shape,
     check_spd,
@@ -47,6 +51,7 @@ class GaussianMixturePreference(Preference):
         c = as_float_tensor("covs", covs, dtype=m.dtype, device=m.device)
         if validate:
             check_shape("means", m, (None, None, None), "(T, K, d)")
+            check_nonempty("means", m, "(T, K, d)")
             check_finite("means", m)
             check_shape("covs", c, (*m.shape, m.shape[-1]), "(T, K, d, d)")
             check_spd("covs", c)
@@ -60,6 +65,11 @@ class GaussianMixturePreference(Preference):
             if validate:
                 check_shape("log_weights", lw, (T, K), "(T, K) or (K,)")
                 check_finite("log_weights", lw, allow_neg_inf=True)
+                if bool(torch.isneginf(lw).all(-1).any()):
+                    raise ValueError(
+                        "log_weights must give each step at least one positive weight, got a "
+                        "step whose log-weights are all -inf"
+                    )
             lw = lw - torch.logsumexp(lw, -1, keepdim=True)
         self._m, self._c, self._lw = m, c, lw
 
@@ -68,8 +78,25 @@ class GaussianMixturePreference(Preference):
         cls, gaussians: list[GaussianPreference], weights: list[float] | Tensor | None = None
     ) -> GaussianMixturePreference:
         """Mixture of whole Gaussian preferences (one mode each), weights ``(K,)``."""
+        if isinstance(gaussians, GaussianPreference) or not isinstance(
+            gaussians, (list, tuple)
+        ):
+            raise ArgumentTypeError(
+                "gaussians must be a list of GaussianPreference, got "
+                f"{type(gaussians).__name__}"
+            )
         if not gaussians:
-            raise ValueError("gaussians must hold at least one GaussianPreference")
+            raise ValueError("gaussians must hold at least one GaussianPreference, got none")
+        for k, g in enumerate(gaussians):
+            if not isinstance(g, GaussianPreference):
+                raise ArgumentTypeError(
+                    f"gaussians[{k}] must be a GaussianPreference, got {type(g).__name__}"
+                )
+        spaces = {(g.T, g.d, g.dtype) for g in gaussians}
+        if len(spaces) > 1:
+            raise ValueError(
+                f"gaussians must share (T, d, dtype), got {sorted(spaces, key=str)}"
+            )
         means = torch.stack([g.mean() for g in gaussians], 1)
         covs = torch.stack([g.covariance() for g in gaussians], 1)
         lw = None
@@ -104,6 +131,7 @@ class GaussianMixturePreference(Preference):
         return self._m.device
 
     def to(self, dtype=None, device=None) -> GaussianMixturePreference:
+        dtype, device = check_dtype("dtype", dtype), check_device("device", device)
         return GaussianMixturePreference(
             self._m.to(dtype=dtype, device=device),
             self._c.to(dtype=dtype, device=device),

@@ -13,7 +13,17 @@ import torch
 from torch import Tensor
 
 import kernels
-from ergodic_dso._validation import as_float_tensor, check_finite, check_positive, check_shape
+from ergodic_dso._validation import (
+    as_float_tensor,
+    check_device,
+    check_dtype,
+    check_finite,
+    check_instance,
+    check_int,
+    check_nonempty,
+    check_positive,
+    check_shape,
+)
 from ergodic_dso.distributions.base import Preference
 from ergodic_dso.distributions.components import Components
 from ergodic_dso.distributions.priors import gaussian_process_noise
@@ -61,6 +71,7 @@ class ParticlePreference(Preference):
         x = as_float_tensor("particles", particles)
         if validate:
             check_shape("particles", x, (None, None, None), "(T, N, d)")
+            check_nonempty("particles", x, "(T, N, d)")
             check_finite("particles", x)
         T, N, _ = x.shape
         if log_weights is None:
@@ -71,7 +82,11 @@ class ParticlePreference(Preference):
                 check_shape("log_weights", lw, (T, N), "(T, N)")
                 check_finite("log_weights", lw, allow_neg_inf=True)
                 if bool(torch.isneginf(lw).all(-1).any()):
-                    raise ValueError("log_weights must give each step at least one positive weight")
+                    t = int(torch.isneginf(lw).all(-1).nonzero()[0, 0])
+                    raise ValueError(
+                        "log_weights must give each step at least one positive weight, got "
+                        f"all -inf at step {t}"
+                    )
             if normalize:
                 lw = lw - torch.logsumexp(lw, -1, keepdim=True)
             elif validate:
@@ -99,7 +114,16 @@ class ParticlePreference(Preference):
                 )
             h = kernels.BANDWIDTH_RULES[bandwidth](self._x.detach(), self._lw.detach())
             # A degenerate step (all particles on one point) gets a tiny positive bandwidth.
-            return h.clamp_min(torch.finfo(self._x.dtype).eps ** 0.5)
+            h = h.clamp_min(torch.finfo(self._x.dtype).eps ** 0.5)
+            if validate and not bool(torch.isfinite(h).all()):
+                spread = float(self._x.detach().abs().max())
+                raise ValueError(
+                    f"bandwidth must be finite; the rule {bandwidth!r} got "
+                    f"{float(h.max()):g} (the particles' spread overflows {self._x.dtype}: "
+                    f"max |particles| = {spread:.3g}); rescale the coordinates or pass a "
+                    "bandwidth"
+                )
+            return h
         h = as_float_tensor("bandwidth", bandwidth, dtype=self._x.dtype, device=self._x.device)
         if h.dim() == 0:
             h = h.expand(T)
@@ -141,8 +165,11 @@ class ParticlePreference(Preference):
         dt : float, step length (s), used with ``lengthscale``
         kernel : {"se", "matern52"}
         """
+        check_instance("prior", prior, Preference, "a GaussianPreference or a "
+                       "GaussianMixturePreference")
         if isinstance(prior, ParticlePreference):
             raise ValueError("prior must be Gaussian or a Gaussian mixture to sample trajectories")
+        check_int("n", n, 1)
         c = prior.components()
         T, K, d = c.means.shape
         full = c.full_cov().expand(T, K, d, d)
@@ -224,6 +251,7 @@ class ParticlePreference(Preference):
         return self._x, self._lw
 
     def to(self, dtype=None, device=None) -> ParticlePreference:
+        dtype, device = check_dtype("dtype", dtype), check_device("device", device)
         return ParticlePreference(
             self._x.to(dtype=dtype, device=device),
             self._lw.to(dtype=dtype, device=device),

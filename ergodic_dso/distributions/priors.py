@@ -11,7 +11,15 @@ import torch
 from torch import Tensor
 
 import kernels
-from ergodic_dso._validation import as_float_tensor, check_finite, check_shape
+from ergodic_dso._validation import (
+    as_float_tensor,
+    check_dtype,
+    check_finite,
+    check_int,
+    check_nonempty,
+    check_real,
+    check_shape,
+)
 
 __all__ = ["gaussian_process_noise", "straight_line_intent"]
 
@@ -33,15 +41,13 @@ def straight_line_intent(
     g = as_float_tensor("goal", goal, dtype=s.dtype, device=s.device)
     if s.dim() != 1:
         raise ValueError(f"start must have shape (d,), got {tuple(s.shape)}")
+    check_nonempty("start", s, "(d,)")
     check_shape("goal", g, (s.shape[0],), "(d,)")
     check_finite("start", s)
     check_finite("goal", g)
-    if not speed > 0:
-        raise ValueError(f"speed must be positive, got {speed}")
-    if not dt > 0:
-        raise ValueError(f"dt must be positive, got {dt}")
-    if int(T) < 1:
-        raise ValueError(f"T must be a positive integer, got {T}")
+    check_real("speed", speed, low=0.0, low_open=True)
+    check_real("dt", dt, low=0.0, low_open=True)
+    check_int("T", T, 1)
     delta = g - s
     dist = torch.linalg.norm(delta)
     u = delta / dist if float(dist) > 0 else torch.zeros_like(delta)
@@ -66,7 +72,13 @@ def gaussian_process_noise(
     correlation matrix on ``t = dt, 2dt, ..., T dt`` (unit variance, with ``1e-8`` jitter);
     ``lengthscale=None`` gives independent steps.
     """
-    dtype = dtype or torch.get_default_dtype()
+    check_int("T", T, 1)
+    check_int("n", n, 1)
+    check_int("d", d, 1)
+    if lengthscale is not None:
+        check_real("lengthscale", lengthscale, low=0.0, low_open=True)
+        check_real("dt", dt, low=0.0, low_open=True)
+    dtype = check_dtype("dtype", dtype) or torch.get_default_dtype()
     e = torch.randn(T, n, d, generator=generator, dtype=torch.float64)
     if lengthscale is None:
         return e.to(dtype)

@@ -18,8 +18,10 @@ from typing import Literal
 import torch
 from torch import Tensor
 
-from ergodic_dso._validation import check_same_space
-from ergodic_dso.distributions.base import Preference
+import kernels
+from ergodic_dso._validation import check_instance, check_int, check_same_space
+from ergodic_dso.distributions.base import Preference, check_preference
+from ergodic_dso.distributions.components import Components
 from ergodic_dso.distributions.gaussian import GaussianPreference
 from ergodic_dso.distributions.particles import ParticlePreference
 from ergodic_dso.measures._support import same_support
@@ -75,7 +77,10 @@ def kl(
     ValueError
         If the spaces differ or the requested method does not apply.
     """
-    check_same_space("p", p, "q", q)
+    _check_pair(p, q)
+    check_instance("method", method, str, "one of 'auto', 'closed', 'weights', 'plugin', "
+                   "'sample'")
+    check_int("n_samples", n_samples, 1)
     gauss = isinstance(p, GaussianPreference) and isinstance(q, GaussianPreference)
     parts = isinstance(p, ParticlePreference)
     if method == "auto":
@@ -125,9 +130,94 @@ def ergodic_metric(p: Preference, q: Preference) -> Tensor:
               + \\langle q, q \\rangle
 
     Closed form through :func:`~ergodic_dso.overlap` for every pair of representations.
+    Where the three terms cancel to within their rounding error (``p`` close to ``q``, or
+    narrow kernels far from the origin) the steps concerned are computed again as the
+    quadratic form ``c^T G c`` of the signed mixture ``p - q`` (:func:`_squared_distance`),
+    which cannot come out negative; the result is ``>= 0`` at every step.
     """
+    _check_pair(p, q)
+    pp, pq, qq = overlap(p, p), overlap(p, q), overlap(q, q)
+    naive = pp - 2.0 * pq + qq
+    bad = naive <= _cancellation_bound(p, q) * (pp + qq)
+    if not bool(bad.any()):
+        return naive
+    return torch.where(bad, _squared_distance(p, q), naive)
+
+
+def _check_pair(p: object, q: object) -> None:
+    check_preference("p", p)
+    check_preference("q", q)
     check_same_space("p", p, "q", q)
-    return overlap(p, p) - 2.0 * overlap(p, q) + overlap(q, q)
+
+
+def _cancellation_bound(p: Preference, q: Preference) -> Tensor:
+    """Per step, ``(T,)``: a bound on the relative rounding error of the overlaps,
+    ``64 eps (1 + R^2 / v)`` with ``R`` the largest distance of a component mean from the
+    pair's centre and ``v`` the least summed variance of two components (the overlaps expand
+    ``|m - n|^2`` about that centre, whose error is ``eps R^2`` in units of ``v``). Below
+    this fraction of ``<p, p> + <q, q>`` the form ``<p, p> - 2 <p, q> + <q, q>`` has no
+    correct digit left."""
+    a, b = p.components(), q.components()
+    with torch.no_grad():
+        centre = 0.5 * (a.means.mean(1, keepdim=True) + b.means.mean(1, keepdim=True))
+        r2 = torch.cat([a.means, b.means], 1).sub(centre).square().sum(-1).amax(-1)
+        var = [_least_variance(c) for c in (a, b)]
+        v = 2.0 * torch.minimum(var[0], var[1])
+        return 64.0 * torch.finfo(p.dtype).eps * (1.0 + r2 / v)
+
+
+def _least_variance(c: Components) -> Tensor:
+    """The least variance along any axis of any component, per step, ``(T,)``."""
+    if c.kind == "iso":
+        return c.cov.amin(-1)
+    return torch.linalg.eigvalsh(c.full_cov()).amin((-2, -1))
+
+
+def _squared_distance(p: Preference, q: Preference) -> Tensor:
+    """``||p - q||^2`` per step, ``(T,)``, as the quadratic form ``c^T G c`` of the signed
+    mixture ``p - q = sum_k c_k N(m_k, C_k)`` with ``G_kl = N(m_k - m_l; 0, C_k + C_l)``.
+
+    ``G`` is the Gram matrix of the components in ``L^2``, positive semi-definite, so the
+    exact value is ``>= 0``: the clamp at zero removes rounding error only. The differences
+    ``m_k - m_l`` are taken directly (no expansion about a centre) and the sum is formed in
+    float64; two particle sets on the same particles and bandwidth enter as one set with
+    ``c = w_p - w_q`` (the weights cancel before the kernel is applied).
+    """
+    a, b = p.components(), q.components()
+    same = (
+        isinstance(p, ParticlePreference)
+        and isinstance(q, ParticlePreference)
+        and same_support(p, q)
+        and bool(torch.equal(p.bandwidth, q.bandwidth))
+    )
+    wide = torch.float64 if p.dtype in (torch.float16, torch.bfloat16, torch.float32) else p.dtype
+    T, d = p.T, p.d
+    if same:
+        means, c = a.means, a.log_weights.exp() - b.log_weights.exp()
+        kind, cov = "iso", a.cov.expand(T, a.means.shape[1])
+    else:
+        means = torch.cat([a.means, b.means], 1)
+        c = torch.cat([a.log_weights.exp(), -b.log_weights.exp()], 1)
+        if a.kind == "iso" and b.kind == "iso":
+            kind = "iso"
+            cov = torch.cat([a.cov.expand(T, a.means.shape[1]),
+                             b.cov.expand(T, b.means.shape[1])], 1)
+        else:
+            kind = "full"
+            fa, fb = a.full_cov(), b.full_cov()
+            cov = torch.cat([fa.expand(T, a.means.shape[1], d, d),
+                             fb.expand(T, b.means.shape[1], d, d)], 1)
+    means, c, cov = means.to(wide), c.to(wide), cov.to(wide)
+    out = []
+    for t in range(T):  # one (n, n) Gram matrix at a time
+        diff = means[t, :, None, :] - means[t, None, :, :]  # (n, n, d)
+        if kind == "iso":
+            var = cov[t, :, None] + cov[t, None, :]
+            log_g = kernels.log_normal_pdf(diff, var, kind="iso")
+        else:
+            log_g = kernels.log_normal_pdf(diff, cov[t, :, None] + cov[t, None, :], kind="full")
+        out.append(c[t] @ log_g.exp() @ c[t])
+    return torch.stack(out).clamp_min(0.0).to(p.dtype)
 
 
 def _points(p: Preference, n_samples: int) -> tuple[Tensor, Tensor]:
@@ -157,7 +247,8 @@ def wasserstein2(p: Preference, q: Preference, n_samples: int = 256) -> Tensor:
       that between their kernel surrogates when both use the same bandwidth.
       Differentiable in the weights and positions.
     """
-    check_same_space("p", p, "q", q)
+    _check_pair(p, q)
+    check_int("n_samples", n_samples, 1)
     if isinstance(p, GaussianPreference) and isinstance(q, GaussianPreference):
         mean_term = ((p.mean() - q.mean()) ** 2).sum(-1)
         tr = torch.diagonal(p.covariance() + q.covariance(), dim1=-2, dim2=-1).sum(-1)

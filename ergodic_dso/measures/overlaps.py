@@ -15,12 +15,19 @@ agents' centres are closer than ``rho`` (the sum of the radii).
 from __future__ import annotations
 
 import math
+import numbers
 
 import torch
 from torch import Tensor
 
-from ergodic_dso._validation import check_same_space
-from ergodic_dso.distributions.base import Preference
+from ergodic_dso._validation import (
+    ArgumentTypeError,
+    check_int,
+    check_real,
+    check_same_space,
+    describe,
+)
+from ergodic_dso.distributions.base import Preference, check_preference
 from ergodic_dso.distributions.components import log_cross_kernel
 
 __all__ = [
@@ -34,12 +41,18 @@ __all__ = [
 
 def log_overlap(p: Preference, q: Preference, collision_width: float | None = None) -> Tensor:
     """``log <P^t, Q^t>`` per step, ``(T,)``, computed with ``logsumexp`` (see :func:`overlap`)."""
+    check_preference("p", p)
+    check_preference("q", q)
     check_same_space("p", p, "q", q)
     a, b = p.components(), q.components()
     extra = 0.0
     if collision_width is not None:
-        if not collision_width > 0:
-            raise ValueError(f"collision_width must be positive, got {collision_width}")
+        rho = check_real("collision_width", collision_width, low=0.0, low_open=True)
+        if not math.isfinite(rho * rho):
+            raise ValueError(
+                f"collision_width must be at most 1e154 (its square is a variance), got "
+                f"{rho:g}"
+            )
         extra = collision_width**2
     lk = log_cross_kernel(a, b, extra)
     return torch.logsumexp(
@@ -77,18 +90,35 @@ def ball_volume(radius: float, d: int) -> float:
 
     ``2 r`` in 1-D, ``pi r^2`` in 2-D.
     """
-    if not radius > 0:
-        raise ValueError(f"radius must be positive, got {radius}")
-    return math.pi ** (d / 2) * radius**d / math.gamma(d / 2 + 1)
+    r = check_real("radius", radius, low=0.0, low_open=True)
+    check_int("d", d, 1)
+    try:
+        volume = math.pi ** (d / 2) * radius**d / math.gamma(d / 2 + 1)
+    except OverflowError:
+        volume = math.inf
+    if not 0.0 < float(volume) < math.inf:
+        raise ValueError(
+            f"radius must give a ball volume a float can hold in d = {d}, got radius {r:g} "
+            f"(volume {'0' if float(volume) == 0 else 'inf'})"
+        )
+    return volume
 
 
 def overlap_to_probability(overlap_value: Tensor | float, radius: float, d: int = 2):
     """Collision probability ``V_d(rho) <P, Q>`` from an overlap in density units."""
+    if not isinstance(overlap_value, (numbers.Real, Tensor)) or isinstance(overlap_value, bool):
+        raise ArgumentTypeError(
+            f"overlap_value must be a number or a tensor, got {describe(overlap_value)}"
+        )
     return overlap_value * ball_volume(radius, d)
 
 
 def probability_to_overlap(probability: Tensor | float, radius: float, d: int = 2):
     """Overlap bound in density units for a collision probability ``p``: ``p / V_d(rho)``."""
-    if isinstance(probability, (int, float)) and not 0 < probability < 1:
-        raise ValueError(f"probability must lie in (0, 1), got {probability}")
+    if isinstance(probability, (int, float)):
+        check_real("probability", probability, low=0.0, high=1.0, low_open=True, high_open=True)
+    elif not isinstance(probability, (numbers.Real, Tensor)) or isinstance(probability, bool):
+        raise ArgumentTypeError(
+            f"probability must be a number or a tensor, got {describe(probability)}"
+        )
     return probability / ball_volume(radius, d)

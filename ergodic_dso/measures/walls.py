@@ -15,8 +15,17 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ergodic_dso._validation import as_float_tensor, check_finite, check_shape
-from ergodic_dso.distributions.base import Preference
+from ergodic_dso._validation import (
+    ArgumentTypeError,
+    as_float_tensor,
+    check_device,
+    check_dtype,
+    check_finite,
+    check_int,
+    check_shape,
+    describe,
+)
+from ergodic_dso.distributions.base import Preference, check_preference
 from ergodic_dso.distributions.components import Components
 from ergodic_dso.measures._boxes import box_mass_iso, ndtr_diff
 from ergodic_dso.measures._gauss2 import box_mass_chol2, chol2
@@ -41,9 +50,17 @@ class Walls:
         if b.dim() == 2 and b.shape[0] == 2:
             b = b.unsqueeze(0)
         check_shape("boxes", b, (None, 2, None), "(R, 2, d)")
+        if b.shape[0] == 0 or b.shape[2] == 0:
+            raise ValueError(
+                f"boxes must have shape (R, 2, d) with R, d >= 1, got {tuple(b.shape)}"
+            )
         check_finite("boxes", b)
         if bool((b[:, 1] <= b[:, 0]).any()):
-            raise ValueError("boxes must have upper corners strictly above lower corners")
+            r = int((b[:, 1] <= b[:, 0]).any(-1).nonzero()[0, 0])
+            raise ValueError(
+                "boxes must have upper corners strictly above lower corners, got box "
+                f"{r} from {b[r, 0].tolist()} to {b[r, 1].tolist()}"
+            )
         self.boxes = b
         self.cells = self._disjoint_cells(b)
 
@@ -64,6 +81,7 @@ class Walls:
         return self.boxes.shape[-1]
 
     def to(self, dtype=None, device=None) -> Walls:
+        dtype, device = check_dtype("dtype", dtype), check_device("device", device)
         w = Walls.__new__(Walls)
         w.boxes = self.boxes.to(dtype=dtype, device=device)
         w.cells = self.cells.to(dtype=dtype, device=device)
@@ -154,8 +172,17 @@ def wall_mass(p: Preference, walls: Walls | Tensor, nodes: int = 24) -> Tensor:
     walls : Walls or Tensor (R, 2, d)
     nodes : int, quadrature points per axis for full covariances
     """
+    check_preference("p", p)
+    if isinstance(walls, (str, bytes)) or walls is None:
+        raise ArgumentTypeError(
+            f"walls must be a Walls or a tensor (R, 2, d), got {describe(walls)}"
+        )
     if not isinstance(walls, Walls):
-        walls = Walls(walls)
+        try:
+            walls = Walls(walls)
+        except ValueError as exc:
+            raise type(exc)(f"walls, given as boxes (R, 2, d): {exc}") from exc
+    check_int("nodes", nodes, 1)
     if walls.d != p.d:
         raise ValueError(f"walls must live in d = {p.d} dimensions, got d = {walls.d}")
     cells = walls.cells.to(dtype=p.dtype, device=p.device)

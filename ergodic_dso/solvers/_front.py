@@ -12,9 +12,23 @@ import inspect
 from collections.abc import Callable
 
 import torch
+from torch import Tensor
 
+from ergodic_dso._validation import (
+    ArgumentTypeError,
+    OptionCheck,
+    check_dtype,
+    check_finite,
+    check_int,
+    describe,
+    int_option,
+    real_option,
+)
+from ergodic_dso._validation import check_options as check_scalars
+from ergodic_dso.distributions.base import Preference
 from ergodic_dso.problem.coupling import CouplingProblem
 from ergodic_dso.solvers import dual, trajectory
+from ergodic_dso.solvers.al import OPTION_CHECKS as AL_OPTION_CHECKS
 from ergodic_dso.solvers.al import solve_al
 from ergodic_dso.solvers.dual import solve_dual
 from ergodic_dso.solvers.ibr import solve_ibr
@@ -49,6 +63,61 @@ AUTO: list[tuple[str, Callable[[CouplingProblem, dict], str | None]]] = [
     ("dual", _dual_error),  # weights-only particles, no motion
     ("trajectory-dual", _trajectory_error),  # trajectory-weight particles with a motion
 ]
+
+
+_TOL = real_option(low=0.0)
+#: The checks of each method's scalar options, ``check(name, value)`` raising ``ValueError``
+#: (a bad value) or ``TypeError`` (a wrong type), each naming the option; the augmented
+#: Lagrangian's are its own (:data:`~ergodic_dso.solvers.al.OPTION_CHECKS`, also run when
+#: it is called directly), the dual solver checks its options itself.
+OPTION_CHECKS: dict[str, dict[str, OptionCheck]] = {
+    "al": AL_OPTION_CHECKS,
+    "ibr": {"n_iters": int_option(0), "beta": real_option(low=0.0)},
+    "trajectory-dual": {"tol": real_option(low=0.0, low_open=True), "max_iter": int_option(1)},
+    "dual": {"dtype": lambda name, value: check_dtype(name, value)},
+}
+
+
+def check_options(problem: CouplingProblem, method: str, options: dict) -> None:
+    """Refuse bad options of ``solve(problem, method, **options)`` up front: the scalars of
+    :data:`OPTION_CHECKS`, warm starts of another ``(T, d)`` or number of agents, and
+    multipliers that are not a finite ``(C,)`` tensor of the problem's constraint count."""
+    check_scalars(OPTION_CHECKS.get(method, {}), options)
+    warm = options.get("warm_start")
+    if warm is not None:
+        _check_warm(problem, warm)
+    mult = options.get("multipliers")
+    if mult is not None and method == "al":
+        if not isinstance(mult, Tensor):
+            raise ArgumentTypeError(f"multipliers must be a Tensor (C,), got {describe(mult)}")
+        check_finite("multipliers", mult)
+        C = int(problem.log_rows().numel())
+        if mult.numel() != C:
+            raise ValueError(
+                f"multipliers must hold the problem's {C} constraint values, got "
+                f"{describe(mult)}"
+            )
+
+
+def _check_warm(problem: CouplingProblem, warm: object) -> None:
+    prefs = getattr(warm, "preferences", warm)  # a SolveResult or a sequence of preferences
+    if isinstance(prefs, (Preference, Tensor, str)) or not hasattr(prefs, "__len__"):
+        raise ArgumentTypeError(
+            f"warm_start must be a SolveResult or a list of {problem.A} preferences, got "
+            f"{describe(warm)}"
+        )
+    if len(prefs) != problem.A:
+        raise ValueError(f"warm_start must hold {problem.A} preferences, got {len(prefs)}")
+    for i, w in enumerate(prefs):
+        if not isinstance(w, Preference):
+            raise ArgumentTypeError(
+                f"warm_start[{i}] must be a Preference, got {describe(w)}"
+            )
+        if (w.T, w.d) != (problem.T, problem.d):
+            raise ValueError(
+                f"warm_start[{i}] must have the problem's (T, d) = {(problem.T, problem.d)}, "
+                f"got {(w.T, w.d)}"
+            )
 
 
 def pick_method(problem: CouplingProblem, **options) -> str:
@@ -102,12 +171,23 @@ def solve(problem: CouplingProblem, method: str = "auto", **options) -> SolveRes
         Unknown method or options, or a safety bound that fixed particles cannot meet.
     """
     if not isinstance(problem, CouplingProblem):
-        raise ValueError(f"problem must be a CouplingProblem, got {type(problem).__name__}")
+        raise ArgumentTypeError(
+            f"problem must be a CouplingProblem, got {type(problem).__name__}"
+        )
+    if not isinstance(method, str):
+        raise ArgumentTypeError(
+            f"method must be 'auto' or one of {sorted(SOLVERS)}, got {describe(method)}"
+        )
     if method != "auto" and method not in SOLVERS:
         raise ValueError(f"method must be 'auto' or one of {sorted(SOLVERS)}, got {method!r}")
     threads = options.pop("threads", 1)
+    if threads is not None:
+        check_int("threads", threads, 1)
+    if "tol" in options:
+        _TOL("tol", options["tol"])
     if method == "auto":
         method = pick_method(problem, **options)
+    check_options(problem, method, options)
     # Weights that drift below exp(-708) become subnormal floats, whose arithmetic is
     # 10-20x slower on x86; flush them to zero during the solve (restored afterwards).
     flushed = torch.set_flush_denormal(True)

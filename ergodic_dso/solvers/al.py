@@ -35,6 +35,12 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ergodic_dso._validation import (
+    check_options,
+    int_option,
+    optional,
+    real_option,
+)
 from ergodic_dso.distributions.base import Preference
 from ergodic_dso.distributions.components import log_cross_kernel
 from ergodic_dso.distributions.particles import ParticlePreference
@@ -66,6 +72,22 @@ PARTIAL_RESET = True
 #: Largest block (variables per time step) for
 #: :class:`~ergodic_dso.solvers.quasi_newton.BlockBFGS`; L-BFGS beyond.
 MAX_BLOCK = 64
+
+
+#: The checks of the scalar options of :func:`solve_al` (``ValueError`` for a bad value,
+#: ``TypeError`` for a wrong type, each naming the option).
+OPTION_CHECKS = {
+    "tol": real_option(low=0.0),
+    "ftol": real_option(low=0.0),
+    "gtol": optional(real_option(low=0.0)),
+    "max_outer": int_option(0),
+    "max_inner": int_option(0),
+    "penalty": real_option(low=0.0, low_open=True),
+    "penalty_growth": real_option(low=1.0, low_open=True),
+    "max_penalty": real_option(low=0.0, low_open=True, allow_inf=True),
+    "history_size": int_option(1),
+    "time_limit": optional(real_option(low=0.0, allow_inf=True)),
+}
 
 
 def step_blocks(prob: CouplingProblem, shapes: Sequence[torch.Size]) -> Tensor | None:
@@ -225,6 +247,11 @@ def solve_al(
     evaluation).
     """
     t0 = time.perf_counter()
+    check_options(OPTION_CHECKS, dict(
+        tol=tol, ftol=ftol, gtol=gtol, max_outer=max_outer, max_inner=max_inner,
+        penalty=penalty, penalty_growth=penalty_growth, max_penalty=max_penalty,
+        history_size=history_size, time_limit=time_limit,
+    ))  # fmt: skip
     if gtol is None:
         gtol = 1e-9 if problem.dtype == torch.float64 else 1e-6
     if candidates:

@@ -34,6 +34,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from ergodic_dso._validation import check_device, check_dtype
 from ergodic_dso.distributions.preferences import ParticlePreference, log_cross_kernel
 from ergodic_dso.measures.divergences import _same_support
 from ergodic_dso.problem.coupling import CouplingProblem, ProblemState
@@ -528,6 +529,8 @@ def solve_batch(
     ValueError
         An empty or inconsistent batch (mismatched ``T``, ``d``, dtype, walls, ...).
     """
+    check_device("device", device)
+    check_dtype("dtype", dtype)
     problems = list(problems)
     _check_batch(problems)
     S = len(problems)
