@@ -100,8 +100,8 @@ def check_same_space(name_p: str, p: object, name_q: str, q: object) -> None:
 
 
 class ArgumentTypeError(TypeError, ValueError):
-    """A wrong type: a ``TypeError`` that an ``except ValueError`` still catches (the library
-    raised ``ValueError`` for wrong types before it told the two apart)."""
+    """A wrong type: a ``TypeError`` that ``except ValueError`` also catches, so that code
+    catching ``ValueError`` for any bad argument keeps catching wrong types."""
 
 
 def describe(value: object) -> str:

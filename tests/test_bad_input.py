@@ -29,6 +29,7 @@ from ergodic_dso.measures.overlaps import (
 )
 from ergodic_dso.measures.walls import Walls, wall_mass
 from ergodic_dso.solvers.batched import solve_batch
+from ergodic_dso.solvers.result import SolveResult
 
 F64 = torch.float64
 T, d = 3, 2
@@ -317,6 +318,10 @@ TABLE: dict[str, list[tuple[str, list, Callable]]] = {
          lambda v: eds.solve(_problem(), warm_start=v)),
         ("n_iters", INT0, lambda v: eds.solve(_problem(), method="ibr", n_iters=v)),
         ("beta", NONNEG, lambda v: eds.solve(_problem(), method="ibr", beta=v)),
+    ],
+    "SolveResult": [
+        ("status", [("unknown", "nope", V), ("empty", "", V), ("unknown", "Converged", V)],
+         lambda v: SolveResult([], 0.0, 0.0, False, v, {}, torch.zeros(0), 1.0)),
     ],
     "solve_batch": [
         ("device", DEVICE, lambda v: solve_batch([_problem()], device=v)),

@@ -168,7 +168,13 @@ def solve(problem: CouplingProblem, method: str = "auto", **options) -> SolveRes
     Raises
     ------
     ValueError
-        Unknown method or options, or a safety bound that fixed particles cannot meet.
+        Unknown method or options, a bad option value (a negative or NaN tolerance, a
+        penalty that is not positive, ``penalty_growth <= 1``, ...: :data:`OPTION_CHECKS`),
+        a warm start of another ``(T, d)`` or number of agents, multipliers of another
+        length than the problem's constraints, or a safety bound that fixed particles
+        cannot meet.
+    TypeError
+        An option of the wrong type (a string for a number, a float for a count, ...).
     """
     if not isinstance(problem, CouplingProblem):
         raise ArgumentTypeError(

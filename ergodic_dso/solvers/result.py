@@ -90,7 +90,13 @@ class SolveResult:
     method: str = ""
 
     def __post_init__(self) -> None:
-        self.status = Status(self.status)
+        try:
+            self.status = Status(self.status)
+        except ValueError:
+            allowed = ", ".join(repr(s.value) for s in Status)
+            raise ValueError(
+                f"status must be one of {allowed}, got {self.status!r}"
+            ) from None
 
     @property
     def robot(self) -> Preference:
