@@ -137,16 +137,14 @@ def check_real(
     ):
         raise ArgumentTypeError(f"{name} must be a real number, got {describe(value)}")
     x = float(value)
-    if math.isnan(x):
-        raise ValueError(f"{name} must be a number, got nan")
-    if math.isinf(x) and not allow_inf:
-        raise ValueError(f"{name} must be finite, got {x}")
+    lo = "" if low is None else f"{'>' if low_open else '>='} {low:g}"
+    hi = "" if high is None else f"{'<' if high_open else '<='} {high:g}"
+    kind = "a real number" if allow_inf else "a finite real number"
+    allowed = " ".join(s for s in (kind, " and ".join(s for s in (lo, hi) if s)) if s)
     bad_low = low is not None and (x <= low if low_open else x < low)
     bad_high = high is not None and (x >= high if high_open else x > high)
-    if bad_low or bad_high:
-        lo = "" if low is None else f"{'>' if low_open else '>='} {low:g}"
-        hi = "" if high is None else f"{'<' if high_open else '<='} {high:g}"
-        raise ValueError(f"{name} must be {' and '.join(s for s in (lo, hi) if s)}, got {x:g}")
+    if math.isnan(x) or (math.isinf(x) and not allow_inf) or bad_low or bad_high:
+        raise ValueError(f"{name} must be {allowed}, got {x:g}")
     return x
 
 
