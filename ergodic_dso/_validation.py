@@ -59,6 +59,41 @@ def check_finite(name: str, t: Tensor, allow_neg_inf: bool = False) -> None:
         raise ValueError(f"{name} must be finite, found {int(bad.sum())} non-finite value(s)")
 
 
+def variance_range(dtype: torch.dtype) -> tuple[float, float]:
+    """``(lo, hi)``: variances in ``[lo, hi]`` keep their sums, products and the squared
+    distances of coordinates up to ``sqrt(hi) / 2`` finite and normal in ``dtype``:
+    ``lo = sqrt(tiny)``, ``hi = sqrt(max) / 1024`` (float64: about 1.5e-154 and 1.3e151)."""
+    fi = torch.finfo(dtype)
+    return fi.tiny**0.5, fi.max**0.5 / 1024
+
+
+def check_coordinates(name: str, t: Tensor) -> None:
+    """Coordinates must be at most ``sqrt(hi) / 2`` in magnitude (:func:`variance_range`), so
+    that their squared distances are finite."""
+    if t.numel() == 0:
+        return
+    bound = variance_range(t.dtype)[1] ** 0.5 / 2
+    big = float(t.detach().abs().max())
+    if big > bound:
+        raise ValueError(
+            f"{name} must have coordinates of magnitude at most {bound:.3g} in {t.dtype} (their "
+            f"squared distances must be finite), got {big:.3g}"
+        )
+
+
+def check_variances(name: str, v: Tensor, what: str = "variances") -> None:
+    """Variances must lie in :func:`variance_range` (``what`` names them in the message)."""
+    if v.numel() == 0:
+        return
+    lo, hi = variance_range(v.dtype)
+    vmin, vmax = float(v.detach().min()), float(v.detach().max())
+    if vmin < lo or vmax > hi:
+        raise ValueError(
+            f"{name} must have {what} between {lo:.3g} and {hi:.3g} in {v.dtype} (their sums and "
+            f"products must be finite and normal), got {vmin:.3g} to {vmax:.3g}"
+        )
+
+
 def check_positive(name: str, t: Tensor) -> None:
     check_finite(name, t)
     if bool((t <= 0).any()):
@@ -73,6 +108,7 @@ def check_spd(name: str, cov: Tensor) -> Tensor:
     asym = ((cov - cov.transpose(-1, -2)).abs() / scale).amax()
     if bool(asym > tol):
         raise ValueError(f"{name} must be symmetric, max relative asymmetry {float(asym):.3g}")
+    check_variances(name, torch.diagonal(cov, dim1=-2, dim2=-1))
     chol, info = torch.linalg.cholesky_ex(cov)
     if bool((info > 0).any()):
         idx = tuple(int(i) for i in torch.nonzero(info > 0)[0])

@@ -128,10 +128,15 @@ GOOD_X = torch.zeros(T, 4, d, dtype=F64)
 
 TABLE: dict[str, list[tuple[str, list, Callable]]] = {
     "GaussianPreference": [
-        ("mean", _tensor_cases((T, d)), lambda v: eds.GaussianPreference(v, COV)),
+        ("mean", _tensor_cases((T, d)) + [("huge", torch.full((T, d), 1e200, dtype=F64), V),
+                                          ("huge", torch.full((T, d), -1e100, dtype=F64), V)],
+         lambda v: eds.GaussianPreference(v, COV)),
         ("cov", _tensor_cases((T, d, d), 1)
-         + [("negative", -COV, V), ("zero", 0 * COV, V)],
+         + [("negative", -COV, V), ("zero", 0 * COV, V), ("huge", 1e300 * COV, V),
+            ("huge", 1e160 * COV, V), ("tiny", 1e-300 * COV, V)],
          lambda v: eds.GaussianPreference(torch.zeros(T, d, dtype=F64), v)),
+        ("cov", [("huge", (1e20 * COV).float(), V), ("tiny", (1e-30 * COV).float(), V)],
+         lambda v: eds.GaussianPreference(torch.zeros(T, d), v)),
     ],
     "GaussianPreference.straight_line": [
         ("speed", POSITIVE, lambda v: _sl(speed=v)),
@@ -158,8 +163,13 @@ TABLE: dict[str, list[tuple[str, list, Callable]]] = {
         ("bandwidth", [c for c in POSITIVE if c[0] not in ("type", "shape")]
          + [("type", "nope", V), ("shape", torch.ones(T + 1, dtype=F64), V)],
          lambda v: eds.ParticlePreference(GOOD_X, bandwidth=v)),
-        ("bandwidth", [("huge", 1e200, V)],
+        ("particles", [("huge", 1e200, V), ("huge", 1e100, V)],
          lambda v: eds.ParticlePreference(torch.randn(T, 4, d, dtype=F64) * v)),
+        ("particles", [("huge", 1e10, V)],
+         lambda v: eds.ParticlePreference(torch.randn(T, 4, d) * v, bandwidth=1.0)),
+        ("bandwidth", [("huge", 1e300, V), ("huge", 1e100, V), ("tiny", 1e-300, V),
+                       ("tiny", 1e-160, V)],
+         lambda v: eds.ParticlePreference(GOOD_X, bandwidth=v)),
         ("log_weights", [("nan", torch.full((T, 4), NAN), V), ("inf", torch.full((T, 4), INF), V),
                          ("-inf", torch.full((T, 4), -INF), V),
                          ("shape", torch.zeros(T, 5), V), ("type", "w", TY)],
@@ -176,7 +186,10 @@ TABLE: dict[str, list[tuple[str, list, Callable]]] = {
     "GaussianMixturePreference": [
         ("means", _tensor_cases((T, 2, d), 1),
          lambda v: eds.GaussianMixturePreference(v, COVS)),
+        ("means", [("huge", torch.full((T, 2, d), 1e200, dtype=F64), V)],
+         lambda v: eds.GaussianMixturePreference(v, COVS)),
         ("covs", [("negative", -COVS, V), ("nan", COVS * NAN, V), ("type", "c", TY),
+                  ("huge", COVS * 1e300, V), ("tiny", COVS * 1e-300, V),
                   ("shape", COV, V)],
          lambda v: eds.GaussianMixturePreference(torch.zeros(T, 2, d, dtype=F64), v)),
         ("log_weights", [("-inf", torch.full((2,), -INF), V), ("nan", torch.full((2,), NAN), V),

@@ -11,6 +11,7 @@ from torch import Tensor
 
 from ergodic_dso._validation import (
     as_float_tensor,
+    check_coordinates,
     check_device,
     check_dtype,
     check_finite,
@@ -64,6 +65,7 @@ class GaussianPreference(Preference):
             T, d = mean.shape
             check_shape("cov", cov, (T, d, d), "(T, d, d)")
             check_finite("mean", mean)
+            check_coordinates("mean", mean)
             _chol = check_spd("cov", cov)
         self._mean = mean
         self._cov = cov

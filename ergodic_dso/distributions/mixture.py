@@ -14,6 +14,7 @@ from torch import Tensor
 from ergodic_dso._validation import (
     ArgumentTypeError,
     as_float_tensor,
+    check_coordinates,
     check_device,
     check_dtype,
     check_finite,
@@ -53,6 +54,7 @@ class GaussianMixturePreference(Preference):
             check_shape("means", m, (None, None, None), "(T, K, d)")
             check_nonempty("means", m, "(T, K, d)")
             check_finite("means", m)
+            check_coordinates("means", m)
             check_shape("covs", c, (*m.shape, m.shape[-1]), "(T, K, d, d)")
             check_spd("covs", c)
         T, K, _ = m.shape

@@ -15,6 +15,7 @@ from torch import Tensor
 import kernels
 from ergodic_dso._validation import (
     as_float_tensor,
+    check_coordinates,
     check_device,
     check_dtype,
     check_finite,
@@ -23,6 +24,7 @@ from ergodic_dso._validation import (
     check_nonempty,
     check_positive,
     check_shape,
+    check_variances,
 )
 from ergodic_dso.distributions.base import Preference
 from ergodic_dso.distributions.components import Components
@@ -73,6 +75,7 @@ class ParticlePreference(Preference):
             check_shape("particles", x, (None, None, None), "(T, N, d)")
             check_nonempty("particles", x, "(T, N, d)")
             check_finite("particles", x)
+            check_coordinates("particles", x)
         T, N, _ = x.shape
         if log_weights is None:
             lw = torch.full((T, N), -math.log(N), dtype=x.dtype, device=x.device)
@@ -123,6 +126,8 @@ class ParticlePreference(Preference):
                     f"max |particles| = {spread:.3g}); rescale the coordinates or pass a "
                     "bandwidth"
                 )
+            if validate:
+                check_variances("bandwidth", h * h, "squares")
             return h
         h = as_float_tensor("bandwidth", bandwidth, dtype=self._x.dtype, device=self._x.device)
         if h.dim() == 0:
@@ -130,6 +135,7 @@ class ParticlePreference(Preference):
         if validate:
             check_shape("bandwidth", h, (T,), "(T,)")
             check_positive("bandwidth", h)
+            check_variances("bandwidth", h * h, "squares")
         return h
 
     @classmethod
