@@ -13,7 +13,19 @@ import torch
 from torch import Tensor
 
 import kernels
-from ergodic_dso._validation import as_float_tensor, check_finite, check_positive, check_shape
+from ergodic_dso._validation import (
+    as_float_tensor,
+    check_coordinates,
+    check_device,
+    check_dtype,
+    check_finite,
+    check_instance,
+    check_int,
+    check_nonempty,
+    check_positive,
+    check_shape,
+    check_variances,
+)
 from ergodic_dso.distributions.base import Preference
 from ergodic_dso.distributions.components import Components
 from ergodic_dso.distributions.priors import gaussian_process_noise
@@ -61,7 +73,9 @@ class ParticlePreference(Preference):
         x = as_float_tensor("particles", particles)
         if validate:
             check_shape("particles", x, (None, None, None), "(T, N, d)")
+            check_nonempty("particles", x, "(T, N, d)")
             check_finite("particles", x)
+            check_coordinates("particles", x)
         T, N, _ = x.shape
         if log_weights is None:
             lw = torch.full((T, N), -math.log(N), dtype=x.dtype, device=x.device)
@@ -71,7 +85,11 @@ class ParticlePreference(Preference):
                 check_shape("log_weights", lw, (T, N), "(T, N)")
                 check_finite("log_weights", lw, allow_neg_inf=True)
                 if bool(torch.isneginf(lw).all(-1).any()):
-                    raise ValueError("log_weights must give each step at least one positive weight")
+                    t = int(torch.isneginf(lw).all(-1).nonzero()[0, 0])
+                    raise ValueError(
+                        "log_weights must give each step at least one positive weight, got "
+                        f"all -inf at step {t}"
+                    )
             if normalize:
                 lw = lw - torch.logsumexp(lw, -1, keepdim=True)
             elif validate:
@@ -99,13 +117,25 @@ class ParticlePreference(Preference):
                 )
             h = kernels.BANDWIDTH_RULES[bandwidth](self._x.detach(), self._lw.detach())
             # A degenerate step (all particles on one point) gets a tiny positive bandwidth.
-            return h.clamp_min(torch.finfo(self._x.dtype).eps ** 0.5)
+            h = h.clamp_min(torch.finfo(self._x.dtype).eps ** 0.5)
+            if validate and not bool(torch.isfinite(h).all()):
+                spread = float(self._x.detach().abs().max())
+                raise ValueError(
+                    f"bandwidth must be finite; the rule {bandwidth!r} got "
+                    f"{float(h.max()):g} (the particles' spread overflows {self._x.dtype}: "
+                    f"max |particles| = {spread:.3g}); rescale the coordinates or pass a "
+                    "bandwidth"
+                )
+            if validate:
+                check_variances("bandwidth", h * h, "squares")
+            return h
         h = as_float_tensor("bandwidth", bandwidth, dtype=self._x.dtype, device=self._x.device)
         if h.dim() == 0:
             h = h.expand(T)
         if validate:
             check_shape("bandwidth", h, (T,), "(T,)")
             check_positive("bandwidth", h)
+            check_variances("bandwidth", h * h, "squares")
         return h
 
     @classmethod
@@ -141,8 +171,11 @@ class ParticlePreference(Preference):
         dt : float, step length (s), used with ``lengthscale``
         kernel : {"se", "matern52"}
         """
+        check_instance("prior", prior, Preference, "a GaussianPreference or a "
+                       "GaussianMixturePreference")
         if isinstance(prior, ParticlePreference):
             raise ValueError("prior must be Gaussian or a Gaussian mixture to sample trajectories")
+        check_int("n", n, 1)
         c = prior.components()
         T, K, d = c.means.shape
         full = c.full_cov().expand(T, K, d, d)
@@ -224,6 +257,7 @@ class ParticlePreference(Preference):
         return self._x, self._lw
 
     def to(self, dtype=None, device=None) -> ParticlePreference:
+        dtype, device = check_dtype("dtype", dtype), check_device("device", device)
         return ParticlePreference(
             self._x.to(dtype=dtype, device=device),
             self._lw.to(dtype=dtype, device=device),

@@ -34,6 +34,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from ergodic_dso._validation import check_device, check_dtype
 from ergodic_dso.distributions.components import log_cross_kernel
 from ergodic_dso.distributions.particles import ParticlePreference
 from ergodic_dso.measures._support import same_support as _same_support
@@ -526,6 +527,8 @@ def solve_batch(
     ValueError
         An empty or inconsistent batch (mismatched ``T``, ``d``, dtype, walls, ...).
     """
+    check_device("device", device)
+    check_dtype("dtype", dtype)
     problems = list(problems)
     _check_batch(problems)
     S = len(problems)
