@@ -28,6 +28,7 @@ Constraint functions, all dimensionless and ``<= 0`` when met:
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
 
@@ -169,8 +170,11 @@ class CouplingProblem:
         r = torch.as_tensor(self.radius, dtype=torch.float64)
         if r.dim() == 0:
             r = r.expand(A)
-        if r.shape != (A,) or bool((r <= 0).any()):
-            raise ValueError(f"radius must be positive, one value or one per agent ({A}), got {r}")
+        if r.shape != (A,) or not bool(((r > 0) & torch.isfinite(r)).all()):
+            raise ValueError(
+                f"radius must be positive and finite, one value or one per agent ({A}), got "
+                f"{r.tolist()}"
+            )
         self.radii = r
         self.pairs = self._resolved_pairs()
         self._log_bounds = self._pair_log_bounds()
@@ -182,8 +186,15 @@ class CouplingProblem:
             if not 0 < self.max_wall_mass < 1:
                 raise ValueError(f"max_wall_mass must lie in (0, 1), got {self.max_wall_mass}")
             self.walls = self.walls.to(dtype=self.dtype, device=self.device)
-        if self.smoothness < 0:
-            raise ValueError(f"smoothness must be non-negative, got {self.smoothness}")
+        if not (math.isfinite(self.smoothness) and self.smoothness >= 0):
+            raise ValueError(f"smoothness must be finite and >= 0, got {self.smoothness}")
+        if self.collision_width is not None and not (
+            math.isfinite(self.collision_width) and self.collision_width > 0
+        ):
+            raise ValueError(
+                f"collision_width must be None (the Dirac kernel) or a finite width > 0, got "
+                f"{self.collision_width}"
+            )
         if self.budget is not None and not self.budget > 0:
             raise ValueError(f"budget must be positive, got {self.budget}")
         if self.motion is not None:
@@ -224,6 +235,10 @@ class CouplingProblem:
     def _resolved_modes(self) -> list[str]:
         """What is optimised per agent (``optimize`` and ``free`` on the kinds of ``init``)."""
         A = self.A
+        if self.optimize is not None and len(self.optimize) != A:
+            raise ValueError(f"optimize must hold {A} entries, got {len(self.optimize)}")
+        if self.free is not None and len(self.free) != A:
+            raise ValueError(f"free must hold {A} entries, got {len(self.free)}")
         modes = []
         for i, q in enumerate(self.init):
             default = "mean+cov" if isinstance(q, GaussianPreference) else "weights"
@@ -234,10 +249,6 @@ class CouplingProblem:
             if m not in allowed:
                 raise ValueError(f"optimize[{i}] must be one of {allowed} for {type(q).__name__}")
             modes.append(m)
-        if self.optimize is not None and len(self.optimize) != A:
-            raise ValueError(f"optimize must hold {A} entries, got {len(self.optimize)}")
-        if self.free is not None and len(self.free) != A:
-            raise ValueError(f"free must hold {A} entries, got {len(self.free)}")
         return modes
 
     def _resolved_pairs(self) -> list[tuple[int, int]]:
@@ -249,6 +260,8 @@ class CouplingProblem:
         else:
             given = []
             for pair in self.pairs:
+                if len(pair) != 2:
+                    raise ValueError(f"pairs must hold (i, j) index pairs, got {pair!r}")
                 i, j = (int(k) for k in pair)
                 if not (0 <= i < A and 0 <= j < A and i != j):
                     raise ValueError(f"pairs must hold distinct agent indices in [0, {A}), "
@@ -298,9 +311,15 @@ class CouplingProblem:
             raise ValueError(
                 "a problem with two or more agents needs collision_probability or max_overlap"
             )
+        if self.collision_probability is not None:
+            p = torch.as_tensor(self.collision_probability, dtype=torch.float64)
+            if p.dim() != 0 and p.shape != (A, A):
+                raise ValueError(
+                    f"collision_probability must be one value or an (A, A) = ({A}, {A}) matrix, "
+                    f"got shape {tuple(p.shape)}"
+                )
         for i, j in self.pairs:
             if self.collision_probability is not None:
-                p = torch.as_tensor(self.collision_probability, dtype=torch.float64)
                 pij = p[i, j] if p.dim() == 2 else p
                 if pij.dim() != 0 or not 0 < float(pij) < 1:
                     raise ValueError(
