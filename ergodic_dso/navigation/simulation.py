@@ -9,6 +9,7 @@ imperfect model of how the prior changes during the interaction).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -48,6 +49,20 @@ class SimulationConfig:
     max_time: float = 20.0
     goal_tolerance: float = 0.2
     human_std: float | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("max_time", "goal_tolerance"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a finite number > 0 (s or m), got {value!r}")
+        if self.human_std is not None and not (
+            isinstance(self.human_std, (int, float))
+            and math.isfinite(self.human_std)
+            and self.human_std > 0
+        ):
+            raise ValueError(
+                f"human_std must be None or a finite spread > 0, got {self.human_std!r}"
+            )
 
 
 def _np(x: Any) -> np.ndarray:

@@ -274,3 +274,10 @@ def test_experiment_configs_expand_and_resolve(name, n_runs):
         sig.bind(**{k: v for k, v in run.items() if k != "run_id"})
     strategies = {r["strategy"] for r in runs}
     assert strategies == {"ptp", "tsc", "dsc-gaussian", "dsc-particle"}
+
+
+@pytest.mark.parametrize("max_time", [-5.0, 0.0, float("nan"), float("inf")])
+def test_a_run_that_cannot_run_is_refused(max_time):
+    """An episode of no time is an error (a sweep records it as failed), not an empty "ok"."""
+    with pytest.raises(ValueError, match="max_time"):
+        run_episode("bottleneck", "ptp", "constant-velocity", max_time=max_time)
