@@ -17,6 +17,7 @@ from __future__ import annotations
 import math
 import numbers
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -104,21 +105,36 @@ def ball_volume(radius: float, d: int) -> float:
     return volume
 
 
-def overlap_to_probability(overlap_value: Tensor | float, radius: float, d: int = 2):
-    """Collision probability ``V_d(rho) <P, Q>`` from an overlap in density units."""
-    if not isinstance(overlap_value, (numbers.Real, Tensor)) or isinstance(overlap_value, bool):
+def _numeric(x: object) -> bool:
+    """A real number, a tensor or a NumPy array of real numbers (not a bool)."""
+    if isinstance(x, np.ndarray):
+        return x.dtype.kind in "iuf"
+    return isinstance(x, (numbers.Real, Tensor)) and not isinstance(x, bool)
+
+
+def overlap_to_probability(
+    overlap_value: Tensor | np.ndarray | float, radius: float, d: int = 2
+):
+    """Collision probability ``V_d(rho) <P, Q>`` from an overlap in density units (a number,
+    a tensor or a NumPy array of any shape; the result has its type and shape)."""
+    if not _numeric(overlap_value):
         raise ArgumentTypeError(
-            f"overlap_value must be a number or a tensor, got {describe(overlap_value)}"
+            "overlap_value must be a number, a tensor or a NumPy array of real numbers, got "
+            f"{describe(overlap_value)}"
         )
     return overlap_value * ball_volume(radius, d)
 
 
-def probability_to_overlap(probability: Tensor | float, radius: float, d: int = 2):
-    """Overlap bound in density units for a collision probability ``p``: ``p / V_d(rho)``."""
+def probability_to_overlap(
+    probability: Tensor | np.ndarray | float, radius: float, d: int = 2
+):
+    """Overlap bound in density units for a collision probability ``p``: ``p / V_d(rho)``
+    (a number, a tensor or a NumPy array; the result has its type and shape)."""
     if isinstance(probability, (int, float)):
         check_real("probability", probability, low=0.0, high=1.0, low_open=True, high_open=True)
-    elif not isinstance(probability, (numbers.Real, Tensor)) or isinstance(probability, bool):
+    elif not _numeric(probability):
         raise ArgumentTypeError(
-            f"probability must be a number or a tensor, got {describe(probability)}"
+            "probability must be a number, a tensor or a NumPy array of real numbers, got "
+            f"{describe(probability)}"
         )
     return probability / ball_volume(radius, d)

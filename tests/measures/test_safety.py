@@ -515,3 +515,15 @@ def test_overlap_rejects_mismatched_spaces(make_pref):
         eds.overlap(p, make_pref("particles", 3, T=2))
     with pytest.raises(ValueError, match="dtype"):
         eds.log_overlap(p, make_pref("mixture", 2, torch.float32, T=2))
+
+
+def test_probability_conversions_take_numpy_arrays():
+    """A NumPy array of overlaps (as a notebook builds them) converts like a tensor, keeping
+    its type and shape; an array of strings is refused."""
+    ov = np.array([[1e-3, 2e-3], [0.5, 0.0]])
+    p = eds.overlap_to_probability(ov, 0.6)
+    assert isinstance(p, np.ndarray) and p.shape == ov.shape
+    np.testing.assert_allclose(p, eds.overlap_to_probability(torch.as_tensor(ov), 0.6).numpy())
+    np.testing.assert_allclose(eds.probability_to_overlap(p, 0.6), ov)
+    with pytest.raises(TypeError, match="overlap_value"):
+        eds.overlap_to_probability(np.array(["a"]), 0.6)
