@@ -27,11 +27,12 @@ from ergodic_dso._validation import (
 from ergodic_dso._validation import check_options as check_scalars
 from ergodic_dso.distributions.base import Preference
 from ergodic_dso.problem.coupling import CouplingProblem
-from ergodic_dso.solvers import dual, trajectory
+from ergodic_dso.solvers import dual, moving, trajectory
 from ergodic_dso.solvers.al import OPTION_CHECKS as AL_OPTION_CHECKS
 from ergodic_dso.solvers.al import solve_al
 from ergodic_dso.solvers.dual import solve_dual
 from ergodic_dso.solvers.ibr import solve_ibr
+from ergodic_dso.solvers.moving import solve_moving
 from ergodic_dso.solvers.result import SolveResult
 from ergodic_dso.solvers.trajectory import solve_trajectory_dual
 
@@ -43,11 +44,18 @@ SOLVERS: dict[str, Callable[..., SolveResult]] = {
     "ibr": solve_ibr,
     "dual": solve_dual,
     "trajectory-dual": solve_trajectory_dual,
+    "moving": solve_moving,
 }
 
 
 def _dual_error(problem: CouplingProblem, options: dict) -> str | None:
     return dual.problem_error(problem)
+
+
+def _moving_error(problem: CouplingProblem, options: dict) -> str | None:
+    if any(m not in ("weights+positions", "fixed") for m in problem.modes):
+        return "not every agent is a 'weights+positions' (or fixed) particle agent"
+    return moving.problem_error(problem)
 
 
 def _trajectory_error(problem: CouplingProblem, options: dict) -> str | None:
@@ -62,6 +70,7 @@ def _trajectory_error(problem: CouplingProblem, options: dict) -> str | None:
 AUTO: list[tuple[str, Callable[[CouplingProblem, dict], str | None]]] = [
     ("dual", _dual_error),  # weights-only particles, no motion
     ("trajectory-dual", _trajectory_error),  # trajectory-weight particles with a motion
+    ("moving", _moving_error),  # weights+positions particles, no motion, no walls
 ]
 
 
@@ -75,6 +84,9 @@ OPTION_CHECKS: dict[str, dict[str, OptionCheck]] = {
     "ibr": {"n_iters": int_option(0), "beta": real_option(low=0.0)},
     "trajectory-dual": {"tol": real_option(low=0.0, low_open=True), "max_iter": int_option(1)},
     "dual": {"dtype": lambda name, value: check_dtype(name, value)},
+    "moving": {"max_iter": int_option(1), "tol": real_option(low=0.0, low_open=True),
+               "damping": real_option(low=0.0, low_open=True), "seed": int_option(0),
+               "deblur": int_option(0)},
 }
 
 
@@ -138,17 +150,21 @@ def solve(problem: CouplingProblem, method: str = "auto", **options) -> SolveRes
     Parameters
     ----------
     problem : CouplingProblem
-    method : {"auto", "al", "dual", "trajectory-dual", "ibr"}
+    method : {"auto", "al", "dual", "trajectory-dual", "moving", "ibr"}
         ``"auto"`` (default): the fastest exact method that takes the problem and the
         options given (:func:`pick_method`): ``"dual"`` for weights-only particle problems
         without motion, ``"trajectory-dual"`` for trajectory-weight particle problems with
-        motion constraints, else ``"al"``. ``"al"``: the augmented Lagrangian, every
-        problem (:func:`~ergodic_dso.solvers.al.solve_al`); ``"dual"``: the dual solver for
+        motion constraints, ``"moving"`` for problems whose agents are all
+        ``"weights+positions"`` (or fixed) particles without motion or walls, else
+        ``"al"``. ``"al"``: the augmented Lagrangian, every problem
+        (:func:`~ergodic_dso.solvers.al.solve_al`); ``"dual"``: the dual solver for
         weights-only particle problems (:func:`~ergodic_dso.solvers.dual.solve_dual`; much
         faster there); ``"trajectory-dual"``: the dual solver for trajectory-weight particle
         problems (:func:`~ergodic_dso.solvers.trajectory.solve_trajectory_dual`);
-        ``"ibr"``: iterative best response (particles only, no constraint,
-        :func:`~ergodic_dso.solvers.ibr.solve_ibr`). Any other key of :data:`SOLVERS`.
+        ``"moving"``: tilted and moved particles, per step
+        (:func:`~ergodic_dso.solvers.moving.solve_moving`); ``"ibr"``: iterative best
+        response (particles only, no constraint, :func:`~ergodic_dso.solvers.ibr.solve_ibr`).
+        Any other key of :data:`SOLVERS`.
     **options
         ``"al"``: ``warm_start`` (a :class:`SolveResult` or preferences; multipliers are
         reused from a result), ``tol`` (relative violation, default ``1e-4``), ``ftol``,

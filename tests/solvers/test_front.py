@@ -114,13 +114,14 @@ def test_auto_picks_al_on_gaussian_problems():
 
 @pytest.mark.parametrize(
     "case",
-    ["positions", "smoothness", "al-option", "trajectory-without-motion"],
+    ["positions-smoothness", "smoothness", "al-option", "trajectory-without-motion"],
 )
 def test_auto_picks_al_where_the_duals_do_not_apply(case):
     options = {}
-    if case == "positions":
+    if case == "positions-smoothness":  # moving particles ("moving") take no smoothness
         problem = eds.CouplingProblem(
-            _particles(), collision_probability=0.05, optimize=["weights+positions"] * 2
+            _particles(), collision_probability=0.05, optimize=["weights+positions"] * 2,
+            smoothness=1.0,
         )
     elif case == "smoothness":
         problem = _weights_problem(smoothness=1.0)
