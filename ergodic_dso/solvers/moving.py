@@ -8,19 +8,25 @@ form
 
 with ``s_ij^2 = h_i^2 + h_j^2 + rho^2`` (the two kernels and the collision width: the overlap
 of two kernel densities is ``sum_ab w_ia w_jb N(x_ia - y_jb; 0, s_ij^2 I)``) and one
-multiplier ``lambda_ij >= 0`` per pair and step. :func:`solve_moving` iterates, per step:
+multiplier ``lambda_ij >= 0`` per pair and step. :func:`solve_moving` runs, per step,
+``max_iter`` rounds of:
 
 1. the multipliers: per pair, the ``delta`` whose tilt ``w_i ∝ exp(-delta psi_ij)`` of both
-   agents' current particles puts their overlap on the bound (bisection), ``lambda += delta``;
-2. the positions: every free agent's particles are moved to the tilted target
-   ``pbar_i exp(-phi_i)`` (1-D: placed at its quantiles ``(k + 1/2) / N``, computed on a
-   grid, a deterministic transport with no sampling noise; ``d > 1``: resampled by the tilt
-   and moved by random-walk Metropolis steps, seeded), half way (damping);
+   agents' current particles puts their overlap on the bound (Brent's method on the
+   log-overlap), ``lambda += delta``;
+2. the positions, every free agent from the same round's particles (Jacobi). 1-D: the
+   target ``tau_i = pbar_i exp(-phi_i)`` with ``phi_i`` taken from the other agents' kernel
+   densities (kernel ``h_j^2 + rho^2``), on a grid; Richardson-Lucy steps deblur it by the
+   agent's own kernel (so the returned kernel density, not the location density,
+   approaches ``tau_i``); the particles go a ``damping`` fraction of the way to its
+   quantiles ``(k + 1/2) / N`` (a deterministic transport, no sampling noise). ``d > 1``:
+   resampled by the weights and moved by random-walk Metropolis steps on
+   ``pbar_i exp(-phi_i)``, seeded;
 
-until the multipliers settle; a last bisection tilts the final particles' weights so the
-overlaps meet the bounds. The reported divergence is the tilt's own estimate
-``KL_i = E_p[-phi_i] - log Z_i``, ``Z_i = E_pbar[exp(-phi_i)]`` by defensive importance
-sampling (half prior, half the particles' kernel density), not the kernel density's plug-in.
+then a last root find tilts the final particles' weights so the overlaps meet the bounds.
+The reported divergence is the KL of the returned kernel densities themselves (1-D:
+quadrature; ``d > 1``: Monte Carlo from the kernel density), never the plug-in at the
+particles' own centres, which clustering fools.
 """
 
 from __future__ import annotations
@@ -220,6 +226,8 @@ class _Step:
         ``reweight`` the weights keep the tilt. Returns ``max |delta| / lambda``."""
         change = 0.0
         for (i, j), lam in self.lam.items():
+            if self.problem.modes[i] == self.problem.modes[j] == "fixed":
+                continue  # nothing to tilt: the pair's overlap is data
             K = _kernel(self.x[i], self.x[j], self.s2[(i, j)])
             free_i = float(self.problem.modes[i] != "fixed")
             free_j = float(self.problem.modes[j] != "fixed")
