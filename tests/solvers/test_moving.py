@@ -20,7 +20,8 @@ import math
 import numpy as np
 import pytest
 import torch
-from scipy import optimize, stats
+from scipy import stats
+from test_solver import coupled_optimum
 
 import ergodic_dso as eds
 from ergodic_dso.solvers import pick_method
@@ -49,33 +50,14 @@ def _problem(bound: float = BOUND, seed: int = 0, particle_priors: bool = False)
 
 
 def grid_optimum(bound: float = BOUND) -> float:
+    """The unrestricted optimum on a grid of 3101 points over ``[-1.5, 1.6]``
+    (:func:`test_solver.coupled_optimum` with ``K = I / dx``)."""
     x = np.linspace(-1.5, 1.6, 3101)
     dx = x[1] - x[0]
     b1, b2 = stats.norm.pdf(x, M1, S1) * dx, stats.norm.pdf(x, M2, S2) * dx
     b1, b2 = b1 / b1.sum(), b2 / b2.sum()
-    state = {"w2": b2}
-
-    def fixed_point(lam):
-        w2 = state["w2"]
-        for _ in range(20000):
-            w1 = b1 * np.exp(-lam * w2 / dx)
-            w1 /= w1.sum()
-            new = b2 * np.exp(-lam * w1 / dx)
-            new /= new.sum()
-            done = np.abs(new - w2).max() <= 1e-13 * new.max()
-            w2 = new
-            if done:
-                break
-        state["w2"] = w2
-        return w1, w2
-
-    def gap(lam):
-        w1, w2 = fixed_point(lam)
-        return math.log(np.sum(w1 * w2) / dx / bound)
-
-    lam = optimize.brentq(gap, 0.0, 50.0, xtol=1e-12)
-    w1, w2 = fixed_point(lam)
-    return float(np.sum(w1 * np.log(w1 / b1)) + np.sum(w2 * np.log(w2 / b2)))
+    objective, *_ = coupled_optimum(b1, b2, lambda w: w / dx, lambda w: w / dx, bound)
+    return float(objective)
 
 
 def _kde(q: eds.ParticlePreference, x: np.ndarray) -> np.ndarray:
