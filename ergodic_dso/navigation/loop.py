@@ -12,8 +12,10 @@ Every step of length ``dt`` at time ``t = t0 + k dt`` (``t0`` the world's start 
    already within ``goal_tolerance`` of its goal holds its position;
 3. the world moves its people for ``dt`` (reacting to the robot's current position and
    velocity), and the robot moves by its command: ``x <- x + u dt``;
-4. the loop ends when the robot and every person are within ``goal_tolerance`` of their
-   goals (``"reached"``) or after ``n_steps`` plans (``"timeout"``).
+4. the loop ends when the world says so after the step (:meth:`World.ended`, e.g.
+   ``"collision"`` in a world that stops at the first contact), when the robot and every
+   person are within ``goal_tolerance`` of their goals (``"reached"``), or after ``n_steps``
+   plans (``"timeout"``).
 
 :mod:`ergodic_dso.navigation.simulation` gives the world of a scene with simulated people;
 a world may as well replay recorded people (the pedestrian study's).
@@ -65,6 +67,12 @@ class World(ABC):
     ) -> None:
         """Move the people from ``t`` to ``t + dt``; the robot is at ``robot_pos`` moving at
         ``robot_vel`` (its command of the previous step)."""
+
+    def ended(self, t: float, robot_pos: np.ndarray) -> str | None:
+        """Called after every step, at time ``t`` with the robot at its new position
+        ``robot_pos`` (2,): a status that ends the episode now (e.g. ``"collision"``), or
+        None to go on (the default, always)."""
+        return None
 
     def arrived(self, tol: float) -> bool:
         """Whether every person is within ``tol`` of their goal (people who do not take
@@ -174,6 +182,10 @@ def closed_loop(
             path.append(robot_pos.copy())
             if bar is not None:
                 bar.update(1)
+            ended = world.ended(times[-1], robot_pos)
+            if ended is not None:
+                status = ended
+                break
             if np.linalg.norm(robot_pos - goal) <= goal_tolerance and world.arrived(
                 goal_tolerance
             ):

@@ -39,6 +39,7 @@ __all__ = [
     "detour_ratio",
     "time_to_goal",
     "min_separation",
+    "segment_distances",
     "collisions",
     "wall_contacts",
     "peak_accel",
@@ -278,6 +279,34 @@ def min_separation(
     else:
         dmin = float(np.linalg.norm(rel, axis=1).min())
     return dmin - float(radii_sum)
+
+
+def segment_distances(path_a: Any, path_b: Any) -> np.ndarray:
+    r"""The smallest distance between two agents over each step, both moving linearly.
+
+    .. math::
+
+        d_k = \min_{s \in [0, 1]} \lVert r_k + s (r_{k+1} - r_k) \rVert_2,
+        \qquad r_k = a_k - b_k,
+
+    with the minimiser :math:`s^* = \mathrm{clip}(-r_k \cdot e_k / \lVert e_k \rVert^2, 0,
+    1)`, :math:`e_k = r_{k+1} - r_k`: the swept centre distance, continuous between the
+    samples (a pass through each other between two samples counts).
+
+    Parameters
+    ----------
+    path_a, path_b : array-like, (K, d)
+        Positions at the same times, ``K >= 2``.
+
+    Returns
+    -------
+    np.ndarray, (K - 1,)
+        Metres, one per step ``[t_k, t_{k+1}]``.
+    """
+    a, b = _same_shape(path_a, path_b, "path_a", "path_b")
+    if a.shape[0] < 2:
+        raise ValueError(f"path_a must have at least 2 samples (one step), got {a.shape[0]}")
+    return _segment_min_distance(a - b)
 
 
 def collisions(path_a: Any, path_b: Any, radius_sum: float, interpolate: bool = True) -> int:

@@ -105,8 +105,9 @@ class Episode:
         None.
     metrics : dict[str, float]
     status : str
-        ``"reached"`` (everyone at their goal), ``"timeout"`` or ``"failed"`` (the strategy
-        raised; the paths end where it did).
+        ``"reached"`` (everyone at their goal), ``"timeout"``, ``"failed"`` (the strategy
+        raised; the paths end where it did) or a status the world ended the episode with
+        (:meth:`~ergodic_dso.navigation.loop.World.ended`, e.g. ``"collision"``).
     robot : Robot or None
         The robot's task.
     observations : list[Observation]

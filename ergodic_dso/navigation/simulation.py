@@ -121,6 +121,16 @@ class SimulatedWorld(World):
         self._paths = [self._humans.copy()]
         self._flex: list[np.ndarray] = []
 
+    @property
+    def positions(self) -> np.ndarray:
+        """The people's current positions ``(H, 2)`` (a copy)."""
+        return self._humans.copy()
+
+    @property
+    def velocities(self) -> np.ndarray:
+        """The people's current velocities ``(H, 2)``, those of the last step (a copy)."""
+        return self._humans_vel.copy()
+
     def world_state(self, t: float, robot_pos: np.ndarray, robot_vel: np.ndarray) -> WorldState:
         """The :class:`WorldState` handed to the model at time ``t``."""
         return WorldState(

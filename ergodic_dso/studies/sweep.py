@@ -22,6 +22,7 @@ Config format (YAML or an equivalent dict)::
       - {strategy: ptp}
       - {strategy: dsc-gaussian, solver.iters: 50}
     seeds: [0, 1, 2]                            # each run x each seed, as param ``seed``
+                                                # ({range: [0, 500]}: the seeds 0..499)
 
 Every run's params are ``base`` deep-merged with one ``runs`` entry, one grid point and one
 seed (dotted keys address nested params everywhere). A grid key may override ``base`` but not
@@ -112,6 +113,7 @@ BACKENDS = ("local", "serial", "dask")
 #: latter, see ``_MOVED_MODULES``); the module is imported only when a sweep runs.
 RUNNERS: dict[str, str] = {
     "episode": "ergodic_dso.studies.episodes:run_episode",
+    "crowdnav": "ergodic_dso.studies.crowdnav:run_crowdnav_episode",
     "toy": "ergodic_dso.studies.sweep:_toy_run",
 }
 
@@ -263,6 +265,30 @@ def _check_run_spec(spec: Any, where: str = "run") -> None:
         )
 
 
+def _seed_list(seeds: Any) -> Any:
+    """``seeds`` as given, or the list of a ``{"range": [start, stop]}`` mapping (the ints
+    ``start..stop-1``, ``stop > start``)."""
+    if not isinstance(seeds, Mapping):
+        return seeds
+    if set(seeds) != {"range"}:
+        raise ValueError(
+            f"config key 'seeds' as a mapping must be {{range: [start, stop]}}, got {dict(seeds)!r}"
+        )
+    bounds = seeds["range"]
+    ok = (
+        isinstance(bounds, (list, tuple))
+        and len(bounds) == 2
+        and all(isinstance(b, (int, np.integer)) and not isinstance(b, bool) for b in bounds)
+        and bounds[1] > bounds[0]
+    )
+    if not ok:
+        raise ValueError(
+            f"config key 'seeds': range must be [start, stop] with ints stop > start, "
+            f"got {bounds!r}"
+        )
+    return list(range(int(bounds[0]), int(bounds[1])))
+
+
 def expand_config(config: Mapping | str | Path) -> list[dict]:
     """The runs of a sweep config: one params dict per run, each with its ``run_id`` first.
 
@@ -325,7 +351,7 @@ def expand_config(config: Mapping | str | Path) -> list[dict]:
                 raise ValueError(f"runs[{i}] must be a mapping of params, got {entry!r}")
             entries.append(_merged(_plain(entry, f"runs[{i}]"), f"runs[{i}]"))
 
-    seeds = cfg.get("seeds")
+    seeds = _seed_list(cfg.get("seeds"))
     if seeds is not None:
         if not isinstance(seeds, (list, tuple)) or len(seeds) == 0:
             raise ValueError(f"config key 'seeds' must be a non-empty list of ints, got {seeds!r}")

@@ -82,6 +82,13 @@ def test_expand_counts_grid_runs_seeds():
     ]  # fmt: skip
 
 
+def test_seeds_as_a_range():
+    runs = expand_config({"run": TOY, "base": {"x": 1.0}, "seeds": {"range": [2, 5]}})
+    assert [r["seed"] for r in runs] == [2, 3, 4]
+    same = expand_config({"run": TOY, "base": {"x": 1.0}, "seeds": [2, 3, 4]})
+    assert [r["run_id"] for r in runs] == [r["run_id"] for r in same]
+
+
 def test_expand_without_grid_runs_or_seeds_is_one_run():
     (run,) = expand_config({"run": TOY, "base": {"x": 1.0}})
     assert run == {"run_id": run["run_id"], "x": 1.0}
@@ -153,6 +160,9 @@ def test_config_from_yaml_file(tmp_path):
         ({"run": TOY, "seeds": []}, r"'seeds' must be a non-empty list"),
         ({"run": TOY, "seeds": [0, 1.5]}, r"'seeds' must hold ints"),
         ({"run": TOY, "seeds": [0, 0]}, r"'seeds' has duplicates"),
+        ({"run": TOY, "seeds": {"range": [3, 3]}}, r"'seeds': range must be \[start, stop\]"),
+        ({"run": TOY, "seeds": {"range": [0, 2.5]}}, r"'seeds': range must be"),
+        ({"run": TOY, "seeds": {"from": 0}}, r"'seeds' as a mapping must be"),
         ({"run": "no_colon", "base": {"x": 1}}, r"run must be a runner name .* or a 'module:"),
         ({"run": TOY, "name": ""}, r"'name' must be a non-empty string"),
         ({"run": TOY, "grid": {"seed": [0, 1]}, "seeds": [0]}, r"grid\.seed clashes"),

@@ -17,7 +17,8 @@ Models (:data:`HUMAN_MODELS`, built by name with :func:`make_human_model`)
 ``"orca"``
     :class:`ORCA`, optimal reciprocal collision avoidance of RVO2 through ``pyrvo``.
 
-:class:`ViaPointHuman` wraps any of them to send people through a via point first.
+:class:`ViaPointHuman` wraps any of them to send people through a via point first, and
+:class:`RobotInvisible` to hide the robot from them (they do not react to it).
 
 The two library-backed models import their library only when constructed, so this package (and
 the other models) work without them; constructing one whose library is missing raises an
@@ -31,6 +32,7 @@ from typing import Any
 from ergodic_dso.navigation.humans.base import HumanModel, WorldState
 from ergodic_dso.navigation.humans.constant_velocity import ConstantVelocity
 from ergodic_dso.navigation.humans.cooperative import Cooperative
+from ergodic_dso.navigation.humans.invisible import RobotInvisible
 from ergodic_dso.navigation.humans.orca import ORCA
 from ergodic_dso.navigation.humans.social_force import SocialForce
 from ergodic_dso.navigation.humans.via_point import ViaPointHuman
@@ -42,6 +44,7 @@ __all__ = [
     "ConstantVelocity",
     "Cooperative",
     "HumanModel",
+    "RobotInvisible",
     "SocialForce",
     "ViaPointHuman",
     "WorldState",
