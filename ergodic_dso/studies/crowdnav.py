@@ -404,13 +404,7 @@ def plot_crowdnav_summary(
     return save_figure(fig, path)
 
 
-def plot_crowdnav_episode(
-    ep: Episode, path: str | Path | None = None, title: str | None = None
-) -> Figure:
-    """One episode: the people's paths (orange, bodies drawn at the end), the robot's (blue)
-    and, after a collision, both bodies at the collision step."""
-    fig = _figure((5.0, 5.0))
-    ax = fig.add_subplot()
+def _draw_episode(ax: Any, ep: Episode, title: str | None) -> None:
     sc = ep.scene
     radii = sc.radii.detach().cpu().double().numpy()
     goal = sc.goals[0].detach().cpu().double().numpy()
@@ -426,6 +420,22 @@ def plot_crowdnav_episode(
     ax.legend(frameon=False, loc="upper right", fontsize=8)
     outcome = ep.metrics.get("outcome", ep.status) if ep.metrics else ep.status
     ax.set_title(title or f"{ep.strategy}: {outcome} at {ep.times[-1]:.2f} s")
+
+
+def plot_crowdnav_episode(
+    ep: Episode | Sequence[Episode],
+    path: str | Path | None = None,
+    title: str | Sequence[str] | None = None,
+) -> Figure:
+    """One episode, or several side by side: the people's paths (orange, their bodies at
+    the end), the robot's (blue, its body at the end: at the collision after one) and its
+    goal (star); saved as a PNG at ``path``."""
+    eps = [ep] if isinstance(ep, Episode) else list(ep)
+    titles = [title] * len(eps) if title is None or isinstance(title, str) else list(title)
+    fig = _figure((5.0 * len(eps), 5.0))
+    axes = np.atleast_1d(fig.subplots(1, len(eps)))
+    for ax, e, t in zip(axes, eps, titles, strict=True):
+        _draw_episode(ax, e, t)
     fig.tight_layout()
     return save_figure(fig, path)
 

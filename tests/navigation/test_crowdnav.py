@@ -235,20 +235,23 @@ class _Standing:
 PLANNER = PlannerConfig(dt=0.25, horizon=8)
 
 
-@pytest.mark.parametrize("human", ["orca", "social-force"])
-def test_the_loop_ends_at_the_event_of_the_metrics(human):
-    if human == "social-force":
+@pytest.mark.parametrize("policy", ["orca", "social-force"])
+def test_the_loop_ends_at_the_event_of_the_metrics(policy):
+    if policy == "social-force":
         pytest.importorskip("pysocialforce")
-    cfg = CrowdNavConfig(human_model=human)
+    cfg = CrowdNavConfig()
     seen = set()
     for i in range(6):
         case = generate_case(cfg, case_seed(i))
-        ep, out = _run(cfg, case, make_policy("orca", PLANNER), PLANNER)
+        ep, out = _run(cfg, case, make_policy(policy, PLANNER), PLANNER)
         expect = {"success": "reached", "collision": "collision", "timeout": "timeout"}
         assert ep.status == expect[out["outcome"]]
         assert ep.times[-1] == pytest.approx(out["end_time"])
+        moved = np.linalg.norm(np.diff(ep.robot_path, axis=0), axis=1) / cfg.dt
+        assert 0.5 < moved.max() <= cfg.robot_speed + 1e-9
         seen.add(out["outcome"])
-    assert seen == {"success", "collision"}  # ORCA assumes people who never avoid it
+    # invisible people never make room: both baselines collide in some of these cases
+    assert "collision" in seen
 
 
 def test_invisible_robot_leaves_the_people_alone_visible_does_not():

@@ -262,10 +262,15 @@ def test_registered_runner_spellings():
         assert sweep._trusted_target(spec) == episode
     for spec in ("toy", TOY):
         assert sweep.resolve_run_fn(spec) is sweep._toy_run
-    assert set(sweep.RUNNERS) == {"episode", "toy"}
-    # every config of experiments/ names a registered runner
+    assert set(sweep.RUNNERS) == {"episode", "crowdnav", "toy"}
+    crowdnav = "ergodic_dso.studies.crowdnav:run_crowdnav_episode"
+    assert sweep._trusted_target("crowdnav") == crowdnav
+    # every config of experiments/ names a registered runner, and expands
     for path in sorted(Path(__file__).resolve().parents[2].glob("experiments/*.yaml")):
-        assert sweep._trusted_target(sweep.load_config(path)["run"]) == episode
+        cfg = sweep.load_config(path)
+        want = crowdnav if path.stem.startswith("crowdnav") else episode
+        assert sweep._trusted_target(cfg["run"]) == want
+        assert sweep.expand_config(cfg)
     with pytest.raises(ValueError, match=r"'os:system' is not a registered runner"):
         sweep.resolve_run_fn("os:system")
     assert sweep.resolve_run_fn("os:getcwd", allow_run=["os:getcwd"]) is os.getcwd

@@ -103,6 +103,10 @@ class CrowdNavWorld(SimulatedWorld):
 
     Attributes
     ----------
+    crowdnav : CrowdNavConfig, the setting (``config`` is the planner's, as in every
+        :class:`~ergodic_dso.navigation.simulation.SimulatedWorld`)
+    case : CrowdNavCase
+    robot : Robot, the robot's task (start, goal, preferred speed = speed limit, radius)
     gaps : list[float], the swept gap (m) of every step so far
     """
 

@@ -78,3 +78,5 @@ def test_episode_figure(tmp_path):
     png = tmp_path / "episode.png"
     plot_crowdnav_episode(ep, png)
     assert png.stat().st_size > 0
+    fig = plot_crowdnav_episode([ep, ep], None, ["a", "b"])
+    assert [ax.get_title() for ax in fig.axes] == ["a", "b"]
