@@ -27,6 +27,7 @@ and :func:`plot_crowdnav_episode` draws one episode. From the shell::
 from __future__ import annotations
 
 import argparse
+import inspect
 import math
 import sys
 from collections.abc import Iterable, Mapping, Sequence
@@ -83,60 +84,61 @@ RATE_KEYS = ("success", "collision", "timeout")
 # --------------------------------------------------------------------------- one case
 
 
-def simulate_crowdnav_episode(
-    policy: str = "orca",
-    scenario: str = "circle",
-    n_humans: int = 5,
-    human: str = "orca",
-    robot_visible: bool = False,
-    seed: int = 0,
-    prediction: str = "constant-velocity",
-    horizon: int = 8,
-    n_particles: int = 64,
-    planner: Mapping[str, Any] | None = None,
-    policy_kwargs: Mapping[str, Any] | None = None,
-    max_humans: int | None = None,
-    setting: Mapping[str, Any] | None = None,
-    threads: int | None = 1,
-    label: str | None = None,
-) -> tuple[Episode, dict[str, Any]]:
-    """Run test case ``seed`` of a setting with one policy; returns the
-    :class:`~ergodic_dso.navigation.records.Episode` and the metrics of
-    :func:`run_crowdnav_episode` (the parameters are its)."""
-    if threads is not None:
-        torch.set_num_threads(int(threads))
+def simulate_crowdnav_episode(**params: Any) -> tuple[Episode, dict[str, Any]]:
+    """Run test case ``seed`` of a setting with one policy; takes the parameters of
+    :func:`run_crowdnav_episode` and returns the
+    :class:`~ergodic_dso.navigation.records.Episode` (with its plans, for figures) and its
+    metrics."""
+    try:
+        bound = inspect.signature(run_crowdnav_episode).bind(**params)
+    except TypeError as exc:
+        raise TypeError(f"simulate_crowdnav_episode: {exc}") from None
+    bound.apply_defaults()
+    return _simulate(dict(bound.arguments))
+
+
+def _simulate(a: dict[str, Any]) -> tuple[Episode, dict[str, Any]]:
+    """:func:`simulate_crowdnav_episode` from every argument of :func:`run_crowdnav_episode`,
+    by name."""
+    if a["threads"] is not None:
+        torch.set_num_threads(int(a["threads"]))
     config = CrowdNavConfig(
-        scenario=scenario, n_humans=n_humans, human_model=human,
-        robot_visible=bool(robot_visible), **dict(setting or {}),
+        scenario=a["scenario"], n_humans=a["n_humans"], human_model=a["human"],
+        robot_visible=bool(a["robot_visible"]), **dict(a["setting"] or {}),
     )
-    planner_kw = {"seed": int(seed), "n_particles": int(n_particles), **dict(planner or {})}
+    planner_kw = {"seed": int(a["seed"]), "n_particles": int(a["n_particles"])}
+    planner_kw.update(a["planner"] or {})
     planner_kw["dt"] = config.dt
-    planner_kw.setdefault("horizon", int(horizon))
+    planner_kw.setdefault("horizon", int(a["horizon"]))
     cfg = PlannerConfig(**planner_kw)
-    case = generate_case(config, case_seed(seed))
-    world = CrowdNavWorld(config, case, cfg, prediction)
-    pol = make_policy(policy, cfg, **dict(policy_kwargs or {}))
-    if max_humans is not None:
-        if policy not in STRATEGIES:
-            raise ValueError(f"max_humans applies to the strategies, not policy {policy!r}")
-        pol = ExperimentStrategy(
-            pol, case.human_goals, np.full(case.n_humans, config.human_speed),
-            max_humans=max_humans,
+    case = generate_case(config, case_seed(a["seed"]))
+    world = CrowdNavWorld(config, case, cfg, a["prediction"])
+    policy = make_policy(a["policy"], cfg, **dict(a["policy_kwargs"] or {}))
+    if a["max_humans"] is not None:
+        if a["policy"] not in STRATEGIES:
+            raise ValueError(
+                f"max_humans applies to the strategies, not to policy {a['policy']!r}"
+            )
+        policy = ExperimentStrategy(
+            policy, case.human_goals, np.full(case.n_humans, config.human_speed),
+            max_humans=a["max_humans"],
         )
     ep = closed_loop(
-        pol, world.robot, world, config.dt, config.n_steps, goal_tolerance=config.robot_radius
+        policy, world.robot, world, config.dt, config.n_steps,
+        goal_tolerance=config.robot_radius,
     )
     out = crowdnav_outcome(
         ep.times, ep.robot_path, ep.human_paths, case.robot_goal, config.robot_radius,
         config.human_radius, config.time_limit, config.discomfort_dist,
     )
-    secs = [p.diagnostics.get("seconds", math.nan) for p in ep.plans]
+    secs = [plan.diagnostics.get("seconds", math.nan) for plan in ep.plans]
     out["plan_time_mean"] = float(np.mean(secs)) if secs else math.nan
     out["plan_time_max"] = float(np.max(secs)) if secs else math.nan
-    status = [p.diagnostics.get("status") for p in ep.plans]
     ok = ("converged", "unconstrained", "reactive")
-    out["unconverged_plans"] = float(sum(s not in ok for s in status))
-    out["stopped_plans"] = float(sum(bool(p.diagnostics.get("stopped")) for p in ep.plans))
+    out["unconverged_plans"] = float(
+        sum(plan.diagnostics.get("status") not in ok for plan in ep.plans)
+    )
+    out["stopped_plans"] = float(sum(bool(plan.diagnostics.get("stopped")) for plan in ep.plans))
     out["case_seed"] = float(case.seed)
     out["status"] = ep.status
     ep.metrics = out
@@ -195,10 +197,7 @@ def run_crowdnav_episode(
     ``stopped_plans`` (calls whose solver did not converge / whose plan was not executed),
     ``case_seed`` and ``status`` (the loop's: ``reached``, ``collision`` or ``timeout``).
     """
-    return simulate_crowdnav_episode(
-        policy, scenario, n_humans, human, robot_visible, seed, prediction, horizon,
-        n_particles, planner, policy_kwargs, max_humans, setting, threads, label,
-    )[1]
+    return _simulate(dict(locals()))[1]
 
 
 # --------------------------------------------------------------------------- statistics
