@@ -148,6 +148,7 @@ class ParticlePreference(Preference):
         lengthscale: float | None = 1.0,
         dt: float = 0.2,
         kernel: str = "se",
+        anchored: bool = False,
     ) -> ParticlePreference:
         """Trajectory samples of a Gaussian or Gaussian-mixture prior.
 
@@ -170,6 +171,14 @@ class ParticlePreference(Preference):
         lengthscale : float or None, temporal correlation length (s)
         dt : float, step length (s), used with ``lengthscale``
         kernel : {"se", "matern52"}
+        anchored : bool
+            Trajectories that start where the prior's intent starts: the noise is
+            conditioned on ``z(0) = 0`` at the present, one step before the first
+            (:func:`~ergodic_dso.distributions.priors.gaussian_process_noise`), so step
+            ``t``'s spread is the prior's times ``sqrt(1 - k((t + 1) dt, 0)^2)``, small at
+            the first steps and the prior's after a few length scales. The samples of
+            plans that are motions: each is a smooth motion from the agent's position
+            rather than a jump to an independent draw of the first step.
         """
         check_instance("prior", prior, Preference, "a GaussianPreference or a "
                        "GaussianMixturePreference")
@@ -190,7 +199,9 @@ class ParticlePreference(Preference):
         comp = torch.multinomial(w_bar.detach().cpu().float(), n, True, generator=generator)
         comp = comp.to(prior.device)
         lw = None if constant else (c.log_weights - torch.log(w_bar))[:, comp]
-        z = gaussian_process_noise(T, n, d, dt, lengthscale, kernel, generator, prior.dtype)
+        z = gaussian_process_noise(
+            T, n, d, dt, lengthscale, kernel, generator, prior.dtype, anchored=anchored
+        )
         z = z.to(prior.device)
         m = c.means[:, comp]  # (T, n, d)
         L = chol[:, comp]  # (T, n, d, d)

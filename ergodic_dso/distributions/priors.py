@@ -65,12 +65,19 @@ def gaussian_process_noise(
     kernel: str = "se",
     generator: torch.Generator | None = None,
     dtype: torch.dtype | None = None,
+    anchored: bool = False,
 ) -> Tensor:
     """Standard normal noise ``(T, n, d)``, correlated in time by a temporal kernel.
 
     Each of the ``n d`` sequences is ``z = L e``, ``L L^T = k(t_i, t_j)`` the temporal kernel's
     correlation matrix on ``t = dt, 2dt, ..., T dt`` (unit variance, with ``1e-8`` jitter);
     ``lengthscale=None`` gives independent steps.
+
+    ``anchored=True`` conditions each sequence on ``z(0) = 0`` (the present, one step before
+    the first): the covariance is ``k(t_i, t_j) - k(t_i, 0) k(0, t_j)``, so the variance
+    ``1 - k(t, 0)^2`` grows from near 0 at the first step to about 1 after a few length
+    scales. Trajectories built on it start where the agent stands and move smoothly from
+    there (the samples of plans that are motions). Needs a ``lengthscale``.
     """
     check_int("T", T, 1)
     check_int("n", n, 1)
@@ -81,6 +88,8 @@ def gaussian_process_noise(
     dtype = check_dtype("dtype", dtype) or torch.get_default_dtype()
     e = torch.randn(T, n, d, generator=generator, dtype=torch.float64)
     if lengthscale is None:
+        if anchored:
+            raise ValueError("anchored noise needs a lengthscale (got lengthscale=None)")
         return e.to(dtype)
     if kernel not in kernels.TEMPORAL_KERNELS:
         raise ValueError(
@@ -88,6 +97,9 @@ def gaussian_process_noise(
         )
     t = torch.arange(1, T + 1, dtype=torch.float64) * dt
     k = kernels.TEMPORAL_KERNELS[kernel](t, t, lengthscale=lengthscale)
+    if anchored:
+        k0 = kernels.TEMPORAL_KERNELS[kernel](t, t.new_zeros(1), lengthscale=lengthscale)
+        k = k - k0 @ k0.T
     L = torch.linalg.cholesky(k + 1e-8 * torch.eye(T, dtype=torch.float64))
     z = torch.einsum("ts,snd->tnd", L, e)
     return z.to(dtype)

@@ -82,6 +82,12 @@ class PlannerConfig:
         robot closer to people (door-width sweep, stiff person: 0.07 to 0.10 m of
         clearance against 0.16 to 0.18 m; ETH: 2 contacts within 0.2 m against none). The
         previous weights *unshifted* were worse still (objectives 240.5)
+    anchored_samples : bool, with ``motion``: the particle strategies' trajectory samples
+        start where the agent stands (the prior's noise conditioned on zero deviation at the
+        present, :meth:`~ergodic_dso.ParticlePreference.from_preference`'s ``anchored``), so
+        that their unweighted mean is the prior's intent; without it every sample's first
+        step is an independent draw of the prior's spread (0.3 m, farther than a step) and
+        the speed projection pulls the mean back towards the agent
     seed : int, seed of the particle draws
     dtype : torch dtype of the planning problem
     motion : bool, plans are motions (:mod:`ergodic_dso.problem.motion`): every free agent's intent
@@ -129,6 +135,7 @@ class PlannerConfig:
     ibr_beta: float = 1.0
     warm_start: bool = True
     particle_warm_start: bool = False
+    anchored_samples: bool = True
     seed: int = 0
     dtype: torch.dtype = torch.float64
     motion: bool = True

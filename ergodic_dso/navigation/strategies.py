@@ -414,6 +414,7 @@ class ParticleDSC(Strategy):
                     bandwidth=cfg.bandwidth,
                     lengthscale=cfg.gp_lengthscale,
                     dt=cfg.dt,
+                    anchored=self._plan_motion is not None and cfg.anchored_samples,
                 )
             )
         return out

@@ -455,6 +455,52 @@ def test_gaussian_process_noise(kernel):
         eds.gaussian_process_noise(5, 3, 2, 0.2, 0.4, "rbf")
 
 
+@pytest.mark.parametrize("kernel", ["se", "matern52"])
+def test_anchored_noise_is_the_process_conditioned_on_zero_now(kernel):
+    """``anchored=True``: the covariance of the samples is ``k(t_i, t_j) - k(t_i, 0) k(0,
+    t_j)`` on ``t = dt .. T dt`` (the kernel's process conditioned on ``z(0) = 0``), checked
+    entry by entry against the sample covariance of 40 000 sequences (within 5 standard
+    errors of each entry)."""
+    T, n, dt, ell = 6, 40_000, 0.2, 0.8
+    z = eds.gaussian_process_noise(
+        T, n, 1, dt, ell, kernel, torch.Generator().manual_seed(3), anchored=True
+    )[..., 0].double()  # (T, n)
+    t = torch.arange(1, T + 1, dtype=F64) * dt
+    k = kernels.TEMPORAL_KERNELS[kernel]
+    kt = k(t, t, lengthscale=ell)
+    k0 = k(t, torch.zeros(1, dtype=F64), lengthscale=ell)
+    want = kt - k0 @ k0.T
+    got = z @ z.T / n
+    # standard error of a sample covariance of Gaussians: sqrt((S_ii S_jj + S_ij^2) / n)
+    se = torch.sqrt((want.diag()[:, None] * want.diag()[None, :] + want**2) / n)
+    assert bool(((got - want).abs() <= 5 * se + 1e-12).all())
+    # the spread grows from near zero at the first step
+    assert float(want[0, 0]) < 0.1 and float(want[-1, -1]) > 0.5
+    with pytest.raises(ValueError, match="lengthscale"):
+        eds.gaussian_process_noise(5, 3, 2, 0.2, None, anchored=True)
+
+
+def test_anchored_trajectories_start_at_the_prior_start():
+    """Anchored trajectory samples of a straight-line prior: the first step's spread is the
+    prior's times ``sqrt(1 - k(dt, 0)^2)``, and the sample mean is the prior's intent at every
+    step (up to sampling error)."""
+    prior = eds.GaussianPreference.straight_line(
+        torch.zeros(2, dtype=F64), torch.tensor([10.0, 0.0], dtype=F64), 1.0, 0.2, 15,
+        std=0.3,
+    )
+    n = 20_000
+    p = eds.ParticlePreference.from_preference(
+        prior, n, torch.Generator().manual_seed(1), lengthscale=1.0, anchored=True
+    )
+    x = p.particles  # (T, n, 2)
+    std0 = float(x[0].std(0).mean())
+    want0 = 0.3 * math.sqrt(1 - math.exp(-(0.2**2)))  # the SE kernel at 0.2 s, 1 s scale
+    assert std0 == pytest.approx(want0, rel=0.03)
+    spread = torch.sqrt(prior.flexibility() / 2)  # (T,) per-axis std
+    err = (x.mean(1) - prior.mean()).norm(dim=-1)
+    assert bool((err <= 5 * spread / math.sqrt(n)).all())
+
+
 # -- straight-line intent -----------------------------------------------------------------
 
 
