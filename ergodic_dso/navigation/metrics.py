@@ -37,6 +37,7 @@ if TYPE_CHECKING:
 __all__ = [
     "path_length",
     "detour_ratio",
+    "retreat",
     "time_to_goal",
     "min_separation",
     "collisions",
@@ -60,6 +61,7 @@ EPISODE_KEYS = (
     "reached_goal",
     "path_length",
     "detour_ratio",
+    "retreat",
     "min_separation",
     "collisions",
     "wall_contacts",
@@ -201,6 +203,24 @@ def detour_ratio(path: Any, start: Any, goal: Any) -> float:
     if straight <= 0.0:
         raise ValueError("start and goal must differ for a detour ratio")
     return path_length(x) / straight
+
+
+def retreat(path: Any, start: Any, goal: Any) -> float:
+    """How far the path backs away from its goal: the largest drop of its progress along the
+    start-goal line below the best progress reached so far (m, ``>= 0``).
+
+    With ``u = (goal - start) / |goal - start|`` and progress ``s_k = (x_k - start) . u``,
+    ``max_k (max_{j <= k} s_j - s_k)``; 0 for a path that never moves back. Samples only
+    (a piecewise-linear path's progress is extreme at its samples).
+    """
+    x = _path(path, "path")
+    a = _point(start, "start", x.shape[1])
+    b = _point(goal, "goal", x.shape[1])
+    n = float(np.linalg.norm(b - a))
+    if n == 0:
+        raise ValueError("start and goal must differ")
+    prog = (x - a) @ ((b - a) / n)
+    return float(np.max(np.maximum.accumulate(prog) - prog))
 
 
 def time_to_goal(times: Any, path: Any, goal: Any, tol: float = 0.2) -> float:
@@ -711,6 +731,7 @@ def episode_metrics(
 
         - ``time_to_goal`` (s, ``inf`` if never reached) and ``reached_goal`` (1.0 or 0.0);
         - ``path_length`` (m) and ``detour_ratio`` (from ``robot_path[0]`` to the goal);
+        - ``retreat``: how far the robot ever backs away from its goal (m, :func:`retreat`);
         - ``min_separation``: min over people of the centre distance minus the sum of the
           two radii (m; ``inf`` without people);
         - ``collisions``: contact events summed over people; ``wall_contacts``;
@@ -745,8 +766,9 @@ def episode_metrics(
     }
     if np.linalg.norm(goal_pt - robot[0]) > 0:
         out["detour_ratio"] = detour_ratio(robot, robot[0], goal_pt)
+        out["retreat"] = retreat(robot, robot[0], goal_pt)
     else:
-        out["detour_ratio"] = math.nan
+        out["detour_ratio"] = out["retreat"] = math.nan
     seps = [
         min_separation(robot, humans[h], radii[0] + radii[h + 1], interpolate) for h in range(n_h)
     ]

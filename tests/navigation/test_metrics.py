@@ -46,6 +46,18 @@ def test_l_shaped_path() -> None:
     assert M.detour_ratio(path, (0.0, 0.0), (3.0, 4.0)) == pytest.approx(7.0 / 5.0)
 
 
+def test_retreat_is_the_largest_drop_of_progress():
+    # along x to 2, back to 0.5, on to 3: backs away 1.5 m; sideways motion is no retreat
+    path = np.array([[0.0, 0.0], [2.0, 0.0], [2.0, 1.0], [0.5, 1.0], [3.0, 0.0]])
+    assert M.retreat(path, (0.0, 0.0), (4.0, 0.0)) == pytest.approx(1.5)
+    assert M.retreat(path[:3], (0.0, 0.0), (4.0, 0.0)) == 0.0
+    # the progress is measured along the start-goal line, whatever its direction
+    rot = np.array([[0.0, -1.0], [1.0, 0.0]])
+    assert M.retreat(path @ rot.T, (0.0, 0.0), (0.0, 4.0)) == pytest.approx(1.5)
+    with pytest.raises(ValueError, match="start and goal"):
+        M.retreat(path, (1.0, 0.0), (1.0, 0.0))
+
+
 def test_accel_and_jerk_known_values() -> None:
     t = np.arange(0.0, 2.0 + 1e-9, 0.1)
     a = 0.8
