@@ -52,6 +52,7 @@ __all__ = [
     "pacing_mismatch",
     "pacing_mismatch_terms",
     "episode_metrics",
+    "plan_motion_checks",
     "EPISODE_KEYS",
 ]
 
@@ -811,4 +812,68 @@ def episode_metrics(
         out["pacing_mismatch"] = flex_term + pace_term
         out["pacing_flex"] = flex_term
         out["pacing_pace"] = pace_term
+    return out
+
+
+def plan_motion_checks(
+    robot_starts: Any,
+    robot_plans: Any,
+    human_starts: Any,
+    human_plans: Any,
+    dt: float,
+) -> dict[str, float]:
+    """Whether a run's plans are motions: their speeds and how close the planned intents come
+    between the steps.
+
+    Parameters
+    ----------
+    robot_starts : array-like (P, 2), where the robot stood at each of ``P`` plans
+    robot_plans : array-like (P, T, 2), the robot's planned intents
+    human_starts : array-like (P, H, 2), where the people stood
+    human_plans : array-like (P, H, T, 2), their predicted intents
+    dt : float, the plans' step (s)
+
+    Returns
+    -------
+    dict with ``plan_speed_robot`` and ``plan_speed_human``, the largest speed of a planned
+    intent from one step to the next, the first step from where the agent stood
+    (``max |x^t - x^{t-1}| / dt``, m/s); and ``plan_min_distance``, the smallest distance
+    between the robot's and a person's intents of the same plan, both moving linearly
+    between the steps (from the start positions to the first step too; m, ``inf``
+    without people).
+    """
+    rs = _array(robot_starts, "robot_starts")
+    rp = _array(robot_plans, "robot_plans")
+    hs = _array(human_starts, "human_starts")
+    hp = _array(human_plans, "human_plans")
+    if rp.ndim != 3 or rp.shape[-1] != 2 or rs.shape != (rp.shape[0], 2):
+        raise ValueError(
+            f"robot_plans must be (P, T, 2) and robot_starts (P, 2), got {rp.shape} and "
+            f"{rs.shape}"
+        )
+    P, T = rp.shape[:2]
+    good = hp.ndim == 4 and hp.shape[0] == P and hp.shape[2:] == (T, 2)
+    if not good or hs.shape != hp.shape[:2] + (2,):
+        raise ValueError(
+            f"human_plans must be (P, H, {T}, 2) and human_starts (P, H, 2) with P = {P}, got "
+            f"{hp.shape} and {hs.shape}"
+        )
+    if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):
+        raise ValueError(f"dt must be a positive number, got {dt!r}")
+    r = np.concatenate([rs[:, None], rp], 1)  # (P, T + 1, 2)
+    h = np.concatenate([hs[:, :, None], hp], 2)  # (P, H, T + 1, 2)
+    out = {
+        "plan_speed_robot": float(np.linalg.norm(np.diff(r, axis=1), axis=-1).max()) / dt,
+        "plan_speed_human": (
+            float(np.linalg.norm(np.diff(h, axis=2), axis=-1).max()) / dt if h.shape[1] else 0.0
+        ),
+        "plan_min_distance": math.inf,
+    }
+    if h.shape[1]:
+        rel = h - r[:, None]  # (P, H, T + 1, 2)
+        r0, e = rel[..., :-1, :], np.diff(rel, axis=-2)
+        ee = (e * e).sum(-1)
+        s = np.where(ee > 0, -(r0 * e).sum(-1) / np.where(ee > 0, ee, 1.0), 0.0)
+        s = np.clip(s, 0.0, 1.0)[..., None]
+        out["plan_min_distance"] = float(np.linalg.norm(r0 + s * e, axis=-1).min())
     return out

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from ergodic_dso.navigation.metrics import EPISODE_KEYS
+from ergodic_dso.navigation.metrics import EPISODE_KEYS, plan_motion_checks
 from ergodic_dso.navigation.records import Episode, Plan
 from ergodic_dso.navigation.scenes import Scene, bottleneck
 from ergodic_dso.navigation.simulation import (
@@ -47,6 +47,25 @@ def initial_plans(
         name: make_strategy(name, planner).plan(initial_planning_state(scene, planner))
         for name in strategies
     }
+
+
+def plan_checks(ep: Episode, dt: float) -> dict[str, float]:
+    """:func:`~ergodic_dso.navigation.metrics.plan_motion_checks` over every plan of ``ep``:
+    the largest planned speeds of the robot and of the predicted people, each plan's first
+    step from where the agent stood, and the closest the two intents come between steps."""
+    plans = ep.plans
+    if not plans or not plans[0].humans:
+        return {}
+    k = len(plans)
+    return plan_motion_checks(
+        ep.robot_path[:k],
+        np.stack([p.robot.mean().detach().double().numpy() for p in plans]),
+        ep.human_paths[:, :k].transpose(1, 0, 2),
+        np.stack(
+            [np.stack([h.mean().detach().double().numpy() for h in p.humans]) for p in plans]
+        ),
+        dt,
+    )
 
 
 def _save_episode(ep: Episode, path: Path) -> None:
@@ -128,6 +147,7 @@ def run_case_study(
             ep = simulate(scene, name, model, sim, planner)
             metrics = {k: ep.metrics.get(k, float("nan")) for k in SUMMARY_KEYS}
             metrics.update({k: v for k, v in ep.metrics.items() if k not in metrics})
+            metrics.update(plan_checks(ep, planner.dt))
             metrics["status"] = ep.status
             _save_episode(ep, out / "episodes" / f"{name}__{model}")
             if model == human_models[0]:

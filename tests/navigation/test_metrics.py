@@ -46,6 +46,25 @@ def test_l_shaped_path() -> None:
     assert M.detour_ratio(path, (0.0, 0.0), (3.0, 4.0)) == pytest.approx(7.0 / 5.0)
 
 
+def test_plan_motion_checks_on_hand_made_plans():
+    # one plan: the robot from (0, 0) steps (1, 0), (2, 0); the person from (2, 0.5) to
+    # (0, 0.5) then (-1, 0.5): they cross between the start and the first step at 0.5 m
+    rs = np.array([[0.0, 0.0]])
+    rp = np.array([[[1.0, 0.0], [2.0, 0.0]]])
+    hs = np.array([[[2.0, 0.5]]])
+    hp = np.array([[[[0.0, 0.5], [-1.0, 0.5]]]])
+    out = M.plan_motion_checks(rs, rp, hs, hp, dt=0.5)
+    assert out["plan_speed_robot"] == pytest.approx(2.0)  # 1 m per 0.5 s
+    assert out["plan_speed_human"] == pytest.approx(4.0)  # 2 m in the first step
+    # relative motion from (2, 0.5) to (-1, 0.5): passes at 0.5 m, between the samples
+    assert out["plan_min_distance"] == pytest.approx(0.5)
+    # at the samples alone the closest would be |(-1, 0.5)| = 1.12 m
+    with pytest.raises(ValueError, match="human_plans"):
+        M.plan_motion_checks(rs, rp, hs, hp[:, :, :1], dt=0.5)
+    with pytest.raises(ValueError, match="dt"):
+        M.plan_motion_checks(rs, rp, hs, hp, dt=0.0)
+
+
 def test_retreat_is_the_largest_drop_of_progress():
     # along x to 2, back to 0.5, on to 3: backs away 1.5 m; sideways motion is no retreat
     path = np.array([[0.0, 0.0], [2.0, 0.0], [2.0, 1.0], [0.5, 1.0], [3.0, 0.0]])
