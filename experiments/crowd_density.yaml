@@ -11,7 +11,7 @@ run: ergodic_dso.experiments:run_episode
 base:
   scene: open_room
   human: orca
-  max_time: 3.0
+  max_time: 10.0       # long enough for the robot to cross the room (6 m)
   horizon: 8
   n_particles: 64
   max_humans: 3

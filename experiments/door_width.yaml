@@ -14,7 +14,7 @@ run: ergodic_dso.experiments:run_episode
 base:
   scene: bottleneck
   human: cooperative
-  max_time: 4.0
+  max_time: 12.0       # long enough for both to reach their goals (2.5 m each way)
   horizon: 10
   n_particles: 64
   scene_kwargs:

@@ -15,7 +15,7 @@ run: ergodic_dso.experiments:run_episode
 base:
   scene: two_door_room
   human: orca
-  max_time: 5.0
+  max_time: 12.0       # long enough for the robot to reach its goal through a door
   horizon: 10
   n_particles: 64
   start_noise: 0.15
