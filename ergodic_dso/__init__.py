@@ -3,6 +3,8 @@
 The whole public API, re-exported on purpose.
 """
 
+import pkgutil as _pkgutil
+
 from ergodic_dso.distributions.base import Preference, flexibility
 from ergodic_dso.distributions.gaussian import GaussianPreference
 from ergodic_dso.distributions.mixture import GaussianMixturePreference
@@ -21,34 +23,14 @@ from ergodic_dso.navigation.passing import passing_starts
 from ergodic_dso.problem.coupling import CouplingProblem, ProblemState
 from ergodic_dso.problem.motion import Motion, project_trajectories
 from ergodic_dso.solvers import SOLVERS, SolveResult, shift_multipliers, shift_preference, solve
+from ergodic_dso.solvers.result import Status
 
 __version__ = "0.1.0"
 
-# The modules of the flat layout, reachable as attributes for one release (with a warning).
-_MOVED = (
-    "batched",
-    "case_study",
-    "cli",
-    "crowd_eval",
-    "divergences",
-    "dual",
-    "experiments",
-    "humans",
-    "metrics",
-    "motion",
-    "passing",
-    "pedestrians",
-    "plotting",
-    "preferences",
-    "records",
-    "safety",
-    "scenes",
-    "simulation",
-    "solver",
-    "strategies",
-    "sweep",
-    "trajectory_dual",
-    "trajectory_solver",
+# The modules of the flat layout, reachable as attributes for one release (with a warning):
+# the package's top-level modules that are not private, each a shim of ergodic_dso._compat.
+_MOVED = frozenset(
+    m.name for m in _pkgutil.iter_modules(__path__) if not m.ispkg and not m.name.startswith("_")
 )
 
 
@@ -68,6 +50,7 @@ __all__ = [
     "ProblemState",
     "SOLVERS",
     "SolveResult",
+    "Status",
     "shift_multipliers",
     "shift_preference",
     "solve",
