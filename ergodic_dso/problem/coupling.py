@@ -19,8 +19,10 @@ Constraint functions, all dimensionless and ``<= 0`` when met:
 * pairs: ``log <P_i^t, P_j^t> - log b_ij`` (log space keeps the scale of overlaps that span
   tens of orders of magnitude);
 * walls: ``P_i^t(W) / p_wall - 1``;
-* aggregated (the paper's single constraint, ``aggregate=True``):
-  ``(sum_{t,i<j} <P_i^t, P_j^t> / b_ij + sum_{t,i} P_i^t(W) / p_wall) / budget - 1``;
+* aggregated (the paper's single constraint, ``aggregate=True``), in log form:
+  ``log(sum_{t,i<j} <P_i^t, P_j^t> / b_ij + sum_{t,i} P_i^t(W) / p_wall) - log budget``
+  (:mod:`ergodic_dso.problem._aggregate`: a log-sum-exp, so that ratios of a tight bound,
+  ``1e-300`` against overlaps of ``1e-30``, do not overflow);
 * with ``motion`` (:class:`~ergodic_dso.problem.motion.Motion`, plans that are motions), after
   those: the speed of every free agent's intent, then the pairs and the walls at the
   interpolated sub-steps (rows of ``T`` each, see :mod:`ergodic_dso.problem.motion`).
@@ -35,6 +37,7 @@ from dataclasses import dataclass, fields
 import torch
 from torch import Tensor
 
+from ergodic_dso._validation import check_real
 from ergodic_dso.distributions.base import Preference
 from ergodic_dso.distributions.gaussian import GaussianPreference
 from ergodic_dso.distributions.mixture import GaussianMixturePreference
@@ -42,6 +45,7 @@ from ergodic_dso.distributions.particles import ParticlePreference
 from ergodic_dso.measures.divergences import DIVERGENCES
 from ergodic_dso.measures.overlaps import ball_volume
 from ergodic_dso.measures.walls import Walls
+from ergodic_dso.problem._aggregate import log_total
 from ergodic_dso.problem._factors import chol_from_raw, raw_from_chol
 from ergodic_dso.problem.evaluators import evaluator_for
 from ergodic_dso.problem.gaussian import GaussianEvaluator
@@ -195,8 +199,8 @@ class CouplingProblem:
                 f"collision_width must be None (the Dirac kernel) or a finite width > 0, got "
                 f"{self.collision_width}"
             )
-        if self.budget is not None and not self.budget > 0:
-            raise ValueError(f"budget must be positive, got {self.budget}")
+        if self.budget is not None:
+            check_real("budget", self.budget, low=0.0, low_open=True)
         if self.motion is not None:
             if not isinstance(self.motion, Motion):
                 raise TypeError(f"motion must be a Motion, got {type(self.motion).__name__}")
@@ -545,7 +549,7 @@ class CouplingProblem:
             if self.walls is not None:
                 out["wall"] = (self.wall_masses(prefs) / self.max_wall_mass - 1.0).clamp_min(0.0)
             if self.aggregate:
-                out["aggregate"] = self.constraint_values(prefs)[:1].clamp_min(0.0)
+                out["aggregate"] = torch.expm1(self.constraint_values(prefs)[:1]).clamp_min(0.0)
             if self.motion is not None:
                 gm = self.motion_values(prefs)
                 off = 0
@@ -570,7 +574,9 @@ class CouplingProblem:
 
     def assemble_constraints(self, lo: Tensor | None, W: Tensor | None) -> Tensor:
         """Constraint vector from log-overlaps ``lo (P, T)`` and wall masses ``W (A, T)``:
-        pairs x steps, then agents x steps; a single value with ``aggregate``."""
+        pairs x steps, then agents x steps; a single value with ``aggregate``, ``log(sum_k
+        exp(lo_k - log b_k) + sum W / p_wall) - log budget`` (a log-sum-exp:
+        :func:`~ergodic_dso.problem._aggregate.log_total`)."""
         empty = torch.zeros(0, dtype=self.dtype, device=self.device)
         pair_g = empty if lo is None else (lo - self.pair_log_bounds()).flatten()
         wall_ratio = empty if W is None else (W / self.max_wall_mass).flatten()
@@ -583,8 +589,10 @@ class CouplingProblem:
         if lo is None and W is None:
             return empty
         budget = float(self.T if self.budget is None else self.budget)
-        total = torch.exp(pair_g).sum() + wall_ratio.sum()
-        return (total / budget - 1.0).reshape(1)
+        log_sum, _, _ = log_total(
+            None if lo is None else pair_g, None if W is None else wall_ratio
+        )
+        return (log_sum - math.log(budget)).reshape(1)
 
     def motion_rows(self) -> list[tuple[str, int]]:
         """The motion constraints' families and their numbers of rows of ``T``, in order:
@@ -616,12 +624,12 @@ class CouplingProblem:
 
 
     def log_rows(self) -> Tensor:
-        """Which constraint values are log-ratios (pair overlaps), ``(C,)`` bool; their
-        relative violation is ``exp(g) - 1``, the others' ``g``."""
+        """Which constraint values are log-ratios (pair overlaps, the aggregated constraint),
+        ``(C,)`` bool; their relative violation is ``exp(g) - 1``, the others' ``g``."""
         T = self.T
         if self.aggregate:
-            flags = [torch.zeros(1 if (self.pairs or self.walls is not None) else 0,
-                                 dtype=torch.bool)]
+            flags = [torch.ones(1 if (self.pairs or self.walls is not None) else 0,
+                                dtype=torch.bool)]
         else:
             flags = [torch.ones(len(self.pairs) * T, dtype=torch.bool)]
             if self.walls is not None:

@@ -35,6 +35,7 @@ from ergodic_dso.measures._gauss2 import box_mass_chol2 as _box_mass_chol2
 from ergodic_dso.measures._genz import box_mass_full as _box_mass_full
 from ergodic_dso.measures._ops import NumpyOps as _NumpyOps
 from ergodic_dso.measures._ops import TorchOps as _TorchOps
+from ergodic_dso.problem._aggregate import log_total_vjp
 from ergodic_dso.problem._factors import LOG_2PI, factor2
 from ergodic_dso.problem._gauss2 import (
     CoreArrays,
@@ -358,7 +359,8 @@ class GaussianEvaluator(ReferenceEvaluator):
                 acc = mu[:, 2:] - 2 * mu[:, 1:-1] + mu[:, :-2]
                 obj = obj + pb.smoothness * (acc * acc).sum()
             lo_t = to_torch(lo) if pb.pairs else None
-            g = pb.assemble_constraints(lo_t, None if W is None else to_torch(W))
+            W_t = None if W is None else to_torch(W)
+            g = pb.assemble_constraints(lo_t, W_t)
             mot = None
             if pb.motion is not None:
                 c = self.motion_constants(numpy)
@@ -381,7 +383,7 @@ class GaussianEvaluator(ReferenceEvaluator):
 
         def vjp(w_obj: float, w_c_all: Tensor) -> Tensor:
             with torch.no_grad(), np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-                g_lo, g_W = self._step_weights(w_c_all[:C0], lo_t, W is not None)
+                g_lo, g_W = self._step_weights(w_c_all[:C0], lo_t, W_t)
                 if numpy:
                     g_lo = None if g_lo is None else g_lo.cpu().numpy()
                     g_W = None if g_W is None else g_W.cpu().numpy()
@@ -413,26 +415,28 @@ class GaussianEvaluator(ReferenceEvaluator):
 
         return state, vjp
 
-    def _step_weights(self, w_c: Tensor, lo: Tensor | None, walls: bool) -> tuple:
+    def _step_weights(self, w_c: Tensor, lo: Tensor | None, W: Tensor | None) -> tuple:
         """The weights ``w_c`` of the pair and wall constraints as upstream gradients of the
-        log-overlaps ``lo (P, T)`` and the wall masses ``(A, T)`` (``None`` where there are
-        none): per step ``w_c`` itself (``/ p_wall`` for the walls); aggregated ``w exp(lo -
-        log b) / budget`` and ``w / (p_wall budget)``."""
+        log-overlaps ``lo (P, T)`` and the wall masses ``W (A, T)`` (``None`` where there are
+        none): per step ``w_c`` itself (``/ p_wall`` for the walls); aggregated, the
+        gradient of the log-sum (:func:`~ergodic_dso.problem._aggregate.log_total_vjp`):
+        ``w exp(lo - log b - m) / s`` and ``w exp(-m) / (s p_wall)``."""
         pb = self.problem
         A, T, P = pb.A, pb.T, len(pb.pairs)
         g_lo = g_W = None
         if pb.aggregate:
             if w_c.numel():
-                budget = float(T if pb.budget is None else pb.budget)
-                wc = w_c.reshape(()) / budget
+                log_r = (lo - pb.pair_log_bounds()).flatten() if P else None
+                u = None if W is None else (W / pb.max_wall_mass).flatten()
+                g_r, g_u = log_total_vjp(w_c.reshape(()), log_r, u)
                 if P:
-                    g_lo = wc * torch.exp(lo - pb.pair_log_bounds())
-                if walls:
-                    g_W = (wc / pb.max_wall_mass).expand(A, T).contiguous()
+                    g_lo = g_r.view(P, T)
+                if W is not None:
+                    g_W = (g_u / pb.max_wall_mass).reshape(A, T).contiguous()
         else:
             if P:
                 g_lo = w_c[: P * T].view(P, T)
-            if walls:
+            if W is not None:
                 g_W = w_c[P * T :].view(A, T) / pb.max_wall_mass
         return g_lo, g_W
 

@@ -11,11 +11,20 @@ evaluation.
 * agent ``i``: the mass of each particle's kernel inside the walls, ``(T, N_i)``, so that
   ``P_i^t(W) = sum_n w_n^t m_n^t``.
 
+The product ``w_i^T K_t w_j`` cannot fall below the dtype's smallest normal number (about
+``1e-38`` in float32, ``1e-308`` in float64): a bound closer to it than :data:`TABLE_MARGIN`
+nats, relative to ``exp(c_t)``, is evaluated in log space instead, ``logsumexp_{n,m}(log
+w_n + log v_m + log k(x_n, y_m))`` on the table of log kernels (``N_i N_j`` exponentials per
+evaluation rather than a product).
+
 The tables depend on the particles, the collision kernel width and the walls only: a problem
 started from other weights on the same particles (``CouplingProblem.with_init``) keeps them.
 """
 
 from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor
@@ -24,7 +33,33 @@ from ergodic_dso.distributions.components import log_cross_kernel
 from ergodic_dso.distributions.particles import ParticlePreference
 from ergodic_dso.measures.walls import Walls
 
-__all__ = ["ParticleTables", "per_particle_wall_mass"]
+if TYPE_CHECKING:
+    from ergodic_dso.problem.coupling import CouplingProblem
+
+__all__ = ["TABLE_MARGIN", "ParticleTables", "max_log_kernel_ratio", "per_particle_wall_mass"]
+
+#: Nats between a pair's log bound (relative to its largest log kernel ``c_t``) and the log of
+#: the dtype's smallest normal number within which its overlaps are evaluated in log space.
+TABLE_MARGIN = 20.0
+
+
+def max_log_kernel_ratio(problem: CouplingProblem) -> float:
+    """The largest ``log(K_max / b_ij^t)`` over the constrained pairs of two particle agents
+    and their steps (``-inf`` without such pairs), with ``K_max = (2 pi (h_i^2 + h_j^2 +
+    rho^2))^(-d/2)`` the kernel of two coincident particles: how far the largest entry of a
+    kernel table in ratio units, ``K / b``, can reach. The dual solvers, which work in those
+    units, take a problem only while it is moderate."""
+    w2 = 0.0 if problem.collision_width is None else problem.collision_width**2
+    best = -math.inf
+    for i, j in problem.pairs:
+        a, b = problem.init[i], problem.init[j]
+        if not (isinstance(a, ParticlePreference) and isinstance(b, ParticlePreference)):
+            continue
+        var = a.bandwidth.double() ** 2 + b.bandwidth.double() ** 2 + w2
+        log_kmax = -0.5 * problem.d * torch.log(2.0 * math.pi * var)
+        lb = problem.log_bounds[(i, j)].to(log_kmax)
+        best = max(best, float((log_kmax - lb).max()))
+    return best
 
 
 def per_particle_wall_mass(p: ParticlePreference, walls: Walls) -> Tensor:
@@ -48,6 +83,7 @@ class ParticleTables:
     ----------
     kernels : dict, ``(i, j) -> (K (T, N_i, N_j), c (T,))`` per pair, largest entry of ``K``
         1 per step
+    log_kernels : dict, ``(i, j) -> log k (T, N_i, N_j)``, the pairs evaluated in log space
     wall_masses : dict, ``i -> (T, N_i)`` per agent
     """
 
@@ -55,7 +91,14 @@ class ParticleTables:
         self.collision_width = collision_width
         self.walls = walls
         self.kernels: dict[tuple[int, int], tuple[Tensor, Tensor]] = {}
+        self.log_kernels: dict[tuple[int, int], Tensor] = {}
         self.wall_masses: dict[int, Tensor] = {}
+
+    def _log_kernel(self, a: ParticlePreference, b: ParticlePreference) -> Tensor:
+        w = self.collision_width
+        extra = 0.0 if w is None else w**2
+        with torch.no_grad():  # (positions do not move: no gradient through them)
+            return log_cross_kernel(a.components(), b.components(), extra)
 
     def kernel(
         self, i: int, j: int, a: ParticlePreference, b: ParticlePreference
@@ -64,20 +107,33 @@ class ParticleTables:
         first use)."""
         table = self.kernels.get((i, j))
         if table is None:
-            w = self.collision_width
-            extra = 0.0 if w is None else w**2
-            with torch.no_grad():  # (positions do not move: no gradient through them)
-                lk = log_cross_kernel(a.components(), b.components(), extra)
+            lk = self._log_kernel(a, b)
+            with torch.no_grad():
                 c = lk.flatten(1).amax(-1)
                 # in place: fresh buffers of this size cost as much in page faults as exp
                 table = self.kernels[(i, j)] = (lk.sub_(c[:, None, None]).exp_(), c)
         return table
 
     def log_overlap(
-        self, i: int, j: int, a: ParticlePreference, b: ParticlePreference
+        self,
+        i: int,
+        j: int,
+        a: ParticlePreference,
+        b: ParticlePreference,
+        log_bound: Tensor | None = None,
     ) -> Tensor:
-        """``log <P_i^t, P_j^t> = c_t + log(w_i^T K_t w_j)``, ``(T,)``."""
+        """``log <P_i^t, P_j^t> = c_t + log(w_i^T K_t w_j)``, ``(T,)``; in log space when
+        ``log_bound (T,)`` comes within :data:`TABLE_MARGIN` nats of what the product can
+        represent (see the module docstring)."""
         K, c = self.kernel(i, j, a, b)
+        if log_bound is not None:
+            floor = math.log(torch.finfo(K.dtype).tiny) + TABLE_MARGIN
+            if bool(((log_bound.to(c) - c) < floor).any()):
+                lk = self.log_kernels.get((i, j))
+                if lk is None:
+                    lk = self.log_kernels[(i, j)] = self._log_kernel(a, b)
+                terms = a.log_weights[:, :, None] + b.log_weights[:, None, :] + lk
+                return torch.logsumexp(terms.flatten(1), -1)
         kv = (K @ b.log_weights.exp().unsqueeze(-1)).squeeze(-1)
         inner = (a.log_weights.exp() * kv).sum(-1)
         return c + torch.log(inner.clamp_min(torch.finfo(inner.dtype).tiny))

@@ -178,7 +178,7 @@ class ReferenceEvaluator:
         )
         if not fixed_pos:
             return log_overlap(a, b, pb.collision_width)
-        return pb.particle_tables.log_overlap(i, j, a, b)
+        return pb.particle_tables.log_overlap(i, j, a, b, pb.log_bounds.get((i, j)))
 
     def pair_log_overlaps(self, prefs: Sequence[Preference]) -> Tensor:
         """``log <P_i^t, P_j^t>`` for every pair, ``(n_pairs, T)``: Gaussian preferences

@@ -26,6 +26,7 @@ Lagrangian).
 from __future__ import annotations
 
 import math
+import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -354,7 +355,7 @@ def _iterate(
         with torch.no_grad():
             g = state.constraints.detach()
             C = g.numel()
-            viol = float(prob.relative_violation(g).max()) if C else 0.0
+            viol = _violation(prob, g)
             obj = float(state.objective)
             comp = 0.0
             if C:
@@ -402,7 +403,9 @@ def _iterate(
                 it.status = Status.INFEASIBLE
                 it.message = (
                     f"constraints still violated by {viol:.3g} (relative) at the "
-                    f"largest penalty {mu:.3g}: the safety bound cannot be met"
+                    f"largest penalty {mu:.3g}: the safety bound cannot be met from this "
+                    "start (no feasible point was found near it; another start or a looser "
+                    "bound may have one)"
                 )
                 break
             fg.mu = mu = min(mu * cfg.penalty_growth, cfg.max_penalty)
@@ -414,6 +417,18 @@ def _iterate(
             else:
                 memory.reset()  # another penalty: another curvature
         it.prev_viol, it.prev_obj = viol, obj
+
+
+def _violation(prob: CouplingProblem, g: Tensor) -> float:
+    """The largest relative violation at the constraint values ``g (C,)`` (0 without any),
+    in float64 and capped at the largest float: ``exp(g) - 1`` of a log-ratio overflows
+    float32 beyond ``g = 88`` (a bound of ``1e-100`` against an overlap of ``1e-62``) and
+    float64 beyond 709, and an infinite violation would compare equal to the last one and
+    stop the penalty from growing."""
+    if not g.numel():
+        return 0.0
+    v = float(prob.relative_violation(g.double()).max())
+    return min(v, sys.float_info.max) if not math.isnan(v) else v
 
 
 def _evaluate_only(
@@ -447,27 +462,43 @@ def _progress(enabled: bool, total: int):
 def _check_particle_feasibility(prob: CouplingProblem) -> None:
     """Weights-only particles cannot beat the closest-pair bound: no reweighting brings
     ``<P_i, P_j>`` below ``min_{n,m} K(x_n, y_m)``. Raise a clear error when the bound lies
-    below it at some step (the problem is infeasible as posed)."""
+    below it at some step, or, with the aggregated constraint, when these smallest overlaps
+    alone exceed its budget, ``log sum_{t,i<j} exp(log min K - log b) > log budget`` (the
+    problem is infeasible as posed)."""
+    least: list[Tensor] = []  # log(min K / b) per constrained pair, (T,) each
     for i, j in prob.pairs:
         a, b = prob.init[i], prob.init[j]
         if not (isinstance(a, ParticlePreference) and isinstance(b, ParticlePreference)):
             continue
         if prob.modes[i] == "weights+positions" or prob.modes[j] == "weights+positions":
             continue
+        if prob.modes[i] == "fixed" and prob.modes[j] == "fixed":
+            continue
         extra = 0.0 if prob.collision_width is None else prob.collision_width**2
         with torch.no_grad():
             lk = log_cross_kernel(a.components(), b.components(), extra)
             best = lk.flatten(1).amin(-1)
-            if prob.modes[i] == "fixed" and prob.modes[j] == "fixed":
-                continue
             lb = prob.log_bounds[(i, j)]
             bad = best > lb
+        least.append(best - lb)
+        if prob.aggregate:
+            continue
         if bool(bad.any()):
             t = int(torch.nonzero(bad)[0])
             raise ValueError(
                 f"infeasible safety bound for agents ({i}, {j}) at step {t}: the smallest "
                 f"achievable overlap of the fixed particles is {float(best[t].exp()):.3g} > "
                 f"bound {float(lb[t].exp()):.3g}; raise the bound, sample more particles or "
+                "let positions move"
+            )
+    if prob.aggregate and least:
+        budget = float(prob.T if prob.budget is None else prob.budget)
+        total = float(torch.logsumexp(torch.cat(least).double(), 0))
+        if total > math.log(budget):
+            raise ValueError(
+                "infeasible aggregated safety bound: the smallest achievable overlaps of the "
+                f"fixed particles alone sum to exp({total:.4g}) times their bounds, above the "
+                f"budget {budget:g}; raise the bound or the budget, sample more particles or "
                 "let positions move"
             )
 

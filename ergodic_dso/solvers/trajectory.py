@@ -32,10 +32,18 @@ from ergodic_dso.distributions.particles import ParticlePreference
 from ergodic_dso.measures._boxes import box_mass_iso as _box_mass_iso
 from ergodic_dso.problem.coupling import CouplingProblem
 from ergodic_dso.problem.motion import interpolate
+from ergodic_dso.problem.particles import max_log_kernel_ratio
 from ergodic_dso.solvers.result import SolveResult, Status, build_result, max_violation
 from ergodic_dso.solvers.trajectory_dual import TrajectoryWeightsProblem, solve_trajectory_weights
 
 __all__ = ["solve_trajectory_dual"]
+
+#: The largest ``log(K_max / b)`` (nats, :func:`~ergodic_dso.problem.particles.
+#: max_log_kernel_ratio`) taken, in float32 and float64: the tables hold ``K / b`` in the
+#: problem's dtype. Measured on a head-on pair of 64-sample sets: float64 met the bound to
+#: 0.3 % up to 97 nats and stalled at 120 (reported infeasible) and 189; float32 met it at
+#: 74 nats and overflowed at 97.
+MAX_LOG_RATIO = {torch.float32: 60.0, torch.float64: 90.0}
 
 
 def problem_error(problem: CouplingProblem, tol: float = 1e-2) -> str | None:
@@ -61,6 +69,15 @@ def problem_error(problem: CouplingProblem, tol: float = 1e-2) -> str | None:
         if m == "fixed" and not bool((q.log_weights == q.log_weights[:1]).all()):
             return (f"method='trajectory-dual': the fixed agent {i} must have the same "
                     "weights at every step")
+    limit = MAX_LOG_RATIO.get(problem.dtype, MAX_LOG_RATIO[torch.float32])
+    ratio = max_log_kernel_ratio(problem)
+    if ratio > limit:
+        return (
+            f"method='trajectory-dual': the safety bound lies {ratio:.0f} nats (a factor "
+            f"{math.exp(ratio):.2g}) below the largest kernel value of a pair, beyond the "
+            f"{limit:g} nats its tables take in {problem.dtype}; use method='al' "
+            "(log-overlaps) for so small a bound"
+        )
     return _samples_error(problem, tol)
 
 

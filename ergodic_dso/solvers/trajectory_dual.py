@@ -405,6 +405,8 @@ class _Dual:
             if float(pg.abs().max()) <= dtol:
                 break
             idx = ((lam > 0) | (g > 0)).nonzero().squeeze(1)
+            if not idx.numel():  # a non-finite gradient (overflowing ratios): no step
+                break
             C = self.hessian(idx, w)
             diag = C.diagonal()
             nu = 1e-10 * float(diag.max()) + 1e-14

@@ -2,10 +2,23 @@
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from ergodic_dso.distributions.particles import ParticlePreference
 from ergodic_dso.problem.coupling import CouplingProblem
+from ergodic_dso.problem.particles import max_log_kernel_ratio
+
+#: The largest ``log(K_max / b)`` (nats) the dual solver takes: its tables and fields hold the
+#: kernel over the bound, ``tilde K = K / b``, and its Newton steps their squares. Measured
+#: on a head-on pair of 64-particle sets: float64 iterations reached the bound up to about 50
+#: nats and ended away from it (stalled, reported infeasible) at 62; the augmented
+#: Lagrangian, which works on log-overlaps, takes the problems beyond.
+MAX_LOG_RATIO = 40.0
+#: Beyond this ``log(K_max / b)`` the iteration runs in float64 (float32 met the bound to
+#: 1e-5 at 32 nats, missed it by 0.5 % at 39 and stalled at 46).
+MAX_LOG_RATIO_FLOAT32 = 25.0
 
 
 def problem_error(problem: CouplingProblem) -> str | None:
@@ -57,6 +70,13 @@ def problem_error(problem: CouplingProblem) -> str | None:
                     f"solve_dual: agent {i} must be reweighted on its reference's particles "
                     "(problem.references[i] holds other particles than problem.init[i])"
                 )
+    ratio = max_log_kernel_ratio(problem)
+    if ratio > MAX_LOG_RATIO:
+        return (
+            f"solve_dual: the safety bound lies {ratio:.0f} nats (a factor {math.exp(ratio):.2g})"
+            f" below the largest kernel value of a pair, beyond the {MAX_LOG_RATIO:g} nats its"
+            " tables take; use method='al' (log-overlaps) for so small a bound"
+        )
     return None
 
 

@@ -13,7 +13,8 @@ from torch import Tensor
 from ergodic_dso.distributions.base import Preference
 from ergodic_dso.distributions.particles import ParticlePreference
 from ergodic_dso.problem.coupling import CouplingProblem
-from ergodic_dso.solvers.dual._check import check_problem
+from ergodic_dso.problem.particles import max_log_kernel_ratio
+from ergodic_dso.solvers.dual._check import MAX_LOG_RATIO_FLOAT32, check_problem
 from ergodic_dso.solvers.dual._loop import LoopOptions, Outcome, run_loop
 from ergodic_dso.solvers.dual._tables import NEG, Tables, build_tables
 from ergodic_dso.solvers.result import SolveResult, Status, build_result, max_violation
@@ -75,7 +76,9 @@ def solve_dual(
     dtype : torch.dtype, optional
         Working precision, of the kernel tables and of the iteration: ``torch.float32``
         (default for ``tol >= 1e-5``; an overlap to about ``1e-6`` relative) or
-        ``torch.float64`` (default for smaller ``tol``). The result has the problem's dtype.
+        ``torch.float64`` (default for smaller ``tol``, and for a bound more than
+        :data:`~ergodic_dso.solvers.dual._check.MAX_LOG_RATIO_FLOAT32` nats below the
+        largest kernel value of a pair). The result has the problem's dtype.
     progress : bool
         Show a tqdm bar.
     gtol : float, optional
@@ -105,8 +108,10 @@ def solve_dual(
     Raises
     ------
     ValueError
-        For an unsupported problem or bad options (naming them), or a bound that the fixed
-        particles cannot meet at some step (naming the agents and the step).
+        For an unsupported problem or bad options (naming them), a bound that the fixed
+        particles cannot meet at some step (naming the agents and the step), or a bound
+        more than :data:`~ergodic_dso.solvers.dual._check.MAX_LOG_RATIO` nats below the
+        largest kernel value (``method="al"`` takes those).
     """
     t0 = time.perf_counter()
     check_problem(problem)
@@ -128,7 +133,14 @@ def solve_dual(
         raise ValueError(f"max_newton must be a positive integer, got {max_newton!r}")
     if multipliers is not None and not isinstance(multipliers, Tensor):
         raise ValueError(f"multipliers must be a Tensor, got {type(multipliers).__name__}")
-    wdt = dtype if dtype is not None else (torch.float32 if tol >= 1e-5 else torch.float64)
+    wide = max_log_kernel_ratio(problem) > MAX_LOG_RATIO_FLOAT32
+    if dtype == torch.float32 and wide:
+        raise ValueError(
+            f"dtype must be torch.float64 or None for this problem, got {dtype}: its bound lies "
+            f"more than {MAX_LOG_RATIO_FLOAT32:g} nats below the largest kernel value"
+        )
+    single = tol >= 1e-5 and not wide
+    wdt = dtype if dtype is not None else (torch.float32 if single else torch.float64)
     if multipliers is None and isinstance(warm_start, SolveResult):
         n = len(problem.pairs) * problem.T + (problem.A * problem.T if problem.walls else 0)
         if warm_start.multipliers.numel() == n:  # a result of another layout: ignored
