@@ -53,7 +53,6 @@ Example, without the simulator::
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import copy
 import csv
@@ -86,6 +85,8 @@ from typing import Any, NamedTuple
 
 import numpy as np
 import yaml
+
+from ergodic_dso.studies._cli import EXIT_USAGE, OneLineParser, UsageError, report
 
 __all__ = [
     "BACKENDS",
@@ -740,11 +741,12 @@ def _read_records(path: Path) -> list[dict]:
     return scan.records
 
 
-def _backup_path(path: Path) -> Path:
-    bak = path.with_name(path.name + ".bak")
+def _backup_path(path: Path, suffix: str = "bak") -> Path:
+    """``path.<suffix>``, or ``path.<suffix>.N`` for the first free ``N``."""
+    bak = path.with_name(f"{path.name}.{suffix}")
     i = 1
     while bak.exists():
-        bak = path.with_name(f"{path.name}.bak.{i}")
+        bak = path.with_name(f"{path.name}.{suffix}.{i}")
         i += 1
     return bak
 
@@ -1334,6 +1336,46 @@ def _out_dir(out: str | Path) -> Path:
     return out
 
 
+def _is_sweep_of(out: Path, runs: list[dict], as_run: dict) -> bool:
+    """Whether ``out`` holds a sweep of this config: a record of one of its ``runs`` (the
+    run_id and params of a run; a config grown since keeps its old runs) or, before any
+    record, its ``config.yaml`` (the same keys, the same runner)."""
+    rec_path = out / RECORDS_FILE
+    if rec_path.is_file():
+        by_id = {r["run_id"]: canonical_json({k: v for k, v in r.items() if k != "run_id"})
+                 for r in runs}
+        with contextlib.suppress(OSError, TypeError, ValueError):
+            for rec in _scan_records(rec_path).records:
+                if by_id.get(rec["run_id"]) == canonical_json(rec["params"]):
+                    return True
+    cfg_path = out / CONFIG_FILE
+    if cfg_path.is_file():
+        with contextlib.suppress(OSError, TypeError, ValueError, yaml.YAMLError):
+            old = yaml.safe_load(cfg_path.read_text())
+            if isinstance(old, dict):
+                same = {k: v for k, v in old.items() if k != "run"}
+                ours = {k: v for k, v in as_run.items() if k != "run"}
+                return canonical_json(same) == canonical_json(ours) and _same_runner(
+                    old.get("run"), as_run.get("run")
+                )
+    return False
+
+
+def _check_foreign_out(out: Path, runs: list[dict], as_run: dict, force: bool) -> None:
+    """Refuse an ``out`` that holds files (other than hidden ones) but no sweep of this config
+    (:func:`_is_sweep_of`), unless ``force``: another run's outputs would be overwritten."""
+    if force or not out.is_dir():
+        return
+    names = sorted(p.name for p in out.iterdir() if not p.name.startswith("."))
+    if not names or _is_sweep_of(out, runs, as_run):
+        return
+    shown = ", ".join(names[:5]) + (f" and {len(names) - 5} more" if len(names) > 5 else "")
+    raise ValueError(
+        f"output directory {str(out)!r} is not empty ({shown}) and holds no sweep of this "
+        "config; choose another directory, or pass force=True (--force) to write into it"
+    )
+
+
 def _config_as_run(cfg: dict, spec: str) -> dict:
     out = {k: cfg[k] for k in CONFIG_KEYS if k in cfg}
     out["run"] = spec
@@ -1350,6 +1392,7 @@ def run_sweep(
     run_fn: Callable | str | None = None,
     scheduler: str | Any | None = None,
     allow_run: Iterable[str] = (),
+    force: bool = False,
 ) -> SweepResult:
     """Run every run of ``config`` and record each one in ``out/records.jsonl``.
 
@@ -1372,7 +1415,13 @@ def run_sweep(
         not those of their run in ``config`` are ignored; each with one RuntimeWarning.
         Records of runs that are not in ``config`` stay in the file but are left out of
         ``summary.csv``. Without it, a non-empty ``records.jsonl`` in ``out`` is a
-        ValueError.
+        ValueError (unless ``force``).
+    force : bool
+        Write into an ``out`` that holds files but no sweep of this config (no record of
+        one of its runs, no ``config.yaml`` of it; hidden files do not count), which is
+        otherwise a ValueError: another run's outputs would be overwritten. Without
+        ``resume``, an existing ``records.jsonl`` is moved to ``records.jsonl.old`` (or
+        ``.old.N``) and the sweep starts over.
     backend : "local", "serial" or "dask"
         "local": a ``ProcessPoolExecutor`` with the spawn start method (scripts that call
         this need an ``if __name__ == "__main__":`` guard); a run whose worker process dies
@@ -1440,20 +1489,27 @@ def run_sweep(
     else:
         raise ValueError(f"run_fn must be a callable or 'module:function', got {run_fn!r}")
     _check_signature(func, runs, spec)
+    as_run = _config_as_run(cfg, spec)
+    if not isinstance(force, bool):
+        raise TypeError(f"force must be a bool, got {type(force).__name__} {force!r}")
+    _check_foreign_out(Path(out), runs, as_run, force)
 
     out = _out_dir(out)
     rec_path = out / RECORDS_FILE
     with _locked(out):
         existing: list[dict] = []
         if rec_path.exists() and rec_path.read_bytes().strip():
-            if not resume:
+            if force and not resume:  # start over, the old records kept aside
+                rec_path.replace(_backup_path(rec_path, "old"))
+            elif not resume:
                 raise ValueError(
                     f"{str(rec_path)!r} already holds records: pass resume=True (--resume) to "
-                    "run only the missing runs, or choose another output directory"
+                    "run only the missing runs, force=True (--force) to start over, or "
+                    "choose another output directory"
                 )
-            existing = _of_config(rec_path, _repaired_records(rec_path), runs)
+            else:
+                existing = _of_config(rec_path, _repaired_records(rec_path), runs)
         cfg_path = out / CONFIG_FILE
-        as_run = _config_as_run(cfg, spec)
         if resume and cfg_path.is_file():
             with contextlib.suppress(yaml.YAMLError):
                 old = yaml.safe_load(cfg_path.read_text()) or {}
@@ -1583,18 +1639,31 @@ def _summary_text(res: SweepResult, max_rows: int = 30, max_metrics: int = 6) ->
 
 def main_sweep(argv: list[str] | None = None) -> int:
     """``ergodic-dso sweep CONFIG --out DIR [...]``; returns 0 if every run is ok, 1 if some
-    failed, 2 for a bad config or arguments and 130 when interrupted."""
-    p = argparse.ArgumentParser(
+    failed, 2 for a bad config or arguments (one line on stderr, ``ergodic-dso sweep: error:
+    ...``) and 130 when interrupted."""
+    p = OneLineParser(
         prog="ergodic-dso sweep",
         description="Run a batch of experiments from a YAML sweep config; every finished run "
         "is appended to OUT/records.jsonl, so an interrupted sweep can be resumed.",
     )
     p.add_argument("config", metavar="CONFIG", help="sweep config (YAML)")
-    p.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    p.add_argument(
+        "--out",
+        required=True,
+        metavar="DIR",
+        help="output directory; refused if it holds files but no sweep of this config, "
+        "unless --force",
+    )
     p.add_argument(
         "--resume",
         action="store_true",
         help="run only the runs without an ok record in DIR (failed ones run again)",
+    )
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="write into a DIR that holds another run's outputs; without --resume, start "
+        "over (the old records.jsonl is kept as records.jsonl.old)",
     )
     p.add_argument(
         "--allow-run",
@@ -1629,16 +1698,19 @@ def main_sweep(argv: list[str] | None = None) -> int:
     p.add_argument("--hue", default="strategy", help="param drawn as separate lines in plots")
     p.add_argument("--band", choices=("std", "minmax"), default="std")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    args = p.parse_args(argv)
-
-    plots = []
-    for spec in itertools.chain.from_iterable(args.plot):
-        parts = spec.split(":")
-        if len(parts) != 2 or not all(parts):
-            p.error(f"--plot takes X:Y (param:metric), got {spec!r}")
-        plots.append(tuple(parts))
-    if args.scheduler and args.backend != "dask":
-        p.error("--scheduler needs --backend dask")
+    try:
+        args = p.parse_args(argv)
+        plots = []
+        for spec in itertools.chain.from_iterable(args.plot):
+            parts = spec.split(":")
+            if len(parts) != 2 or not all(parts):
+                p.error(f"--plot takes X:Y (param:metric), got {spec!r}")
+            plots.append(tuple(parts))
+        if args.scheduler and args.backend != "dask":
+            p.error("--scheduler needs --backend dask")
+    except UsageError as exc:
+        report(p.prog, str(exc))
+        return EXIT_USAGE
     try:
         res = run_sweep(
             args.config,
@@ -1649,10 +1721,11 @@ def main_sweep(argv: list[str] | None = None) -> int:
             progress=not args.no_progress,
             scheduler=args.scheduler,
             allow_run=args.allow_run,
+            force=args.force,
         )
     except (ValueError, FileNotFoundError, ImportError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+        report(p.prog, str(exc))
+        return EXIT_USAGE
     except KeyboardInterrupt:
         print(
             f"\ninterrupted: the finished runs are in {args.out}/{RECORDS_FILE}; "

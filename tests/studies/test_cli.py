@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 
 from ergodic_dso.studies import case_study as cs
 from ergodic_dso.studies import cli
@@ -403,6 +404,122 @@ def test_pedestrians_help(capsys):
     assert stop.value.code == 0
     text = capsys.readouterr().out
     assert "--force" in text and "--debug" in text and "or the file" in text
+
+
+# --------------------------------------------------------------------------- sweep
+def _sweep_config(tmp_path: Path, xs=(0.0, 1.0), name: str = "cfg.yaml") -> Path:
+    path = tmp_path / name
+    path.write_text(yaml.safe_dump({"name": "toy", "run": "toy", "grid": {"x": list(xs)}}))
+    return path
+
+
+def _sweep(config: Path, out: Path, *extra: str) -> int:
+    return main(["sweep", str(config), "--out", str(out), "--backend", "serial",
+                 "--no-progress", *extra])  # fmt: skip
+
+
+def _record_ids(out: Path) -> list[str]:
+    return [json.loads(ln)["run_id"] for ln in (out / "records.jsonl").read_text().splitlines()]
+
+
+SWEEP_BAD = [
+    (["--workers", "two"], "--workers"),
+    (["--backend", "cloud"], "--backend"),
+    (["--plot", "x"], "--plot"),
+    (["--scheduler", "tcp://h:1"], "--scheduler"),
+    (["--band", "wide"], "--band"),
+    (["--bogus-flag"], "--bogus-flag"),
+]
+
+
+@pytest.mark.parametrize("args, option", SWEEP_BAD, ids=[o + str(i) for i, (_, o) in
+                                                         enumerate(SWEEP_BAD)])
+def test_sweep_bad_argument(tmp_path, capsys, args, option):
+    rc = _sweep(_sweep_config(tmp_path), tmp_path / "out", *args)
+    _check_error(capsys, rc, option)
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("name", ["summary.json", "episodes", "notes.txt", "records.jsonl"])
+def test_sweep_refuses_another_runs_out(tmp_path, capsys, name):
+    """A folder with files but no sweep of this config (a case study's, a foreign file, a
+    records file of other runs) is refused, with and without --resume, and left as it is."""
+    out = tmp_path / "out"
+    if name == "records.jsonl":
+        other = _sweep_config(tmp_path, xs=(5.0, 6.0), name="other.yaml")
+        assert _sweep(other, out) == 0
+        capsys.readouterr()
+    else:
+        _other_run(out, name)
+    before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+    config = _sweep_config(tmp_path)
+    for extra in ([], ["--resume"]):
+        line = _check_error(capsys, _sweep(config, out, *extra), "--force")
+        assert "holds no sweep of this config" in line
+        assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before
+
+
+def test_sweep_force_writes_into_another_runs_out(tmp_path, capsys):
+    out = tmp_path / "out"
+    other = _sweep_config(tmp_path, xs=(5.0, 6.0), name="other.yaml")
+    assert _sweep(other, out) == 0
+    old_ids = _record_ids(out)
+    (out / "summary.json").write_text("{}")  # and a file of another command
+    config = _sweep_config(tmp_path)
+    assert _sweep(config, out, "--force") == 0
+    new_ids = _record_ids(out)
+    assert len(new_ids) == 2 and not set(new_ids) & set(old_ids)  # started over
+    kept = (out / "records.jsonl.old").read_text().splitlines()
+    assert [json.loads(ln)["run_id"] for ln in kept] == old_ids  # the old records kept aside
+    assert (out / "summary.json").read_text() == "{}"  # what is not the sweep's stays
+    assert yaml.safe_load((out / "config.yaml").read_text())["grid"] == {"x": [0.0, 1.0]}
+
+
+def test_sweep_own_out_resumes_and_force_starts_over(tmp_path, capsys):
+    out = tmp_path / "out"
+    config = _sweep_config(tmp_path)
+    assert _sweep(config, out) == 0
+    first = _record_ids(out)
+    capsys.readouterr()
+    # its own records: --resume (as before), or --force to start over
+    line = _check_error(capsys, _sweep(config, out), "--resume")
+    assert "--force" in line
+    assert _sweep(config, out, "--resume") == 0
+    assert "0 run in this call, 2 already done" in capsys.readouterr().out
+    assert _record_ids(out) == first
+    assert _sweep(config, out, "--force") == 0
+    assert _record_ids(out) == first  # the same runs, run again into a fresh file
+    assert len((out / "records.jsonl.old").read_text().splitlines()) == 2
+    # a grown config resumes its sweep without --force (its old runs are records of it)
+    grown = _sweep_config(tmp_path, xs=(0.0, 1.0, 2.0), name="grown.yaml")
+    assert _sweep(grown, out, "--resume") == 0
+    assert "1 run in this call, 2 already done" in capsys.readouterr().out
+
+
+def test_sweep_out_with_hidden_files_or_its_config_only_is_not_refused(tmp_path, capsys):
+    config = _sweep_config(tmp_path)
+    hidden = tmp_path / "hidden"
+    hidden.mkdir()
+    (hidden / ".gitkeep").write_text("")
+    assert _sweep(config, hidden) == 0
+    # killed before its first record: only its config.yaml (and the lock) are there
+    started = tmp_path / "started"
+    assert _sweep(config, started) == 0
+    (started / "records.jsonl").unlink()
+    (started / "summary.csv").unlink()
+    assert _sweep(config, started) == 0
+    # ... but another config's config.yaml alone is another sweep
+    other = _sweep_config(tmp_path, xs=(5.0,), name="other.yaml")
+    (started / "records.jsonl").unlink()
+    capsys.readouterr()
+    _check_error(capsys, _sweep(other, started), "--force")
+
+
+def test_sweep_help_mentions_force(capsys):
+    with pytest.raises(SystemExit) as stop:
+        main(["sweep", "--help"])
+    assert stop.value.code == 0
+    assert "--force" in capsys.readouterr().out
 
 
 # --------------------------------------------------------------------------- subprocess

@@ -232,7 +232,9 @@ def test_refused_runner_is_not_even_imported(tmp_path, monkeypatch, capsys):
     argv = [str(cfg_path), "--out", str(tmp_path / "out"), "--backend", "serial", "--no-progress"]
     assert main_sweep(argv) == 2
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and err.startswith("error: config key 'run': 'sweep_evil_mod:f'")
+    assert err.count("\n") == 1 and err.startswith(
+        "ergodic-dso sweep: error: config key 'run': 'sweep_evil_mod:f'"
+    )
     assert not marker.exists() and "sweep_evil_mod" not in sys.modules
     # named on the command line, it runs
     assert main_sweep([*argv, "--allow-run", "sweep_evil_mod:f"]) == 0
@@ -711,7 +713,9 @@ def test_main_sweep_out_that_is_not_a_directory(tmp_path, capsys):
         assert main_sweep([str(path), "--out", str(out), "--backend", "serial"]) == 2
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and "Traceback" not in err
-        assert re.match(rf"error: output directory '{re.escape(str(out))}' {why}", err)
+        assert re.match(
+            rf"ergodic-dso sweep: error: output directory '{re.escape(str(out))}' {why}", err
+        )
         with pytest.raises(ValueError, match=why):
             run_sweep(toy_config(), out, backend="serial", progress=False)
     assert afile.read_text() == "x"
