@@ -25,7 +25,6 @@ from ergodic_dso._validation import (
     real_option,
 )
 from ergodic_dso._validation import check_options as check_scalars
-from ergodic_dso.distributions.base import Preference
 from ergodic_dso.problem.coupling import CouplingProblem
 from ergodic_dso.solvers import dual, moving, trajectory
 from ergodic_dso.solvers.al import OPTION_CHECKS as AL_OPTION_CHECKS
@@ -35,6 +34,7 @@ from ergodic_dso.solvers.ibr import solve_ibr
 from ergodic_dso.solvers.moving import solve_moving
 from ergodic_dso.solvers.result import SolveResult
 from ergodic_dso.solvers.trajectory import solve_trajectory_dual
+from ergodic_dso.solvers.warm import check_warm_start
 
 __all__ = ["AUTO", "SOLVERS", "pick_method", "solve"]
 
@@ -92,12 +92,12 @@ OPTION_CHECKS: dict[str, dict[str, OptionCheck]] = {
 
 def check_options(problem: CouplingProblem, method: str, options: dict) -> None:
     """Refuse bad options of ``solve(problem, method, **options)`` up front: the scalars of
-    :data:`OPTION_CHECKS`, warm starts of another ``(T, d)`` or number of agents, and
-    multipliers that are not a finite ``(C,)`` tensor of the problem's constraint count."""
+    :data:`OPTION_CHECKS`, warm starts that cannot start the problem
+    (:func:`~ergodic_dso.solvers.warm.check_warm_start`: another ``(T, d)``, number of agents
+    or representation), and multipliers that are not a finite ``(C,)`` tensor of the
+    problem's constraint count."""
     check_scalars(OPTION_CHECKS.get(method, {}), options)
-    warm = options.get("warm_start")
-    if warm is not None:
-        _check_warm(problem, warm)
+    check_warm_start(problem, options.get("warm_start"))
     mult = options.get("multipliers")
     if mult is not None and method == "al":
         if not isinstance(mult, Tensor):
@@ -108,27 +108,6 @@ def check_options(problem: CouplingProblem, method: str, options: dict) -> None:
             raise ValueError(
                 f"multipliers must hold the problem's {C} constraint values, got "
                 f"{describe(mult)}"
-            )
-
-
-def _check_warm(problem: CouplingProblem, warm: object) -> None:
-    prefs = getattr(warm, "preferences", warm)  # a SolveResult or a sequence of preferences
-    if isinstance(prefs, (Preference, Tensor, str)) or not hasattr(prefs, "__len__"):
-        raise ArgumentTypeError(
-            f"warm_start must be a SolveResult or a list of {problem.A} preferences, got "
-            f"{describe(warm)}"
-        )
-    if len(prefs) != problem.A:
-        raise ValueError(f"warm_start must hold {problem.A} preferences, got {len(prefs)}")
-    for i, w in enumerate(prefs):
-        if not isinstance(w, Preference):
-            raise ArgumentTypeError(
-                f"warm_start[{i}] must be a Preference, got {describe(w)}"
-            )
-        if (w.T, w.d) != (problem.T, problem.d):
-            raise ValueError(
-                f"warm_start[{i}] must have the problem's (T, d) = {(problem.T, problem.d)}, "
-                f"got {(w.T, w.d)}"
             )
 
 
@@ -166,8 +145,17 @@ def solve(problem: CouplingProblem, method: str = "auto", **options) -> SolveRes
         response (particles only, no constraint, :func:`~ergodic_dso.solvers.ibr.solve_ibr`).
         Any other key of :data:`SOLVERS`.
     **options
-        ``"al"``: ``warm_start`` (a :class:`SolveResult` or preferences; multipliers are
-        reused from a result), ``tol`` (relative violation, default ``1e-4``), ``ftol``,
+        ``warm_start`` (every method that takes one): a :class:`SolveResult` or one
+        preference per agent, the starting point of each free agent (a fixed agent's entry
+        is not used). Each must have the problem's ``(T, d)`` and the representation the
+        agent is optimised in: a :class:`~ergodic_dso.GaussianPreference` for a Gaussian
+        agent, a :class:`~ergodic_dso.ParticlePreference` for a particle agent, of the same
+        number of particles when only its weights are optimised. A warm start in another
+        representation is refused (``TypeError``), not converted: which particles or
+        moments to take is the caller's choice (``ParticlePreference.from_preference``,
+        ``GaussianPreference(p.mean(), p.covariance())``).
+        ``"al"``: ``warm_start`` (multipliers are reused from a result), ``tol`` (relative
+        violation, default ``1e-4``), ``ftol``,
         ``max_outer``, ``max_inner``, ``penalty``, ``penalty_growth``, ``max_penalty``,
         ``multipliers``, ``history_size`` (L-BFGS pairs, where the per-step BFGS model does
         not apply), ``progress``, ``gtol`` (the inner gradient tolerance, max-norm),
@@ -186,11 +174,13 @@ def solve(problem: CouplingProblem, method: str = "auto", **options) -> SolveRes
     ValueError
         Unknown method or options, a bad option value (a negative or NaN tolerance, a
         penalty that is not positive, ``penalty_growth <= 1``, ...: :data:`OPTION_CHECKS`),
-        a warm start of another ``(T, d)`` or number of agents, multipliers of another
-        length than the problem's constraints, or a safety bound that fixed particles
-        cannot meet.
+        a warm start of another ``(T, d)``, number of agents or number of particles,
+        multipliers of another length than the problem's constraints, a safety bound that
+        fixed particles cannot meet, or a method that does not take the problem (the dual
+        solvers decline bounds far below their kernel values).
     TypeError
-        An option of the wrong type (a string for a number, a float for a count, ...).
+        An option of the wrong type (a string for a number, a float for a count, ...), or a
+        warm start in another representation than the agent's.
     """
     if not isinstance(problem, CouplingProblem):
         raise ArgumentTypeError(

@@ -35,6 +35,7 @@ from ergodic_dso.problem.motion import interpolate
 from ergodic_dso.problem.particles import max_log_kernel_ratio
 from ergodic_dso.solvers.result import SolveResult, Status, build_result, max_violation
 from ergodic_dso.solvers.trajectory_dual import TrajectoryWeightsProblem, solve_trajectory_weights
+from ergodic_dso.solvers.warm import check_warm_start
 
 __all__ = ["solve_trajectory_dual"]
 
@@ -146,16 +147,14 @@ def solve_trajectory_dual(
     log_ref = [problem.references[i].log_weights[0] if problem.modes[i] != "fixed"
                else problem.init[i].log_weights[0] for i in range(A)]
     log_init = [q.log_weights[0] for q in problem.init]
-    if isinstance(warm_start, SolveResult):
-        warm_start = warm_start.preferences
+    warm_start = check_warm_start(problem, warm_start)
     if warm_start is not None:
         for i in problem.free_agents:
-            w = warm_start[i]
-            if isinstance(w, ParticlePreference) and w.N == problem.init[i].N:
-                # a share of the reference keeps the warm start's support whole
-                mixed = torch.logaddexp(w.log_weights[0].to(log_init[i]) + math.log1p(-1e-9),
-                                        log_ref[i] + math.log(1e-9))
-                log_init[i] = mixed - torch.logsumexp(mixed, 0)
+            w = warm_start[i]  # particles of agent i's number (checked)
+            # a share of the reference keeps the warm start's support whole
+            mixed = torch.logaddexp(w.log_weights[0].to(log_init[i]) + math.log1p(-1e-9),
+                                    log_ref[i] + math.log(1e-9))
+            log_init[i] = mixed - torch.logsumexp(mixed, 0)
     pairs = list(problem.pairs)
     if pairs:
         lb = problem.pair_log_bounds()  # (P, T)

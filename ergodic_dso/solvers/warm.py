@@ -11,6 +11,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
+from ergodic_dso._validation import ArgumentTypeError, describe
 from ergodic_dso.distributions.base import Preference
 from ergodic_dso.distributions.gaussian import GaussianPreference
 from ergodic_dso.distributions.particles import ParticlePreference
@@ -19,6 +20,7 @@ from ergodic_dso.solvers.result import SolveResult
 
 __all__ = [
     "WarmStart",
+    "check_warm_start",
     "init_for",
     "receding_candidates",
     "select_warm",
@@ -174,26 +176,71 @@ def select_warm(prob: CouplingProblem, candidates: Sequence[WarmStart], blocks, 
     return x, lam, curv, len(candidates)
 
 
+def check_warm_start(problem: CouplingProblem, warm: object) -> list[Preference] | None:
+    """The preferences of a warm start (a :class:`SolveResult`'s, or the sequence given),
+    refused unless they can start ``problem``: one :class:`Preference` per agent, each of
+    the problem's ``(T, d)``, and each free agent's in the representation it is optimised
+    in: a :class:`GaussianPreference` for a Gaussian agent, a :class:`ParticlePreference`
+    for a particle agent, with the same number of particles when only the weights are
+    optimised (``"weights"``, ``"trajectory-weights"``: the weights are those of the
+    problem's particles). A fixed agent's entry is not used. A warm start is a solution of
+    a problem like this one; one of another representation is not converted (which particles
+    or moments to take is the caller's choice: ``ParticlePreference.from_preference``, or
+    ``GaussianPreference(p.mean(), p.covariance())``).
+
+    Raises ``TypeError`` (also a ``ValueError``) for a wrong type or representation,
+    ``ValueError`` for another number of agents, ``(T, d)`` or number of particles.
+    """
+    if warm is None:
+        return None
+    prefs = warm.preferences if isinstance(warm, SolveResult) else warm
+    if isinstance(prefs, (Preference, Tensor, str, bytes)) or not hasattr(prefs, "__len__"):
+        raise ArgumentTypeError(
+            f"warm_start must be a SolveResult or a list of {problem.A} preferences, got "
+            f"{describe(warm)}"
+        )
+    prefs = list(prefs)
+    if len(prefs) != problem.A:
+        raise ValueError(f"warm_start must hold {problem.A} preferences, got {len(prefs)}")
+    for i, w in enumerate(prefs):
+        if not isinstance(w, Preference):
+            raise ArgumentTypeError(f"warm_start[{i}] must be a Preference, got {describe(w)}")
+        if (w.T, w.d) != (problem.T, problem.d):
+            raise ValueError(
+                f"warm_start[{i}] must have the problem's (T, d) = {(problem.T, problem.d)}, "
+                f"got {(w.T, w.d)}"
+            )
+    for i in problem.free_agents:
+        w, q, mode = prefs[i], problem.init[i], problem.modes[i]
+        kind = GaussianPreference if isinstance(q, GaussianPreference) else ParticlePreference
+        if not isinstance(w, kind):
+            raise ArgumentTypeError(
+                f"warm_start[{i}] must be a {kind.__name__}: agent {i} is optimised as "
+                f"{mode!r} on a {type(q).__name__}, got a {type(w).__name__} (a warm start "
+                "is not converted to another representation; convert it first)"
+            )
+        if mode in ("weights", "trajectory-weights") and w.N != q.N:
+            raise ValueError(
+                f"warm_start[{i}] must hold agent {i}'s {q.N} particles (only their weights "
+                f"are optimised, {mode!r}), got {w.N}"
+            )
+    return prefs
+
+
 def init_for(problem: CouplingProblem, warm: Sequence[Preference] | None) -> list[Preference]:
-    """Initial preferences: the problem's, with free agents replaced by the warm start where
-    it has the same representation (and, for weights-only particles, the same particles)."""
+    """Initial preferences: the problem's, with each free agent's replaced by the warm
+    start's (checked by :func:`check_warm_start`; for weights-only particles its weights on
+    the problem's particles)."""
     init = list(problem.init)
+    warm = check_warm_start(problem, warm)
     if warm is None:
         return init
-    if len(warm) != problem.A:
-        raise ValueError(f"warm_start must hold {problem.A} preferences, got {len(warm)}")
     for i in problem.free_agents:
         w, q = warm[i], init[i]
-        if type(w) is not type(q) or (w.T, w.d) != (q.T, q.d):
-            continue
         if isinstance(q, ParticlePreference):
             if problem.modes[i] == "weights":
-                if w.N != q.N:
-                    continue
                 init[i] = q.with_weights(w.log_weights.to(q.dtype), normalize=True)
             elif problem.modes[i] == "trajectory-weights":
-                if w.N != q.N:
-                    continue
                 lw = w.log_weights[:1].to(q.dtype).expand(q.T, -1)
                 init[i] = q.with_weights(lw, normalize=True)
             else:

@@ -18,23 +18,21 @@ from ergodic_dso.solvers.dual._check import MAX_LOG_RATIO_FLOAT32, check_problem
 from ergodic_dso.solvers.dual._loop import LoopOptions, Outcome, run_loop
 from ergodic_dso.solvers.dual._tables import NEG, Tables, build_tables
 from ergodic_dso.solvers.result import SolveResult, Status, build_result, max_violation
+from ergodic_dso.solvers.warm import check_warm_start
 
 
 def _init_weights(problem: CouplingProblem, warm) -> list[Tensor | None]:
-    """Starting log-weights per agent: free agents from the warm start where it has the
-    same number of particles (as :func:`ergodic_dso.solve` does), else ``None``."""
+    """Starting log-weights per agent: free agents from the warm start (checked as
+    :func:`ergodic_dso.solve` checks it, :func:`~ergodic_dso.solvers.warm.check_warm_start`),
+    ``None`` without one."""
     out: list[Tensor | None] = [None] * problem.A
-    prefs = warm.preferences if isinstance(warm, SolveResult) else warm
+    prefs = check_warm_start(problem, warm)
     if prefs is None:
         return out
-    prefs = list(prefs)
-    if len(prefs) != problem.A:
-        raise ValueError(f"warm_start must hold {problem.A} preferences, got {len(prefs)}")
     for i in problem.free_agents:
         w, q = prefs[i], problem.init[i]
-        if isinstance(w, ParticlePreference) and (w.T, w.N) == (q.T, q.N):
-            lw = w.log_weights.detach().to(dtype=q.dtype, device=q.device)
-            out[i] = lw - torch.logsumexp(lw, -1, keepdim=True)
+        lw = w.log_weights.detach().to(dtype=q.dtype, device=q.device)
+        out[i] = lw - torch.logsumexp(lw, -1, keepdim=True)
     return out
 
 
@@ -61,9 +59,9 @@ def solve_dual(
         ``"fixed"`` (free agents on their reference's particles), ``divergence="kl"``,
         ``aggregate=False``, ``smoothness=0``.
     warm_start : SolveResult or sequence of Preference, optional
-        Starting weights for the free agents (same particles; others are ignored, as by
-        ``solve``); a result's multipliers are reused, when they have this problem's layout,
-        unless ``multipliers`` is given.
+        Starting weights for the free agents (particle sets of their numbers of particles,
+        refused otherwise, as by ``solve``); a result's multipliers are reused, when they
+        have this problem's layout, unless ``multipliers`` is given.
     multipliers : Tensor (C,), optional
         Starting multipliers in the layout of :meth:`CouplingProblem.constraint_values`
         (pairs x steps, then agents x steps for walls) and the augmented Lagrangian's
