@@ -59,6 +59,32 @@ def check_finite(name: str, t: Tensor, allow_neg_inf: bool = False) -> None:
         raise ValueError(f"{name} must be finite, found {int(bad.sum())} non-finite value(s)")
 
 
+def check_log_weights(name: str, lw: Tensor, shape: Sequence[int | None], what: str) -> None:
+    """Log-weights ``(..., K)`` of ``shape``: finite or ``-inf`` (a zero weight), NaN and
+    ``+inf`` refused, and not all ``-inf`` along the last axis (every distribution keeps
+    some mass)."""
+    check_shape(name, lw, shape, what)
+    check_finite(name, lw, allow_neg_inf=True)
+    dead = torch.isneginf(lw).all(-1)
+    if bool(dead.any()):
+        where = tuple(int(i) for i in dead.nonzero()[0])
+        at = f" at index {where}" if where else ""
+        raise ValueError(
+            f"{name} must give at least one positive weight, got all -inf{at}"
+        )
+
+
+def check_weights(name: str, w: Tensor, shape: Sequence[int | None], what: str) -> None:
+    """Weights ``(..., K)`` of ``shape``: finite, non-negative and not all zero along the last
+    axis (they are normalised by the caller)."""
+    check_shape(name, w, shape, what)
+    check_finite(name, w)
+    if bool((w < 0).any()):
+        raise ValueError(f"{name} must be non-negative, got min {float(w.min()):.3g}")
+    if bool((w == 0).all(-1).any()):
+        raise ValueError(f"{name} must not be all zero (they are normalised), got all zeros")
+
+
 def variance_range(dtype: torch.dtype) -> tuple[float, float]:
     """``(lo, hi)``: variances in ``[lo, hi]`` keep their sums, products and the squared
     distances of coordinates up to ``sqrt(hi) / 2`` finite and normal in ``dtype``:

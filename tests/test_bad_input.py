@@ -101,6 +101,47 @@ def _tensor_cases(shape: tuple[int, ...], empty_axis: int = 0) -> list:
     ]
 
 
+def _points(value: float, where: int = 0) -> torch.Tensor:
+    x = torch.zeros(T, 4, d, dtype=F64)
+    x.view(-1)[where] = value
+    return x
+
+
+BAD_POINTS = [("nan", _points(NAN), V), ("inf", _points(INF, 5), V),
+              ("-inf", _points(-INF, -1), V), ("huge", _points(1e200), V),
+              ("huge", _points(-1e300, 5), V)]
+
+
+def _log_weights(*values: float, N: int = 8) -> torch.Tensor:
+    lw = torch.zeros(T, N, dtype=F64)
+    lw[0, : len(values)] = torch.tensor(values, dtype=F64)
+    return lw
+
+
+LOG_WEIGHTS = [  # bad log-weights (T, 8) of a particle set
+    ("nan", _log_weights(NAN), V), ("inf", _log_weights(INF), V),
+    ("-inf", torch.full((T, 8), -INF, dtype=F64), V),
+    ("-inf", _log_weights(*[-INF] * 8), V),  # one step without any weight
+    ("shape", torch.zeros(T, 9, dtype=F64), V), ("shape", torch.zeros(8, dtype=F64), V),
+    ("shape", torch.zeros(T + 1, 8, dtype=F64), V), ("empty", torch.zeros(T, 0, dtype=F64), V),
+    ("type", "w", TY), ("type", None, TY), ("type", torch.zeros(T, 8, dtype=torch.complex128), TY),
+]
+
+
+def _particle_problem(N: int = 8) -> eds.CouplingProblem:
+    return eds.CouplingProblem([_parts(0.0, N), _parts(3.0, N)], collision_probability=0.05)
+
+
+WARM_REPRESENTATION = [  # warm starts in another representation than the agents'
+    ("type", [_parts(), _parts()], TY), ("type", [_gauss(), _parts()], TY),
+    ("type", [_mix(), _gauss()], TY), ("type", [_gauss(), _mix()], TY),
+]
+WARM_PARTICLES = [  # ... and for particle agents
+    ("type", [_gauss(), _gauss()], TY), ("type", [_parts(), _mix()], TY),
+    ("shape", [_parts(N=9), _parts()], V), ("shape", [_parts(), _parts(N=4)], V),
+]
+
+
 # -- the table: entry point -> (argument, its bad values, call with the bad value) -----------
 def _sl(**kw):
     args = dict(start=torch.zeros(d, dtype=F64), goal=torch.ones(d, dtype=F64), speed=1.0,
@@ -202,9 +243,10 @@ TABLE: dict[str, list[tuple[str, list, Callable]]] = {
                        ("type", [_gauss(), torch.zeros(T, d)], TY),
                        ("shape", [_gauss(), _gauss(T + 1)], V)],
          lambda v: eds.GaussianMixturePreference.from_gaussians(v)),
-        ("weights", [("negative", [1.0, -1.0], V), ("zero", [0.0, 1.0], V),
+        ("weights", [("negative", [1.0, -1.0], V), ("zero", [0.0, 0.0], V),
                      ("nan", [NAN, 1.0], V), ("inf", [INF, 1.0], V), ("shape", [1.0], V),
-                     ("type", "w", TY)],
+                     ("type", "w", TY), ("-inf", [-INF, 1.0], V),
+                     ("shape", [[1.0, 1.0]], V), ("type", [1j, 1.0], TY)],
          lambda v: eds.GaussianMixturePreference.from_gaussians([_gauss(), _gauss()], v)),
     ],
     "GaussianMixturePreference.to": [
@@ -219,6 +261,14 @@ TABLE: dict[str, list[tuple[str, list, Callable]]] = {
         ("x", [("type", "x", TY), ("shape", torch.zeros(T + 1, 4, d), V),
                ("shape", torch.zeros(T, 4, d + 1), V), ("type", None, TY)],
          lambda v: _gauss().log_prob(v)),
+        *[("x", BAD_POINTS, lambda v, make=make: make().log_prob(v))
+          for make in (_gauss, _parts, _mix)],
+    ],
+    "ParticlePreference.with_weights": [
+        ("log_weights", LOG_WEIGHTS, lambda v: _parts().with_weights(v)),
+        ("log_weights", [("unnormalised", torch.zeros(T, 8, dtype=F64), V),
+                         ("unnormalised", torch.full((T, 8), -10.0, dtype=F64), V)],
+         lambda v: _parts().with_weights(v, normalize=False)),
     ],
     "flexibility": [("p", PREF, lambda v: eds.flexibility(v))],
     "straight_line_intent": [
@@ -329,6 +379,12 @@ TABLE: dict[str, list[tuple[str, list, Callable]]] = {
                         ("type", [torch.zeros(T, d), _gauss()], TY), ("type", "w", TY),
                         ("empty", [], V)],
          lambda v: eds.solve(_problem(), warm_start=v)),
+        *[("warm_start", WARM_REPRESENTATION, lambda v, m=m: eds.solve(_problem(), method=m,
+                                                                          warm_start=v))
+          for m in ("auto", "al")],
+        *[("warm_start", WARM_PARTICLES, lambda v, m=m: eds.solve(_particle_problem(), method=m,
+                                                                     warm_start=v))
+          for m in ("auto", "al", "dual", "ibr")],
         ("n_iters", INT0, lambda v: eds.solve(_problem(), method="ibr", n_iters=v)),
         ("beta", NONNEG, lambda v: eds.solve(_problem(), method="ibr", beta=v)),
     ],
@@ -449,3 +505,48 @@ def test_wall_mass_in_unit_interval(make, boxes):
 def test_overlap_finite_and_nonnegative_for_a_huge_kernel():
     got = overlap(_gauss(), _parts(), collision_width=1e150)
     assert bool(torch.isfinite(got).all()) and bool((got >= 0).all())
+
+
+# -- values at the edge that are accepted, with the right answer -----------------------------
+@pytest.mark.parametrize("make", [_gauss, _parts, _mix])
+def test_log_prob_of_far_points_is_exact_not_nan(make):
+    """Points ``1e30`` and ``1e60`` away (within the coordinates taken) have the log density
+    of a Gaussian kernel there, ``-|x|^2 / (2 s^2)`` to leading order, never NaN; the other
+    points of the step are unchanged."""
+    p = make()
+    far = _points(1e30, 0) + _points(-1e60, 3)  # point 0 at x = 1e30, point 1 at y = -1e60
+    got = p.log_prob(far)
+    near = p.log_prob(torch.zeros(T, 4, d, dtype=F64))
+    assert not bool(torch.isnan(got).any())
+    torch.testing.assert_close(got[0, 2:], near[0, 2:])
+    torch.testing.assert_close(got[1:], near[1:])
+    var = float(p.covariance()[0, 0, 0])  # >= every kernel's variance: a lower bound
+    assert float(got[0, 0]) <= -1e60 / (2 * var) * 0.99 and float(got[0, 0]) > -INF
+    assert float(got[0, 1]) <= -1e120 / (2 * var) * 0.99
+
+
+def test_zero_weights_are_accepted_where_some_weight_is_left():
+    mix = eds.GaussianMixturePreference.from_gaussians([_gauss(), _gauss(T)], [0.0, 2.0])
+    assert torch.equal(mix.components().log_weights[:, 0], torch.full((T,), -INF, dtype=F64))
+    p = _parts().with_weights(_log_weights(-INF, -INF))
+    w = p.weights
+    assert torch.equal(w[0, :2], torch.zeros(2, dtype=F64))
+    torch.testing.assert_close(w.sum(-1), torch.ones(T, dtype=F64))
+    # normalize=False keeps log-weights that already sum to one
+    q = _parts().with_weights(p.log_weights, normalize=False)
+    assert torch.equal(q.log_weights, p.log_weights)
+
+
+def test_warm_start_in_the_agents_representation_still_works():
+    prob = _problem()
+    first = eds.solve(prob)
+    again = eds.solve(prob, warm_start=first)
+    assert again.status == first.status and again.objective <= first.objective + 1e-9
+    parts = _particle_problem()
+    res = eds.solve(parts)
+    assert eds.solve(parts, warm_start=res).status == "converged"
+    assert eds.solve(parts, method="al", warm_start=res.preferences).status == "converged"
+    # a fixed agent's entry is not used, whatever it is
+    fixed = eds.CouplingProblem([_gauss(), _parts(3.0)], collision_probability=0.05,
+                                free=[True, False])
+    assert eds.solve(fixed, warm_start=[_gauss(), _mix()]).status == "converged"

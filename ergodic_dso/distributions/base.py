@@ -19,6 +19,8 @@ from torch import Tensor
 from ergodic_dso._validation import (
     ArgumentTypeError,
     as_float_tensor,
+    check_coordinates,
+    check_finite,
     check_instance,
     check_int,
     check_shape,
@@ -130,12 +132,17 @@ class Preference(ABC):
     def log_prob(self, x: Tensor) -> Tensor:
         """Log density of each step's distribution at points ``x (T, M, d)``, ``(T, M)``.
 
-        ``log p^t(x) = logsumexp_k (log w_k + log N(x; m_k, C_k))``.
+        ``log p^t(x) = logsumexp_k (log w_k + log N(x; m_k, C_k))``. The points must be
+        finite and within the coordinates the constructors take (``ValueError`` otherwise:
+        their squared distances must be finite, see
+        :func:`~ergodic_dso._validation.check_coordinates`).
         """
         x = as_float_tensor("x", x, dtype=self.dtype, device=self.device)
         if x.dim() == 2 and x.shape[0] == self.T and self.d == 1:
             x = x.unsqueeze(-1)
         check_shape("x", x, (self.T, None, self.d), "(T, M, d)")
+        check_finite("x", x)
+        check_coordinates("x", x)
         c = self.components()
         pts = Components(
             x,
@@ -143,7 +150,11 @@ class Preference(ABC):
             torch.zeros(self.T, 1, dtype=x.dtype, device=x.device),
             "iso",
         )
-        return torch.logsumexp(c.log_weights[:, None, :] + log_cross_kernel(pts, c), -1)
+        # expanded about the components (their median): a query point far from them is
+        # exact on its own and does not cost the others their precision
+        centre = c.means.detach().median(1, keepdim=True).values
+        lk = log_cross_kernel(pts, c, centre=centre)
+        return torch.logsumexp(c.log_weights[:, None, :] + lk, -1)
 
     def prob(self, x: Tensor) -> Tensor:
         """Density at ``x (T, M, d)``, ``(T, M)``."""

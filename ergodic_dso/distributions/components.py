@@ -49,11 +49,19 @@ class Components:
         return self.cov[..., None, None] * eye
 
 
-def log_cross_kernel(a: Components, b: Components, extra_var: float | Tensor = 0.0) -> Tensor:
+def log_cross_kernel(
+    a: Components,
+    b: Components,
+    extra_var: float | Tensor = 0.0,
+    centre: Tensor | None = None,
+) -> Tensor:
     """``log N(m_k - n_l; 0, A_k + B_l + extra I)`` for all component pairs, ``(T, Ka, Kb)``.
 
     ``extra_var`` is a scalar or per-step ``(T,)`` variance added isotropically (a Gaussian
-    collision kernel of width ``rho`` adds ``rho^2``).
+    collision kernel of width ``rho`` adds ``rho^2``). Two isotropic sets are compared by
+    the expansion ``|m|^2 + |n|^2 - 2 m.n`` about a common centre ``(T, 1, d)``, by default
+    the mean of the two sets' means; ``centre`` gives another (its rounding error is relative
+    to the squared distances from it).
     """
     extra = torch.as_tensor(extra_var, dtype=a.means.dtype, device=a.means.device)
     if extra.dim() == 1:
@@ -63,9 +71,10 @@ def log_cross_kernel(a: Components, b: Components, extra_var: float | Tensor = 0
         # |m - n|^2 expanded, about a common centre: the shift leaves the differences (and the
         # gradients) unchanged but keeps the expansion from cancelling catastrophically when
         # the points sit far from the origin (float32 positions of metres, bandwidths of cm).
-        centre = 0.5 * (
-            a.means.detach().mean(1, keepdim=True) + b.means.detach().mean(1, keepdim=True)
-        )
+        if centre is None:
+            centre = 0.5 * (
+                a.means.detach().mean(1, keepdim=True) + b.means.detach().mean(1, keepdim=True)
+            )
         am, bm = a.means - centre, b.means - centre
         # (squared norms summed over the d coordinates one by one: a reduction over a last
         # axis of 2 is slow)

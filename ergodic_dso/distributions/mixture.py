@@ -18,10 +18,11 @@ from ergodic_dso._validation import (
     check_device,
     check_dtype,
     check_finite,
+    check_log_weights,
     check_nonempty,
-    check_positive,
     check_shape,
     check_spd,
+    check_weights,
 )
 from ergodic_dso.distributions.base import Preference
 from ergodic_dso.distributions.components import Components
@@ -65,13 +66,7 @@ class GaussianMixturePreference(Preference):
             if lw.shape == (K,):
                 lw = lw.expand(T, K)
             if validate:
-                check_shape("log_weights", lw, (T, K), "(T, K) or (K,)")
-                check_finite("log_weights", lw, allow_neg_inf=True)
-                if bool(torch.isneginf(lw).all(-1).any()):
-                    raise ValueError(
-                        "log_weights must give each step at least one positive weight, got a "
-                        "step whose log-weights are all -inf"
-                    )
+                check_log_weights("log_weights", lw, (T, K), "(T, K) or (K,)")
             lw = lw - torch.logsumexp(lw, -1, keepdim=True)
         self._m, self._c, self._lw = m, c, lw
 
@@ -79,7 +74,8 @@ class GaussianMixturePreference(Preference):
     def from_gaussians(
         cls, gaussians: list[GaussianPreference], weights: list[float] | Tensor | None = None
     ) -> GaussianMixturePreference:
-        """Mixture of whole Gaussian preferences (one mode each), weights ``(K,)``."""
+        """Mixture of whole Gaussian preferences (one mode each), weights ``(K,)``: finite,
+        non-negative, not all zero (normalised here; uniform by default)."""
         if isinstance(gaussians, GaussianPreference) or not isinstance(
             gaussians, (list, tuple)
         ):
@@ -104,9 +100,8 @@ class GaussianMixturePreference(Preference):
         lw = None
         if weights is not None:
             w = as_float_tensor("weights", weights, dtype=means.dtype, device=means.device)
-            check_shape("weights", w, (len(gaussians),), "(K,)")
-            check_positive("weights", w)
-            lw = torch.log(w)
+            check_weights("weights", w, (len(gaussians),), "(K,)")
+            lw = torch.log(w)  # a zero weight is log-weight -inf
         return cls(means, covs, lw)
 
     def components(self) -> Components:

@@ -21,6 +21,7 @@ from ergodic_dso._validation import (
     check_finite,
     check_instance,
     check_int,
+    check_log_weights,
     check_nonempty,
     check_positive,
     check_shape,
@@ -80,27 +81,7 @@ class ParticlePreference(Preference):
         if log_weights is None:
             lw = torch.full((T, N), -math.log(N), dtype=x.dtype, device=x.device)
         else:
-            lw = as_float_tensor("log_weights", log_weights, dtype=x.dtype, device=x.device)
-            if validate:
-                check_shape("log_weights", lw, (T, N), "(T, N)")
-                check_finite("log_weights", lw, allow_neg_inf=True)
-                if bool(torch.isneginf(lw).all(-1).any()):
-                    t = int(torch.isneginf(lw).all(-1).nonzero()[0, 0])
-                    raise ValueError(
-                        "log_weights must give each step at least one positive weight, got "
-                        f"all -inf at step {t}"
-                    )
-            if normalize:
-                lw = lw - torch.logsumexp(lw, -1, keepdim=True)
-            elif validate:
-                tot = torch.logsumexp(lw, -1)
-                tol = 1e-4 if x.dtype in (torch.float32, torch.float16, torch.bfloat16) else 1e-8
-                if bool((tot.abs() > tol).any()):
-                    raise ValueError(
-                        "log_weights must normalise (weights sum to 1 per step); the worst "
-                        f"step sums to {float(tot.abs().max().exp()):.6g}. Pass normalize=True "
-                        "to normalise them."
-                    )
+            lw = _checked_log_weights(log_weights, x, normalize, validate)
         self._x = x
         self._lw = lw
         self._h = self._resolve_bandwidth(bandwidth, validate)
@@ -247,10 +228,14 @@ class ParticlePreference(Preference):
         return kernels.effective_sample_size(self._lw)
 
     def with_weights(self, log_weights: Tensor, normalize: bool = True) -> ParticlePreference:
-        """Same particles and bandwidth, new log-weights ``(T, N)`` (normalised by default)."""
-        return ParticlePreference(
-            self._x, log_weights, self._h, normalize=normalize, validate=False
-        )
+        """Same particles and bandwidth, new log-weights ``(T, N)`` (normalised by default).
+
+        The log-weights are checked as the constructor checks them: shape ``(T, N)``, finite
+        or ``-inf`` (NaN and ``+inf`` refused), at least one finite entry per step, and, with
+        ``normalize=False``, ``logsumexp = 0`` per step.
+        """
+        lw = _checked_log_weights(log_weights, self._x, normalize, True)
+        return ParticlePreference(self._x, lw, self._h, validate=False)
 
     def _moment_sample(self) -> tuple[Tensor, Tensor]:
         # Mardia's measures of the weighted point set (not of the kernel-smoothed surrogate).
@@ -269,3 +254,25 @@ class ParticlePreference(Preference):
         return ParticlePreference(
             self._x.detach(), self._lw.detach(), self._h.detach(), validate=False
         )
+
+
+def _checked_log_weights(log_weights: object, x: Tensor, normalize: bool, validate: bool) -> Tensor:
+    """Log-weights ``(T, N)`` for the particles ``x (T, N, d)``: converted, checked (with
+    ``validate``: :func:`~ergodic_dso._validation.check_log_weights`, and normalisation
+    unless ``normalize``) and normalised when asked."""
+    T, N = x.shape[0], x.shape[1]
+    lw = as_float_tensor("log_weights", log_weights, dtype=x.dtype, device=x.device)
+    if validate:
+        check_log_weights("log_weights", lw, (T, N), "(T, N)")
+    if normalize:
+        return lw - torch.logsumexp(lw, -1, keepdim=True)
+    if validate:
+        tot = torch.logsumexp(lw, -1)
+        tol = 1e-4 if x.dtype in (torch.float32, torch.float16, torch.bfloat16) else 1e-8
+        if bool((tot.abs() > tol).any()):
+            raise ValueError(
+                "log_weights must normalise (weights sum to 1 per step); the worst step sums "
+                f"to {float(tot.abs().max().exp()):.6g}, got normalize=False. Pass "
+                "normalize=True to normalise them."
+            )
+    return lw

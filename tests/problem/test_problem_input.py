@@ -51,6 +51,11 @@ BAD = {
     "pairs_same_agent": ({"pairs": [(0, 0)]}, "pairs"),
     "pairs_one_index": ({"pairs": [(0,)]}, "pairs"),
     "pairs_three_indices": ({"pairs": [(0, 1, 2)]}, "pairs"),
+    "budget_nan": ({"aggregate": True, "budget": math.nan}, "budget"),
+    "budget_inf": ({"aggregate": True, "budget": math.inf}, "budget"),
+    "budget_zero": ({"aggregate": True, "budget": 0.0}, "budget"),
+    "budget_negative": ({"aggregate": True, "budget": -2.0}, "budget"),
+    "budget_text": ({"aggregate": True, "budget": "T"}, "budget"),
 }
 
 
