@@ -179,8 +179,9 @@ def test_float32_stays_finite_at_1e300():
     p64, p32 = _problem(1e-300, True), _problem(1e-300, True, dtype=torch.float32)
     v64 = _perturbed(p64, 3)
     v32 = [t.detach().float().requires_grad_(True) for t in v64]
-    g64 = float(p64.evaluate_loop(v64).constraints)
-    for g32 in (p32.evaluate(v32).constraints, p32.evaluate_loop(v32).constraints):
+    g64 = float(p64.evaluate_loop(v64).constraints.detach())
+    for g32 in (p32.evaluate(v32).constraints.detach(),
+                p32.evaluate_loop(v32).constraints.detach()):
         assert g32.dtype == torch.float32 and bool(torch.isfinite(g32).all())
         # float32 round-off of log-overlaps near log(1e-300) = -690.8 (ulp 6e-5)
         assert abs(float(g32) - g64) <= 1e-6 * 690.8 + 1e-4, (float(g32), g64)
