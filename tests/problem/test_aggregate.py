@@ -197,7 +197,7 @@ def test_log_total_matches_logsumexp_and_its_gradient():
     u = torch.rand(5, generator=g, dtype=F64).requires_grad_(True)
     value, _, _ = log_total(log_r, u)
     want = torch.logsumexp(torch.cat([log_r, u.log()]), 0)
-    assert abs(float(value - want)) <= EXACT * max(1.0, abs(float(want)))
+    assert abs(float((value - want).detach())) <= EXACT * max(1.0, abs(float(want.detach())))
     g_r, g_u = torch.autograd.grad(value, (log_r, u))
     h_r, h_u = log_total_vjp(torch.tensor(1.0, dtype=F64), log_r.detach(), u.detach())
     torch.testing.assert_close(h_r, g_r, rtol=1e-12, atol=1e-300)
