@@ -203,7 +203,7 @@ def test_log_total_matches_logsumexp_and_its_gradient():
     torch.testing.assert_close(h_r, g_r, rtol=1e-12, atol=1e-300)
     torch.testing.assert_close(h_u, g_u, rtol=1e-12, atol=1e-300)
     # the weights of a log-sum-exp
-    assert float(g_r.sum() + (g_u * u).sum()) == pytest.approx(1.0, rel=1e-12)
+    assert float(g_r.sum() + (g_u * u.detach()).sum()) == pytest.approx(1.0, rel=1e-12)
 
 
 @pytest.mark.parametrize("dtype", [F64, torch.float32])
