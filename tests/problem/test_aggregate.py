@@ -211,7 +211,8 @@ def test_log_total_when_everything_underflows(dtype):
     log_r = torch.full((4,), -math.inf, dtype=dtype, requires_grad=True)
     u = torch.zeros(3, dtype=dtype, requires_grad=True)
     value, _, _ = log_total(log_r, u)
-    assert bool(torch.isfinite(value)) and float(value) < -80.0  # met by tens of nats
+    v = float(value.detach())
+    assert math.isfinite(v) and v < -80.0  # met by tens of nats
     g_r, g_u = torch.autograd.grad(value, (log_r, u))
     assert bool((g_r == 0).all() and (g_u == 0).all())
     h_r, h_u = log_total_vjp(torch.tensor(5.0, dtype=dtype), log_r.detach(), u.detach())
@@ -220,7 +221,7 @@ def test_log_total_when_everything_underflows(dtype):
 
 def test_log_total_with_an_infinite_ratio_is_infinite():
     value, _, _ = log_total(torch.tensor([0.0, math.inf], dtype=F64), None)
-    assert float(value) == math.inf
+    assert float(value.detach()) == math.inf
     value, _, _ = log_total(None, torch.tensor([0.5, 0.25], dtype=F64))
     assert float(value) == pytest.approx(math.log(0.75), rel=1e-15)
 
