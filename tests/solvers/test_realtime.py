@@ -176,27 +176,31 @@ def test_select_warm_takes_each_step_from_the_better_candidate():
 
     problem = door_problem()
     res = eds.solve(problem, **dict(OPTIONS, max_inner=200, max_outer=30))
-    assert res.converged and res.curvature is not None
+    assert res.converged
     T = problem.T
     early, late = list(range(T // 2)), list(range(T // 2, T))
     prob = problem.with_init(res.preferences)
     shapes = [v.shape for v in prob.variables()]
     blocks = step_blocks(prob, shapes)
+    # per-step curvature blocks that tell the steps apart, (t + 1) I at step t (whether the
+    # solve ended with a quasi-Newton model depends on its last iterates, not checked here)
+    B = int(blocks.shape[-1])
+    good_H = torch.arange(1, T + 1, dtype=F64)[:, None, None] * torch.eye(B, dtype=F64)
     junk_lam = torch.zeros_like(res.multipliers)
-    junk_H = torch.eye(res.curvature.shape[-1], dtype=F64).expand_as(res.curvature).clone()
-    a = warm.WarmStart(_perturbed_prefs(res.preferences, early), res.multipliers, res.curvature)
-    b = warm.WarmStart(_perturbed_prefs(res.preferences, late), res.multipliers, res.curvature)
+    junk_H = torch.eye(B, dtype=F64).expand_as(good_H).clone()
+    a = warm.WarmStart(_perturbed_prefs(res.preferences, early), res.multipliers, good_H)
+    b = warm.WarmStart(_perturbed_prefs(res.preferences, late), res.multipliers, good_H)
     x, lam, H, used = warm.select_warm(prob, [a, b], blocks, 1.0)
     want = torch.cat([v.detach().reshape(-1) for v in prob.variables(res.preferences)])
     torch.testing.assert_close(x, want, rtol=0, atol=1e-12)
     assert used == 2
     # multipliers and curvature travel with the step's variables
     c = warm.WarmStart(_perturbed_prefs(res.preferences, list(range(T))), junk_lam, junk_H)
-    d = warm.WarmStart(res.preferences, res.multipliers, res.curvature)
+    d = warm.WarmStart(res.preferences, res.multipliers, good_H)
     x, lam, H, _ = warm.select_warm(prob, [c, d], blocks, 1.0)
     torch.testing.assert_close(x, want, rtol=0, atol=1e-12)
     torch.testing.assert_close(lam, res.multipliers, rtol=0, atol=0)
-    torch.testing.assert_close(H, res.curvature, rtol=0, atol=0)
+    torch.testing.assert_close(H, good_H, rtol=0, atol=0)
 
 
 def test_receding_candidates_and_warm_solve():
