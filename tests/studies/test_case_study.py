@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -254,3 +255,41 @@ def test_closed_loop_plans_are_motions(scene, planner, name):
             a = torch.linspace(0, 1, 11, dtype=torch.float64)[:, None, None]
             gap = ((1 - a) * (rm[:-1] - hm[:-1]) + a * (rm[1:] - hm[1:])).norm(dim=-1)
             assert float(gap[:, 1:].min()) >= 0.6, (k, float(gap.min()))
+
+
+def _variants_module():
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[2] / "experiments" / "case_study_variants.py"
+    spec = importlib.util.spec_from_file_location("case_study_variants", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_variant_checks_on_a_hand_made_summary():
+    """The variants script's checks read a summary as the case study writes it: each claim
+    flips with the number it is about."""
+    v = _variants_module()
+    row = dict(collisions=0.0, wall_contacts=0.0, plan_speed_robot=1.5, plan_speed_human=1.8,
+               plan_min_distance=0.9, time_to_goal=11.0, door_time_gap=1.2, retreat=0.0,
+               peak_accel=3.0, rms_jerk=4.0)
+    summary = {
+        "ptp": dict(row, time_to_goal=12.0),
+        "tsc": dict(row, peak_accel=6.0, rms_jerk=14.0),
+        "dsc-gaussian": dict(row),
+        "_meta": {},
+    }
+    assert v.speed_limits("default") == pytest.approx((1.5, 1.8))
+    assert v.speed_limits("swapped-speeds") == pytest.approx((1.8, 1.5))
+    assert all(ok for _, ok in v.checks(summary, (1.5, 1.8)))
+    bad = dict(summary, **{"dsc-gaussian": dict(row, door_time_gap=1.9, retreat=0.6)})
+    failed = {c for c, ok in v.checks(bad, (1.5, 1.8)) if not ok}
+    assert failed == {
+        "dsc-gaussian: crosses the door within 1.5 s of the person",
+        "dsc-gaussian: backs away at most 0.5 m",
+    }
+    failed = {c for c, ok in v.checks(summary, (1.4, 1.8)) if not ok}
+    assert failed == {f"{s}: plans within the speed limits" for s in ("ptp", "tsc", "dsc-gaussian")}
+    with pytest.raises(SystemExit):
+        v.main(["--variants", "narrow"])
