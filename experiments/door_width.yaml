@@ -16,7 +16,7 @@ base:
   human: cooperative
   max_time: 12.0       # long enough for both to reach their goals (2.5 m each way)
   horizon: 10
-  n_particles: 256    # the planner default: with 64 anchored samples dsc-particle freezes (README)
+  n_particles: 64     # few samples, fast: dsc-particle then freezes at the door (experiments/README.md)
   scene_kwargs:
     robot_start: [-2.5, 0.0]
     robot_goal: [2.5, 0.0]
