@@ -454,41 +454,55 @@ def test_bad_options(kw, match):
         solve_dual(_small_problem(), **kw)
 
 
-def test_closed_loop_dual_subproblems_are_solved(monkeypatch):
+@pytest.mark.parametrize("backend", ["torch", "numba"])
+def test_closed_loop_dual_subproblems_are_solved(monkeypatch, backend):
     """The first 2.5 s of the per-step case study with ``dsc-particle`` (robot and person
-    reweighted, walls, float32): every Newton solve of a subproblem's dual ends with its projected
-    gradient at most its tolerance (recomputed in float64 from the returned weights) before
-    ``max_newton``. The dual values of these subproblems cancel to about 1e-3 while their
-    terms are of order 1, so an acceptance test relative to the value alone rejected
-    Newton steps whose gain (about 1e-8) lay below float32 rounding, and 10 identical
-    steps followed (measured: plans 1 to 7 each had such a solve); the slack is now
-    relative to the terms. With the old test this fails (checked)."""
+    reweighted, walls, float32): every Newton solve of a subproblem's dual with several
+    constraints per step ends with its projected gradient at most its tolerance
+    (recomputed in float64 from the returned weights and multipliers) before
+    ``max_newton``, with the torch kernels and with the fused ones. The dual values of
+    these subproblems cancel to about 1e-3 while their terms are of order 1, so an
+    acceptance test relative to the value alone rejected Newton steps whose gain (about
+    1e-8) lay below float32 rounding, and 10 identical steps followed (measured: plans 1 to
+    7 each had such a solve); the slack is now relative to the terms. With the old test
+    this fails (checked)."""
     from ergodic_dso.navigation.scenes import bottleneck
     from ergodic_dso.navigation.simulation import SimulationConfig, simulate
-    from ergodic_dso.solvers.dual import _loop
+    from ergodic_dso.solvers.dual import _fused, _loop
 
+    if backend == "numba" and _fused.kernels() is None:
+        pytest.skip("numba is not installed")
+    if backend == "torch":  # the solver's default picks numba where it is installed
+        monkeypatch.setattr(_fused, "kernels", lambda: None)
     calls = []
-    inner = _loop.dual_solve
+    inner = _loop._subproblem
 
-    def recorded(lay, G, base, r, lam, tau, dual_tol, max_newton):
-        out = inner(lay, G, base, r, lam, tau, dual_tol, max_newton)
-        lw, lam_out, steps = out
-        w = lw.double().exp()
-        m = (G.double() * w.unsqueeze(1)).sum(-1)  # (F*Tl, S)
+    def recorded(tb, lay, st, vprev, opts):
+        c, d, s = st.c.double(), st.d.double(), st.s.double()
+        dual_tol = torch.tensor([max(_loop._DUAL_REL * vprev[t], 0.1 * opts.tol) for t in st.steps])
+        lt, steps = inner(tb, lay, st, vprev, opts)
+        if lay.E == 1:  # (the single-constraint dual has no line search)
+            return lt, steps
+        assert tb.fused == (backend == "numba")
+        N = c.shape[1]
+        src = torch.cat([c, d, lay.cx.double(), lay.mw.double(), c.new_zeros(1, N)])
+        G = src[lay.gsrc]  # (F*Tl, S, N)
+        nE = lay.Tl * lay.E
+        r = 1.0 + lay.both.double() * torch.zeros(nE, dtype=F64).index_copy(0, lay.flatpos, s)
+        lam = torch.zeros(nE, dtype=F64).index_copy(0, lay.flatpos, st.lam.double())
+        m = (G * lt.double().exp().unsqueeze(1)).sum(-1)  # (F*Tl, S)
         grad = (
-            torch.zeros(lay.Tl * lay.E + 1, dtype=F64).index_add_(
-                0, lay.gcon.reshape(-1), m.reshape(-1)
-            )[:-1]
-            - r.double()
+            torch.zeros(nE + 1, dtype=F64).index_add_(0, lay.gcon.reshape(-1), m.reshape(-1))[:-1]
+            - r
         )
-        pg = grad * ((lam_out > 0) | (grad > 0))
+        pg = grad * ((lam > 0) | (grad > 0))
         pg_t = pg.abs().view(lay.Tl, lay.E).amax(-1)
-        calls.append((steps, max_newton, float((pg_t / dual_tol.double()).max())))
-        return out
+        calls.append((steps, opts.max_newton, float((pg_t / dual_tol.double()).max())))
+        return lt, steps
 
     from ergodic_dso.navigation.strategies import PlannerConfig
 
-    monkeypatch.setattr(_loop, "dual_solve", recorded)
+    monkeypatch.setattr(_loop, "_subproblem", recorded)
     # the per-step problem (motion=False): what method="dual" solves
     ep = simulate(
         bottleneck(),

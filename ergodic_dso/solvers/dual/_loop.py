@@ -4,13 +4,15 @@ subproblem duals, frozen steps, passes, model steps and the checks of the cold b
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from types import SimpleNamespace
 from typing import NamedTuple
 
 import torch
 from torch import Tensor
 
 from ergodic_dso.problem.coupling import CouplingProblem
+from ergodic_dso.solvers.dual import _fused
 from ergodic_dso.solvers.dual._newton import dual_scalar, dual_solve, model_step
 from ergodic_dso.solvers.dual._passes import (
     Layout,
@@ -57,6 +59,7 @@ class _Local(_State):
 
     lv: Tensor | None = None  # (F*Tl, N) the reference log-weights of the local rows
     steps: list[int] | None = None  # the steps
+    arrays: dict = field(default_factory=dict)  # numpy views for the fused kernels
 
 
 class LoopOptions(NamedTuple):
@@ -111,8 +114,7 @@ def run_loop(
     """
     tol, max_iter, gtol, tau = opts.tol, opts.max_iter, opts.gtol, opts.tau
     T, N = tb.T, tb.N
-    F = len(tb.free)
-    wdt, dev = tb.wdt, tb.lv.device
+    wdt = tb.wdt
     lv = tb.lv
     n_pass = tb.passes
     C = tb.hot.bt.numel() + tb.xt.numel() + tb.wt.numel()
@@ -145,20 +147,15 @@ def run_loop(
     steps = _Steps(vprev=vprev, stall=[0] * T, stuck=[False] * T)
 
     lay, st, rest_obj, rest_viol = _enter(tb, full, live)
+    stats = _fused.step_stats if tb.fused else _step_stats
+    advance = _fused.advance if tb.fused else _advance
     for it in range(max_iter):
-        l_l, w_l, s_l, lv_l, steps_l = st.l, st.w, st.s, st.lv, st.steps
+        steps_l = st.steps
         Tl = lay.Tl
         lt, ns = _subproblem(tb, lay, st, steps.vprev, opts)
         inner += ns
         lam_l = st.lam
-        dl = lt - l_l
-        res_t = (1.0 + tau) * (w_l * dl * dl).sum(-1).view(F, Tl).sum(0).sqrt()  # (Tl,)
-        viol_t = torch.full((Tl,), -1.0, dtype=wdt, device=dev)
-        if s_l.numel():
-            viol_t = viol_t.scatter_reduce(0, lay.con_t, s_l - 1.0, "amax")
-        # stationarity relative to the step's objective where that is small
-        kl_t = (w_l * (l_l - lv_l)).sum(-1).view(F, Tl).sum(0)
-        viol_p, res_p, kl_p = torch.stack([viol_t, res_t, kl_t]).tolist()
+        viol_p, res_p, kl_p = stats(lay, st, lt, tau)
         done_steps = _judge(steps, steps_l, viol_p, res_p, kl_p, tol, gtol)
         viol = max(max(viol_p, default=-1.0), rest_viol, 0.0)
         obj = math.fsum(kl_p) + rest_obj
@@ -190,7 +187,7 @@ def run_loop(
         if tb.cold.bt.numel() and (last or since_check >= _CHECK_EVERY):
             # the blocks left out of the passes: those close to their bound join them
             since_check = 0
-            tb.s_cold, read = cold_check(tb, full.w.index_copy(0, lay.rows, w_l), _PROMOTE)
+            tb.s_cold, read = cold_check(tb, full.w.index_copy(0, lay.rows, st.w), _PROMOTE)
             cold_reads += read
             up = (tb.s_cold > _PROMOTE) & tb.cold_alive
             if bool(up.any()):
@@ -217,7 +214,7 @@ def run_loop(
             break
         if it == max_iter - 1:
             break
-        _advance(tb, lay, st, lt, [live[t] for t in steps_l], opts, floor)
+        advance(tb, lay, st, lt, [live[t] for t in steps_l], opts, floor)
         n_pass += 1
         n_live = sum(live)
         frozen = (Tl - n_live) * lay.gsrc.numel() // max(Tl, 1) * N  # entries (F S N)
@@ -249,24 +246,40 @@ def run_loop(
 
 
 
+def _step_stats(lay: Layout, st: _Local, lt: Tensor, tau: float) -> tuple[list, list, list]:
+    """Per live step (lists over the local steps): the largest ``s - 1`` (``-1`` without
+    constraints), the stationarity ``(1 + tau) sqrt(sum_i sum_n w_n (log w'_n - log
+    w_n)^2)`` at the subproblem's solution ``lt = log w'``, and the KL ``sum_i sum_n w_n
+    (log w_n - log v_n)`` (stationarity is relative to it where it is small)."""
+    l_l, w_l, s_l, lv_l, Tl = st.l, st.w, st.s, st.lv, lay.Tl
+    F = l_l.shape[0] // max(Tl, 1)
+    dl = lt - l_l
+    res_t = (1.0 + tau) * (w_l * dl * dl).sum(-1).view(F, Tl).sum(0).sqrt()  # (Tl,)
+    viol_t = torch.full((Tl,), -1.0, dtype=l_l.dtype, device=l_l.device)
+    if s_l.numel():
+        viol_t = viol_t.scatter_reduce(0, lay.con_t, s_l - 1.0, "amax")
+    kl_t = (w_l * (l_l - lv_l)).sum(-1).view(F, Tl).sum(0)
+    viol_p, res_p, kl_p = torch.stack([viol_t, res_t, kl_t]).tolist()
+    return viol_p, res_p, kl_p
+
+
 def _subproblem(
     tb: Tables, lay: Layout, st: _Local, vprev: list[float], opts: LoopOptions
 ) -> tuple[Tensor, int]:
     """The linearised subproblem at the live steps' state ``st``, solved through its dual
     (warm-started from ``st.lam``, which takes the new multipliers): its solution ``log w'
-    (F*Tl, N)`` and the Newton steps made."""
+    (F*Tl, N)`` and the Newton steps made. (With ``tb.fused``: its fused twin.)"""
+    # per step: inexact while far from feasible, as accurate as needed close to it
+    dual_tol = [max(_DUAL_REL * vprev[t], 0.1 * opts.tol) for t in st.steps]
+    if tb.fused:
+        return _fused.subproblem(tb, lay, st, dual_tol, opts)
     l_l, c_l, d_l, s_l, lam_l, lv_l = st.l, st.c, st.d, st.s, st.lam, st.lv
     Tl, E, N, tau = lay.Tl, lay.E, tb.N, opts.tau
     grid = s_l.new_zeros(Tl * E)
     r = 1.0 + lay.both * grid.index_copy(0, lay.flatpos, s_l)
     lam = grid.index_copy(0, lay.flatpos, lam_l)
     G = torch.cat([c_l, d_l, lay.cx, lay.mw, c_l.new_zeros(1, N)])[lay.gsrc]  # (F*Tl,S,N)
-    # per step: inexact while far from feasible, as accurate as needed close to it
-    dtol = torch.tensor(
-        [max(_DUAL_REL * vprev[t], 0.1 * opts.tol) for t in st.steps],
-        dtype=tb.wdt,
-        device=tb.lv.device,
-    )
+    dtol = torch.tensor(dual_tol, dtype=tb.wdt, device=tb.lv.device)
     base = lv_l + tau * l_l
     if E == 1:
         lt, lam, ns = dual_scalar(lay, G[:, 0], base, r, lam, tau, dtol, opts.max_newton)
@@ -328,11 +341,12 @@ def _advance(
         lt = torch.where(live_l[lay.rowstep].unsqueeze(-1), lt, l_l)
     wt_l = lt.exp()
     D1 = wt_l - w_l
+    sweep = _fused.pass_local if tb.fused else pass_local
     if all_live:
-        ct, dtt = pass_local(tb, lay, torch.stack([wt_l, D1]))
+        ct, dtt = sweep(tb, lay, torch.stack([wt_l, D1]))
     else:  # the blocks of the frozen steps keep their fields
         zc = torch.zeros_like(c_l)
-        ct, dtt = pass_local(
+        ct, dtt = sweep(
             tb,
             lay,
             torch.stack([wt_l, D1]),
@@ -475,9 +489,16 @@ def _take_cold(tb: Tables, full: _State, up: Tensor) -> int:
     full.lam = torch.cat([lm[:n_old], lm.new_zeros(n_new), lm[n_old:]])
     # the fields of the new blocks (the others are up to date)
     Kn, hb = tb.hot.K[n_old:], tb.hot
-    Wk = full.w.to(tb.kdt)
-    cn = torch.bmm(Wk[hb.bj[n_old:]].unsqueeze(1), Kn.transpose(1, 2)).squeeze(1)
-    dn = torch.bmm(Wk[hb.bi[n_old:]].unsqueeze(1), Kn).squeeze(1)
+    if tb.fused:
+        new = SimpleNamespace(
+            blk=torch.arange(n_old, n_old + n_new), bi=hb.bi[n_old:], bj=hb.bj[n_old:]
+        )
+        cn, dn = _fused.pass_local(tb, new, full.w.unsqueeze(0))
+        cn, dn = cn[:, 0], dn[:, 0]
+    else:
+        Wk = full.w.to(tb.kdt)
+        cn = torch.bmm(Wk[hb.bj[n_old:]].unsqueeze(1), Kn.transpose(1, 2)).squeeze(1)
+        dn = torch.bmm(Wk[hb.bi[n_old:]].unsqueeze(1), Kn).squeeze(1)
     full.c = torch.cat([full.c, cn.to(wdt)])
     full.d = torch.cat([full.d, dn.to(wdt)])
     full.s = values(tb, full.w, full.c)

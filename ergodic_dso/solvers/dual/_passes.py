@@ -4,12 +4,13 @@ layout of the live steps in local coordinates (:mod:`ergodic_dso.solvers.dual`).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from types import SimpleNamespace
 
 import torch
 from torch import Tensor
 
+from ergodic_dso.solvers.dual import _fused
 from ergodic_dso.solvers.dual._kernels import EXP_FLOOR, chunk
 from ergodic_dso.solvers.dual._tables import NEG, Tables
 
@@ -57,6 +58,7 @@ class Layout:
     both: Tensor  # (Tl*E,) 1 where the constraint couples two free agents
     dead: Tensor  # (F*Tl, N) NEG on unusable particles, 0 elsewhere
     rowstep: Tensor  # (F*Tl,) local step of every local row
+    arrays: dict = field(default_factory=dict)  # numpy views for the fused kernels
 
 
 def make_layout(tb: Tables, live: Tensor) -> Layout:
@@ -137,13 +139,14 @@ def pass_all(tb: Tables, W: Tensor) -> tuple[Tensor, Tensor]:
     """One pass over all the hot tables: ``c_b = tilde K_b w_j`` and ``d_b = tilde K_b^T
     w_i`` for ``W (k, F*T, N)`` (``k`` sets of weights); each chunk of tables is read once
     for all of them and for both products. Returns ``c, d (nh, k, N)``, working dtype.
-    (:func:`pass_local` on the layout of every hot block, in global rows.)"""
+    (:func:`pass_local`, or its fused twin with ``tb.fused``, on the layout of every hot
+    block, in global rows.)"""
     blk = tb.hot
     n = blk.bt.numel()
     everything = SimpleNamespace(
         blk=torch.arange(n, device=W.device), bi=blk.bi, bj=blk.bj, runs=[(0, n, 0)]
     )
-    return pass_local(tb, everything, W)
+    return (_fused.pass_local if tb.fused else pass_local)(tb, everything, W)
 
 
 def _runs(idx: list[int]) -> list[tuple[int, int, int]]:
@@ -221,11 +224,15 @@ def cold_check(tb: Tables, W: Tensor, thr: float) -> tuple[Tensor, int]:
     if not bool(need.any()):
         return ub, 0
     idx = torch.nonzero(need).squeeze(-1)
-    K = torch.bmm(tb.cold_xa[idx], tb.cold_ya[idx]).clamp_(min=EXP_FLOOR[tb.kdt]).exp_()
     wik, wjk = wi[idx].to(tb.kdt).unsqueeze(1), wj[idx].to(tb.kdt).unsqueeze(1)
-    c = torch.bmm(wjk, K.transpose(1, 2)).squeeze(1)
-    d = torch.bmm(wik, K).squeeze(1)
-    exact = (wik.squeeze(1) * c).sum(-1).to(tb.wdt)
+    if tb.fused:
+        s, c, d = _fused.scan(tb.cold_xa[idx], tb.cold_ya[idx], wik, wjk, tb.kdt, None)
+        c, d, exact = c.squeeze(1), d.squeeze(1), s.squeeze(1).to(tb.wdt)
+    else:
+        K = torch.bmm(tb.cold_xa[idx], tb.cold_ya[idx]).clamp_(min=EXP_FLOOR[tb.kdt]).exp_()
+        c = torch.bmm(wjk, K.transpose(1, 2)).squeeze(1)
+        d = torch.bmm(wik, K).squeeze(1)
+        exact = (wik.squeeze(1) * c).sum(-1).to(tb.wdt)
     tb.cold_c0 = tb.cold_c0.index_copy(0, idx, c.to(tb.wdt))
     tb.cold_d0 = tb.cold_d0.index_copy(0, idx, d.to(tb.wdt))
     tb.cold_wi0 = tb.cold_wi0.index_copy(0, idx, wi[idx])

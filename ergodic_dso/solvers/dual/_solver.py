@@ -15,6 +15,7 @@ from ergodic_dso.distributions.particles import ParticlePreference
 from ergodic_dso.problem.coupling import CouplingProblem
 from ergodic_dso.problem.particles import max_log_kernel_ratio
 from ergodic_dso.solvers.dual._check import MAX_LOG_RATIO_FLOAT32, check_problem
+from ergodic_dso.solvers.dual._fused import use_fused
 from ergodic_dso.solvers.dual._loop import LoopOptions, Outcome, run_loop
 from ergodic_dso.solvers.dual._tables import NEG, Tables, build_tables
 from ergodic_dso.solvers.result import SolveResult, Status, build_result, max_violation
@@ -49,6 +50,7 @@ def solve_dual(
     penalty: float = 10.0,
     accelerate: bool = True,
     max_newton: int = 10,
+    backend: str = "auto",
 ) -> SolveResult:
     """Solve a weights-only particle coupling problem by exact-dual SCP (module docstring).
 
@@ -93,6 +95,13 @@ def solve_dual(
         Take the two-direction model step (default) instead of the subproblem's solution.
     max_newton : int
         Projected Newton steps on the dual per outer iteration, at most.
+    backend : {"auto", "numba", "torch"}
+        The kernels of the hot loops: ``"numba"`` the fused CPU kernels
+        (:mod:`ergodic_dso.solvers.dual._fused`: one sweep per block builds its table and
+        both products, one pass reads each table once, the dual's Newton steps compiled),
+        ``"torch"`` tensor operations (any device), ``"auto"`` (default) numba where it is
+        installed and the problem is on the CPU, else torch. The two agree to the working
+        precision's rounding (``tests/solvers/test_fused.py``).
 
     Returns
     -------
@@ -129,6 +138,7 @@ def solve_dual(
         raise ValueError(f"gtol must be a positive number, got {gtol!r}")
     if isinstance(max_newton, bool) or not (isinstance(max_newton, int) and max_newton >= 1):
         raise ValueError(f"max_newton must be a positive integer, got {max_newton!r}")
+    fused = use_fused(backend, problem.device)
     if multipliers is not None and not isinstance(multipliers, Tensor):
         raise ValueError(f"multipliers must be a Tensor, got {type(multipliers).__name__}")
     wide = max_log_kernel_ratio(problem) > MAX_LOG_RATIO_FLOAT32
@@ -152,7 +162,7 @@ def solve_dual(
         # the iteration runs in inference mode (less per-op overhead than no_grad); the
         # result is built outside it, so that its tensors are ordinary ones
         with torch.inference_mode():
-            tb = build_tables(problem, wdt, wdt, l0)
+            tb = build_tables(problem, wdt, wdt, l0, fused)
             opts = LoopOptions(
                 tol=float(tol),
                 max_iter=max_iter,

@@ -5,13 +5,14 @@ the wall masses, and the move of cold blocks into the passes."""
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import torch
 from torch import Tensor
 
 from ergodic_dso.problem.coupling import CouplingProblem
+from ergodic_dso.solvers.dual import _fused
 from ergodic_dso.solvers.dual._kernels import EXP_FLOOR, augmented, scan, workspace
 
 NEG = -1e30  # log of a zero weight (finite, so that differences of logs stay finite)
@@ -65,6 +66,8 @@ class Tables:
     wt: Tensor
     wagent: Tensor  # (W,) agent (problem numbering)
     passes: int  # passes over the tables made while building them
+    fused: bool = False  # the fused CPU kernels (:mod:`._fused`) instead of torch's
+    arrays: dict = field(default_factory=dict)  # numpy views for the fused kernels
 
 
 def _pad(x: Tensor, n: int, value: float) -> Tensor:
@@ -199,18 +202,24 @@ class _WallRows(NamedTuple):
 
 
 def build_tables(
-    problem: CouplingProblem, kdt: torch.dtype, wdt: torch.dtype, l0: list[Tensor | None]
+    problem: CouplingProblem,
+    kdt: torch.dtype,
+    wdt: torch.dtype,
+    l0: list[Tensor | None],
+    fused: bool = False,
 ) -> Tables:
     """Check the bounds and build the tables, the fields and the index maps.
 
     ``l0`` holds starting log-weights per agent (``None``: the problem's init). Geometry
-    is computed in float64 whatever the working dtype.
+    is computed in float64 whatever the working dtype. ``fused``: build with the fused CPU
+    kernels (:mod:`ergodic_dso.solvers.dual._fused`), and mark the tables for them.
     """
     geo = _geometry(problem, l0)
     free, T, N = problem.free_agents, problem.T, geo.X.shape[2]
     dev = problem.device
-    pb = _pair_blocks(problem, geo, kdt, wdt)
-    fx = _fixed_blocks(problem, geo, kdt, wdt)
+    sweep = _fused.scan if fused else scan
+    pb = _pair_blocks(problem, geo, kdt, wdt, sweep)
+    fx = _fixed_blocks(problem, geo, kdt, wdt, sweep)
     wr = _wall_rows(problem, geo, wdt)
     cold, start = pb.cold, geo.start
     tb = Tables(
@@ -221,7 +230,7 @@ def build_tables(
         cold_c0=pb.cold_c0, cold_d0=pb.cold_d0, cold_xa=pb.cold_xa, cold_ya=pb.cold_ya,
         cold_wi0=start.exp().to(wdt)[cold.bi], cold_wj0=start.exp().to(wdt)[cold.bj],
         c0=pb.c0, d0=pb.d0, cx=fx.cx, xi=fx.xi, xt=fx.xt, xpair=fx.xpair, mw=wr.mw, wi=wr.wi,
-        wt=wr.wt, wagent=wr.wagent, passes=max(pb.passes, fx.passes),
+        wt=wr.wt, wagent=wr.wagent, passes=max(pb.passes, fx.passes), fused=fused,
     )  # fmt: skip
     # cold blocks that start close to their bound join the passes at once
     if tb.cold.bt.numel():
@@ -366,10 +375,11 @@ def _candidates(
 
 
 def _pair_blocks(
-    problem: CouplingProblem, geo: _Geometry, kdt: torch.dtype, wdt: torch.dtype
+    problem: CouplingProblem, geo: _Geometry, kdt: torch.dtype, wdt: torch.dtype, scan=scan
 ) -> _PairBlocks:
     """The free-free blocks: the hot ones built into the workspace, the cold ones scanned
-    (their overlaps and fields at the start) and dropped."""
+    (their overlaps and fields at the start) and dropped (``scan``: the torch sweep or its
+    fused twin)."""
     T, d, N = problem.T, problem.d, geo.X.shape[2]
     dev = problem.device
     fset = set(problem.free_agents)
@@ -419,7 +429,7 @@ def _pair_blocks(
 
 
 def _fixed_blocks(
-    problem: CouplingProblem, geo: _Geometry, kdt: torch.dtype, wdt: torch.dtype
+    problem: CouplingProblem, geo: _Geometry, kdt: torch.dtype, wdt: torch.dtype, scan=scan
 ) -> _FixedBlocks:
     """The blocks of a free agent with a fixed partner, reduced to their fields."""
     T, N = problem.T, geo.X.shape[2]
@@ -505,8 +515,11 @@ def promote(tb: Tables, sel: Tensor) -> None:
     h, nh, n = tb.hot, tb.hot.bt.numel(), idx.numel()
     if n == 0:
         return
-    torch.bmm(tb.cold_xa[idx], tb.cold_ya[idx], out=tb.table[nh : nh + n])
-    tb.table[nh : nh + n].clamp_(min=EXP_FLOOR[tb.kdt]).exp_()
+    if tb.fused:
+        _fused.build(tb.cold_xa[idx], tb.cold_ya[idx], tb.kdt, tb.table[nh : nh + n])
+    else:
+        torch.bmm(tb.cold_xa[idx], tb.cold_ya[idx], out=tb.table[nh : nh + n])
+        tb.table[nh : nh + n].clamp_(min=EXP_FLOOR[tb.kdt]).exp_()
     c = tb.cold
     tb.hot = _Blocks(
         tb.table[: nh + n],

@@ -1,0 +1,258 @@
+"""Fused CPU twins of the dual solver's hot functions (:mod:`ergodic_dso.solvers.dual`).
+
+Each function here takes and returns what its torch twin does (named in its docstring) and
+runs a numba kernel of :mod:`~ergodic_dso.solvers.dual._numba` on the CPU, one thread:
+one sweep per block builds its exponent, its fast ``exp`` and both products; one pass reads
+each table once for both products and every weight set; the subproblem's dual runs its
+Newton steps without a tensor operation per step. ``tests/solvers/test_fused.py`` holds them
+to their twins.
+
+numba is optional: :func:`kernels` is ``None`` without it, and the solver then uses the
+torch functions (as it does on other devices, or with ``backend="torch"``).
+"""
+
+from __future__ import annotations
+
+import functools
+from types import ModuleType
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ergodic_dso.solvers.dual._kernels import EXP_FLOOR
+
+BACKENDS = ("auto", "numba", "torch")
+
+
+@functools.cache
+def kernels() -> ModuleType | None:
+    """The numba kernels, compiled (or loaded from numba's cache) on first use; ``None``
+    where numba is not installed."""
+    try:
+        from ergodic_dso.solvers.dual import _numba
+    except ImportError:
+        return None
+    return _numba
+
+
+def use_fused(backend: str, device: torch.device) -> bool:
+    """Whether a solve on ``device`` with ``backend`` runs the fused kernels: ``"auto"``
+    where numba is installed and the device is the CPU, ``"numba"`` always (a
+    ``ValueError`` without numba or off the CPU), ``"torch"`` never."""
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    if backend == "torch":
+        return False
+    cpu = device.type == "cpu"
+    if backend == "auto":
+        return cpu and kernels() is not None
+    if not cpu:
+        raise ValueError(f"backend='numba' runs on the CPU only, got device {device}")
+    if kernels() is None:
+        raise ValueError("backend='numba' needs numba (pip install numba), which is not installed")
+    return True
+
+
+def _np(t: Tensor) -> np.ndarray:
+    return t.numpy()
+
+
+def _view(cache: dict, key: str, t: Tensor) -> np.ndarray:
+    """The numpy view of ``t``, kept in ``cache[key]`` while ``t`` is the same tensor
+    (a view costs about a microsecond, as much as a small kernel's work)."""
+    hit = cache.get(key)
+    if hit is not None and hit[0] is t:
+        return hit[1]
+    a = t.contiguous().numpy()
+    cache[key] = (t, a)
+    return a
+
+
+def _new(cache: dict, key: str, shape: tuple, dt: np.dtype) -> tuple[Tensor, np.ndarray]:
+    """A fresh array and its tensor, registered in ``cache[key]``."""
+    a = np.empty(shape, dtype=dt)
+    t = torch.from_numpy(a)
+    cache[key] = (t, a)
+    return t, a
+
+
+def scan(
+    xa: Tensor, ya: Tensor, wi: Tensor, wj: Tensor, kdt: torch.dtype, table: Tensor | None
+) -> tuple[Tensor, Tensor, Tensor]:
+    """:func:`ergodic_dso.solvers.dual._kernels.scan` in one sweep per block (``xa (B, N,
+    d+2)``, ``ya (B, d+2, N)``, ``wi, wj (B, k, N)``; returns ``s (B, k)``, ``c, d (B, k,
+    N)``; the blocks into ``table (B, N, N)`` where given)."""
+    B, N = xa.shape[0], xa.shape[1]
+    k = wi.shape[1]
+    dt = _NP[kdt]
+    c, d, s = (np.empty(shape, dtype=dt) for shape in ((B, k, N), (B, k, N), (B, k)))
+    store = table is not None
+    out = _np(table) if store else np.empty((0, N, N), dtype=dt)
+    kernels().build_blocks(
+        _np(xa.transpose(1, 2).contiguous()), _np(ya.contiguous()), _floor(kdt),
+        _np(wi.to(kdt).contiguous()), _np(wj.to(kdt).contiguous()), out, store, c, d, s,
+    )  # fmt: skip
+    return torch.from_numpy(s), torch.from_numpy(c), torch.from_numpy(d)
+
+
+def build(xa: Tensor, ya: Tensor, kdt: torch.dtype, out: Tensor) -> None:
+    """The blocks ``exp(max(xa ya, floor))`` into ``out (B, N, N)`` (what
+    :func:`~ergodic_dso.solvers.dual._tables.promote` does with ``bmm`` and ``exp``)."""
+    B, N = xa.shape[0], xa.shape[1]
+    none = torch.empty(B, 0, N, dtype=kdt)
+    scan(xa, ya, none, none, kdt, out)
+
+
+def pass_local(tb, lay, W: Tensor, sel: Tensor | None = None, fill=None) -> tuple[Tensor, Tensor]:
+    """:func:`ergodic_dso.solvers.dual._passes.pass_local`: ``c, d (nbl, k, N)`` for ``W
+    (k, rows, N)``, each table read once (``sel``/``fill`` as there)."""
+    nbl, k, N = lay.blk.numel(), W.shape[0], tb.N
+    if nbl == 0:
+        z = W.new_zeros(0, k, N)
+        return z, z
+    kdt = tb.kdt
+    if sel is None:
+        c = np.empty((nbl, k, N), dtype=_NP[kdt])
+        d = np.empty((nbl, k, N), dtype=_NP[kdt])
+        sel = np.ones(nbl, dtype=np.bool_)
+    else:
+        c = _np(fill[0].to(kdt).contiguous()).copy()
+        d = _np(fill[1].to(kdt).contiguous()).copy()
+        sel = _np(sel)
+    kernels().pass_blocks(
+        _view(tb.arrays, "K", tb.hot.K), _np(lay.blk), _np(lay.bi), _np(lay.bj),
+        _np(W.to(kdt).contiguous()), sel, c, d,
+    )  # fmt: skip
+    return torch.from_numpy(c).to(tb.wdt), torch.from_numpy(d).to(tb.wdt)
+
+
+def dual_scalar(lay, g, base, r, lam, tau, dual_tol, max_newton) -> tuple[Tensor, Tensor, int]:
+    """:func:`ergodic_dso.solvers.dual._newton.dual_scalar` (same arguments and results)."""
+    dt = base.dtype
+    lam = lam.clone()
+    out = np.empty(tuple(base.shape), dtype=_NP[dt])
+    steps = kernels().dual_scalar(
+        _np(g.contiguous()), np.arange(g.shape[0]), _np(base.contiguous()),
+        _np(r.contiguous()), _np(lam), _scalar(1.0 / (1.0 + tau), dt),
+        _np(dual_tol.to(dt).contiguous()), int(max_newton), _REG_SCALAR[dt], int(lay.Tl), out,
+    )  # fmt: skip
+    return torch.from_numpy(out), lam, int(steps)
+
+
+def dual_solve(lay, G, base, r, lam, tau, dual_tol, max_newton) -> tuple[Tensor, Tensor, int]:
+    """:func:`ergodic_dso.solvers.dual._newton.dual_solve` (same arguments and results)."""
+    dt = base.dtype
+    FT, S, N = G.shape
+    lam = lam.clone()
+    out = np.empty((FT, N), dtype=_NP[dt])
+    reg, tiny = _REG_MATRIX[dt]
+    steps = kernels().dual_matrix(
+        _np(G.contiguous()).reshape(FT * S, N), np.arange(FT * S).reshape(FT, S),
+        _np(lay.gcon), _np(base.contiguous()), _np(r.contiguous()), _np(lam),
+        _scalar(1.0 / (1.0 + tau), dt), _np(dual_tol.to(dt).contiguous()), int(max_newton),
+        int(lay.Tl), int(lay.E), reg, tiny, out,
+    )  # fmt: skip
+    return torch.from_numpy(out), lam, int(steps)
+
+
+_NP = {torch.float32: np.float32, torch.float64: np.float64}
+_REG_SCALAR = {torch.float32: 1e-7, torch.float64: 1e-12}  # as _newton's
+_REG_MATRIX = {torch.float32: (1e-6, 1e-6), torch.float64: (1e-10, 1e-13)}
+
+
+def _floor(kdt: torch.dtype):
+    return _scalar(EXP_FLOOR[kdt], kdt)
+
+
+def _scalar(x: float, dt: torch.dtype):
+    return np.float64(x) if dt == torch.float64 else np.float32(x)
+
+
+# ------------------------------------------------------------ the loop's pieces, fused
+
+_LAYOUT = ("blk", "bi", "bj", "bt", "xi", "cx", "wi", "mw", "con_t", "rowstep", "dead",
+           "flatpos", "both", "gsrc", "gcon")  # fmt: skip
+
+
+def _layout_arrays(lay) -> dict:
+    """numpy views of the layout's index maps and fields (made once per layout)."""
+    if not lay.arrays:
+        lay.arrays.update({k: _np(getattr(lay, k).contiguous()) for k in _LAYOUT})
+    return lay.arrays
+
+
+def _state(st, *keys: str) -> list[np.ndarray]:
+    return [_view(st.arrays, k, getattr(st, k)) for k in keys]
+
+
+def subproblem(tb, lay, st, dual_tol: list[float], opts) -> tuple[Tensor, int]:
+    """:func:`ergodic_dso.solvers.dual._loop._subproblem` with the per-step dual
+    tolerances ``dual_tol`` given: the linearised subproblem's dual at the live steps'
+    state ``st`` (``st.lam`` takes the new multipliers); ``log w' (F*Tl, N)`` and the
+    Newton steps made."""
+    a = _layout_arrays(lay)
+    l, c, d, s, lam, lv = _state(st, "l", "c", "d", "s", "lam", "lv")
+    Tl, E, N, tau, wdt = lay.Tl, lay.E, tb.N, opts.tau, tb.wdt
+    dt = _NP[wdt]
+    fp = a["flatpos"]
+    r = np.ones(Tl * E, dtype=dt)
+    r[fp] += a["both"][fp] * s
+    lamg = np.zeros(Tl * E, dtype=dt)
+    lamg[fp] = lam
+    src = np.concatenate([c, d, a["cx"], a["mw"], np.zeros((1, N), dtype=dt)])
+    base = lv + dt(tau) * l
+    lt, out = _new(st.arrays, "lt", l.shape, dt)
+    dtol = np.asarray(dual_tol, dtype=dt)
+    ik = _scalar(1.0 / (1.0 + tau), wdt)
+    if E == 1:
+        steps = kernels().dual_scalar(
+            src, a["gsrc"][:, 0].copy(), base, r, lamg, ik, dtol, opts.max_newton,
+            _REG_SCALAR[wdt], Tl, out,
+        )  # fmt: skip
+    else:
+        reg, tiny = _REG_MATRIX[wdt]
+        steps = kernels().dual_matrix(
+            src, a["gsrc"], a["gcon"], base, r, lamg, ik, dtol, opts.max_newton, Tl, E, reg,
+            tiny, out,
+        )  # fmt: skip
+    st.lam, _ = _new(st.arrays, "lam", (fp.shape[0],), dt)
+    st.arrays["lam"][1][:] = lamg[fp]
+    return lt, int(steps)
+
+
+def advance(tb, lay, st, lt: Tensor, keep: list[bool], opts, floor: float) -> None:
+    """:func:`ergodic_dso.solvers.dual._loop._advance` (same arguments; updates ``st``): one
+    pass at ``w'`` and ``w' - w``, the model step and the fields by linearity, in one
+    kernel."""
+    a = _layout_arrays(lay)
+    l, w, c, d, s, lam, lv = _state(st, "l", "w", "c", "d", "s", "lam", "lv")
+    has_prev = st.prev is not None
+    if has_prev:
+        keys = ("pw", "pc", "pd")
+        pw, pc, pd = (_view(st.arrays, k, x) for k, x in zip(keys, st.prev, strict=True))
+    else:
+        pw, pc, pd = w[:0], c[:0], d[:0]
+    dt = w.dtype
+    new = [_new(st.arrays, k, x.shape, dt) for k, x in
+           (("l", l), ("w", w), ("c", c), ("d", d), ("s", s), ("pw", w), ("pc", c), ("pd", d))]
+    kernels().advance(
+        _view(tb.arrays, "K", tb.hot.K), a["blk"], a["bi"], a["bj"], a["bt"], a["xi"],
+        a["cx"], a["wi"], a["mw"], a["con_t"], a["rowstep"], a["dead"],
+        np.array(keep, dtype=np.bool_), _view(st.arrays, "lt", lt), l, w, c, d, s, lam, lv,
+        pw, pc, pd, has_prev, bool(opts.accelerate), float(opts.rho), float(floor),
+        len(tb.free), int(lay.Tl), *[x for _, x in new],
+    )  # fmt: skip
+    st.l, st.w, st.c, st.d, st.s = (t for t, _ in new[:5])
+    st.prev = tuple(t for t, _ in new[5:])
+
+
+def step_stats(lay, st, lt: Tensor, tau: float) -> tuple[list, list, list]:
+    """:func:`ergodic_dso.solvers.dual._loop._step_stats` (same arguments and results)."""
+    a = _layout_arrays(lay)
+    l, w, lv, s = _state(st, "l", "w", "lv", "s")
+    out = kernels().step_stats(
+        _view(st.arrays, "lt", lt), l, w, lv, s, a["con_t"], l.shape[0] // max(lay.Tl, 1),
+        int(lay.Tl), float(tau),
+    )  # fmt: skip
+    return out.tolist()

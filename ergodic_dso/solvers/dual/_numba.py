@@ -1,0 +1,829 @@
+"""numba kernels of the dual solver's hot loops on the CPU (:mod:`ergodic_dso.solvers.dual`).
+
+Imported only where numba is installed (:func:`ergodic_dso.solvers.dual._fused.kernels`);
+:mod:`~ergodic_dso.solvers.dual._fused` wraps them as drop-in twins of the torch functions.
+Every kernel works on numpy views of the solver's tensors, in their dtype (float32 or
+float64), one thread.
+
+**Fast exp.** ``exp(x) = 2^k exp(r)`` with ``k = round(x / ln 2)`` and ``r = x - k ln 2``
+(``ln 2`` split in two parts, the first with trailing zero bits so that ``k ln2_hi`` is
+exact), ``|r| <= ln(2) / 2``; ``exp(r)`` by its Taylor polynomial (degree 7 in float32,
+truncation error ``r^8 / 8! < 6e-9``; degree 12 in float64, ``< 2e-16``), evaluated as ``1 +
+(r + r^2 q(r))``; ``2^k`` by writing ``k`` into the exponent bits. Below the smallest
+normal number it returns 0 (as a flushed subnormal), above ``88.37`` (float32) / ``709.43``
+(float64) it saturates (2^127 and 2^1023 times ``exp(r)``). Measured relative error: at most
+``1.5e-7`` (float32) and ``1e-15`` (float64) over the whole range
+(``tests/solvers/test_fused.py`` checks it on a dense grid); ``torch.exp`` is within about
+``1.2e-7`` / ``2.2e-16``. The loops that call it are compiled with FMA contraction only:
+reassociation would undo the split reduction. The reductions (dot products) are compiled
+with reassociation, so that they vectorise (partial sums, like a BLAS kernel's).
+
+Why that accuracy is enough for the bound: every table entry is positive and within
+``eps_exp`` (relative) of its value, so every field ``tilde K w`` and overlap ``w^T tilde K
+w`` (sums of positive terms) is within ``eps_exp`` plus its summation error, the same
+rounding the torch path has: the overlaps stay within about ``1e-6`` (float32) of the torch
+path's, against tolerances of ``1e-5`` and above where float32 is used.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, types
+from numba.extending import intrinsic, overload
+
+# exp and elementwise loops: FMA contraction only; reductions: reassociation too
+_ELEM = {"contract"}
+_SUM = {"contract", "reassoc", "nsz"}
+
+
+def _bitcast(src, dst):
+    @intrinsic
+    def cast(typingctx, bits):
+        def codegen(context, builder, signature, args):
+            return builder.bitcast(args[0], context.get_value_type(dst))
+
+        return dst(src), codegen
+
+    return cast
+
+
+# the float whose bits are the integer's (the integer converted to the width first)
+_f32_bits = _bitcast(types.int32, types.float32)
+_f64_bits = _bitcast(types.int64, types.float64)
+
+
+_f4 = np.float32
+_LO32, _HI32 = _f4(math.log(np.finfo(np.float32).tiny)), _f4(88.37)
+_LO64, _HI64 = math.log(np.finfo(np.float64).tiny), 709.43
+_LOG2E = 1.4426950408889634
+_LOG2E32, _HALF32 = _f4(_LOG2E), _f4(0.5)
+_LN2_HI32, _LN2_LO32 = _f4(0.693145751953125), _f4(1.428606765330187e-06)
+_LN2_HI64, _LN2_LO64 = 6.93147180369123816490e-01, 1.90821492927058770002e-10
+_C32 = tuple(_f4(1.0 / math.factorial(k)) for k in range(8))
+_C64 = tuple(1.0 / math.factorial(k) for k in range(13))
+
+
+@njit(fastmath=_ELEM)
+def _exp32(x):
+    xc = min(max(x, _LO32), _HI32)
+    k = np.floor(xc * _LOG2E32 + _HALF32)
+    r = (xc - k * _LN2_HI32) - k * _LN2_LO32
+    q = _C32[7]
+    q = q * r + _C32[6]
+    q = q * r + _C32[5]
+    q = q * r + _C32[4]
+    q = q * r + _C32[3]
+    q = q * r + _C32[2]
+    p = _f4(1.0) + (r + r * r * q)
+    y = p * _f32_bits((np.int32(k) + np.int32(127)) << np.int32(23))
+    return _f4(0.0) if x < _LO32 else y
+
+
+@njit(fastmath=_ELEM)
+def _exp64(x):
+    xc = min(max(x, _LO64), _HI64)
+    k = np.floor(xc * _LOG2E + 0.5)
+    r = (xc - k * _LN2_HI64) - k * _LN2_LO64
+    q = _C64[12]
+    q = q * r + _C64[11]
+    q = q * r + _C64[10]
+    q = q * r + _C64[9]
+    q = q * r + _C64[8]
+    q = q * r + _C64[7]
+    q = q * r + _C64[6]
+    q = q * r + _C64[5]
+    q = q * r + _C64[4]
+    q = q * r + _C64[3]
+    q = q * r + _C64[2]
+    p = 1.0 + (r + r * r * q)
+    y = p * _f64_bits((np.int64(k) + np.int64(1023)) << np.int64(52))
+    return 0.0 if x < _LO64 else y
+
+
+def fast_exp(x):
+    """``exp(x)`` (see the module docstring); a numba function of a float32 or float64."""
+    raise NotImplementedError("fast_exp is compiled by numba only")
+
+
+@overload(fast_exp)
+def _fast_exp(x):
+    if x == types.float32:
+
+        def impl32(x):
+            return _exp32(x)
+
+        return impl32
+    if x == types.float64:
+
+        def impl64(x):
+            return _exp64(x)
+
+        return impl64
+    return None
+
+
+def zero(a):
+    """A zero of the array ``a``'s dtype (numba only)."""
+    raise NotImplementedError("zero is compiled by numba only")
+
+
+@overload(zero, inline="always")
+def _zero(a):
+    dt = a.dtype
+
+    def impl(a):
+        return dt(0)
+
+    return impl
+
+
+@njit(fastmath=_ELEM, cache=True)
+def exp_into(x, out):
+    """``out[i] = fast_exp(x[i])`` (1-D)."""
+    for i in range(x.shape[0]):
+        out[i] = fast_exp(x[i])
+
+
+# ------------------------------------------------------------------------------- rows
+
+
+@njit(fastmath=_ELEM, cache=True)
+def _exp_row(x, ya, floor, out):
+    """``out[m] = exp(max(sum_k x[k] ya[k, m], floor))`` (``x (D,)``, ``ya (D, N)``)."""
+    N = out.shape[0]
+    for m in range(N):
+        out[m] = x[0] * ya[0, m]
+    for k in range(1, x.shape[0]):
+        a = x[k]
+        for m in range(N):
+            out[m] += a * ya[k, m]
+    for m in range(N):
+        out[m] = fast_exp(max(out[m], floor))
+
+
+@njit(fastmath=_SUM, cache=True)
+def _row1(row, u, v, acc):
+    """``row . v`` and ``acc += u row``, reading ``row`` once."""
+    s = zero(row)
+    for m in range(row.shape[0]):
+        x = row[m]
+        s += x * v[m]
+        acc[m] += u * x
+    return s
+
+
+@njit(fastmath=_SUM, cache=True)
+def _dot(a, b):
+    s = zero(a)
+    for m in range(a.shape[0]):
+        s += a[m] * b[m]
+    return s
+
+
+@njit(cache=True)
+def _products(row, n, wi, wj, c, d):
+    """Row ``n`` of a table into the products of ``k`` weight sets: ``c[k, n] = row . wj[k]``
+    and ``d[k] += wi[k, n] row`` (``wi, wj, c, d (k, N)``)."""
+    for k in range(wi.shape[0]):
+        c[k, n] = _row1(row, wi[k, n], wj[k], d[k])
+
+
+# ----------------------------------------------------------------------------- blocks
+
+
+@njit(fastmath=_SUM, cache=True)
+def build_blocks(xt, ya, floor, wi, wj, table, store, c, d, s):
+    """Build blocks from their augmented coordinates and read them while they are in cache.
+
+    ``xt, ya (B, D, N)`` (the exponent of entry ``(n, m)`` is ``sum_k xt[b, k, n] ya[b, k,
+    m]``), ``floor`` the exponent's floor; ``wi, wj (B, k, N)`` weights (``k`` may be 0).
+    Writes ``c = tilde K w_j``, ``d = tilde K^T w_i (B, k, N)`` and ``s = w_i . c (B, k)``;
+    with ``store`` the blocks into ``table (B, N, N)``, else each row is dropped once read.
+    Where ``D = 4`` (particles in the plane) and ``k <= 2`` a row's exponent, ``exp`` and
+    products are one sweep (``exp`` keeps its own flags: the reassociation allowed here
+    reaches only the sums).
+    """
+    B, D, N = xt.shape
+    kk = wi.shape[1]
+    buf = np.empty(N, dtype=c.dtype)
+    xa = np.empty(D, dtype=xt.dtype)
+    for b in range(B):
+        for k in range(kk):
+            d[b, k, :] = 0
+        if D == 4 and kk <= 2:
+            y0, y1, y2, y3 = ya[b, 0], ya[b, 1], ya[b, 2], ya[b, 3]
+            for n in range(N):
+                a0, a1, a2, a3 = xt[b, 0, n], xt[b, 1, n], xt[b, 2, n], xt[b, 3, n]
+                out = table[b, n] if store else buf
+                if kk == 0:
+                    for m in range(N):
+                        e = a0 * y0[m] + a1 * y1[m] + a2 * y2[m] + a3 * y3[m]
+                        out[m] = fast_exp(max(e, floor))
+                elif kk == 1:
+                    u, v, acc = wi[b, 0, n], wj[b, 0], d[b, 0]
+                    s0 = zero(out)
+                    for m in range(N):
+                        e = a0 * y0[m] + a1 * y1[m] + a2 * y2[m] + a3 * y3[m]
+                        x = fast_exp(max(e, floor))
+                        out[m] = x
+                        s0 += x * v[m]
+                        acc[m] += u * x
+                    c[b, 0, n] = s0
+                else:
+                    u0, u1, v0, v1 = wi[b, 0, n], wi[b, 1, n], wj[b, 0], wj[b, 1]
+                    acc0, acc1 = d[b, 0], d[b, 1]
+                    s0 = zero(out)
+                    s1 = zero(out)
+                    for m in range(N):
+                        e = a0 * y0[m] + a1 * y1[m] + a2 * y2[m] + a3 * y3[m]
+                        x = fast_exp(max(e, floor))
+                        out[m] = x
+                        s0 += x * v0[m]
+                        s1 += x * v1[m]
+                        acc0[m] += u0 * x
+                        acc1[m] += u1 * x
+                    c[b, 0, n] = s0
+                    c[b, 1, n] = s1
+        else:
+            for n in range(N):
+                for k in range(D):
+                    xa[k] = xt[b, k, n]
+                out = table[b, n] if store else buf
+                _exp_row(xa, ya[b], floor, out)
+                if kk:
+                    _products(out, n, wi[b], wj[b], c[b], d[b])
+        for k in range(kk):
+            s[b, k] = _dot(wi[b, k], c[b, k])
+
+
+@njit(fastmath=_SUM, cache=True)
+def pass_blocks(K, blk, bi, bj, W, sel, c, d):
+    """One pass: for every ``q`` with ``sel[q]``, ``c[q, k] = K[blk[q]] W[k, bj[q]]`` and
+    ``d[q, k] = K[blk[q]]^T W[k, bi[q]]`` for the ``k`` weight sets of ``W (k, R, N)``,
+    each table read once (row by row, both products and every weight set while the row
+    is in the L1 cache); the other rows of ``c, d (nq, k, N)`` are left as they are."""
+    nq = blk.shape[0]
+    kk, N = W.shape[0], W.shape[2]
+    for q in range(nq):
+        if not sel[q]:
+            continue
+        Kb = K[blk[q]]
+        i, j = bi[q], bj[q]
+        for k in range(kk):
+            d[q, k, :] = 0
+        if kk == 1:
+            v, acc = W[0, j], d[q, 0]
+            for n in range(N):
+                row = Kb[n]
+                u = W[0, i, n]
+                s0 = zero(row)
+                for m in range(N):
+                    x = row[m]
+                    s0 += x * v[m]
+                    acc[m] += u * x
+                c[q, 0, n] = s0
+        elif kk == 2:
+            v0, v1, acc0, acc1 = W[0, j], W[1, j], d[q, 0], d[q, 1]
+            for n in range(N):
+                row = Kb[n]
+                u0, u1 = W[0, i, n], W[1, i, n]
+                s0 = zero(row)
+                s1 = zero(row)
+                for m in range(N):
+                    x = row[m]
+                    s0 += x * v0[m]
+                    s1 += x * v1[m]
+                    acc0[m] += u0 * x
+                    acc1[m] += u1 * x
+                c[q, 0, n] = s0
+                c[q, 1, n] = s1
+        else:
+            for n in range(N):
+                for k in range(kk):
+                    c[q, k, n] = _row1(Kb[n], W[k, i, n], W[k, j], d[q, k])
+
+
+# ------------------------------------------------------------------------- the dual
+
+
+@njit(fastmath=_ELEM, cache=True)
+def _tilt(base, g, lam, ik, z):
+    """``z = (base - lam g) ik`` (``z (N,)``, ``base, g (N,)`` one row)."""
+    for n in range(z.shape[0]):
+        z[n] = base[n] * ik - lam * (g[n] * ik)
+
+
+@njit(fastmath=_ELEM, cache=True)
+def _shifted_exp(z, top, e):
+    """``e = exp(z - top)``."""
+    for n in range(z.shape[0]):
+        e[n] = fast_exp(z[n] - top)
+
+
+@njit(fastmath=_SUM, cache=True)
+def _top(z):
+    m = z[0]
+    for n in range(1, z.shape[0]):
+        m = max(m, z[n])
+    return m
+
+
+@njit(fastmath=_SUM, cache=True)
+def _sum(e):
+    s = zero(e)
+    for n in range(e.shape[0]):
+        s += e[n]
+    return s
+
+
+@njit(fastmath=_SUM, cache=True)
+def _moments(e, g):
+    """``sum e``, ``sum g e`` and ``sum g^2 e``."""
+    s0 = zero(e)
+    s1 = zero(e)
+    s2 = zero(e)
+    for n in range(e.shape[0]):
+        x = e[n]
+        y = g[n] * x
+        s0 += x
+        s1 += y
+        s2 += g[n] * y
+    return s0, s1, s2
+
+
+@njit(fastmath=_ELEM, cache=True)
+def _log_normalised(z, top, logs, out):
+    """``out = z - top - logs`` (a log-softmax with its pieces)."""
+    for n in range(z.shape[0]):
+        out[n] = z[n] - top - logs
+
+
+@njit(cache=True)
+def dual_scalar(src, gidx, base, r, lam, ik, dtol, max_newton, reg, T, out):
+    """The single-constraint dual (``_newton.dual_scalar``): projected Newton steps on one
+    multiplier per step, all steps in lockstep (their regularisation shares the largest
+    curvature). Row ``f T + t`` has the gradient field ``src[gidx[row]]`` and ``base (F*T,
+    N)``; ``r, lam, dtol (T,)`` (``lam`` updated in place), ``ik = 1 / (1 + tau)``; writes
+    the log-weights into ``out (F*T, N)``; returns the Newton steps made."""
+    FT, N = base.shape
+    F = FT // T
+    z = np.empty(N, dtype=base.dtype)
+    e = np.empty(N, dtype=base.dtype)
+    pg = np.empty(T, dtype=base.dtype)
+    h = np.empty(T, dtype=base.dtype)
+    steps = 0
+    while True:
+        big = False
+        for t in range(T):
+            gs = zero(base)
+            hs = zero(base)
+            for f in range(F):
+                row = f * T + t
+                g = src[gidx[row]]
+                _tilt(base[row], g, lam[t], ik, z)
+                top = _top(z)
+                _shifted_exp(z, top, e)
+                s0, s1, s2 = _moments(e, g)
+                _log_normalised(z, top, np.log(s0), out[row])
+                m = s1 / s0
+                gs += m
+                hs += (s2 / s0) * ik - m * m * ik
+            grad = gs - r[t]
+            p = grad if lam[t] > 0 else max(grad, zero(base))
+            pg[t] = p
+            h[t] = hs
+            if abs(p) > dtol[t]:
+                big = True
+        if steps >= max_newton or not big:
+            return steps
+        steps += 1
+        hmax = h.max()
+        for t in range(T):
+            lam[t] = max(lam[t] + pg[t] / (h[t] + reg * (hmax + 1e-30)), 0.0)
+
+
+@njit(cache=True)
+def _primal(src, gsrc, gcon, base, t, T, lam_flat, ik, z, lz):
+    """``z_f = (base_f - sum_s lam[gcon_fs] G_fs) ik`` and ``lz_f = lse(z_f)`` for the rows
+    ``f T + t`` of step ``t``, ``G_fs = src[gsrc_fs]`` (``lam_flat`` holds the step's
+    multipliers at ``t E ..``; a slot without a constraint, ``gcon = T E``, has none)."""
+    F, N = z.shape
+    S = gsrc.shape[1]
+    nE = lam_flat.shape[0]
+    for f in range(F):
+        row = f * T + t
+        zf = z[f]
+        for n in range(N):
+            zf[n] = base[row, n]
+        for s in range(S):
+            q = gcon[row, s]
+            if q < nE:
+                _axpy(-lam_flat[q], src[gsrc[row, s]], zf)
+        _scale(zf, ik)
+        top = _top(zf)
+        lz[f] = top + np.log(_sum_exp(zf, top))
+
+
+@njit(fastmath=_ELEM, cache=True)
+def _axpy(a, x, y):
+    for n in range(y.shape[0]):
+        y[n] += a * x[n]
+
+
+@njit(fastmath=_ELEM, cache=True)
+def _scale(y, a):
+    for n in range(y.shape[0]):
+        y[n] *= a
+
+
+@njit(fastmath=_SUM, cache=True)
+def _sum_exp(z, top):
+    s = zero(z)
+    for n in range(z.shape[0]):
+        s += fast_exp(z[n] - top)
+    return s
+
+
+@njit(cache=True)
+def _cholesky(H, L):
+    """``L L^T = H`` (lower ``L``); False where ``H`` is not positive definite."""
+    E = H.shape[0]
+    for i in range(E):
+        for j in range(i + 1):
+            s = H[i, j]
+            for k in range(j):
+                s -= L[i, k] * L[j, k]
+            if i == j:
+                if not s > 0:
+                    return False
+                L[i, i] = np.sqrt(s)
+            else:
+                L[i, j] = s / L[j, j]
+        for j in range(i + 1, E):
+            L[i, j] = 0
+    return True
+
+
+@njit(cache=True)
+def _cholesky_solve(L, b, x):
+    E = b.shape[0]
+    for i in range(E):
+        s = b[i]
+        for k in range(i):
+            s -= L[i, k] * x[k]
+        x[i] = s / L[i, i]
+    for i in range(E - 1, -1, -1):
+        s = x[i]
+        for k in range(i + 1, E):
+            s -= L[k, i] * x[k]
+        x[i] = s / L[i, i]
+
+
+@njit(cache=True)
+def dual_matrix(src, gsrc, gcon, base, r, lam, ik, dtol, max_newton, T, E, reg, tiny, out):
+    """The dual of several constraints per step (``_newton.dual_solve``), step by step
+    (its steps are independent): projected Newton steps with a backtracking line search.
+
+    Slot ``s`` of row ``f T + t`` has the gradient field ``src[gsrc[row, s]]`` and the flat
+    constraint position ``gcon[row, s]`` (``T E`` for none); ``base (F*T, N)``, ``r, lam
+    (T*E,)`` (``lam`` updated in place), ``dtol (T,)``; writes the log-weights into ``out
+    (F*T, N)``; returns the most Newton steps any step made."""
+    FT, S = gsrc.shape
+    N = base.shape[1]
+    F = FT // T
+    dt = base.dtype
+    k = 1.0 / ik
+    nE = T * E
+    z = np.empty((F, N), dtype=dt)
+    zc = np.empty((F, N), dtype=dt)
+    lz = np.empty(F, dtype=dt)
+    lzc = np.empty(F, dtype=dt)
+    w = np.empty(N, dtype=dt)
+    m = np.empty((F, S), dtype=dt)
+    q2 = np.empty((F, S, S), dtype=dt)
+    grad = np.empty(E, dtype=dt)
+    pg = np.empty(E, dtype=dt)
+    fr = np.empty(E, dtype=dt)
+    H = np.empty((E, E), dtype=dt)
+    L = np.empty((E, E), dtype=dt)
+    delta = np.empty(E, dtype=dt)
+    lam_c = lam.copy()
+    most = 0
+    for t in range(T):
+        o = t * E
+        _primal(src, gsrc, gcon, base, t, T, lam, ik, z, lz)
+        cur = -k * lz.sum()
+        for e in range(E):
+            cur -= lam[o + e] * r[o + e]
+        failed = False
+        steps = 0
+        while True:
+            # the moments of the fields under the tilted weights
+            for f in range(F):
+                row = f * T + t
+                _shifted_exp(z[f], lz[f], w)
+                for s in range(S):
+                    m[f, s] = _dot(src[gsrc[row, s]], w)
+            for e in range(E):
+                grad[e] = -r[o + e]
+            for f in range(F):
+                for s in range(S):
+                    q = gcon[f * T + t, s]
+                    if q < nE:
+                        grad[q - o] += m[f, s]
+            worst = 0.0
+            for e in range(E):
+                free = lam[o + e] > 0 or grad[e] > 0
+                fr[e] = 1.0 if free else 0.0
+                pg[e] = grad[e] * fr[e]
+                worst = max(worst, abs(pg[e]))
+            if steps >= max_newton or not (worst > dtol[t]) or failed:
+                break
+            steps += 1
+            # the Hessian of -D: sum_i Cov(g) / (1 + tau), on the free set
+            H[:, :] = 0
+            for f in range(F):
+                row = f * T + t
+                _shifted_exp(z[f], lz[f], w)
+                for s1 in range(S):
+                    if gcon[row, s1] >= nE:
+                        continue
+                    for s2 in range(s1 + 1):
+                        if gcon[row, s2] >= nE:
+                            continue
+                        g1, g2 = src[gsrc[row, s1]], src[gsrc[row, s2]]
+                        q2[f, s1, s2] = _dot3(g1, g2, w) - m[f, s1] * m[f, s2]
+                for s1 in range(S):
+                    e1 = gcon[row, s1] - o
+                    if e1 >= E or e1 < 0:
+                        continue
+                    for s2 in range(S):
+                        e2 = gcon[row, s2] - o
+                        if e2 >= E or e2 < 0:
+                            continue
+                        H[e1, e2] += q2[f, max(s1, s2), min(s1, s2)]
+            if S == 1:  # diagonal: the variances
+                hmax = 0.0
+                for e in range(E):
+                    H[e, e] *= ik
+                    hmax = max(hmax, H[e, e])
+                for e in range(E):
+                    delta[e] = pg[e] / (H[e, e] + reg * max(hmax, 1e-30))
+            else:
+                scale = 0.0
+                for e1 in range(E):
+                    for e2 in range(E):
+                        H[e1, e2] *= fr[e1] * fr[e2] * ik
+                    scale = max(scale, H[e1, e1])
+                scale = max(scale, 1e-30)
+                for e in range(E):
+                    H[e, e] += (1.0 - fr[e]) + reg * scale
+                if not _cholesky(H, L):
+                    for e in range(E):
+                        H[e, e] += 1e3 * reg * scale
+                    _cholesky(H, L)
+                _cholesky_solve(L, pg, delta)
+            # shorten the step until the dual value does not fall by more than its rounding
+            lr = 0.0
+            for e in range(E):
+                lr += abs(lam[o + e] * r[o + e])
+            slack = 0.0
+            for f in range(F):
+                slack += 1.0 + abs(lz[f])
+            slack = tiny * (k * slack + lr)
+            alpha = 1.0
+            ok = False
+            for _ in range(8):
+                for e in range(E):
+                    lam_c[o + e] = max(lam[o + e] + alpha * delta[e], 0.0)
+                _primal(src, gsrc, gcon, base, t, T, lam_c, ik, zc, lzc)
+                vc = -k * lzc.sum()
+                for e in range(E):
+                    vc -= lam_c[o + e] * r[o + e]
+                if vc >= cur - slack:
+                    ok = True
+                    break
+                alpha *= 0.3
+            if ok:
+                for e in range(E):
+                    lam[o + e] = lam_c[o + e]
+                z[:, :] = zc
+                lz[:] = lzc
+                cur = vc
+            else:  # no ascent: the gain is below the value's rounding (left as it is)
+                failed = True
+        most = max(most, steps)
+        for f in range(F):
+            for n in range(N):
+                out[f * T + t, n] = z[f, n] - lz[f]
+    return most
+
+
+@njit(fastmath=_SUM, cache=True)
+def _dot3(a, b, c):
+    s = zero(a)
+    for n in range(a.shape[0]):
+        s += a[n] * b[n] * c[n]
+    return s
+
+
+# ----------------------------------------------------------------- the outer step
+
+
+@njit(fastmath=_ELEM, cache=True)
+def _exp_rows(lt, keep, rowstep, l, wt):
+    """``wt = exp(lt)`` on the rows of the live steps, ``exp(l)`` on the others."""
+    FT, N = lt.shape
+    for r in range(FT):
+        src = lt[r] if keep[rowstep[r]] else l[r]
+        out = wt[r]
+        for n in range(N):
+            out[n] = fast_exp(src[n])
+
+
+@njit(cache=True)
+def _model(w, lr, wt, D, Dc, c, s, lam, bi, bt, xi, cx, wi, mw, con_t, rowstep, rho, F, T):
+    """The coefficients ``u (T, 2)`` of the two-direction step (``_newton.model_step``):
+    ``D (2, F*T, N)`` the directions, ``Dc (2, nb, N)`` their fields, ``lr = log w - log v``,
+    ``wt = w'``; ``c, s, lam`` the blocks' fields, the values and multipliers."""
+    FT, N = w.shape
+    nb, nx, nw = bi.shape[0], xi.shape[0], wi.shape[0]
+    tiny = np.finfo(w.dtype).tiny
+    g = np.zeros((T, 2))
+    H = np.zeros((T, 2, 2))
+    for r in range(FT):
+        t = rowstep[r]
+        for n in range(N):
+            x = w[r, n]
+            winv = 1.0 / max(x, tiny) if x > 0 else 0.0
+            a0, a1 = D[0, r, n], D[1, r, n]
+            g[t, 0] += a0 * lr[r, n]
+            g[t, 1] += a1 * lr[r, n]
+            H[t, 0, 0] += a0 * winv * a0
+            H[t, 0, 1] += a0 * winv * a1
+            H[t, 1, 1] += a1 * winv * a1
+    H[:, 1, 0] = H[:, 0, 1]
+    a = np.zeros((nb + nx + nw, 2))
+    for b in range(nb):
+        i, t = bi[b], bt[b]
+        B00 = B01 = B10 = B11 = 0.0
+        for n in range(N):
+            a[b, 0] += D[0, i, n] * c[b, n] + Dc[0, b, n] * w[i, n]
+            a[b, 1] += D[1, i, n] * c[b, n] + Dc[1, b, n] * w[i, n]
+            B00 += D[0, i, n] * Dc[0, b, n]
+            B01 += D[0, i, n] * Dc[1, b, n]
+            B10 += D[1, i, n] * Dc[0, b, n]
+            B11 += D[1, i, n] * Dc[1, b, n]
+        q = lam[b]
+        H[t, 0, 0] += q * 2.0 * B00
+        H[t, 0, 1] += q * (B01 + B10)
+        H[t, 1, 0] += q * (B10 + B01)
+        H[t, 1, 1] += q * 2.0 * B11
+    for x in range(nx):
+        for n in range(N):
+            a[nb + x, 0] += D[0, xi[x], n] * cx[x, n]
+            a[nb + x, 1] += D[1, xi[x], n] * cx[x, n]
+    for y in range(nw):
+        for n in range(N):
+            a[nb + nx + y, 0] += D[0, wi[y], n] * mw[y, n]
+            a[nb + nx + y, 1] += D[1, wi[y], n] * mw[y, n]
+    for e in range(nb + nx + nw):
+        t = con_t[e]
+        act = 1.0 if (lam[e] > 0 or s[e] > 1.0) else 0.0
+        coef = lam[e] + rho * act * (s[e] - 1.0)
+        g[t, 0] += a[e, 0] * coef
+        g[t, 1] += a[e, 1] * coef
+        for k1 in range(2):
+            for k2 in range(2):
+                H[t, k1, k2] += rho * act * a[e, k1] * a[e, k2]
+    v = np.zeros((T, 2))
+    for t in range(T):
+        h00, h01, h10, h11 = H[t, 0, 0], H[t, 0, 1], H[t, 1, 0], H[t, 1, 1]
+        g0, g1 = g[t, 0], g[t, 1]
+        det = h00 * h11 - h01 * h10
+        ok = h00 > 0 and det > 1e-12 * h00 * h11
+        dd = det if ok else det + 1.0
+        # the departure from the subproblem's solution (1, 0)
+        v0 = (h01 * g1 - h11 * g0) / dd - 1.0
+        v1 = (h10 * g0 - h00 * g1) / dd
+        ok = ok and np.isfinite(v0) and np.isfinite(v1)
+        v[t, 0] = min(max(v0 if ok else 0.0, 0.25 - 1.0), 4.0 - 1.0)
+        v[t, 1] = min(max(v1 if ok else 0.0, -0.5), 2.0)
+    # positivity: w' + theta delta >= w' / 10
+    need = np.ones(T)
+    for r in range(FT):
+        t = rowstep[r]
+        v0, v1 = v[t, 0], v[t, 1]
+        for n in range(N):
+            delta = v0 * D[0, r, n] + v1 * D[1, r, n]
+            if delta < 0:
+                need[t] = max(need[t], -delta / (0.9 * wt[r, n] + tiny))
+    u = np.empty((T, 2))
+    for t in range(T):
+        u[t, 0] = v[t, 0] / need[t] + 1.0
+        u[t, 1] = v[t, 1] / need[t]
+    return u
+
+
+@njit(cache=True)
+def advance(
+    K, blk, bi, bj, bt, xi, cx, wi, mw, con_t, rowstep, dead, keep, lt, l, w, c, d, s, lam,
+    lv, prev_w, prev_c, prev_d, has_prev, accelerate, rho, floor, F, T,
+    l_out, w_out, c_out, d_out, s_out, pw_out, pc_out, pd_out,
+):  # fmt: skip
+    """One outer step of the live steps (``_loop._advance``): ``w' = exp(lt)`` on the steps
+    with ``keep``, one pass at ``w'`` and ``w' - w`` over their blocks, the model step
+    combining ``w' - w`` with the previous step (``prev_*``, where ``has_prev``), the fields
+    by linearity. Writes the new log-weights, weights, fields, values and step into the
+    ``*_out`` arrays (rows ``(F*T, N)``, blocks ``(nb, N)``)."""
+    FT, N = l.shape
+    nb, nx, nw = bi.shape[0], xi.shape[0], wi.shape[0]
+    dt = w.dtype
+    W = np.empty((2, FT, N), dtype=dt)
+    _exp_rows(lt, keep, rowstep, l, W[0])
+    for r in range(FT):
+        for n in range(N):
+            W[1, r, n] = W[0, r, n] - w[r, n]
+    # the pass over the blocks of the live steps; the others keep their fields
+    sel = np.empty(nb, dtype=np.bool_)
+    cc = np.zeros((nb, 2, N), dtype=dt)
+    dd = np.zeros((nb, 2, N), dtype=dt)
+    for b in range(nb):
+        sel[b] = keep[bt[b]]
+        if not sel[b]:
+            cc[b, 0] = c[b]
+            dd[b, 0] = d[b]
+    pass_blocks(K, blk, bi, bj, W, sel, cc, dd)
+    u = np.zeros((T, 2))
+    u[:, 0] = 1.0
+    if has_prev and accelerate:
+        D = np.empty((2, FT, N), dtype=dt)
+        D[0] = W[1]
+        D[1] = prev_w
+        Dc = np.empty((2, nb, N), dtype=dt)
+        Dc[0] = cc[:, 1]
+        Dc[1] = prev_c
+        lr = l - lv
+        u = _model(w, lr, W[0], D, Dc, c, s, lam, bi, bt, xi, cx, wi, mw, con_t, rowstep, rho,
+                   F, T)  # fmt: skip
+    for t in range(T):
+        if not keep[t]:
+            u[t, 0] = 0.0
+            u[t, 1] = 0.0
+    # w + sum_k u_k D_k; the fields anchored on the fresh ones at w' = w + D_1
+    for r in range(FT):
+        u0, u1 = u[rowstep[r], 0], u[rowstep[r], 1]
+        for n in range(N):
+            step = u0 * W[1, r, n]
+            if has_prev:
+                step += u1 * prev_w[r, n]
+            pw_out[r, n] = step
+            x = max(w[r, n] + step, 0.0)
+            w_out[r, n] = x
+            l_out[r, n] = max(np.log(x), floor) + dead[r, n]
+    for b in range(nb):
+        u0, u1 = u[bt[b], 0], u[bt[b], 1]
+        for n in range(N):
+            cn = cc[b, 0, n] + (u0 - 1.0) * cc[b, 1, n]
+            dn = dd[b, 0, n] + (u0 - 1.0) * dd[b, 1, n]
+            if has_prev:
+                cn += u1 * prev_c[b, n]
+                dn += u1 * prev_d[b, n]
+            c_out[b, n] = cn
+            d_out[b, n] = dn
+            pc_out[b, n] = cn - c[b, n]
+            pd_out[b, n] = dn - d[b, n]
+    for b in range(nb):
+        s_out[b] = _dot(w_out[bi[b]], c_out[b])
+    for x in range(nx):
+        s_out[nb + x] = _dot(w_out[xi[x]], cx[x])
+    for y in range(nw):
+        s_out[nb + nx + y] = _dot(w_out[wi[y]], mw[y])
+
+
+@njit(cache=True)
+def step_stats(lt, l, w, lv, s, con_t, F, T, tau):
+    """Per local step: the largest ``s - 1`` (``-1`` without constraints), the Fisher norm
+    ``(1 + tau) sqrt(sum w (lt - l)^2)`` of the subproblem's step, and the KL ``sum w (l -
+    lv)``; ``(3, T)``."""
+    FT, N = l.shape
+    out = np.zeros((3, T))
+    out[0, :] = -1.0
+    for e in range(s.shape[0]):
+        out[0, con_t[e]] = max(out[0, con_t[e]], s[e] - 1.0)
+    for r in range(FT):
+        t = r % T
+        a = 0.0
+        b = 0.0
+        for n in range(N):
+            x = w[r, n]
+            q = lt[r, n] - l[r, n]
+            a += x * q * q
+            b += x * (l[r, n] - lv[r, n])
+        out[1, t] += a
+        out[2, t] += b
+    for t in range(T):
+        out[1, t] = (1.0 + tau) * np.sqrt(out[1, t])
+    return out

@@ -1,0 +1,387 @@
+"""The fused CPU kernels of the dual solver (``ergodic_dso.solvers.dual._fused``, numba)
+held to the torch functions they replace, and the solver without numba.
+
+Tolerances. A table entry is ``exp(e)`` with ``e = sum_k xa_k ya_k`` (augmented
+coordinates): each path rounds ``e`` to about ``eps sum_k |xa_k ya_k|`` and its ``exp`` to a
+few ``eps`` (the fast ``exp``: at most 2.5e-7 / 2e-15 relative, asserted here), so an entry
+is within ``beta = 4 eps (1 + sum_k |xa_k ya_k|)`` of the float64 value of the same inputs;
+a field ``sum_m K_nm w_m`` (positive terms) within ``sum_m K_nm w_m (beta_nm + (N + 2)
+eps)``. Both paths are held to that bound against float64, on float32 and float64, for
+random blocks and those of real problems (tiny bandwidths, zero weights, empty sets). The
+dual, the outer step and whole solves are held to the torch path within stated
+tolerances (the iterations are the same; their roundings differ).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import subprocess
+import sys
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+
+import ergodic_dso as eds
+from ergodic_dso.solvers.dual import _fused, _loop, solve_dual
+from ergodic_dso.solvers.dual._kernels import EXP_FLOOR, augmented, scan
+from ergodic_dso.solvers.dual._passes import pass_local
+from ergodic_dso.solvers.dual._tables import build_tables
+
+F32, F64 = torch.float32, torch.float64
+needs_numba = pytest.mark.skipif(_fused.kernels() is None, reason="numba is not installed")
+
+
+def _crossing(A, N, T, seed=0, spread=0.4, h=0.15, d=2, dtype=F64):
+    """``A`` agents on a unit circle, all passing the centre mid-horizon."""
+    g = torch.Generator().manual_seed(seed)
+    t = torch.linspace(0.3, 1.7, T, dtype=F64)
+    prefs = []
+    for a in range(A):
+        ang = 2 * math.pi * a / A
+        start = torch.zeros(d, dtype=F64)
+        start[0] = math.cos(ang)
+        if d > 1:
+            start[1] = math.sin(ang)
+        elif a % 2:
+            start[0] = -1.0
+        x = start[None, :] * (1 - t[:, None])
+        x = x[:, None, :] + spread * torch.randn(T, N, d, generator=g, dtype=F64)
+        prefs.append(eds.ParticlePreference(x.to(dtype), None, h))
+    return prefs
+
+
+def _max_overlap(prefs):
+    A = len(prefs)
+    return max(
+        float(eds.overlap(prefs[i], prefs[j]).max()) for i in range(A) for j in range(i + 1, A)
+    )
+
+
+def _problems():
+    """Small problems of every kind the dual takes: several agents, a fixed one, walls,
+    unequal particle counts with unusable particles (``-inf`` log-weights), tiny
+    bandwidths, ``d`` = 1, 2, 3."""
+    out = {}
+    parts = _crossing(3, 40, 4, seed=1)
+    out["crossing"] = eds.CouplingProblem(parts, max_overlap=0.3 * _max_overlap(parts))
+    parts = _crossing(3, 30, 3, seed=2)
+    out["fixed"] = eds.CouplingProblem(
+        parts, optimize=["weights", "fixed", "weights"], max_overlap=0.4 * _max_overlap(parts)
+    )
+    parts = _crossing(2, 36, 3, seed=3, spread=0.35)
+    walls = eds.Walls(torch.tensor([[[-0.2, 0.15], [0.2, 1.0]]], dtype=F64))
+    out["walls"] = eds.CouplingProblem(
+        parts, max_overlap=0.5 * _max_overlap(parts), walls=walls, max_wall_mass=0.05
+    )
+    a, b = _crossing(2, 40, 3, seed=4)
+    lw = torch.full((3, 25), -math.log(20.0), dtype=F64)
+    lw[:, 20:] = -math.inf  # unusable particles
+    b = eds.ParticlePreference(b.particles[:, :25], lw, 0.15)
+    out["unequal"] = eds.CouplingProblem([a, b], max_overlap=0.4 * _max_overlap([a, b]))
+    parts = _crossing(2, 40, 3, seed=5, spread=0.05, h=0.02)  # tiny bandwidth
+    out["tiny"] = eds.CouplingProblem(parts, max_overlap=0.3 * _max_overlap(parts))
+    parts = _crossing(2, 30, 3, seed=6, d=1)
+    out["1d"] = eds.CouplingProblem(parts, max_overlap=0.4 * _max_overlap(parts))
+    parts = _crossing(3, 30, 3, seed=7, d=3)
+    out["3d"] = eds.CouplingProblem(parts, max_overlap=0.3 * _max_overlap(parts))
+    return out
+
+
+PROBLEMS = _problems()
+
+
+# --------------------------------------------------------------------------- the exp
+
+
+@needs_numba
+@pytest.mark.parametrize("dtype, bound", [(np.float32, 2.5e-7), (np.float64, 2e-15)])
+def test_fast_exp_accuracy(dtype, bound):
+    """The fast exp on a dense grid of its whole range (down to the smallest normal
+    number, up to where it saturates), against float64 / long double exp: the relative
+    error bound the tables' tolerance is built on (measured: 8.6e-8 and 3.8e-16)."""
+    K = _fused.kernels()
+    lo, hi = (K._LO32, K._HI32) if dtype == np.float32 else (K._LO64, K._HI64)
+    x = np.linspace(float(lo), float(hi), 1 << 21).astype(dtype)
+    x = np.concatenate([x, np.array([0.0, -1e-30, 1e-30, -1.0, 1.0], dtype=dtype)])
+    out = np.empty_like(x)
+    K.exp_into(x, out)
+    ref = np.exp(x.astype(np.longdouble))
+    assert float(np.max(np.abs(out - ref) / ref)) <= bound
+    assert out[-5] == 1.0
+    below = np.array([lo - 1, -1e4, -np.inf], dtype=dtype)  # below the normal range: 0
+    K.exp_into(below, out[:3])
+    assert (out[:3] == 0).all()
+
+
+# ------------------------------------------------------------------------- the tables
+
+
+def _reference(xa, ya, wi, wj, floor):
+    """Float64 ``s, c, d`` of the blocks given by the (rounded) coordinates, and the bounds
+    on each path's error (module docstring)."""
+    eps = torch.finfo(xa.dtype).eps
+    X, Y = xa.double(), ya.double()
+    E = torch.bmm(X, Y)
+    K = E.clamp_min(floor).exp()
+    beta = 4 * eps * (1 + torch.bmm(X.abs(), Y.abs()))
+    N = K.shape[-1]
+    Wi, Wj = wi.double(), wj.double()
+    c = torch.einsum("bnm,bkm->bkn", K, Wj)
+    d = torch.einsum("bnm,bkn->bkm", K, Wi)
+    tc = torch.einsum("bnm,bkm->bkn", K * (beta + (N + 2) * eps), Wj)
+    td = torch.einsum("bnm,bkn->bkm", K * (beta + (N + 2) * eps), Wi)
+    s = (Wi * c).sum(-1)
+    ts = (Wi * tc).sum(-1) + N * eps * s
+    return (s, c, d), (ts, tc, td), K, K * beta
+
+
+def _random_blocks(B, N, D, k, dtype, seed, scale=1.0):
+    g = torch.Generator().manual_seed(seed)
+    xa = (scale * torch.randn(B, N, D, generator=g, dtype=F64)).to(dtype)
+    ya = (scale * torch.randn(B, D, N, generator=g, dtype=F64)).to(dtype)
+    w = torch.rand(2, B, k, N, generator=g, dtype=F64)
+    w[:, :, :, ::7] = 0.0  # weights of unusable particles (-inf log-weights)
+    w = w / w.sum(-1, keepdim=True).clamp_min(1e-300)
+    return xa, ya, w[0].to(dtype), w[1].to(dtype)
+
+
+def _block_cases():
+    """``(name, xa, ya, wi, wj)``: random coordinates and the augmented coordinates of
+    real problems' blocks."""
+    cases = []
+    for dtype in (F32, F64):
+        for B, N, D, k, scale in [(0, 16, 4, 1, 1.0), (5, 33, 4, 0, 1.0), (6, 40, 4, 1, 1.5),
+                                  (4, 57, 4, 2, 1.0), (3, 20, 3, 3, 1.0), (4, 31, 5, 2, 1.0),
+                                  (3, 48, 4, 2, 6.0)]:  # fmt: skip
+            xa, ya, wi, wj = _random_blocks(B, N, D, k, dtype, seed=B * 100 + N + k)
+            cases.append((f"random-{dtype}-{B}x{N}x{D}-k{k}-s{scale}", xa, ya, wi, wj))
+        for name in ("crossing", "tiny", "1d", "3d"):
+            prob = PROBLEMS[name]
+            A = prob.A
+            X = torch.stack([q.particles for q in prob.init]).transpose(-1, -2)  # (A,T,d,N)
+            mu = X.mean(-1)
+            h2 = torch.stack([q.bandwidth**2 for q in prob.init])
+            ia = torch.tensor([0, 0, 1] if A > 2 else [0, 0])
+            ja = torch.tensor([1, 2, 2] if A > 2 else [1, 1])
+            t = torch.tensor([1, 2, 0] if A > 2 else [1, 2])
+            var = h2[ia, t] + h2[ja, t]
+            logc = -math.log(0.2) - 0.5 * prob.d * torch.log(2 * math.pi * var)
+            xa, ya = augmented(X - mu.unsqueeze(-1), ia, ja, t, mu, var, logc, dtype)
+            N = xa.shape[1]
+            _, _, wi, wj = _random_blocks(len(t), N, 1, 2, dtype, seed=len(name))
+            cases.append((f"{name}-{dtype}", xa, ya, wi, wj))
+    return cases
+
+
+@needs_numba
+@pytest.mark.parametrize("case", _block_cases(), ids=lambda c: c[0])
+def test_fused_scan_matches_torch(case):
+    """The fused sweep (``exp`` of the exponent, stored table, both products, the
+    overlaps) and the torch sweep, each within the error bound of float64 on the same
+    inputs, with and without storing the tables."""
+    _, xa, ya, wi, wj = case
+    kdt = xa.dtype
+    floor = EXP_FLOOR[kdt]
+    B, N = xa.shape[0], xa.shape[1]
+    (s0, c0, d0), (ts, tc, td), K, tk = _reference(xa, ya, wi, wj, floor)
+    tab_f = torch.full((B, N, N), math.nan, dtype=kdt)
+    tab_t = torch.full((B, N, N), math.nan, dtype=kdt)
+    fused = _fused.scan(xa, ya, wi, wj, kdt, tab_f)
+    ref = scan(xa, ya, wi, wj, kdt, tab_t)
+    for out, tab in ((fused, tab_f), (ref, tab_t)):
+        for got, want, tol in zip(out, (s0, c0, d0), (ts, tc, td), strict=True):
+            assert got.dtype == kdt and got.shape == want.shape
+            assert bool(((got.double() - want).abs() <= tol).all())
+        assert bool(((tab.double() - K).abs() <= tk).all())
+    dropped = _fused.scan(xa, ya, wi, wj, kdt, None)
+    for a, b in zip(dropped, fused, strict=True):
+        assert torch.equal(a, b)
+
+
+@needs_numba
+@pytest.mark.parametrize("dtype", [F32, F64])
+@pytest.mark.parametrize("k", [1, 2, 3])
+def test_fused_pass_matches_torch(dtype, k):
+    """One pass over stored tables (every block, and a selection with the others kept
+    from ``fill``), fused and torch, within ``(N + 2) eps`` of float64 (sums of positive
+    terms), including zero weights and an empty layout."""
+    g = torch.Generator().manual_seed(k)
+    nb, N, R = 7, 45, 5
+    K = torch.rand(nb + 2, N, N, generator=g, dtype=F64).pow(4).to(dtype)
+    W = torch.rand(k, R, N, generator=g, dtype=F64)
+    W[:, :, ::5] = 0.0
+    W = W.to(dtype)
+    blk = torch.tensor([0, 1, 2, 4, 5, 6, 8])
+    bi = torch.tensor([0, 1, 2, 3, 4, 0, 1])
+    bj = torch.tensor([1, 2, 3, 4, 0, 2, 4])
+    runs = [(0, 3, 0), (4, 7, 3), (8, 9, 6)]
+    tb = SimpleNamespace(hot=SimpleNamespace(K=K), kdt=dtype, wdt=dtype, N=N, arrays={})
+    lay = SimpleNamespace(blk=blk, bi=bi, bj=bj, runs=runs)
+    eps = torch.finfo(dtype).eps
+    Kd, Wd = K.double()[blk], W.double()
+    c_ref = torch.einsum("bnm,kbm->bkn", Kd, Wd[:, bj])
+    d_ref = torch.einsum("bnm,kbn->bkm", Kd, Wd[:, bi])
+    tol = (N + 2) * eps
+    sel = torch.tensor([True, False, True, True, False, True, False])
+    fill = (torch.full((nb, k, N), 3.0, dtype=dtype), torch.full((nb, k, N), 4.0, dtype=dtype))
+    for fn in (_fused.pass_local, pass_local):
+        c, d = fn(tb, lay, W)
+        assert bool(((c.double() - c_ref).abs() <= tol * c_ref + 1e-300).all())
+        assert bool(((d.double() - d_ref).abs() <= tol * d_ref + 1e-300).all())
+        c, d = fn(tb, lay, W, sel, fill)
+        assert bool((c[~sel] == 3.0).all()) and bool((d[~sel] == 4.0).all())
+        assert bool(((c[sel].double() - c_ref[sel]).abs() <= tol * c_ref[sel] + 1e-300).all())
+        assert bool(((d[sel].double() - d_ref[sel]).abs() <= tol * d_ref[sel] + 1e-300).all())
+    empty = SimpleNamespace(blk=blk[:0], bi=bi[:0], bj=bj[:0], runs=[])
+    c, d = _fused.pass_local(tb, empty, W)
+    assert c.shape == (0, k, N) and d.shape == (0, k, N)
+
+
+# ------------------------------------------------------------- the iteration's pieces
+
+
+def _iterate(prob, dtype, steps):
+    """Tables (built by torch), layout and the live steps' state after ``steps`` outer
+    iterations of the torch path (so that the model step has a previous step)."""
+    tb = build_tables(prob, dtype, dtype, [None] * prob.A, False)
+    full, live, vprev, _ = _loop._start(prob, tb, None)
+    lay, st, _, _ = _loop._enter(tb, full, live)
+    opts = _loop.LoopOptions(
+        tol=1e-4, max_iter=50, progress=False, gtol=1e-2, tau=0.5, rho=10.0, accelerate=True,
+        max_newton=10,
+    )  # fmt: skip
+    floor = 0.5 * math.log(torch.finfo(dtype).tiny)
+    for _ in range(steps):
+        lt, _ = _loop._subproblem(tb, lay, st, vprev, opts)
+        _loop._advance(tb, lay, st, lt, [True] * lay.Tl, opts, floor)
+    return tb, lay, st, vprev, opts, floor
+
+
+def _copy(st):
+    return dataclasses.replace(st, arrays={})
+
+
+ITER_CASES = [(name, dtype, steps) for name in ("crossing", "fixed", "walls", "unequal", "tiny",
+              "1d", "3d") for dtype in (F32, F64) for steps in (0, 2)]  # fmt: skip
+
+
+@needs_numba
+@pytest.mark.parametrize("name, dtype, steps", ITER_CASES)
+def test_fused_iteration_matches_torch(name, dtype, steps):
+    """From the same state: the subproblem's dual (weights and multipliers), the
+    per-step statistics and the outer step (weights, fields, values, the step) of the
+    fused path and of the torch path. The iterations are the same; float64 agrees to
+    1e-9, float32 to 2e-3 of the weights (its Newton steps stop at a tolerance, and a
+    step more or less moves the multipliers by about that)."""
+    tb, lay, st, vprev, opts, floor = _iterate(PROBLEMS[name], dtype, steps)
+    if lay.Tl == 0:
+        pytest.skip("no live step")
+    rtol = 1e-9 if dtype == F64 else 2e-3
+    st_t, st_f = _copy(st), _copy(st)
+    lt_t, _ = _loop._subproblem(tb, lay, st_t, vprev, opts)
+    tb.fused = True
+    lt_f, _ = _loop._subproblem(tb, lay, st_f, vprev, opts)
+    tb.fused = False
+    w_t, w_f = lt_t.double().exp(), lt_f.double().exp()
+    assert float((w_t - w_f).abs().sum(-1).max()) <= rtol
+    lam_scale = 1.0 + float(st_t.lam.abs().max())
+    assert float((st_t.lam - st_f.lam).abs().max()) <= 50 * rtol * lam_scale
+    # the statistics and the outer step from the torch path's subproblem solution
+    for a, b in zip(_loop._step_stats(lay, st, lt_t, opts.tau),
+                    _fused.step_stats(lay, _copy(st), lt_t, opts.tau), strict=True):  # fmt: skip
+        assert np.allclose(a, b, rtol=1e-3 if dtype == F32 else 1e-10, atol=1e-6)
+    keep = [t % 3 != 1 for t in range(lay.Tl)] if steps else [True] * lay.Tl
+    st_t, st_f = _copy(st), _copy(st)
+    _loop._advance(tb, lay, st_t, lt_t, keep, opts, floor)
+    _fused.advance(tb, lay, st_f, lt_t, keep, opts, floor)
+    close = 1e-8 if dtype == F64 else 1e-4
+    assert float((st_t.w - st_f.w).abs().sum(-1).max()) <= close
+    for a, b in ((st_t.c, st_f.c), (st_t.d, st_f.d), (st_t.s, st_f.s)):
+        assert float((a - b).abs().max()) <= close * (1.0 + float(a.abs().max()))
+    # the log-weights are those of the weights (floored, NEG on unusable particles)
+    own = torch.log(st_f.w.double()).clamp_min(floor) + lay.dead.double()
+    assert torch.allclose(st_f.l.double(), own, rtol=1e-6, atol=1e-5)
+    for a, b in zip(st_t.prev, st_f.prev, strict=True):
+        assert float((a - b).abs().max()) <= close * (1.0 + float(a.abs().max()))
+
+
+# ---------------------------------------------------------------------- whole solves
+
+
+@needs_numba
+@pytest.mark.parametrize("name", sorted(PROBLEMS))
+@pytest.mark.parametrize("tol", [1e-3, 1e-7])
+def test_fused_solve_matches_torch(name, tol):
+    """Whole solves (float32 at ``tol`` 1e-3, float64 at 1e-7): the same status, both
+    within ``tol``, objectives within ``10 tol`` of each other (relative), weights within
+    ``100 tol`` (L1, per step)."""
+    prob = PROBLEMS[name]
+    a = solve_dual(prob, tol=tol, backend="torch")
+    b = solve_dual(prob, tol=tol, backend="numba")
+    assert a.status == b.status
+    if a.converged:
+        assert a.max_violation <= tol and b.max_violation <= tol
+    assert abs(a.objective - b.objective) <= 10 * tol * max(abs(a.objective), 1e-3)
+    for p, q in zip(a.preferences, b.preferences, strict=True):
+        assert float((p.weights - q.weights).abs().sum(-1).max()) <= 100 * tol
+
+
+@needs_numba
+def test_auto_picks_numba_on_the_cpu_and_torch_when_asked():
+    prob = PROBLEMS["crossing"]
+    assert _fused.use_fused("auto", torch.device("cpu"))
+    assert not _fused.use_fused("torch", torch.device("cpu"))
+    calls = []
+    orig = _fused.subproblem
+
+    def counted(*args):
+        calls.append(1)
+        return orig(*args)
+
+    try:
+        _fused.subproblem = counted
+        eds.solve(prob)  # method auto, backend auto
+        n_auto = len(calls)
+        eds.solve(prob, backend="torch")
+        assert n_auto > 0 and len(calls) == n_auto
+    finally:
+        _fused.subproblem = orig
+
+
+def test_bad_backend_is_refused():
+    prob = PROBLEMS["crossing"]
+    with pytest.raises(ValueError, match="backend must be one of"):
+        solve_dual(prob, backend="cuda")
+    with pytest.raises(ValueError, match="backend must be one of"):
+        eds.solve(prob, method="dual", backend="fast")
+
+
+def test_solver_runs_without_numba():
+    """With numba unimportable the package imports, ``backend="auto"`` runs the torch path
+    and ``backend="numba"`` is refused with the reason (a fresh interpreter)."""
+    code = (
+        "import sys; sys.modules['numba'] = None\n"
+        "import math, torch, ergodic_dso as eds\n"
+        "from ergodic_dso.solvers.dual import _fused, solve_dual\n"
+        "g = torch.Generator().manual_seed(0)\n"
+        "x = [torch.randn(2, 20, 2, generator=g, dtype=torch.float64) * 0.3 for _ in range(2)]\n"
+        "prob = eds.CouplingProblem([eds.ParticlePreference(v, None, 0.2) for v in x],\n"
+        "                           max_overlap=0.3)\n"
+        "assert _fused.kernels() is None\n"
+        "r = eds.solve(prob)\n"
+        "assert r.method == 'dual' and r.converged, r\n"
+        "try:\n"
+        "    solve_dual(prob, backend='numba')\n"
+        "except ValueError as e:\n"
+        "    assert 'numba' in str(e)\n"
+        "else:\n"
+        "    raise AssertionError('backend=numba without numba')\n"
+        "print('ok')\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=300)  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip().endswith("ok")
