@@ -312,12 +312,106 @@ class _DistNavServer:
         self.proc.wait(timeout=60)
 
 
+#: The solver calls of the interleaved comparison (``--paired-solvers``): name -> options of
+#: ``solve(problem, **options)``. ``default`` is ``solve(problem)`` as it stands (method
+#: "auto", which picks the dual solver here, its default tolerance 1e-4 and kernels:
+#: numba's where installed); ``closed-loop`` the strategies' call (``method="dual"``, ``tol``
+#: 1e-2); the ``torch`` variants force the torch kernels, the solver before the fused ones.
+PAIRED = {
+    "default": {},
+    "default-torch": {"backend": "torch"},
+    "closed-loop": {"method": "dual", "tol": 1e-2, "max_iter": 200},
+    "closed-loop-torch": {"method": "dual", "tol": 1e-2, "max_iter": 200, "backend": "torch"},
+}
+
+
+def machine_floor(read_mb: int = 256) -> dict:
+    """This machine's limits for the dual solver's two hot loops, one thread, now: the
+    memory read rate (a vectorised sum over ``read_mb`` MB of float32, far beyond the
+    caches; GB/s) and the exp rate (numba's fast exp, the one the fused tables use, on an
+    array that sits in the L2 cache; and ``torch.exp`` for reference; G/s); medians of 5.
+    Without numba, numpy's sum and ``torch.exp``."""
+    torch = _torch()
+    from ergodic_dso.solvers.dual import _fused
+
+    K = _fused.kernels()
+    big = np.ones(read_mb * (1 << 20) // 4, dtype=np.float32)
+    x = np.linspace(-20.0, 2.0, 1 << 18).astype(np.float32)
+    out = np.empty_like(x)
+    xt, outt = torch.from_numpy(x), torch.from_numpy(out)
+    if K is not None:
+        K.exp_into(x, out)
+        K.read_sum(big)
+
+    def rate(fn, n, reps=5):
+        ts = []
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            fn()
+            ts.append(time.perf_counter() - t0)
+        return n / statistics.median(ts)
+
+    saved = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        read = rate((lambda: K.read_sum(big)) if K else (lambda: big.sum()), big.nbytes)
+        torch_exp = rate(lambda: [torch.exp(xt, out=outt) for _ in range(10)], 10 * x.size)
+        fast_exp = rate(lambda: [K.exp_into(x, out) for _ in range(10)], 10 * x.size) if K else None
+    finally:
+        torch.set_num_threads(saved)
+    return {
+        "read_gbs": read / 1e9,
+        "exp_gps": (fast_exp or torch_exp) / 1e9,
+        "torch_exp_gps": torch_exp / 1e9,
+        "fast_exp_gps": None if fast_exp is None else fast_exp / 1e9,
+    }
+
+
+def solve_work(problem, options: dict) -> dict:
+    """The work of one dual solve of ``problem``: table entries built (each an ``exp``)
+    and table bytes read by the passes, counted on the fused kernels' entry points (the
+    torch path does the same work). The floor of that solve on this machine is ``entries
+    / exp rate + bytes / read rate`` (:func:`machine_floor`): its exps and one read of
+    every table a pass reads, nothing else."""
+    import ergodic_dso as eds
+    from ergodic_dso.solvers.dual import _fused
+
+    count = {"entries": 0, "bytes": 0}
+    orig = {k: getattr(_fused, k) for k in ("scan", "pass_local", "advance")}
+
+    def scan(xa, ya, wi, wj, kdt, table):
+        count["entries"] += xa.shape[0] * xa.shape[1] * xa.shape[1]
+        return orig["scan"](xa, ya, wi, wj, kdt, table)
+
+    def pass_local(tb, lay, W, sel=None, fill=None):
+        n = lay.blk.numel() if sel is None else int(sel.sum())
+        count["bytes"] += n * tb.N * tb.N * tb.hot.K.element_size()
+        return orig["pass_local"](tb, lay, W, sel, fill)
+
+    def advance(tb, lay, st, lt, keep, opts, floor):
+        live = torch.tensor(keep, dtype=torch.bool)[lay.bt]
+        count["bytes"] += int(live.sum()) * tb.N * tb.N * tb.hot.K.element_size()
+        return orig["advance"](tb, lay, st, lt, keep, opts, floor)
+
+    torch = _torch()
+    try:
+        _fused.scan, _fused.pass_local, _fused.advance = scan, pass_local, advance
+        res = eds.solve(problem, **{**options, "backend": "numba"})
+    finally:
+        for k, v in orig.items():
+            setattr(_fused, k, v)
+    return {**count, "evaluations": res.evaluations, "iterations": res.iterations}
+
+
 def bench_paired(args, sizes, device, dtype) -> dict | None:
-    """dsc-particle against DistNav, interleaved: ``--paired-rounds`` rounds, each timing
-    ``--paired-calls`` DistNav calls (in a persistent subprocess, warmed up once) and then as
-    many of ours, per size. Both see the same state of a shared machine, so the ratio of the
-    medians (and the median of the per-round ratios) is less exposed to its drifts than two
-    blocks timed minutes apart."""
+    """Our solver calls (``--paired-solvers``, :data:`PAIRED`) against DistNav,
+    interleaved: ``--paired-rounds`` rounds, each timing, per size, ``--paired-calls``
+    DistNav calls (in a persistent subprocess, warmed up for each block) and then as many
+    of each of ours; each round also measures the machine's floor (:func:`machine_floor`).
+    Both see the same state of a shared machine, so the ratio of the medians (and the
+    median of the per-round ratios) is less exposed to its drifts than two blocks timed
+    minutes apart. Each call's floor is the work of the solve (:func:`solve_work`) at the
+    round's medians of the read and exp rates."""
     try:
         import distnav  # noqa: F401
         import numba  # noqa: F401
@@ -327,61 +421,91 @@ def bench_paired(args, sizes, device, dtype) -> dict | None:
 
     torch = _torch()
     h = args.width / math.sqrt(2.0)
+    names = list(args.paired_solvers)
     # the same resources for both, and no idle OpenMP threads of ours spinning on the cores
     # while DistNav runs: torch on --threads threads for the whole comparison
     saved = torch.get_num_threads()
     torch.set_num_threads(args.threads)
     server = _DistNavServer(args)
+    floors = []
     try:
         setup = {}
         for A, N, T in sizes:
             parts = particle_priors(da.make_test_particles(A, N, T, args.seed), h, dtype, device)
             bound = args.bound_fraction * prior_max_overlap(parts)
-            setup[(A, N, T)] = (parts, bound)
-        out = {key: {"distnav": [], "ours": [], "round_ratios": []} for key in setup}
+            work = {}
+            if device == "cpu":
+                for name in names:
+                    opts = {k: v for k, v in PAIRED[name].items() if k != "backend"}
+                    work[name] = solve_work(build_particle_problem(parts, bound), opts)
+            setup[(A, N, T)] = (parts, bound, work)
+        out = {
+            key: {"distnav": [], **{n: [] for n in names}, "round_ratios": {n: [] for n in names},
+                  "result": {}}
+            for key in setup
+        }  # fmt: skip
         k = args.paired_calls
         for _ in range(args.paired_rounds):
-            for key, (parts, bound) in setup.items():
+            if device == "cpu":
+                floors.append(machine_floor())
+            for key, (parts, bound, _) in setup.items():
                 server.time(*key, 0, warm=True)  # each block warmed up, as time_calls does
                 dn = server.time(*key, k)
-                _, _, ours, res = time_calls(
-                    lambda parts=parts, bound=bound: build_particle_problem(parts, bound),
-                    lambda p: eds.solve(p, threads=args.threads, **closed_loop("dsc-particle")),
-                    k,
-                    device,
-                )
                 o = out[key]
                 o["distnav"] += dn
-                o["ours"] += ours
-                o["round_ratios"].append(statistics.median(dn) / statistics.median(ours))
-                o["max_violation"] = res.max_violation
+                for name in names:
+                    opts = PAIRED[name]
+                    _, _, ours, res = time_calls(
+                        lambda parts=parts, bound=bound: build_particle_problem(parts, bound),
+                        lambda p, opts=opts: eds.solve(p, threads=args.threads, **opts),
+                        k,
+                        device,
+                    )
+                    o[name] += ours
+                    o["round_ratios"][name].append(statistics.median(dn) / statistics.median(ours))
+                    o["result"][name] = res
     finally:
         server.close()
         torch.set_num_threads(saved)
+    floor = None
+    if floors:
+        floor = {
+            key: statistics.median(f[key] for f in floors)
+            for key in ("read_gbs", "exp_gps", "torch_exp_gps")
+        }
     rows = []
     for (A, N, T), o in out.items():
-        dn, ours = statistics.median(o["distnav"]), statistics.median(o["ours"])
-        rows.append(
-            {
-                "A": A,
-                "N": N,
-                "T": T,
-                "calls": len(o["ours"]),
-                "dsc_particle_ms": 1e3 * ours,
-                "distnav_ms": 1e3 * dn,
-                "ratio": dn / ours,
-                "round_ratio_median": statistics.median(o["round_ratios"]),
-                "round_ratio_min": min(o["round_ratios"]),
-                "round_ratio_max": max(o["round_ratios"]),
-                "max_violation": o["max_violation"],
-            }
-        )
-        print(
-            f"  paired ({A}, {N}, {T}): dsc-particle {1e3 * ours:.1f} ms, DistNav "
-            f"{1e3 * dn:.1f} ms, {dn / ours:.2f}x",
-            flush=True,
-        )
-    return {"rounds": args.paired_rounds, "calls_per_round": k, "rows": rows}
+        dn = statistics.median(o["distnav"])
+        work = setup[(A, N, T)][2]
+        for name in names:
+            ours = statistics.median(o[name])
+            res = o["result"][name]
+            row = {
+                "A": A, "N": N, "T": T, "solver": name, "options": PAIRED[name],
+                "method": res.method, "calls": len(o[name]), "ms": 1e3 * ours,
+                "distnav_ms": 1e3 * dn, "ratio": dn / ours,
+                "round_ratio_median": statistics.median(o["round_ratios"][name]),
+                "round_ratio_min": min(o["round_ratios"][name]),
+                "round_ratio_max": max(o["round_ratios"][name]),
+                "max_violation": res.max_violation, "status": str(res.status),
+                "evaluations": res.evaluations,
+            }  # fmt: skip
+            if floor and name in work:
+                w = work[name]
+                f_ms = 1e3 * (w["entries"] / (floor["exp_gps"] * 1e9)
+                              + w["bytes"] / (floor["read_gbs"] * 1e9))  # fmt: skip
+                row.update(floor_ms=f_ms, over_floor=1e3 * ours / f_ms, work=w)
+            rows.append(row)
+            print(
+                f"  paired ({A}, {N}, {T}) {name}: {1e3 * ours:.1f} ms, DistNav "
+                f"{1e3 * dn:.1f} ms, {dn / ours:.2f}x"
+                + (f", {row['over_floor']:.2f}x the floor" if "over_floor" in row else ""),
+                flush=True,
+            )
+    return {
+        "rounds": args.paired_rounds, "calls_per_round": k, "rows": rows, "floor": floor,
+        "floors": floors,
+    }  # fmt: skip
 
 
 # -------------------------------------------------------------------------- our solvers
@@ -1009,23 +1133,42 @@ def print_report(res: dict) -> None:
     if pr:
         print()
         print(
-            f"dsc-particle against DistNav, interleaved: {pr['rounds']} rounds, each "
-            f"{pr['calls_per_round']} DistNav calls then {pr['calls_per_round']} of ours per "
-            "size (DistNav in a persistent subprocess); medians over all calls, ms"
+            f"ours against DistNav, interleaved: {pr['rounds']} rounds, each "
+            f"{pr['calls_per_round']} DistNav calls then {pr['calls_per_round']} of each of ours "
+            "per size (DistNav in a persistent subprocess); medians over all calls, ms"
         )
+        fl = pr.get("floor")
+        if fl:
+            print(
+                f"the machine's floor, medians over the rounds: memory read {fl['read_gbs']:.1f} "
+                f"GB/s, exp {fl['exp_gps']:.2f} G/s (fast exp; torch.exp "
+                f"{fl['torch_exp_gps']:.2f} G/s); a solve's floor = table entries built / exp "
+                "rate + table bytes its passes read / read rate"
+            )
         hdr = (
-            f"{'(A, N, T)':<15}{'calls':>6}{'dsc-particle':>13}{'DistNav':>9}{'DN/part':>9}"
-            f"{'per-round ratio: median':>25}{'min':>7}{'max':>7}{'viol':>9}"
+            f"{'(A, N, T)':<14}{'solver':<19}{'ms':>8}{'DistNav':>9}{'DN/ours':>8}"
+            f"{'per round: med':>15}{'min':>6}{'max':>6}{'floor':>7}{'/floor':>7}{'viol':>9}"
+            f"{'evals':>6}"
         )
         print(hdr)
         print("-" * len(hdr))
         for r in pr["rows"]:
             size = f"({r['A']}, {r['N']}, {r['T']})"
+            f_ms = f"{r['floor_ms']:>7.1f}{r['over_floor']:>7.2f}" if "floor_ms" in r else " " * 14
             print(
-                f"{size:<15}{r['calls']:>6}{r['dsc_particle_ms']:>13.1f}{r['distnav_ms']:>9.1f}"
-                f"{r['ratio']:>9.2f}{r['round_ratio_median']:>25.2f}{r['round_ratio_min']:>7.2f}"
-                f"{r['round_ratio_max']:>7.2f}{r['max_violation']:>9.2g}"
+                f"{size:<14}{r['solver']:<19}{r['ms']:>8.1f}{r['distnav_ms']:>9.1f}"
+                f"{r['ratio']:>8.2f}{r['round_ratio_median']:>15.2f}{r['round_ratio_min']:>6.2f}"
+                f"{r['round_ratio_max']:>6.2f}{f_ms}{r['max_violation']:>9.2g}"
+                f"{r['evaluations']:>6}"
             )
+        print(
+            "solvers: " + "; ".join(f"{n} = solve(problem, **{PAIRED[n]})" for n in
+                                    dict.fromkeys(r["solver"] for r in pr["rows"]))
+        )  # fmt: skip
+        print(
+            "DN/ours: DistNav's time / ours (> 1: ours faster); /floor: ours / the floor; viol: "
+            "the solution's max_violation (relative); evals: passes over the kernel tables"
+        )
     if "case_study" in res:
         c = res["case_study"]
         print()
@@ -1096,6 +1239,11 @@ def main(argv=None) -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--scaling-repeats", type=int, default=3)
     ap.add_argument("--no-sizes", action="store_true", help="skip the main table")
+    ap.add_argument(
+        "--paired-only",
+        action="store_true",
+        help="only the interleaved comparison with DistNav (and the machine's floor)",
+    )
     ap.add_argument("--no-distnav", action="store_true")
     ap.add_argument("--no-scaling", action="store_true")
     ap.add_argument("--no-memory", action="store_true")
@@ -1129,6 +1277,13 @@ def main(argv=None) -> None:
         help="rounds of the interleaved dsc-particle / DistNav comparison (0: none)",
     )
     ap.add_argument("--paired-calls", type=int, default=3, help="calls per solver per round")
+    ap.add_argument(
+        "--paired-solvers",
+        nargs="+",
+        choices=sorted(PAIRED),
+        default=list(PAIRED),
+        help="our solver calls in the interleaved comparison (see PAIRED)",
+    )
     ap.add_argument("--distnav-server", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--memory-worker", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -1146,9 +1301,13 @@ def main(argv=None) -> None:
         args.scaling_repeats = 1
         args.paired_rounds = min(args.paired_rounds, 2)
     args.sizes = [f"{a},{n},{t}" for a, n, t in sizes]
+    if args.paired_only:
+        args.no_scaling = args.no_memory = args.no_closed_loop = True
+        args.batched = args.case_study = args.particle_al = False
 
     # DistNav first, in its own process, before this one loads torch.
-    distnav = None if args.no_distnav or args.no_sizes else run_distnav_subprocess(args, sizes)
+    skip_sizes = args.no_sizes or args.paired_only
+    distnav = None if args.no_distnav or skip_sizes else run_distnav_subprocess(args, sizes)
 
     torch = _torch()
     if args.device == "cuda" and not torch.cuda.is_available():
@@ -1156,7 +1315,7 @@ def main(argv=None) -> None:
     dtype = torch.float64
     res = {"args": vars(args), "machine": machine_info(args.threads), "distnav": distnav}
     print("timing our solvers ...", flush=True)
-    res["sizes"] = [] if args.no_sizes else bench_sizes(args, sizes, args.device, dtype)
+    res["sizes"] = [] if skip_sizes else bench_sizes(args, sizes, args.device, dtype)
     if distnav:
         h = args.width / math.sqrt(2.0)
         for r in res["sizes"]:
@@ -1166,7 +1325,7 @@ def main(argv=None) -> None:
             w = np.asarray(distnav["sizes"][key]["weights"])
             r["distnav_eval"] = evaluate_trajectory_weights(parts, r["bound"], w)
             r["distnav_ms"] = 1e3 * statistics.median(distnav["sizes"][key]["seconds"])
-    if not (args.no_distnav or args.no_sizes) and args.paired_rounds > 0:
+    if not (args.no_distnav or (args.no_sizes and not args.paired_only)) and args.paired_rounds > 0:
         print("paired comparison with DistNav (interleaved) ...", flush=True)
         res["paired"] = bench_paired(args, sizes, args.device, dtype)
     if not args.no_closed_loop:

@@ -275,7 +275,13 @@ def test_fused_iteration_matches_torch(name, dtype, steps):
     per-step statistics and the outer step (weights, fields, values, the step) of the
     fused path and of the torch path. The iterations are the same; float64 agrees to
     1e-9, float32 to 2e-3 of the weights (its Newton steps stop at a tolerance, and a
-    step more or less moves the multipliers by about that)."""
+    step more or less moves the multipliers by about that). (In inference mode, as the
+    solver runs: the table workspace is an inference tensor.)"""
+    with torch.inference_mode():
+        _check_iteration(name, dtype, steps)
+
+
+def _check_iteration(name, dtype, steps):
     tb, lay, st, vprev, opts, floor = _iterate(PROBLEMS[name], dtype, steps)
     if lay.Tl == 0:
         pytest.skip("no live step")

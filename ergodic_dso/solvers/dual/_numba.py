@@ -52,6 +52,8 @@ def _bitcast(src, dst):
 # the float whose bits are the integer's (the integer converted to the width first)
 _f32_bits = _bitcast(types.int32, types.float32)
 _f64_bits = _bitcast(types.int64, types.float64)
+_bits_f32 = _bitcast(types.float32, types.int32)
+_bits_f64 = _bitcast(types.float64, types.int64)
 
 
 _f4 = np.float32
@@ -65,7 +67,7 @@ _C32 = tuple(_f4(1.0 / math.factorial(k)) for k in range(8))
 _C64 = tuple(1.0 / math.factorial(k) for k in range(13))
 
 
-@njit(fastmath=_ELEM)
+@njit(error_model="numpy", fastmath=_ELEM)
 def _exp32(x):
     xc = min(max(x, _LO32), _HI32)
     k = np.floor(xc * _LOG2E32 + _HALF32)
@@ -81,7 +83,7 @@ def _exp32(x):
     return _f4(0.0) if x < _LO32 else y
 
 
-@njit(fastmath=_ELEM)
+@njit(error_model="numpy", fastmath=_ELEM)
 def _exp64(x):
     xc = min(max(x, _LO64), _HI64)
     k = np.floor(xc * _LOG2E + 0.5)
@@ -124,6 +126,95 @@ def _fast_exp(x):
     return None
 
 
+_SQRT2_32 = _f4(math.sqrt(2.0))
+_L32 = tuple(_f4(2.0 / (2 * k + 1)) for k in range(5))
+_L64 = tuple(2.0 / (2 * k + 1) for k in range(12))
+
+
+@njit(error_model="numpy", fastmath=_ELEM)
+def _log32(x):
+    b = _bits_f32(x)
+    e = (b >> np.int32(23)) - np.int32(127)
+    m = _f32_bits((b & np.int32(0x007FFFFF)) | np.int32(0x3F800000))  # in [1, 2)
+    big = m > _SQRT2_32
+    m = m * _f4(0.5) if big else m
+    k = _f4(e + np.int32(1)) if big else _f4(e)
+    f = m - _f4(1.0)
+    t = f / (_f4(2.0) + f)
+    z = t * t
+    q = _L32[4]
+    q = q * z + _L32[3]
+    q = q * z + _L32[2]
+    q = q * z + _L32[1]
+    y = k * _LN2_HI32 + (t * _L32[0] + (t * z * q + k * _LN2_LO32))
+    return _f4(-np.inf) if x <= _f4(0.0) else y
+
+
+@njit(error_model="numpy", fastmath=_ELEM)
+def _log64(x):
+    b = _bits_f64(x)
+    e = (b >> np.int64(52)) - np.int64(1023)
+    m = _f64_bits((b & np.int64(0x000FFFFFFFFFFFFF)) | np.int64(0x3FF0000000000000))
+    big = m > 1.4142135623730951
+    m = m * 0.5 if big else m
+    k = np.float64(e + np.int64(1)) if big else np.float64(e)
+    f = m - 1.0
+    t = f / (2.0 + f)
+    z = t * t
+    q = _L64[11]
+    for j in range(10, 0, -1):
+        q = q * z + _L64[j]
+    y = k * _LN2_HI64 + (t * _L64[0] + (t * z * q + k * _LN2_LO64))
+    return -np.inf if x <= 0.0 else y
+
+
+def fast_log(x):
+    """``log(x)`` for positive normal ``x`` (``-inf`` at and below 0): ``x = 2^k m``, ``m``
+    in ``[1/sqrt 2, sqrt 2)``, ``log m = 2 atanh(f / (2 + f))``, ``f = m - 1``, by its odd
+    series (to ``t^9`` in float32, ``t^23`` in float64; ``|t| < 0.172``); a numba function
+    of a float32 or float64."""
+    raise NotImplementedError("fast_log is compiled by numba only")
+
+
+@overload(fast_log)
+def _fast_log(x):
+    if x == types.float32:
+
+        def impl32(x):
+            return _log32(x)
+
+        return impl32
+    if x == types.float64:
+
+        def impl64(x):
+            return _log64(x)
+
+        return impl64
+    return None
+
+
+@njit(error_model="numpy", fastmath=_ELEM, cache=True)
+def log_into(x, out):
+    """``out[i] = fast_log(x[i])`` (1-D)."""
+    for i in range(x.shape[0]):
+        out[i] = fast_log(x[i])
+
+
+def like(a, x):
+    """``x`` in the array ``a``'s dtype (numba only)."""
+    raise NotImplementedError("like is compiled by numba only")
+
+
+@overload(like, inline="always")
+def _like(a, x):
+    dt = a.dtype
+
+    def impl(a, x):
+        return dt(x)
+
+    return impl
+
+
 def zero(a):
     """A zero of the array ``a``'s dtype (numba only)."""
     raise NotImplementedError("zero is compiled by numba only")
@@ -139,7 +230,7 @@ def _zero(a):
     return impl
 
 
-@njit(fastmath=_ELEM, cache=True)
+@njit(error_model="numpy", fastmath=_ELEM, cache=True)
 def exp_into(x, out):
     """``out[i] = fast_exp(x[i])`` (1-D)."""
     for i in range(x.shape[0]):
@@ -149,7 +240,7 @@ def exp_into(x, out):
 # ------------------------------------------------------------------------------- rows
 
 
-@njit(fastmath=_ELEM, cache=True)
+@njit(error_model="numpy", fastmath=_ELEM, cache=True)
 def _exp_row(x, ya, floor, out):
     """``out[m] = exp(max(sum_k x[k] ya[k, m], floor))`` (``x (D,)``, ``ya (D, N)``)."""
     N = out.shape[0]
@@ -163,7 +254,7 @@ def _exp_row(x, ya, floor, out):
         out[m] = fast_exp(max(out[m], floor))
 
 
-@njit(fastmath=_SUM, cache=True)
+@njit(error_model="numpy", fastmath=_SUM, cache=True)
 def _row1(row, u, v, acc):
     """``row . v`` and ``acc += u row``, reading ``row`` once."""
     s = zero(row)
@@ -174,7 +265,7 @@ def _row1(row, u, v, acc):
     return s
 
 
-@njit(fastmath=_SUM, cache=True)
+@njit(error_model="numpy", fastmath=_SUM, cache=True)
 def _dot(a, b):
     s = zero(a)
     for m in range(a.shape[0]):
@@ -182,7 +273,7 @@ def _dot(a, b):
     return s
 
 
-@njit(cache=True)
+@njit(error_model="numpy", cache=True)
 def _products(row, n, wi, wj, c, d):
     """Row ``n`` of a table into the products of ``k`` weight sets: ``c[k, n] = row . wj[k]``
     and ``d[k] += wi[k, n] row`` (``wi, wj, c, d (k, N)``)."""
@@ -193,7 +284,7 @@ def _products(row, n, wi, wj, c, d):
 # ----------------------------------------------------------------------------- blocks
 
 
-@njit(fastmath=_SUM, cache=True)
+@njit(error_model="numpy", fastmath=_SUM, cache=True)
 def build_blocks(xt, ya, floor, wi, wj, table, store, c, d, s):
     """Build blocks from their augmented coordinates and read them while they are in cache.
 
@@ -258,7 +349,7 @@ def build_blocks(xt, ya, floor, wi, wj, table, store, c, d, s):
             s[b, k] = _dot(wi[b, k], c[b, k])
 
 
-@njit(fastmath=_SUM, cache=True)
+@njit(error_model="numpy", fastmath=_SUM, cache=True)
 def pass_blocks(K, blk, bi, bj, W, sel, c, d):
     """One pass: for every ``q`` with ``sel[q]``, ``c[q, k] = K[blk[q]] W[k, bj[q]]`` and
     ``d[q, k] = K[blk[q]]^T W[k, bi[q]]`` for the ``k`` weight sets of ``W (k, R, N)``,
@@ -308,21 +399,21 @@ def pass_blocks(K, blk, bi, bj, W, sel, c, d):
 # ------------------------------------------------------------------------- the dual
 
 
-@njit(fastmath=_ELEM, cache=True)
+@njit(error_model="numpy", fastmath=_ELEM, cache=True)
 def _tilt(base, g, lam, ik, z):
     """``z = (base - lam g) ik`` (``z (N,)``, ``base, g (N,)`` one row)."""
     for n in range(z.shape[0]):
         z[n] = base[n] * ik - lam * (g[n] * ik)
 
 
-@njit(fastmath=_ELEM, cache=True)
+@njit(error_model="numpy", fastmath=_ELEM, cache=True)
 def _shifted_exp(z, top, e):
     """``e = exp(z - top)``."""
     for n in range(z.shape[0]):
         e[n] = fast_exp(z[n] - top)
 
 
-@njit(fastmath=_SUM, cache=True)
+@njit(error_model="numpy", fastmath=_SUM, cache=True)
 def _top(z):
     m = z[0]
     for n in range(1, z.shape[0]):
@@ -330,7 +421,7 @@ def _top(z):
     return m
 
 
-@njit(fastmath=_SUM, cache=True)
+@njit(error_model="numpy", fastmath=_SUM, cache=True)
 def _sum(e):
     s = zero(e)
     for n in range(e.shape[0]):
@@ -338,7 +429,7 @@ def _sum(e):
     return s
 
 
-@njit(fastmath=_SUM, cache=True)
+@njit(error_model="numpy", fastmath=_SUM, cache=True)
 def _moments(e, g):
     """``sum e``, ``sum g e`` and ``sum g^2 e``."""
     s0 = zero(e)
@@ -353,14 +444,14 @@ def _moments(e, g):
     return s0, s1, s2
 
 
-@njit(fastmath=_ELEM, cache=True)
+@njit(error_model="numpy", fastmath=_ELEM, cache=True)
 def _log_normalised(z, top, logs, out):
     """``out = z - top - logs`` (a log-softmax with its pieces)."""
     for n in range(z.shape[0]):
         out[n] = z[n] - top - logs
 
 
-@njit(cache=True)
+@njit(error_model="numpy", cache=True)
 def dual_scalar(src, gidx, base, r, lam, ik, dtol, max_newton, reg, T, out):
     """The single-constraint dual (``_newton.dual_scalar``): projected Newton steps on one
     multiplier per step, all steps in lockstep (their regularisation shares the largest
@@ -404,7 +495,7 @@ def dual_scalar(src, gidx, base, r, lam, ik, dtol, max_newton, reg, T, out):
             lam[t] = max(lam[t] + pg[t] / (h[t] + reg * (hmax + 1e-30)), 0.0)
 
 
-@njit(cache=True)
+@njit(error_model="numpy", cache=True)
 def _primal(src, gsrc, gcon, base, t, T, lam_flat, ik, z, lz):
     """``z_f = (base_f - sum_s lam[gcon_fs] G_fs) ik`` and ``lz_f = lse(z_f)`` for the rows
     ``f T + t`` of step ``t``, ``G_fs = src[gsrc_fs]`` (``lam_flat`` holds the step's
@@ -426,19 +517,19 @@ def _primal(src, gsrc, gcon, base, t, T, lam_flat, ik, z, lz):
         lz[f] = top + np.log(_sum_exp(zf, top))
 
 
-@njit(fastmath=_ELEM, cache=True)
+@njit(error_model="numpy", fastmath=_ELEM, cache=True)
 def _axpy(a, x, y):
     for n in range(y.shape[0]):
         y[n] += a * x[n]
 
 
-@njit(fastmath=_ELEM, cache=True)
+@njit(error_model="numpy", fastmath=_ELEM, cache=True)
 def _scale(y, a):
     for n in range(y.shape[0]):
         y[n] *= a
 
 
-@njit(fastmath=_SUM, cache=True)
+@njit(error_model="numpy", fastmath=_SUM, cache=True)
 def _sum_exp(z, top):
     s = zero(z)
     for n in range(z.shape[0]):
@@ -446,7 +537,7 @@ def _sum_exp(z, top):
     return s
 
 
-@njit(cache=True)
+@njit(error_model="numpy", cache=True)
 def _cholesky(H, L):
     """``L L^T = H`` (lower ``L``); False where ``H`` is not positive definite."""
     E = H.shape[0]
@@ -466,7 +557,7 @@ def _cholesky(H, L):
     return True
 
 
-@njit(cache=True)
+@njit(error_model="numpy", cache=True)
 def _cholesky_solve(L, b, x):
     E = b.shape[0]
     for i in range(E):
@@ -481,7 +572,7 @@ def _cholesky_solve(L, b, x):
         x[i] = s / L[i, i]
 
 
-@njit(cache=True)
+@njit(error_model="numpy", cache=True)
 def dual_matrix(src, gsrc, gcon, base, r, lam, ik, dtol, max_newton, T, E, reg, tiny, out):
     """The dual of several constraints per step (``_newton.dual_solve``), step by step
     (its steps are independent): projected Newton steps with a backtracking line search.
@@ -621,7 +712,7 @@ def dual_matrix(src, gsrc, gcon, base, r, lam, ik, dtol, max_newton, T, E, reg, 
     return most
 
 
-@njit(fastmath=_SUM, cache=True)
+@njit(error_model="numpy", fastmath=_SUM, cache=True)
 def _dot3(a, b, c):
     s = zero(a)
     for n in range(a.shape[0]):
@@ -632,7 +723,7 @@ def _dot3(a, b, c):
 # ----------------------------------------------------------------- the outer step
 
 
-@njit(fastmath=_ELEM, cache=True)
+@njit(error_model="numpy", fastmath=_ELEM, cache=True)
 def _exp_rows(lt, keep, rowstep, l, wt):
     """``wt = exp(lt)`` on the rows of the live steps, ``exp(l)`` on the others."""
     FT, N = lt.shape
@@ -643,7 +734,19 @@ def _exp_rows(lt, keep, rowstep, l, wt):
             out[n] = fast_exp(src[n])
 
 
-@njit(cache=True)
+@njit(error_model="numpy", fastmath=_ELEM, cache=True)
+def _step_row(w, D1, D2, u0, u1, floor, dead, step, w_out, l_out):
+    """One row of ``w + u_0 D_1 + u_1 D_2`` (floored at 0), the step and its log-weights
+    (floored, plus ``dead``)."""
+    for n in range(w.shape[0]):
+        x = u0 * D1[n] + u1 * D2[n]
+        step[n] = x
+        y = max(w[n] + x, zero(w))
+        w_out[n] = y
+        l_out[n] = max(fast_log(y), floor) + dead[n]
+
+
+@njit(error_model="numpy", fastmath=_SUM, cache=True)
 def _model(w, lr, wt, D, Dc, c, s, lam, bi, bt, xi, cx, wi, mw, con_t, rowstep, rho, F, T):
     """The coefficients ``u (T, 2)`` of the two-direction step (``_newton.model_step``):
     ``D (2, F*T, N)`` the directions, ``Dc (2, nb, N)`` their fields, ``lr = log w - log v``,
@@ -727,7 +830,7 @@ def _model(w, lr, wt, D, Dc, c, s, lam, bi, bt, xi, cx, wi, mw, con_t, rowstep, 
     return u
 
 
-@njit(cache=True)
+@njit(error_model="numpy", cache=True)
 def advance(
     K, blk, bi, bj, bt, xi, cx, wi, mw, con_t, rowstep, dead, keep, lt, l, w, c, d, s, lam,
     lv, prev_w, prev_c, prev_d, has_prev, accelerate, rho, floor, F, T,
@@ -773,16 +876,12 @@ def advance(
             u[t, 0] = 0.0
             u[t, 1] = 0.0
     # w + sum_k u_k D_k; the fields anchored on the fresh ones at w' = w + D_1
+    fl = like(w, floor)
     for r in range(FT):
-        u0, u1 = u[rowstep[r], 0], u[rowstep[r], 1]
-        for n in range(N):
-            step = u0 * W[1, r, n]
-            if has_prev:
-                step += u1 * prev_w[r, n]
-            pw_out[r, n] = step
-            x = max(w[r, n] + step, 0.0)
-            w_out[r, n] = x
-            l_out[r, n] = max(np.log(x), floor) + dead[r, n]
+        u0 = like(w, u[rowstep[r], 0])
+        u1 = like(w, u[rowstep[r], 1] if has_prev else 0.0)
+        _step_row(w[r], W[1, r], prev_w[r] if has_prev else W[1, r], u0, u1, fl, dead[r],
+                  pw_out[r], w_out[r], l_out[r])  # fmt: skip
     for b in range(nb):
         u0, u1 = u[bt[b], 0], u[bt[b], 1]
         for n in range(N):
@@ -803,7 +902,7 @@ def advance(
         s_out[nb + nx + y] = _dot(w_out[wi[y]], mw[y])
 
 
-@njit(cache=True)
+@njit(error_model="numpy", cache=True)
 def step_stats(lt, l, w, lv, s, con_t, F, T, tau):
     """Per local step: the largest ``s - 1`` (``-1`` without constraints), the Fisher norm
     ``(1 + tau) sqrt(sum w (lt - l)^2)`` of the subproblem's step, and the KL ``sum w (l -
@@ -827,3 +926,12 @@ def step_stats(lt, l, w, lv, s, con_t, F, T, tau):
     for t in range(T):
         out[1, t] = (1.0 + tau) * np.sqrt(out[1, t])
     return out
+
+
+@njit(error_model="numpy", fastmath=_SUM, cache=True)
+def read_sum(x):
+    """The sum of a 1-D array, vectorised: a probe of the memory read rate (benchmarks)."""
+    s = zero(x)
+    for i in range(x.shape[0]):
+        s += x[i]
+    return s
