@@ -97,7 +97,10 @@ def _kkt_residual(prob, res):
 def test_one_free_agent_matches_the_one_dimensional_dual():
     """One free agent against a fixed one, one step, d = 1: the problem is convex and its
     optimum is ``w = v exp(-lam c) / Z`` with ``c = tilde K w_fixed`` and ``lam`` the root of
-    ``w(lam) . c = 1``."""
+    ``w(lam) . c = 1``. Solved to ``tol = gtol = 1e-11``: at 1e-12 the iteration's
+    stationarity hovers between 1e-12 and 1e-8 (its rounding), and whether it meets 1e-12
+    within 300 iterations depends on the CPU's (measured: torch's AVX2 kernels at iteration
+    63, its default ones and the fused kernels not by 300); at 1e-11 all do (46 to 92)."""
     g = torch.Generator().manual_seed(3)
     x = 0.5 * torch.randn(1, 60, 1, generator=g, dtype=F64)
     y = 0.3 + 0.5 * torch.randn(1, 45, 1, generator=g, dtype=F64)
@@ -108,7 +111,7 @@ def test_one_free_agent_matches_the_one_dimensional_dual():
     prior = float(eds.overlap(free, fixed)[0])
     bound = 0.5 * prior
     prob = eds.CouplingProblem([free, fixed], max_overlap=bound, free=[True, False])
-    res = solve_dual(prob, tol=1e-12, gtol=1e-12, dtype=F64, max_iter=300)
+    res = solve_dual(prob, tol=1e-11, gtol=1e-11, dtype=F64, max_iter=300)
     assert res.status == "converged"
     # the exact optimum
     K = torch.exp(log_cross_kernel(free.components(), fixed.components()))[0] / bound
