@@ -179,6 +179,7 @@ def _layout_arrays(lay) -> dict:
     """numpy views of the layout's index maps and fields (made once per layout)."""
     if not lay.arrays:
         lay.arrays.update({k: _np(getattr(lay, k).contiguous()) for k in _LAYOUT})
+        lay.arrays["gsrc0"] = lay.arrays["gsrc"][:, 0].copy()
     return lay.arrays
 
 
@@ -193,26 +194,24 @@ def subproblem(tb, lay, st, dual_tol: list[float], opts) -> tuple[Tensor, int]:
     Newton steps made."""
     a = _layout_arrays(lay)
     l, c, d, s, lam, lv = _state(st, "l", "c", "d", "s", "lam", "lv")
-    Tl, E, N, tau, wdt = lay.Tl, lay.E, tb.N, opts.tau, tb.wdt
+    Tl, E, tau, wdt = lay.Tl, lay.E, opts.tau, tb.wdt
     dt = _NP[wdt]
     fp = a["flatpos"]
-    r = np.ones(Tl * E, dtype=dt)
-    r[fp] += a["both"][fp] * s
-    lamg = np.zeros(Tl * E, dtype=dt)
-    lamg[fp] = lam
-    src = np.concatenate([c, d, a["cx"], a["mw"], np.zeros((1, N), dtype=dt)])
-    base = lv + dt(tau) * l
+    K = kernels()
+    src, r, lamg, base = K.subproblem_inputs(
+        c, d, a["cx"], a["mw"], s, lam, fp, a["both"], lv, l, float(tau), Tl * E
+    )
     lt, out = _new(st.arrays, "lt", l.shape, dt)
     dtol = np.asarray(dual_tol, dtype=dt)
     ik = _scalar(1.0 / (1.0 + tau), wdt)
     if E == 1:
-        steps = kernels().dual_scalar(
-            src, a["gsrc"][:, 0].copy(), base, r, lamg, ik, dtol, opts.max_newton,
+        steps = K.dual_scalar(
+            src, a["gsrc0"], base, r, lamg, ik, dtol, opts.max_newton,
             _REG_SCALAR[wdt], Tl, out,
         )  # fmt: skip
     else:
         reg, tiny = _REG_MATRIX[wdt]
-        steps = kernels().dual_matrix(
+        steps = K.dual_matrix(
             src, a["gsrc"], a["gcon"], base, r, lamg, ik, dtol, opts.max_newton, Tl, E, reg,
             tiny, out,
         )  # fmt: skip
@@ -233,9 +232,8 @@ def advance(tb, lay, st, lt: Tensor, keep: list[bool], opts, floor: float) -> No
         pw, pc, pd = (_view(st.arrays, k, x) for k, x in zip(keys, st.prev, strict=True))
     else:
         pw, pc, pd = w[:0], c[:0], d[:0]
-    dt = w.dtype
-    new = [_new(st.arrays, k, x.shape, dt) for k, x in
-           (("l", l), ("w", w), ("c", c), ("d", d), ("s", s), ("pw", w), ("pc", c), ("pd", d))]
+    new = _outputs(st, (("l", l), ("w", w), ("c", c), ("d", d), ("s", s), ("pw", w), ("pc", c),
+                        ("pd", d)))  # fmt: skip
     kernels().advance(
         _view(tb.arrays, "K", tb.hot.K), a["blk"], a["bi"], a["bj"], a["bt"], a["xi"],
         a["cx"], a["wi"], a["mw"], a["con_t"], a["rowstep"], a["dead"],
@@ -247,6 +245,23 @@ def advance(tb, lay, st, lt: Tensor, keep: list[bool], opts, floor: float) -> No
     st.prev = tuple(t for t, _ in new[5:])
 
 
+def _outputs(st, like: tuple) -> list[tuple[Tensor, np.ndarray]]:
+    """The outer step's output arrays: two sets per state, used in turn (a step reads the
+    set the last one wrote and writes the other; nothing else keeps them: the loop copies
+    what it keeps), each registered as the view of the tensor it becomes."""
+    pool = st.arrays.setdefault("pool", [])
+    if len(pool) < 2:
+        pool.append([(torch.from_numpy(b), b) for b in
+                     (np.empty(x.shape, dtype=x.dtype) for _, x in like)])  # fmt: skip
+        out = pool[-1]
+    else:
+        out = pool[0] if st.arrays.get("turn", 1) else pool[1]
+    st.arrays["turn"] = 0 if st.arrays.get("turn", 1) else 1
+    for (k, _), pair in zip(like, out, strict=True):
+        st.arrays[k] = pair
+    return out
+
+
 def step_stats(lay, st, lt: Tensor, tau: float) -> tuple[list, list, list]:
     """:func:`ergodic_dso.solvers.dual._loop._step_stats` (same arguments and results)."""
     a = _layout_arrays(lay)
@@ -256,3 +271,31 @@ def step_stats(lay, st, lt: Tensor, tau: float) -> tuple[list, list, list]:
         int(lay.Tl), float(tau),
     )  # fmt: skip
     return out.tolist()
+
+
+def cold_check(tb, W: Tensor, thr: float) -> tuple[Tensor, int]:
+    """:func:`ergodic_dso.solvers.dual._passes.cold_check` (same arguments, results and
+    updates of ``tb``): the bounds in one kernel, the blocks above ``thr`` rebuilt by the
+    fused sweep."""
+    blk = tb.cold
+    if blk.bt.numel() == 0:
+        return W.new_zeros(0), 0
+    v = tb.arrays
+    ub, need = kernels().cold_bounds(
+        _np(W.contiguous()), _view(v, "cold_bi", blk.bi), _view(v, "cold_bj", blk.bj),
+        _view(v, "cold_c0", tb.cold_c0), _view(v, "cold_d0", tb.cold_d0),
+        _view(v, "cold_wi0", tb.cold_wi0), _view(v, "cold_wj0", tb.cold_wj0),
+        _view(v, "cold_alive", tb.cold_alive), _scalar(thr, tb.wdt),
+    )  # fmt: skip
+    ub = torch.from_numpy(ub)
+    if not need.any():
+        return ub, 0
+    idx = torch.from_numpy(np.flatnonzero(need))
+    wi, wj = W.index_select(0, blk.bi[idx]), W.index_select(0, blk.bj[idx])
+    s, c, d = scan(tb.cold_xa[idx], tb.cold_ya[idx], wi.unsqueeze(1), wj.unsqueeze(1), tb.kdt,
+                   None)  # fmt: skip
+    tb.cold_c0 = tb.cold_c0.index_copy(0, idx, c[:, 0].to(tb.wdt))
+    tb.cold_d0 = tb.cold_d0.index_copy(0, idx, d[:, 0].to(tb.wdt))
+    tb.cold_wi0 = tb.cold_wi0.index_copy(0, idx, wi)
+    tb.cold_wj0 = tb.cold_wj0.index_copy(0, idx, wj)
+    return ub.index_copy(0, idx, s[:, 0].to(tb.wdt)), idx.numel()

@@ -935,3 +935,60 @@ def read_sum(x):
     for i in range(x.shape[0]):
         s += x[i]
     return s
+
+
+@njit(error_model="numpy", cache=True)
+def subproblem_inputs(c, d, cx, mw, s, lam, flatpos, both, lv, l, tau, nE):
+    """The subproblem's pieces (``_loop._subproblem``): the gradient fields' sources
+    ``[c, d, cx, mw, 0] (nb + nb + nx + nw + 1, N)``, ``r = 1 + both s`` and the multipliers on
+    the ``(T E,)`` grid, and ``base = lv + tau l``."""
+    N = lv.shape[1]
+    nb, nx, nw = c.shape[0], cx.shape[0], mw.shape[0]
+    src = np.zeros((2 * nb + nx + nw + 1, N), dtype=lv.dtype)
+    src[:nb] = c
+    src[nb : 2 * nb] = d
+    src[2 * nb : 2 * nb + nx] = cx
+    src[2 * nb + nx : 2 * nb + nx + nw] = mw
+    r = np.ones(nE, dtype=lv.dtype)
+    lamg = np.zeros(nE, dtype=lv.dtype)
+    for e in range(flatpos.shape[0]):
+        q = flatpos[e]
+        r[q] += both[q] * s[e]
+        lamg[q] = lam[e]
+    t = like(lv, tau)
+    base = np.empty_like(lv)
+    for i in range(lv.shape[0]):
+        for n in range(N):
+            base[i, n] = lv[i, n] + t * l[i, n]
+    return src, r, lamg, base
+
+
+@njit(error_model="numpy", fastmath=_SUM, cache=True)
+def cold_bounds(W, bi, bj, c0, d0, wi0, wj0, alive, thr):
+    """Upper bounds on the cold blocks' overlaps at the weights ``W (rows, N)``
+    (``_passes.cold_check``): ``min(rho_j w_i . c0, rho_i d0 . w_j)``, ``rho = max_m w_m /
+    w0_m`` (infinite where ``w0_m = 0 < w_m``); and which of the alive blocks exceed
+    ``thr``."""
+    n, N = c0.shape
+    ub = np.empty(n, dtype=W.dtype)
+    need = np.zeros(n, dtype=np.bool_)
+    for b in range(n):
+        wi, wj = W[bi[b]], W[bj[b]]
+        ri = zero(W)
+        rj = zero(W)
+        si = zero(W)
+        sj = zero(W)
+        for m in range(N):
+            if wi0[b, m] > 0:
+                ri = max(ri, wi[m] / max(wi0[b, m], like(W, 1e-300)))
+            elif wi[m] > 0:
+                ri = like(W, np.inf)
+            if wj0[b, m] > 0:
+                rj = max(rj, wj[m] / max(wj0[b, m], like(W, 1e-300)))
+            elif wj[m] > 0:
+                rj = like(W, np.inf)
+            si += wi[m] * c0[b, m]
+            sj += d0[b, m] * wj[m]
+        ub[b] = min(rj * si, ri * sj)
+        need[b] = ub[b] > thr and alive[b]
+    return ub, need

@@ -205,8 +205,10 @@ def cold_check(tb: Tables, W: Tensor, thr: float) -> tuple[Tensor, int]:
     without reading the table. Only the blocks whose bound exceeds ``thr`` are rebuilt (from
     their coordinates) and evaluated exactly, which also renews their references. Returns
     ``(s, n)``: ``s (n_cold,)`` the exact overlap or its bound (at most ``thr``), ``n`` the
-    number of tables built.
+    number of tables built. (With ``tb.fused``: its fused twin.)
     """
+    if tb.fused:
+        return _fused.cold_check(tb, W, thr)
     blk = tb.cold
     if blk.bt.numel() == 0:
         return W.new_zeros(0), 0
@@ -225,14 +227,10 @@ def cold_check(tb: Tables, W: Tensor, thr: float) -> tuple[Tensor, int]:
         return ub, 0
     idx = torch.nonzero(need).squeeze(-1)
     wik, wjk = wi[idx].to(tb.kdt).unsqueeze(1), wj[idx].to(tb.kdt).unsqueeze(1)
-    if tb.fused:
-        s, c, d = _fused.scan(tb.cold_xa[idx], tb.cold_ya[idx], wik, wjk, tb.kdt, None)
-        c, d, exact = c.squeeze(1), d.squeeze(1), s.squeeze(1).to(tb.wdt)
-    else:
-        K = torch.bmm(tb.cold_xa[idx], tb.cold_ya[idx]).clamp_(min=EXP_FLOOR[tb.kdt]).exp_()
-        c = torch.bmm(wjk, K.transpose(1, 2)).squeeze(1)
-        d = torch.bmm(wik, K).squeeze(1)
-        exact = (wik.squeeze(1) * c).sum(-1).to(tb.wdt)
+    K = torch.bmm(tb.cold_xa[idx], tb.cold_ya[idx]).clamp_(min=EXP_FLOOR[tb.kdt]).exp_()
+    c = torch.bmm(wjk, K.transpose(1, 2)).squeeze(1)
+    d = torch.bmm(wik, K).squeeze(1)
+    exact = (wik.squeeze(1) * c).sum(-1).to(tb.wdt)
     tb.cold_c0 = tb.cold_c0.index_copy(0, idx, c.to(tb.wdt))
     tb.cold_d0 = tb.cold_d0.index_copy(0, idx, d.to(tb.wdt))
     tb.cold_wi0 = tb.cold_wi0.index_copy(0, idx, wi[idx])
