@@ -61,10 +61,22 @@ pass (both products on a chunk of tables while it sits in cache):
   steps run on the live steps only (their layout is rebuilt when they fall to 0.6 of it
   and the frozen steps hold enough entries to pay for the rebuild).
 
+**Fused CPU kernels.** Where numba is installed and the problem is on the CPU
+(``backend="auto"``, the default; ``"torch"`` forces the tensor operations), the hot loops
+run as numba kernels beside the torch functions they replace (``_fused``, ``_numba``): one
+sweep per block computes its exponent from the augmented coordinates, a fast ``exp``
+(relative error below 1.5e-7 in float32, 1e-15 in float64) and both products; one pass
+reads each stored table once, row by row, for both products and both weight sets; the
+subproblem's dual (its Newton steps and line search), the outer step (pass, model step,
+fields) and the per-step statistics are one kernel call each, so that a small problem is
+not a few thousand tensor operations. ``tests/solvers/test_fused.py`` holds them to the
+torch path.
+
 The package: ``_check`` (the problems taken), ``_kernels`` (building and scanning blocks;
 the workspace), ``_tables`` (pruning and the tables of one solve), ``_passes`` (passes over
 the tables, the layout of the live steps), ``_newton`` (the dual and the model step),
-``_loop`` (the outer iteration), ``_solver`` (:func:`solve_dual`).
+``_loop`` (the outer iteration), ``_fused`` and ``_numba`` (the fused CPU twins of the hot
+functions, and their numba kernels), ``_solver`` (:func:`solve_dual`).
 
 The tables live in a reusable per-thread workspace (:func:`release_workspace` frees it):
 on the CPU, fresh memory of tens of megabytes costs as much in page faults as building
