@@ -753,45 +753,52 @@ def _model(w, lr, wt, D, Dc, c, s, lam, bi, bt, xi, cx, wi, mw, con_t, rowstep, 
     ``wt = w'``; ``c, s, lam`` the blocks' fields, the values and multipliers."""
     FT, N = w.shape
     nb, nx, nw = bi.shape[0], xi.shape[0], wi.shape[0]
-    tiny = np.finfo(w.dtype).tiny
+    tiny = like(w, np.finfo(w.dtype).tiny)
     g = np.zeros((T, 2))
     H = np.zeros((T, 2, 2))
-    for r in range(FT):
+    for r in range(FT):  # (local sums: the row loops vectorise)
         t = rowstep[r]
+        g0 = g1 = h00 = h01 = h11 = 0.0
+        D0, D1, lrr, wr = D[0, r], D[1, r], lr[r], w[r]
         for n in range(N):
-            x = w[r, n]
+            x = wr[n]
             winv = 1.0 / max(x, tiny) if x > 0 else 0.0
-            a0, a1 = D[0, r, n], D[1, r, n]
-            g[t, 0] += a0 * lr[r, n]
-            g[t, 1] += a1 * lr[r, n]
-            H[t, 0, 0] += a0 * winv * a0
-            H[t, 0, 1] += a0 * winv * a1
-            H[t, 1, 1] += a1 * winv * a1
+            a0, a1 = D0[n], D1[n]
+            g0 += a0 * lrr[n]
+            g1 += a1 * lrr[n]
+            h00 += a0 * winv * a0
+            h01 += a0 * winv * a1
+            h11 += a1 * winv * a1
+        g[t, 0] += g0
+        g[t, 1] += g1
+        H[t, 0, 0] += h00
+        H[t, 0, 1] += h01
+        H[t, 1, 1] += h11
     H[:, 1, 0] = H[:, 0, 1]
     a = np.zeros((nb + nx + nw, 2))
     for b in range(nb):
         i, t = bi[b], bt[b]
-        B00 = B01 = B10 = B11 = 0.0
+        a0 = a1 = B00 = B01 = B10 = B11 = 0.0
+        Di0, Di1, cb, wi_, E0, E1 = D[0, i], D[1, i], c[b], w[i], Dc[0, b], Dc[1, b]
         for n in range(N):
-            a[b, 0] += D[0, i, n] * c[b, n] + Dc[0, b, n] * w[i, n]
-            a[b, 1] += D[1, i, n] * c[b, n] + Dc[1, b, n] * w[i, n]
-            B00 += D[0, i, n] * Dc[0, b, n]
-            B01 += D[0, i, n] * Dc[1, b, n]
-            B10 += D[1, i, n] * Dc[0, b, n]
-            B11 += D[1, i, n] * Dc[1, b, n]
+            a0 += Di0[n] * cb[n] + E0[n] * wi_[n]
+            a1 += Di1[n] * cb[n] + E1[n] * wi_[n]
+            B00 += Di0[n] * E0[n]
+            B01 += Di0[n] * E1[n]
+            B10 += Di1[n] * E0[n]
+            B11 += Di1[n] * E1[n]
+        a[b, 0], a[b, 1] = a0, a1
         q = lam[b]
         H[t, 0, 0] += q * 2.0 * B00
         H[t, 0, 1] += q * (B01 + B10)
         H[t, 1, 0] += q * (B10 + B01)
         H[t, 1, 1] += q * 2.0 * B11
     for x in range(nx):
-        for n in range(N):
-            a[nb + x, 0] += D[0, xi[x], n] * cx[x, n]
-            a[nb + x, 1] += D[1, xi[x], n] * cx[x, n]
+        a[nb + x, 0] = _dot(D[0, xi[x]], cx[x])
+        a[nb + x, 1] = _dot(D[1, xi[x]], cx[x])
     for y in range(nw):
-        for n in range(N):
-            a[nb + nx + y, 0] += D[0, wi[y], n] * mw[y, n]
-            a[nb + nx + y, 1] += D[1, wi[y], n] * mw[y, n]
+        a[nb + nx + y, 0] = _dot(D[0, wi[y]], mw[y])
+        a[nb + nx + y, 1] = _dot(D[1, wi[y]], mw[y])
     for e in range(nb + nx + nw):
         t = con_t[e]
         act = 1.0 if (lam[e] > 0 or s[e] > 1.0) else 0.0
