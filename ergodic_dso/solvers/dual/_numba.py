@@ -73,11 +73,8 @@ def _exp32(x):
     k = np.floor(xc * _LOG2E32 + _HALF32)
     r = (xc - k * _LN2_HI32) - k * _LN2_LO32
     q = _C32[7]
-    q = q * r + _C32[6]
-    q = q * r + _C32[5]
-    q = q * r + _C32[4]
-    q = q * r + _C32[3]
-    q = q * r + _C32[2]
+    for j in range(6, 1, -1):
+        q = q * r + _C32[j]
     p = _f4(1.0) + (r + r * r * q)
     y = p * _f32_bits((np.int32(k) + np.int32(127)) << np.int32(23))
     return _f4(0.0) if x < _LO32 else y
@@ -89,16 +86,8 @@ def _exp64(x):
     k = np.floor(xc * _LOG2E + 0.5)
     r = (xc - k * _LN2_HI64) - k * _LN2_LO64
     q = _C64[12]
-    q = q * r + _C64[11]
-    q = q * r + _C64[10]
-    q = q * r + _C64[9]
-    q = q * r + _C64[8]
-    q = q * r + _C64[7]
-    q = q * r + _C64[6]
-    q = q * r + _C64[5]
-    q = q * r + _C64[4]
-    q = q * r + _C64[3]
-    q = q * r + _C64[2]
+    for j in range(11, 1, -1):
+        q = q * r + _C64[j]
     p = 1.0 + (r + r * r * q)
     y = p * _f64_bits((np.int64(k) + np.int64(1023)) << np.int64(52))
     return 0.0 if x < _LO64 else y
@@ -109,21 +98,19 @@ def fast_exp(x):
     raise NotImplementedError("fast_exp is compiled by numba only")
 
 
-@overload(fast_exp)
-def _fast_exp(x):
-    if x == types.float32:
+def _by_dtype(stub, f32, f64) -> None:
+    """Compile calls of ``stub(x)`` to ``f32(x)`` or ``f64(x)`` by the type of ``x``."""
 
-        def impl32(x):
-            return _exp32(x)
+    @overload(stub)
+    def typed(x):
+        if x == types.float32:
+            return lambda x: f32(x)
+        if x == types.float64:
+            return lambda x: f64(x)
+        return None
 
-        return impl32
-    if x == types.float64:
 
-        def impl64(x):
-            return _exp64(x)
-
-        return impl64
-    return None
+_by_dtype(fast_exp, _exp32, _exp64)
 
 
 _SQRT2_32 = _f4(math.sqrt(2.0))
@@ -143,9 +130,8 @@ def _log32(x):
     t = f / (_f4(2.0) + f)
     z = t * t
     q = _L32[4]
-    q = q * z + _L32[3]
-    q = q * z + _L32[2]
-    q = q * z + _L32[1]
+    for j in range(3, 0, -1):
+        q = q * z + _L32[j]
     y = k * _LN2_HI32 + (t * _L32[0] + (t * z * q + k * _LN2_LO32))
     return _f4(-np.inf) if x <= _f4(0.0) else y
 
@@ -176,21 +162,7 @@ def fast_log(x):
     raise NotImplementedError("fast_log is compiled by numba only")
 
 
-@overload(fast_log)
-def _fast_log(x):
-    if x == types.float32:
-
-        def impl32(x):
-            return _log32(x)
-
-        return impl32
-    if x == types.float64:
-
-        def impl64(x):
-            return _log64(x)
-
-        return impl64
-    return None
+_by_dtype(fast_log, _log32, _log64)
 
 
 @njit(error_model="numpy", fastmath=_ELEM, cache=True)
@@ -284,6 +256,22 @@ def _products(row, n, wi, wj, c, d):
 # ----------------------------------------------------------------------------- blocks
 
 
+@njit(error_model="numpy", fastmath=_SUM, inline="always")
+def _take1(x, m, v, acc, u, s):
+    """Entry ``x`` of column ``m`` into a row's product with ``v`` (returned: ``s + x
+    v[m]``) and into ``acc += u x`` (inlined into the sweeps)."""
+    acc[m] += u * x
+    return s + x * v[m]
+
+
+@njit(error_model="numpy", fastmath=_SUM, inline="always")
+def _take2(x, m, v0, v1, acc0, acc1, u0, u1, s0, s1):
+    """:func:`_take1` for two weight sets."""
+    acc0[m] += u0 * x
+    acc1[m] += u1 * x
+    return s0 + x * v0[m], s1 + x * v1[m]
+
+
 @njit(error_model="numpy", fastmath=_SUM, cache=True)
 def build_blocks(xt, ya, floor, wi, wj, table, store, c, d, s):
     """Build blocks from their augmented coordinates and read them while they are in cache.
@@ -319,8 +307,7 @@ def build_blocks(xt, ya, floor, wi, wj, table, store, c, d, s):
                         e = a0 * y0[m] + a1 * y1[m] + a2 * y2[m] + a3 * y3[m]
                         x = fast_exp(max(e, floor))
                         out[m] = x
-                        s0 += x * v[m]
-                        acc[m] += u * x
+                        s0 = _take1(x, m, v, acc, u, s0)
                     c[b, 0, n] = s0
                 else:
                     u0, u1, v0, v1 = wi[b, 0, n], wi[b, 1, n], wj[b, 0], wj[b, 1]
@@ -331,10 +318,7 @@ def build_blocks(xt, ya, floor, wi, wj, table, store, c, d, s):
                         e = a0 * y0[m] + a1 * y1[m] + a2 * y2[m] + a3 * y3[m]
                         x = fast_exp(max(e, floor))
                         out[m] = x
-                        s0 += x * v0[m]
-                        s1 += x * v1[m]
-                        acc0[m] += u0 * x
-                        acc1[m] += u1 * x
+                        s0, s1 = _take2(x, m, v0, v1, acc0, acc1, u0, u1, s0, s1)
                     c[b, 0, n] = s0
                     c[b, 1, n] = s1
         else:
@@ -371,9 +355,7 @@ def pass_blocks(K, blk, bi, bj, W, sel, c, d):
                 u = W[0, i, n]
                 s0 = zero(row)
                 for m in range(N):
-                    x = row[m]
-                    s0 += x * v[m]
-                    acc[m] += u * x
+                    s0 = _take1(row[m], m, v, acc, u, s0)
                 c[q, 0, n] = s0
         elif kk == 2:
             v0, v1, acc0, acc1 = W[0, j], W[1, j], d[q, 0], d[q, 1]
@@ -383,11 +365,7 @@ def pass_blocks(K, blk, bi, bj, W, sel, c, d):
                 s0 = zero(row)
                 s1 = zero(row)
                 for m in range(N):
-                    x = row[m]
-                    s0 += x * v0[m]
-                    s1 += x * v1[m]
-                    acc0[m] += u0 * x
-                    acc1[m] += u1 * x
+                    s0, s1 = _take2(row[m], m, v0, v1, acc0, acc1, u0, u1, s0, s1)
                 c[q, 0, n] = s0
                 c[q, 1, n] = s1
         else:
@@ -419,14 +397,6 @@ def _top(z):
     for n in range(1, z.shape[0]):
         m = max(m, z[n])
     return m
-
-
-@njit(error_model="numpy", fastmath=_SUM, cache=True)
-def _sum(e):
-    s = zero(e)
-    for n in range(e.shape[0]):
-        s += e[n]
-    return s
 
 
 @njit(error_model="numpy", fastmath=_SUM, cache=True)
