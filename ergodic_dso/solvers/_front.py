@@ -85,8 +85,7 @@ OPTION_CHECKS: dict[str, dict[str, OptionCheck]] = {
     "trajectory-dual": {"tol": real_option(low=0.0, low_open=True), "max_iter": int_option(1)},
     "dual": {"dtype": lambda name, value: check_dtype(name, value)},
     "moving": {"max_iter": int_option(1), "tol": real_option(low=0.0, low_open=True),
-               "damping": real_option(low=0.0, low_open=True), "seed": int_option(0),
-               "deblur": int_option(0)},
+               "polish": int_option(0)},
 }
 
 

@@ -1,52 +1,75 @@
-"""Moving particles: the per-step coupled problem solved by tilting and moving particles.
+"""Moving particles: the per-step coupled problem solved for the particles' positions and
+weights, in 1-D and 2-D.
 
-The per-step optimum of ``min sum_i KL(p_i || pbar_i)`` s.t. ``<p_i, p_j> <= b_ij`` has the
-form
+Agent ``i``'s plan at step ``t`` is the kernel density ``p_i = sum_a w_a N(x_a, h_i^2 I)``
+of ``N`` particles whose positions and weights are both free. The problem, per step,
 
-.. math:: p_i(x) \\propto \\bar p_i(x) \\exp(-\\phi_i(x)), \\qquad
-          \\phi_i(x) = \\sum_{j \\sim i} \\lambda_{ij} \\sum_b w_{jb} N(x - y_{jb}; 0, s_{ij}^2 I)
+.. math:: \\min \\sum_i KL(p_i \\| \\bar p_i) \\quad \\text{s.t.} \\quad
+          \\langle p_i, p_j \\rangle_\\rho \\le b_{ij}
 
-with ``s_ij^2 = h_i^2 + h_j^2 + rho^2`` (the two kernels and the collision width: the overlap
-of two kernel densities is ``sum_ab w_ia w_jb N(x_ia - y_jb; 0, s_ij^2 I)``) and one
-multiplier ``lambda_ij >= 0`` per pair and step. :func:`solve_moving` runs, per step,
-``max_iter`` rounds of:
+(``<p, q>_rho = int int p(x) q(y) N(x - y; 0, rho^2 I)``, ``rho`` the collision width, 0
+for the Dirac kernel). Its unrestricted optimum has the form ``p_i ∝ pbar_i exp(-sum_j
+lambda_ij (N_rho * p_j))``; a kernel density can only approach it (its holes are no
+sharper than the kernel). :func:`solve_moving` solves, per step:
 
-1. the multipliers: per pair, the ``delta`` whose tilt ``w_i ∝ exp(-delta psi_ij)`` of both
-   agents' current particles puts their overlap on the bound (Brent's method on the
-   log-overlap), ``lambda += delta``;
-2. the positions, every free agent from the same round's particles (Jacobi). 1-D: the
-   target ``tau_i = pbar_i exp(-phi_i)`` with ``phi_i`` taken from the other agents' kernel
-   densities (kernel ``h_j^2 + rho^2``), on a grid; Richardson-Lucy steps deblur it by the
-   agent's own kernel (so the returned kernel density, not the location density,
-   approaches ``tau_i``); the particles go a ``damping`` fraction of the way to its
-   quantiles ``(k + 1/2) / N`` (a deterministic transport, no sampling noise). ``d > 1``:
-   resampled by the weights and moved by random-walk Metropolis steps on
-   ``pbar_i exp(-phi_i)``, seeded;
+1. **start**: the weights-only problem on the given particles (the exact dual solver,
+   :func:`~ergodic_dso.solvers.dual.solve_dual`): its multipliers and weights choose the
+   basin (the problem is not convex: the tilt iterations started at the prior end in worse
+   stationary points at tight bounds) and mark the *live* agent-steps, those in a pair
+   whose constraint is active there; the others keep the given particles and the dual's
+   weights;
+2. **on a grid** (:class:`~ergodic_dso.solvers._grids.StepGrids`, one per step over the
+   free agents' priors, node spacing ``h / 4`` in 1-D, ``h / 2.5`` in 2-D, at most 4096 or
+   160 nodes per axis): the location density ``pi_i`` of each live agent (point masses on
+   the nodes, ``p_i = G_h pi_i``), from the tilted prior ``pbar_i exp(-sum_j lambda_ij
+   psi_ij)`` of the dual's solution, improved by rounds of mirror descent on the
+   Lagrangian of the problem restricted to kernel densities,
 
-then a last root find tilts the final particles' weights so the overlaps meet the bounds.
-The reported divergence is the KL of the returned kernel densities themselves (1-D:
-quadrature; ``d > 1``: Monte Carlo from the kernel density), never the plug-in at the
-particles' own centres, which clustering fools.
+   .. math:: \\log \\pi_i \\leftarrow \\log \\pi_i - G_{h_i} \\log(p_i / \\bar p_i) -
+             \\sum_j \\lambda_{ij} C_{ij} + \\text{const}, \\qquad
+             C_{ij} = G_{s_{ij}} \\pi_j / dx^d,\\ s_{ij}^2 = h_i^2 + h_j^2 + \\rho^2
+
+   (``C_ij`` the gradient of the overlap in ``pi_i``; a fixed partner's exact), step 1 (the
+   step of the exact best response where the kernel is a delta; longer ones diverge); per
+   pair, Gauss-Seidel over the pairs, ``lambda_ij`` is the root that puts the overlap,
+   linearised at the current densities, on the bound (:func:`_tilt_round`);
+3. **particles**: placed at the quantiles of ``pi_i`` (1-D: ``(k + 1/2) / N``; 2-D: the
+   Knothe-Rosenblatt map of Hammersley points, so particle ``k`` keeps its quantile from
+   step to step), then ``polish`` rounds of the same mirror descent on their weights
+   (``log w_a -= (G_h log(p_i / pbar_i))(x_a) + sum_j lambda_ij (K_ij w_j)_a``, exact
+   overlap kernels ``K_ij``), and a last root per pair that tilts both weights, ``w_i ∝
+   w_i exp(-delta K_ij w_j)``, onto the bound (exact overlaps).
+
+The reported divergence is the KL of the returned kernel densities by quadrature on the
+step's grid (exact kernel sums at the nodes), never a plug-in at the particles' centres,
+which clustering fools.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
+from collections.abc import Callable
 
 import torch
-from scipy import optimize
 from torch import Tensor
 
+from ergodic_dso.distributions.components import Components, log_cross_kernel
 from ergodic_dso.distributions.particles import ParticlePreference
 from ergodic_dso.problem.coupling import CouplingProblem
+from ergodic_dso.solvers._grids import StepGrids, hammersley
+from ergodic_dso.solvers.dual import solve_dual
 from ergodic_dso.solvers.result import SolveResult, Status, build_result
 
 __all__ = ["problem_error", "solve_moving"]
 
-_GRID = 1024  # grid points of the 1-D quantile transport
-_QUAD = 4096  # quadrature points of the 1-D divergence
-_DRAWS = 16  # antithetic pairs of kernel draws per particle in the divergence estimate
+_RATIO = {1: 4.0, 2: 2.5}  # kernel width / node spacing
+_MAX_NODES = {1: 4096, 2: 160}  # nodes per axis
+_REACH = 6.0  # grid margins, in prior deviations and kernel widths
+_START_TOL = 1e-3  # tolerance of the weights-only start
+_LLOYD = 20  # Lloyd steps of the placement
+_FLOOR = 50.0  # smallest log-mass kept, below the largest
 
 
 def problem_error(problem: CouplingProblem) -> str | None:
@@ -57,6 +80,8 @@ def problem_error(problem: CouplingProblem) -> str | None:
         return "walls (not handled by the moving-particle solver)"
     if problem.aggregate or problem.smoothness != 0.0 or problem.divergence != "kl":
         return "an aggregated constraint, smoothness or a divergence other than kl"
+    if problem.d not in (1, 2):
+        return f"d = {problem.d} (the grids of the moving-particle solver are 1-D or 2-D)"
     if not any(m == "weights+positions" for m in problem.modes):
         return "no 'weights+positions' agent"
     for i, (m, q) in enumerate(zip(problem.modes, problem.init, strict=True)):
@@ -65,291 +90,505 @@ def problem_error(problem: CouplingProblem) -> str | None:
     return None
 
 
-def _kernel(x: Tensor, y: Tensor, s2: float) -> Tensor:
-    """``N(x_a - y_b; 0, s2 I)`` for ``x (M, d)``, ``y (N, d)``: ``(M, N)``."""
+# -- small pieces ---------------------------------------------------------------------------
+
+
+def _gauss(x: Tensor, y: Tensor, s2: Tensor) -> Tensor:
+    """``N(x_a - y_b; 0, s2_t I)`` for ``x (T, M, d)``, ``y (T, N, d)``, ``s2 (T,)``:
+    ``(T, M, N)``."""
     d = x.shape[-1]
+    s2 = s2[:, None, None]
     return torch.exp(-0.5 * torch.cdist(x, y).square() / s2) / (2 * math.pi * s2) ** (d / 2)
 
 
-def _root_tilt(Kij: Tensor, wi: Tensor, wj: Tensor, psi_i: Tensor, psi_j: Tensor,
-               bound: float, low: float) -> float:
-    """The ``delta >= low`` with ``(w_i e^{-delta psi_i})^T K (w_j e^{-delta psi_j}) = b``
-    (both tilts normalised; ``low`` where the bound holds there): Brent's method on the
-    log-overlap over an expanding bracket."""
-    lwi, lwj = torch.log(wi), torch.log(wj)
-
-    def gap(delta: float) -> float:
-        a = torch.softmax(lwi - delta * psi_i, 0)
-        c = torch.softmax(lwj - delta * psi_j, 0)
-        return math.log(max(float(a @ Kij @ c), 1e-300)) - math.log(bound)
-
-    if gap(low) <= 0:  # the bound holds with no tilt left: the pair is inactive
-        return low
-    lo, hi = low, max(low, 0.0)
-    step = 1.0 / max(float(psi_i.max()), float(psi_j.max()), 1e-300)
-    while gap(hi) > 0:
-        lo, hi = hi, hi + step
-        step *= 2
-        if step > 1e12:
-            raise ValueError(f"the overlap bound {bound:g} cannot be met by tilting")
-    return float(optimize.brentq(gap, lo, hi, xtol=1e-12, rtol=1e-10))
+def _kernel_sum(x: Tensor, y: Tensor, w: Tensor, s2: Tensor, chunk: int = 1 << 22) -> Tensor:
+    """``sum_b w_b N(x_a - y_b; 0, s2_t I)`` for ``x (T, M, d)``, ``y (T, N, d)``, ``w (T,
+    N)``: ``(T, M)``, in chunks of ``x`` of about ``chunk`` kernel entries."""
+    T, M, _ = x.shape
+    step = max(1, chunk // max(1, T * y.shape[1]))
+    return torch.cat([(_gauss(x[:, a:a + step], y, s2) @ w[..., None])[..., 0]
+                      for a in range(0, M, step)], 1)
 
 
-def _quantile_move(prior, t: int, x: Tensor, h: float, phi, deblur: int,
-                   pi: Tensor | None) -> tuple[Tensor, Tensor]:
-    """1-D: the quantiles ``(k + 1/2) / N`` of the location density ``pi`` whose kernel
-    density ``pi * N(0, h^2)`` approaches ``tau = pbar exp(-phi)`` (``deblur``
-    Richardson-Lucy steps ``pi <- pi (G * (tau / (G * pi)))`` on a grid of ``_GRID``
-    points, from the last round's ``pi`` or ``tau``; ``deblur = 0``: ``pi = tau``).
-    Returns the positions ``(N, 1)`` and ``pi (_GRID,)``."""
-    N = x.shape[0]
-    if isinstance(prior, ParticlePreference):
-        px = prior.particles[t, :, 0]
-        lo, hi = float(px.min()) - 8 * h, float(px.max()) + 8 * h
-    else:
-        m, s = float(prior.mean()[t, 0]), math.sqrt(float(prior.covariance()[t, 0, 0]))
-        lo, hi = m - 9 * s, m + 9 * s
-    g = torch.linspace(lo, hi, _GRID, dtype=x.dtype).unsqueeze(-1)
-    logp = _step_log_prob(prior, t, g) - phi(g)
-    tau = torch.exp(logp - logp.max())
-    dens = tau if pi is None or not deblur else pi
-    if deblur:
-        dg = float(g[1, 0] - g[0, 0])
-        half = min(int(math.ceil(6 * h / dg)), _GRID // 2)
-        taps = torch.exp(-0.5 * (torch.arange(-half, half + 1, dtype=x.dtype) * dg / h) ** 2)
-        taps = (taps / taps.sum()).reshape(1, 1, -1)
-
-        def blur(v: Tensor) -> Tensor:
-            return torch.nn.functional.conv1d(v.reshape(1, 1, -1), taps, padding=half)[0, 0]
-
-        for _ in range(deblur):
-            dens = dens * blur(tau / blur(dens).clamp_min(1e-300))
-    cdf = torch.cat([dens.new_zeros(1), torch.cumsum(0.5 * (dens[1:] + dens[:-1]), 0)])
-    cdf = cdf / cdf[-1]
-    u = (torch.arange(N, dtype=x.dtype) + 0.5) / N
-    k = torch.searchsorted(cdf, u).clamp(1, _GRID - 1)
-    c0, c1 = cdf[k - 1], cdf[k]
-    frac = (u - c0) / (c1 - c0).clamp_min(1e-300)
-    q = g[k - 1, 0] + frac * (g[k, 0] - g[k - 1, 0])
-    # Monotone transport: the sorted particles go to the sorted quantiles.
-    out = torch.empty_like(x[:, 0])
-    out[torch.argsort(x[:, 0])] = q
-    return out.unsqueeze(-1), dens / dens.sum()
-
-
-def _mh_move(prior, t: int, x: Tensor, w: Tensor, phi, gen: torch.Generator,
-             steps: int = 10) -> Tensor:
-    """``d > 1``: resample by ``w``, then ``steps`` random-walk Metropolis steps targeting
-    ``pbar(x) exp(-phi(x))``, ``(N, d)``."""
-    N, d = x.shape
-    idx = torch.multinomial(w.float(), N, True, generator=gen)
-    y = x[idx].clone()
-    scale = 2.38 / math.sqrt(d) * 0.5 * y.std(0).clamp_min(1e-12)
-    logp = _step_log_prob(prior, t, y) - phi(y)
-    for _ in range(steps):
-        z = y + scale * torch.randn(y.shape, generator=gen, dtype=y.dtype)
-        logz = _step_log_prob(prior, t, z) - phi(z)
-        accept = torch.log(torch.rand(N, generator=gen, dtype=y.dtype)) < logz - logp
-        y = torch.where(accept[:, None], z, y)
-        logp = torch.where(accept, logz, logp)
-    return y
+def _root(gap: Callable[[Tensor], tuple[Tensor, Tensor | None]], need: Tensor, guess: Tensor,
+          iters: int = 100, rtol: float = 1e-10) -> Tensor:
+    """Per step, the ``lambda >= 0`` with ``gap(lambda) = 0`` for a ``gap`` that falls with
+    ``lambda``; 0 where ``gap(0) <= 0`` or not ``need`` (``(T,)``). ``gap`` returns its
+    value ``(T,)`` and its derivative (``None`` where it has none). Newton's steps from
+    ``guess`` where a derivative is given, kept inside a bracket (expanding from ``guess``,
+    bisected when a step leaves it); else the Illinois variant of regula falsi."""
+    zero = torch.zeros_like(guess)
+    g0, _ = gap(zero)
+    need = need & (g0 > 0)
+    if not bool(need.any()):
+        return zero
+    lo, glo = zero, g0
+    hi = torch.full_like(guess, math.inf)
+    ghi = torch.full_like(guess, -math.inf)
+    x = torch.where(guess > 0, guess, zero)
+    gx, dx = gap(x)
+    newton = dx is not None
+    side = torch.zeros_like(guess)
+    for _ in range(iters):
+        above = gx > 0  # the root is above x
+        lo = torch.where(need & above, x, lo)
+        glo = torch.where(need & above, gx, glo)
+        hi = torch.where(need & ~above, x, hi)
+        ghi = torch.where(need & ~above, gx, ghi)
+        if newton:
+            step = x - gx / dx.clamp_max(-1e-300)
+        else:  # Illinois: halve the stale end's value when the same end moves twice
+            glo = torch.where(~above & (side < 0), 0.5 * glo, glo)
+            ghi = torch.where(above & (side > 0), 0.5 * ghi, ghi)
+            side = torch.where(above, 1.0, -1.0).to(guess.dtype)
+            step = hi - ghi * (hi - lo) / (ghi - glo).clamp_max(-1e-300)
+        bad = ~((step > lo) & (step < hi))
+        open_hi = torch.isinf(hi)
+        fallback = torch.where(open_hi, torch.where(lo > 0, 4 * lo, torch.ones_like(lo)),
+                               0.5 * (lo + hi))
+        step = torch.where(bad, fallback, step)
+        done = ~need | (~open_hi & (hi - lo <= rtol * hi)) | ((step - x).abs() <= rtol * x)
+        x = torch.where(need, step, zero)
+        if bool(done.all()):
+            break
+        if bool((lo > 1e30).any()):
+            raise ValueError("an overlap bound cannot be met by tilting the weights")
+        gx, dx = gap(x)
+    return x
 
 
-def _binned_kernel_sum(g: Tensor, y: Tensor, w: Tensor, s2: float) -> Tensor:
-    """1-D: ``sum_b w_b N(g_k - y_b; 0, s2)`` on an even grid ``g (G, 1)``, ``(G,)``, by
-    linear binning of ``y (N, 1)`` onto the grid and a discrete convolution (points off
-    the grid are dropped: they are more than 8 prior deviations away)."""
-    G, dg = g.shape[0], float(g[1, 0] - g[0, 0])
-    u = (y[:, 0] - g[0, 0]) / dg
-    k = torch.floor(u)
-    frac = u - k
-    k = k.long()
-    bins = g.new_zeros(G + 1)
-    inside = (k >= 0) & (k < G - 1)
-    bins.index_add_(0, k[inside], w[inside] * (1 - frac[inside]))
-    bins.index_add_(0, k[inside] + 1, w[inside] * frac[inside])
-    s = math.sqrt(s2)
-    half = min(int(math.ceil(6 * s / dg)), G - 1)
-    offs = torch.arange(-half, half + 1, dtype=g.dtype) * dg
-    taps = (torch.exp(-0.5 * offs.square() / s2) / math.sqrt(2 * math.pi * s2)).reshape(1, 1, -1)
-    return torch.nn.functional.conv1d(bins[:G].reshape(1, 1, -1), taps, padding=half)[0, 0]
+# -- the solver's state ---------------------------------------------------------------------
 
 
-def _step_log_prob(prior, t: int, x: Tensor) -> Tensor:
-    """``log pbar^t(x)`` at ``x (M, d)``, ``(M,)``."""
-    full = x.unsqueeze(0).expand(prior.T, *x.shape)
-    return prior.log_prob(full)[t]
+@dataclasses.dataclass
+class _Setup:
+    """What the rounds read and never change, on the steps solved (``steps``, the steps
+    with a live agent; every per-step tensor here has one entry per step solved)."""
+
+    problem: CouplingProblem
+    steps: Tensor  # (S,) indices of the steps solved
+    h: dict[int, Tensor]  # kernel widths per agent, (S,)
+    s2: dict[tuple[int, int], Tensor]  # overlap kernel variances per pair, (S,)
+    bound: dict[tuple[int, int], Tensor]  # (S,)
+    live: dict[int, Tensor]  # (S,) bool per moved agent: the agent-steps moved
+    moved: list[int]  # the free agents with a live step
+    pairs: list[tuple[int, int]]  # the pairs with a moved agent
+    grids: StepGrids
+    log_prior: dict[int, Tensor]  # log pbar_i at the nodes, (S, M), moved agents
+    fixed_field: dict[tuple[int, int], Tensor]  # (i, j): C_ij at the nodes, j not moved
 
 
-class _Step:
-    """The particles, weights and multipliers of one step, and their tilts."""
+def _weights_problem(problem: CouplingProblem) -> CouplingProblem:
+    """The same problem with the particles' positions held: ``"weights"`` for every
+    ``"weights+positions"`` agent."""
+    kwargs = {f.name: getattr(problem, f.name) for f in dataclasses.fields(problem) if f.init}
+    kwargs["optimize"] = ["fixed" if m == "fixed" else "weights" for m in problem.modes]
+    kwargs["free"] = None
+    return CouplingProblem(**kwargs)
 
-    def __init__(self, problem: CouplingProblem, t: int, deblur: int):
-        self.problem, self.t = problem, t
-        self.x = [q.particles[t].detach().clone() for q in problem.init]
-        self.w = [q.weights[t].detach().clone() for q in problem.init]
-        self.h = [float(q.bandwidth[t]) for q in problem.init]
-        rho = problem.collision_width or 0.0
-        self.s2 = {(i, j): self.h[i] ** 2 + self.h[j] ** 2 + rho**2 for i, j in problem.pairs}
-        self.lam = {p: 0.0 for p in problem.pairs}
-        self.deblur = deblur
-        self.pi: list[Tensor | None] = [None] * problem.A  # 1-D location densities
-        self.bound = {(i, j): float(problem.bound(i, j)[t]) for i, j in problem.pairs}
 
-    def psi(self, i: int, j: int, y: Tensor, density: bool = False) -> Tensor:
-        """``sum_b w_jb N(y - x_jb; 0, s^2 I)`` at ``y (M, d)``, ``(M,)``: ``s^2 = s_ij^2``
-        (the potential of ``i``'s particle locations), with ``density`` ``s^2 = s_ij^2 -
-        h_i^2`` (of ``i``'s kernel density)."""
-        s2 = self.s2[(min(i, j), max(i, j))] - (self.h[i] ** 2 if density else 0.0)
-        return _kernel(y, self.x[j], s2) @ self.w[j]
+def _step_components(problem: CouplingProblem, i: int, steps: Tensor) -> Components:
+    """Agent ``i``'s prior as per-step Gaussian mixtures, on ``steps`` only."""
+    c = problem.priors[i].components()
+    return Components(c.means[steps], c.log_weights[steps], c.cov[steps], c.kind)
 
-    def phi(self, i: int, density: bool = False, grid: bool = False):
-        """The tilt potential ``phi_i(y) = sum_j lambda_ij psi_ij(y)`` of agent ``i`` (a
-        function of ``y (M, d)``; with ``grid``, of an even 1-D grid, by binning)."""
-        terms = [(j if a == i else a, lam) for (a, j), lam in self.lam.items() if i in (a, j)]
 
-        def f(y: Tensor) -> Tensor:
-            out = y.new_zeros(y.shape[0])
-            for j, lam in terms:
-                if lam <= 0:
-                    continue
-                if grid:
-                    s2 = self.s2[(min(i, j), max(i, j))] - (self.h[i] ** 2 if density else 0.0)
-                    out = out + lam * _binned_kernel_sum(y, self.x[j], self.w[j], s2)
-                else:
-                    out = out + lam * self.psi(i, j, y, density)
-            return out
-        return f
+def _log_density(c: Components, x: Tensor) -> Tensor:
+    """``log sum_k w_k N(x; m_k, C_k)`` per step at ``x (S, M, d)``, ``(S, M)``."""
+    pts = Components(x, x.new_zeros(x.shape[:-1]), x.new_zeros(x.shape[0], 1), "iso")
+    return torch.logsumexp(c.log_weights[:, None, :] + log_cross_kernel(pts, c), -1)
 
-    def update_multipliers(self, reweight: bool) -> float:
-        """Per pair, the tilt ``delta`` meeting the bound; ``lambda += delta``. With
-        ``reweight`` the weights keep the tilt. Returns ``max |delta| / lambda``."""
-        change = 0.0
-        for (i, j), lam in self.lam.items():
-            if self.problem.modes[i] == self.problem.modes[j] == "fixed":
-                continue  # nothing to tilt: the pair's overlap is data
-            K = _kernel(self.x[i], self.x[j], self.s2[(i, j)])
-            free_i = float(self.problem.modes[i] != "fixed")
-            free_j = float(self.problem.modes[j] != "fixed")
-            psi_i, psi_j = K @ self.w[j] * free_i, K.T @ self.w[i] * free_j
-            delta = _root_tilt(K, self.w[i], self.w[j], psi_i, psi_j, self.bound[(i, j)], -lam)
-            self.lam[(i, j)] = lam + delta
-            change = max(change, abs(delta) / max(lam + delta, 1e-300))
-            if reweight:
-                self.w[i] = torch.softmax(torch.log(self.w[i]) - delta * psi_i, 0)
-                self.w[j] = torch.softmax(torch.log(self.w[j]) - delta * psi_j, 0)
-        return change
 
-    def move(self, gen: torch.Generator, damping: float) -> float:
-        """Every free agent's particles toward its tilted target, all from the same
-        round's particles (Jacobi: measured better than agent-after-agent on the 1-D
-        problem), uniform weights after. Returns the largest move in kernel widths,
-        ``max_a |x_a' - x_a| / h``."""
-        new = list(self.x)
-        for i, m in enumerate(self.problem.modes):
-            if m == "fixed":
+def _box(c: Components, x: Tensor, h: Tensor) -> tuple[Tensor, Tensor]:
+    """Per step, the box ``(S, d)`` holding a prior (every component's mean plus or minus
+    ``_REACH`` deviations) and particles ``x (S, N, d)``, widened by ``_REACH`` kernel
+    widths ``h (S,)``."""
+    sd = torch.diagonal(c.full_cov(), dim1=-2, dim2=-1).sqrt().expand_as(c.means)
+    keep = (c.log_weights > -30)[..., None]
+    lo = torch.where(keep, c.means - _REACH * sd, math.inf).amin(1)
+    hi = torch.where(keep, c.means + _REACH * sd, -math.inf).amax(1)
+    lo = torch.minimum(lo, x.amin(1)) - _REACH * h[:, None]
+    hi = torch.maximum(hi, x.amax(1)) + _REACH * h[:, None]
+    return lo, hi
+
+
+def _at_prior(problem: CouplingProblem, i: int, weights: Tensor) -> Tensor:
+    """Per step ``(T,)``: whether agent ``i``'s given particles with ``weights (T, N)`` are
+    its prior itself (a particle prior with the same particles, weights and kernel): KL 0,
+    the optimum where no constraint is active."""
+    p, q = problem.priors[i], problem.init[i]
+    if not isinstance(p, ParticlePreference) or p.particles.shape != q.particles.shape:
+        return torch.zeros(problem.T, dtype=torch.bool)
+    return ((p.particles == q.particles).flatten(1).all(-1)
+            & (p.weights.to(weights.dtype) - weights).abs().le(1e-12).all(-1)
+            & (p.bandwidth == q.bandwidth))
+
+
+def _setup(problem: CouplingProblem, start: SolveResult
+           ) -> tuple[_Setup, dict[tuple[int, int], Tensor], dict[int, Tensor]]:
+    """The set-up, and on the steps solved the start's multipliers ``lambda_ij^t`` (tilt
+    units, ``(S,)`` per pair) and every agent's weights ``(S, N)``.
+
+    Live agent-steps: those of a free agent in a pair whose constraint is active at the
+    start (a positive multiplier or an overlap within ``1e-3`` of the bound), and those
+    whose start is not the prior itself (where the start, KL 0, is the optimum)."""
+    T, dtype = problem.T, problem.dtype
+    free = [i for i, m in enumerate(problem.modes) if m == "weights+positions"]
+    rho2 = (problem.collision_width or 0.0) ** 2
+    h = {i: q.bandwidth.to(dtype) for i, q in enumerate(problem.init)}
+    s2 = {(i, j): h[i] ** 2 + h[j] ** 2 + rho2 for i, j in problem.pairs}
+    bound = {(i, j): problem.bound(i, j) for i, j in problem.pairs}
+    mult = start.multipliers.reshape(len(problem.pairs), T)
+    lam = {p: (mult[k] / bound[p]).clamp_min(0) for k, p in enumerate(problem.pairs)}
+    weights = {i: q.weights.to(dtype) for i, q in enumerate(start.preferences)}
+    live = {i: ~_at_prior(problem, i, weights[i]) for i in free}
+    for (i, j) in problem.pairs:
+        x, y = problem.init[i].particles, problem.init[j].particles
+        ov = (weights[i] * (_gauss(x, y, s2[(i, j)]) @ weights[j][..., None])[..., 0]).sum(-1)
+        active = (lam[(i, j)] > 0) | (ov >= (1 - 1e-3) * bound[(i, j)])
+        for a in (i, j):
+            if a in live:
+                live[a] |= active
+    steps = torch.stack(list(live.values())).any(0).nonzero()[:, 0]
+    moved = [i for i in free if bool(live[i][steps].any())]
+    pairs = [p for p in problem.pairs if any(a in moved for a in p)]
+    comps = {i: _step_components(problem, i, steps) for i in moved}
+    lo = hi = None
+    for i in moved:
+        a, b = _box(comps[i], problem.init[i].particles[steps].to(dtype), h[i][steps])
+        on = live[i][steps][:, None]
+        a, b = torch.where(on, a, math.inf), torch.where(on, b, -math.inf)
+        lo, hi = (a, b) if lo is None else (torch.minimum(lo, a), torch.maximum(hi, b))
+    hmin = torch.stack([h[i][steps] for i in moved]).amin(0) if moved else None
+    d = problem.d
+    grids = StepGrids.covering(lo, hi, hmin / _RATIO[d], _MAX_NODES[d]) if moved else None
+    nodes = grids.nodes() if moved else None
+    log_prior = {i: _log_density(comps[i], nodes) for i in moved}
+    fixed_field = {}
+    for (i, j) in pairs:
+        for a, b in ((i, j), (j, i)):
+            if a in moved and b not in moved:
+                fixed_field[(a, b)] = _kernel_sum(
+                    nodes, problem.init[b].particles[steps].to(dtype), weights[b][steps],
+                    s2[(i, j)][steps])
+    setup = _Setup(problem, steps, {i: v[steps] for i, v in h.items()},
+                   {p: v[steps] for p, v in s2.items()},
+                   {p: v[steps] for p, v in bound.items()},
+                   {i: live[i][steps] for i in moved}, moved, pairs, grids, log_prior,
+                   fixed_field)
+    return setup, {p: v[steps] for p, v in lam.items()}, {i: v[steps] for i, v in
+                                                           weights.items()}
+
+
+def _tilt_round(setup: _Setup, log_mass: dict[int, Tensor], grad: dict[int, Tensor],
+                field: dict[tuple[int, int], Tensor], lam: dict[tuple[int, int], Tensor]
+                ) -> dict[int, Tensor]:
+    """One mirror-descent step on the moved agents' masses (nodes or particles):
+    per pair (Gauss-Seidel) the multiplier ``lambda_ij^t`` that puts the overlap,
+    linearised at the current masses, on the bound, then ``log m_i <- log m_i - grad_i -
+    sum_j lambda_ij field_ij`` normalised. ``log_mass[i]``, ``grad[i]``: ``(T, S_i)``;
+    ``field[(i, j)]``: ``(T, S_i)``, the overlap's gradient in ``m_i`` (``C_ij``).
+    Updates ``lam`` in place; returns the new log-masses."""
+    live = setup.live
+    base = {i: log_mass[i] - grad[i] for i in log_mass}
+    tilt = {i: torch.zeros_like(base[i]) for i in log_mass}
+    for (i, j), lij in lam.items():
+        for a, b in ((i, j), (j, i)):
+            if a in tilt:
+                tilt[a] = tilt[a] + lij[:, None] * field[(a, b)]
+    for p in setup.pairs:
+        i, j = p
+        sides = [(a, b) for a, b in ((i, j), (j, i)) if a in tilt]
+        mass = {a: torch.exp(log_mass[a]) for a, _ in sides}
+        a0, b0 = sides[0]
+        ov = (mass[a0] * field[(a0, b0)]).sum(-1)
+        rest = {a: base[a] - tilt[a] + lam[p][:, None] * field[(a, b)] for a, b in sides}
+        linear = len(sides) == 2
+
+        def gap(lmb: Tensor, rest=rest, sides=sides, ov=ov, linear=linear, p=p,
+                mass=mass) -> Tensor:
+            total = -ov if linear else torch.zeros_like(ov)
+            slope = torch.zeros_like(ov)
+            for a, b in sides:
+                f = field[(a, b)]
+                m = torch.softmax(rest[a] - lmb[:, None] * f, -1)
+                mean = (m * f).sum(-1)
+                var = (m * f * f).sum(-1) - mean * mean
+                total = total + torch.where(live[a], mean, (mass[a] * f).sum(-1))
+                slope = slope - torch.where(live[a], var.clamp_min(0), 0.0)
+            return total - setup.bound[p], slope
+
+        need = torch.zeros_like(ov, dtype=torch.bool)
+        for a, _ in sides:
+            need |= live[a]
+        new = _root(gap, need, lam[p])
+        for a, b in sides:
+            tilt[a] = tilt[a] + (new - lam[p])[:, None] * field[(a, b)]
+        lam[p] = new
+    out = {}
+    for i in log_mass:
+        step = _floored(torch.log_softmax(base[i] - tilt[i], -1))
+        out[i] = torch.where(live[i][:, None], step, log_mass[i])
+    return out
+
+
+def _floored(log_mass: Tensor) -> Tensor:
+    """``log m`` held at least ``_FLOOR`` below its largest entry per step (no mass
+    reaches exactly 0, where mirror descent could never bring it back), normalised."""
+    top = log_mass.amax(-1, keepdim=True)
+    return torch.log_softmax(torch.maximum(log_mass, top - _FLOOR), -1)
+
+
+def _grid_round(setup: _Setup, log_pi: dict[int, Tensor], lam: dict
+                ) -> tuple[dict[int, Tensor], float, float]:
+    """One round of mirror descent on the location densities: returns the new ``log pi``,
+    the grid KL of the current ones (summed over the live agent-steps) and their largest
+    relative overlap violation."""
+    g = setup.grids
+    cell = g.cell[:, None]
+    shape = (1, g.T, *g.shape)
+    dens, grad, field = {}, {}, dict(setup.fixed_field)
+    kl = 0.0
+    for i, lp in log_pi.items():
+        pi = torch.exp(lp)
+        p = g.blur(pi.reshape(shape), setup.h[i][None]).reshape(g.T, -1) / cell
+        log_ratio = torch.log(p.clamp_min(1e-300)) - setup.log_prior[i]
+        dens[i] = pi
+        grad[i] = g.blur(log_ratio.reshape(shape), setup.h[i][None]).reshape(g.T, -1)
+        kl += float(((p * log_ratio).sum(-1) * g.cell * setup.live[i]).sum())
+    blurred: dict[tuple[int, int], Tensor] = {}
+    worst = 0.0
+    for (i, j) in setup.pairs:
+        s = setup.s2[(i, j)].sqrt()
+        for a, b in ((i, j), (j, i)):
+            if a in log_pi and b in log_pi:
+                key = (b, tuple(setup.s2[(i, j)].tolist()))
+                if key not in blurred:
+                    blurred[key] = g.blur(dens[b].reshape(shape), s[None]).reshape(g.T, -1)
+                field[(a, b)] = blurred[key] / cell
+        a = i if i in log_pi else j
+        ov = (dens[a] * field[(a, j if a == i else i)]).sum(-1)
+        steps = setup.live.get(i, torch.zeros_like(ov, dtype=torch.bool)) | setup.live.get(
+            j, torch.zeros_like(ov, dtype=torch.bool))
+        if bool(steps.any()):
+            worst = max(worst, float((ov / setup.bound[(i, j)] - 1)[steps].max()))
+    return _tilt_round(setup, log_pi, grad, field, lam), kl, worst
+
+
+def _particle_fields(kernels: dict[tuple[int, int], Tensor], w: dict[int, Tensor]
+                     ) -> dict[tuple[int, int], Tensor]:
+    """``C_ij = K_ij w_j`` at agent ``i``'s particles for every pair (``kernels[(i, j)]``,
+    ``(T, N_i, N_j)``), ``(T, N_i)``."""
+    out = {}
+    for (i, j), K in kernels.items():
+        out[(i, j)] = (K @ w[j][..., None])[..., 0]
+        out[(j, i)] = (K.transpose(1, 2) @ w[i][..., None])[..., 0]
+    return out
+
+
+def _particle_round(setup: _Setup, x: dict[int, Tensor], lw: dict[int, Tensor],
+                    w_all: dict[int, Tensor], kernels: dict, lam: dict) -> dict[int, Tensor]:
+    """One round of mirror descent on the moved agents' weights (positions held;
+    ``kernels``: the pairs' overlap kernels ``K_ij (T, N_i, N_j)``)."""
+    g = setup.grids
+    grad = {}
+    for i in lw:
+        h = setup.h[i]
+        # Linear binning smooths by a triangle of variance dx^2 / 6 per axis: take it off
+        # the kernel so the binned density is the kernel density to fourth order.
+        hb = (h**2 - g.spacing**2 / 6).clamp_min(0.25 * h**2).sqrt()
+        pi = g.bin(x[i][None], torch.exp(lw[i])[None])
+        p = g.blur(pi, hb[None]).reshape(g.T, -1) / g.cell[:, None]
+        log_ratio = torch.log(p.clamp_min(1e-300)) - setup.log_prior[i]
+        smooth = g.blur(log_ratio.reshape(1, g.T, *g.shape), h[None])
+        grad[i] = g.read(smooth, x[i][None])[0]
+    w = dict(w_all)
+    w.update({i: torch.exp(v) for i, v in lw.items()})
+    return _tilt_round(setup, lw, grad, _particle_fields(kernels, w), lam)
+
+
+def _meet_bounds(setup: _Setup, kernels: dict, w: dict[int, Tensor], lam: dict,
+                 sweeps: int = 4) -> None:
+    """Per pair (Gauss-Seidel, ``sweeps`` times), the tilt ``delta >= 0`` of both agents'
+    weights where they are live, ``w_i ∝ w_i exp(-delta K_ij w_j)``, that puts the exact
+    overlap on the bound where it is above; ``lambda += delta``. Updates ``w`` and ``lam``
+    in place."""
+    for _ in range(sweeps):
+        done = True
+        for p in setup.pairs:
+            i, j = p
+            K = kernels[p]
+            off = torch.zeros_like(setup.bound[p], dtype=torch.bool)
+            on = {a: setup.live.get(a, off)[:, None] for a in p}
+            psi_i = torch.where(on[i], (K @ w[j][..., None])[..., 0], 0.0)
+            psi_j = torch.where(on[j], (K.transpose(1, 2) @ w[i][..., None])[..., 0], 0.0)
+            li, lj = torch.log(w[i]), torch.log(w[j])
+            lb = torch.log(setup.bound[p])
+
+            def gap(delta: Tensor, K=K, li=li, lj=lj, psi_i=psi_i, psi_j=psi_j, lb=lb
+                    ) -> Tensor:
+                a = torch.softmax(li - delta[:, None] * psi_i, -1)
+                c = torch.softmax(lj - delta[:, None] * psi_j, -1)
+                ov = ((a[:, :, None] * K) * c[:, None, :]).sum((1, 2))
+                return torch.log(ov.clamp_min(1e-300)) - lb - 1e-12, None
+
+            ov0, _ = gap(torch.zeros_like(lb))
+            if not bool((ov0 > 0).any()):
                 continue
-            prior = self.problem.priors[i]
-            if self.x[i].shape[-1] == 1:
-                phi = self.phi(i, density=self.deblur > 0, grid=True)
-                target, self.pi[i] = _quantile_move(prior, self.t, self.x[i], self.h[i], phi,
-                                                    self.deblur, self.pi[i])
-                new[i] = (1 - damping) * self.x[i] + damping * target
-            else:
-                new[i] = _mh_move(prior, self.t, self.x[i], self.w[i], self.phi(i), gen)
-        shift = 0.0
-        for i, m in enumerate(self.problem.modes):
-            if m != "fixed":
-                shift = max(shift, float((new[i] - self.x[i]).norm(dim=-1).max()) / self.h[i])
-                self.x[i] = new[i]
-                self.w[i] = torch.full_like(self.w[i], 1.0 / self.w[i].numel())
-        return shift
+            done = False
+            delta = _root(gap, ov0 > 0, torch.zeros_like(lb))
+            w[i] = torch.softmax(li - delta[:, None] * psi_i, -1)
+            w[j] = torch.softmax(lj - delta[:, None] * psi_j, -1)
+            lam[p] = lam[p] + delta
+        if done:
+            return
 
-    def divergence(self, i: int, gen: torch.Generator) -> float:
-        """``KL(p_i || pbar_i)`` of the kernel density ``p_i = sum_a w_a N(x_a, h^2 I)``
-        itself (no plug-in at the particles' own centres). 1-D: the trapezoid rule on
-        ``_QUAD`` points over ``[min x - 8 h, max x + 8 h]``; ``d > 1``: Monte Carlo from
-        ``p_i``, stratified by particle, ``z_ak = x_a + h e_ak`` (``_DRAWS`` antithetic
-        pairs per particle), ``sum_a w_a mean_k [log p_i(z_ak) - log pbar_i(z_ak)]``."""
-        if self.problem.modes[i] == "fixed":
-            return 0.0
-        x, w, h = self.x[i], self.w[i], self.h[i]
-        N, d = x.shape
-        if d == 1:
-            z = torch.linspace(float(x.min()) - 8 * h, float(x.max()) + 8 * h, _QUAD,
-                               dtype=x.dtype).unsqueeze(-1)
-        else:
-            e = torch.randn((_DRAWS, N, d), generator=gen, dtype=x.dtype)
-            z = (x + h * torch.cat([e, -e])).reshape(-1, d)  # (2 K N, d)
-        log_p = torch.logsumexp(torch.log(w) + torch.log(
-            _kernel(z, x, h * h).clamp_min(1e-300)), -1)
-        gap = log_p - _step_log_prob(self.problem.priors[i], self.t, z)
-        if d == 1:
-            f = log_p.exp() * gap
-            return float(torch.trapezoid(f, z[:, 0]))
-        return float(gap.reshape(-1, N).mean(0) @ w)
+
+def _divergence(setup: _Setup, x: Tensor, w: Tensor, i: int) -> Tensor:
+    """``KL(p_i || pbar_i)`` per step solved, ``(S,)``, of the kernel density ``p_i``
+    itself, by quadrature on the step's grid (exact kernel sums at the nodes); 0 where the
+    agent is not live (it is its prior there)."""
+    g = setup.grids
+    p = _kernel_sum(g.nodes(), x, w, setup.h[i] ** 2)
+    log_ratio = torch.log(p.clamp_min(1e-300)) - setup.log_prior[i]
+    kl = (torch.where(p > 0, p * log_ratio, 0.0)).sum(-1) * g.cell
+    return torch.where(setup.live[i], kl, 0.0)
+
+
+def _start_densities(setup: _Setup, x: dict, lam: dict, weights: dict
+                     ) -> dict[int, Tensor]:
+    """The location densities ``log pi_i (S, M)`` the grid rounds start from: on the live
+    steps the tilted prior of the start, ``pbar_i exp(-sum_j lambda_ij psi_ij)``, the
+    partners' given particles ``x`` at the start's weights; on the others the given
+    particles (binned), which only their partners' fields read."""
+    g = setup.grids
+    nodes = g.nodes()
+    log_pi = {}
+    for i in setup.moved:
+        logit = setup.log_prior[i] + g.cell.log()[:, None]
+        for (a, b), lab in lam.items():
+            if i in (a, b) and bool((lab > 0).any()):
+                j = b if a == i else a
+                logit = logit - lab[:, None] * _kernel_sum(nodes, x[j], weights[j],
+                                                           setup.s2[(a, b)])
+        held = g.bin(x[i][None], weights[i][None])
+        held = torch.log(held.reshape(g.T, -1).clamp_min(1e-300))
+        log_pi[i] = torch.where(setup.live[i][:, None], _floored(logit), held)
+    return log_pi
+
+
+def _grid_phase(setup: _Setup, log_pi: dict, lam: dict, max_iter: int, tol: float,
+                history: list) -> tuple[dict[int, Tensor], bool]:
+    """Up to ``max_iter`` grid rounds; stops when the grid KL changed by at most ``tol``
+    (relative) with the overlaps within ``1e-3`` of their bounds (then ``True``)."""
+    kl_prev = math.inf
+    for k in range(max_iter):
+        log_pi, kl, worst = _grid_round(setup, log_pi, lam)
+        history.append({"phase": "grid", "round": k, "grid_kl": kl, "violation": worst})
+        if abs(kl_prev - kl) <= tol * max(abs(kl), 1e-3) and worst <= 1e-3:
+            return log_pi, True
+        kl_prev = kl
+    return log_pi, False
+
+
+def _place(setup: _Setup, log_pi: dict, x0: dict, weights: dict
+           ) -> tuple[dict[int, Tensor], dict[int, Tensor]]:
+    """Every agent's particles ``(S, N, d)`` and weights ``(S, N)``: the moved agents'
+    quantize ``pi_i`` on their live steps (from its quantiles, ``_LLOYD`` Lloyd steps, the
+    weights the cells' masses); the given particles ``x0`` and the start's weights
+    elsewhere."""
+    problem, g = setup.problem, setup.grids
+    dtype = problem.dtype
+    x, w = dict(x0), dict(weights)
+    for i in setup.moved:
+        N = problem.init[i].N
+        pi = torch.exp(log_pi[i])
+        placed = g.place(pi.reshape(1, g.T, *g.shape), hammersley(N, problem.d, dtype))[0]
+        placed, cells = g.quantize(pi, placed, _LLOYD)
+        live = setup.live[i][:, None, None]
+        x[i] = torch.where(live, placed, x[i])
+        w[i] = torch.where(live[..., 0], cells, w[i])
+    return x, w
+
+
+def _polish(setup: _Setup, x: dict, w: dict, lam: dict, rounds: int, history: list) -> None:
+    """``rounds`` of mirror descent on the moved agents' weights, then the last root per
+    pair (:func:`_meet_bounds`). Updates ``w`` and ``lam`` in place."""
+    kernels = {(i, j): _gauss(x[i], x[j], setup.s2[(i, j)]) for i, j in setup.pairs}
+    lw = {i: torch.log(w[i]) for i in setup.moved}
+    for k in range(rounds):
+        lw = _particle_round(setup, x, lw, w, kernels, lam)
+        history.append({"phase": "polish", "round": k})
+    w.update({i: torch.exp(v) for i, v in lw.items()})
+    _meet_bounds(setup, kernels, w, lam)
 
 
 def solve_moving(
     problem: CouplingProblem,
-    max_iter: int = 24,
-    tol: float = 1e-2,
-    damping: float = 0.5,
-    seed: int = 0,
-    deblur: int = 5,
+    max_iter: int = 200,
+    tol: float = 1e-5,
+    polish: int = 20,
 ) -> SolveResult:
-    """Solve a per-step particle problem by tilting and moving particles (module doc).
+    """Solve a per-step particle problem for the particles' positions and weights (module
+    doc): the weights-only start, ``max_iter`` rounds of mirror descent on the grid,
+    particles at the quantiles, ``polish`` rounds on their weights, a last root per pair.
 
     Parameters
     ----------
     problem : CouplingProblem
-        Particle agents in ``"weights+positions"`` (moved) or ``"fixed"`` mode, no motion,
-        no walls, no aggregate, no smoothness, KL divergence (:func:`problem_error`).
+        Particle agents in ``"weights+positions"`` (moved) or ``"fixed"`` mode, ``d`` 1 or
+        2, no motion, no walls, no aggregate, no smoothness, KL divergence
+        (:func:`problem_error`). The moved agents' given particles are taken as samples of
+        their priors (the start reweights them).
     max_iter : int
-        Multiplier-and-move rounds per step (all run: the deblurred positions keep
-        sharpening slowly, so no stopping rule on the moves is used).
+        Rounds of mirror descent on the grid, at most.
     tol : float
-        Status ``"converged"`` when every multiplier changed by less than ``tol``
-        (relative) in the last round, else ``"max_iterations"``.
-    damping : float
-        Fraction of the way to the tilted target's quantiles moved per round (1-D).
-    seed : int
-        Seed of the ``torch.Generator`` behind every random draw.
+        The grid rounds stop when the grid KL changed by less than ``tol`` (relative) in a
+        round with the overlaps within ``1e-3`` (relative) of their bounds; status
+        ``"converged"`` when they stopped so, else ``"max_iterations"``.
+    polish : int
+        Rounds of mirror descent on the placed particles' weights.
 
     Returns
     -------
     SolveResult
-        ``objective``: the tilt estimate of ``sum_{i,t} KL``; ``multipliers (P * T,)``: the
-        multipliers of the log-overlap constraints, ``lambda_ij^t b_ij^t`` (pairs x steps).
+        ``objective``: ``sum_{i,t} KL(p_i^t || pbar_i^t)`` by quadrature on the grids;
+        ``multipliers (P * T,)``: the log-overlap constraints' multipliers, ``lambda_ij^t
+        b_ij^t`` (pairs x steps); ``history``: one entry per grid round (``grid_kl``,
+        ``violation``) and per polish round.
     """
     why = problem_error(problem)
     if why is not None:
         raise ValueError(f"solve_moving does not take this problem: {why}")
     started = time.perf_counter()
-    gen = torch.Generator().manual_seed(seed)
-    steps, history, settled = [], [], True
-    for t in range(problem.T):
-        step = _Step(problem, t, deblur)
-        change = shift = math.inf
-        for k in range(max_iter):
-            change = step.update_multipliers(reweight=False)
-            shift = step.move(gen, damping)
-            history.append({"step": t, "round": k, "multiplier_change": change,
-                            "max_move": shift})
-        # The last round's relative multiplier change decides the status.
-        settled &= change < tol
-        step.update_multipliers(reweight=True)
-        steps.append(step)
-    objective = sum(s.divergence(i, gen) for s in steps for i in range(problem.A))
+    start = solve_dual(_weights_problem(problem), tol=_START_TOL)
+    setup, lam, weights = _setup(problem, start)
+    steps, history, settled = setup.steps, [], True
+    x0 = {i: q.particles[steps].to(problem.dtype) for i, q in enumerate(problem.init)}
+    x, w = dict(x0), dict(weights)
+    objective = 0.0
+    if setup.moved:
+        log_pi = _start_densities(setup, x0, lam, weights)
+        log_pi, settled = _grid_phase(setup, log_pi, lam, max_iter, tol, history)
+        x, w = _place(setup, log_pi, x0, weights)
+        _polish(setup, x, w, lam, polish, history)
+        objective = sum(float(_divergence(setup, x[i], w[i], i).sum()) for i in setup.moved)
+    # Back to every step: the steps not solved keep the given particles and the start.
     prefs = []
-    for i, q in enumerate(problem.init):
-        x = torch.stack([s.x[i] for s in steps]).to(q.dtype)
-        lw = torch.log(torch.stack([s.w[i] for s in steps])).to(q.dtype)
-        prefs.append(ParticlePreference(x, lw, q.bandwidth, normalize=True))
-    mult = torch.tensor([[s.lam[p] * s.bound[p] for s in steps] for p in problem.pairs],
-                        dtype=problem.dtype).flatten()
+    for i, (q, r) in enumerate(zip(problem.init, start.preferences, strict=True)):
+        if i not in setup.moved:
+            prefs.append(r)
+            continue
+        xi = q.particles.to(problem.dtype).clone()
+        lw = r.log_weights.to(problem.dtype).clone()
+        xi[steps], lw[steps] = x[i], torch.log(w[i])
+        prefs.append(ParticlePreference(xi.to(q.dtype), lw.to(q.dtype), q.bandwidth,
+                                        normalize=True))
+    mult = start.multipliers.to(problem.dtype).reshape(len(problem.pairs), problem.T).clone()
+    for k, p in enumerate(problem.pairs):
+        mult[k, steps] = lam[p] * setup.bound[p]
     return build_result(
-        prefs, objective, problem.violation_report(prefs), mult,
+        prefs, objective, problem.violation_report(prefs), mult.flatten(),
         status=Status.CONVERGED if settled else Status.MAX_ITERATIONS, started=started,
         history=history, iterations=len(history),
-        message="" if settled else "multipliers did not settle")
+        message="" if settled else "the grid rounds did not settle")
