@@ -1,21 +1,37 @@
-"""Moving particles against weights only on the 1-D two-agent problem.
+"""Moving particles (``method="moving"``) against weights only (``method="dual"``).
 
 Run from the repository root::
 
-    OMP_NUM_THREADS=1 python benchmarks/bench_moving.py [--repeats 5]
+    OMP_NUM_THREADS=1 python benchmarks/bench_moving.py                 # both parts
+    OMP_NUM_THREADS=1 python benchmarks/bench_moving.py --no-sizes      # the 1-D part only
 
-Priors N(0.02, 0.1^2) and N(-0.03, 0.2^2), overlap bound 0.2, 512 prior samples per agent
-(seeded), kernel std 0.02. For ``solve(method="moving")`` (positions and weights, see
+**1-D.** The two-agent problem of ``tests/solvers/test_moving.py``: priors N(0.02, 0.1^2)
+and N(-0.03, 0.2^2), 512 prior samples per agent (seeded), kernel std 0.02, overlap bounds
+0.2 and 0.02 (``--bounds``). For ``solve(method="moving")`` (positions and weights,
 :mod:`ergodic_dso.solvers.moving`) and ``solve(method="dual")`` (weights of the fixed
-samples) it prints the median wall time of ``--repeats`` solves, each on a fresh problem,
-the KL of the result's kernel densities by quadrature on a fine grid (the same number for
-both methods, not the solver's own estimate) and the overlap relative to the bound.
+samples) it prints the median wall time of ``--repeats`` solves, each on a fresh problem
+after one warm-up solve, the KL of the result's kernel densities by quadrature on a fine
+grid (the same judge for both methods, not the solver's own estimate), the unrestricted
+optimum on a grid (``best_optimum`` of the test) and the overlap relative to the bound.
+
+**Planning sizes.** The sizes of ``bench_planning.py`` (``--sizes``, default ``2,256,20
+4,256,20 8,196,25``: agents, samples, steps), its samples (``make_test_particles``, seed 0,
+2-D), particle priors with kernel std ``0.3 / sqrt 2``, bound 0.25 x the priors' largest
+overlap. ``method="moving"`` with its defaults against ``method="dual"`` at the closed
+loop's settings (``tol=1e-2, max_iter=200``, as ``dsc-particle`` plans): the median of
+``--size-repeats`` solves each (after a warm-up solve of each, one round for moving), their
+ratio, both results judged alike (``sum_{i,t} KL`` of the kernel density to the prior's
+kernel density by quadrature on a grid per agent and step, spacing ``h / 3``) and the
+largest relative overlap violation.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
+import os
 import statistics
+import sys
 import time
 
 import numpy as np
@@ -24,20 +40,31 @@ from scipy import stats
 
 import ergodic_dso as eds
 
-M1, S1, M2, S2, BOUND, N, H = 0.02, 0.1, -0.03, 0.2, 0.2, 512, 0.02
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+sys.path.insert(0, os.path.join(HERE, "..", "tests", "solvers"))
+
+import distnav_adapter as da  # noqa: E402
+from test_moving import best_optimum  # noqa: E402  (the tests' grid reference)
+
+M1, S1, M2, S2, N, H = 0.02, 0.1, -0.03, 0.2, 512, 0.02
+SIZES = [(2, 256, 20), (4, 256, 20), (8, 196, 25)]
 
 
-def problem(optimize: str) -> eds.CouplingProblem:
+# -- 1-D -------------------------------------------------------------------------------------
+
+
+def problem_1d(optimize: str, bound: float) -> eds.CouplingProblem:
     priors = [eds.GaussianPreference(torch.tensor([[m]], dtype=torch.float64),
                                      torch.tensor([[[s * s]]], dtype=torch.float64))
               for m, s in ((M1, S1), (M2, S2))]
     g = torch.Generator().manual_seed(0)
     init = [eds.ParticlePreference.from_preference(p, N, generator=g, bandwidth=H)
             for p in priors]
-    return eds.CouplingProblem(priors, init=init, max_overlap=BOUND, optimize=[optimize] * 2)
+    return eds.CouplingProblem(priors, init=init, max_overlap=bound, optimize=[optimize] * 2)
 
 
-def quadrature(result) -> tuple[float, float]:
+def quadrature_1d(result) -> tuple[float, float]:
     """KL of the kernel densities to the Gaussian priors and their overlap, on a grid."""
     x = np.linspace(-2.5, 2.6, 20001)
     dx = x[1] - x[0]
@@ -50,21 +77,115 @@ def quadrature(result) -> tuple[float, float]:
     return kl, float(np.sum(dens[0] * dens[1]) * dx)
 
 
+def timed(build, run, repeats: int, warm=None):
+    """Median wall time (s) of ``run(build())`` over ``repeats`` calls after one warm-up
+    call (of ``warm`` if given, else of ``run``), and the last result."""
+    (warm or run)(build())
+    times, result = [], None
+    for _ in range(repeats):
+        prob = build()
+        t0 = time.perf_counter()
+        result = run(prob)
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times), result
+
+
+def bench_1d(args) -> None:
+    print("1-D, 512 samples, kernel std 0.02 (KL by quadrature; grid optimum: unrestricted)")
+    for bound in args.bounds:
+        ref = best_optimum(bound)
+        rows = {}
+        for method, optimize in (("moving", "weights+positions"), ("dual", "weights")):
+            rows[method] = timed(lambda o=optimize, b=bound: problem_1d(o, b),
+                                 lambda p, m=method: eds.solve(p, method=m), args.repeats)
+        base = rows["dual"][0]
+        for method, (sec, res) in rows.items():
+            kl, ov = quadrature_1d(res)
+            print(f"  bound {bound:<5g} {method:7s} median {sec:7.3f} s ({sec / base:6.1f}x "
+                  f"dual)  KL {kl:.4f}  grid optimum {ref:.4f} ({kl / ref - 1:+.2%})  "
+                  f"overlap / bound {ov / bound:.5f}  status {res.status}", flush=True)
+
+
+# -- planning sizes --------------------------------------------------------------------------
+
+
+def planning_priors(A: int, n: int, T: int) -> list[eds.ParticlePreference]:
+    x = torch.as_tensor(da.make_test_particles(A, n, T, 0)).permute(0, 2, 1, 3).contiguous()
+    h = 0.3 / math.sqrt(2.0)
+    return [eds.ParticlePreference(x[a], None, h) for a in range(A)]
+
+
+def largest_overlap(priors) -> float:
+    A = len(priors)
+    return max(float(eds.overlap(priors[i], priors[j]).max())
+               for i in range(A) for j in range(i + 1, A))
+
+
+def kl_to_prior(result, priors) -> float:
+    """``sum_{i,t} KL(p_i^t || pbar_i^t)`` of kernel densities, by quadrature on a grid
+    per agent and step over both particle clouds plus 5 kernel widths, spacing ``h / 3``."""
+    total = 0.0
+    for q, p in zip(result.preferences, priors, strict=True):
+        for t in range(p.T):
+            h = float(p.bandwidth[t])
+            pts = torch.cat([q.particles[t], p.particles[t]])
+            lo, hi = pts.amin(0) - 5 * h, pts.amax(0) + 5 * h
+            axes = [torch.arange(float(a), float(b), h / 3, dtype=torch.float64)
+                    for a, b in zip(lo, hi, strict=True)]
+            g = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 2)
+
+            def kde(x, w, g=g, h=h):
+                k = torch.exp(-0.5 * torch.cdist(g, x).square() / h**2) / (2 * math.pi * h * h)
+                return k @ w
+
+            a, b = kde(q.particles[t], q.weights[t]), kde(p.particles[t], p.weights[t])
+            m = a > 0
+            total += float((a[m] * (a[m].log() - b[m].clamp_min(1e-300).log())).sum()
+                           * (h / 3) ** 2)
+    return total
+
+
+def bench_sizes(args) -> None:
+    print("\nplanning sizes (2-D particle priors, bound 0.25 x largest prior overlap; KL of "
+          "the kernel densities to the prior's, by quadrature)")
+    for A, n, T in args.sizes:
+        priors = planning_priors(A, n, T)
+        bound = 0.25 * largest_overlap(priors)
+
+        def build(mode, priors=priors, bound=bound, A=A):
+            return eds.CouplingProblem(priors, optimize=[mode] * A, max_overlap=bound)
+
+        dual = timed(lambda: build("weights"),
+                     lambda p: eds.solve(p, method="dual", tol=1e-2, max_iter=200),
+                     args.size_repeats)
+        moving = timed(lambda: build("weights+positions"),
+                       lambda p: eds.solve(p, method="moving"), args.size_repeats,
+                       warm=lambda p: eds.solve(p, method="moving", max_iter=1))
+        for name, (sec, res) in (("dual", dual), ("moving", moving)):
+            rounds = sum(1 for e in res.history if e.get("phase") == "grid")
+            extra = f"  grid rounds {rounds}" if name == "moving" else ""
+            print(f"  ({A}, {n}, {T}) {name:7s} median {sec:9.3f} s ({sec / dual[0]:8.1f}x "
+                  f"dual)  KL {kl_to_prior(res, priors):.4f}  max violation "
+                  f"{res.max_violation:.1e}  status {res.status}{extra}", flush=True)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--repeats", type=int, default=5, help="1-D solves per method")
+    parser.add_argument("--bounds", type=float, nargs="+", default=[0.2, 0.02])
+    parser.add_argument("--sizes", type=lambda s: tuple(int(v) for v in s.split(",")),
+                        nargs="+", default=SIZES)
+    parser.add_argument("--size-repeats", type=int, default=3,
+                        help="solves per method and size")
+    parser.add_argument("--no-1d", action="store_true")
+    parser.add_argument("--no-sizes", action="store_true")
     args = parser.parse_args()
-    for method, optimize in (("moving", "weights+positions"), ("dual", "weights")):
-        times, result = [], None
-        for _ in range(args.repeats):
-            prob = problem(optimize)
-            t0 = time.perf_counter()
-            result = eds.solve(prob, method=method)
-            times.append(time.perf_counter() - t0)
-        kl, ov = quadrature(result)
-        print(f"{method:7s} median {statistics.median(times):7.3f} s  KL (quadrature) "
-              f"{kl:.4f}  solver objective {result.objective:.4f}  overlap / bound "
-              f"{ov / BOUND:.5f}  status {result.status}")
+    print(f"{time.strftime('%Y-%m-%d %H:%M')}  torch {torch.__version__}, "
+          f"{torch.get_num_threads()} thread(s), solve(threads=1)")
+    if not args.no_1d:
+        bench_1d(args)
+    if not args.no_sizes:
+        bench_sizes(args)
 
 
 if __name__ == "__main__":

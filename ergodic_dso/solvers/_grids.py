@@ -208,8 +208,8 @@ class StepGrids:
         weights the masses of the particles' cells. Returns ``(T, N, d)`` and ``(T, N)``.
         The centroidal points minimise ``sum_k mass_k min_a |g_k - x_a|^2``, the squared
         Wasserstein distance from the node masses to weighted points."""
-        # The nodes that hold mass at some step (below 1e-12 of a step's largest, none).
-        keep = (mass > 1e-12 * mass.amax(-1, keepdim=True)).any(0)
+        # The nodes that hold mass at some step (below 1e-10 of a step's largest, none).
+        keep = (mass > 1e-10 * mass.amax(-1, keepdim=True)).any(0)
         nodes, mass = self.nodes()[:, keep], mass[:, keep]
         T, N, d = x.shape
         M = nodes.shape[1]

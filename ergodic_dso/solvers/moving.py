@@ -64,11 +64,11 @@ from ergodic_dso.solvers.result import SolveResult, Status, build_result
 
 __all__ = ["problem_error", "solve_moving"]
 
-_RATIO = {1: 4.0, 2: 2.5}  # kernel width / node spacing
+_RATIO = {1: 4.0, 2: 2.0}  # kernel width / node spacing
 _MAX_NODES = {1: 4096, 2: 160}  # nodes per axis
 _REACH = 6.0  # grid margins, in prior deviations and kernel widths
 _START_TOL = 1e-3  # tolerance of the weights-only start
-_LLOYD = 20  # Lloyd steps of the placement
+_LLOYD = 10  # Lloyd steps of the placement
 _FLOOR = 50.0  # smallest log-mass kept, below the largest
 
 
@@ -408,11 +408,11 @@ def _particle_round(setup: _Setup, x: dict[int, Tensor], lw: dict[int, Tensor],
 
 
 def _meet_bounds(setup: _Setup, kernels: dict, w: dict[int, Tensor], lam: dict,
-                 sweeps: int = 4) -> None:
-    """Per pair (Gauss-Seidel, ``sweeps`` times), the tilt ``delta >= 0`` of both agents'
-    weights where they are live, ``w_i ∝ w_i exp(-delta K_ij w_j)``, that puts the exact
-    overlap on the bound where it is above; ``lambda += delta``. Updates ``w`` and ``lam``
-    in place."""
+                 sweeps: int = 100) -> None:
+    """Per pair (Gauss-Seidel, until every overlap is within ``1e-9`` of its bound or
+    ``sweeps`` times), the tilt ``delta >= 0`` of both agents' weights where they are live,
+    ``w_i ∝ w_i exp(-delta K_ij w_j)``, that puts the exact overlap on the bound where it is
+    above; ``lambda += delta``. Updates ``w`` and ``lam`` in place."""
     for _ in range(sweeps):
         done = True
         for p in setup.pairs:
@@ -425,18 +425,19 @@ def _meet_bounds(setup: _Setup, kernels: dict, w: dict[int, Tensor], lam: dict,
             li, lj = torch.log(w[i]), torch.log(w[j])
             lb = torch.log(setup.bound[p])
 
-            def gap(delta: Tensor, K=K, li=li, lj=lj, psi_i=psi_i, psi_j=psi_j, lb=lb
-                    ) -> Tensor:
+            def excess(delta: Tensor, K=K, li=li, lj=lj, psi_i=psi_i, psi_j=psi_j, lb=lb
+                       ) -> Tensor:
                 a = torch.softmax(li - delta[:, None] * psi_i, -1)
                 c = torch.softmax(lj - delta[:, None] * psi_j, -1)
-                ov = ((a[:, :, None] * K) * c[:, None, :]).sum((1, 2))
-                return torch.log(ov.clamp_min(1e-300)) - lb - 1e-12, None
+                ov = (a[:, None, :] @ K @ c[:, :, None])[:, 0, 0]
+                return torch.log(ov.clamp_min(1e-300)) - lb
 
-            ov0, _ = gap(torch.zeros_like(lb))
-            if not bool((ov0 > 0).any()):
+            over = excess(torch.zeros_like(lb)) > 1e-9
+            if not bool(over.any()):
                 continue
             done = False
-            delta = _root(gap, ov0 > 0, torch.zeros_like(lb))
+            delta = _root(lambda v, f=excess: (f(v) + 1e-10, None), over,
+                          torch.zeros_like(lb))
             w[i] = torch.softmax(li - delta[:, None] * psi_i, -1)
             w[j] = torch.softmax(lj - delta[:, None] * psi_j, -1)
             lam[p] = lam[p] + delta
@@ -459,18 +460,22 @@ def _start_densities(setup: _Setup, x: dict, lam: dict, weights: dict
                      ) -> dict[int, Tensor]:
     """The location densities ``log pi_i (S, M)`` the grid rounds start from: on the live
     steps the tilted prior of the start, ``pbar_i exp(-sum_j lambda_ij psi_ij)``, the
-    partners' given particles ``x`` at the start's weights; on the others the given
-    particles (binned), which only their partners' fields read."""
+    partners' given particles ``x`` at the start's weights (binned, or a fixed partner's
+    exact field); on the others the given particles (binned), which only their partners'
+    fields read."""
     g = setup.grids
-    nodes = g.nodes()
     log_pi = {}
     for i in setup.moved:
         logit = setup.log_prior[i] + g.cell.log()[:, None]
         for (a, b), lab in lam.items():
             if i in (a, b) and bool((lab > 0).any()):
                 j = b if a == i else a
-                logit = logit - lab[:, None] * _kernel_sum(nodes, x[j], weights[j],
-                                                           setup.s2[(a, b)])
+                field = setup.fixed_field.get((i, j))
+                if field is None:  # a moved partner: binned, blurred by s_ij
+                    field = g.blur(g.bin(x[j][None], weights[j][None]),
+                                   setup.s2[(a, b)].sqrt()[None]).reshape(g.T, -1) / (
+                                       g.cell[:, None])
+                logit = logit - lab[:, None] * field
         held = g.bin(x[i][None], weights[i][None])
         held = torch.log(held.reshape(g.T, -1).clamp_min(1e-300))
         log_pi[i] = torch.where(setup.live[i][:, None], _floored(logit), held)
