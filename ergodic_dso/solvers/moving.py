@@ -2,47 +2,55 @@
 weights, in 1-D and 2-D.
 
 Agent ``i``'s plan at step ``t`` is the kernel density ``p_i = sum_a w_a N(x_a, h_i^2 I)``
-of ``N`` particles whose positions and weights are both free. The problem, per step,
+of ``N`` particles whose positions and weights are both free (``optimize=
+"weights+positions"``). The problem, per step,
 
 .. math:: \\min \\sum_i KL(p_i \\| \\bar p_i) \\quad \\text{s.t.} \\quad
           \\langle p_i, p_j \\rangle_\\rho \\le b_{ij}
 
 (``<p, q>_rho = int int p(x) q(y) N(x - y; 0, rho^2 I)``, ``rho`` the collision width, 0
-for the Dirac kernel). Its unrestricted optimum has the form ``p_i ∝ pbar_i exp(-sum_j
-lambda_ij (N_rho * p_j))``; a kernel density can only approach it (its holes are no
-sharper than the kernel). :func:`solve_moving` solves, per step:
+for the Dirac kernel), is not convex. Its unrestricted optimum has the form ``p_i ∝ pbar_i
+exp(-sum_j lambda_ij (N_rho * p_j))``, which a kernel density only approaches (its holes
+are no sharper than its kernel). :func:`solve_moving`:
 
-1. **start**: the weights-only problem on the given particles (the exact dual solver,
-   :func:`~ergodic_dso.solvers.dual.solve_dual`): its multipliers and weights choose the
-   basin (the problem is not convex: the tilt iterations started at the prior end in worse
-   stationary points at tight bounds) and mark the *live* agent-steps, those in a pair
-   whose constraint is active there; the others keep the given particles and the dual's
-   weights;
-2. **on a grid** (:class:`~ergodic_dso.solvers._grids.StepGrids`, one per step over the
-   free agents' priors, node spacing ``h / 4`` in 1-D, ``h / 2.5`` in 2-D, at most 4096 or
-   160 nodes per axis): the location density ``pi_i`` of each live agent (point masses on
-   the nodes, ``p_i = G_h pi_i``), from the tilted prior ``pbar_i exp(-sum_j lambda_ij
-   psi_ij)`` of the dual's solution, improved by rounds of mirror descent on the
-   Lagrangian of the problem restricted to kernel densities,
+1. **start**: the weights-only problem on the given particles, by the exact dual
+   (:func:`~ergodic_dso.solvers.dual.solve_dual`). Its multipliers and weights choose the
+   basin and the multipliers' scale. *Live* agent-steps: a free agent's steps in a pair
+   whose constraint is active at the start (a positive multiplier, or an overlap within
+   ``1e-3`` of the bound), and every step where its given particles are not its prior
+   itself (where they are, with nothing active, the start is the optimum, KL 0, and is
+   kept). Only the steps with a live agent are solved;
+2. **on a grid** per step (:class:`~ergodic_dso.solvers._grids.StepGrids`: over the live
+   agents' priors, every component plus or minus 6 deviations, and their particles, plus 6
+   kernel widths; node spacing ``h / 4`` in 1-D, ``h / 2`` in 2-D, at most 4096 or 160
+   nodes per axis): each live agent's location density ``pi_i`` (point masses on the
+   nodes; its plan ``p_i = G_h pi_i / dx^d``) starts at the tilted prior of the start and
+   takes rounds of mirror descent on the Lagrangian of the problem restricted to kernel
+   densities,
 
    .. math:: \\log \\pi_i \\leftarrow \\log \\pi_i - G_{h_i} \\log(p_i / \\bar p_i) -
              \\sum_j \\lambda_{ij} C_{ij} + \\text{const}, \\qquad
              C_{ij} = G_{s_{ij}} \\pi_j / dx^d,\\ s_{ij}^2 = h_i^2 + h_j^2 + \\rho^2
 
-   (``C_ij`` the gradient of the overlap in ``pi_i``; a fixed partner's exact), step 1 (the
-   step of the exact best response where the kernel is a delta; longer ones diverge); per
-   pair, Gauss-Seidel over the pairs, ``lambda_ij`` is the root that puts the overlap,
-   linearised at the current densities, on the bound (:func:`_tilt_round`);
-3. **particles**: placed at the quantiles of ``pi_i`` (1-D: ``(k + 1/2) / N``; 2-D: the
-   Knothe-Rosenblatt map of Hammersley points, so particle ``k`` keeps its quantile from
-   step to step), then ``polish`` rounds of the same mirror descent on their weights
-   (``log w_a -= (G_h log(p_i / pbar_i))(x_a) + sum_j lambda_ij (K_ij w_j)_a``, exact
-   overlap kernels ``K_ij``), and a last root per pair that tilts both weights, ``w_i ∝
-   w_i exp(-delta K_ij w_j)``, onto the bound (exact overlaps).
+   (``C_ij`` the overlap's gradient in ``pi_i``, exact for a fixed partner; step 1, the
+   exact best response where the kernel is a delta: longer steps diverge); per pair,
+   Gauss-Seidel over the pairs and all steps at once, ``lambda_ij`` is the root that puts
+   the overlap, linearised at the current densities, on the bound (:func:`_tilt_round`).
+   The rounds stop when the grid KL changes by less than ``tol`` in a round with the
+   overlaps within ``1e-3`` of their bounds;
+3. **particles**: ``N`` weighted points that quantize ``pi_i``: from its quantiles (1-D:
+   ``(k + 1/2) / N``; 2-D: the Knothe-Rosenblatt map of Hammersley points), ``_LLOYD``
+   Lloyd steps (each node's mass to its nearest particle, each particle to its cell's
+   centre of mass), the weights the cells' masses; then ``polish`` rounds of the same
+   mirror descent on the weights (``log w_a -= (G_h log(p_i / pbar_i))(x_a) + sum_j
+   lambda_ij (K_ij w_j)_a``, exact overlap kernels ``K_ij``), and a last root per pair
+   (:func:`_meet_bounds`) that tilts both weights, ``w_i ∝ w_i exp(-delta K_ij w_j)``,
+   until every exact overlap meets its bound.
 
 The reported divergence is the KL of the returned kernel densities by quadrature on the
 step's grid (exact kernel sums at the nodes), never a plug-in at the particles' centres,
-which clustering fools.
+which clustering fools. The steps are independent (no motion); measurements are in
+``docs/design.md`` ("Moving particles") and ``benchmarks/README.md``.
 """
 
 from __future__ import annotations
@@ -535,8 +543,9 @@ def solve_moving(
     polish: int = 20,
 ) -> SolveResult:
     """Solve a per-step particle problem for the particles' positions and weights (module
-    doc): the weights-only start, ``max_iter`` rounds of mirror descent on the grid,
-    particles at the quantiles, ``polish`` rounds on their weights, a last root per pair.
+    doc): the weights-only start, at most ``max_iter`` rounds of mirror descent on the
+    grids, particles that quantize the grid densities, ``polish`` rounds on their weights,
+    a last root per pair.
 
     Parameters
     ----------
@@ -559,8 +568,16 @@ def solve_moving(
     SolveResult
         ``objective``: ``sum_{i,t} KL(p_i^t || pbar_i^t)`` by quadrature on the grids;
         ``multipliers (P * T,)``: the log-overlap constraints' multipliers, ``lambda_ij^t
-        b_ij^t`` (pairs x steps); ``history``: one entry per grid round (``grid_kl``,
-        ``violation``) and per polish round.
+        b_ij^t`` (pairs x steps; the start's on the steps not solved); ``history``: one
+        entry per grid round (``phase`` ``"grid"``, ``grid_kl`` summed over the live
+        agent-steps, ``violation`` the largest relative overlap excess) and per polish
+        round (``phase`` ``"polish"``).
+
+    Raises
+    ------
+    ValueError
+        A problem the solver does not take (naming why), or bounds that fixed particles
+        (or tilted weights) cannot meet.
     """
     why = problem_error(problem)
     if why is not None:
