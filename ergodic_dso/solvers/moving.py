@@ -204,7 +204,9 @@ def _step_components(problem: CouplingProblem, i: int, steps: Tensor) -> Compone
 def _log_density(c: Components, x: Tensor) -> Tensor:
     """``log sum_k w_k N(x; m_k, C_k)`` per step at ``x (S, M, d)``, ``(S, M)``."""
     pts = Components(x, x.new_zeros(x.shape[:-1]), x.new_zeros(x.shape[0], 1), "iso")
-    return torch.logsumexp(c.log_weights[:, None, :] + log_cross_kernel(pts, c), -1)
+    centre = c.means.median(1, keepdim=True).values  # as Preference.log_prob expands it
+    return torch.logsumexp(c.log_weights[:, None, :] + log_cross_kernel(pts, c, centre=centre),
+                           -1)
 
 
 def _box(c: Components, x: Tensor, h: Tensor) -> tuple[Tensor, Tensor]:

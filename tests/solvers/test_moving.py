@@ -20,19 +20,19 @@ References, written here in numpy/scipy independently of the library:
 
 Tolerances, and why:
 
-* bound 0.2, 512 samples, kernel std 0.02: within 2 % of the grid optimum (measured +0.5 %;
-  the kernel density's own floor is +0.35 %), overlap within 0.5 % of the bound;
+* bound 0.2, 512 samples, kernel std 0.02: within 2 % of the grid optimum (measured +0.56 %;
+  the kernel density's own floor is +0.37 %), overlap within 0.5 % of the bound;
 * the obstacle (bound 1 % of the prior's overlap: the optimum puts 99.7 % of its mass
   beyond two prior deviations, where 25 of the 512 samples lie): within 2 % of the exact
   optimum (measured +0.04 %), overlap within 0.5 %;
 * two agents at bound 0.02: no kernel density of std 0.02 comes within 2 % of the
-  unrestricted optimum (the kernel-restricted reference is +5.1 % above it: the optimum's
+  unrestricted optimum (the kernel-restricted reference is +5.0 % above it: the optimum's
   two agents meet at an edge sharper than the kernel), so the solver is held to 1 % of
   that reference (measured +0.2 %) and below the weights-only optimum of the same samples;
 * the reported objective against quadrature: 1e-3 relative;
-* 2-D ("door A or door B", 48 samples per agent, three steps): every step's overlap within
-  2e-3 of its bound on the grid, the moved particles' KL below the reweighted samples' at
-  every step (measured 0.87 against 1.52 nats in all).
+* 2-D ("door A or door B", 48 samples per agent, three steps): every step's overlap at most
+  2e-3 above its bound on the grid (the door step on it), the moved particles' KL below the
+  reweighted samples' at every step (measured 0.551 against 1.523 nats in all).
 """
 
 from __future__ import annotations
