@@ -136,16 +136,17 @@ def _same_shape(a: Any, b: Any, name_a: str, name_b: str) -> tuple[np.ndarray, n
 
 
 def _segment_min_distance(rel: np.ndarray) -> np.ndarray:
-    """Minimum of ``||r(s)||`` over each segment of a piecewise-linear ``r``, ``(K-1,)``.
+    """Minimum of ``||r(s)||`` over each segment of a piecewise-linear ``r (..., K, d)``,
+    ``(..., K-1)``.
 
     ``r(s) = r_k + s (r_{k+1} - r_k)`` for ``s`` in ``[0, 1]``; the minimiser is
     ``s* = clip(-r_k . e / ||e||^2, 0, 1)`` with ``e = r_{k+1} - r_k``.
     """
-    r0, e = rel[:-1], np.diff(rel, axis=0)
-    ee = np.einsum("kd,kd->k", e, e)
-    s = np.where(ee > 0, -np.einsum("kd,kd->k", r0, e) / np.where(ee > 0, ee, 1.0), 0.0)
+    r0, e = rel[..., :-1, :], np.diff(rel, axis=-2)
+    ee = (e * e).sum(-1)
+    s = np.where(ee > 0, -(r0 * e).sum(-1) / np.where(ee > 0, ee, 1.0), 0.0)
     s = np.clip(s, 0.0, 1.0)
-    return np.linalg.norm(r0 + s[:, None] * e, axis=1)
+    return np.linalg.norm(r0 + s[..., None] * e, axis=-1)
 
 
 def _count_events(sample_in: np.ndarray, segment_in: np.ndarray | None = None) -> int:
@@ -900,9 +901,5 @@ def plan_motion_checks(
     }
     if h.shape[1]:
         rel = h - r[:, None]  # (P, H, T + 1, 2)
-        r0, e = rel[..., :-1, :], np.diff(rel, axis=-2)
-        ee = (e * e).sum(-1)
-        s = np.where(ee > 0, -(r0 * e).sum(-1) / np.where(ee > 0, ee, 1.0), 0.0)
-        s = np.clip(s, 0.0, 1.0)[..., None]
-        out["plan_min_distance"] = float(np.linalg.norm(r0 + s * e, axis=-1).min())
+        out["plan_min_distance"] = float(_segment_min_distance(rel).min())
     return out
