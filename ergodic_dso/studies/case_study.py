@@ -49,6 +49,16 @@ def initial_plans(
     }
 
 
+def plan_means(plans: Sequence[Plan]) -> tuple[np.ndarray, np.ndarray]:
+    """The planned robot intents ``(P, T, 2)`` and predicted people's intents ``(P, H, T, 2)``
+    of ``plans``, float64."""
+    robot = np.stack([p.robot.mean().detach().double().numpy() for p in plans])
+    humans = np.stack(
+        [np.stack([h.mean().detach().double().numpy() for h in p.humans]) for p in plans]
+    )
+    return robot, humans
+
+
 def plan_checks(ep: Episode, dt: float) -> dict[str, float]:
     """:func:`~ergodic_dso.navigation.metrics.plan_motion_checks` over every plan of ``ep``:
     the largest planned speeds of the robot and of the predicted people, each plan's first
@@ -57,14 +67,9 @@ def plan_checks(ep: Episode, dt: float) -> dict[str, float]:
     if not plans or not plans[0].humans:
         return {}
     k = len(plans)
+    robot, humans = plan_means(plans)
     return plan_motion_checks(
-        ep.robot_path[:k],
-        np.stack([p.robot.mean().detach().double().numpy() for p in plans]),
-        ep.human_paths[:, :k].transpose(1, 0, 2),
-        np.stack(
-            [np.stack([h.mean().detach().double().numpy() for h in p.humans]) for p in plans]
-        ),
-        dt,
+        ep.robot_path[:k], robot, ep.human_paths[:, :k].transpose(1, 0, 2), humans, dt
     )
 
 
@@ -73,17 +78,16 @@ def _save_episode(ep: Episode, path: Path) -> None:
     metrics and the per-step solver diagnostics."""
     path.parent.mkdir(parents=True, exist_ok=True)
     plans = ep.plans
+    robot_mean, human_mean = plan_means(plans)
     arrays = {
         "times": ep.times,
         "robot_path": ep.robot_path,
         "human_paths": ep.human_paths,
-        "robot_plan_mean": np.stack([p.robot.mean().detach().double().numpy() for p in plans]),
+        "robot_plan_mean": robot_mean,
         "robot_plan_flex": np.stack(
             [p.robot.flexibility().detach().double().numpy() for p in plans]
         ),
-        "human_pred_mean": np.stack(
-            [np.stack([h.mean().detach().double().numpy() for h in p.humans]) for p in plans]
-        ),
+        "human_pred_mean": human_mean,
         "human_pred_flex": np.stack(
             [np.stack([h.flexibility().detach().double().numpy() for h in p.humans]) for p in plans]
         ),
