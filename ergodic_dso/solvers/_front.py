@@ -110,6 +110,43 @@ def check_options(problem: CouplingProblem, method: str, options: dict) -> None:
             )
 
 
+def _takes(method: str) -> set[str] | None:
+    """The keyword options of ``SOLVERS[method]`` (its parameters after the problem);
+    ``None`` for a solver that takes any (``**options``, as a registered one may)."""
+    params = list(inspect.signature(SOLVERS[method]).parameters.values())[1:]
+    if any(p.kind is p.VAR_KEYWORD for p in params):
+        return None
+    return {p.name for p in params if p.kind in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD)}
+
+
+def check_option_names(problem: CouplingProblem, method: str, options: dict, auto: bool) -> None:
+    """Refuse options that ``method`` does not take (``ValueError``), naming each, the
+    methods that take it and, when ``method="auto"`` chose the method, why each of
+    :data:`AUTO` declined the problem."""
+    takes = _takes(method)
+    unknown = [] if takes is None else sorted(set(options) - takes)
+    if not unknown:
+        return
+    parts = []
+    for name in unknown:
+        takers = [m for m in SOLVERS if name in (_takes(m) or ())]
+        where = (
+            f"an option of method={'/'.join(repr(m) for m in takers)}" if takers
+            else "an option of no method"
+        )
+        parts.append(f"{name!r} ({where})")
+    msg = f"solve(method={method!r}) takes no option {', '.join(parts)}"
+    if auto:
+        why = []
+        for name, why_not in AUTO:
+            reason = why_not(problem, options)
+            if reason is not None:
+                why.append(f"{name!r}: {reason}")
+        if why:
+            msg += f"; method='auto' ran {method!r} because the others decline: " + "; ".join(why)
+    raise ValueError(msg)
+
+
 def pick_method(problem: CouplingProblem, **options) -> str:
     """The method ``solve(problem, method="auto", **options)`` runs: the first of
     :data:`AUTO` that takes the problem and every option given, else ``"al"``."""
@@ -197,8 +234,10 @@ def solve(problem: CouplingProblem, method: str = "auto", **options) -> SolveRes
         check_int("threads", threads, 1)
     if "tol" in options:
         _TOL("tol", options["tol"])
-    if method == "auto":
+    auto = method == "auto"
+    if auto:
         method = pick_method(problem, **options)
+    check_option_names(problem, method, options, auto)
     check_options(problem, method, options)
     # Weights that drift below exp(-708) become subnormal floats, whose arithmetic is
     # 10-20x slower on x86; flush them to zero during the solve (restored afterwards).

@@ -186,3 +186,18 @@ def test_max_violation_counts_the_aggregate_alone():
     assert max_violation(viol) == pytest.approx(0.1)
     assert max_violation({"overlap": torch.tensor([0.5]), "wall": torch.zeros(0)}) == 0.5
     assert max_violation({}) == 0.0
+
+
+def test_an_option_of_another_method_names_it_and_why_auto_chose():
+    gaussian = eds.CouplingProblem(list(_priors()), collision_probability=0.05)
+    with pytest.raises(ValueError) as info:
+        eds.solve(gaussian, backend="numba")
+    msg = str(info.value)
+    assert "solve(method='al') takes no option 'backend'" in msg
+    assert "an option of method='dual'" in msg
+    # method="auto" says why the dual solver declined the problem
+    assert "'dual':" in msg and "ParticlePreference" in msg
+    with pytest.raises(ValueError, match="'backend' \\(an option of method='dual'\\)$"):
+        eds.solve(gaussian, method="al", backend="numba")
+    with pytest.raises(ValueError, match="'n_iterations' \\(an option of no method\\)"):
+        eds.solve(_weights_problem(), method="ibr", n_iterations=3)
