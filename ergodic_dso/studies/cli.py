@@ -15,7 +15,7 @@ import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from ergodic_dso.studies._cli import (
     EXIT_USAGE,
@@ -30,6 +30,9 @@ from ergodic_dso.studies._cli import (
     report,
     run_command,
 )
+
+if TYPE_CHECKING:
+    from ergodic_dso.studies.pedestrians import Recording
 
 PROG = "ergodic-dso"
 _DEBUG_HELP = "on an error, show the traceback instead of the one-line message"
@@ -145,7 +148,7 @@ def _case_study(args: argparse.Namespace) -> int:
 def _sweep(args: argparse.Namespace, rest: list[str]) -> int:
     from ergodic_dso.studies.sweep import main_sweep
 
-    return main_sweep(rest)
+    return main_sweep(rest, debug=args.debug)
 
 
 def _pedestrians(args: argparse.Namespace, rest: list[str]) -> int:
@@ -233,8 +236,9 @@ def pedestrians_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _check_sequence(sequence: str, max_episodes: int, seed: int) -> None:
-    """A usage error unless ``sequence`` loads and has a track that makes an episode."""
+def _check_sequence(sequence: str, max_episodes: int, seed: int) -> Recording:
+    """The recording ``sequence`` loads; a usage error unless it loads and has a track that
+    makes an episode."""
     from ergodic_dso.studies.pedestrians import (
         MIN_EPISODE_DISPLACEMENT,
         MIN_EPISODE_DURATION,
@@ -252,6 +256,7 @@ def _check_sequence(sequence: str, max_episodes: int, seed: int) -> None:
             f"{recording.name!r} makes an episode (at least {MIN_EPISODE_DURATION:g} s and "
             f"{MIN_EPISODE_DISPLACEMENT:g} m from start to goal)"
         )
+    return recording
 
 
 def _run_pedestrians(args: argparse.Namespace) -> int:
@@ -260,7 +265,7 @@ def _run_pedestrians(args: argparse.Namespace) -> int:
 
     strategies = names("--strategies", args.strategies, STRATEGIES)
     check_out_dir(args.out, PEDESTRIANS_OUTPUTS, args.force)
-    _check_sequence(args.sequence, args.max_episodes, args.seed)
+    recording = _check_sequence(args.sequence, args.max_episodes, args.seed)
     try:
         planner = default_planner(horizon=args.horizon, n_particles=args.n_particles)
     except ValueError as exc:
@@ -277,6 +282,7 @@ def _run_pedestrians(args: argparse.Namespace) -> int:
         sensing_radius=args.sensing_radius,
         pairs=args.pairs,
         max_steps=args.max_steps,
+        recording=recording,
     )
     print(
         f"{result['sequence']}: {len(result['pids'])} episodes (pedestrians "

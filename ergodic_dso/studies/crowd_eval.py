@@ -776,6 +776,7 @@ def evaluate_sequence(
     progress: bool = True,
     out: str | os.PathLike[str] | None = None,
     num_threads: int | None = 1,
+    recording: Recording | None = None,
     **options: Any,
 ) -> dict[str, Any]:
     """Every strategy on sampled episodes of one sequence.
@@ -801,6 +802,8 @@ def evaluate_sequence(
         ``min_distance_hist.png``. JSON is strict (``inf``/``nan`` written as ``null``).
     num_threads : torch intra-op threads during the run (restored after; ``None``: leave
         as is). One is fastest for these small problems on a shared machine.
+    recording : the sequence as :func:`~ergodic_dso.studies.pedestrians.load_obsmat` read it
+        from ``sequence_dir``, when the caller has it already (not read again)
 
     Returns
     -------
@@ -811,7 +814,8 @@ def evaluate_sequence(
     unknown = [s for s in strategies if s not in STRATEGIES]
     if unknown:
         raise ValueError(f"unknown strategies {unknown}; choose from {sorted(STRATEGIES)}")
-    recording = load_obsmat(sequence_dir)
+    if recording is None:
+        recording = load_obsmat(sequence_dir)
     planner = (
         default_planner(recording.dt) if planner is None else replace(planner, dt=recording.dt)
     )

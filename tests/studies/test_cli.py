@@ -556,3 +556,46 @@ def test_valid_file_still_loads(sequence):
     rec = ce.load_obsmat(sequence)
     assert ce.select_episodes(rec) == [1]
     assert np.isclose(rec.dt, 0.4)
+
+
+def test_pedestrians_reads_the_sequence_once(tmp_path, monkeypatch, sequence):
+    from ergodic_dso.studies import pedestrians
+
+    reads = []
+    real = pedestrians.load_obsmat
+
+    def counted(path, *args, **kwargs):
+        reads.append(path)
+        return real(path, *args, **kwargs)
+
+    monkeypatch.setattr(pedestrians, "load_obsmat", counted)
+    monkeypatch.setattr(ce, "load_obsmat", counted)
+    monkeypatch.setattr(ce, "make_strategy", lambda name, planner: _Exploding())
+    out = tmp_path / "out"
+    main(["pedestrians", "--sequence", str(sequence), "--out", str(out), "--strategies", "ptp",
+          "--no-progress"])  # fmt: skip
+    assert len(reads) == 1
+    assert json.loads((out / "summary.json").read_text())["ptp"]["n_failed"] == 1
+
+
+def test_sweep_debug_shows_the_sweeps_own_errors(tmp_path, capsys, monkeypatch):
+    """A sweep that itself fails (here: its summary cannot be written) exits 1 with one line
+    naming the error; with --debug (after or before the command) the error propagates."""
+    from ergodic_dso.studies import sweep
+
+    def broken(*args, **kwargs):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(sweep, "run_sweep", broken)
+    config = _sweep_config(tmp_path)
+    line = _check_error(capsys, _sweep(config, tmp_path / "out"), "disk full", status=1)
+    assert "OSError" in line and "--debug" in line
+    with pytest.raises(OSError, match="disk full"):
+        _sweep(config, tmp_path / "out", "--debug")
+    with pytest.raises(OSError, match="disk full"):
+        main(["--debug", "sweep", str(config), "--out", str(tmp_path / "out")])
+    monkeypatch.setattr(sweep, "run_sweep", lambda *a, **k: (_ for _ in ()).throw(
+        ValueError("bad grid")))
+    _check_error(capsys, _sweep(config, tmp_path / "out"), "bad grid")
+    with pytest.raises(ValueError, match="bad grid"):
+        _sweep(config, tmp_path / "out", "--debug")
