@@ -87,7 +87,7 @@ from typing import Any, NamedTuple
 import numpy as np
 import yaml
 
-from ergodic_dso.studies._cli import EXIT_USAGE, OneLineParser, UsageError, report
+from ergodic_dso.studies._cli import EXIT_FAILED, EXIT_USAGE, OneLineParser, UsageError, report
 
 __all__ = [
     "BACKENDS",
@@ -1663,10 +1663,12 @@ def _summary_text(res: SweepResult, max_rows: int = 30, max_metrics: int = 6) ->
     return "\n".join(lines)
 
 
-def main_sweep(argv: list[str] | None = None) -> int:
+def main_sweep(argv: list[str] | None = None, debug: bool = False) -> int:
     """``ergodic-dso sweep CONFIG --out DIR [...]``; returns 0 if every run is ok, 1 if some
-    failed, 2 for a bad config or arguments (one line on stderr, ``ergodic-dso sweep: error:
-    ...``) and 130 when interrupted."""
+    failed (or the sweep itself raised an unexpected error, one line on stderr), 2 for a bad
+    config or arguments (one line on stderr, ``ergodic-dso sweep: error: ...``) and 130 when
+    interrupted. ``debug`` (or ``--debug`` in ``argv``) lets the sweep's own errors propagate
+    with their traceback instead (a failing run is recorded either way)."""
     p = OneLineParser(
         prog="ergodic-dso sweep",
         description="Run a batch of experiments from a YAML sweep config; every finished run "
@@ -1724,6 +1726,12 @@ def main_sweep(argv: list[str] | None = None) -> int:
     p.add_argument("--hue", default="strategy", help="param drawn as separate lines in plots")
     p.add_argument("--band", choices=("std", "minmax"), default="std")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--debug",
+        action="store_true",
+        help="on an error of the sweep itself, show the traceback instead of the one-line "
+        "message",
+    )
     try:
         args = p.parse_args(argv)
         plots = []
@@ -1750,6 +1758,8 @@ def main_sweep(argv: list[str] | None = None) -> int:
             force=args.force,
         )
     except (ValueError, FileNotFoundError, ImportError) as exc:
+        if debug or args.debug:
+            raise
         report(p.prog, str(exc))
         return EXIT_USAGE
     except KeyboardInterrupt:
@@ -1759,6 +1769,11 @@ def main_sweep(argv: list[str] | None = None) -> int:
             file=sys.stderr,
         )
         return 130
+    except Exception as exc:
+        if debug or args.debug:
+            raise
+        report(p.prog, f"{type(exc).__name__}: {exc} (rerun with --debug for the traceback)")
+        return EXIT_FAILED
     print(_summary_text(res))
     for x, y in plots:
         path = Path(args.out) / f"{y}_vs_{x}.png".replace("/", "_")
