@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from torch import Tensor
 
 from ergodic_dso.distributions.base import Preference
 from ergodic_dso.distributions.gaussian import GaussianPreference
@@ -26,6 +27,7 @@ __all__ = [
     "PlannerConfig",
     "PlanningState",
     "plan_motion",
+    "robot_violation",
     "straight_line_prior",
     "within_speed",
 ]
@@ -103,8 +105,9 @@ class PlannerConfig:
         with a warm start the basins are tried again every ``side_check_every`` plans while
         an encounter lies ahead, and whenever the warm-started solve does not converge
     side_check_every : int, plans between two passing-side searches of a warm-started plan
-    stop_violation : float or None, a plan whose relative violation exceeds this is not
-        executed: the robot holds its position for the step (``None``: always execute)
+    stop_violation : float or None, a plan whose relative violation on the rows that involve
+        the robot (:func:`robot_violation`) exceeds this is not executed: the robot holds its
+        position for the step (``None``: always execute)
     pairs : ``"all"`` or ``"robot"``, the agent pairs with a collision constraint: every
         pair, or only the robot's pairs ``(0, j)`` with each person (people replayed from a
         recording keep their own spacing, which need not meet the bound)
@@ -297,3 +300,33 @@ def plan_motion(state: PlanningState, priors: list[Preference], config: PlannerC
         limits.append(max(v, own * (1 + 1e-3)))
     step = torch.as_tensor(limits, dtype=torch.float64) * config.dt / np.sqrt(1 + config.tol)
     return Motion(torch.as_tensor(start), step, config.substeps)
+
+
+def robot_violation(problem: CouplingProblem, violations: dict[str, Tensor]) -> float:
+    """The largest relative violation among the rows that involve the robot (agent 0): its
+    pairs, its wall masses, its speed and their sub-step rows (``violations`` as
+    :meth:`~ergodic_dso.CouplingProblem.violation_report` lays them out: ``(P, T)`` pairs,
+    ``(A, T)`` walls, ``(k P, T)`` and ``(k A, T)`` sub-steps, pair- and agent-major, one
+    ``speed`` row per agent of :meth:`~ergodic_dso.CouplingProblem.speed_agents`; an
+    ``aggregate`` row counts whole). The rows of the people alone (a person's wall mass
+    where the person already stands inside a wall's inflation, two people who walk closer
+    than contact) constrain the prediction, not the robot's safety."""
+    k = problem.motion.substeps if problem.motion is not None else 0
+    pairs = [n for n, (i, j) in enumerate(problem.pairs) if 0 in (i, j)]
+    rows = {
+        "overlap": pairs,
+        "wall": [0],
+        "speed": [n for n, a in enumerate(problem.speed_agents()) if a == 0]
+        if problem.motion is not None else [],
+        "substep_overlap": [p * k + s for p in pairs for s in range(k)],
+        "substep_wall": list(range(k)),
+    }
+    worst = 0.0
+    for name, v in violations.items():
+        if not v.numel():
+            continue
+        take = rows.get(name)
+        part = v if take is None else v[take]
+        if part.numel():
+            worst = max(worst, float(part.max()))
+    return worst

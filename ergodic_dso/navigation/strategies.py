@@ -44,12 +44,13 @@ from ergodic_dso.navigation._side_search import (  # noqa: F401 (TIE_RTOL: impor
     passing_record,
     solve_on_samples,
 )
-from ergodic_dso.navigation.passing import particle_sides, passing_starts
+from ergodic_dso.navigation.passing import particle_sides, passing_starts, waiting
 from ergodic_dso.navigation.planning import (
     PAIRS,
     PlannerConfig,
     PlanningState,
     plan_motion,
+    robot_violation,
     straight_line_prior,
     within_speed,
 )
@@ -145,7 +146,8 @@ class Strategy(ABC):
         self._last = result
         robot = result.preferences[0]
         command = self.command(robot, state)
-        unsafe = cfg.stop_violation is not None and result.max_violation > cfg.stop_violation
+        robot_viol = robot_violation(problem, result.violations)
+        unsafe = cfg.stop_violation is not None and robot_viol > cfg.stop_violation
         if unsafe:
             # no plan meets the safety bounds: hold the position (always a motion) rather
             # than execute a plan through a wall or a person
@@ -154,6 +156,7 @@ class Strategy(ABC):
             "status": result.status,
             "objective": result.objective,
             "max_violation": result.max_violation,
+            "robot_violation": robot_viol,
             "iterations": result.iterations,
             "inner_iterations": result.inner_iterations,
             "evaluations": result.evaluations,
@@ -200,9 +203,10 @@ class Strategy(ABC):
                       ) -> SolveResult:
         """A plan that is a motion: from the previous plan shifted by a step (with its
         multipliers) and, where pairs meet, from a start in each passing
-        basin (:func:`~ergodic_dso.navigation.passing.passing_starts`); the feasible result of least
-        objective is kept (else the least violating one). Records the choice in
-        ``self._passing``."""
+        basin (:func:`~ergodic_dso.navigation.passing.passing_starts`), or from the priors when
+        there is neither; when none of these is feasible, also from the robot waiting where it
+        stands (``"yield"``) and from the priors. The feasible result of least objective is
+        kept (else the least violating one). Records the choice in ``self._passing``."""
         cfg = self.config
         opts = dict(cfg.solver_options(), penalty=max(self.penalty, MOTION_PENALTY))
         last = self._last if cfg.warm_start else None
@@ -228,6 +232,20 @@ class Strategy(ABC):
         if not tried:
             tried.append(("prior", solve(problem, **opts)))
         name, best = best_result(tried, cfg.tol)
+        if best.max_violation > cfg.tol:
+            # No start led to a feasible plan. A warm start, or the prior whose straight line
+            # may run into a door frame, can sit where a constraint has no gradient, deep
+            # inside a wall; the robot waiting where it stands cannot: solve from it (and from
+            # the prior, if not yet tried) and keep the best.
+            names = {n for n, _ in tried}
+            robot = tried[0][1].preferences[0]
+            if ("yield" not in names and problem.modes[0] != "fixed"
+                    and isinstance(robot, GaussianPreference)):
+                wait = [waiting(robot, problem.motion.start[0]), *tried[0][1].preferences[1:]]
+                tried.append(("yield", solve(problem, warm_start=wait, **opts)))
+            if "prior" not in names:
+                tried.append(("prior", solve(problem, **opts)))
+            name, best = best_result(tried, cfg.tol)
         self._passing = passing_record(name, tried)
         return best
 

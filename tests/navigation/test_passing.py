@@ -113,3 +113,52 @@ def test_ties_go_to_the_earlier_start():
     assert best_result(tried, 1e-2)[0] == "left"
     tried = [("right", _R(1.0, 0.5)), ("yield", _R(3.0, 0.2))]
     assert best_result(tried, 1e-2)[0] == "yield"
+
+
+def _walled_state(robot_pos, goal, human_pos=None):
+    """A robot (and maybe a standing person) beside a thick wall ``[0, 2] x [-3, 3]``."""
+    walls = np.array([[[0.0, -3.0], [2.0, 3.0]]])
+    humans = np.zeros((0, 2)) if human_pos is None else np.array([human_pos], dtype=float)
+    cfg = PlannerConfig(horizon=10)
+    priors = [straight_line_prior(h, h, 1.0, cfg) for h in humans]
+    return PlanningState(
+        t=0.0, robot_pos=np.array(robot_pos, dtype=float), robot_vel=np.zeros(2),
+        robot_goal=np.array(goal, dtype=float), robot_speed=1.0, robot_radius=0.3,
+        humans_pos=humans, humans_vel=np.zeros_like(humans), human_priors=priors,
+        humans_radius=np.full(len(humans), 0.3), walls=walls, speed_limit=1.5,
+    ), cfg
+
+
+def test_an_infeasible_plan_falls_back_to_waiting():
+    """The prior runs straight into a thick wall 0.2 m ahead of the robot, and nobody meets
+    it, so the prior is the only start; its solve ends far inside the wall's inflation
+    (relative violation above 1). The strategy then also solves from the robot waiting
+    where it stands, which ends near the bound, and keeps that plan."""
+    state, cfg = _walled_state([-0.5, 0.0], [6.0, 0.0])
+    plan = make_strategy("dsc-gaussian", cfg).plan(state)
+    starts = plan.diagnostics["passing_starts"]
+    assert list(starts) == ["prior", "yield"]
+    assert starts["prior"]["max_violation"] > 1.0
+    assert starts["yield"]["max_violation"] < 0.1 * starts["prior"]["max_violation"]
+    assert plan.diagnostics["passing"] == "yield"
+    assert plan.diagnostics["max_violation"] == starts["yield"]["max_violation"]
+
+
+def test_a_feasible_plan_tries_no_extra_start():
+    state, cfg = _walled_state([-1.0, 0.0], [-1.0, 4.0])  # walking along the wall
+    plan = make_strategy("dsc-gaussian", cfg).plan(state)
+    assert plan.diagnostics["max_violation"] <= cfg.tol
+    assert set(plan.diagnostics.get("passing_starts", {"prior": None})) == {"prior"}
+
+
+def test_a_person_inside_a_walls_inflation_does_not_stop_the_robot():
+    """A person standing within a wall's inflation (as people do beside a door frame) makes
+    the person's own wall rows infeasible; the robot, far from both, still executes its
+    plan: the stop rule reads the robot's rows only."""
+    state, cfg = _walled_state([-3.0, 0.0], [-3.0, 4.0], human_pos=[0.5, 0.0])
+    plan = make_strategy("dsc-gaussian", cfg).plan(state)
+    viol = plan.solution.violations
+    assert float(viol["wall"][1].max()) > cfg.stop_violation  # the person's, not met
+    assert plan.diagnostics["robot_violation"] <= cfg.tol
+    assert not plan.diagnostics["stopped"]
+    assert np.linalg.norm(plan.command) > 0.5
