@@ -8,6 +8,7 @@ Lagrangian, which takes every problem.
 
 from __future__ import annotations
 
+import functools
 import inspect
 from collections.abc import Callable
 
@@ -110,13 +111,22 @@ def check_options(problem: CouplingProblem, method: str, options: dict) -> None:
             )
 
 
-def _takes(method: str) -> set[str] | None:
-    """The keyword options of ``SOLVERS[method]`` (its parameters after the problem);
-    ``None`` for a solver that takes any (``**options``, as a registered one may)."""
-    params = list(inspect.signature(SOLVERS[method]).parameters.values())[1:]
+@functools.lru_cache(maxsize=64)
+def _option_names(fn: Callable[..., SolveResult]) -> frozenset[str] | None:
+    """The keyword options of the solver ``fn`` (its parameters after the problem);
+    ``None`` for a solver that takes any (``**options``, as a registered one may). Read
+    once per function (``solve`` asks on every call)."""
+    params = list(inspect.signature(fn).parameters.values())[1:]
     if any(p.kind is p.VAR_KEYWORD for p in params):
         return None
-    return {p.name for p in params if p.kind in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD)}
+    return frozenset(
+        p.name for p in params if p.kind in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD)
+    )
+
+
+def _takes(method: str) -> frozenset[str] | None:
+    """The keyword options of ``SOLVERS[method]`` (see :func:`_option_names`)."""
+    return _option_names(SOLVERS[method])
 
 
 def check_option_names(problem: CouplingProblem, method: str, options: dict, auto: bool) -> None:
@@ -151,8 +161,8 @@ def pick_method(problem: CouplingProblem, **options) -> str:
     """The method ``solve(problem, method="auto", **options)`` runs: the first of
     :data:`AUTO` that takes the problem and every option given, else ``"al"``."""
     for name, why_not in AUTO:
-        params = inspect.signature(SOLVERS[name]).parameters
-        if any(k not in params for k in options):
+        takes = _takes(name)
+        if takes is not None and any(k not in takes for k in options):
             continue
         if why_not(problem, options) is None:
             return name
