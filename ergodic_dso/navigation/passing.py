@@ -30,7 +30,15 @@ from torch import Tensor
 from ergodic_dso.distributions.base import Preference
 from ergodic_dso.distributions.gaussian import GaussianPreference
 
-__all__ = ["Encounter", "PassingStart", "encounters", "particle_sides", "passing_starts", "waiting"]
+__all__ = [
+    "Encounter",
+    "PassingStart",
+    "encounters",
+    "particle_sides",
+    "passing_starts",
+    "waiting",
+    "yield_start",
+]
 
 #: pairs whose intents come within this multiple of the contact distance meet
 REACH = 2.0
@@ -144,10 +152,22 @@ def passing_starts(
                 offsets[a] = off if a not in offsets else offsets[a] + off
         moved = [_moved(p, offsets[a]) if a in offsets else p for a, p in enumerate(prefs)]
         out.append(PassingStart(name, moved))
-    robot = prefs[0]
-    if free[0] and isinstance(robot, GaussianPreference):
-        out.append(PassingStart("yield", [waiting(robot, start[0]), *prefs[1:]]))
+    held = yield_start(prefs, start, free)
+    if held is not None:
+        out.append(held)
     return out
+
+
+def yield_start(
+    prefs: Sequence[Preference], start: Tensor, free: Sequence[bool]
+) -> PassingStart | None:
+    """The ``"yield"`` start: the robot (agent 0) waiting at its current position
+    (:func:`waiting`), the other agents as in ``prefs``; ``None`` where the robot is fixed
+    or not Gaussian."""
+    robot = prefs[0]
+    if not free[0] or not isinstance(robot, GaussianPreference):
+        return None
+    return PassingStart("yield", [waiting(robot, start[0]), *prefs[1:]])
 
 
 def waiting(p: GaussianPreference, position: Tensor) -> GaussianPreference:

@@ -44,7 +44,7 @@ from ergodic_dso.navigation._side_search import (  # noqa: F401 (TIE_RTOL: impor
     passing_record,
     solve_on_samples,
 )
-from ergodic_dso.navigation.passing import particle_sides, passing_starts, waiting
+from ergodic_dso.navigation.passing import particle_sides, passing_starts, yield_start
 from ergodic_dso.navigation.planning import (
     PAIRS,
     PlannerConfig,
@@ -220,8 +220,8 @@ class Strategy(ABC):
             or not tried[0][1].converged
             or self._plans_since_sides >= cfg.side_check_every
         )
+        free = [m != "fixed" for m in problem.modes]
         if search:
-            free = [m != "fixed" for m in problem.modes]
             contact = [float(problem.radii[i] + problem.radii[j]) for i, j in problem.pairs]
             base = tried[0][1].preferences if tried else problem.init
             starts = passing_starts(base, problem.motion.start, free, problem.pairs, contact)
@@ -238,11 +238,9 @@ class Strategy(ABC):
             # inside a wall; the robot waiting where it stands cannot: solve from it (and from
             # the prior, if not yet tried) and keep the best.
             names = {n for n, _ in tried}
-            robot = tried[0][1].preferences[0]
-            if ("yield" not in names and problem.modes[0] != "fixed"
-                    and isinstance(robot, GaussianPreference)):
-                wait = [waiting(robot, problem.motion.start[0]), *tried[0][1].preferences[1:]]
-                tried.append(("yield", solve(problem, warm_start=wait, **opts)))
+            held = yield_start(tried[0][1].preferences, problem.motion.start, free)
+            if "yield" not in names and held is not None:
+                tried.append(("yield", solve(problem, warm_start=held.preferences, **opts)))
             if "prior" not in names:
                 tried.append(("prior", solve(problem, **opts)))
             name, best = best_result(tried, cfg.tol)
