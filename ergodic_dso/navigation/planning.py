@@ -303,24 +303,14 @@ def plan_motion(state: PlanningState, priors: list[Preference], config: PlannerC
 
 
 def robot_violation(problem: CouplingProblem, violations: dict[str, Tensor]) -> float:
-    """The largest relative violation among the rows that involve the robot (agent 0): its
-    pairs, its wall masses, its speed and their sub-step rows (``violations`` as
-    :meth:`~ergodic_dso.CouplingProblem.violation_report` lays them out: ``(P, T)`` pairs,
-    ``(A, T)`` walls, ``(k P, T)`` and ``(k A, T)`` sub-steps, pair- and agent-major, one
-    ``speed`` row per agent of :meth:`~ergodic_dso.CouplingProblem.speed_agents`; an
-    ``aggregate`` row counts whole). The rows of the people alone (a person's wall mass
-    where the person already stands inside a wall's inflation, two people who walk closer
-    than contact) constrain the prediction, not the robot's safety."""
-    k = problem.motion.substeps if problem.motion is not None else 0
-    pairs = [n for n, (i, j) in enumerate(problem.pairs) if 0 in (i, j)]
-    rows = {
-        "overlap": pairs,
-        "wall": [0],
-        "speed": [n for n, a in enumerate(problem.speed_agents()) if a == 0]
-        if problem.motion is not None else [],
-        "substep_overlap": [p * k + s for p in pairs for s in range(k)],
-        "substep_wall": list(range(k)),
-    }
+    """The largest relative violation among the rows that involve the robot (agent 0),
+    :meth:`~ergodic_dso.CouplingProblem.agent_rows` of ``violations`` as
+    :meth:`~ergodic_dso.CouplingProblem.violation_report` lays them out: its pairs, its
+    wall masses, its speed and their sub-step rows (an ``aggregate`` row counts whole). The
+    rows of the people alone (a person's wall mass where the person already stands inside a
+    wall's inflation, two people who walk closer than contact) constrain the prediction,
+    not the robot's safety."""
+    rows = problem.agent_rows(0)
     worst = 0.0
     for name, v in violations.items():
         if not v.numel():

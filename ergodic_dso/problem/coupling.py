@@ -560,6 +560,24 @@ class CouplingProblem:
                     out[name] = rel.clamp_min(0.0)
             return out
 
+    def agent_rows(self, agent: int) -> dict[str, list[int]]:
+        """The rows of each family of :meth:`violation_report` that involve ``agent``:
+        its pairs of ``"overlap"`` (``(P, T)``), its row of ``"wall"`` (``(A, T)``), its row
+        of ``"speed"`` (one per agent of :meth:`speed_agents`), and its rows of
+        ``"substep_overlap"`` and ``"substep_wall"`` (``(k P, T)`` and ``(k A, T)``, pair-
+        and agent-major: pair ``p``'s sub-steps are rows ``p k .. p k + k - 1``). An
+        ``"aggregate"`` row involves every agent and is not listed."""
+        k = self.motion.substeps if self.motion is not None else 0
+        pairs = [n for n, (i, j) in enumerate(self.pairs) if agent in (i, j)]
+        return {
+            "overlap": pairs,
+            "wall": [agent],
+            "speed": [n for n, a in enumerate(self.speed_agents()) if a == agent]
+            if self.motion is not None else [],
+            "substep_overlap": [p * k + s for p in pairs for s in range(k)],
+            "substep_wall": list(range(agent * k, agent * k + k)),
+        }
+
     # -- constraint layout -------------------------------------------------------------
     @property
     def log_bounds(self) -> LogBounds:

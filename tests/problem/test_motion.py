@@ -8,6 +8,7 @@
   bound (to the solver's tolerance) and meets the overlap bound at the sub-steps too;
   without the motion constraints the same problems violate both (so the checks can fail).
 * A wall ring can no longer be crossed between steps.
+* ``agent_rows(a)`` names exactly the rows that change when agent ``a`` alone moves.
 """
 
 from __future__ import annotations
@@ -111,6 +112,37 @@ def test_motion_rows_layout_and_report():
     assert set(report) >= {"overlap", "wall", "speed", "substep_overlap", "substep_wall"}
     rel = problem.relative_violation(g)
     assert float(rel.max()) == pytest.approx(max(float(r.max()) for r in report.values()))
+
+
+def test_agent_rows_are_the_rows_an_agent_moves():
+    """``agent_rows(a)`` lists exactly the rows of each family that change when agent ``a``
+    alone moves (the evaluator's own layout), for three free agents and two sub-steps."""
+    problem = _problem(["mean+cov", "mean+cov", "mean+cov"], k=2)
+    assert set(problem.violation_report(problem.init)) == set(problem.agent_rows(0))
+    for a in range(problem.A):
+        prefs = list(problem.init)
+        p = prefs[a]
+        prefs[a] = eds.GaussianPreference(p.mean() + 0.37, p.covariance())
+        rows = problem.agent_rows(a)
+        for name in rows:
+            # the raw values (the relative violations, floored at 0, would hide changes)
+            g0 = _family_values(problem, problem.init, name)
+            g1 = _family_values(problem, prefs, name)
+            changed = torch.nonzero((g0 != g1).any(-1)).flatten().tolist()
+            assert changed == rows[name], (a, name, changed, rows[name])
+
+
+def _family_values(problem, prefs, name):
+    """The raw constraint values ``(rows, T)`` of one family of ``violation_report``."""
+    g = problem.constraint_values(prefs)
+    T, P, A = problem.T, len(problem.pairs), problem.A
+    offsets = {"overlap": (0, P), "wall": (P * T, A)}
+    off = (P + A) * T
+    for fam, n in problem.motion_rows():
+        offsets[fam] = (off, n)
+        off += n * T
+    start, n = offsets[name]
+    return g[start : start + n * T].view(n, T)
 
 
 def test_gaussian_interpolation_is_that_of_sample_paths():
