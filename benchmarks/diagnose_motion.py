@@ -105,24 +105,19 @@ def variable_names(prob) -> list[str]:
     return names
 
 
-class Lagrangian:
-    """``L(x)`` and its gradient at fixed multipliers and penalty (NumPy in, NumPy out)."""
+def numpy_lagrangian(prob, lam: torch.Tensor, mu: float):
+    """The solver's own augmented Lagrangian (:mod:`ergodic_dso.solvers.al`) at the fixed
+    multipliers ``lam`` and penalty ``mu``, as ``x (n,) -> (L, grad L)`` in NumPy."""
+    from ergodic_dso.solvers.al import _Lagrangian
 
-    def __init__(self, prob, lam: torch.Tensor, mu: float) -> None:
-        self.prob, self.lam, self.mu = prob, lam, mu
-        self.evaluations = 0
+    fg = _Lagrangian(prob, mu)
+    fg.start = lam
 
-    def __call__(self, x: np.ndarray) -> tuple[float, np.ndarray]:
-        self.evaluations += 1
-        st, vjp = self.prob.evaluate_vjp(torch.from_numpy(x))
-        g = st.constraints.detach()
-        shifted = (self.lam + self.mu * g).clamp_min(0.0)
-        f = float(st.objective) + float(
-            (shifted.square().sum() - self.lam.square().sum()) / (2 * self.mu)
-        )
-        if not math.isfinite(f):
-            return math.inf, np.full_like(x, np.nan)
-        return f, vjp(1.0, shifted).numpy().copy()
+    def call(x: np.ndarray) -> tuple[float, np.ndarray]:
+        f, grad, _ = fg(torch.from_numpy(x))
+        return f, grad.numpy().copy()
+
+    return call
 
 
 def hessian(grad, x: np.ndarray, h: float = 1e-5) -> np.ndarray:
@@ -199,7 +194,7 @@ def diagnose(prob, options: dict, top: int = 4) -> None:
     g = st.constraints.detach()
     if lam.numel() != g.numel():
         lam = torch.zeros_like(g)
-    fg = Lagrangian(prob, lam, mu)
+    fg = numpy_lagrangian(prob, lam, mu)
     x = x0.numpy().copy()
     t0 = time.perf_counter()
     H = hessian(lambda z: fg(z)[1], x)
@@ -239,7 +234,6 @@ def diagnose(prob, options: dict, top: int = 4) -> None:
         ("H0 = Gauss-Newton (grad^2 f + mu J_A^T J_A)^-1", _factor(Hf + mu * J.T @ J, dead)),
         ("H0 = exact Hessian at the start, inverted", _factor(H, dead)),
     ]:
-        fg.evaluations = 0
         t0 = time.perf_counter()
         it, ev, f = lbfgs_iterations(fg, x.copy(), H0)
         print(f"  {label:<52} {it:>4} iterations, {ev:>4} evaluations, L = {f:.6f}, "
