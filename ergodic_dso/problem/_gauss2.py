@@ -24,6 +24,7 @@ import torch
 
 from ergodic_dso.measures._boxes import active_cells as _active_cells
 from ergodic_dso.measures._boxes import box_mass_diag_vjp as _box_mass_diag_vjp
+from ergodic_dso.measures._boxes import skip_threshold as _skip_threshold
 from ergodic_dso.measures._gauss2 import genz2_backward as _genz2_backward
 from ergodic_dso.measures._gauss2 import genz2_forward as _genz2_forward
 from ergodic_dso.measures._ops import NumpyOps as _NumpyOps
@@ -246,16 +247,19 @@ class Gauss2Core(torch.autograd.Function):
 
 
 
-def walls2_vjp(ops, arr: CoreArrays, M, l0, l1, l2, const_std=None):
+def walls2_vjp(ops, arr: CoreArrays, M, l0, l1, l2, const_std=None, fused=None):
     """Wall masses ``(A, T)`` of the stack's agents and their vector-Jacobian product
     ``g_W (A, T) -> (g_M (A, T, 2), g_l0, g_l1, g_l2 (A, T))``, without autograd.
     ``T`` is read off ``M`` (the sub-steps of a motion have ``k T``), ``const_std``
-    (default the stack's) is the constant-spread group's per-axis std ``(n, T, 2)``."""
+    (default the stack's) is the constant-spread group's per-axis std ``(n, T, 2)``.
+    ``fused``: the numba twin of the moving group's cubature
+    (:func:`~ergodic_dso.measures._gauss2.fused_walls`, NumPy arrays only; ``None``: the
+    array kernels), which returns each point's mass and its five partials in one sweep."""
     T = M.shape[1]
     const_std = arr.const_std if const_std is None else const_std
     cells = arr.cells
     rows = []
-    genz = diag = None
+    genz = diag = jac = None
     if arr.n_moving:
         mv = arr.moving
         Mm = M if mv is None else M[mv]
@@ -264,16 +268,22 @@ def walls2_vjp(ops, arr: CoreArrays, M, l0, l1, l2, const_std=None):
         m0, m1 = Mm[..., 0].reshape(-1), Mm[..., 1].reshape(-1)
         f0, f1, f2 = e0.reshape(-1), e1.reshape(-1), e2.reshape(-1)
         B, R = m0.shape[0], cells.shape[0]
-        std = ops.stack([f0, ops.sqrt(f1 * f1 + f2 * f2)], -1)
-        act = _active_cells(ops.stack([m0, m1], -1), std, cells, ops)
-        flat = ops.zeros((B,), m0)
-        if act.shape[0]:
-            b, r = act // R, act % R
-            mass, saved = _genz2_forward(
-                ops, m0[b], m1[b], f0[b], f1[b], f2[b], cells[r], arr.u, arr.w
+        if fused is not None:
+            flat, jac = fused.walls(
+                m0, m1, f0, f1, f2, cells, arr.u, arr.w, ops.eps(m0), _skip_threshold(m0.dtype)
             )
-            flat = ops.index_add(flat, b, mass)
-            genz = (saved, b, B, n)
+            jac = jac.reshape((n, T, 5))
+        else:
+            std = ops.stack([f0, ops.sqrt(f1 * f1 + f2 * f2)], -1)
+            act = _active_cells(ops.stack([m0, m1], -1), std, cells, ops)
+            flat = ops.zeros((B,), m0)
+            if act.shape[0]:
+                b, r = act // R, act % R
+                mass, saved = _genz2_forward(
+                    ops, m0[b], m1[b], f0[b], f1[b], f2[b], cells[r], arr.u, arr.w
+                )
+                flat = ops.index_add(flat, b, mass)
+                genz = (saved, b, B, n)
         rows.append(flat.reshape((n, T)))
     if arr.n_const:
         value, diag = _box_mass_diag_vjp(M[arr.const], const_std, cells, ops)
@@ -289,6 +299,16 @@ def walls2_vjp(ops, arr: CoreArrays, M, l0, l1, l2, const_std=None):
     def vjp(g_W):
         g_M = ops.zeros(M.shape, M)
         g0 = g1 = g2 = None
+        if jac is not None:
+            mv = arr.moving
+            gw = (g_W if mv is None else g_W[mv])[..., None] * jac  # (n, T, 5)
+            gm, ge = gw[..., :2], [gw[..., 2], gw[..., 3], gw[..., 4]]
+            if mv is None:
+                g_M = g_M + gm
+                g0, g1, g2 = ge
+            else:
+                g_M = ops.index_add(g_M, mv, gm)
+                g0, g1, g2 = (ops.index_add(ops.zeros(l0.shape, l0), mv, q) for q in ge)
         if genz is not None:
             saved, b, B, n = genz
             mv = arr.moving
@@ -310,10 +330,13 @@ def walls2_vjp(ops, arr: CoreArrays, M, l0, l1, l2, const_std=None):
     return W, vjp
 
 
-def motion2_vjp(ops, numpy: bool, arr: CoreArrays, c: Motion2Constants, M, l0, l1, l2, w2):
+def motion2_vjp(
+    ops, numpy: bool, arr: CoreArrays, c: Motion2Constants, M, l0, l1, l2, w2, fused=None
+):
     """The motion constraints of a 2-D all-Gaussian problem (the problem's
     ``motion_values``, written out on the stacked arrays ``M (A, T, 2)``, ``l0, l1, l2 (A,
-    T)``) and their VJP ``w (R T,) -> (g_M, g_l0, g_l1, g_l2)``."""
+    T)``) and their VJP ``w (R T,) -> (g_M, g_l0, g_l1, g_l2)``; ``fused`` as in
+    :func:`walls2_vjp`."""
     A, T, k, P = c.A, c.T, c.k, c.P
     values, saved = [], {}
     if c.idx is not None:
@@ -334,7 +357,7 @@ def motion2_vjp(ops, numpy: bool, arr: CoreArrays, c: Motion2Constants, M, l0, l
             values.append(lo.reshape(-1))
             saved["pairs"] = sv
         if c.walls:
-            W, wvjp = walls2_vjp(ops, arr, *sub, const_std=c.sub_std)
+            W, wvjp = walls2_vjp(ops, arr, *sub, const_std=c.sub_std, fused=fused)
             W = (W / c.max_wall_mass - 1.0).reshape((A, k, T))
             W[..., 0] = -1.0
             values.append(W.reshape(-1))
