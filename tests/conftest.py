@@ -106,3 +106,23 @@ def single_thread():
         yield
     finally:
         torch.set_num_threads(n)
+
+
+def _use_path(problem: eds.CouplingProblem, path: str) -> bool:
+    """Run ``problem``'s written-out 2-D evaluation on ``path``: ``"fused"`` (the compiled
+    sweeps of :mod:`ergodic_dso.problem._fused2`, where they apply; skipped without numba),
+    ``"numpy"`` or ``"torch"``. Returns whether the fused sweeps are to run."""
+    from ergodic_dso.problem._fused2 import FusedGaussian2
+
+    if path == "fused":
+        pytest.importorskip("numba")
+    ev = problem.evaluator
+    ev.numpy_on_cpu = path != "torch"
+    ev.fused = path == "fused"
+    return path == "fused" and hasattr(ev, "stack") and FusedGaussian2.applies(ev)
+
+
+@pytest.fixture
+def use_path():
+    """:func:`_use_path`: ``use_path(problem, path) -> bool`` (whether the fused sweeps run)."""
+    return _use_path

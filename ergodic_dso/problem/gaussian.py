@@ -32,11 +32,14 @@ from ergodic_dso.distributions.base import Preference
 from ergodic_dso.distributions.gaussian import GaussianPreference
 from ergodic_dso.measures._boxes import box_mass_diag as _box_mass_diag
 from ergodic_dso.measures._gauss2 import box_mass_chol2 as _box_mass_chol2
+from ergodic_dso.measures._gauss2 import fused_walls as _fused_walls
 from ergodic_dso.measures._genz import box_mass_full as _box_mass_full
 from ergodic_dso.measures._ops import NumpyOps as _NumpyOps
 from ergodic_dso.measures._ops import TorchOps as _TorchOps
 from ergodic_dso.problem._aggregate import log_total_vjp
 from ergodic_dso.problem._factors import LOG_2PI, factor2
+from ergodic_dso.problem._fused2 import FusedGaussian2
+from ergodic_dso.problem._fused2 import kernels as _fused_kernels
 from ergodic_dso.problem._gauss2 import (
     CoreArrays,
     Gauss2Core,
@@ -58,12 +61,18 @@ from ergodic_dso.problem.state import LazyState, ProblemState
 if TYPE_CHECKING:
     from ergodic_dso.problem.coupling import CouplingProblem
 
-__all__ = ["FAST_NUMPY", "GaussianEvaluator"]
+__all__ = ["FAST_NUMPY", "FUSED", "GaussianEvaluator"]
 
 #: Default of :attr:`GaussianEvaluator.numpy_on_cpu`: run the written-out 2-D kernels of
 #: :meth:`GaussianEvaluator.evaluate_vjp` in NumPy on the CPU (``False``: in torch, as on
 #: other devices).
 FAST_NUMPY = True
+
+#: Default of :attr:`GaussianEvaluator.fused`: on the CPU, where numba is installed, the 2-D
+#: evaluation with the KL in two compiled sweeps (:mod:`~ergodic_dso.problem._fused2`) when
+#: it applies, else the NumPy path with the wall cubature compiled
+#: (:mod:`~ergodic_dso.measures._genz2_numba`); ``False``: the NumPy path's array kernels.
+FUSED = True
 
 
 class GaussianEvaluator(ReferenceEvaluator):
@@ -77,12 +86,18 @@ class GaussianEvaluator(ReferenceEvaluator):
         Where each agent's mean and factor come from (:mod:`ergodic_dso.problem._gauss_stack`).
     numpy_on_cpu : bool
         Run the written-out 2-D kernels in NumPy on the CPU (default :data:`FAST_NUMPY`).
+    fused : bool
+        On the CPU, where numba is installed, the compiled evaluation (default
+        :data:`FUSED`; see there).
     """
 
     def __init__(self, problem: CouplingProblem):
         super().__init__(problem)
         self.stack: GaussianStack = build_stack(problem)
         self.numpy_on_cpu = FAST_NUMPY
+        self.fused = FUSED
+        self._fused2: FusedGaussian2 | None = None  # built at the first fused evaluation
+        self._fused2_tried = False
         # per array namespace (True: NumPy), built at first use
         self._arrays: dict[bool, CoreArrays] = {}
         self._motion: dict[bool, Motion2Constants] = {}
@@ -125,6 +140,9 @@ class GaussianEvaluator(ReferenceEvaluator):
         """Evaluate at flat variables ``x (n,)`` and return the vector-Jacobian product: in
         2-D with the KL written out (:meth:`_evaluate_vjp2`), otherwise by autograd."""
         if self.problem.d == 2 and self.stack.kl is not None:
+            fast = self._fast2() if self.fused and x.device.type == "cpu" else None
+            if fast is not None:
+                return fast.evaluate_vjp(x)
             return self._evaluate_vjp2(x)
         return super().evaluate_vjp(x)
 
@@ -312,6 +330,15 @@ class GaussianEvaluator(ReferenceEvaluator):
                 ).view(n, pb.T)
         return self._walls_rows(moving, self._const_walls(M))
 
+    def _fast2(self) -> FusedGaussian2 | None:
+        """The fused evaluation of this problem (built at the first call), or ``None`` where
+        it does not apply or numba is not installed."""
+        if not self._fused2_tried:
+            self._fused2_tried = True
+            if FusedGaussian2.applies(self) and _fused_kernels() is not None:
+                self._fused2 = FusedGaussian2(self)
+        return self._fused2
+
     def _evaluate_vjp2(self, x: Tensor) -> tuple[ProblemState, VJP]:
         """:meth:`evaluate_vjp` of a 2-D Gaussian problem with the KL: the kernels of
         :mod:`~ergodic_dso.problem._gauss2` (:class:`~ergodic_dso.problem._gauss2.Gauss2Core`'s
@@ -339,6 +366,7 @@ class GaussianEvaluator(ReferenceEvaluator):
         else:
             variables = tvars
         w2 = None if pb.collision_width is None else pb.collision_width**2
+        fused = _fused_walls() if numpy and self.fused else None
 
         def to_torch(a):
             return torch.from_numpy(np.ascontiguousarray(a)) if numpy else a
@@ -352,7 +380,7 @@ class GaussianEvaluator(ReferenceEvaluator):
             )
             W = wall = None
             if cells is not None:
-                W, wall = walls2_vjp(ops, arr, M, l0, l1, l2)
+                W, wall = walls2_vjp(ops, arr, M, l0, l1, l2, fused=fused)
             acc = None
             if pb.smoothness > 0 and T >= 3 and pb.free_agents:
                 mu = M if arr.free is None else M[arr.free]
@@ -364,7 +392,7 @@ class GaussianEvaluator(ReferenceEvaluator):
             mot = None
             if pb.motion is not None:
                 c = self.motion_constants(numpy)
-                mot_values, mot = motion2_vjp(ops, numpy, arr, c, M, l0, l1, l2, w2)
+                mot_values, mot = motion2_vjp(ops, numpy, arr, c, M, l0, l1, l2, w2, fused)
                 g = torch.cat([g, to_torch(mot_values)])
             C0 = g.numel() if mot is None else g.numel() - mot_values.shape[0]
 

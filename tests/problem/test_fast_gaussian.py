@@ -367,14 +367,19 @@ def test_closed_loop_settings_solve():
     assert math.isfinite(warm.objective) and np.isfinite(warm.multipliers.numpy()).all()
 
 
-@pytest.mark.parametrize("numpy", [True, False], ids=["numpy", "torch"])
+#: the written-out 2-D evaluation's paths (the ``use_path`` fixture of conftest.py)
+EVALUATION_PATHS = ["fused", "numpy", "torch"]
+
+
+@pytest.mark.parametrize("path", EVALUATION_PATHS)
 @pytest.mark.parametrize("d", [1, 2, 3])
 @pytest.mark.parametrize("case", list(CASES))
-def test_evaluate_vjp_equals_autograd(case, d, numpy):
-    """The vector-Jacobian product of evaluate_vjp (written out in 2-D with the KL, in NumPy
-    or in torch; autograd otherwise) against autograd through the per-agent evaluation."""
+def test_evaluate_vjp_equals_autograd(case, d, path, use_path):
+    """The vector-Jacobian product of evaluate_vjp (written out in 2-D with the KL: fused,
+    in NumPy or in torch; autograd otherwise) against autograd through the per-agent
+    evaluation."""
     problem = make_problem(d, seed=3, **CASES[case])
-    problem.evaluator.numpy_on_cpu = numpy
+    fused = use_path(problem, path)
     v = _perturbed(problem, 4)
     shapes = problem.variable_shapes()
     assert shapes == [x.shape for x in v]
@@ -397,6 +402,8 @@ def test_evaluate_vjp_equals_autograd(case, d, numpy):
             p.covariance().detach(), q.covariance().detach(), rtol=0, atol=EXACT
         )
         torch.testing.assert_close(p.cholesky.detach(), q.cholesky.detach(), rtol=0, atol=EXACT)
+    # the path asked for is the one that ran
+    assert (problem.evaluator._fused2 is not None) == fused
 
 
 def test_step_blocks_gather_each_steps_variables():
@@ -477,13 +484,15 @@ def test_block_and_lbfgs_models_reach_the_same_plan(monkeypatch):
     assert block.evaluations < lbfgs.evaluations
 
 
-@pytest.mark.parametrize("numpy", [True, False], ids=["numpy", "torch"])
-def test_evaluate_vjp_float32(numpy):
+@pytest.mark.parametrize("path", EVALUATION_PATHS)
+@pytest.mark.parametrize("case", ["points-pairs", "mean+cov"])
+def test_evaluate_vjp_float32(case, path, use_path):
     """The written-out path in float32 against float64 (same tolerances as the stacked
     evaluation's)."""
-    p64 = make_problem(2, **CASES["points-pairs"])
-    p32 = make_problem(2, dtype=torch.float32, **CASES["points-pairs"])
-    p64.evaluator.numpy_on_cpu = p32.evaluator.numpy_on_cpu = numpy
+    p64 = make_problem(2, **CASES[case])
+    p32 = make_problem(2, dtype=torch.float32, **CASES[case])
+    use_path(p64, path)
+    fused = use_path(p32, path)
     x64 = torch.cat([t.detach().reshape(-1) for t in _perturbed(p64, 6)])
     s64, vjp64 = p64.evaluate_vjp(x64)
     s32, vjp32 = p32.evaluate_vjp(x64.float())
@@ -494,5 +503,6 @@ def test_evaluate_vjp_float32(numpy):
     w = torch.linspace(0.5, 1.5, s64.constraints.numel(), dtype=F64)
     g64, g32 = vjp64(1.0, w), vjp32(1.0, w.float())
     assert g32.dtype == torch.float32
+    assert (p32.evaluator._fused2 is not None) == fused
     scale = float(g64.abs().max())
     assert float((g32.double() - g64).abs().max()) <= F32_GRAD_RTOL * max(scale, 1.0)

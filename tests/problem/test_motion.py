@@ -88,11 +88,15 @@ MOTION_CASES = {
 }
 
 
-@pytest.mark.parametrize("numpy", [True, False])
+#: the written-out 2-D evaluation's paths (the ``use_path`` fixture of conftest.py)
+EVALUATION_PATHS = ["fused", "numpy", "torch"]
+
+
+@pytest.mark.parametrize("path", EVALUATION_PATHS)
 @pytest.mark.parametrize("case", sorted(MOTION_CASES))
-def test_motion_vjp_equals_autograd(case, numpy):
+def test_motion_vjp_equals_autograd(case, path, use_path):
     problem = _problem(seed=3, **MOTION_CASES[case])
-    problem.evaluator.numpy_on_cpu = numpy
+    fused = use_path(problem, path)
     g = torch.Generator().manual_seed(4)
     v = [(t + 0.1 * torch.randn(t.shape, generator=g, dtype=F64)).detach().requires_grad_(True)
          for t in problem.variables()]
@@ -109,6 +113,7 @@ def test_motion_vjp_equals_autograd(case, numpy):
     want = torch.autograd.grad(0.7 * ref.objective + (w * ref.constraints).sum(), v)
     torch.testing.assert_close(got, torch.cat([t.reshape(-1) for t in want]), rtol=0,
                                atol=EXACT)
+    assert (problem.evaluator._fused2 is not None) == fused
 
 
 def test_motion_rows_layout_and_report():

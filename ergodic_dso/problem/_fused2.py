@@ -1,0 +1,236 @@
+"""The fused CPU evaluation of a 2-D Gaussian problem with the KL: one numba sweep for the
+values and one for the vector-Jacobian product (:mod:`ergodic_dso.problem._fused2_numba`).
+
+The array path of :meth:`~ergodic_dso.problem.gaussian.GaussianEvaluator.evaluate_vjp`
+(NumPy on the CPU) makes some four hundred small array operations per evaluation and its
+gradient; on the problems of the closed loop (two to a few agents, 8 to 25 steps) their
+overhead is most of the time. :class:`FusedGaussian2` computes the same numbers (the same
+formulas, in float64, summed in another order: equal to round-off,
+``tests/problem/test_fused2.py``) in two compiled loops. It applies to the problems the
+strategies build (:meth:`FusedGaussian2.applies`): ``d = 2``, the KL, constraints per step
+(not aggregated) and no smoothness term; with or without walls (agents whose spread moves
+by Genz's cubature, those of a constant per-axis spread by the exact products of CDFs),
+pairs and motion rows. numba is
+optional: without it (or elsewhere) the array path runs.
+"""
+
+from __future__ import annotations
+
+import functools
+import itertools
+import math
+from types import ModuleType
+from typing import TYPE_CHECKING
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ergodic_dso.distributions.base import Preference
+from ergodic_dso.measures._boxes import skip_threshold
+from ergodic_dso.problem.state import LazyState, ProblemState
+
+if TYPE_CHECKING:
+    from ergodic_dso.problem.gaussian import GaussianEvaluator
+
+__all__ = ["FusedGaussian2", "kernels"]
+
+_I64 = np.int64
+
+
+@functools.cache
+def kernels() -> ModuleType | None:
+    """The numba kernels (compiled, or loaded from numba's cache, on first use); ``None``
+    where numba is not installed."""
+    try:
+        from ergodic_dso.problem import _fused2_numba
+    except ImportError:
+        return None
+    return _fused2_numba
+
+
+def _f64(a) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=np.float64)
+
+
+class FusedGaussian2:
+    """The fused evaluation of one problem, built from its
+    :class:`~ergodic_dso.problem.gaussian.GaussianEvaluator` (its constants as float64
+    arrays, the flat offsets of every agent's variables).
+
+    Attributes
+    ----------
+    A, T, P, k : agents, steps, pairs, sub-steps per step (0 without motion)
+    n : int, the number of flat variables
+    """
+
+    def __init__(self, ev: GaussianEvaluator) -> None:
+        pb = ev.problem
+        self.ev = ev
+        self.dtype = pb.dtype
+        arr = ev.arrays(True)
+        st = ev.stack
+        self.A, self.T = A, T = pb.A, pb.T
+        self.P = P = len(pb.pairs)
+        shapes = pb.variable_shapes()
+        self.shapes = shapes
+        self.sizes = sizes = [math.prod(sh) for sh in shapes]
+        self.n = sum(sizes)
+        offsets = [0, *itertools.accumulate(sizes)]
+        self.offsets = offsets
+        self.mean_off = np.array([offsets[k] if k >= 0 else -1 for k in arr.mean_slot], _I64)
+        self.raw_off = np.array([offsets[k] if k >= 0 else -1 for k in arr.raw_slot], _I64)
+        M0 = np.zeros((A, T, 2))
+        R0 = np.zeros((A, T, 4))
+        for i in range(A):
+            if arr.mean_slot[i] < 0:
+                M0[i] = arr.mean0[i]
+            if arr.raw_slot[i] < 0:
+                R0[i] = np.asarray(arr.raw0[i], dtype=np.float64).reshape(T, 4)
+        self.M0, self.R0 = M0, R0
+        # the KL's references
+        free = list(range(A)) if arr.free is None else [int(i) for i in arr.free]
+        if arr.kl_F:
+            self.free = np.array(free, _I64)
+            self.abc = _f64(np.stack([np.asarray(c) for c in arr.abc]))
+            self.mq = _f64(arr.mq)
+        else:
+            self.free = np.zeros(0, _I64)
+            self.abc = np.zeros((3, 0, T))
+            self.mq = np.zeros((0, T, 2))
+        self.logdet_q = float(arr.logdet_q)
+        # pairs
+        self.I = np.array([i for i, _ in pb.pairs], _I64)
+        self.J = np.array([j for _, j in pb.pairs], _I64)
+        self.w2 = 0.0 if pb.collision_width is None else float(pb.collision_width) ** 2
+        self.lb = _f64(pb.pair_log_bounds().detach().cpu()) if P else np.zeros((0, T))
+        # walls
+        eps = float(torch.finfo(self.dtype).eps)
+        self.eps, self.thr = eps, skip_threshold(self.dtype)
+        # walls: per agent 1 (Genz's cubature), 2 (a constant per-axis spread) or 0 (none)
+        self.kind = np.zeros(A, np.int8)
+        self.walls = pb.walls is not None
+        k = 0 if pb.motion is None else pb.motion.substeps
+        self.cstd = np.zeros((A, T, 2))
+        self.cstd_sub = np.zeros((A, k * T, 2))
+        if self.walls:
+            self.kind[list(st.moving)] = 1
+            self.kind[list(st.const)] = 2
+            self.cells = _f64(arr.cells)
+            self.u, self.w = _f64(arr.u), _f64(arr.w)
+            for n, i in enumerate(st.const):
+                self.cstd[i] = arr.const_std[n]
+        else:
+            self.cells = np.zeros((0, 2, 2))
+            self.u = self.w = np.zeros(1)
+        self.max_wall = float(pb.max_wall_mass)
+        # motion
+        if pb.motion is None:
+            self.motion = 0
+            self.k = 0
+            self.start = np.zeros((A, 2))
+            self.sidx = self.aidx = np.zeros(0, _I64)
+            self.step2 = self.turn2 = np.zeros(0)
+            self.last = np.zeros((0, 2))
+            self.s = np.zeros(0)
+        else:
+            c = ev.motion_constants(True)
+            self.motion = 1
+            self.k = c.k
+            self.start = _f64(c.start)
+            self.sidx = np.zeros(0, _I64) if c.idx is None else np.asarray(c.idx, _I64)
+            self.step2 = np.zeros(0) if c.idx is None else _f64(c.step2)
+            self.aidx = np.zeros(0, _I64) if c.aidx is None else np.asarray(c.aidx, _I64)
+            self.turn2 = np.zeros(0) if c.aidx is None else _f64(c.turn2)
+            self.last = np.zeros((0, 2)) if c.aidx is None else _f64(c.last)
+            self.s = _f64(c.s) if self.k else np.zeros(0)
+            if self.walls and st.const and self.k:
+                for n, i in enumerate(st.const):
+                    self.cstd_sub[i] = c.sub_std[n]
+        rows = P * T + (A * T if self.walls else 0)
+        if self.motion:
+            rows += (len(self.sidx) + len(self.aidx)) * T
+            if self.k and P:
+                rows += P * self.k * T
+            if self.k and self.walls:
+                rows += A * self.k * T
+        self.rows = rows
+
+    @staticmethod
+    def applies(ev: GaussianEvaluator) -> bool:
+        """Whether the fused sweeps compute this problem: 2-D, the KL, per-step constraints,
+        no smoothness term, float32 or float64 on the CPU."""
+        pb = ev.problem
+        return (
+            pb.d == 2
+            and ev.stack.kl is not None
+            and not pb.aggregate
+            and not (pb.smoothness > 0 and pb.T >= 3 and pb.free_agents)
+            and pb.device.type == "cpu"
+            and pb.dtype in (torch.float32, torch.float64)
+        )
+
+    def evaluate_vjp(self, x: Tensor) -> tuple[ProblemState, object]:
+        """The problem's value at the flat variables ``x (n,)`` and its vector-Jacobian
+        product ``(w_obj, w_c (C,)) -> (n,)``, as
+        :meth:`~ergodic_dso.problem.gaussian.GaussianEvaluator.evaluate_vjp`."""
+        K = kernels()
+        A, T, P, k = self.A, self.T, self.P, self.k
+        x = x.detach()
+        xn = _f64(x.numpy())
+        kT = k * T
+        M = np.empty((A, T, 2))
+        l0, l1, l2 = np.empty((A, T)), np.empty((A, T)), np.empty((A, T))
+        g = np.empty(self.rows)
+        pair_sv = np.empty((P, T, 6))
+        wall_jac = np.zeros((A, T, 5))
+        D = np.empty((A, T, 2))
+        E = np.empty((len(self.aidx), T, 2))
+        Ms = np.empty((A, kT, 2))
+        s0, s1, s2 = np.empty((A, kT)), np.empty((A, kT)), np.empty((A, kT))
+        sub_sv = np.empty((P, kT, 6))
+        sub_jac = np.zeros((A, kT, 5))
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+            obj = K.forward(
+                xn, self.mean_off, self.raw_off, self.M0, self.R0,
+                self.free, self.abc, self.mq, self.logdet_q,
+                self.I, self.J, self.w2, self.lb,
+                self.kind, self.cstd, self.cstd_sub, self.cells, self.u, self.w, self.eps,
+                self.thr, self.max_wall,
+                self.start, self.sidx, self.step2, self.aidx, self.last, self.turn2, self.s,
+                self.motion,
+                M, l0, l1, l2, g, pair_sv, wall_jac, D, E, Ms, s0, s1, s2, sub_sv, sub_jac,
+            )
+        dtype = self.dtype
+        g_t = torch.from_numpy(g).to(dtype)
+        obj_t = torch.tensor(obj, dtype=dtype)
+        ev, pb = self.ev, self.ev.problem
+        tvars = [v.view(sh) for v, sh in zip(x.split(self.sizes), self.shapes, strict=True)]
+
+        def make_prefs() -> list[Preference]:
+            Cf = Lf = None
+            if "mean+cov" in pb.modes:
+                c01 = l0 * l1
+                Cf = np.stack([l0 * l0, c01, c01, l1 * l1 + l2 * l2], -1).reshape(A, T, 2, 2)
+                Lf = np.stack([l0, np.zeros_like(l0), l1, l2], -1).reshape(A, T, 2, 2)
+                Cf, Lf = torch.from_numpy(Cf).to(dtype), torch.from_numpy(Lf).to(dtype)
+            return ev._preferences(tvars, Cf, Lf)
+
+        state = LazyState(obj_t, g_t, make_prefs)
+
+        def vjp(w_obj: float, w_c: Tensor) -> Tensor:
+            wc = _f64(w_c.detach().cpu().numpy())
+            out = np.empty(self.n)
+            with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+                K.backward(
+                    float(w_obj), wc, self.mean_off, self.raw_off,
+                    self.free, self.abc, self.mq,
+                    self.I, self.J,
+                    self.kind, self.walls, self.max_wall,
+                    self.sidx, self.step2, self.aidx, self.turn2, self.s, self.motion,
+                    M, l0, l1, l2, pair_sv, wall_jac, D, E, s0, s1, s2, sub_sv, sub_jac,
+                    out,
+                )
+            return torch.from_numpy(out).to(dtype)
+
+        return state, vjp
