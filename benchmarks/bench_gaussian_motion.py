@@ -168,6 +168,9 @@ def main(argv=None) -> None:
 
     if kernels() is None:
         raise SystemExit("the fused evaluation needs numba (pip install numba)")
+    from ergodic_dso.problem import compile_kernels
+
+    print(f"compiling (or loading) the fused kernels: {compile_kernels():.2f} s")
     if not args.no_evaluation:
         bench_evaluation(args)
     if not args.no_closed_loop:

@@ -934,10 +934,12 @@ def bench_case_study(args) -> dict:
     torch = _torch()
     from ergodic_dso.navigation.scenes import bottleneck
     from ergodic_dso.navigation.simulation import SimulationConfig, simulate
+    from ergodic_dso.problem import compile_kernels
 
     torch.set_num_threads(args.threads)
     scene = bottleneck()
-    out = {"scene": scene.name, "max_time": args.case_study_time, "strategies": {}}
+    out = {"scene": scene.name, "max_time": args.case_study_time, "strategies": {},
+           "compile_seconds": compile_kernels()}
     if args.stall_probe > 0:
         out["stalls"] = machine_stalls(args.stall_probe)
     for name in args.case_study_strategies:

@@ -33,7 +33,7 @@ from ergodic_dso.problem.state import LazyState, ProblemState
 if TYPE_CHECKING:
     from ergodic_dso.problem.gaussian import GaussianEvaluator
 
-__all__ = ["FusedGaussian2", "kernels"]
+__all__ = ["FusedGaussian2", "kernels", "warm_up"]
 
 _I64 = np.int64
 
@@ -234,3 +234,37 @@ class FusedGaussian2:
             return torch.from_numpy(out).to(dtype)
 
         return state, vjp
+
+
+def warm_up() -> float:
+    """Compile the fused kernels (or load them from numba's cache) now, by evaluating a
+    small problem with walls, a pair and motion rows once; returns the seconds it took (0
+    without numba). The first evaluation of a fresh install otherwise pays the compilation
+    (about ten seconds), inside whatever it times."""
+    if kernels() is None:
+        return 0.0
+    import time
+
+    from ergodic_dso.distributions.gaussian import GaussianPreference
+    from ergodic_dso.problem.coupling import CouplingProblem
+    from ergodic_dso.problem.motion import Motion
+
+    t0 = time.perf_counter()
+    T = 3
+    line = torch.linspace(0.0, 1.0, T, dtype=torch.float64)[:, None]
+    cov = 0.1 * torch.eye(2, dtype=torch.float64).expand(T, 2, 2)
+    priors = [
+        GaussianPreference(torch.cat([line - 1.0, 0.0 * line], 1), cov),
+        GaussianPreference(torch.cat([1.0 - line, 0.1 + 0.0 * line], 1), cov),
+    ]
+    walls = torch.tensor([[[-2.0, 0.5], [2.0, 1.0]]], dtype=torch.float64)
+    start = torch.tensor([[-1.2, 0.0], [1.2, 0.1]], dtype=torch.float64)
+    motion = Motion(start, torch.tensor([0.6, 0.6], dtype=torch.float64), 1,
+                    torch.zeros(2, 2, dtype=torch.float64),
+                    torch.tensor([0.5, 0.5], dtype=torch.float64))
+    problem = CouplingProblem(priors, max_overlap=0.05, walls=walls, collision_width=0.2,
+                              motion=motion)
+    x = torch.cat([v.detach().reshape(-1) for v in problem.variables()])
+    state, vjp = problem.evaluate_vjp(x)
+    vjp(1.0, torch.ones_like(state.constraints))
+    return time.perf_counter() - t0

@@ -40,6 +40,7 @@ from ergodic_dso.problem._aggregate import log_total_vjp
 from ergodic_dso.problem._factors import LOG_2PI, factor2
 from ergodic_dso.problem._fused2 import FusedGaussian2
 from ergodic_dso.problem._fused2 import kernels as _fused_kernels
+from ergodic_dso.problem._fused2 import warm_up as _warm_up
 from ergodic_dso.problem._gauss2 import (
     CoreArrays,
     Gauss2Core,
@@ -61,7 +62,7 @@ from ergodic_dso.problem.state import LazyState, ProblemState
 if TYPE_CHECKING:
     from ergodic_dso.problem.coupling import CouplingProblem
 
-__all__ = ["FAST_NUMPY", "FUSED", "GaussianEvaluator"]
+__all__ = ["FAST_NUMPY", "FUSED", "GaussianEvaluator", "compile_kernels"]
 
 #: Default of :attr:`GaussianEvaluator.numpy_on_cpu`: run the written-out 2-D kernels of
 #: :meth:`GaussianEvaluator.evaluate_vjp` in NumPy on the CPU (``False``: in torch, as on
@@ -73,6 +74,13 @@ FAST_NUMPY = True
 #: it applies, else the NumPy path with the wall cubature compiled
 #: (:mod:`~ergodic_dso.measures._genz2_numba`); ``False``: the NumPy path's array kernels.
 FUSED = True
+
+
+def compile_kernels() -> float:
+    """Compile the fused evaluation's numba kernels now (or load them from numba's cache),
+    so that a timed run does not pay it in its first evaluation; returns the seconds it took
+    (about ten on a fresh install, well under one after; 0 without numba)."""
+    return _warm_up()
 
 
 class GaussianEvaluator(ReferenceEvaluator):

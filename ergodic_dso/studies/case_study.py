@@ -24,6 +24,7 @@ from ergodic_dso.navigation.simulation import (
     simulate,
 )
 from ergodic_dso.navigation.strategies import PlannerConfig, make_strategy
+from ergodic_dso.problem import compile_kernels
 from ergodic_dso.studies._json import to_jsonable
 
 __all__ = ["CASE_STUDY_STRATEGIES", "initial_plans", "run_case_study", "to_jsonable"]
@@ -134,6 +135,8 @@ def run_case_study(
     planner = planner or PlannerConfig(dt=scene.dt, horizon=scene.horizon)
     sim = sim or SimulationConfig()
     torch.set_num_threads(1)  # small problems: one thread is faster here
+    # compiled before the episodes, so that no planning call's time includes it
+    compile_seconds = compile_kernels()
     summary: dict[str, Any] = {}
     by_model: dict[str, dict[str, Any]] = {}
     episodes: dict[str, Episode] = {}
@@ -173,6 +176,7 @@ def run_case_study(
         "dt": planner.dt,
         "horizon": planner.horizon,
         "seconds": time.perf_counter() - t0,
+        "compile_seconds": compile_seconds,
         "planner": {
             k: (str(v) if isinstance(v, torch.dtype) else v) for k, v in vars(planner).items()
         },
