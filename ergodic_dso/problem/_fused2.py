@@ -5,8 +5,9 @@ The array path of :meth:`~ergodic_dso.problem.gaussian.GaussianEvaluator.evaluat
 (NumPy on the CPU) makes some four hundred small array operations per evaluation and its
 gradient; on the problems of the closed loop (two to a few agents, 8 to 25 steps) their
 overhead is most of the time. :class:`FusedGaussian2` computes the same numbers (the same
-formulas, in float64, summed in another order: equal to round-off,
-``tests/problem/test_fused2.py``) in two compiled loops. It applies to the problems the
+formulas, in float64, summed in another order: equal to round-off; the tests hold it, the
+NumPy and the torch path to autograd, ``tests/problem/test_fast_gaussian.py`` and
+``tests/problem/test_motion.py``) in two compiled loops. It applies to the problems the
 strategies build (:meth:`FusedGaussian2.applies`): ``d = 2``, the KL, constraints per step
 (not aggregated) and no smoothness term; with or without walls (agents whose spread moves
 by Genz's cubature, those of a constant per-axis spread by the exact products of CDFs),
