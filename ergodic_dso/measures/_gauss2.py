@@ -10,13 +10,13 @@ of the Cholesky factor ``L = [[l0, 0], [l1, l2]]``, with its gradient by hand.
 
 from __future__ import annotations
 
-import functools
 import math
 from types import ModuleType
 
 import torch
 from torch import Tensor
 
+from ergodic_dso._compat import optional_module
 from ergodic_dso.measures._boxes import active_cells, legendre, ndtr_diff_ops
 from ergodic_dso.measures._ops import TorchOps
 
@@ -30,16 +30,11 @@ __all__ = [
 ]
 
 
-@functools.cache
 def fused_walls() -> ModuleType | None:
     """The numba twin of the cubature and its Jacobian
     (:mod:`~ergodic_dso.measures._genz2_numba`), compiled or loaded from numba's cache on
     first use; ``None`` where numba is not installed."""
-    try:
-        from ergodic_dso.measures import _genz2_numba
-    except ImportError:
-        return None
-    return _genz2_numba
+    return optional_module("ergodic_dso.measures._genz2_numba")
 
 
 def chol2(c00: Tensor, c01: Tensor, c11: Tensor) -> tuple[Tensor, Tensor, Tensor]:

@@ -17,7 +17,6 @@ optional: without it (or elsewhere) the array path runs.
 
 from __future__ import annotations
 
-import functools
 import itertools
 import math
 from types import ModuleType
@@ -27,6 +26,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ergodic_dso._compat import optional_module
 from ergodic_dso.distributions.base import Preference
 from ergodic_dso.measures._boxes import skip_threshold
 from ergodic_dso.problem.state import LazyState, ProblemState
@@ -39,15 +39,10 @@ __all__ = ["FusedGaussian2", "kernels", "warm_up"]
 _I64 = np.int64
 
 
-@functools.cache
 def kernels() -> ModuleType | None:
     """The numba kernels (compiled, or loaded from numba's cache, on first use); ``None``
     where numba is not installed."""
-    try:
-        from ergodic_dso.problem import _fused2_numba
-    except ImportError:
-        return None
-    return _fused2_numba
+    return optional_module("ergodic_dso.problem._fused2_numba")
 
 
 def _f64(a) -> np.ndarray:

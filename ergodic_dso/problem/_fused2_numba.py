@@ -66,6 +66,18 @@ def _pair_back(g, sv, l0, l1, l2, i, j, t, gm, g0, g1, g2):
 
 
 @njit(cache=True, error_model="numpy")
+def _kl_terms(abc, mq, M, l0, l1, l2, n, a, t):
+    """The KL's terms of free agent ``n`` (agent ``a``) at step ``t``: ``L_q^{-1} L =
+    [[t0, 0], [t1, t2]]`` and ``z = L_q^{-1} (m_q - m) = (z0, z1)``, with ``L_q^{-1} = [[qa,
+    0], [qb, qc]]``."""
+    qa, qb, qc = abc[0, n, t], abc[1, n, t], abc[2, n, t]
+    d0 = mq[n, t, 0] - M[a, t, 0]
+    d1 = mq[n, t, 1] - M[a, t, 1]
+    return (qa * l0[a, t], qb * l0[a, t] + qc * l1[a, t], qc * l2[a, t], qa * d0,
+            qb * d0 + qc * d1)
+
+
+@njit(cache=True, error_model="numpy")
 def _diag_mass(m0, m1, s0, s1, cells, jac):
     """The exact mass of ``N((m0, m1), diag(s0^2, s1^2))`` in the union of ``cells``,
     ``sum_r P_r0 P_r1`` with ``P_rk = Phi(b_rk) - Phi(a_rk)``, and its partials in the mean
@@ -142,14 +154,7 @@ def forward(
         for n in range(F):
             a_ = free[n]
             for t in range(T):
-                qa, qb, qc = abc[0, n, t], abc[1, n, t], abc[2, n, t]
-                t0 = qa * l0[a_, t]
-                t1 = qb * l0[a_, t] + qc * l1[a_, t]
-                t2 = qc * l2[a_, t]
-                d0 = mq[n, t, 0] - M[a_, t, 0]
-                d1 = mq[n, t, 1] - M[a_, t, 1]
-                z0 = qa * d0
-                z1 = qb * d0 + qc * d1
+                t0, t1, t2, z0, z1 = _kl_terms(abc, mq, M, l0, l1, l2, n, a_, t)
                 total += t0 * t0 + t1 * t1 + t2 * t2 + z0 * z0 + z1 * z1
                 total -= 2.0 * (r00[a_, t] + r11[a_, t])
         obj = 0.5 * (total + (logdet_q - 2.0 * F * T))
@@ -255,13 +260,7 @@ def backward(
             glog[a_] = w_obj
             for t in range(T):
                 qa, qb, qc = abc[0, n, t], abc[1, n, t], abc[2, n, t]
-                t0 = qa * l0[a_, t]
-                t1 = qb * l0[a_, t] + qc * l1[a_, t]
-                t2 = qc * l2[a_, t]
-                d0 = mq[n, t, 0] - M[a_, t, 0]
-                d1 = mq[n, t, 1] - M[a_, t, 1]
-                z0 = qa * d0
-                z1 = qb * d0 + qc * d1
+                t0, t1, t2, z0, z1 = _kl_terms(abc, mq, M, l0, l1, l2, n, a_, t)
                 g0[a_, t] += w_obj * (qa * t0 + qb * t1)
                 g1[a_, t] += w_obj * (qc * t1)
                 g2[a_, t] += w_obj * (qc * t2)

@@ -299,24 +299,19 @@ def walls2_vjp(ops, arr: CoreArrays, M, l0, l1, l2, const_std=None, fused=None):
     def vjp(g_W):
         g_M = ops.zeros(M.shape, M)
         g0 = g1 = g2 = None
-        if jac is not None:
-            mv = arr.moving
-            gw = (g_W if mv is None else g_W[mv])[..., None] * jac  # (n, T, 5)
-            gm, ge = gw[..., :2], [gw[..., 2], gw[..., 3], gw[..., 4]]
-            if mv is None:
-                g_M = g_M + gm
-                g0, g1, g2 = ge
-            else:
-                g_M = ops.index_add(g_M, mv, gm)
-                g0, g1, g2 = (ops.index_add(ops.zeros(l0.shape, l0), mv, q) for q in ge)
+        mv = arr.moving
+        gw = None if mv is None else g_W[mv]
+        gm = ge = None
+        if jac is not None:  # the moving group's partials: (n, T, 5)
+            gj = (g_W if mv is None else gw)[..., None] * jac
+            gm, ge = gj[..., :2], [gj[..., 2], gj[..., 3], gj[..., 4]]
         if genz is not None:
             saved, b, B, n = genz
-            mv = arr.moving
-            gw = g_W if mv is None else g_W[mv]
-            parts = _genz2_backward(ops, saved, gw.reshape(-1)[b])
+            parts = _genz2_backward(ops, saved, (g_W if mv is None else gw).reshape(-1)[b])
             flat = [ops.index_add(ops.zeros((B,), l0), b, q) for q in parts]
             gm = ops.stack(flat[:2], -1).reshape((n, T, 2))
             ge = [q.reshape((n, T)) for q in flat[2:]]
+        if gm is not None:  # the moving group's gradients into agent order
             if mv is None:
                 g_M = g_M + gm
                 g0, g1, g2 = ge

@@ -13,27 +13,22 @@ torch functions (as it does on other devices, or with ``backend="torch"``).
 
 from __future__ import annotations
 
-import functools
 from types import ModuleType
 
 import numpy as np
 import torch
 from torch import Tensor
 
+from ergodic_dso._compat import optional_module
 from ergodic_dso.solvers.dual._kernels import EXP_FLOOR
 
 BACKENDS = ("auto", "numba", "torch")
 
 
-@functools.cache
 def kernels() -> ModuleType | None:
     """The numba kernels, compiled (or loaded from numba's cache) on first use; ``None``
     where numba is not installed."""
-    try:
-        from ergodic_dso.solvers.dual import _numba
-    except ImportError:
-        return None
-    return _numba
+    return optional_module("ergodic_dso.solvers.dual._numba")
 
 
 def use_fused(backend: str, device: torch.device) -> bool:
