@@ -66,6 +66,17 @@ def _pair_back(g, sv, l0, l1, l2, i, j, t, gm, g0, g1, g2):
 
 
 @njit(cache=True, error_model="numpy")
+def _wall_back(gw, jac, a, q, gm, g0, g1, g2):
+    """Add ``gw`` times a wall row's partials ``jac (5,)`` (in ``m0, m1, l0, l1, l2``) to
+    ``gm``, ``g0``, ``g1``, ``g2`` at index ``q`` of agent ``a``."""
+    gm[a, q, 0] += gw * jac[0]
+    gm[a, q, 1] += gw * jac[1]
+    g0[a, q] += gw * jac[2]
+    g1[a, q] += gw * jac[3]
+    g2[a, q] += gw * jac[4]
+
+
+@njit(cache=True, error_model="numpy")
 def _kl_terms(abc, mq, M, l0, l1, l2, n, a, t):
     """The KL's terms of free agent ``n`` (agent ``a``) at step ``t``: ``L_q^{-1} L =
     [[t0, 0], [t1, t2]]`` and ``z = L_q^{-1} (m_q - m) = (z0, z1)``, with ``L_q^{-1} = [[qa,
@@ -277,12 +288,7 @@ def backward(
             for t in range(T):
                 gw = wc[row] / max_wall
                 if kind[a] and gw != 0.0:
-                    jac = wall_jac[a, t]
-                    gm[a, t, 0] += gw * jac[0]
-                    gm[a, t, 1] += gw * jac[1]
-                    g0[a, t] += gw * jac[2]
-                    g1[a, t] += gw * jac[3]
-                    g2[a, t] += gw * jac[4]
+                    _wall_back(gw, wall_jac[a, t], a, t, gm, g0, g1, g2)
                 row += 1
     if motion:
         gD = np.zeros((A, T, 2))
@@ -329,12 +335,7 @@ def backward(
                             q = j * T + t
                             gw = wc[row] / max_wall
                             if kind[a] and t > 0 and gw != 0.0:
-                                jac = sub_jac[a, q]
-                                gms[a, q, 0] += gw * jac[0]
-                                gms[a, q, 1] += gw * jac[1]
-                                gs0[a, q] += gw * jac[2]
-                                gs1[a, q] += gw * jac[3]
-                                gs2[a, q] += gw * jac[4]
+                                _wall_back(gw, sub_jac[a, q], a, q, gms, gs0, gs1, gs2)
                             row += 1
             # the transpose of the interpolation (step t - 1 weighs 1 - s, step t weighs s)
             for a in range(A):
