@@ -23,11 +23,19 @@ loop's settings (``tol=1e-2, max_iter=200``, as ``dsc-particle`` plans): the med
 ratio, both results judged alike (``sum_{i,t} KL`` of the kernel density to the prior's
 kernel density by quadrature on a grid per agent and step, spacing ``h / 3``) and the
 largest relative overlap violation.
+
+**Plans that are motions.** The first planning problem of ``dsc-particle`` in the case
+study at its defaults (two agents, 256 trajectory samples each, 25 steps, walls, one
+sub-step; recorded from the planner itself), solved by ``method="trajectory-dual"`` (one
+weight per sample, what the planner runs: median of ``--size-repeats``) and by
+``method="moving"`` on the same samples (once), both judged by the KL of their kernel
+densities to the Gaussian priors by quadrature (``--no-motion`` skips it).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import os
 import statistics
@@ -169,6 +177,81 @@ def bench_sizes(args) -> None:
                   f"{res.max_violation:.1e}  status {res.status}{extra}", flush=True)
 
 
+# -- plans that are motions -------------------------------------------------------------------
+
+
+def case_study_problem(dtype=torch.float64) -> eds.CouplingProblem:
+    """The first planning problem of ``dsc-particle`` in the case study (its defaults: 256
+    trajectory samples per agent, 25 steps, walls, one sub-step), as the planner builds it."""
+    from ergodic_dso.navigation.scenes import bottleneck
+    from ergodic_dso.navigation.simulation import SimulationConfig, simulate
+    from ergodic_dso.navigation.strategies import ParticleDSC, PlannerConfig
+
+    scene = bottleneck()
+    seen: list[eds.CouplingProblem] = []
+
+    class Recording(ParticleDSC):
+        def solve(self, problem, warm):
+            seen.append(problem)
+            return super().solve(problem, warm)
+
+    cfg = PlannerConfig(dt=scene.dt, horizon=scene.horizon, dtype=dtype)
+    simulate(scene, Recording(cfg), "constant-velocity", SimulationConfig(max_time=scene.dt),
+             cfg)
+    return seen[0]
+
+
+def kl_to_gaussian(result, problem) -> float:
+    """``sum_{i,t} KL(p_i^t || pbar_i^t)`` of the free agents' kernel densities against
+    their (Gaussian) priors, by quadrature on a grid per agent and step over the prior's
+    mean plus or minus 7 deviations and the particles, spacing ``h / 2`` (at most 500 nodes
+    per axis)."""
+    total = 0.0
+    for i, (q, prior) in enumerate(zip(result.preferences, problem.priors, strict=True)):
+        if problem.modes[i] == "fixed":
+            continue
+        mean, cov = prior.mean(), prior.covariance()
+        log_prob = None
+        for t in range(problem.T):
+            sd = float(torch.linalg.eigvalsh(cov[t]).max().sqrt())
+            h = float(q.bandwidth[t])
+            x = q.particles[t].double()
+            lo = torch.minimum(mean[t] - 7 * sd, x.amin(0) - 5 * h)
+            hi = torch.maximum(mean[t] + 7 * sd, x.amax(0) + 5 * h)
+            n = int(min(500, max(100, float((hi - lo).max()) / (h / 2))))
+            axes = [torch.linspace(float(a), float(b), n, dtype=torch.float64)
+                    for a, b in zip(lo, hi, strict=True)]
+            g = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 2)
+            cell = float((axes[0][1] - axes[0][0]) * (axes[1][1] - axes[1][0]))
+            dens = (torch.exp(-0.5 * torch.cdist(g, x).square() / h**2)
+                    @ q.weights[t].double()) / (2 * math.pi * h * h)
+            log_prob = prior.log_prob(g[None].expand(problem.T, -1, -1))[t]
+            m = dens > 0
+            total += float((dens[m] * (dens[m].log() - log_prob[m])).sum() * cell)
+    return total
+
+
+def bench_motion(args) -> None:
+    print("\nplans that are motions (KL of the kernel densities to the Gaussian priors, by "
+          "quadrature)")
+    problem = case_study_problem()
+    weights = timed(lambda: problem, lambda p: eds.solve(p, method="trajectory-dual"),
+                    args.size_repeats)
+    kwargs = {f.name: getattr(problem, f.name) for f in dataclasses.fields(problem) if f.init}
+    kwargs.update(optimize=["weights+positions" if m != "fixed" else m for m in problem.modes],
+                  free=None)
+    moving_problem = eds.CouplingProblem(**kwargs)
+    t0 = time.perf_counter()
+    moving = eds.solve(moving_problem, method="moving")
+    sec = time.perf_counter() - t0
+    A, N = problem.A, problem.init[0].N
+    label = f"case study, first dsc-particle plan ({A} x {N} x {problem.T}, walls)"
+    for name, (s_, res) in (("trajectory-dual", weights), ("moving", (sec, moving))):
+        print(f"  {label} {name:15s} {s_:9.3f} s ({s_ / weights[0]:7.1f}x)  KL "
+              f"{kl_to_gaussian(res, problem):.3f}  max violation {res.max_violation:.1e}  "
+              f"status {res.status}", flush=True)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=5, help="1-D solves per method")
@@ -179,6 +262,8 @@ def main() -> None:
                         help="solves per method and size")
     parser.add_argument("--no-1d", action="store_true")
     parser.add_argument("--no-sizes", action="store_true")
+    parser.add_argument("--no-motion", action="store_true",
+                        help="skip the case study's first particle plan (about 2 minutes)")
     args = parser.parse_args()
     print(f"{time.strftime('%Y-%m-%d %H:%M')}  torch {torch.__version__}, "
           f"{torch.get_num_threads()} thread(s), solve(threads=1)")
@@ -186,6 +271,8 @@ def main() -> None:
         bench_1d(args)
     if not args.no_sizes:
         bench_sizes(args)
+    if not args.no_motion:
+        bench_motion(args)
 
 
 if __name__ == "__main__":

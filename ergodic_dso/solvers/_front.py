@@ -71,7 +71,7 @@ def _trajectory_error(problem: CouplingProblem, options: dict) -> str | None:
 AUTO: list[tuple[str, Callable[[CouplingProblem, dict], str | None]]] = [
     ("dual", _dual_error),  # weights-only particles, no motion
     ("trajectory-dual", _trajectory_error),  # trajectory-weight particles with a motion
-    ("moving", _moving_error),  # weights+positions particles, 1-D/2-D, no motion/walls
+    ("moving", _moving_error),  # weights+positions particles, 1-D/2-D
 ]
 
 
@@ -180,16 +180,17 @@ def solve(problem: CouplingProblem, method: str = "auto", **options) -> SolveRes
         options given (:func:`pick_method`): ``"dual"`` for weights-only particle problems
         without motion, ``"trajectory-dual"`` for trajectory-weight particle problems with
         motion constraints, ``"moving"`` for problems whose agents are all
-        ``"weights+positions"`` (or fixed) particles in 1-D or 2-D without motion, walls,
-        smoothness or an aggregate, else
+        ``"weights+positions"`` (or fixed) particles in 1-D or 2-D without smoothness, an
+        aggregate or acceleration rows, else
         ``"al"``. ``"al"``: the augmented Lagrangian, every problem
         (:func:`~ergodic_dso.solvers.al.solve_al`); ``"dual"``: the dual solver for
         weights-only particle problems (:func:`~ergodic_dso.solvers.dual.solve_dual`; much
         faster there); ``"trajectory-dual"``: the dual solver for trajectory-weight particle
         problems (:func:`~ergodic_dso.solvers.trajectory.solve_trajectory_dual`);
-        ``"moving"``: particles whose positions and weights are solved for, per step
-        (:func:`~ergodic_dso.solvers.moving.solve_moving`); ``"ibr"``: iterative best
-        response (particles only, no constraint, :func:`~ergodic_dso.solvers.ibr.solve_ibr`).
+        ``"moving"``: particles whose positions and weights are solved for, per step or as
+        trajectories with a motion (:func:`~ergodic_dso.solvers.moving.solve_moving`);
+        ``"ibr"``: iterative best response (particles only, no constraint,
+        :func:`~ergodic_dso.solvers.ibr.solve_ibr`).
         Any other key of :data:`SOLVERS`.
     **options
         ``warm_start`` (every method that takes one): a :class:`SolveResult` or one
