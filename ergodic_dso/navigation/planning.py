@@ -35,6 +35,7 @@ __all__ = [
 
 #: Values of :attr:`PlannerConfig.pairs`: every pair, or the robot's pairs only.
 PAIRS = ("all", "robot")
+PARTICLE_METHODS = ("dual", "moving")  # the values of PlannerConfig.particle_method
 
 
 @dataclass
@@ -74,6 +75,12 @@ class PlannerConfig:
         off by default, as the plan then depends on the machine's speed)
     dual_max_iter : int, iterations (passes over the kernel tables) of ``dsc-particle``'s
         solver at most
+    particle_method : ``"dual"`` or ``"moving"``, how ``dsc-particle`` plans: ``"dual"``
+        (default) reweights its samples by the exact duals (per step without motion, one
+        weight per trajectory with it); ``"moving"`` solves for the samples' positions and
+        weights (:func:`~ergodic_dso.solvers.moving.solve_moving`), some 700 times slower on
+        the case study's plans and no better there (``docs/design.md``, "Moving particles"):
+        for offline plans with few samples or an optimum far from them
     ibr_iters, ibr_beta : settings of ``ibr``
     warm_start : bool, warm-start each call from the previous solution shifted by a step
     particle_warm_start : bool, whether ``dsc-particle`` starts each call from the previous
@@ -143,6 +150,7 @@ class PlannerConfig:
     max_inner: int = 60
     time_limit: float | None = None
     dual_max_iter: int = 200
+    particle_method: str = "dual"
     ibr_iters: int = 20
     ibr_beta: float = 1.0
     warm_start: bool = True
@@ -186,6 +194,9 @@ class PlannerConfig:
             raise ValueError(f"side_check_every must be at least 1, got {self.side_check_every}")
         if self.pairs not in PAIRS:
             raise ValueError(f"pairs must be one of {PAIRS}, got {self.pairs!r}")
+        if self.particle_method not in PARTICLE_METHODS:
+            raise ValueError(f"particle_method must be one of {PARTICLE_METHODS}, got "
+                             f"{self.particle_method!r}")
 
     def solver_options(self) -> dict[str, Any]:
         """The augmented Lagrangian's settings of a closed-loop planning call, as keyword

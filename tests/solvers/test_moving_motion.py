@@ -261,3 +261,27 @@ def test_refuses_acceleration_rows():
                                 velocity=torch.zeros(1, 1), accel_limit=3.0)
     with pytest.raises(ValueError, match="acceleration rows"):
         eds.solve(problem.with_motion(motion), method="moving")
+
+
+# -- the planner -------------------------------------------------------------------------------
+
+
+def test_dsc_particle_plans_with_moving_particles():
+    """``PlannerConfig(particle_method="moving")``: ``dsc-particle``'s plans come from the
+    moving solver, as motions that meet their rows; a bad value is refused by name."""
+    from ergodic_dso.navigation.scenes import bottleneck
+    from ergodic_dso.navigation.simulation import SimulationConfig, simulate
+    from ergodic_dso.navigation.strategies import PlannerConfig
+
+    scene = bottleneck()
+    cfg = PlannerConfig(dt=scene.dt, horizon=5, n_particles=24, particle_method="moving",
+                        particle_fallback=False)
+    ep = simulate(scene, "dsc-particle", "constant-velocity",
+                  SimulationConfig(max_time=2 * scene.dt), cfg)
+    assert len(ep.plans) == 2
+    for plan in ep.plans:
+        assert plan.solution.method == "moving"
+        assert plan.solution.max_violation <= SHARED_TOL  # the speed rows included
+        assert set(plan.solution.violations) >= {"speed", "wall", "substep_wall"}
+    with pytest.raises(ValueError, match="particle_method"):
+        PlannerConfig(particle_method="grid")
