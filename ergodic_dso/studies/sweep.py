@@ -50,24 +50,22 @@ Example, without the simulator::
            "grid": {"x": [0, 1, 2], "scale": [1.0, 2.0]}, "seeds": [0, 1, 2]}
     res = run_sweep(cfg, "results/toy", backend="serial")
     plot_sweep(res.records, x="x", y="y", hue="scale", path="results/toy/y_vs_x.png")
+
+The module is in four files: this one runs sweeps (one run, the pool and Dask backends,
+:func:`run_sweep`, the command line); ``_sweep_config.py`` reads and expands configs and
+resolves run functions; ``_sweep_records.py`` keeps the records and builds the tables;
+``_sweep_plots.py`` draws :func:`plot_sweep`. Every name is importable from here.
 """
 
 from __future__ import annotations
 
 import contextlib
 import copy
-import csv
-import dataclasses
-import hashlib
-import importlib
-import inspect
 import itertools
 import json
-import math
 import multiprocessing
 import os
 import pickle
-import shutil
 import signal
 import socket
 import sys
@@ -82,12 +80,72 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 import yaml
 
 from ergodic_dso.studies._cli import EXIT_FAILED, EXIT_USAGE, OneLineParser, UsageError, report
+from ergodic_dso.studies._sweep_config import (  # noqa: F401 (also names of this module)
+    _ID_LEN,
+    _MOVED_MODULES,
+    CONFIG_KEYS,
+    RUNNERS,
+    _as_config,
+    _check_run_spec,
+    _check_signature,
+    _import_target,
+    _leaf_paths,
+    _merge_at,
+    _merged,
+    _overlaps,
+    _plain,
+    _same_runner,
+    _seed_list,
+    _spec_of,
+    _split_key,
+    _target_of,
+    _trusted_target,
+    canonical_json,
+    expand_config,
+    load_config,
+    resolve_run_fn,
+    run_id_of,
+)
+from ergodic_dso.studies._sweep_plots import (  # noqa: F401 (also names of this module)
+    plot_sweep,
+)
+from ergodic_dso.studies._sweep_records import (  # noqa: F401 (also names of this module)
+    CONFIG_FILE,
+    LOCK_FILE,
+    RECORDS_FILE,
+    SUMMARY_FILE,
+    SweepResult,
+    _as_records,
+    _atomic_write,
+    _backup_path,
+    _cell,
+    _columns,
+    _finite,
+    _flatten,
+    _group_key,
+    _is_number,
+    _latest,
+    _line_list,
+    _of_config,
+    _read_records,
+    _RecordWriter,
+    _repaired_records,
+    _Scan,
+    _scan_records,
+    _sort_key,
+    _warn_invalid,
+    _why_not_record,
+    _write_summary,
+    aggregate,
+    load_records,
+    summary_table,
+)
 
 __all__ = [
     "BACKENDS",
@@ -105,404 +163,8 @@ __all__ = [
     "summary_table",
 ]
 
-#: Top-level keys a sweep config may have.
-CONFIG_KEYS = ("name", "run", "base", "grid", "runs", "seeds", "description")
 #: Names accepted by ``run_sweep(backend=...)``.
 BACKENDS = ("local", "serial", "dask")
-#: The run functions a config's ``run`` may name without being allowed explicitly: a short
-#: name -> ``"module:function"``. A config may give either (or a moved spelling of the
-#: latter, see ``_MOVED_MODULES``); the module is imported only when a sweep runs.
-RUNNERS: dict[str, str] = {
-    "episode": "ergodic_dso.studies.episodes:run_episode",
-    "crowdnav": "ergodic_dso.studies.crowdnav:run_crowdnav_episode",
-    "toy": "ergodic_dso.studies.sweep:_toy_run",
-}
-
-RECORDS_FILE = "records.jsonl"
-SUMMARY_FILE = "summary.csv"
-CONFIG_FILE = "config.yaml"
-LOCK_FILE = ".sweep.lock"
-_ID_LEN = 10
-
-
-# --------------------------------------------------------------------------- config
-
-
-def load_config(path: str | Path) -> dict:
-    """Read a sweep config from a YAML file; ``name`` defaults to the file's stem."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"sweep config {str(path)!r} does not exist")
-    try:
-        config = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as exc:
-        raise ValueError(f"sweep config {str(path)!r} is not valid YAML: {exc}") from exc
-    if config is None:
-        raise ValueError(f"sweep config {str(path)!r} is empty")
-    if not isinstance(config, dict):
-        raise ValueError(
-            f"sweep config {str(path)!r} must be a mapping of keys {CONFIG_KEYS}, "
-            f"got {type(config).__name__}"
-        )
-    config = dict(config)
-    config.setdefault("name", path.stem)
-    return config
-
-
-def _as_config(config: Mapping | str | Path) -> dict:
-    if isinstance(config, (str, Path)):
-        return load_config(config)
-    if not isinstance(config, Mapping):
-        raise ValueError(
-            f"config must be a mapping or a path to a YAML file, got {type(config).__name__}"
-        )
-    return dict(config)
-
-
-def _plain(value: Any, where: str) -> Any:
-    """``value`` as plain JSON types (numpy scalars and 0-d arrays unwrapped, tuples as lists).
-
-    Raises a ValueError naming ``where`` for anything JSON cannot hold exactly (objects,
-    non-string keys, NaN/inf: such params would make unstable or unreadable run ids).
-    """
-    if value is None or isinstance(value, (bool, str)):
-        return value
-    if isinstance(value, int):
-        return int(value)
-    if isinstance(value, float):
-        if not math.isfinite(value):
-            raise ValueError(f"{where} is {value!r}: params must be finite numbers")
-        return float(value)
-    if isinstance(value, np.generic) or (isinstance(value, np.ndarray) and value.ndim == 0):
-        return _plain(value.item(), where)
-    if isinstance(value, Mapping):
-        out = {}
-        for k, v in value.items():
-            if not isinstance(k, str):
-                raise ValueError(f"{where} has a non-string key {k!r}")
-            out[k] = _plain(v, f"{where}.{k}")
-        return out
-    if isinstance(value, (list, tuple)):
-        return [_plain(v, f"{where}[{i}]") for i, v in enumerate(value)]
-    raise ValueError(
-        f"{where} is a {type(value).__name__}: params must be numbers, strings, bools, "
-        "None, lists or mappings"
-    )
-
-
-def _split_key(key: Any, where: str) -> list[str]:
-    if not isinstance(key, str) or not key:
-        raise ValueError(f"{where}: keys must be non-empty strings, got {key!r}")
-    parts = key.split(".")
-    if any(not p for p in parts):
-        raise ValueError(f"{where}: key {key!r} has an empty part between dots")
-    return parts
-
-
-def _merge_at(dst: dict, key: str, value: Any, where: str) -> None:
-    """Set ``dst[key]`` where ``key`` may be dotted; mappings are merged into mappings."""
-    parts = _split_key(key, where)
-    cur = dst
-    for i, p in enumerate(parts[:-1]):
-        if p not in cur:
-            cur[p] = {}
-        elif not isinstance(cur[p], dict):
-            raise ValueError(
-                f"{where}: cannot set {key!r}: {'.'.join(parts[: i + 1])!r} is "
-                f"{cur[p]!r}, not a mapping"
-            )
-        cur = cur[p]
-    leaf = parts[-1]
-    if isinstance(value, dict):
-        if leaf in cur and not isinstance(cur[leaf], dict):
-            cur[leaf] = {}
-        sub = cur.setdefault(leaf, {})
-        for k, v in value.items():
-            _merge_at(sub, k, v, where)
-    else:
-        cur[leaf] = copy.deepcopy(value)
-
-
-def _merged(src: Mapping, where: str, into: dict | None = None) -> dict:
-    out = copy.deepcopy(into) if into is not None else {}
-    for k, v in src.items():
-        _merge_at(out, k, v, f"{where}.{k}" if isinstance(k, str) else where)
-    return out
-
-
-def _leaf_paths(d: Mapping, prefix: str = "") -> list[str]:
-    paths = []
-    for k, v in d.items():
-        p = f"{prefix}{k}"
-        if isinstance(v, Mapping) and v:
-            paths.extend(_leaf_paths(v, p + "."))
-        else:
-            paths.append(p)
-    return paths
-
-
-def _overlaps(a: str, b: str) -> bool:
-    return a == b or a.startswith(b + ".") or b.startswith(a + ".")
-
-
-def canonical_json(params: Mapping) -> str:
-    """The canonical JSON of ``params`` (sorted keys, no spaces) that run ids hash."""
-    return json.dumps(params, sort_keys=True, separators=(",", ":"), allow_nan=False)
-
-
-def run_id_of(params: Mapping) -> str:
-    """The stable id of a run: 10 hex digits of the SHA-1 of its params' canonical JSON."""
-    p = {k: v for k, v in params.items() if k != "run_id"}
-    return hashlib.sha1(canonical_json(p).encode()).hexdigest()[:_ID_LEN]
-
-
-def _check_run_spec(spec: Any, where: str = "run") -> None:
-    if isinstance(spec, str) and spec in RUNNERS:
-        return
-    if not isinstance(spec, str) or spec.count(":") != 1 or not all(spec.split(":")):
-        raise ValueError(
-            f"{where} must be a runner name ({', '.join(RUNNERS)}) or a 'module:function' "
-            f"string (e.g. 'ergodic_dso.studies.sweep:_toy_run'), got {spec!r}"
-        )
-
-
-def _seed_list(seeds: Any) -> Any:
-    """``seeds`` as given, or the list of a ``{"range": [start, stop]}`` mapping (the ints
-    ``start..stop-1``, ``stop > start``)."""
-    if not isinstance(seeds, Mapping):
-        return seeds
-    if set(seeds) != {"range"}:
-        raise ValueError(
-            f"config key 'seeds' as a mapping must be {{range: [start, stop]}}, got {dict(seeds)!r}"
-        )
-    bounds = seeds["range"]
-    ok = (
-        isinstance(bounds, (list, tuple))
-        and len(bounds) == 2
-        and all(isinstance(b, (int, np.integer)) and not isinstance(b, bool) for b in bounds)
-        and bounds[1] > bounds[0]
-    )
-    if not ok:
-        raise ValueError(
-            f"config key 'seeds': range must be [start, stop] with ints stop > start, "
-            f"got {bounds!r}"
-        )
-    return list(range(int(bounds[0]), int(bounds[1])))
-
-
-def expand_config(config: Mapping | str | Path) -> list[dict]:
-    """The runs of a sweep config: one params dict per run, each with its ``run_id`` first.
-
-    Order: for each ``runs`` entry (or just ``base``), for each grid point (in the order of
-    the grid's keys, last key fastest), for each seed. The config is validated on the way;
-    every problem is a :class:`ValueError` naming its key. ``run`` is checked for its
-    ``"module:function"`` form here and imported only by :func:`run_sweep`.
-    """
-    cfg = _as_config(config)
-    unknown = [k for k in cfg if k not in CONFIG_KEYS]
-    if unknown:
-        raise ValueError(
-            f"unknown sweep config key(s) {unknown}; allowed keys are {list(CONFIG_KEYS)}"
-        )
-    name = cfg.get("name", "sweep")
-    if not isinstance(name, str) or not name.strip():
-        raise ValueError(f"config key 'name' must be a non-empty string, got {name!r}")
-    if cfg.get("run") is not None:
-        _check_run_spec(cfg["run"])
-    desc = cfg.get("description")
-    if desc is not None and not isinstance(desc, str):
-        raise ValueError(f"config key 'description' must be a string, got {desc!r}")
-
-    base = cfg.get("base") or {}
-    if not isinstance(base, Mapping):
-        raise ValueError(f"config key 'base' must be a mapping, got {type(base).__name__}")
-    base = _merged(_plain(base, "base"), "base")
-
-    grid = cfg.get("grid") or {}
-    if not isinstance(grid, Mapping):
-        raise ValueError(f"config key 'grid' must be a mapping, got {type(grid).__name__}")
-    grid_keys = list(grid)
-    for key in grid_keys:
-        where = f"grid.{key}"
-        _split_key(key, "grid")
-        values = grid[key]
-        if not isinstance(values, (list, tuple)):
-            raise ValueError(f"{where} must be a list of values, got {values!r}")
-        if len(values) == 0:
-            raise ValueError(f"{where} is an empty list: it would give no runs")
-        plain = [_plain(v, f"{where}[{i}]") for i, v in enumerate(values)]
-        dumped = [canonical_json({"v": v}) for v in plain]
-        if len(set(dumped)) != len(dumped):
-            raise ValueError(f"{where} has duplicate values {values!r}")
-    for a, b in itertools.combinations(grid_keys, 2):
-        if _overlaps(a, b):
-            raise ValueError(f"grid keys {a!r} and {b!r} set the same param")
-
-    runs = cfg.get("runs")
-    if runs is None:
-        entries = [{}]
-    else:
-        if not isinstance(runs, (list, tuple)):
-            raise ValueError(f"config key 'runs' must be a list of mappings, got {runs!r}")
-        if len(runs) == 0:
-            raise ValueError("config key 'runs' is an empty list: it would give no runs")
-        entries = []
-        for i, entry in enumerate(runs):
-            if not isinstance(entry, Mapping):
-                raise ValueError(f"runs[{i}] must be a mapping of params, got {entry!r}")
-            entries.append(_merged(_plain(entry, f"runs[{i}]"), f"runs[{i}]"))
-
-    seeds = _seed_list(cfg.get("seeds"))
-    if seeds is not None:
-        if not isinstance(seeds, (list, tuple)) or len(seeds) == 0:
-            raise ValueError(f"config key 'seeds' must be a non-empty list of ints, got {seeds!r}")
-        for s in seeds:
-            if isinstance(s, bool) or not isinstance(s, (int, np.integer)):
-                raise ValueError(f"config key 'seeds' must hold ints, got {s!r}")
-        seeds = [int(s) for s in seeds]
-        if len(set(seeds)) != len(seeds):
-            raise ValueError(f"config key 'seeds' has duplicates: {seeds}")
-        for key in grid_keys:
-            if _overlaps(key, "seed"):
-                raise ValueError(f"grid.{key} clashes with config key 'seeds' (param 'seed')")
-
-    out: list[dict] = []
-    origin: dict[str, str] = {}
-    grid_values = [grid[k] for k in grid_keys]
-    for i, entry in enumerate(entries):
-        where = f"runs[{i}]" if runs is not None else "base"
-        paths = _leaf_paths(entry)
-        for key in grid_keys:
-            for p in paths:
-                if _overlaps(key, p):
-                    raise ValueError(
-                        f"grid.{key} clashes with {where}.{p}: a run entry and the grid "
-                        "must not set the same param"
-                    )
-        if seeds is not None and runs is not None and "seed" in entry:
-            raise ValueError(f"{where}.seed clashes with config key 'seeds'")
-        params_i = _merged(entry, where, into=base)
-        for point in itertools.product(*grid_values):
-            params_g = copy.deepcopy(params_i)
-            for key, value in zip(grid_keys, point, strict=True):
-                _merge_at(params_g, key, _plain(value, f"grid.{key}"), f"grid.{key}")
-            for seed in seeds if seeds is not None else [None]:
-                params = copy.deepcopy(params_g)
-                if seed is not None:
-                    params["seed"] = seed
-                if "run_id" in params:
-                    raise ValueError(f"{where}: 'run_id' is reserved and cannot be a param")
-                rid = run_id_of(params)
-                label = f"{where}, grid point {dict(zip(grid_keys, point, strict=True))}"
-                label += f", seed {seed}" if seed is not None else ""
-                if rid in origin:
-                    raise ValueError(
-                        f"duplicate run: {label} has the same params as {origin[rid]} "
-                        f"(run_id {rid}): {params}"
-                    )
-                origin[rid] = label
-                out.append({"run_id": rid, **params})
-    return out
-
-
-# Module paths that configs name and that now live elsewhere in the package: a config keeps
-# working as written, without importing the deprecated module.
-_MOVED_MODULES = {"ergodic_dso.experiments": "ergodic_dso.studies.episodes"}
-
-
-def _target_of(spec: str) -> str:
-    """The ``"module:function"`` that ``spec`` (a runner name or a moved spelling) names."""
-    spec = RUNNERS.get(spec, spec)
-    mod_name, attr = spec.split(":")
-    return f"{_MOVED_MODULES.get(mod_name, mod_name)}:{attr}"
-
-
-def _trusted_target(spec: str, allow_run: Iterable[str] = (), where: str = "run") -> str:
-    """The ``"module:function"`` of ``spec`` if it is trusted, else a ValueError.
-
-    Trusted are the runners of :data:`RUNNERS` (by name, by ``"module:function"`` or by a
-    moved spelling of it) and the ``"module:function"`` strings of ``allow_run``. Nothing is
-    imported.
-    """
-    _check_run_spec(spec, where)
-    allowed = {_target_of(t) for t in RUNNERS.values()}
-    for a in allow_run:
-        _check_run_spec(a, "allow_run")
-        allowed.add(_target_of(a))
-    target = _target_of(spec)
-    if target not in allowed:
-        raise ValueError(
-            f"{where}: {spec!r} is not a registered runner ({', '.join(RUNNERS)}, or their "
-            f"'module:function'); to run it anyway, allow it explicitly with --allow-run "
-            f"{spec} (allow_run=[{spec!r}] in run_sweep)"
-        )
-    return target
-
-
-def _same_runner(a: Any, b: Any) -> bool:
-    """Whether two ``run`` values name the same function (a name, a moved spelling, ...)."""
-    try:
-        return _target_of(a) == _target_of(b)
-    except (TypeError, ValueError, AttributeError):
-        return a == b
-
-
-def _import_target(target: str, where: str = "run") -> Callable:
-    """Import the function ``"module:function"`` (``function`` may be dotted); no trust check."""
-    mod_name, attr = target.split(":")
-    try:
-        obj: Any = importlib.import_module(mod_name)
-    except ImportError as exc:
-        raise ValueError(
-            f"{where}: cannot import module {mod_name!r} of {target!r} ({exc}); it must be "
-            "installed or on PYTHONPATH"
-        ) from exc
-    for part in attr.split("."):
-        try:
-            obj = getattr(obj, part)
-        except AttributeError as exc:
-            raise ValueError(f"{where}: module {mod_name!r} has no attribute {attr!r}") from exc
-    if not callable(obj):
-        raise ValueError(f"{where}: {target!r} is a {type(obj).__name__}, not a function")
-    return obj
-
-
-def resolve_run_fn(
-    spec: str | Callable, where: str = "run", allow_run: Iterable[str] = ()
-) -> Callable:
-    """The run function that ``spec`` names: a callable as it is, or a trusted name (see
-    :func:`_trusted_target`) imported; an untrusted name is refused before any import."""
-    if callable(spec):
-        return spec
-    return _import_target(_trusted_target(spec, allow_run, where), where)
-
-
-def _spec_of(fn: Callable) -> str:
-    mod = getattr(fn, "__module__", None) or "?"
-    return f"{mod}:{getattr(fn, '__qualname__', repr(fn))}"
-
-
-def _check_signature(fn: Callable, runs: list[dict], spec: str) -> None:
-    """Fail before any run starts if a run's params do not fit ``fn``'s signature."""
-    try:
-        sig = inspect.signature(fn)
-    except (TypeError, ValueError):
-        return
-    takes_any = any(p.kind is p.VAR_KEYWORD for p in sig.parameters.values())
-    for run in runs:
-        params = {k: v for k, v in run.items() if k != "run_id"}
-        unknown = [] if takes_any else [k for k in params if k not in sig.parameters]
-        if unknown:
-            raise ValueError(
-                f"run {run['run_id']}: param(s) {unknown} are not arguments of {spec}{sig}"
-            )
-        try:
-            sig.bind(**params)
-        except TypeError as exc:
-            raise ValueError(
-                f"run {run['run_id']} params {sorted(params)} do not fit {spec}{sig}: {exc}"
-            ) from exc
-
 
 # --------------------------------------------------------------------------- one run
 
@@ -644,532 +306,7 @@ def _toy_run(
     return {"y": scale * x**2 + noise, "noise": noise, "ok": True, "kind": "toy"}
 
 
-# --------------------------------------------------------------------------- records
-
-
-class _RecordWriter:
-    """Appends one JSON line per record to ``records.jsonl``, flushed and fsynced."""
-
-    def __init__(self, path: Path):
-        self.path = path
-        self._f = open(path, "a+b")  # noqa: SIM115 - closed in close()
-        self._f.seek(0, os.SEEK_END)
-        if self._f.tell() > 0:
-            self._f.seek(-1, os.SEEK_END)
-            if self._f.read(1) != b"\n":
-                # a killed writer left a partial line: end it so the next record stays whole
-                self._f.write(b"\n")
-                self._sync()
-
-    def _sync(self) -> None:
-        self._f.flush()
-        os.fsync(self._f.fileno())
-
-    def write(self, record: dict) -> None:
-        line = json.dumps(record, separators=(",", ":"), allow_nan=False) + "\n"
-        self._f.write(line.encode())
-        self._sync()
-
-    def close(self) -> None:
-        self._f.close()
-
-
-def _finite(value: Any) -> Any:
-    """``value`` with every non-finite float (NaN, ±inf) in it replaced by ``None``, so that
-    it dumps as strict JSON; mappings and lists are copied, anything else is kept."""
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, Mapping):
-        return {k: _finite(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_finite(v) for v in value]
-    return value
-
-
-def _why_not_record(rec: Any) -> str | None:
-    """Why a parsed line is not a record of a sweep, or None if it is one."""
-    if not isinstance(rec, dict):
-        return f"a JSON {type(rec).__name__}, not an object"
-    if not isinstance(rec.get("run_id"), str):
-        return "no string 'run_id'"
-    if rec.get("status") not in ("ok", "failed"):
-        return f"'status' is {rec.get('status')!r}, not 'ok' or 'failed'"
-    for key in ("params", "metrics"):
-        if not isinstance(rec.get(key), dict):
-            return f"no mapping {key!r}"
-    return None
-
-
-class _Scan(NamedTuple):
-    """What ``records.jsonl`` holds, line by line (indices are 0-based line numbers)."""
-
-    records: list[dict]  # the lines that are records, in file order
-    lines: list[bytes]  # every line of the file, without its newline
-    unreadable: list[int]  # lines that are not JSON (a write cut short by a kill)
-    invalid: list[tuple[int, str]]  # JSON lines that are not records, with the reason
-    truncated: bool  # the last line is unreadable and has no newline
-
-
-def _scan_records(path: Path) -> _Scan:
-    data = path.read_bytes()
-    lines = data.split(b"\n")
-    if lines and lines[-1] == b"":
-        lines.pop()
-    records, unreadable, invalid = [], [], []
-    for i, raw in enumerate(lines):
-        if not raw.strip():
-            continue
-        try:
-            rec = json.loads(raw)
-        except ValueError:
-            unreadable.append(i)
-            continue
-        why = _why_not_record(rec)
-        if why is None:
-            records.append(rec)
-        else:
-            invalid.append((i, why))
-    truncated = bool(unreadable) and unreadable[-1] == len(lines) - 1 and not data.endswith(b"\n")
-    return _Scan(records, lines, unreadable, invalid, truncated)
-
-
-def _line_list(indices: Sequence[int], limit: int = 5) -> str:
-    shown = ", ".join(str(i + 1) for i in indices[:limit])
-    more = f" and {len(indices) - limit} more" if len(indices) > limit else ""
-    return f"line{'s' if len(indices) > 1 else ''} {shown}{more}"
-
-
-def _warn_invalid(path: Path, scan: _Scan, stacklevel: int) -> None:
-    if scan.invalid:
-        (i, why), n = scan.invalid[0], len(scan.invalid)
-        what = "is not a sweep record" if n == 1 else "are not sweep records"
-        warnings.warn(
-            f"{path}: {_line_list([j for j, _ in scan.invalid])} {what} (line {i + 1}: "
-            f"{why}); ignored",
-            RuntimeWarning,
-            stacklevel=stacklevel + 1,
-        )
-
-
-def _read_records(path: Path) -> list[dict]:
-    """Every record in ``path``, in file order; other lines are skipped with a warning."""
-    scan = _scan_records(path)
-    if scan.unreadable:
-        bad = scan.unreadable
-        why = "truncated by an interrupted write" if scan.truncated and len(bad) == 1 else "corrupt"
-        what = "is not a complete record" if len(bad) == 1 else "are not complete records"
-        warnings.warn(
-            f"{path}: {_line_list(bad)} {what} ({why}); skipped",
-            RuntimeWarning,
-            stacklevel=3,
-        )
-    _warn_invalid(path, scan, 3)
-    return scan.records
-
-
-def _backup_path(path: Path, suffix: str = "bak") -> Path:
-    """``path.<suffix>``, or ``path.<suffix>.N`` for the first free ``N``."""
-    bak = path.with_name(f"{path.name}.{suffix}")
-    i = 1
-    while bak.exists():
-        bak = path.with_name(f"{path.name}.{suffix}.{i}")
-        i += 1
-    return bak
-
-
-def _repaired_records(path: Path) -> list[dict]:
-    """The records of ``path`` for a resume, after dropping its unreadable lines.
-
-    A line that is not JSON (the last one, cut short by a kill mid-write, or one an earlier
-    writer ended) is dropped from the file, which is first copied to ``records.jsonl.bak``
-    (or ``.bak.N``); one warning says so. Lines that are JSON but not records stay in the
-    file and are ignored with a warning.
-    """
-    scan = _scan_records(path)
-    if scan.unreadable:
-        bak = _backup_path(path)
-        shutil.copy2(path, bak)
-        drop = set(scan.unreadable)
-        kept = b"".join(ln + b"\n" for i, ln in enumerate(scan.lines) if i not in drop)
-        _atomic_write(path, kept)
-        what = "cut short by an interrupted write" if scan.truncated else "not JSON"
-        warnings.warn(
-            f"{path}: dropped {_line_list(scan.unreadable)} ({what}); the original file is "
-            f"kept as {bak}",
-            RuntimeWarning,
-            stacklevel=3,
-        )
-    _warn_invalid(path, scan, 3)
-    return scan.records
-
-
-def _of_config(path: Path, records: list[dict], runs: list[dict]) -> list[dict]:
-    """The records whose run_id and params are those of a run of the config.
-
-    A record with a run_id of the config but other params (edited by hand, or from another
-    version of a run) is ignored with a warning; records of runs not in the config (a changed
-    grid) are ignored with another one. Both stay in the file.
-    """
-    by_id = {}
-    for run in runs:
-        by_id[run["run_id"]] = canonical_json({k: v for k, v in run.items() if k != "run_id"})
-    kept, wrong, other = [], [], set()
-    for rec in records:
-        want = by_id.get(rec["run_id"])
-        if want is None:
-            other.add(rec["run_id"])
-        elif canonical_json(rec["params"]) != want:
-            wrong.append(rec["run_id"])
-        else:
-            kept.append(rec)
-    if wrong:
-        warnings.warn(
-            f"{path}: {len(wrong)} record(s) (run_id {', '.join(sorted(set(wrong))[:5])}) "
-            "have params that differ from their run's in this config; ignored",
-            RuntimeWarning,
-            stacklevel=3,
-        )
-    if other:
-        warnings.warn(
-            f"{path}: records of {len(other)} run(s) not in this config; kept in the file, "
-            "left out of this sweep",
-            RuntimeWarning,
-            stacklevel=3,
-        )
-    return kept
-
-
-def _latest(records: Iterable[dict]) -> list[dict]:
-    """The last record of each run_id, in the order the run_ids first appear."""
-    out: dict[str, dict] = {}
-    for rec in records:
-        out[rec["run_id"]] = rec
-    return list(out.values())
-
-
-def load_records(out: str | Path, *, latest: bool = True) -> list[dict]:
-    """Records of a sweep directory (or of a ``records.jsonl`` file).
-
-    With ``latest`` (default) only the last record of each run_id is kept (a run that failed
-    and then succeeded on ``--resume`` appears once, as ok); ``latest=False`` gives every
-    line. A truncated or corrupt line (a killed writer) is skipped with a RuntimeWarning.
-    """
-    path = Path(out)
-    if path.is_dir():
-        path = path / RECORDS_FILE
-    if not path.is_file():
-        raise FileNotFoundError(f"no sweep records at {str(path)!r}")
-    recs = _read_records(path)
-    return _latest(recs) if latest else recs
-
-
-def _as_records(records: Any) -> list[dict]:
-    if isinstance(records, SweepResult):
-        return records.records
-    if isinstance(records, (str, Path)):
-        return load_records(records)
-    return _latest(records)
-
-
-# --------------------------------------------------------------------------- tables
-
-
-def _flatten(d: Mapping, prefix: str = "") -> dict:
-    out = {}
-    for k, v in d.items():
-        if isinstance(v, Mapping) and v:
-            out.update(_flatten(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
-
-
-def summary_table(records: Iterable[dict] | SweepResult | str | Path) -> list[dict]:
-    """One row per run: run_id, status, every param (flattened, dotted), every metric,
-    seconds and error.
-
-    A metric whose name clashes with a param or with these columns is named ``metric.NAME``.
-    """
-    rows = []
-    for rec in _as_records(records):
-        params = _flatten(rec.get("params") or {})
-        row = {"run_id": rec["run_id"], "status": rec["status"], **params}
-        for k, v in (rec.get("metrics") or {}).items():
-            col = k if k not in row and k not in ("seconds", "error") else f"metric.{k}"
-            row[col] = v
-        row["seconds"] = rec.get("seconds")
-        row["error"] = rec.get("error")
-        rows.append(row)
-    return rows
-
-
-def _columns(rows: Sequence[Mapping]) -> list[str]:
-    cols: dict[str, None] = {}
-    for row in rows:
-        for k in row:
-            if k not in ("seconds", "error"):
-                cols.setdefault(k, None)
-    return [*cols, "seconds", "error"] if rows else []
-
-
-def _cell(v: Any) -> Any:
-    if v is None:
-        return ""
-    if isinstance(v, (list, dict)):
-        return json.dumps(v)
-    return v
-
-
-def _atomic_write(path: Path, text: str | bytes) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as f:
-        f.write(text if isinstance(text, bytes) else text.encode())
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def _write_summary(path: Path, rows: list[dict]) -> None:
-    import io
-
-    buf = io.StringIO()
-    cols = _columns(rows)
-    w = csv.DictWriter(buf, fieldnames=cols, lineterminator="\n")
-    w.writeheader()
-    for row in rows:
-        w.writerow({c: _cell(row.get(c)) for c in cols})
-    _atomic_write(path, buf.getvalue())
-
-
-def _is_number(v: Any) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, str)
-
-
-def _group_key(v: Any) -> Any:
-    return json.dumps(v, sort_keys=True) if isinstance(v, (list, dict)) else v
-
-
-def _sort_key(v: Any) -> tuple:
-    if v is None:
-        return (2, "")
-    if _is_number(v):
-        return (0, float(v), "")
-    return (1, 0.0, str(v))
-
-
-def aggregate(
-    records: Iterable[dict] | SweepResult | str | Path,
-    by: Sequence[str],
-    metrics: Sequence[str],
-) -> list[dict]:
-    """Mean, std, min, max and count of ``metrics`` over the ok runs of each ``by`` group.
-
-    ``by`` names params (dotted for nested ones). Each row holds the ``by`` values, ``n``
-    (ok runs in the group) and, per metric ``m``: ``m_mean``, ``m_std`` (sample std, 0 for a
-    single value), ``m_min``, ``m_max`` and ``m_n`` (the finite values used: NaN and None
-    values are left out). Bools count as 0/1, so ``success_mean`` is a rate. Rows are sorted
-    by the ``by`` values. Failed runs are left out.
-    """
-    by, metrics = list(by), list(metrics)
-    recs = [r for r in _as_records(records) if r.get("status") == "ok"]
-    if not recs:
-        raise ValueError("no ok records to aggregate")
-    flat = [_flatten(r.get("params") or {}) for r in recs]
-    for b in by:
-        if not any(b in p for p in flat):
-            known = sorted({k for p in flat for k in p})
-            raise ValueError(f"aggregate: by={b!r} is not a param; params are {known}")
-    for m in metrics:
-        if not any(m in (r.get("metrics") or {}) for r in recs):
-            known = sorted({k for r in recs for k in (r.get("metrics") or {})})
-            raise ValueError(f"aggregate: metric {m!r} is not in the records; metrics are {known}")
-    groups: dict[tuple, list[int]] = {}
-    first: dict[tuple, tuple] = {}
-    for i, p in enumerate(flat):
-        vals = tuple(p.get(b) for b in by)
-        key = tuple(_group_key(v) for v in vals)
-        groups.setdefault(key, []).append(i)
-        first.setdefault(key, vals)
-    rows = []
-    for key in sorted(groups, key=lambda k: tuple(_sort_key(v) for v in first[k])):
-        idx = groups[key]
-        row: dict[str, Any] = dict(zip(by, first[key], strict=True))
-        row["n"] = len(idx)
-        for m in metrics:
-            vals = []
-            for i in idx:
-                v = (recs[i].get("metrics") or {}).get(m)
-                if v is None:
-                    continue
-                if not _is_number(v):
-                    raise ValueError(
-                        f"aggregate: metric {m!r} has a non-numeric value {v!r} "
-                        f"(run {recs[i]['run_id']})"
-                    )
-                if math.isfinite(float(v)):
-                    vals.append(float(v))
-            a = np.asarray(vals, dtype=float)
-            n = a.size
-            row[f"{m}_mean"] = float(a.mean()) if n else math.nan
-            row[f"{m}_std"] = float(a.std(ddof=1)) if n > 1 else (0.0 if n else math.nan)
-            row[f"{m}_min"] = float(a.min()) if n else math.nan
-            row[f"{m}_max"] = float(a.max()) if n else math.nan
-            row[f"{m}_n"] = n
-        rows.append(row)
-    return rows
-
-
-# --------------------------------------------------------------------------- plots
-
-
-def plot_sweep(
-    records: Iterable[dict] | SweepResult | str | Path,
-    x: str,
-    y: str,
-    hue: str | None = "strategy",
-    path: str | Path | None = None,
-    *,
-    band: str = "std",
-    title: str | None = None,
-):
-    """Metric ``y`` against param ``x``, one line per value of param ``hue``.
-
-    Each point is the mean over the ok runs with that ``x`` and ``hue`` (the seeds, and any
-    other param that varies, which a warning names); the shaded band is mean ± 1 sample std
-    (``band="std"``) or the min-max range (``band="minmax"``). A ``hue`` that no run has
-    gives one line. Non-numeric ``x`` values are placed as categories. Saved as PNG to
-    ``path`` when given; returns the :class:`matplotlib.figure.Figure` (no pyplot state).
-    """
-    from matplotlib.figure import Figure
-
-    if band not in ("std", "minmax"):
-        raise ValueError(f"band must be 'std' or 'minmax', got {band!r}")
-    recs = _as_records(records)
-    ok = [r for r in recs if r.get("status") == "ok"]
-    if not ok:
-        raise ValueError("plot_sweep: no ok records to plot")
-    flat = [_flatten(r.get("params") or {}) for r in ok]
-    if not any(x in p for p in flat):
-        known = sorted({k for p in flat for k in p})
-        raise ValueError(f"plot_sweep: x={x!r} is not a param; params are {known}")
-    hue_used = hue if hue and any(hue in p for p in flat) else None
-    if hue_used == x:
-        hue_used = None
-    by = [hue_used, x] if hue_used else [x]
-    rows = aggregate(ok, by, [y])
-    varying = sorted(
-        k
-        for k in {k for p in flat for k in p}
-        if k not in (x, hue_used, "seed") and len({_group_key(p.get(k)) for p in flat}) > 1
-    )
-    if varying:
-        warnings.warn(
-            f"plot_sweep: params {varying} also vary; each point averages over them",
-            stacklevel=2,
-        )
-
-    xs_all = [r[x] for r in rows]
-    numeric = all(_is_number(v) and not isinstance(v, bool) for v in xs_all)
-    cats: list[Any] = []
-    if not numeric:
-        for v in sorted({_group_key(v): v for v in xs_all}.values(), key=_sort_key):
-            cats.append(_group_key(v))
-
-    fig = Figure(figsize=(6.4, 4.2), layout="constrained")
-    ax = fig.add_subplot()
-    hues = (
-        sorted({_group_key(r.get(hue_used)) for r in rows}, key=_sort_key) if hue_used else [None]
-    )
-    ns = []
-    for hv in hues:
-        pts = [r for r in rows if not hue_used or _group_key(r.get(hue_used)) == hv]
-        pts = [r for r in pts if r[f"{y}_n"] > 0]
-        if not pts:
-            continue
-        pts.sort(key=lambda r: _sort_key(r[x]))
-        xv = np.array([float(r[x]) if numeric else cats.index(_group_key(r[x])) for r in pts])
-        mean = np.array([r[f"{y}_mean"] for r in pts])
-        if band == "std":
-            sd = np.array([r[f"{y}_std"] for r in pts])
-            lo, hi = mean - sd, mean + sd
-        else:
-            lo = np.array([r[f"{y}_min"] for r in pts])
-            hi = np.array([r[f"{y}_max"] for r in pts])
-        label = None if hue_used is None else f"{hv}"
-        (line,) = ax.plot(xv, mean, marker="o", label=label)
-        ax.fill_between(xv, lo, hi, color=line.get_color(), alpha=0.2, linewidth=0)
-        ns.extend(r[f"{y}_n"] for r in pts)
-    if not numeric:
-        ax.set_xticks(range(len(cats)), [str(c) for c in cats])
-    ax.set_xlabel(x)
-    ax.set_ylabel(y)
-    if hue_used:
-        ax.legend(title=hue_used)
-    ax.grid(alpha=0.3)
-    n_failed = len(recs) - len(ok)
-    band_txt = "±1 std" if band == "std" else "min-max"
-    n_txt = f"n={min(ns)}" if ns and min(ns) == max(ns) else f"n={min(ns)}-{max(ns)}"
-    sub = f"mean, band {band_txt}, {n_txt} per point"
-    if n_failed:
-        sub += f", {n_failed} failed run(s) left out"
-    name = ok[0].get("sweep")
-    head = title if title is not None else (f"{name}: {y} vs {x}" if name else f"{y} vs {x}")
-    ax.set_title(f"{head}\n{sub}", fontsize=10)
-    if path is not None:
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fig.savefig(path, format="png", dpi=120)
-    return fig
-
-
 # --------------------------------------------------------------------------- running
-
-
-@dataclasses.dataclass
-class SweepResult:
-    """What :func:`run_sweep` did.
-
-    ``records`` holds the latest record of every run of the config, in the config's order;
-    ``n_skipped`` runs were already ok in ``out`` (resume) and ``n_run`` ran in this call.
-    """
-
-    name: str
-    out: Path
-    records: list[dict]
-    n_run: int
-    n_skipped: int
-    seconds: float
-
-    @property
-    def n_ok(self) -> int:
-        return sum(r["status"] == "ok" for r in self.records)
-
-    @property
-    def n_failed(self) -> int:
-        return sum(r["status"] != "ok" for r in self.records)
-
-    @property
-    def failed(self) -> list[dict]:
-        return [r for r in self.records if r["status"] != "ok"]
-
-    @property
-    def ok(self) -> bool:
-        return self.n_failed == 0
-
-    @property
-    def records_path(self) -> Path:
-        return self.out / RECORDS_FILE
-
-    @property
-    def summary_path(self) -> Path:
-        return self.out / SUMMARY_FILE
-
-    @property
-    def config_path(self) -> Path:
-        return self.out / CONFIG_FILE
-
-    def table(self) -> list[dict]:
-        return summary_table(self.records)
 
 
 @contextlib.contextmanager
