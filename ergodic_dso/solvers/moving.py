@@ -132,6 +132,12 @@ def problem_error(problem: CouplingProblem) -> str | None:
 # -- small pieces ---------------------------------------------------------------------------
 
 
+def _tiny(t: Tensor) -> float:
+    """The smallest positive normal number of ``t``'s dtype (``1e-300`` underflows to 0 in
+    float32, where ``log`` of it is ``-inf`` and ``0 * log 0`` a NaN)."""
+    return torch.finfo(t.dtype).tiny
+
+
 def _gauss(x: Tensor, y: Tensor, s2: Tensor) -> Tensor:
     """``N(x_a - y_b; 0, s2_t I)`` for ``x (T, M, d)``, ``y (T, N, d)``, ``s2 (T,)``:
     ``(T, M, N)``."""
@@ -175,12 +181,12 @@ def _root(gap: Callable[[Tensor], tuple[Tensor, Tensor | None]], need: Tensor, g
         hi = torch.where(need & ~above, x, hi)
         ghi = torch.where(need & ~above, gx, ghi)
         if newton:
-            step = x - gx / dx.clamp_max(-1e-300)
+            step = x - gx / dx.clamp_max(-_tiny(dx))
         else:  # Illinois: halve the stale end's value when the same end moves twice
             glo = torch.where(~above & (side < 0), 0.5 * glo, glo)
             ghi = torch.where(above & (side > 0), 0.5 * ghi, ghi)
             side = torch.where(above, 1.0, -1.0).to(guess.dtype)
-            step = hi - ghi * (hi - lo) / (ghi - glo).clamp_max(-1e-300)
+            step = hi - ghi * (hi - lo) / (ghi - glo).clamp_max(-_tiny(glo))
         bad = ~((step > lo) & (step < hi))
         open_hi = torch.isinf(hi)
         fallback = torch.where(open_hi, torch.where(lo > 0, 4 * lo, torch.ones_like(lo)),
@@ -470,7 +476,7 @@ def _speed_dirs(setup: _Setup, log_mass: dict[int, Tensor], pos: dict[int, Tenso
             m = (torch.exp(log_mass[i])[..., None] * pos[i]).sum(1)
             step = m - torch.cat([setup.start[i][None], m[:-1]])
             norm = step.norm(dim=-1, keepdim=True)
-            out[i] = torch.where(norm > 0, step / norm.clamp_min(1e-300), 0.0)
+            out[i] = torch.where(norm > 0, step / norm.clamp_min(_tiny(norm)), 0.0)
     return out
 
 
@@ -713,7 +719,7 @@ def _grid_round(setup: _Setup, log_pi: dict[int, Tensor], mult: _Multipliers
     for i, lp in log_pi.items():
         pi = torch.exp(lp)
         p = g.blur(pi.reshape(shape), setup.h[i][None]).reshape(g.T, -1) / cell
-        log_ratio = torch.log(p.clamp_min(1e-300)) - setup.log_prior[i]
+        log_ratio = torch.log(p.clamp_min(_tiny(p))) - setup.log_prior[i]
         dens[i] = pi
         grad[i] = g.blur(log_ratio.reshape(shape), setup.h[i][None]).reshape(g.T, -1)
         kl += float(((p * log_ratio).sum(-1) * g.cell * setup.live[i]).sum())
@@ -770,7 +776,7 @@ def _particle_round(setup: _Setup, x: dict[int, Tensor], lw: dict[int, Tensor],
         hb = (h**2 - g.spacing**2 / 6).clamp_min(0.25 * h**2).sqrt()
         pi = g.bin(x[i][None], torch.exp(lw[i])[None])
         p = g.blur(pi, hb[None]).reshape(g.T, -1) / g.cell[:, None]
-        log_ratio = torch.log(p.clamp_min(1e-300)) - setup.log_prior[i]
+        log_ratio = torch.log(p.clamp_min(_tiny(p))) - setup.log_prior[i]
         smooth = g.blur(log_ratio.reshape(1, g.T, *g.shape), h[None])
         grad[i] = g.read(smooth, x[i][None])[0]
     w = dict(w_all)
@@ -838,7 +844,7 @@ def _meet_bounds(setup: _Setup, kernels: dict, w: dict[int, Tensor], lam: dict,
                 a = torch.softmax(li - delta[:, None] * psi_i, -1)
                 c = torch.softmax(lj - delta[:, None] * psi_j, -1)
                 ov = (a[:, None, :] @ K @ c[:, :, None])[:, 0, 0]
-                return torch.log(ov.clamp_min(1e-300)) - lb
+                return torch.log(ov.clamp_min(_tiny(ov))) - lb
 
             over = excess(torch.zeros_like(lb)) > 1e-9
             if not bool(over.any()):
@@ -868,7 +874,7 @@ def _divergence(setup: _Setup, x: Tensor, w: Tensor, i: int) -> Tensor:
     agent is not live (it is its prior there)."""
     g = setup.grids
     p = _kernel_sum(g.nodes(), x, w, setup.h[i] ** 2)
-    log_ratio = torch.log(p.clamp_min(1e-300)) - setup.log_prior[i]
+    log_ratio = torch.log(p.clamp_min(_tiny(p))) - setup.log_prior[i]
     kl = (torch.where(p > 0, p * log_ratio, 0.0)).sum(-1) * g.cell
     return torch.where(setup.live[i], kl, 0.0)
 
@@ -894,7 +900,7 @@ def _start_densities(setup: _Setup, x: dict, lam: dict, weights: dict
                                        g.cell[:, None])
                 logit = logit - lab[:, None] * field
         held = g.bin(x[i][None], weights[i][None])
-        held = torch.log(held.reshape(g.T, -1).clamp_min(1e-300))
+        held = torch.log(held.reshape(g.T, -1).clamp_min(_tiny(held)))
         log_pi[i] = torch.where(setup.live[i][:, None], _floored(logit), held)
     return _masked(setup, log_pi)
 

@@ -48,15 +48,16 @@ JUMPS = np.array([0.0, 0.2, 0.4, 2.0, 2.2, 2.4])  # the prior's means: a 1.6 jum
 SD, STEP, H1, N1 = 0.1, 0.5, 0.01, 256
 
 
-def _jump_problem(substeps: int = 1) -> eds.CouplingProblem:
+def _jump_problem(substeps: int = 1, dtype: torch.dtype = F64, walls=None
+                  ) -> eds.CouplingProblem:
     T = JUMPS.size
-    prior = eds.GaussianPreference(torch.tensor(JUMPS[:, None]),
-                                   torch.full((T, 1, 1), SD**2, dtype=F64))
+    prior = eds.GaussianPreference(torch.tensor(JUMPS[:, None], dtype=dtype),
+                                   torch.full((T, 1, 1), SD**2, dtype=dtype))
     init = eds.ParticlePreference.from_preference(prior, N1, generator=torch.Generator()
                                                   .manual_seed(0), bandwidth=H1)
     motion = Motion(torch.zeros(1, 1, dtype=F64), torch.tensor([STEP], dtype=F64), substeps)
     return eds.CouplingProblem([prior], init=[init], optimize=["weights+positions"],
-                               motion=motion)
+                               motion=motion, walls=walls)
 
 
 def _chain_optimum() -> tuple[np.ndarray, float]:
@@ -107,6 +108,30 @@ def test_speed_bound_reaches_the_exact_optimum(jumped):
 def test_motion_goes_to_moving_by_default(jumped):
     problem, _ = jumped
     assert pick_method(problem) == "moving"
+
+
+def test_float32(jumped):
+    """The same solve in float32: the same optimum (to 1e-4 relative), its rows met."""
+    _, res64 = jumped
+    res = eds.solve(_jump_problem(dtype=torch.float32), method="moving")
+    assert res.preferences[0].particles.dtype == torch.float32
+    assert res.objective == pytest.approx(res64.objective, rel=1e-4)
+    assert float(res.violations["speed"].max()) <= 1e-5
+
+
+def test_a_wall_across_the_line_is_not_crossed():
+    """1-D: a wall between 1.0 and 1.2 across the prior's jump: the plan walks up to it and
+    stays (every weighted particle short of it, at the steps and the sub-steps)."""
+    walls = torch.tensor([[[1.0], [1.2]]], dtype=F64)
+    problem = _jump_problem(walls=walls)
+    res = eds.solve(problem, method="moving")
+    assert res.converged, res
+    for name, v in res.violations.items():
+        assert float(v.max()) <= SHARED_TOL, name
+    q = res.preferences[0]
+    for p in (q, interpolate(q, problem.motion.start[0], 4)):
+        assert bool((p.particles[p.weights > 1e-6] < 1.0).all())
+    assert float(q.mean()[-1, 0]) > 0.9  # as far as it can go
 
 
 def test_deterministic(jumped):
