@@ -26,6 +26,7 @@ CONFIG_KEYS = ("name", "run", "base", "grid", "runs", "seeds", "description")
 RUNNERS: dict[str, str] = {
     "episode": "ergodic_dso.studies.episodes:run_episode",
     "crowdnav": "ergodic_dso.studies.crowdnav:run_crowdnav_episode",
+    "recorded": "ergodic_dso.studies.recorded_protocol:run_recorded_episode",
     "toy": "ergodic_dso.studies.sweep:_toy_run",
 }
 

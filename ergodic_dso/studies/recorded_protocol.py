@@ -1,0 +1,225 @@
+"""The full recorded-pedestrian protocol: the robot in place of every eligible person of a
+sequence, as a sweep (``experiments/pedestrians_*.yaml``, runner ``"recorded"``).
+
+One run is one episode of :mod:`ergodic_dso.studies.crowd_eval`: the robot replaces the
+``seed``-th eligible person of ``sequence`` (the order of
+:func:`~ergodic_dso.studies.pedestrians.select_episodes`: tracks of at least 4 s and 2 m,
+ids ascending), the others are replayed, predictions come from the past only. A config with
+``seeds: {range: [0, N]}`` runs every eligible track of a sequence with ``N`` of them.
+
+Besides the episode metrics of :func:`~ergodic_dso.studies.crowd_eval.run_pedestrian_episode`
+(on the continuous paths: both agents move linearly between the 0.4 s samples), each record
+has the per-episode outcomes of DistNav's evaluation on ETH, for the robot and, under
+``human_``, for the person it replaced:
+
+* ``collision``: the smallest centre distance to anyone below :data:`COLLISION_DISTANCE`
+  (0.21 m);
+* ``discomfort``: that distance in ``[0.21, 0.3)`` m (:data:`DISCOMFORT_DISTANCE`);
+* ``detour``: the path more than :data:`FREEZING_RATIO` (1.25) times the person's (DistNav's
+  "freezing"; the person's own ratio is 1, so their rate is 0 by definition).
+
+:func:`protocol_summary` turns the records into rates with Wilson intervals per sequence
+and strategy, with the people's own rates as a row of their own (``strategy`` ``"human"``).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+from ergodic_dso.studies.crowd_eval import default_planner, run_pedestrian_episode
+from ergodic_dso.studies.crowdnav import wilson_interval
+from ergodic_dso.studies.pedestrians import Recording, load_obsmat, select_episodes
+
+__all__ = [
+    "COLLISION_DISTANCE",
+    "DISCOMFORT_DISTANCE",
+    "FREEZING_RATIO",
+    "outcomes",
+    "protocol_summary",
+    "protocol_table",
+    "run_recorded_episode",
+]
+
+#: A centre distance below this is a collision (m), as in DistNav's ETH evaluation.
+COLLISION_DISTANCE = 0.21
+#: A smallest distance from :data:`COLLISION_DISTANCE` up to this is discomfort (m).
+DISCOMFORT_DISTANCE = 0.3
+#: A path longer than this many times the person's counts as a detour ("freezing").
+FREEZING_RATIO = 1.25
+
+#: The metrics of a record copied from the episode (robot and ``human_``).
+_KEPT = ("min_distance", "path_length_ratio", "time_to_goal", "success", "collisions_0.2",
+         "collisions_0.6", "freezing", "freezing_time")
+#: The robot's planning figures copied from the episode.
+_PLANNING = ("plan_time_mean", "plan_time_max", "n_plans", "unconverged_plans",
+             "fallback_plans", "max_plan_violation")
+#: The rates of :func:`protocol_summary`.
+RATES = ("collision", "discomfort", "detour", "success")
+
+
+def outcomes(min_distance: float | None, path_length_ratio: float | None) -> dict[str, float]:
+    """DistNav's per-episode outcomes from an episode's smallest centre distance (m) and
+    path-length ratio: ``collision`` (``d < 0.21``), ``discomfort`` (``0.21 <= d < 0.3``)
+    and ``detour`` (``ratio > 1.25``), each 0.0 or 1.0 (NaN where the input is missing)."""
+    out: dict[str, float] = {}
+    if min_distance is None or not math.isfinite(min_distance):
+        # no other person was ever present: nobody to touch
+        d = math.inf if min_distance is not None else math.nan
+    else:
+        d = float(min_distance)
+    if math.isnan(d):
+        out["collision"] = out["discomfort"] = math.nan
+    else:
+        out["collision"] = float(d < COLLISION_DISTANCE)
+        out["discomfort"] = float(COLLISION_DISTANCE <= d < DISCOMFORT_DISTANCE)
+    if path_length_ratio is None or not math.isfinite(path_length_ratio):
+        out["detour"] = math.nan
+    else:
+        out["detour"] = float(path_length_ratio > FREEZING_RATIO)
+    return out
+
+
+@functools.lru_cache(maxsize=8)
+def _recording(sequence: str) -> Recording:
+    """A sequence, loaded once per process (a sweep worker runs many of its episodes)."""
+    return load_obsmat(sequence)
+
+
+@functools.lru_cache(maxsize=8)
+def _eligible(sequence: str) -> tuple[int, ...]:
+    return tuple(select_episodes(_recording(sequence)))
+
+
+def run_recorded_episode(
+    sequence: str,
+    strategy: str,
+    seed: int,
+    horizon: int = 12,
+    n_particles: int = 128,
+    max_others: int = 6,
+    sensing_radius: float = 6.0,
+    pairs: str = "robot",
+) -> dict[str, Any]:
+    """One episode of the protocol (module doc) and its flat record.
+
+    Parameters
+    ----------
+    sequence : the sequence folder (with ``obsmat.txt``) or file
+    strategy : ``ptp``, ``tsc``, ``dsc-gaussian``, ``dsc-particle`` or ``ibr``
+    seed : the rank of the replaced person among the sequence's eligible tracks (``0`` to
+        ``N - 1``); a rank beyond them is a ``ValueError``
+    horizon, n_particles : the planner's (:func:`~ergodic_dso.studies.crowd_eval.
+        default_planner`, the recording's ``dt``)
+    max_others, sensing_radius, pairs : as ``ergodic-dso pedestrians``
+
+    Returns
+    -------
+    dict of ``sequence`` (its name), ``pid``, the robot's ``collision``, ``discomfort``,
+    ``detour`` (:func:`outcomes`), ``min_distance``, ``path_length_ratio``,
+    ``time_to_goal``, ``success``, ``collisions_0.2``, ``collisions_0.6``, ``freezing``,
+    ``freezing_time`` and planning figures, and the person's same figures under
+    ``human_``; an episode the simulator failed raises (the sweep records the failure).
+    """
+    ids = _eligible(str(sequence))
+    rank = int(seed)
+    if not 0 <= rank < len(ids):
+        raise ValueError(f"seed must be the rank of an eligible track, 0 to {len(ids) - 1} for "
+                         f"{sequence!r}, got {seed}")
+    recording = _recording(str(sequence))
+    planner = default_planner(recording.dt, horizon=int(horizon), n_particles=int(n_particles))
+    rec = run_pedestrian_episode(recording, ids[rank], strategy, planner=planner,
+                                 max_others=max_others, sensing_radius=sensing_radius,
+                                 pairs=pairs)
+    if rec["status"] != "ok":
+        raise RuntimeError(f"episode of pid {ids[rank]} failed: {rec['error']}")
+    out: dict[str, Any] = {"sequence": rec["sequence"], "pid": rec["pid"]}
+    out.update(outcomes(rec["min_distance"], rec["path_length_ratio"]))
+    out.update({k: rec[k] for k in _KEPT + _PLANNING})
+    human = rec["human"]
+    for k, v in outcomes(human["min_distance"], human["path_length_ratio"]).items():
+        out[f"human_{k}"] = v
+    out.update({f"human_{k}": human[k] for k in _KEPT})
+    return out
+
+
+def _metrics(record: Mapping[str, Any]) -> Mapping[str, Any]:
+    return record.get("metrics", record)
+
+
+def protocol_summary(records: Sequence[Mapping[str, Any]], confidence: float = 0.95
+                     ) -> list[dict[str, Any]]:
+    """Rates per sequence and strategy: for each of :data:`RATES` the fraction of the ok
+    episodes and its Wilson interval (``{rate}_lo``, ``{rate}_hi``), ``n``, the mean
+    smallest distance and path-length ratio, the mean time to goal over the successful
+    episodes and the mean planning time; then, per sequence, a row ``strategy="human"`` with
+    the replaced people's own figures (each person once, from the first strategy's runs).
+    ``records`` are sweep records (``status`` ``"ok"`` kept, ``params`` and ``metrics``)."""
+    groups: dict[tuple[str, str], list[Mapping[str, Any]]] = {}
+    people: dict[str, dict[int, Mapping[str, Any]]] = {}
+    for r in records:
+        if r.get("status", "ok") != "ok":
+            continue
+        m = _metrics(r)
+        params = r.get("params", r)
+        key = (str(m["sequence"]), str(params["strategy"]))
+        groups.setdefault(key, []).append(m)
+        people.setdefault(key[0], {}).setdefault(int(m["pid"]), m)
+    rows = []
+    for (seq, strategy), ms in sorted(groups.items()):
+        rows.append(_row(seq, strategy, ms, "", confidence))
+    for seq, by_pid in sorted(people.items()):
+        rows.append(_row(seq, "human", list(by_pid.values()), "human_", confidence))
+    return rows
+
+
+def _mean(values: Sequence[float]) -> float:
+    v = [float(x) for x in values if x is not None and math.isfinite(float(x))]
+    return sum(v) / len(v) if v else math.nan
+
+
+def _row(seq: str, strategy: str, ms: Sequence[Mapping[str, Any]], prefix: str,
+         confidence: float) -> dict[str, Any]:
+    row: dict[str, Any] = {"sequence": seq, "strategy": strategy, "n": len(ms)}
+    for rate in RATES:
+        vals = [float(m[prefix + rate]) for m in ms
+                if m.get(prefix + rate) is not None and math.isfinite(float(m[prefix + rate]))]
+        k, n = sum(vals), len(vals)
+        row[rate] = k / n if n else math.nan
+        row[f"{rate}_lo"], row[f"{rate}_hi"] = wilson_interval(k, n, confidence) if n else (
+            math.nan, math.nan)
+    row["min_distance"] = _mean([m[prefix + "min_distance"] for m in ms])
+    row["path_length_ratio"] = _mean([m[prefix + "path_length_ratio"] for m in ms])
+    row["time_to_goal"] = _mean([m[prefix + "time_to_goal"] for m in ms
+                                 if float(m[prefix + "success"] or 0.0) > 0])
+    row["plan_time_mean"] = _mean([m.get("plan_time_mean") for m in ms]) if not prefix else (
+        math.nan)
+    return row
+
+
+def protocol_table(rows: Sequence[Mapping[str, Any]]) -> str:
+    """A Markdown table of :func:`protocol_summary`'s rows: rates with their intervals,
+    the mean smallest distance, path-length ratio, time to goal and planning time (ms)."""
+    head = ["sequence", "strategy", "n", "collision < 0.21 m", "discomfort 0.21-0.3 m",
+            "detour > 1.25", "success", "min distance (m)", "path ratio", "time to goal (s)",
+            "plan time (ms)"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+
+    def rate(row: Mapping[str, Any], k: str) -> str:
+        if not math.isfinite(row[k]):
+            return "n/a"
+        return f"{row[k]:.3f} [{row[k + '_lo']:.3f}, {row[k + '_hi']:.3f}]"
+
+    def num(v: float, fmt: str) -> str:
+        return "n/a" if not math.isfinite(v) else format(v, fmt)
+
+    for r in rows:
+        lines.append("| " + " | ".join([
+            r["sequence"], r["strategy"], str(r["n"]), rate(r, "collision"),
+            rate(r, "discomfort"), rate(r, "detour"), rate(r, "success"),
+            num(r["min_distance"], ".2f"), num(r["path_length_ratio"], ".2f"),
+            num(r["time_to_goal"], ".2f"), num(1e3 * r["plan_time_mean"], ".0f"),
+        ]) + " |")
+    return "\n".join(lines)
