@@ -264,13 +264,16 @@ def test_registered_runner_spellings():
         assert sweep._trusted_target(spec) == episode
     for spec in ("toy", TOY):
         assert sweep.resolve_run_fn(spec) is sweep._toy_run
-    assert set(sweep.RUNNERS) == {"episode", "crowdnav", "toy"}
+    assert set(sweep.RUNNERS) == {"episode", "crowdnav", "recorded", "toy"}
     crowdnav = "ergodic_dso.studies.crowdnav:run_crowdnav_episode"
     assert sweep._trusted_target("crowdnav") == crowdnav
+    recorded = "ergodic_dso.studies.recorded_protocol:run_recorded_episode"
+    assert sweep._trusted_target("recorded") == recorded
     # every config of experiments/ names a registered runner, and expands
     for path in sorted(Path(__file__).resolve().parents[2].glob("experiments/*.yaml")):
         cfg = sweep.load_config(path)
-        want = crowdnav if path.stem.startswith("crowdnav") else episode
+        want = (crowdnav if path.stem.startswith("crowdnav") else
+                recorded if path.stem.startswith("pedestrians") else episode)
         assert sweep._trusted_target(cfg["run"]) == want
         assert sweep.expand_config(cfg)
     with pytest.raises(ValueError, match=r"'os:system' is not a registered runner"):
