@@ -24,12 +24,14 @@ and strategy, with the people's own rates as a row of their own (``strategy`` ``
 
 from __future__ import annotations
 
+import argparse
 import functools
 import math
+import os
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from ergodic_dso.studies.crowd_eval import default_planner, run_pedestrian_episode
+from ergodic_dso.studies.crowd_eval import default_planner, plot_episodes, run_pedestrian_episode
 from ergodic_dso.studies.crowdnav import wilson_interval
 from ergodic_dso.studies.pedestrians import Recording, load_obsmat, select_episodes
 
@@ -37,7 +39,9 @@ __all__ = [
     "COLLISION_DISTANCE",
     "DISCOMFORT_DISTANCE",
     "FREEZING_RATIO",
+    "main",
     "outcomes",
+    "plot_worst_episodes",
     "protocol_summary",
     "protocol_table",
     "run_recorded_episode",
@@ -223,3 +227,62 @@ def protocol_table(rows: Sequence[Mapping[str, Any]]) -> str:
             num(r["time_to_goal"], ".2f"), num(1e3 * r["plan_time_mean"], ".0f"),
         ]) + " |")
     return "\n".join(lines)
+
+
+def worst_episodes(records: Sequence[Mapping[str, Any]]) -> list[tuple[str, int, str]]:
+    """Per sequence and strategy, the ok episode whose robot came closest to anyone:
+    ``(sequence, rank, strategy)`` (``rank`` the run's ``seed``), in the records' order."""
+    best: dict[tuple[str, str], tuple[float, int]] = {}
+    for r in records:
+        if r.get("status", "ok") != "ok":
+            continue
+        m, params = _metrics(r), r.get("params", r)
+        key = (str(params["sequence"]), str(params["strategy"]))
+        d = float(m["min_distance"]) if m.get("min_distance") is not None else math.inf
+        if key not in best or d < best[key][0]:
+            best[key] = (d, int(params["seed"]))
+    return [(seq, rank, strategy) for (seq, strategy), (_, rank) in best.items()]
+
+
+def plot_worst_episodes(records: Sequence[Mapping[str, Any]], path: str | os.PathLike,
+                        horizon: int = 12, n_particles: int = 128) -> list[tuple[str, int]]:
+    """The figure of the worst episodes (:func:`worst_episodes`), run again (the episodes
+    are deterministic) with every strategy of the records on each of their people, one
+    panel per person (:func:`~ergodic_dso.studies.crowd_eval.plot_episodes`; one sequence
+    per figure: the first one's). Returns the ``(sequence, pid)`` drawn."""
+    worst = worst_episodes(records)
+    if not worst:
+        return []
+    seq = worst[0][0]
+    strategies = list(dict.fromkeys(s for _, _, s in worst))
+    ranks = list(dict.fromkeys(rank for q, rank, _ in worst if q == seq))
+    recording = _recording(seq)
+    planner = default_planner(recording.dt, horizon=int(horizon), n_particles=int(n_particles))
+    ids = _eligible(seq)
+    runs = [run_pedestrian_episode(recording, ids[rank], name, planner=planner)
+            for rank in ranks for name in strategies]
+    plot_episodes(recording, runs, path, max_panels=len(ranks))
+    return [(recording.name, ids[rank]) for rank in ranks]
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m ergodic_dso.studies.recorded_protocol OUT [OUT ...] [--figure PNG]``:
+    the table of the sweeps in ``OUT`` (:func:`protocol_table`) and, with ``--figure``,
+    the worst episodes of the first one (:func:`plot_worst_episodes`)."""
+    from ergodic_dso.studies.sweep import load_records
+
+    parser = argparse.ArgumentParser(description="the recorded-pedestrian protocol's table")
+    parser.add_argument("out", nargs="+", help="sweep output folders")
+    parser.add_argument("--figure", help="write the worst episodes of the first folder here")
+    args = parser.parse_args(argv)
+    records = [r for out in args.out for r in load_records(out)]
+    print(protocol_table(protocol_summary(records)))
+    if args.figure:
+        drawn = plot_worst_episodes(load_records(args.out[0]), args.figure)
+        print(f"worst episodes ({', '.join(f'{q} pedestrian {p}' for q, p in drawn)}) -> "
+              f"{args.figure}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -19,7 +19,7 @@ from ergodic_dso.navigation import metrics as M
 from ergodic_dso.studies import crowd_eval as ce
 from ergodic_dso.studies import recorded_protocol as rp
 from ergodic_dso.studies.crowdnav import wilson_interval
-from ergodic_dso.studies.sweep import run_sweep
+from ergodic_dso.studies.sweep import load_records, run_sweep
 
 
 @pytest.mark.parametrize(
@@ -89,3 +89,21 @@ def test_sweep_and_summary(tmp_path, monkeypatch):
     assert rows[2]["detour"] == 0.0  # the people's own paths: ratio 1
     table = rp.protocol_table(rows)
     assert table.count("\n") == 4 and "| mini | human | 2 |" in table
+
+
+def test_table_and_worst_episodes_from_the_command(tmp_path, monkeypatch, capsys):
+    seq = _write_obsmat(tmp_path / "mini", _mini_recording())
+    monkeypatch.setattr(ce, "make_strategy", lambda name, cfg: _StraightLine())
+    rp._recording.cache_clear()
+    rp._eligible.cache_clear()
+    cfg = {"name": "mini", "run": "recorded",
+           "base": {"sequence": str(seq), "horizon": 4, "n_particles": 16},
+           "grid": {"strategy": ["ptp"]}, "seeds": {"range": [0, 2]}}
+    run_sweep(cfg, tmp_path / "out", backend="serial")
+    records = load_records(tmp_path / "out")
+    assert len(records) == 2 and rp.worst_episodes(records) == [(str(seq), 0, "ptp")]
+    figure = tmp_path / "worst.png"
+    assert rp.main([str(tmp_path / "out"), "--figure", str(figure)]) == 0
+    out = capsys.readouterr().out
+    assert "| mini | ptp | 2 |" in out and "mini pedestrian 1" in out
+    assert figure.stat().st_size > 1000
