@@ -71,15 +71,21 @@ def test_runner_on_a_two_person_recording(tmp_path, monkeypatch):
         rp.run_recorded_episode(str(seq), "ptp", 2)
 
 
-def test_sweep_and_summary(tmp_path, monkeypatch):
+def _mini_sweep(tmp_path, monkeypatch, strategies: list[str]):
+    """The protocol's sweep over both people of the two-person recording, with the
+    stand-in strategy; returns the sequence folder and the sweep's result."""
     seq = _write_obsmat(tmp_path / "mini", _mini_recording())
     monkeypatch.setattr(ce, "make_strategy", lambda name, cfg: _StraightLine())
     rp._recording.cache_clear()
     rp._eligible.cache_clear()
     cfg = {"name": "mini", "run": "recorded",
            "base": {"sequence": str(seq), "horizon": 4, "n_particles": 16},
-           "grid": {"strategy": ["ptp", "tsc"]}, "seeds": {"range": [0, 2]}}
-    res = run_sweep(cfg, tmp_path / "out", backend="serial")
+           "grid": {"strategy": strategies}, "seeds": {"range": [0, 2]}}
+    return seq, run_sweep(cfg, tmp_path / "out", backend="serial")
+
+
+def test_sweep_and_summary(tmp_path, monkeypatch):
+    _, res = _mini_sweep(tmp_path, monkeypatch, ["ptp", "tsc"])
     assert res.ok and len(res.records) == 4
     rows = rp.protocol_summary(res.records)
     assert [(r["strategy"], r["n"]) for r in rows] == [("ptp", 2), ("tsc", 2), ("human", 2)]
@@ -92,14 +98,7 @@ def test_sweep_and_summary(tmp_path, monkeypatch):
 
 
 def test_table_and_worst_episodes_from_the_command(tmp_path, monkeypatch, capsys):
-    seq = _write_obsmat(tmp_path / "mini", _mini_recording())
-    monkeypatch.setattr(ce, "make_strategy", lambda name, cfg: _StraightLine())
-    rp._recording.cache_clear()
-    rp._eligible.cache_clear()
-    cfg = {"name": "mini", "run": "recorded",
-           "base": {"sequence": str(seq), "horizon": 4, "n_particles": 16},
-           "grid": {"strategy": ["ptp"]}, "seeds": {"range": [0, 2]}}
-    run_sweep(cfg, tmp_path / "out", backend="serial")
+    seq, _ = _mini_sweep(tmp_path, monkeypatch, ["ptp"])
     records = load_records(tmp_path / "out")
     assert len(records) == 2 and rp.worst_episodes(records) == [(str(seq), 0, "ptp")]
     figure = tmp_path / "worst.png"
