@@ -1006,36 +1006,42 @@ def solve_moving(
     tol: float = 1e-5,
     polish: int = 20,
 ) -> SolveResult:
-    """Solve a per-step particle problem for the particles' positions and weights (module
-    doc): the weights-only start, at most ``max_iter`` rounds of mirror descent on the
-    grids, particles that quantize the grid densities, ``polish`` rounds on their weights,
-    a last root per pair.
+    """Solve a particle problem for the particles' positions and weights (module doc): the
+    weights-only start, at most ``max_iter`` rounds of mirror descent on the grids, then
+    particles that quantize the grid densities with ``polish`` rounds on their weights and
+    last roots (per step), or, with a motion, trajectories with one weight each solved by
+    the trajectory-weight dual.
 
     Parameters
     ----------
     problem : CouplingProblem
         Particle agents in ``"weights+positions"`` (moved) or ``"fixed"`` mode, ``d`` 1 or
-        2, no motion, no walls, no aggregate, no smoothness, KL divergence
-        (:func:`problem_error`). The moved agents' given particles are taken as samples of
-        their priors (the start reweights them).
+        2, walls and a motion (speed rows, sub-steps) allowed; no acceleration rows, no
+        aggregate, no smoothness, the KL divergence (:func:`problem_error`). The moved
+        agents' given particles are taken as samples of their priors (the start reweights
+        them).
     max_iter : int
         Rounds of mirror descent on the grid, at most.
     tol : float
         The grid rounds stop when the grid KL changed by less than ``tol`` (relative) in a
-        round with the overlaps within ``1e-3`` (relative) of their bounds; status
-        ``"converged"`` when they stopped so, else ``"max_iterations"``.
+        round with every row within ``1e-3`` (relative) of its bound; status
+        ``"converged"`` when they stopped so (and, with a motion, the trajectory-weight
+        solve converged), else ``"max_iterations"`` (or that solve's status).
     polish : int
-        Rounds of mirror descent on the placed particles' weights.
+        Rounds of mirror descent on the placed particles' weights (per step; not used with
+        a motion).
 
     Returns
     -------
     SolveResult
         ``objective``: ``sum_{i,t} KL(p_i^t || pbar_i^t)`` by quadrature on the grids;
-        ``multipliers (P * T,)``: the log-overlap constraints' multipliers, ``lambda_ij^t
-        b_ij^t`` (pairs x steps; the start's on the steps not solved); ``history``: one
-        entry per grid round (``phase`` ``"grid"``, ``grid_kl`` summed over the live
-        agent-steps, ``violation`` the largest relative overlap excess) and per polish
-        round (``phase`` ``"polish"``).
+        ``multipliers (C,)`` in the problem's layout: the log-overlap rows' ``lambda_ij^t
+        b_ij^t`` (pairs x steps; the start's on the steps not solved), the wall rows'
+        ``kappa_i^t p_wall`` and the speed rows' ``nu / 2`` from the grid rounds, 0 for the
+        sub-step rows; ``history``: one entry per grid round (``phase`` ``"grid"``,
+        ``grid_kl`` summed over the live agent-steps, ``violation`` the largest relative
+        excess of a row) and per polish round (``phase`` ``"polish"``), or the
+        trajectory-weight solve (``phase`` ``"shared weights"``).
 
     Raises
     ------
