@@ -18,3 +18,4 @@ base:
 grid:
   strategy: [ptp, tsc, dsc-gaussian, dsc-particle]
 seeds: {range: [0, 326]}
+order: seeds    # every strategy on a person before the next person: a run cut short is unbiased

@@ -19,7 +19,9 @@ import numpy as np
 import yaml
 
 #: Top-level keys a sweep config may have.
-CONFIG_KEYS = ("name", "run", "base", "grid", "runs", "seeds", "description")
+CONFIG_KEYS = ("name", "run", "base", "grid", "runs", "seeds", "order", "description")
+#: The values of a config's ``order`` (see :func:`expand_config`).
+ORDERS = ("grid", "seeds")
 #: The run functions a config's ``run`` may name without being allowed explicitly: a short
 #: name -> ``"module:function"``. A config may give either (or a moved spelling of the
 #: latter, see ``_MOVED_MODULES``); the module is imported only when a sweep runs.
@@ -202,7 +204,10 @@ def expand_config(config: Mapping | str | Path) -> list[dict]:
     """The runs of a sweep config: one params dict per run, each with its ``run_id`` first.
 
     Order: for each ``runs`` entry (or just ``base``), for each grid point (in the order of
-    the grid's keys, last key fastest), for each seed. The config is validated on the way;
+    the grid's keys, last key fastest), for each seed; with ``order: seeds``, the seeds
+    outermost instead (every run entry and grid point of the first seed, then of the
+    second, ...), so that a sweep cut short has run every cell on its first seeds. The
+    order does not change the runs or their ids. The config is validated on the way;
     every problem is a :class:`ValueError` naming its key. ``run`` is checked for its
     ``"module:function"`` form here and imported only by :func:`run_sweep`.
     """
@@ -274,7 +279,12 @@ def expand_config(config: Mapping | str | Path) -> list[dict]:
             if _overlaps(key, "seed"):
                 raise ValueError(f"grid.{key} clashes with config key 'seeds' (param 'seed')")
 
+    order = cfg.get("order", "grid")
+    if order not in ORDERS:
+        raise ValueError(f"config key 'order' must be one of {list(ORDERS)}, got {order!r}")
+
     out: list[dict] = []
+    seed_rank: list[int] = []
     origin: dict[str, str] = {}
     grid_values = [grid[k] for k in grid_keys]
     for i, entry in enumerate(entries):
@@ -294,7 +304,7 @@ def expand_config(config: Mapping | str | Path) -> list[dict]:
             params_g = copy.deepcopy(params_i)
             for key, value in zip(grid_keys, point, strict=True):
                 _merge_at(params_g, key, _plain(value, f"grid.{key}"), f"grid.{key}")
-            for seed in seeds if seeds is not None else [None]:
+            for rank, seed in enumerate(seeds if seeds is not None else [None]):
                 params = copy.deepcopy(params_g)
                 if seed is not None:
                     params["seed"] = seed
@@ -310,6 +320,9 @@ def expand_config(config: Mapping | str | Path) -> list[dict]:
                     )
                 origin[rid] = label
                 out.append({"run_id": rid, **params})
+                seed_rank.append(rank)
+    if order == "seeds":  # a stable sort: the grid's order within each seed
+        out = [out[k] for k in sorted(range(len(out)), key=seed_rank.__getitem__)]
     return out
 
 

@@ -22,6 +22,7 @@ Config format (YAML or an equivalent dict)::
       - {strategy: ptp}
       - {strategy: dsc-gaussian, solver.iters: 50}
     seeds: [0, 1, 2]                            # each run x each seed, as param ``seed``
+    order: grid                                 # or "seeds": the seeds outermost
                                                 # ({range: [0, 500]}: the seeds 0..499)
 
 Every run's params are ``base`` deep-merged with one ``runs`` entry, one grid point and one
@@ -90,6 +91,7 @@ from ergodic_dso.studies._sweep_config import (  # noqa: F401 (also names of thi
     _ID_LEN,
     _MOVED_MODULES,
     CONFIG_KEYS,
+    ORDERS,
     RUNNERS,
     _as_config,
     _check_run_spec,

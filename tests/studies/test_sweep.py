@@ -737,3 +737,19 @@ def test_main_sweep_out_that_is_not_a_directory(tmp_path, capsys):
         with pytest.raises(ValueError, match=why):
             run_sweep(toy_config(), out, backend="serial", progress=False)
     assert afile.read_text() == "x"
+
+
+def test_order_seeds_puts_the_seeds_outermost():
+    """``order: seeds`` runs every cell of the first seed before the second seed's, with the
+    same runs and ids; a value outside ORDERS is refused by name."""
+    cfg = {"run": "toy", "base": {"sleep": 0.0}, "grid": {"x": [0, 1, 2]}, "seeds": [5, 6]}
+    by_grid = expand_config(cfg)
+    by_seed = expand_config({**cfg, "order": "seeds"})
+    assert [(r["x"], r["seed"]) for r in by_grid] == [(0, 5), (0, 6), (1, 5), (1, 6), (2, 5),
+                                                       (2, 6)]
+    assert [(r["x"], r["seed"]) for r in by_seed] == [(0, 5), (1, 5), (2, 5), (0, 6), (1, 6),
+                                                       (2, 6)]
+    assert sorted(r["run_id"] for r in by_grid) == sorted(r["run_id"] for r in by_seed)
+    assert expand_config({**cfg, "order": "grid"}) == by_grid
+    with pytest.raises(ValueError, match="config key 'order' must be one of"):
+        expand_config({**cfg, "order": "random"})
