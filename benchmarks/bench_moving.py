@@ -35,7 +35,6 @@ densities to the Gaussian priors by quadrature (``--no-motion`` skips it).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import math
 import os
 import statistics
@@ -237,10 +236,8 @@ def bench_motion(args) -> None:
     problem = case_study_problem()
     weights = timed(lambda: problem, lambda p: eds.solve(p, method="trajectory-dual"),
                     args.size_repeats)
-    kwargs = {f.name: getattr(problem, f.name) for f in dataclasses.fields(problem) if f.init}
-    kwargs.update(optimize=["weights+positions" if m != "fixed" else m for m in problem.modes],
-                  free=None)
-    moving_problem = eds.CouplingProblem(**kwargs)
+    moving_problem = problem.with_modes(
+        ["weights+positions" if m != "fixed" else m for m in problem.modes])
     t0 = time.perf_counter()
     moving = eds.solve(moving_problem, method="moving")
     sec = time.perf_counter() - t0

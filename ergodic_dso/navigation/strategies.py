@@ -28,7 +28,7 @@ from __future__ import annotations
 import math
 import time
 from abc import ABC, abstractmethod
-from dataclasses import fields, replace
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -378,15 +378,6 @@ class GaussianDSC(Strategy):
         return CouplingProblem(g, optimize=["mean+cov"] * len(g), **self._common(radii, walls))
 
 
-def _moved(problem: CouplingProblem) -> CouplingProblem:
-    """The same problem with the free particle agents' positions free too
-    (``"weights+positions"``)."""
-    kwargs = {f.name: getattr(problem, f.name) for f in fields(problem) if f.init}
-    kwargs.update(optimize=[m if m == "fixed" else "weights+positions" for m in problem.modes],
-                  free=None)
-    return CouplingProblem(**kwargs)
-
-
 class ParticleDSC(Strategy):
     """``dsc-particle``: log-weights of trajectory samples of every agent's prior.
 
@@ -430,7 +421,9 @@ class ParticleDSC(Strategy):
             start = [shift_preference(p) for p in last.preferences]  # (the solver uses weights)
         if cfg.particle_method == "moving":
             self._passing = None
-            return self._gaussian_fallback(problem, solve(_moved(problem), method="moving"))
+            moved = problem.with_modes(
+                [m if m == "fixed" else "weights+positions" for m in problem.modes])
+            return self._gaussian_fallback(problem, solve(moved, method="moving"))
         opts = {"tol": cfg.tol, "max_iter": cfg.dual_max_iter, "warm_start": start}
         if problem.motion is None:
             return solve(problem, method="dual", **opts)

@@ -689,6 +689,13 @@ class CouplingProblem:
         kwargs["motion"] = motion
         return CouplingProblem(**kwargs)
 
+    def with_modes(self, optimize: Sequence[str]) -> CouplingProblem:
+        """The same problem with other optimisation modes, one per agent (``"fixed"``,
+        ``"weights"``, ``"weights+positions"``, ...; the free agents follow from them)."""
+        kwargs = {f.name: getattr(self, f.name) for f in fields(self) if f.init}
+        kwargs.update(optimize=list(optimize), free=None)
+        return CouplingProblem(**kwargs)
+
     def with_init(self, init: Sequence[Preference]) -> CouplingProblem:
         """The same problem started from other preferences.
 

@@ -32,9 +32,16 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
-__all__ = ["StepGrids", "hammersley"]
+__all__ = ["StepGrids", "hammersley", "tiny"]
 
 _REACH = 6.0  # blur taps out to this many kernel widths
+
+
+def tiny(t: Tensor) -> float:
+    """The smallest positive normal number of ``t``'s dtype, the floor of a division or a
+    ``log`` (``1e-300`` underflows to 0 in float32, where ``log`` of it is ``-inf`` and ``0
+    * log 0`` a NaN)."""
+    return torch.finfo(t.dtype).tiny
 
 
 @dataclass(frozen=True)
@@ -221,8 +228,7 @@ class StepGrids:
             w = mass.new_zeros(T, N).scatter_add_(1, near, mass)
             moment = mass.new_zeros(T, N, d).scatter_add_(
                 1, near[..., None].expand(T, M, d), mass[..., None] * nodes)
-            tiny = torch.finfo(w.dtype).tiny
-            x = torch.where(w[..., None] > 0, moment / w.clamp_min(tiny)[..., None], x)
+            x = torch.where(w[..., None] > 0, moment / w.clamp_min(tiny(w))[..., None], x)
         return x, w / w.sum(-1, keepdim=True)
 
 
@@ -233,12 +239,12 @@ def _inverse_cdf(mass: Tensor, u: Tensor, rowwise: bool = False) -> tuple[Tensor
     ``(..., N)``, or with ``rowwise`` ``(..., 1)`` against ``mass (..., n)`` row by row."""
     cdf = torch.cumsum(0.5 * (mass[..., 1:] + mass[..., :-1]), -1)
     cdf = torch.cat([torch.zeros_like(cdf[..., :1]), cdf], -1)
-    cdf = cdf / cdf[..., -1:].clamp_min(torch.finfo(cdf.dtype).tiny)
+    cdf = cdf / cdf[..., -1:].clamp_min(tiny(cdf))
     n = cdf.shape[-1]
     k = torch.searchsorted(cdf.contiguous(), u.contiguous()).clamp(1, n - 1)
     c0 = torch.gather(cdf, -1, k - 1)
     c1 = torch.gather(cdf, -1, k)
-    frac = ((u - c0) / (c1 - c0).clamp_min(torch.finfo(c0.dtype).tiny)).clamp(0, 1)
+    frac = ((u - c0) / (c1 - c0).clamp_min(tiny(c0))).clamp(0, 1)
     if rowwise:
         k, frac = k[..., 0], frac[..., 0]
     return k.to(mass.dtype), frac

@@ -97,7 +97,7 @@ from ergodic_dso.distributions.particles import ParticlePreference
 from ergodic_dso.measures._boxes import box_mass_iso
 from ergodic_dso.problem.coupling import CouplingProblem
 from ergodic_dso.problem.motion import project_trajectories
-from ergodic_dso.solvers._grids import StepGrids, hammersley
+from ergodic_dso.solvers._grids import StepGrids, hammersley, tiny
 from ergodic_dso.solvers.dual import solve_dual
 from ergodic_dso.solvers.result import SolveResult, Status, build_result
 
@@ -130,12 +130,6 @@ def problem_error(problem: CouplingProblem) -> str | None:
 
 
 # -- small pieces ---------------------------------------------------------------------------
-
-
-def _tiny(t: Tensor) -> float:
-    """The smallest positive normal number of ``t``'s dtype (``1e-300`` underflows to 0 in
-    float32, where ``log`` of it is ``-inf`` and ``0 * log 0`` a NaN)."""
-    return torch.finfo(t.dtype).tiny
 
 
 def _gauss(x: Tensor, y: Tensor, s2: Tensor) -> Tensor:
@@ -181,12 +175,12 @@ def _root(gap: Callable[[Tensor], tuple[Tensor, Tensor | None]], need: Tensor, g
         hi = torch.where(need & ~above, x, hi)
         ghi = torch.where(need & ~above, gx, ghi)
         if newton:
-            step = x - gx / dx.clamp_max(-_tiny(dx))
+            step = x - gx / dx.clamp_max(-tiny(dx))
         else:  # Illinois: halve the stale end's value when the same end moves twice
             glo = torch.where(~above & (side < 0), 0.5 * glo, glo)
             ghi = torch.where(above & (side > 0), 0.5 * ghi, ghi)
             side = torch.where(above, 1.0, -1.0).to(guess.dtype)
-            step = hi - ghi * (hi - lo) / (ghi - glo).clamp_max(-_tiny(glo))
+            step = hi - ghi * (hi - lo) / (ghi - glo).clamp_max(-tiny(glo))
         bad = ~((step > lo) & (step < hi))
         open_hi = torch.isinf(hi)
         fallback = torch.where(open_hi, torch.where(lo > 0, 4 * lo, torch.ones_like(lo)),
@@ -228,6 +222,7 @@ class _Setup:
     p_wall: float = 1.0  # the bound on a free agent's wall mass
     wall_field: dict[int, Tensor] = dataclasses.field(default_factory=dict)  # (S, M) nodes
     blocked: dict[int, Tensor] = dataclasses.field(default_factory=dict)  # (S, M) unreachable
+    nodes: Tensor | None = None  # the grids' node coordinates (S, M, d)
 
 
 @dataclasses.dataclass
@@ -243,10 +238,7 @@ class _Multipliers:
 def _weights_problem(problem: CouplingProblem) -> CouplingProblem:
     """The same problem with the particles' positions held: ``"weights"`` for every
     ``"weights+positions"`` agent."""
-    kwargs = {f.name: getattr(problem, f.name) for f in dataclasses.fields(problem) if f.init}
-    kwargs["optimize"] = ["fixed" if m == "fixed" else "weights" for m in problem.modes]
-    kwargs["free"] = None
-    return CouplingProblem(**kwargs)
+    return problem.with_modes(["fixed" if m == "fixed" else "weights" for m in problem.modes])
 
 
 def _step_components(problem: CouplingProblem, i: int, steps: Tensor) -> Components:
@@ -278,14 +270,9 @@ def _box(c: Components, x: Tensor, h: Tensor) -> tuple[Tensor, Tensor]:
 
 def _wall_mass(x: Tensor, h: Tensor, cells: Tensor) -> Tensor:
     """The mass of each kernel ``N(x_a, h_t^2 I)`` inside the walls' cells, ``(T, S)``, for
-    ``x (T, S, d)``, ``h (T,)`` (``h = 0``: whether the point lies inside)."""
-    if bool((h > 0).all()):
-        return box_mass_iso(x, h[:, None], cells).clamp(0.0, 1.0)
-    inside = ((x[..., None, :] >= cells[:, 0]) & (x[..., None, :] <= cells[:, 1])).all(-1)
-    point = inside.any(-1).to(x.dtype)
-    safe = torch.where(h > 0, h, torch.ones_like(h))
-    return torch.where((h > 0)[:, None], box_mass_iso(x, safe[:, None], cells).clamp(0, 1),
-                       point)
+    ``x (T, S, d)``, ``h (T,)`` (positive: bandwidths, and their interpolations at
+    sub-steps, which are)."""
+    return box_mass_iso(x, h[:, None], cells).clamp(0.0, 1.0)
 
 
 def _geodesic(points: Tensor, start: Tensor, cells: Tensor, spacing: float) -> Tensor:
@@ -337,12 +324,12 @@ def _geodesic(points: Tensor, start: Tensor, cells: Tensor, spacing: float) -> T
     return out.clamp_min(0.0).reshape(points.shape[:-1])
 
 
-def _blocked(setup: _Setup, problem: CouplingProblem) -> dict[int, Tensor]:
+def _blocked(setup: _Setup) -> dict[int, Tensor]:
     """With a motion, each moved agent's grid nodes no particle can reach ``(S, M)``: those
     farther than ``(t + 1) l`` from its position now, along paths out of the walls
     (:func:`_geodesic`; straight lines without walls). Their mass is held at 0."""
     out = {}
-    nodes = setup.grids.nodes()
+    nodes = setup.nodes
     for i, ell in setup.ell.items():
         if i not in setup.moved:
             continue
@@ -451,7 +438,7 @@ def _setup(problem: CouplingProblem, start: SolveResult
                    {p: v[steps] for p, v in s2.items()},
                    {p: v[steps] for p, v in bound.items()},
                    {i: live[i][steps] for i in moved}, moved, pairs, grids, log_prior,
-                   fixed_field)
+                   fixed_field, nodes=nodes)
     if cells is not None and moved:
         setup.cells, setup.p_wall = cells, float(problem.max_wall_mass)
         setup.wall_field = {i: _wall_mass(nodes, setup.h[i], cells) for i in moved}
@@ -460,9 +447,16 @@ def _setup(problem: CouplingProblem, start: SolveResult
         setup.ell = {i: float(motion.max_step[i]) for i in problem.speed_agents()}
         setup.substeps = motion.substeps
         if moved:
-            setup.blocked = _blocked(setup, problem)
+            setup.blocked = _blocked(setup)
     return setup, {p: v[steps] for p, v in lam.items()}, {i: v[steps] for i, v in
                                                            weights.items()}
+
+
+def _mean_steps(setup: _Setup, i: int, log_mass: Tensor, pos: Tensor) -> Tensor:
+    """The steps ``m^t - m^{t-1}`` ``(T, d)`` of agent ``i``'s means at the masses
+    ``log_mass (T, S)`` at ``pos (T, S, d)``, step ``-1`` its position now."""
+    m = (torch.exp(log_mass)[..., None] * pos).sum(1)
+    return m - torch.cat([setup.start[i][None], m[:-1]])
 
 
 def _speed_dirs(setup: _Setup, log_mass: dict[int, Tensor], pos: dict[int, Tensor]
@@ -473,10 +467,9 @@ def _speed_dirs(setup: _Setup, log_mass: dict[int, Tensor], pos: dict[int, Tenso
     out = {}
     for i in setup.ell:
         if i in log_mass:
-            m = (torch.exp(log_mass[i])[..., None] * pos[i]).sum(1)
-            step = m - torch.cat([setup.start[i][None], m[:-1]])
+            step = _mean_steps(setup, i, log_mass[i], pos[i])
             norm = step.norm(dim=-1, keepdim=True)
-            out[i] = torch.where(norm > 0, step / norm.clamp_min(_tiny(norm)), 0.0)
+            out[i] = torch.where(norm > 0, step / norm.clamp_min(tiny(norm)), 0.0)
     return out
 
 
@@ -594,16 +587,14 @@ def _substep_walls(setup: _Setup, log_pi: dict[int, Tensor]) -> dict[tuple[int, 
     out: dict[tuple[int, int], Tensor] = {}
     if not (k and setup.start and setup.cells is not None):
         return out
-    nodes = setup.grids.nodes()
     for i, lp in log_pi.items():
-        m = (torch.exp(lp)[..., None] * nodes).sum(1)
-        delta = m - torch.cat([setup.start[i][None], m[:-1]])
+        delta = _mean_steps(setup, i, lp, setup.nodes)
         h = setup.h[i]
         h_prev = torch.cat([torch.zeros_like(h[:1]), h[:-1]])
         for j in range(k):
             s = (j + 1) / (k + 1)
-            f = _wall_mass(nodes - (1 - s) * delta[:, None, :], (1 - s) * h_prev + s * h,
-                           setup.cells)
+            f = _wall_mass(setup.nodes - (1 - s) * delta[:, None, :],
+                           (1 - s) * h_prev + s * h, setup.cells)
             f[0] = 0.0
             out[(i, j + 1)] = f
     return out
@@ -616,8 +607,7 @@ def _speed_violation(setup: _Setup, log_mass: dict[int, Tensor], pos: dict[int, 
     worst = 0.0
     for i, ell in setup.ell.items():
         if i in log_mass:
-            m = (torch.exp(log_mass[i])[..., None] * pos[i]).sum(1)
-            step = m - torch.cat([setup.start[i][None], m[:-1]])
+            step = _mean_steps(setup, i, log_mass[i], pos[i])
             worst = max(worst, float(step.norm(dim=-1).max()) / ell - 1.0)
     return worst
 
@@ -719,7 +709,7 @@ def _grid_round(setup: _Setup, log_pi: dict[int, Tensor], mult: _Multipliers
     for i, lp in log_pi.items():
         pi = torch.exp(lp)
         p = g.blur(pi.reshape(shape), setup.h[i][None]).reshape(g.T, -1) / cell
-        log_ratio = torch.log(p.clamp_min(_tiny(p))) - setup.log_prior[i]
+        log_ratio = torch.log(p.clamp_min(tiny(p))) - setup.log_prior[i]
         dens[i] = pi
         grad[i] = g.blur(log_ratio.reshape(shape), setup.h[i][None]).reshape(g.T, -1)
         kl += float(((p * log_ratio).sum(-1) * g.cell * setup.live[i]).sum())
@@ -739,7 +729,7 @@ def _grid_round(setup: _Setup, log_pi: dict[int, Tensor], mult: _Multipliers
             j, torch.zeros_like(ov, dtype=torch.bool))
         if bool(steps.any()):
             worst = max(worst, float((ov / setup.bound[(i, j)] - 1)[steps].max()))
-    pos = {i: g.nodes() for i in log_pi} if setup.ell else None
+    pos = dict.fromkeys(log_pi, setup.nodes) if setup.ell else None
     if pos is not None:
         worst = max(worst, _speed_violation(setup, log_pi, pos))
     walls = None
@@ -763,10 +753,11 @@ def _particle_fields(kernels: dict[tuple[int, int], Tensor], w: dict[int, Tensor
 
 
 def _particle_round(setup: _Setup, x: dict[int, Tensor], lw: dict[int, Tensor],
-                    w_all: dict[int, Tensor], kernels: dict, mult: _Multipliers
-                    ) -> dict[int, Tensor]:
+                    w_all: dict[int, Tensor], kernels: dict, mult: _Multipliers,
+                    walls: dict[int, Tensor] | None) -> dict[int, Tensor]:
     """One round of mirror descent on the moved agents' weights (positions held;
-    ``kernels``: the pairs' overlap kernels ``K_ij (T, N_i, N_j)``)."""
+    ``kernels``: the pairs' overlap kernels ``K_ij (T, N_i, N_j)``; ``walls``: the
+    particles' wall masses ``(T, N_i)`` of :func:`_wall_fields`, or ``None``)."""
     g = setup.grids
     grad = {}
     for i in lw:
@@ -776,15 +767,13 @@ def _particle_round(setup: _Setup, x: dict[int, Tensor], lw: dict[int, Tensor],
         hb = (h**2 - g.spacing**2 / 6).clamp_min(0.25 * h**2).sqrt()
         pi = g.bin(x[i][None], torch.exp(lw[i])[None])
         p = g.blur(pi, hb[None]).reshape(g.T, -1) / g.cell[:, None]
-        log_ratio = torch.log(p.clamp_min(_tiny(p))) - setup.log_prior[i]
+        log_ratio = torch.log(p.clamp_min(tiny(p))) - setup.log_prior[i]
         smooth = g.blur(log_ratio.reshape(1, g.T, *g.shape), h[None])
         grad[i] = g.read(smooth, x[i][None])[0]
     w = dict(w_all)
     w.update({i: torch.exp(v) for i, v in lw.items()})
-    walls = None
-    if setup.cells is not None:
-        walls = {(i, 0): _wall_mass(x[i], setup.h[i], setup.cells) for i in lw}
-    return _tilt_round(setup, lw, grad, _particle_fields(kernels, w), mult, None, walls)
+    rows = None if walls is None else {(i, 0): walls[i] for i in lw}
+    return _tilt_round(setup, lw, grad, _particle_fields(kernels, w), mult, None, rows)
 
 
 def _wall_fields(setup: _Setup, x: dict[int, Tensor]) -> dict[int, Tensor]:
@@ -792,22 +781,21 @@ def _wall_fields(setup: _Setup, x: dict[int, Tensor]) -> dict[int, Tensor]:
     return {i: _wall_mass(x[i], setup.h[i], setup.cells) for i in setup.moved}
 
 
-def _match(setup: _Setup, x: dict[int, Tensor], w: dict[int, Tensor]) -> None:
+def _match(setup: _Setup, x: dict[int, Tensor]) -> None:
     """Reorder every moved agent's particles at step ``t`` to follow those of step ``t -
     1`` (``t = 1 .. T-1`` in turn): the one-to-one assignment of least total squared
     distance (:func:`scipy.optimize.linear_sum_assignment`), so that the straight lines of
     the sub-steps carry each particle to its counterpart (a discrete optimal transport
-    between the two steps' particles, each counted once). Updates ``x`` and ``w`` in
-    place."""
+    between the two steps' particles, each counted once; they weigh alike, the weights come
+    after). Updates ``x`` in place."""
     from scipy.optimize import linear_sum_assignment
 
     for i in setup.moved:
-        xi, wi = x[i].clone(), w[i].clone()
+        xi = x[i].clone()
         for t in range(1, xi.shape[0]):
             cost = torch.cdist(xi[t - 1], xi[t]).square().cpu().double().numpy()
-            order = torch.as_tensor(linear_sum_assignment(cost)[1], device=xi.device)
-            xi[t], wi[t] = xi[t][order], wi[t][order]
-        x[i], w[i] = xi, wi
+            xi[t] = xi[t][torch.as_tensor(linear_sum_assignment(cost)[1], device=xi.device)]
+        x[i] = xi
 
 
 def _clip_steps(setup: _Setup, x: dict[int, Tensor]) -> None:
@@ -844,7 +832,7 @@ def _meet_bounds(setup: _Setup, kernels: dict, w: dict[int, Tensor], lam: dict,
                 a = torch.softmax(li - delta[:, None] * psi_i, -1)
                 c = torch.softmax(lj - delta[:, None] * psi_j, -1)
                 ov = (a[:, None, :] @ K @ c[:, :, None])[:, 0, 0]
-                return torch.log(ov.clamp_min(_tiny(ov))) - lb
+                return torch.log(ov.clamp_min(tiny(ov))) - lb
 
             over = excess(torch.zeros_like(lb)) > 1e-9
             if not bool(over.any()):
@@ -873,8 +861,8 @@ def _divergence(setup: _Setup, x: Tensor, w: Tensor, i: int) -> Tensor:
     itself, by quadrature on the step's grid (exact kernel sums at the nodes); 0 where the
     agent is not live (it is its prior there)."""
     g = setup.grids
-    p = _kernel_sum(g.nodes(), x, w, setup.h[i] ** 2)
-    log_ratio = torch.log(p.clamp_min(_tiny(p))) - setup.log_prior[i]
+    p = _kernel_sum(setup.nodes, x, w, setup.h[i] ** 2)
+    log_ratio = torch.log(p.clamp_min(tiny(p))) - setup.log_prior[i]
     kl = (torch.where(p > 0, p * log_ratio, 0.0)).sum(-1) * g.cell
     return torch.where(setup.live[i], kl, 0.0)
 
@@ -900,7 +888,7 @@ def _start_densities(setup: _Setup, x: dict, lam: dict, weights: dict
                                        g.cell[:, None])
                 logit = logit - lab[:, None] * field
         held = g.bin(x[i][None], weights[i][None])
-        held = torch.log(held.reshape(g.T, -1).clamp_min(_tiny(held)))
+        held = torch.log(held.reshape(g.T, -1).clamp_min(tiny(held)))
         log_pi[i] = torch.where(setup.live[i][:, None], _floored(logit), held)
     return _masked(setup, log_pi)
 
@@ -949,12 +937,12 @@ def _polish(setup: _Setup, x: dict, w: dict, mult: _Multipliers, rounds: int,
     the last roots (:func:`_meet_bounds`: the overlaps and wall masses). Updates ``w`` and
     ``mult`` in place."""
     kernels = {(i, j): _gauss(x[i], x[j], setup.s2[(i, j)]) for i, j in setup.pairs}
+    walls = _wall_fields(setup, x) if setup.cells is not None else None
     lw = {i: torch.log(w[i]) for i in setup.moved}
     for k in range(rounds):
-        lw = _particle_round(setup, x, lw, w, kernels, mult)
+        lw = _particle_round(setup, x, lw, w, kernels, mult, walls)
         history.append({"phase": "polish", "round": k})
     w.update({i: torch.exp(v) for i, v in lw.items()})
-    walls = _wall_fields(setup, x) if setup.cells is not None else None
     _meet_bounds(setup, kernels, w, mult.lam, walls)
 
 
@@ -978,8 +966,7 @@ def _motion_particles(setup: _Setup, log_pi: dict, x0: dict, weights: dict
     x, w = dict(x0), dict(weights)
     for i in setup.moved:
         x[i] = _mapped(setup, torch.exp(log_pi[i]), i)
-        w[i] = torch.full(x[i].shape[:2], 1.0 / x[i].shape[1], dtype=dtype)
-    _match(setup, x, w)
+    _match(setup, x)
     _clip_steps(setup, x)
     priors, init, modes = [], [], []
     for i, q in enumerate(problem.init):
@@ -992,9 +979,9 @@ def _motion_particles(setup: _Setup, log_pi: dict, x0: dict, weights: dict
             priors.append(problem.priors[i])
             init.append(q)
             modes.append("fixed")
-    kwargs = {f.name: getattr(problem, f.name) for f in dataclasses.fields(problem) if f.init}
-    kwargs.update(priors=priors, init=init, optimize=modes, free=None)
-    shared = solve_trajectory_dual(CouplingProblem(**kwargs), tol=_SHARED_TOL)
+    shared = solve_trajectory_dual(
+        dataclasses.replace(problem, priors=priors, init=init, optimize=modes, free=None),
+        tol=_SHARED_TOL)
     for i in setup.moved:
         w[i] = shared.preferences[i].weights.to(dtype)
     return x, w, shared
