@@ -69,11 +69,7 @@ def outcomes(min_distance: float | None, path_length_ratio: float | None) -> dic
     path-length ratio: ``collision`` (``d < 0.21``), ``discomfort`` (``0.21 <= d < 0.3``)
     and ``detour`` (``ratio > 1.25``), each 0.0 or 1.0 (NaN where the input is missing)."""
     out: dict[str, float] = {}
-    if min_distance is None or not math.isfinite(min_distance):
-        # no other person was ever present: nobody to touch
-        d = math.inf if min_distance is not None else math.nan
-    else:
-        d = float(min_distance)
+    d = math.nan if min_distance is None else float(min_distance)  # inf: nobody was there
     if math.isnan(d):
         out["collision"] = out["discomfort"] = math.nan
     else:
