@@ -31,7 +31,12 @@ import os
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from ergodic_dso.studies.crowd_eval import default_planner, plot_episodes, run_pedestrian_episode
+from ergodic_dso.studies.crowd_eval import (
+    _finite,
+    default_planner,
+    plot_episodes,
+    run_pedestrian_episode,
+)
 from ergodic_dso.studies.crowdnav import wilson_interval
 from ergodic_dso.studies.pedestrians import Recording, load_obsmat, select_episodes
 
@@ -176,7 +181,8 @@ def protocol_summary(records: Sequence[Mapping[str, Any]], confidence: float = 0
 
 
 def _mean(values: Sequence[float]) -> float:
-    v = [float(x) for x in values if x is not None and math.isfinite(float(x))]
+    """The mean of the finite values (NaN where there are none)."""
+    v = _finite(values)
     return sum(v) / len(v) if v else math.nan
 
 
@@ -184,8 +190,7 @@ def _row(seq: str, strategy: str, ms: Sequence[Mapping[str, Any]], prefix: str,
          confidence: float) -> dict[str, Any]:
     row: dict[str, Any] = {"sequence": seq, "strategy": strategy, "n": len(ms)}
     for rate in RATES:
-        vals = [float(m[prefix + rate]) for m in ms
-                if m.get(prefix + rate) is not None and math.isfinite(float(m[prefix + rate]))]
+        vals = _finite([m.get(prefix + rate) for m in ms])
         k, n = sum(vals), len(vals)
         row[rate] = k / n if n else math.nan
         row[f"{rate}_lo"], row[f"{rate}_hi"] = wilson_interval(k, n, confidence) if n else (
