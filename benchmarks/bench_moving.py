@@ -209,8 +209,7 @@ def kl_to_gaussian(result, problem) -> float:
     for i, (q, prior) in enumerate(zip(result.preferences, problem.priors, strict=True)):
         if problem.modes[i] == "fixed":
             continue
-        mean, cov = prior.mean(), prior.covariance()
-        log_prob = None
+        mean, cov = prior.mean().double(), prior.covariance().double()
         for t in range(problem.T):
             sd = float(torch.linalg.eigvalsh(cov[t]).max().sqrt())
             h = float(q.bandwidth[t])
@@ -224,7 +223,7 @@ def kl_to_gaussian(result, problem) -> float:
             cell = float((axes[0][1] - axes[0][0]) * (axes[1][1] - axes[1][0]))
             dens = (torch.exp(-0.5 * torch.cdist(g, x).square() / h**2)
                     @ q.weights[t].double()) / (2 * math.pi * h * h)
-            log_prob = prior.log_prob(g[None].expand(problem.T, -1, -1))[t]
+            log_prob = torch.distributions.MultivariateNormal(mean[t], cov[t]).log_prob(g)
             m = dens > 0
             total += float((dens[m] * (dens[m].log() - log_prob[m])).sum() * cell)
     return total
