@@ -82,6 +82,7 @@ __all__ = [
     "ReplayedPeople",
     "default_planner",
     "evaluate_sequence",
+    "finite_values",
     "observe_others",
     "pedestrian_robot",
     "run_pedestrian_episode",
@@ -610,12 +611,13 @@ def run_pedestrian_episode(
 
 
 # --------------------------------------------------------------------------- summary
-def _finite(values: Sequence[Any]) -> list[float]:
+def finite_values(values: Sequence[Any]) -> list[float]:
+    """The values that are numbers and finite, as floats (``None``, NaN and inf left out)."""
     return [float(v) for v in values if v is not None and math.isfinite(float(v))]
 
 
 def _mean(values: Sequence[Any]) -> float | None:
-    vals = _finite(values)
+    vals = finite_values(values)
     return float(np.mean(vals)) if vals else None
 
 
@@ -626,7 +628,7 @@ def _summary_entry(rows: list[dict[str, Any]], n_failed: int) -> dict[str, Any]:
         key = f"collisions_{thr:g}"
         out[key] = float(sum(r[key] for r in rows))
         out[f"episodes_with_collision_{thr:g}"] = int(sum(r[key] > 0 for r in rows))
-    dists = _finite([r["min_distance"] for r in rows])
+    dists = finite_values([r["min_distance"] for r in rows])
     out["min_distance_mean"] = float(np.mean(dists)) if dists else None
     out["min_distance_min"] = float(np.min(dists)) if dists else None
     out["path_length_ratio_mean"] = _mean([r["path_length_ratio"] for r in rows])
@@ -926,13 +928,13 @@ def write_figures(
     dists: dict[str, list[float]] = {}
     for rec in records:
         if rec["status"] == "ok":
-            dists.setdefault(rec["strategy"], []).extend(_finite([rec["min_distance"]]))
+            dists.setdefault(rec["strategy"], []).extend(finite_values([rec["min_distance"]]))
     seen = set()
     human = []
     for rec in records:
         if rec["pid"] not in seen:
             seen.add(rec["pid"])
-            human.extend(_finite([rec["human"]["min_distance"]]))
+            human.extend(finite_values([rec["human"]["min_distance"]]))
     dists["human"] = human
     plot_min_distance_hist(dists, out / "min_distance_hist.png")
 

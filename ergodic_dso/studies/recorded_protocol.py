@@ -32,8 +32,8 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 from ergodic_dso.studies.crowd_eval import (
-    _finite,
     default_planner,
+    finite_values,
     plot_episodes,
     run_pedestrian_episode,
 )
@@ -182,7 +182,7 @@ def protocol_summary(records: Sequence[Mapping[str, Any]], confidence: float = 0
 
 def _mean(values: Sequence[float]) -> float:
     """The mean of the finite values (NaN where there are none)."""
-    v = _finite(values)
+    v = finite_values(values)
     return sum(v) / len(v) if v else math.nan
 
 
@@ -190,7 +190,7 @@ def _row(seq: str, strategy: str, ms: Sequence[Mapping[str, Any]], prefix: str,
          confidence: float) -> dict[str, Any]:
     row: dict[str, Any] = {"sequence": seq, "strategy": strategy, "n": len(ms)}
     for rate in RATES:
-        vals = _finite([m.get(prefix + rate) for m in ms])
+        vals = finite_values([m.get(prefix + rate) for m in ms])
         k, n = sum(vals), len(vals)
         row[rate] = k / n if n else math.nan
         row[f"{rate}_lo"], row[f"{rate}_hi"] = wilson_interval(k, n, confidence) if n else (
