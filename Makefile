@@ -6,6 +6,10 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 OUT    ?= results/case_study
 TORCH  ?= torch==2.13.0
+# pytest processes (pytest-xdist; a test file stays in one process, so its module fixtures
+# are built once); 1 runs the suite in this process
+JOBS   ?= 2
+PYTEST := $(BIN)/python -m pytest -q $(if $(filter 1,$(JOBS)),,-n $(JOBS) --dist loadfile)
 
 .PHONY: setup case-study test test-other-cpu lint bench clean
 
@@ -24,13 +28,13 @@ case-study: setup
 
 test: setup
 	$(BIN)/ruff check ergodic_dso kernels tests experiments benchmarks notebooks
-	$(BIN)/python -m pytest -q
+	$(PYTEST)
 
 # the solver, problem and strategy tests again on another CPU's rounding (no AVX-512 or AVX2
 # kernels in torch, AVX2 in MKL): a test tied to one machine's iterates fails here
 test-other-cpu: setup
 	ATEN_CPU_CAPABILITY=default MKL_ENABLE_INSTRUCTIONS=AVX2 \
-		$(BIN)/python -m pytest -q tests/solvers tests/problem tests/navigation
+		$(PYTEST) tests/solvers tests/problem tests/navigation
 
 bench: setup
 	$(BIN)/pip install -q -e ".[bench]"
