@@ -19,7 +19,8 @@ has the per-episode outcomes of DistNav's evaluation on ETH, for the robot and, 
   "freezing"; the person's own ratio is 1, so their rate is 0 by definition).
 
 :func:`protocol_summary` turns the records into rates with Wilson intervals per sequence
-and strategy, with the people's own rates as a row of their own (``strategy`` ``"human"``).
+and strategy, with the people's own rates as a row of their own (``strategy`` ``"human"``);
+:func:`paired_contacts` compares the robot with the person it replaced episode by episode.
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ from ergodic_dso.studies.crowd_eval import (
     plot_episodes,
     run_pedestrian_episode,
 )
-from ergodic_dso.studies.crowdnav import wilson_interval
+from ergodic_dso.studies.crowdnav import t_interval, wilson_interval
 from ergodic_dso.studies.pedestrians import Recording, load_obsmat, select_episodes
 
 __all__ = [
@@ -46,6 +47,8 @@ __all__ = [
     "FREEZING_RATIO",
     "main",
     "outcomes",
+    "paired_contacts",
+    "paired_table",
     "plot_worst_episodes",
     "protocol_summary",
     "protocol_table",
@@ -230,6 +233,62 @@ def protocol_table(rows: Sequence[Mapping[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def paired_contacts(records: Sequence[Mapping[str, Any]], confidence: float = 0.95
+                    ) -> list[dict[str, Any]]:
+    """The robot against the person it replaced, episode by episode, per sequence and
+    strategy: how many episodes have a collision (below :data:`COLLISION_DISTANCE`) of
+    both, of the robot only and of the person only; the exact two-sided sign test on the
+    discordant episodes (McNemar's exact test: ``p = P(|K - n/2| >= |k - n/2|)`` for ``K ~
+    Binomial(n, 1/2)``, ``n = robot_only + person_only``, ``k = robot_only``); and the mean
+    of the robot's smallest distance minus the person's with its Student t interval. ``p``
+    is 1 where no episode is discordant."""
+    from scipy.stats import binomtest
+
+    groups: dict[tuple[str, str], list[Mapping[str, Any]]] = {}
+    for r in records:
+        if r.get("status", "ok") != "ok":
+            continue
+        m = _metrics(r)
+        groups.setdefault((str(m["sequence"]), str(r.get("params", r)["strategy"])), []).append(m)
+    rows = []
+    for (seq, strategy), ms in sorted(groups.items()):
+        pairs = [(float(m["collision"]), float(m["human_collision"])) for m in ms
+                 if m.get("collision") is not None and m.get("human_collision") is not None
+                 and math.isfinite(float(m["collision"]))
+                 and math.isfinite(float(m["human_collision"]))]
+        both = sum(1 for a, b in pairs if a > 0 and b > 0)
+        robot = sum(1 for a, b in pairs if a > 0 and b <= 0)
+        person = sum(1 for a, b in pairs if a <= 0 and b > 0)
+        n_disc = robot + person
+        p = float(binomtest(robot, n_disc, 0.5).pvalue) if n_disc else 1.0
+        diffs = finite_values([
+            float(m["min_distance"]) - float(m["human_min_distance"]) for m in ms
+            if m.get("min_distance") is not None and m.get("human_min_distance") is not None
+        ])
+        mean, lo, hi = t_interval(diffs, confidence) if diffs else (math.nan,) * 3
+        rows.append({"sequence": seq, "strategy": strategy, "n": len(pairs), "both": both,
+                     "robot_only": robot, "person_only": person, "p": p,
+                     "distance_diff": mean, "distance_diff_lo": lo, "distance_diff_hi": hi})
+    return rows
+
+
+def paired_table(rows: Sequence[Mapping[str, Any]]) -> str:
+    """A Markdown table of :func:`paired_contacts`'s rows."""
+    head = ["sequence", "strategy", "n", "both collide", "robot only", "person only",
+            "sign test p", "robot - person smallest distance (m)"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        d = r["distance_diff"]
+        dist = "n/a" if not math.isfinite(d) else (
+            f"{d:+.3f} [{r['distance_diff_lo']:+.3f}, {r['distance_diff_hi']:+.3f}]"
+            if math.isfinite(r["distance_diff_lo"]) else f"{d:+.3f}")
+        lines.append("| " + " | ".join([
+            r["sequence"], r["strategy"], str(r["n"]), str(r["both"]), str(r["robot_only"]),
+            str(r["person_only"]), f"{r['p']:.3g}", dist,
+        ]) + " |")
+    return "\n".join(lines)
+
+
 def worst_episodes(records: Sequence[Mapping[str, Any]]) -> list[tuple[str, int, str]]:
     """Per sequence and strategy, the ok episode whose robot came closest to anyone:
     ``(sequence, rank, strategy)`` (``rank`` the run's ``seed``), in the records' order."""
@@ -268,7 +327,8 @@ def plot_worst_episodes(records: Sequence[Mapping[str, Any]], path: str | os.Pat
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m ergodic_dso.studies.recorded_protocol OUT [OUT ...] [--figure PNG]``:
-    the table of the sweeps in ``OUT`` (:func:`protocol_table`) and, with ``--figure``,
+    the tables of the sweeps in ``OUT`` (:func:`protocol_table`, then the robot against the
+    person it replaced, :func:`paired_table`) and, with ``--figure``,
     the worst episodes of the first one (:func:`plot_worst_episodes`)."""
     from ergodic_dso.studies.sweep import load_records
 
@@ -278,6 +338,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     records = [r for out in args.out for r in load_records(out)]
     print(protocol_table(protocol_summary(records)))
+    print()
+    print(paired_table(paired_contacts(records)))
     if args.figure:
         drawn = plot_worst_episodes(load_records(args.out[0]), args.figure)
         print(f"worst episodes ({', '.join(f'{q} pedestrian {p}' for q, p in drawn)}) -> "

@@ -106,3 +106,33 @@ def test_table_and_worst_episodes_from_the_command(tmp_path, monkeypatch, capsys
     out = capsys.readouterr().out
     assert "| mini | ptp | 2 |" in out and "mini pedestrian 1" in out
     assert figure.stat().st_size > 1000
+
+
+def _paired_record(strategy: str, pid: int, robot_d: float, person_d: float) -> dict:
+    m = {"sequence": "toy", "pid": pid, "min_distance": robot_d, "human_min_distance": person_d}
+    m.update(rp.outcomes(robot_d, 1.0))
+    m.update({"human_" + k: v for k, v in rp.outcomes(person_d, 1.0).items()})
+    return {"status": "ok", "params": {"strategy": strategy, "seed": pid}, "metrics": m}
+
+
+def test_paired_contacts_count_the_discordant_episodes_and_sign_test_them():
+    # robot only in 5 episodes, the person only in none, both in one, neither in two
+    pairs = [(0.1, 0.5)] * 5 + [(0.1, 0.15), (0.5, 0.6), (0.8, math.inf)]
+    recs = [_paired_record("x", k, a, b) for k, (a, b) in enumerate(pairs)]
+    recs.append({"status": "failed", "params": {"strategy": "x", "seed": 99}, "metrics": {}})
+    (row,) = rp.paired_contacts(recs)
+    assert (row["n"], row["both"], row["robot_only"], row["person_only"]) == (8, 1, 5, 0)
+    # exact two-sided sign test: P(K = 0 or K = 5), K ~ Binomial(5, 1/2)
+    assert row["p"] == pytest.approx(2 * 0.5**5)
+    # the mean distance difference over the finite ones (the last pair has inf)
+    diffs = [a - b for a, b in pairs[:-1]]
+    assert row["distance_diff"] == pytest.approx(sum(diffs) / len(diffs))
+    assert row["distance_diff_lo"] < row["distance_diff"] < row["distance_diff_hi"]
+    table = rp.paired_table([row])
+    assert "| toy | x | 8 | 1 | 5 | 0 | 0.0625 |" in table
+
+
+def test_paired_contacts_without_discordant_episodes_have_p_one():
+    recs = [_paired_record("y", k, 0.5, 0.6) for k in range(3)]
+    (row,) = rp.paired_contacts(recs)
+    assert (row["robot_only"], row["person_only"], row["p"]) == (0, 0, 1.0)
