@@ -39,7 +39,8 @@ import ergodic_dso as eds
 from ergodic_dso.navigation.scenes import make_scene
 from ergodic_dso.studies.plotting import figure_preferences
 
-SMALL = os.environ.get("ERGODIC_DSO_SMALL", "1") == "1"
+# the test suite sets ERGODIC_DSO_SMALL=1 (small settings); opened by hand: the real ones
+SMALL = os.environ.get("ERGODIC_DSO_SMALL", "0") == "1"
 N_PARTICLES = 128 if SMALL else 1024  # particles per preference
 N_MC = 20_000 if SMALL else 400_000  # Monte Carlo samples
 torch.manual_seed(0)

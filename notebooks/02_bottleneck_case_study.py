@@ -25,7 +25,7 @@
 # | `dsc-gaussian` | distribution space coupling: both agents' Gaussian means *and* covariances |
 # | `dsc-particle` | distribution space coupling on weighted trajectory samples |
 #
-# First one planning call each from the start (the paper's Figure 2), then a short closed
+# First one planning call each from the start (the paper's Figure 2), then the closed
 # loop against a cooperative person who solves the same coupling with its own flexibility
 # (Figure 3 and the metrics).
 
@@ -38,8 +38,9 @@ import numpy as np
 from IPython.display import display
 
 from ergodic_dso.navigation.scenes import make_scene
+from ergodic_dso.navigation.simulation import SimulationConfig, simulate
 from ergodic_dso.navigation.strategies import PlannerConfig, make_strategy
-from ergodic_dso.studies.episodes import episode_record, initial_planning_state, simulate_episode
+from ergodic_dso.studies.episodes import episode_record, initial_planning_state
 from ergodic_dso.studies.plotting import (
     figure_evolution,
     figure_flexibility,
@@ -47,14 +48,15 @@ from ergodic_dso.studies.plotting import (
     figure_strategies,
 )
 
-SMALL = os.environ.get("ERGODIC_DSO_SMALL", "1") == "1"
+# the test suite sets ERGODIC_DSO_SMALL=1 (small settings); opened by hand: the real ones
+SMALL = os.environ.get("ERGODIC_DSO_SMALL", "0") == "1"
 HORIZON = 15 if SMALL else 25  # planning horizon of the single calls (steps of 0.2 s)
 N_PARTICLES = 64 if SMALL else 256
 STRATEGIES = ["ptp", "tsc", "dsc-gaussian", "dsc-particle"]
 # The closed loop: a cooperative person plans too, so every step costs two solves.
 LOOP_STRATEGIES = ["tsc", "dsc-gaussian"] if SMALL else STRATEGIES
-LOOP_TIME = 1.6 if SMALL else 8.0  # seconds simulated
-LOOP_HORIZON = 8 if SMALL else 15
+LOOP_TIME = 1.6 if SMALL else SimulationConfig().max_time  # seconds simulated (20 s)
+LOOP_HORIZON = 8 if SMALL else HORIZON
 # With SMALL the agents start 5 m apart (x = -2.5 and 2.5) so that they meet at the door
 # within the short horizon and the short loop; otherwise the paper's starts (x = -5, 5).
 SCENE_KW = (
@@ -99,20 +101,22 @@ for name, plan in plans.items():
     print(f"{'':13s} H " + " ".join(f"{v:5.2f}" for v in fh))
 
 # %% [markdown]
-# ## A short closed loop (paper, Figure 3)
+# ## The closed loop (paper, Figure 3)
 #
 # Receding horizon: the robot plans, moves one 0.2 s step toward its planned intent, the
 # cooperative person does the same with its own planner, and the next plan is warm-started
-# from the last. With `SMALL` the loop is short and only two strategies run (CI time); set
-# `ERGODIC_DSO_SMALL=0` for the full case study.
+# from the last. These are `make case-study`'s episodes (the same scene, 20 s, horizon 25,
+# 256 particles, every strategy; a few minutes); the test suite runs a short loop of two
+# strategies instead (`ERGODIC_DSO_SMALL=1`).
 
 # %%
+loop_scene = make_scene("bottleneck", horizon=LOOP_HORIZON, **SCENE_KW)
+loop_cfg = PlannerConfig(dt=loop_scene.dt, horizon=LOOP_HORIZON, n_particles=N_PARTICLES)
 episodes = {}
 for name in LOOP_STRATEGIES:
     t0 = time.perf_counter()
-    episodes[name] = simulate_episode(
-        scene="bottleneck", strategy=name, human="cooperative", max_time=LOOP_TIME,
-        horizon=LOOP_HORIZON, n_particles=N_PARTICLES, scene_kwargs=SCENE_KW,
+    episodes[name] = simulate(
+        loop_scene, name, "cooperative", SimulationConfig(max_time=LOOP_TIME), loop_cfg
     )
     print(f"{name:13s} {len(episodes[name].plans)} steps in {time.perf_counter() - t0:.1f} s")
 
@@ -122,9 +126,9 @@ display(figure_evolution(episodes["dsc-gaussian"], n_snapshots=2 if SMALL else 4
 # %% [markdown]
 # ## Metrics
 #
-# Short loops end before anyone reaches the goal, so the time to goal is "never" and the
-# door time gap is infinite; the minimum separation (centre distance minus the two radii),
-# the progress toward the goal and the smoothness still compare the strategies.
+# The minimum separation (centre distance minus the two radii), the progress toward the
+# goal, the smoothness and the planning time per call. (In the test suite's short loop
+# nobody reaches the goal, so the time to goal is "never" and the door gap infinite.)
 
 # %%
 summary = {name: episode_record(ep) for name, ep in episodes.items()}

@@ -37,7 +37,8 @@ from ergodic_dso.navigation.strategies import PlannerConfig, make_strategy
 from ergodic_dso.studies.episodes import ExperimentStrategy, initial_planning_state, via_point_prior
 from ergodic_dso.studies.plotting import HUMAN_COLOR, ROBOT_COLOR, draw_preference, draw_scene
 
-SMALL = os.environ.get("ERGODIC_DSO_SMALL", "1") == "1"
+# the test suite sets ERGODIC_DSO_SMALL=1 (small settings); opened by hand: the real ones
+SMALL = os.environ.get("ERGODIC_DSO_SMALL", "0") == "1"
 HORIZON = 12 if SMALL else 20
 N_PARTICLES = 64 if SMALL else 256
 

@@ -40,7 +40,8 @@ from ergodic_dso.studies.sweep import (
     summary_table,
 )
 
-SMALL = os.environ.get("ERGODIC_DSO_SMALL", "1") == "1"
+# the test suite sets ERGODIC_DSO_SMALL=1 (small settings); opened by hand: the real ones
+SMALL = os.environ.get("ERGODIC_DSO_SMALL", "0") == "1"
 tmp = Path(tempfile.mkdtemp(prefix="ergodic_dso_sweep_"))
 
 # %% [markdown]
@@ -86,23 +87,25 @@ print(format_table(
 display(plot_sweep(records, x="x", y="y", hue="scale"))
 
 # %% [markdown]
-# ## A two-run real sweep
+# ## A two-run sweep of real episodes
 #
 # The experiments' run function, ``ergodic_dso.studies.episodes:run_episode``: two strategies
-# in the bottleneck against an ORCA person (cheap), over a very short episode. Dotted keys
-# (``scene_kwargs.door_width``) address nested params, in the grid as in ``base``.
+# in the paper's bottleneck against an ORCA person, the case study's episode length (20 s)
+# and horizon (25 steps); the test suite shrinks them to a 1 s episode in a 5 m room. Dotted
+# keys (``scene_kwargs.door_width``) address nested params, in the grid as in ``base``.
 
 # %%
+short = {"robot_start": [-2.5, 0.0], "robot_goal": [2.5, 0.0], "human_start": [2.5, 0.0],
+         "human_goal": [-2.5, 0.0]}
 real = {
-    "name": "tiny_bottleneck",
+    "name": "bottleneck_orca",
     "run": "ergodic_dso.studies.episodes:run_episode",
     "base": {
         "scene": "bottleneck",
         "human": "orca",
-        "max_time": 1.0 if SMALL else 4.0,
-        "horizon": 6 if SMALL else 10,
-        "scene_kwargs": {"robot_start": [-2.5, 0.0], "robot_goal": [2.5, 0.0],
-                         "human_start": [2.5, 0.0], "human_goal": [-2.5, 0.0]},
+        "max_time": 1.0 if SMALL else 20.0,
+        "horizon": 6 if SMALL else 25,
+        "scene_kwargs": short if SMALL else {},
     },
     "grid": {"strategy": ["ptp", "dsc-gaussian"], "scene_kwargs.door_width": [1.8]},
 }
