@@ -157,6 +157,12 @@ def _metrics(record: Mapping[str, Any]) -> Mapping[str, Any]:
     return record.get("metrics", record)
 
 
+def _ok_runs(records: Sequence[Mapping[str, Any]]) -> list[tuple[str, str, Mapping[str, Any]]]:
+    """``(sequence, strategy, metrics)`` of the ok records, in their order."""
+    return [(str(_metrics(r)["sequence"]), str(r.get("params", r)["strategy"]), _metrics(r))
+            for r in records if r.get("status", "ok") == "ok"]
+
+
 def protocol_summary(records: Sequence[Mapping[str, Any]], confidence: float = 0.95
                      ) -> list[dict[str, Any]]:
     """Rates per sequence and strategy: for each of :data:`RATES` the fraction of the ok
@@ -167,14 +173,9 @@ def protocol_summary(records: Sequence[Mapping[str, Any]], confidence: float = 0
     ``records`` are sweep records (``status`` ``"ok"`` kept, ``params`` and ``metrics``)."""
     groups: dict[tuple[str, str], list[Mapping[str, Any]]] = {}
     people: dict[str, dict[int, Mapping[str, Any]]] = {}
-    for r in records:
-        if r.get("status", "ok") != "ok":
-            continue
-        m = _metrics(r)
-        params = r.get("params", r)
-        key = (str(m["sequence"]), str(params["strategy"]))
-        groups.setdefault(key, []).append(m)
-        people.setdefault(key[0], {}).setdefault(int(m["pid"]), m)
+    for seq, strategy, m in _ok_runs(records):
+        groups.setdefault((seq, strategy), []).append(m)
+        people.setdefault(seq, {}).setdefault(int(m["pid"]), m)
     rows = []
     for (seq, strategy), ms in sorted(groups.items()):
         rows.append(_row(seq, strategy, ms, "", confidence))
@@ -245,26 +246,23 @@ def paired_contacts(records: Sequence[Mapping[str, Any]], confidence: float = 0.
     from scipy.stats import binomtest
 
     groups: dict[tuple[str, str], list[Mapping[str, Any]]] = {}
-    for r in records:
-        if r.get("status", "ok") != "ok":
-            continue
-        m = _metrics(r)
-        groups.setdefault((str(m["sequence"]), str(r.get("params", r)["strategy"])), []).append(m)
+    for seq, strategy, m in _ok_runs(records):
+        groups.setdefault((seq, strategy), []).append(m)
+
+    def both_finite(ms: Sequence[Mapping[str, Any]], key: str) -> list[tuple[float, float]]:
+        """``(robot, person)`` values of ``key`` where both are finite numbers."""
+        pairs = (finite_values([m.get(key), m.get("human_" + key)]) for m in ms)
+        return [(a, b) for a, b in (v for v in pairs if len(v) == 2)]
+
     rows = []
     for (seq, strategy), ms in sorted(groups.items()):
-        pairs = [(float(m["collision"]), float(m["human_collision"])) for m in ms
-                 if m.get("collision") is not None and m.get("human_collision") is not None
-                 and math.isfinite(float(m["collision"]))
-                 and math.isfinite(float(m["human_collision"]))]
+        pairs = both_finite(ms, "collision")
         both = sum(1 for a, b in pairs if a > 0 and b > 0)
         robot = sum(1 for a, b in pairs if a > 0 and b <= 0)
         person = sum(1 for a, b in pairs if a <= 0 and b > 0)
         n_disc = robot + person
         p = float(binomtest(robot, n_disc, 0.5).pvalue) if n_disc else 1.0
-        diffs = finite_values([
-            float(m["min_distance"]) - float(m["human_min_distance"]) for m in ms
-            if m.get("min_distance") is not None and m.get("human_min_distance") is not None
-        ])
+        diffs = [a - b for a, b in both_finite(ms, "min_distance")]
         mean, lo, hi = t_interval(diffs, confidence) if diffs else (math.nan,) * 3
         rows.append({"sequence": seq, "strategy": strategy, "n": len(pairs), "both": both,
                      "robot_only": robot, "person_only": person, "p": p,
