@@ -1,15 +1,17 @@
 # The library's strategies beside the reactive baselines on two more CrowdNav settings with 5
 # invisible people: square crossing (ORCA people) and circle crossing with social-force
-# people, on the first 200 cases of each (case i generated with seed 100 + i, as in every
-# CrowdNav config here). The strategies use the per-step planner (PlannerConfig(motion=False),
+# people, on the protocol's 500 cases of each (case i generated with seed 100 + i, as in
+# every CrowdNav config here). The strategies use the per-step planner (PlannerConfig(motion=False),
 # no passing-side search) and predict every person at constant velocity, as in
 # crowdnav_circle_strategies.yaml; the ORCA and social-force robots run on the same cases
-# (their 500-case rows are in crowdnav_settings.yaml). Widen the range to run more cases.
+# (their 500-case rows are in crowdnav_settings.yaml). Every policy runs on a case before
+# the next case starts (order: seeds), so a run cut short covers the first cases of every
+# policy alike.
 #
 #   ergodic-dso sweep experiments/crowdnav_strategies_settings.yaml --out results/crowdnav_strategies_settings --workers 2
 #   python -m ergodic_dso.studies.crowdnav results/crowdnav_strategies_settings --by label
 name: crowdnav_strategies_settings
-description: CrowdNav square crossing (ORCA people) and circle crossing (social-force people), invisible robot, every policy on 200 cases
+description: CrowdNav square crossing (ORCA people) and circle crossing (social-force people), invisible robot, every policy on 500 cases
 run: crowdnav
 base:
   n_humans: 5
@@ -31,4 +33,5 @@ runs:
   - {scenario: circle, human: social-force, policy: dsc-gaussian, label: circle-5-sf-invisible/dsc-gaussian, planner: {motion: false, passing_sides: false}}
   - {scenario: circle, human: social-force, policy: dsc-particle, label: circle-5-sf-invisible/dsc-particle, planner: {motion: false, passing_sides: false}}
   - {scenario: circle, human: social-force, policy: ibr, label: circle-5-sf-invisible/ibr, planner: {motion: false, passing_sides: false}}
-seeds: {range: [0, 200]}
+seeds: {range: [0, 500]}
+order: seeds
