@@ -19,8 +19,9 @@ from __future__ import annotations
 
 import itertools
 import math
+from collections.abc import Callable
 from types import ModuleType
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 import torch
@@ -34,7 +35,7 @@ from ergodic_dso.problem.state import LazyState, ProblemState
 if TYPE_CHECKING:
     from ergodic_dso.problem.gaussian import GaussianEvaluator
 
-__all__ = ["FusedGaussian2", "kernels", "warm_up"]
+__all__ = ["ArrayEvaluation", "FusedGaussian2", "kernels", "warm_up"]
 
 _I64 = np.int64
 
@@ -47,6 +48,16 @@ def kernels() -> ModuleType | None:
 
 def _f64(a) -> np.ndarray:
     return np.ascontiguousarray(a, dtype=np.float64)
+
+
+class ArrayEvaluation(NamedTuple):
+    """One fused evaluation in NumPy (:meth:`FusedGaussian2.evaluate_array`)."""
+
+    objective: float
+    constraints: np.ndarray  # (C,) the constraint values g
+    #: ``(w_obj, w_c (C,)) -> (n,)``: ``d (w_obj f + w_c^T g) / dx`` at this evaluation
+    backward: Callable[[float, np.ndarray], np.ndarray]
+    factors: tuple[np.ndarray, np.ndarray, np.ndarray]  # (A, T) each: l0, l1, l2 of L
 
 
 class FusedGaussian2:
@@ -166,14 +177,13 @@ class FusedGaussian2:
             and pb.dtype in (torch.float32, torch.float64)
         )
 
-    def evaluate_vjp(self, x: Tensor) -> tuple[ProblemState, object]:
-        """The problem's value at the flat variables ``x (n,)`` and its vector-Jacobian
-        product ``(w_obj, w_c (C,)) -> (n,)``, as
-        :meth:`~ergodic_dso.problem.gaussian.GaussianEvaluator.evaluate_vjp`."""
+    def evaluate_array(self, xn: np.ndarray) -> ArrayEvaluation:
+        """The objective ``f`` and the constraint values ``g (C,)`` at the flat float64
+        variables ``xn (n,)`` and their vector-Jacobian product, all NumPy: the form an
+        array-level solver iterates on, without tensors per call. Each evaluation owns its
+        intermediate arrays, so its ``backward`` stays valid after later evaluations."""
         K = kernels()
         A, T, P, k = self.A, self.T, self.P, self.k
-        x = x.detach()
-        xn = _f64(x.numpy())
         kT = k * T
         M = np.empty((A, T, 2))
         l0, l1, l2 = np.empty((A, T)), np.empty((A, T)), np.empty((A, T))
@@ -197,13 +207,37 @@ class FusedGaussian2:
                 self.motion,
                 M, l0, l1, l2, g, pair_sv, wall_jac, D, E, Ms, s0, s1, s2, sub_sv, sub_jac,
             )
+
+        def backward(w_obj: float, wc: np.ndarray) -> np.ndarray:
+            out = np.empty(self.n)
+            with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+                K.backward(
+                    float(w_obj), _f64(wc), self.mean_off, self.raw_off,
+                    self.free, self.abc, self.mq,
+                    self.I, self.J,
+                    self.kind, self.walls, self.max_wall,
+                    self.sidx, self.step2, self.aidx, self.turn2, self.s, self.motion,
+                    M, l0, l1, l2, pair_sv, wall_jac, D, E, s0, s1, s2, sub_sv, sub_jac,
+                    out,
+                )
+            return out
+
+        return ArrayEvaluation(float(obj), g, backward, (l0, l1, l2))
+
+    def state(self, x: Tensor, e: ArrayEvaluation) -> LazyState:
+        """The :class:`~ergodic_dso.problem.state.ProblemState` of the evaluation ``e`` at
+        ``x (n,)`` (a tensor holding the same variables, which the state's preferences view):
+        the objective and constraints as tensors of the problem's dtype, the preferences
+        built when first read."""
         dtype = self.dtype
-        g_t = torch.from_numpy(g).to(dtype)
-        obj_t = torch.tensor(obj, dtype=dtype)
         ev, pb = self.ev, self.ev.problem
-        tvars = [v.view(sh) for v, sh in zip(x.split(self.sizes), self.shapes, strict=True)]
+        A, T = self.A, self.T
+        l0, l1, l2 = e.factors
 
         def make_prefs() -> list[Preference]:
+            # built only when a caller reads the preferences (most evaluations of a solve
+            # read the objective, the constraints and the VJP alone)
+            tvars = [v.view(sh) for v, sh in zip(x.split(self.sizes), self.shapes, strict=True)]
             Cf = Lf = None
             if "mean+cov" in pb.modes:
                 c01 = l0 * l1
@@ -212,24 +246,25 @@ class FusedGaussian2:
                 Cf, Lf = torch.from_numpy(Cf).to(dtype), torch.from_numpy(Lf).to(dtype)
             return ev._preferences(tvars, Cf, Lf)
 
-        state = LazyState(obj_t, g_t, make_prefs)
+        return LazyState(
+            torch.tensor(e.objective, dtype=dtype),
+            torch.from_numpy(e.constraints).to(dtype),
+            make_prefs,
+        )
+
+    def evaluate_vjp(self, x: Tensor) -> tuple[ProblemState, object]:
+        """The problem's value at the flat variables ``x (n,)`` and its vector-Jacobian
+        product ``(w_obj, w_c (C,)) -> (n,)``, as
+        :meth:`~ergodic_dso.problem.gaussian.GaussianEvaluator.evaluate_vjp`
+        (:meth:`evaluate_array` wrapped in tensors)."""
+        x = x.detach()
+        e = self.evaluate_array(_f64(x.numpy()))
+        dtype = self.dtype
 
         def vjp(w_obj: float, w_c: Tensor) -> Tensor:
-            wc = _f64(w_c.detach().cpu().numpy())
-            out = np.empty(self.n)
-            with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-                K.backward(
-                    float(w_obj), wc, self.mean_off, self.raw_off,
-                    self.free, self.abc, self.mq,
-                    self.I, self.J,
-                    self.kind, self.walls, self.max_wall,
-                    self.sidx, self.step2, self.aidx, self.turn2, self.s, self.motion,
-                    M, l0, l1, l2, pair_sv, wall_jac, D, E, s0, s1, s2, sub_sv, sub_jac,
-                    out,
-                )
-            return torch.from_numpy(out).to(dtype)
+            return torch.from_numpy(e.backward(w_obj, w_c.detach().cpu().numpy())).to(dtype)
 
-        return state, vjp
+        return self.state(x, e), vjp
 
 
 def warm_up() -> float:

@@ -47,6 +47,7 @@ from ergodic_dso.measures.overlaps import ball_volume
 from ergodic_dso.measures.walls import Walls
 from ergodic_dso.problem._aggregate import log_total
 from ergodic_dso.problem._factors import chol_from_raw, raw_from_chol
+from ergodic_dso.problem._fused2 import FusedGaussian2
 from ergodic_dso.problem.evaluators import evaluator_for
 from ergodic_dso.problem.gaussian import GaussianEvaluator
 from ergodic_dso.problem.modes import GAUSSIAN_MODES, PARTICLE_MODES
@@ -323,6 +324,9 @@ class CouplingProblem:
                     f"collision_probability must be one value or an (A, A) = ({A}, {A}) matrix, "
                     f"got shape {tuple(p.shape)}"
                 )
+        # pairs of one probability and one contact distance share their bound (most pairs of
+        # a crowd do: one tensor, not one per pair)
+        shared: dict[tuple[float, float], Tensor] = {}
         for i, j in self.pairs:
             if self.collision_probability is not None:
                 pij = p[i, j] if p.dim() == 2 else p
@@ -331,8 +335,11 @@ class CouplingProblem:
                         "collision_probability must lie in (0, 1) (one value or an (A, A) "
                         f"matrix); got {pij.tolist()} for pair ({i}, {j})"
                     )
-                rho = float(self.radii[i] + self.radii[j])
-                b = torch.full((T,), float(pij) / ball_volume(rho, self.d), dtype=torch.float64)
+                key = (float(pij), float(self.radii[i] + self.radii[j]))
+                if key not in shared:
+                    b = torch.full((T,), key[0] / ball_volume(key[1], self.d), dtype=torch.float64)
+                    shared[key] = torch.log(b).to(dtype=self.dtype, device=self.device)
+                out[(i, j)] = shared[key]
             else:
                 m = torch.as_tensor(self.max_overlap, dtype=torch.float64)
                 if m.dim() == 2 and m.shape == (A, A):
@@ -342,7 +349,7 @@ class CouplingProblem:
                     raise ValueError(
                         "max_overlap must be positive and finite: one value, (T,) or (A, A)"
                     )
-            out[(i, j)] = torch.log(b).to(dtype=self.dtype, device=self.device)
+                out[(i, j)] = torch.log(b).to(dtype=self.dtype, device=self.device)
         return out
 
     def _reference(self, i: int) -> Preference:
@@ -493,6 +500,14 @@ class CouplingProblem:
         the stacked evaluation (no autograd graph); every other problem autograd.
         """
         return self.evaluator.evaluate_vjp(x)
+
+    def array_path(self) -> FusedGaussian2 | None:
+        """The evaluation of this problem on NumPy arrays, for a solver that iterates on
+        them (``solve(method="al")`` does): the fused sweeps of a 2-D Gaussian problem with
+        the KL, float64 on the CPU, with numba installed
+        (:meth:`~ergodic_dso.problem._fused2.FusedGaussian2.evaluate_array`, the same
+        numbers as :meth:`evaluate_vjp`); ``None`` for every other problem."""
+        return self.evaluator.array_path()
 
     def divergence_terms(self, prefs: Sequence[Preference]) -> Tensor:
         """``D(P_i^t || Pbar_i^t)`` for the free agents, ``(A_free, T)``."""

@@ -154,6 +154,17 @@ class GaussianEvaluator(ReferenceEvaluator):
             return self._evaluate_vjp2(x)
         return super().evaluate_vjp(x)
 
+    def array_path(self) -> FusedGaussian2 | None:
+        """The fused sweeps of this problem (:class:`~ergodic_dso.problem._fused2.
+        FusedGaussian2`) where they apply, numba is installed and the problem is float64 on
+        the CPU; else ``None``."""
+        pb = self.problem
+        if not (self.fused and pb.device.type == "cpu" and pb.dtype == torch.float64):
+            return None
+        if not (pb.d == 2 and self.stack.kl is not None):
+            return None
+        return self._fast2()
+
     def evaluate_stacked(self, variables: Sequence[Tensor]) -> ProblemState:
         """The stacked evaluation (see the module docstring), without the motion rows.
 

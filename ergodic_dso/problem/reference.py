@@ -40,6 +40,7 @@ from ergodic_dso.problem.motion import accel_rows, interpolate, speed_rows
 from ergodic_dso.problem.state import ProblemState
 
 if TYPE_CHECKING:
+    from ergodic_dso.problem._fused2 import FusedGaussian2
     from ergodic_dso.problem.coupling import CouplingProblem
 
 __all__ = ["VJP", "ReferenceEvaluator", "gauss_log_overlaps", "gauss_wall_masses"]
@@ -315,6 +316,11 @@ class ReferenceEvaluator:
     def evaluate(self, variables: Sequence[Tensor]) -> ProblemState:
         """Objective and constraints at ``variables`` (here :meth:`evaluate_loop`)."""
         return self.evaluate_loop(variables)
+
+    def array_path(self) -> FusedGaussian2 | None:
+        """The NumPy-level evaluation an array solver can iterate on, or ``None`` (here:
+        none; see :meth:`~ergodic_dso.problem.coupling.CouplingProblem.array_path`)."""
+        return None
 
     def evaluate_vjp(self, x: Tensor) -> tuple[ProblemState, VJP]:
         """Evaluate at flat variables ``x (n,)`` (the problem's own ``evaluate``) and return

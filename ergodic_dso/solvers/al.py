@@ -17,7 +17,10 @@ every Gaussian problem of the strategies) one dense BFGS matrix per time step
 Griewank & Toint), otherwise L-BFGS (:class:`~ergodic_dso.solvers.quasi_newton.LBFGSMemory`,
 the iteration of ``torch.optim.LBFGS``); either keeps its curvature from one outer iteration
 to the next while the penalty stays. The gradient is the problem's vector-Jacobian product
-(:meth:`CouplingProblem.evaluate_vjp`).
+(:meth:`CouplingProblem.evaluate_vjp`). Where the problem has an array path
+(:meth:`CouplingProblem.array_path`: the fused 2-D Gaussian sweeps, float64 on the CPU) the
+same iteration runs on NumPy vectors (:data:`ARRAY_PATH`): no tensor per evaluation, the
+same decisions, other roundings.
 
 Reference: Nocedal & Wright, *Numerical Optimization*, 2nd ed., section 17.4 (PHR augmented
 Lagrangian).
@@ -30,7 +33,7 @@ import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 import torch
@@ -46,9 +49,12 @@ from ergodic_dso.distributions.base import Preference
 from ergodic_dso.distributions.components import log_cross_kernel
 from ergodic_dso.distributions.particles import ParticlePreference
 from ergodic_dso.problem.coupling import CouplingProblem, ProblemState
-from ergodic_dso.solvers.quasi_newton import BlockBFGS, LBFGSMemory, lbfgs
+from ergodic_dso.solvers.quasi_newton import BlockBFGS, LBFGSMemory, lbfgs, max_abs
 from ergodic_dso.solvers.result import SolveResult, Status, result_from_state
 from ergodic_dso.solvers.warm import WarmStart, init_for, select_warm
+
+if TYPE_CHECKING:
+    from ergodic_dso.problem._fused2 import FusedGaussian2
 
 __all__ = ["solve_al", "step_blocks"]
 
@@ -63,6 +69,10 @@ PENALTY_FLOOR = 10.0
 #: Also raise the penalty when the inner solve stalls (at most one step) with the violation
 #: between ``tol`` and ``PENALTY_FLOOR tol`` (see :func:`solve_al`).
 STALL_PENALTY = True
+#: Iterate on NumPy vectors where the problem has an array path
+#: (:meth:`~ergodic_dso.problem.coupling.CouplingProblem.array_path`: the fused 2-D Gaussian
+#: sweeps, float64 on the CPU); otherwise, and with ``False``, on tensors.
+ARRAY_PATH = True
 #: Restart from steepest descent when a quasi-Newton step fails (the ``restart`` option of
 #: :func:`~ergodic_dso.solvers.quasi_newton.lbfgs`).
 RESTART = True
@@ -180,12 +190,61 @@ class _Lagrangian:
         self.lam_sq = float(self.lam.square().sum())
 
 
+class _ArrayLagrangian(_Lagrangian):
+    """:class:`_Lagrangian` on NumPy float64 vectors, for a problem with an
+    :meth:`~ergodic_dso.problem.coupling.CouplingProblem.array_path`: the same function
+    and gradient, the evaluation and the multipliers kept in NumPy (no tensor per
+    evaluation; the states it returns hold tensors, their preferences built when read).
+    :attr:`lam` is a tensor view of the NumPy multipliers."""
+
+    def __init__(self, prob: CouplingProblem, fast: FusedGaussian2, mu: float) -> None:
+        super().__init__(prob, mu)
+        self.fast = fast
+        self._lam: np.ndarray | None = None
+
+    @property  # type: ignore[override]
+    def lam(self) -> Tensor | None:
+        return None if self._lam is None else torch.from_numpy(self._lam)
+
+    @lam.setter
+    def lam(self, value: Tensor | None) -> None:
+        self._lam = None if value is None else value.detach().cpu().double().numpy().copy()
+
+    def __call__(self, z: np.ndarray) -> tuple[float, np.ndarray, ProblemState]:
+        """Augmented Lagrangian, its gradient and the problem state at ``z``."""
+        self.evaluations += 1
+        e = self.fast.evaluate_array(z)
+        g_c = e.constraints
+        if self._lam is None:
+            lam = np.zeros(g_c.size)
+            start = self.start
+            if start is not None and start.numel() == g_c.size:
+                lam = np.maximum(start.detach().cpu().double().numpy(), 0.0)
+            self._lam = lam
+            self.lam_sq = float(lam @ lam)
+        f = e.objective
+        state = self.fast.state(torch.from_numpy(z), e)
+        if g_c.size:
+            shifted = np.maximum(self._lam + self.mu * g_c, 0.0)
+            f += (float(shifted @ shifted) - self.lam_sq) / (2.0 * self.mu)
+        else:
+            shifted = g_c
+        if not math.isfinite(f):
+            return math.inf, np.full_like(z, math.nan), state
+        return f, e.backward(1.0, shifted), state
+
+    def update(self, g: Tensor) -> None:
+        """The multiplier step ``lam <- max(0, lam + mu g)`` at the constraint values ``g``."""
+        self._lam = np.maximum(self._lam + self.mu * g.detach().numpy(), 0.0)
+        self.lam_sq = float(self._lam @ self._lam)
+
+
 @dataclass
 class _Outer:
     """The state of the outer iteration."""
 
     # the iterate
-    x: Tensor  # (n,) flat variables
+    x: Tensor | np.ndarray  # (n,) flat variables (NumPy on the array path)
     state: ProblemState | None = None  # the problem at x; None before the first inner solve
     # the previous outer iteration
     prev_viol: float = math.inf  # its largest relative violation
@@ -283,7 +342,8 @@ def solve_al(
         time_limit=time_limit,
         deadline=math.inf if time_limit is None else t0 + float(time_limit),
     )
-    fg = _Lagrangian(prob, mu)
+    fast = prob.array_path() if ARRAY_PATH else None
+    fg = _Lagrangian(prob, mu) if fast is None else _ArrayLagrangian(prob, fast, mu)
     blocks = step_blocks(prob, shapes) if BLOCK_QUASI_NEWTON else None
     memory = BlockBFGS(blocks) if blocks is not None else LBFGSMemory(history_size)
     if candidates:
@@ -292,6 +352,8 @@ def solve_al(
         x, multipliers, curvature, used = select_warm(prob, candidates, sel_blocks, mu)
         fg.evaluations += used
     fg.start = multipliers
+    if fast is not None:  # the iteration on NumPy vectors (the tensor x is not touched)
+        x = x.detach().numpy().copy()
     if curvature is not None and blocks is not None:
         memory.warm(curvature)
     bar = _progress(progress, max_outer)
@@ -299,6 +361,8 @@ def solve_al(
     _iterate(prob, fg, memory, outer, settings, bar)
     if bar is not None:
         bar.close()
+    if isinstance(outer.x, np.ndarray):
+        outer.x = torch.from_numpy(outer.x)
     state = outer.state
     if state is None:
         with torch.no_grad():
@@ -350,7 +414,7 @@ def _iterate(
         state = res.aux
         inner = res.iterations
         it.inner_total += inner
-        stationary = float(res.g.abs().max()) <= cfg.gtol
+        stationary = max_abs(res.g) <= cfg.gtol
         mu = fg.mu
         with torch.no_grad():
             g = state.constraints.detach()

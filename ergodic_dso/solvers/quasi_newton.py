@@ -20,7 +20,32 @@ import torch
 from scipy.linalg.lapack import dtrtri as _dtrtri
 from torch import Tensor
 
-__all__ = ["BlockBFGS", "InnerResult", "LBFGSMemory", "cubic_min", "lbfgs", "strong_wolfe"]
+from ergodic_dso._compat import optional_module
+
+__all__ = [
+    "BlockBFGS", "InnerResult", "LBFGSMemory", "Vector", "cubic_min", "lbfgs", "max_abs",
+    "strong_wolfe",
+]
+
+#: A flat vector: a tensor, or a float64 NumPy array on the array path of the solvers
+#: (:meth:`~ergodic_dso.problem.coupling.CouplingProblem.array_path`); the iteration is
+#: the same on both.
+Vector = Tensor | np.ndarray
+
+
+def max_abs(v: Vector) -> float:
+    """``max_i |v_i|``."""
+    return float(np.abs(v).max()) if isinstance(v, np.ndarray) else float(v.abs().max())
+
+
+def _asum(v: Vector) -> float:
+    """``sum_i |v_i|``."""
+    return float(np.abs(v).sum()) if isinstance(v, np.ndarray) else float(v.abs().sum())
+
+
+def _dot(a: Vector, b: Vector) -> float:
+    """``a^T b``."""
+    return float(a @ b) if isinstance(a, np.ndarray) else float(a.dot(b))
 
 
 class LBFGSMemory:
@@ -40,11 +65,16 @@ class LBFGSMemory:
     ``S Y^T``, ``Y Y^T`` and the middle ``(2k, 2k)`` block are kept in float64 NumPy arrays,
     the block formed once per new pair. A direction ``-H g`` is then three small
     matrix-vector products instead of the ``4k`` vector operations of the two-loop recursion.
+
+    Given NumPy vectors (the array path of :func:`~ergodic_dso.solvers.al.solve_al`), the
+    memory keeps the pairs in NumPy and a direction is the two-loop recursion itself
+    (Nocedal & Wright, algorithm 7.4; one compiled loop where numba is installed,
+    :mod:`ergodic_dso.solvers._lbfgs_numba`): the same matrix, no Gram matrices to update.
     """
 
     def __init__(self, size: int) -> None:
         self.size = int(size)
-        self.V: Tensor | None = None  # (2, size, n): s_i then y_i, in ring order
+        self.V: Vector | None = None  # (2, size, n): s_i then y_i, in ring order
         self.reset()
 
     def reset(self) -> None:
@@ -58,11 +88,23 @@ class LBFGSMemory:
         self.mid: Tensor | None = None  # (2k, 2k), ring order, Gamma folded in
         self.gamma = 1.0
 
-    def push(self, s: Tensor, y: Tensor, ys: float) -> None:
-        """Store the pair ``(s, y)`` (``ys = s^T y > 0``), dropping the oldest when full."""
+    def push(self, s: Vector, y: Vector, ys: float) -> None:
+        """Store the pair ``(s, y)`` (``ys = s^T y > 0``), dropping the oldest when full.
+        Tensors or NumPy arrays (then the pairs are kept in NumPy)."""
         m = self.size
-        if self.V is None or self.V.shape[-1] != s.numel() or self.V.dtype != s.dtype:
-            self.V = torch.zeros(2, m, s.numel(), dtype=s.dtype, device=s.device)
+        array = isinstance(s, np.ndarray)
+        V = self.V
+        if array:
+            fresh = not isinstance(V, np.ndarray) or V.shape[-1] != s.size
+        else:
+            fresh = not isinstance(V, Tensor) or V.shape[-1] != s.numel() or V.dtype != s.dtype
+        if fresh:
+            if array:
+                self.V = np.zeros((2, m, s.size))
+                self.rho = np.zeros(m)
+                self._alpha = np.zeros(m)
+            else:
+                self.V = torch.zeros(2, m, s.numel(), dtype=s.dtype, device=s.device)
             self.k = self.start = 0
         if self.k < m:
             slot = self.k
@@ -72,6 +114,12 @@ class LBFGSMemory:
             self.start = (self.start + 1) % m
         k = self.k
         V = self.V
+        if array:  # the two-loop recursion needs the pair and 1 / s^T y only
+            V[0, slot] = s
+            V[1, slot] = y
+            self.rho[slot] = 1.0 / ys
+            self.gamma = ys / float(y @ y)
+            return
         V[0, slot].copy_(s)
         V[1, slot].copy_(y)
         # products of every stored vector with the new pair: [S s, S y; Y s, Y y]
@@ -79,6 +127,19 @@ class LBFGSMemory:
         P = P.numpy() if P.device.type == "cpu" and P.dtype == torch.float64 else (
             P.double().cpu().numpy()
         )
+        mid = self._middle(P, slot, ys)
+        if mid is None:
+            self.mid = None
+        elif s.device.type == "cpu" and s.dtype == torch.float64:
+            self.mid = torch.from_numpy(mid)
+        else:
+            self.mid = torch.as_tensor(mid, dtype=s.dtype, device=s.device)
+
+    def _middle(self, P: np.ndarray, slot: int, ys: float) -> np.ndarray | None:
+        """Enter the products ``P (2, k, 2)`` of the pair stored in ``slot`` into the Gram
+        matrices and return the middle block ``(2k, 2k)`` (ring order); ``None`` after a
+        reset (a singular ``R``)."""
+        m, k = self.size, self.k
         SY, YY = self.SY, self.YY
         SY[:k, slot] = P[0, :, 1]  # s_a^T y_new
         SY[slot, :k] = P[1, :, 0]  # s_new^T y_b
@@ -96,7 +157,7 @@ class LBFGSMemory:
         Rinv, info = _dtrtri(R, lower=0)
         if info != 0:  # not expected (the diagonal s^T y is positive); start afresh
             self.reset()
-            return
+            return None
         inner = gamma * YYc
         inner.flat[:: k + 1] += np.diagonal(SYc)
         mid = np.zeros((2 * k, 2 * k))
@@ -108,19 +169,39 @@ class LBFGSMemory:
             inv[order] = np.arange(k)
             both = np.concatenate([inv, inv + k])
             mid = mid[both][:, both]
-        if s.device.type == "cpu" and s.dtype == torch.float64:
-            self.mid = torch.from_numpy(mid)
-        else:
-            self.mid = torch.as_tensor(mid, dtype=s.dtype, device=s.device)
+        return mid
 
-    def direction(self, g: Tensor) -> Tensor:
+    def direction(self, g: Vector) -> Vector:
         """The quasi-Newton direction ``-H g`` (``-g`` without pairs)."""
         if not self.k:
-            return g.neg()
+            return -g
+        if isinstance(g, np.ndarray):
+            K = optional_module("ergodic_dso.solvers._lbfgs_numba")
+            if K is None:
+                return self.two_loop(g)
+            return K.two_loop(
+                self.V[0], self.V[1], self.rho, self.start, self.k, self.gamma, g, self._alpha
+            )
         Vk = self.V[:, : self.k]  # (2, k, n)
         t = self.mid @ (Vk @ g).reshape(-1)  # (2k,)
         Hg = (t.view(2, 1, self.k) @ Vk).sum(0).squeeze(0)
         return Hg.add_(g, alpha=self.gamma).neg_()
+
+
+    def two_loop(self, g: np.ndarray) -> np.ndarray:
+        """``-H g`` by the two-loop recursion in NumPy, on the pairs stored from arrays (what
+        :func:`ergodic_dso.solvers._lbfgs_numba.two_loop` compiles; used without numba)."""
+        S, Y, m = self.V[0], self.V[1], self.size
+        order = [(self.start + j) % m for j in range(self.k)]  # oldest first
+        alpha = {}
+        q = g.copy()
+        for i in reversed(order):
+            alpha[i] = self.rho[i] * float(S[i] @ q)
+            q -= alpha[i] * Y[i]
+        q *= self.gamma
+        for i in order:
+            q += (alpha[i] - self.rho[i] * float(Y[i] @ q)) * S[i]
+        return -q
 
 
 class BlockBFGS:
@@ -191,9 +272,12 @@ class BlockBFGS:
     def push(self, s: Tensor, y: Tensor, ys: float) -> None:
         """Update every block with its part of the pair ``(s, y)`` (``ys = s^T y``)."""
         if self._np is None:
-            self._np = s.device.type == "cpu"
+            self._np = isinstance(s, np.ndarray) or s.device.type == "cpu"
             if self._np:
                 self._index_np = self.index.cpu().numpy()
+        if isinstance(s, np.ndarray):
+            self._push_numpy(s, y, ys)
+            return
         if self._np:
             self._push_numpy(s.numpy(), y.numpy(), ys)
             return
@@ -263,15 +347,16 @@ class BlockBFGS:
         """``-H_t g_t`` per block; blocks without an update yet take the scaled steepest
         descent ``-gamma g_t`` of L-BFGS (``gamma = s^T y / y^T y`` of the last full step)."""
         if not self.k:
-            return g.neg()
+            return -g
         if self._np:
+            array = isinstance(g, np.ndarray)
             idx = self._index_np
-            G = g.numpy()[idx]
+            G = (g if array else g.numpy())[idx]
             D = np.einsum("tab,tb->ta", self.H, G)
             D = np.where(self.started[:, None], D, self.gamma * G)
             d = np.zeros(g.shape[0], dtype=D.dtype)
             d[idx] = -D
-            return torch.from_numpy(d)
+            return d if array else torch.from_numpy(d)
         G = g[self.index]
         D = (self.H @ G.unsqueeze(-1)).squeeze(-1)
         D = torch.where(self.started[:, None], D, self.gamma * G)
@@ -307,7 +392,7 @@ def strong_wolfe(
 
     Returns ``(f, g, aux, t, evaluations)`` at the accepted step ``t``.
     """
-    d_norm = float(d.abs().max())
+    d_norm = max_abs(d)
     f_new, g_new, aux_new = fg(x + t * d)
     evals = 1
     # a non-finite value (a step so long that a spread overflows): back off by 10 first
@@ -315,7 +400,7 @@ def strong_wolfe(
         t *= 0.1
         f_new, g_new, aux_new = fg(x + t * d)
         evals += 1
-    gtd_new = float(g_new.dot(d))
+    gtd_new = _dot(g_new, d)
     t_prev, f_prev, g_prev, gtd_prev, aux_prev = 0.0, f, g, gtd, aux
     done = False
     ls_iter = 0
@@ -342,7 +427,7 @@ def strong_wolfe(
         t_prev, f_prev, g_prev, gtd_prev, aux_prev = tmp, f_new, g_new, gtd_new, aux_new
         f_new, g_new, aux_new = fg(x + t * d)
         evals += 1
-        gtd_new = float(g_new.dot(d)) if math.isfinite(f_new) else math.nan
+        gtd_new = _dot(g_new, d) if math.isfinite(f_new) else math.nan
         ls_iter += 1
     if ls_iter == max_ls:
         bracket, bracket_f, bracket_g = [0.0, t], [f, f_new], [g, g_new]
@@ -369,7 +454,7 @@ def strong_wolfe(
             insuf_progress = False
         f_new, g_new, aux_new = fg(x + t * d)
         evals += 1
-        gtd_new = float(g_new.dot(d)) if math.isfinite(f_new) else math.nan
+        gtd_new = _dot(g_new, d) if math.isfinite(f_new) else math.nan
         ls_iter += 1
         if not (f_new <= (f + c1 * t * gtd) and f_new < bracket_f[low]):
             bracket[high], bracket_f[high], bracket_g[high] = t, f_new, g_new
@@ -395,9 +480,9 @@ def strong_wolfe(
 class InnerResult:
     """Where :func:`lbfgs` stopped."""
 
-    x: Tensor  # (n,) the point reached
+    x: Vector  # (n,) the point reached
     f: float  # the function there
-    g: Tensor  # (n,) its gradient
+    g: Vector  # (n,) its gradient
     aux: object  # what the function returned with them (the problem state)
     iterations: int  # iterations made
     evaluations: int  # evaluations made, not counting the one at the start
@@ -405,9 +490,9 @@ class InnerResult:
 
 def lbfgs(
     fg,
-    x: Tensor,
+    x: Vector,
     f: float,
-    g: Tensor,
+    g: Vector,
     aux,
     memory: LBFGSMemory,
     max_iter: int,
@@ -433,9 +518,9 @@ def lbfgs(
     max_eval = max_iter * 5 // 4
     evals = 1  # the evaluation at x, as torch counts it
     n_iter = 0
-    if float(g.abs().max()) <= tolerance_grad:
+    if max_abs(g) <= tolerance_grad:
         return InnerResult(x, f, g, aux, 0, 0)
-    prev_g: Tensor | None = None
+    prev_g: Vector | None = None
     d = g
     t = 1.0
     while n_iter < max_iter:
@@ -443,20 +528,20 @@ def lbfgs(
         if prev_g is not None:
             y = g - prev_g
             s = d * t
-            ys = float(y.dot(s))
+            ys = _dot(y, s)
             if ys > 1e-10:
                 memory.push(s, y, ys)
         if memory.k:
             d = memory.direction(g)
             t = 1.0
         elif prev_g is None:
-            d = g.neg()
-            t = min(1.0, 1.0 / float(g.abs().sum()))
+            d = -g
+            t = min(1.0, 1.0 / _asum(g))
         else:  # no pair accepted yet: scaled steepest descent, as torch
-            d = g.mul(-memory.gamma)
+            d = g * (-memory.gamma)
             t = 1.0
         prev_g, prev_f = g, f
-        gtd = float(g.dot(d))
+        gtd = _dot(g, d)
         model = memory.k > 0
         if gtd > -tolerance_change:
             if model and restart:  # not a descent direction: forget the model
@@ -480,9 +565,9 @@ def lbfgs(
         x = x + t * d
         if n_iter == max_iter or evals >= max_eval:
             break
-        if float(g.abs().max()) <= tolerance_grad:
+        if max_abs(g) <= tolerance_grad:
             break
-        if float((d * t).abs().max()) <= tolerance_change:
+        if max_abs(d * t) <= tolerance_change:
             break
         if abs(f - prev_f) < tolerance_change:
             break

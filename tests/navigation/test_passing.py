@@ -154,11 +154,15 @@ def test_a_feasible_plan_tries_no_extra_start():
 def test_a_person_inside_a_walls_inflation_does_not_stop_the_robot():
     """A person standing within a wall's inflation (as people do beside a door frame) makes
     the person's own wall rows infeasible; the robot, far from both, still executes its
-    plan: the stop rule reads the robot's rows only."""
+    plan: the stop rule reads the robot's rows only. (The solve cannot converge: its
+    penalty grows to 1e7 on the person's rows, and the robot's rows end within a few
+    per cent of their bound, the digits depending on the iterates, below the stop rule's
+    10 %.)"""
     state, cfg = _walled_state([-3.0, 0.0], [-3.0, 4.0], human_pos=[0.5, 0.0])
     plan = make_strategy("dsc-gaussian", cfg).plan(state)
     viol = plan.solution.violations
     assert float(viol["wall"][1].max()) > cfg.stop_violation  # the person's, not met
-    assert plan.diagnostics["robot_violation"] <= cfg.tol
+    assert plan.diagnostics["max_violation"] > 10 * cfg.stop_violation
+    assert plan.diagnostics["robot_violation"] <= 0.5 * cfg.stop_violation
     assert not plan.diagnostics["stopped"]
     assert np.linalg.norm(plan.command) > 0.5

@@ -1,0 +1,165 @@
+"""The augmented Lagrangian's array path (``solve_al`` iterating on NumPy vectors where the
+problem has ``array_path()``, the fused 2-D Gaussian sweeps) held to the tensor path.
+
+The two paths run the same iteration (the same L-BFGS or per-step BFGS model, the same line
+search and stopping rules) on the same evaluation; they differ in rounding only (NumPy and
+torch sum in other orders, and the array L-BFGS applies the two-loop recursion where the
+tensor one applies the compact form of the same matrix). So a direction agrees to about
+1e-10 relative, and a solve run to tight tolerances ends at the same plan to the solver's
+tolerance: these are the bounds asserted.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+import ergodic_dso as eds
+import ergodic_dso.solvers.al as al
+from ergodic_dso.problem.motion import Motion
+from ergodic_dso.solvers import quasi_newton as qn
+
+F64 = torch.float64
+numba = pytest.importorskip("numba")
+
+
+def _head_on(T: int = 12, motion: bool = False, dtype: torch.dtype = F64):
+    """Two agents walking at each other 0.4 m apart laterally, a wall box beside one;
+    optionally with speed bounds and one sub-step."""
+    priors = [
+        eds.GaussianPreference.straight_line(
+            torch.tensor(start, dtype=F64), torch.tensor(goal, dtype=F64),
+            speed, 0.25, T, std=0.3, diffusion=0.02,
+        ).to(dtype)
+        for start, goal, speed in (([-2.0, 0.2], [2.0, 0.2], 1.0), ([2.0, -0.2], [-2.0, -0.2], 1.2))
+    ]
+    walls = torch.tensor([[[-0.5, 1.0], [0.5, 2.0]]], dtype=dtype)
+    bound = 0.3 * float(eds.overlap(priors[0], priors[1]).max())
+    mot = None
+    if motion:
+        start = torch.tensor([[-2.2, 0.2], [2.3, -0.2]], dtype=F64)
+        mot = Motion(start, torch.tensor([0.3, 0.36], dtype=F64), 1)
+    return eds.CouplingProblem(priors, max_overlap=bound, walls=walls, motion=mot)
+
+
+def test_array_path_is_the_fused_float64_cpu_evaluation():
+    problem = _head_on()
+    fast = problem.array_path()
+    assert fast is not None and fast is problem.evaluator._fused2
+    x = torch.cat([v.detach().reshape(-1) for v in problem.variables()])
+    e = fast.evaluate_array(x.numpy().copy())
+    state, vjp = problem.evaluate_vjp(x)
+    # the same sweeps: the tensor evaluation is the array one, wrapped
+    assert e.objective == float(state.objective)
+    np.testing.assert_array_equal(e.constraints, state.constraints.numpy())
+    w = np.linspace(0.5, 1.5, e.constraints.size)
+    np.testing.assert_array_equal(e.backward(0.7, w), vjp(0.7, torch.from_numpy(w)).numpy())
+    # no array path: float32 (the solver iterates in float32 tensors), or no fused sweeps
+    assert _head_on(dtype=torch.float32).array_path() is None
+    off = _head_on()
+    off.evaluator.fused = False
+    assert off.array_path() is None
+    gen = torch.Generator().manual_seed(0)
+    particles = [eds.ParticlePreference.from_preference(p, 16, gen) for p in off.priors]
+    assert eds.CouplingProblem(particles, max_overlap=1.0).array_path() is None
+
+
+def _two_loop(S, Y, g):
+    """Nocedal & Wright's algorithm 7.4, written out (oldest pair first)."""
+    q = g.copy()
+    rho = [1.0 / float(y @ s) for s, y in zip(S, Y, strict=True)]
+    alpha = [0.0] * len(S)
+    for k in range(len(S) - 1, -1, -1):
+        alpha[k] = rho[k] * float(S[k] @ q)
+        q = q - alpha[k] * Y[k]
+    r = q * (float(S[-1] @ Y[-1]) / float(Y[-1] @ Y[-1]))
+    for k in range(len(S)):
+        r = r + S[k] * (alpha[k] - rho[k] * float(Y[k] @ r))
+    return -r
+
+
+def test_lbfgs_memory_on_arrays_is_the_two_loop_recursion():
+    """Arrays in, arrays out: the compiled recursion and its NumPy fallback against the
+    written-out one and against the tensor memory (compact form), as the ring wraps."""
+    rng = np.random.default_rng(0)
+    n, m = 40, 5
+    A = rng.standard_normal((n, n))
+    H = A @ A.T + n * np.eye(n)
+    arr, ten = qn.LBFGSMemory(m), qn.LBFGSMemory(m)
+    S, Y = [], []
+    for _ in range(13):  # the ring wraps around twice
+        s = rng.standard_normal(n)
+        y = H @ s + 0.1 * rng.standard_normal(n)
+        arr.push(s, y, float(s @ y))
+        ten.push(torch.from_numpy(s), torch.from_numpy(y), float(s @ y))
+        S, Y = (S + [s])[-m:], (Y + [y])[-m:]
+        g = rng.standard_normal(n)
+        got = arr.direction(g)
+        assert isinstance(got, np.ndarray)
+        want = _two_loop(S, Y, g)
+        np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(arr.two_loop(g), want, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(ten.direction(torch.from_numpy(g)).numpy(), want,
+                                   rtol=1e-10, atol=1e-12)
+        assert arr.gamma == pytest.approx(ten.gamma, rel=1e-12)
+    arr.reset()
+    g = rng.standard_normal(n)
+    np.testing.assert_array_equal(arr.direction(g), -g)
+
+
+def test_lbfgs_iteration_on_arrays_follows_the_tensor_one():
+    """A convex quartic: the same iterations, evaluations and end point from both."""
+    rng = np.random.default_rng(1)
+    n = 30
+    A = rng.standard_normal((n, n))
+    Q = A @ A.T / n + np.eye(n)
+    c = rng.standard_normal(n)
+
+    def fg_np(z):
+        r = z - c
+        Qr = Q @ r
+        return float(0.5 * r @ Qr + 0.25 * (r**4).sum()), Qr + r**3, None
+
+    def fg_t(z):
+        f, g, _ = fg_np(z.numpy())
+        return f, torch.from_numpy(g), None
+
+    x0 = np.zeros(n)
+    f, g, _ = fg_np(x0)
+    a = qn.lbfgs(fg_np, x0, f, g, None, qn.LBFGSMemory(8), 200, 1e-10, 1e-14)
+    b = qn.lbfgs(fg_t, torch.from_numpy(x0), f, torch.from_numpy(g), None,
+                 qn.LBFGSMemory(8), 200, 1e-10, 1e-14)
+    assert isinstance(a.x, np.ndarray) and isinstance(b.x, torch.Tensor)
+    assert a.iterations == b.iterations and a.evaluations == b.evaluations
+    np.testing.assert_allclose(a.x, b.x.numpy(), rtol=0, atol=1e-9)
+    assert np.abs(a.g).max() <= 1e-6  # stationary (it stops when f changes by < 1e-14)
+
+
+@pytest.mark.parametrize("motion", [False, True], ids=["per-step", "motion"])
+def test_array_path_solves_like_the_tensor_path(monkeypatch, motion):
+    """Tight tolerances, cold and warm (a previous result's plan and multipliers): the same
+    status and the same plan to the solver's tolerance on both paths; the array path is
+    the one that ran."""
+    opts = {"tol": 1e-6, "ftol": 1e-12, "max_outer": 30, "max_inner": 200}
+    runs = {}
+    for flag in (False, True):
+        monkeypatch.setattr(al, "ARRAY_PATH", flag)
+        problem = _head_on(motion=motion)
+        cold = eds.solve(problem, method="al", **opts)
+        warm = eds.solve(problem, method="al", warm_start=cold, **opts)
+        runs[flag] = (cold, warm)
+    for a, b in zip(runs[False], runs[True], strict=True):
+        assert a.converged and b.converged
+        assert a.max_violation <= 1e-6 and b.max_violation <= 1e-6
+        assert abs(a.objective - b.objective) <= 1e-6 * abs(a.objective)
+        for p, q in zip(a.preferences, b.preferences, strict=True):
+            torch.testing.assert_close(p.mean(), q.mean(), rtol=0, atol=1e-4)
+            torch.testing.assert_close(p.covariance(), q.covariance(), rtol=0, atol=1e-4)
+        assert torch.isfinite(b.multipliers).all() and (b.multipliers >= 0).all()
+        # multipliers are estimates (to the penalty times the violation): to 0.1 % of scale
+        scale = float(a.multipliers.abs().max())
+        assert scale > 0
+        torch.testing.assert_close(a.multipliers, b.multipliers, rtol=0, atol=1e-3 * scale)
+    cold, warm = runs[True]
+    assert warm.evaluations < cold.evaluations
