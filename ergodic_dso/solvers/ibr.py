@@ -80,18 +80,29 @@ def solve_ibr(
                 left[i].append((K32.transpose(-1, -2).contiguous(), sc, steps, j))
         lw = {i: prefs[i].log_weights.clone() for i in range(prob.A)}
         ref = {i: prob.references[i].log_weights for i in prob.free_agents}
+        stacked = _stacked(left, lw)
         for _ in range(n_iters):
             for i in prob.free_agents:
                 cost = torch.zeros_like(lw[i])
-                for table, sc, steps, j in left[i]:
-                    wj = lw[j][steps].exp().to(kdt).unsqueeze(-2)
+                if stacked is not None and left[i]:
+                    # every pair of agent i in one product: the tables stacked along their
+                    # steps, the other agents' weights gathered from one (A, T, N) tensor
+                    table, sc, steps, js = stacked[0][i]
+                    wj = stacked[1][js, steps].exp().to(kdt).unsqueeze(-2)
                     prod = sc * (wj @ table).squeeze(-2).to(cost.dtype)
                     cost = cost.index_add(0, steps, prod)
+                else:
+                    for table, sc, steps, j in left[i]:
+                        wj = lw[j][steps].exp().to(kdt).unsqueeze(-2)
+                        prod = sc * (wj @ table).squeeze(-2).to(cost.dtype)
+                        cost = cost.index_add(0, steps, prod)
                 if prob.modes[i] == "trajectory-weights":
                     # one weight per trajectory: the cost summed over the steps
                     cost = cost.sum(0, keepdim=True).expand_as(cost)
                 new = ref[i] - beta * cost
                 lw[i] = new - torch.logsumexp(new, -1, keepdim=True)
+                if stacked is not None:
+                    stacked[1][i] = lw[i]
         out = [prefs[i].with_weights(lw[i]) if i in ref else prefs[i] for i in range(prob.A)]
         state = prob.evaluate(prob.variables(out))
     return result_from_state(
@@ -104,3 +115,27 @@ def solve_ibr(
         evaluations=n_iters,
         message="iterative best response: constraints not enforced",
     )
+
+
+def _stacked(
+    left: dict[int, list[tuple[Tensor, Tensor, Tensor, int]]], lw: dict[int, Tensor]
+) -> tuple[dict[int, tuple[Tensor, Tensor, Tensor, Tensor]], Tensor] | None:
+    """Each agent's pair tables stacked along their steps, ``(S_i, N_j, N_i)`` with the
+    scales ``(S_i, 1)``, the steps ``(S_i,)`` and the other agent of each row ``(S_i,)``, in
+    the order of ``left[i]`` (so the costs add up in the same order as pair by pair), and
+    every agent's log-weights as one ``(A, T, N)`` tensor; ``None`` when the agents' particle
+    counts or step counts differ (then the pairs are taken one by one)."""
+    shapes = {tuple(v.shape) for v in lw.values()}
+    if len(shapes) != 1:
+        return None
+    per: dict[int, tuple[Tensor, Tensor, Tensor, Tensor]] = {}
+    for i, rows in left.items():
+        if not rows:
+            continue
+        per[i] = (
+            torch.cat([r[0] for r in rows]),
+            torch.cat([r[1] for r in rows]),
+            torch.cat([r[2] for r in rows]),
+            torch.cat([torch.full_like(r[2], r[3]) for r in rows]),
+        )
+    return per, torch.stack([lw[i] for i in range(len(lw))])

@@ -882,3 +882,35 @@ def test_ibr_matches_its_update_in_float64():
     for a in range(2):
         np.testing.assert_allclose(_np(res.preferences[a].log_weights), lw[a], rtol=1e-6,
                                    atol=1e-6)
+
+
+def test_ibr_takes_every_pair_of_an_agent_in_one_product(monkeypatch):
+    """Four agents crossing (each in three pairs, some steps far apart and left out): the
+    stacked product (each agent's tables stacked along their steps, one gather of the
+    others' weights) gives the weights of the pair-by-pair loop it replaces."""
+    import ergodic_dso.solvers.ibr as ibr
+
+    T = 6
+    starts = [(-1.5, 0.0), (1.5, 0.1), (0.0, -1.5), (0.1, 4.0)]
+    goals = [(1.5, 0.0), (-1.5, 0.1), (0.0, 1.5), (0.1, 2.0)]
+    priors = [
+        eds.GaussianPreference.straight_line(
+            torch.tensor(s, dtype=torch.float64), torch.tensor(e, dtype=torch.float64),
+            1.0, 0.5, T, std=0.3,
+        )
+        for s, e in zip(starts, goals, strict=True)
+    ]
+    g = torch.Generator().manual_seed(3)
+    init = [eds.ParticlePreference.from_preference(p, 32, generator=g) for p in priors]
+    problem = eds.CouplingProblem(priors, init=init, collision_probability=P_COLL,
+                                  radius=RADIUS)
+    stacked = eds.solve(problem, method="ibr", n_iters=5)
+    monkeypatch.setattr(ibr, "_stacked", lambda left, lw: None)
+    looped = eds.solve(problem, method="ibr", n_iters=5)
+    for a, b in zip(stacked.preferences, looped.preferences, strict=True):
+        torch.testing.assert_close(a.log_weights, b.log_weights, rtol=0, atol=1e-12)
+    # the weights moved: the pairs did enter
+    assert any(
+        float((p.log_weights - q.log_weights).abs().max()) > 1e-3
+        for p, q in zip(stacked.preferences, init, strict=True)
+    )
