@@ -1140,7 +1140,8 @@ def figure_metrics(
     summary : dict[str, dict[str, float]]
         Strategy to metric name to value.
     keys : sequence of str, optional
-        The metrics to show, in order; default every metric found, in order of appearance.
+        The metrics to show, in order; default every metric with a numeric value for some
+        strategy, in order of appearance.
     errors : dict[str, dict[str, float]], optional
         Error bar half-lengths, same layout as ``summary``.
     labels : dict[str, str], optional
@@ -1155,11 +1156,11 @@ def figure_metrics(
     if not summary:
         raise ValueError("summary must hold at least one strategy")
     names = list(summary)
-    if keys is None:
+    if keys is None:  # every metric with a number somewhere (not labels such as a status)
         keys = []
         for s in names:
-            for k in summary[s]:
-                if k not in keys:
+            for k, v in summary[s].items():
+                if k not in keys and isinstance(v, (int, float, bool, np.number)):
                     keys.append(k)
     keys = list(keys)
     if not keys:
@@ -1236,6 +1237,8 @@ def figure_metrics(
         ax.tick_params(axis="y", labelsize=7.5)
         ax.axhline(0, color="0.3", linewidth=0.6)
         ax.margins(y=0.15)
+        if finite.any() and not np.any(vals[finite]):  # all zero: a unit axis, not 1e-16
+            ax.set_ylim(0.0, 1.0)
         for side in ("top", "right"):
             ax.spines[side].set_visible(False)
     fig.tight_layout()

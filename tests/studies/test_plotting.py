@@ -297,6 +297,11 @@ def test_figure_metrics_nan_inf(tmp_path):
     assert len(fig.axes) == 1
     all_bad = {"a": {"x": math.nan}, "b": {"x": -math.inf}}
     assert len(plotting.figure_metrics(all_bad).axes) == 1
+    # a label (the episode's status) is no metric; an all-zero panel keeps a unit axis
+    labelled = {"a": {"status": "reached", "collisions": 0.0}, "b": {"collisions": 0.0}}
+    fig = plotting.figure_metrics(labelled)
+    assert [ax.get_title() for ax in fig.axes] == ["collisions"]
+    assert fig.axes[0].get_ylim() == (0.0, 1.0)
 
 
 def test_figure_flexibility(tmp_path, scene, episode):
