@@ -24,9 +24,12 @@ process. Per run: the planning calls' median, mean, 95th percentile and largest 
 (``Plan.diagnostics["seconds"]``: priors, problem and every solve of the call), the share of
 re-plans under 100 ms, the evaluations per call, the time per evaluation, the episode's wall
 time and its outcome (time to goal, door gap, closest separation), then the ratios of the
-array path's times to the fused path's. The two runs solve the same problems with the same
-formulas; their iterates part at round-off, so the outcomes agree to the tolerances of the
-case study's other-CPU check, not to the bit.
+array path's times to the fused path's. With the fused evaluation the solver also iterates
+on NumPy vectors (its array path, :data:`ergodic_dso.solvers.al.ARRAY_PATH`; without the
+fused sweeps it iterates on tensors), so the closed-loop ratios are of both changes together
+(``benchmarks/bench_array_path.py`` separates the solver's part). The two runs solve the
+same problems with the same formulas; their iterates part at round-off, so the outcomes
+agree to the tolerances of the case study's other-CPU check, not to the bit.
 """
 
 from __future__ import annotations

@@ -11,7 +11,12 @@ with every strategy against the cooperative person on the planner's defaults:
 * ``off-centre``: both agents off the centre line, the robot from (-5, -1) to (5, 1), the
   person from (5, -0.8) to (-5, 1.2);
 * ``default``: the case study's own scene (not run unless named; ``--case-study DIR`` reads
-  the summary that ``make case-study`` wrote instead).
+  the summary that ``make case-study`` wrote instead);
+* ``nudged``: eight copies of the default scene with the robot's start moved across the
+  centre line by a few nanometres to a micrometre (``nudge+1e-09`` ... ``nudge+1e-06``; not
+  run unless named). Nothing a person could see changes; what changes is the round-off of
+  every solve, so these show which outcomes are properties of the scene and which are
+  the branch one run's round-off picked.
 
 Usage::
 
@@ -44,6 +49,11 @@ VARIANTS = {
         human_start=(5.0, -0.8), human_goal=(-5.0, 1.2),
     ),
 }
+#: the robot's start moved across the centre line (m), for the ``nudged`` variants
+NUDGES = (1e-9, -1e-9, 3e-9, -3e-9, 1e-8, -1e-8, 1e-7, 1e-6)
+VARIANTS.update({f"nudge{d:+.0e}": dict(robot_start=(-5.0, d)) for d in NUDGES})
+#: names that stand for several variants on the command line
+GROUPS = {"nudged": [f"nudge{d:+.0e}" for d in NUDGES]}
 
 COLUMNS = (
     ("time_to_goal", "time to goal (s)"),
@@ -118,7 +128,11 @@ def checks(summary: dict, limits: tuple[float, float]) -> list[tuple[str, bool]]
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", default="results/variants")
-    ap.add_argument("--variants", default=",".join(v for v in VARIANTS if v != "default"))
+    ap.add_argument(
+        "--variants",
+        default=",".join(v for v in VARIANTS if v != "default" and not v.startswith("nudge")),
+        help="comma-separated variants (or 'nudged', the eight nudged starts)",
+    )
     ap.add_argument(
         "--case-study", default=None, metavar="DIR",
         help="also read and check the default scene's summary.json in DIR (the output of "
@@ -127,7 +141,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--strategies", default=",".join(CASE_STUDY_STRATEGIES))
     ap.add_argument("--force", action="store_true", help="run variants again")
     args = ap.parse_args(argv)
-    names = [v for v in args.variants.split(",") if v]
+    names = [n for v in args.variants.split(",") if v for n in GROUPS.get(v, [v])]
     unknown = sorted(set(names) - set(VARIANTS))
     if unknown:
         ap.error(f"--variants: unknown {unknown}; known {sorted(VARIANTS)}")
