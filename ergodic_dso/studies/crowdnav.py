@@ -371,7 +371,8 @@ def plot_crowdnav_summary(
 ) -> Figure:
     """Two panels: the three rates per group with their Wilson intervals, and the
     navigation time over successes with its t interval; saved as a PNG at ``path``."""
-    fig = _figure((10.0, 3.8))
+    many = len(rows) > 6  # wider, with steeper labels, so that long names stay apart
+    fig = _figure((max(10.0, 1.1 * len(rows) + 2.0), 5.0 if many else 3.8))
     ax_r, ax_t = fig.subplots(1, 2, gridspec_kw={"width_ratios": [2.2, 1]})
     labels = [" / ".join(str(r[b]) for b in by) for r in rows]
     x = np.arange(len(rows))
@@ -383,7 +384,10 @@ def plot_crowdnav_summary(
         hi = np.array([r[f"{rate}_hi"] for r in rows], dtype=float)
         ax_r.bar(x + (j - 1) * width, v, width, color=colours[rate], label=rate,
                  yerr=np.clip(np.stack([v - lo, hi - v]), 0.0, None), capsize=3)
-    ax_r.set_xticks(x, labels, rotation=20, ha="right")
+    if many:
+        ax_r.set_xticks(x, labels, rotation=45, ha="right", rotation_mode="anchor")
+    else:
+        ax_r.set_xticks(x, labels, rotation=20, ha="right")
     ax_r.set_ylim(0, 1.05)
     ax_r.set_ylabel("rate (95 % Wilson)")
     ax_r.legend(frameon=False, ncol=3, loc="upper center")
