@@ -187,7 +187,6 @@ class LBFGSMemory:
         Hg = (t.view(2, 1, self.k) @ Vk).sum(0).squeeze(0)
         return Hg.add_(g, alpha=self.gamma).neg_()
 
-
     def two_loop(self, g: np.ndarray) -> np.ndarray:
         """``-H g`` by the two-loop recursion in NumPy, on the pairs stored from arrays (what
         :func:`ergodic_dso.solvers._lbfgs_numba.two_loop` compiles; used without numba)."""
