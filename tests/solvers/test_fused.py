@@ -314,6 +314,57 @@ def _check_iteration(name, dtype, steps):
         assert float((a - b).abs().max()) <= close * (1.0 + float(a.abs().max()))
 
 
+# ------------------------------------------------------------- the dual's Newton step
+
+# (the dual's curvature on the free set, with reg scale on its diagonal; the path taken)
+NEWTON_CASES = {
+    "positive definite": (np.array([[2.0, 0.5, 0.0], [0.5, 1.0, 0.2], [0.0, 0.2, 3.0]]), 0),
+    # smallest eigenvalue about -2.5e-4: positive definite after the shift of 1e-3
+    "after the shift": (np.array([[1.0, 1.0], [1.0, 1.0 - 5e-4]]), 1),
+    # eigenvalues 3 and -1: no shift of 1e-3 helps, the step is the diagonal one
+    "indefinite": (np.array([[1.0, 2.0], [2.0, 1.0]]), 2),
+}
+
+
+@needs_numba
+@pytest.mark.parametrize("case", sorted(NEWTON_CASES))
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_newton_direction_falls_back_to_the_diagonal_step(case, dtype):
+    """The dual's Newton step (fused kernel and torch twin) on a positive definite
+    curvature is ``H^{-1} g``; where ``H`` is indefinite by more than the shift ``1e3 reg
+    scale``, the factor is partial and the step is ``g_a / max(H_aa + shift, shift)`` on
+    both paths, not a solve with a partly stale factor (which depended on uninitialised
+    memory)."""
+    H0, path = NEWTON_CASES[case]
+    H0 = H0.astype(dtype)
+    n = H0.shape[0]
+    g = np.linspace(1.0, -0.5, n).astype(dtype)
+    reg, scale = dtype(1e-6), dtype(1.0)
+    shift = 1e3 * reg * scale
+    K = _fused.kernels()
+    # a work array larger than n, filled with garbage: only its leading block is used
+    H = np.full((n + 2, n + 2), np.nan, dtype=dtype)
+    H[:n, :n] = H0
+    L = np.full_like(H, 7.0)
+    x = np.full(n + 2, np.nan, dtype=dtype)
+    assert K.newton_direction(H, L, g, x, n, reg, scale) == path
+    eps = float(np.finfo(dtype).eps)
+    if path < 2:
+        A = H0.astype(np.float64) + (shift if path else 0.0) * np.eye(n)
+        want = np.linalg.solve(A, g.astype(np.float64))
+        rtol = 8 * eps * np.linalg.cond(A)  # a backward-stable solve's forward error
+    else:
+        want = g / np.maximum(np.diag(H0).astype(np.float64) + shift, shift)
+        rtol = 4 * eps
+    assert np.allclose(x[:n], want, rtol=rtol, atol=0)
+    from ergodic_dso.solvers.dual._newton import newton_direction
+
+    gt = torch.from_numpy(g)
+    t = newton_direction(torch.from_numpy(H0)[None], gt[None], float(reg),
+                         torch.full((1, 1), float(scale), dtype=gt.dtype))  # fmt: skip
+    assert np.allclose(t[0].double().numpy(), want, rtol=rtol, atol=0)
+
+
 # ---------------------------------------------------------------------- whole solves
 
 

@@ -55,6 +55,29 @@ def dual_scalar(
         lam = (lam + pg / (h + reg * (h.max() + 1e-30))).clamp_min(0.0)
 
 
+def newton_direction(Hm: Tensor, pg: Tensor, reg: float, scale: Tensor) -> Tensor:
+    """The projected Newton steps ``Hm^{-1} pg`` of a batch of steps: ``Hm (T, E, E)`` the
+    dual's curvature on the free set (unit rows elsewhere) with ``reg scale`` on its
+    diagonal, ``pg (T, E)``, ``scale (T, 1)``; ``(T, E)``.
+
+    Where ``Hm`` is not positive definite (rounding in the covariances) its diagonal is
+    shifted by ``1e3 reg scale``; where that fails too, the factor is partial and the step
+    is the diagonal (Jacobi) one, ``pg_e / max(Hm_ee + shift, shift)`` (the twin of
+    ``_numba.newton_direction``)."""
+    L, info = torch.linalg.cholesky_ex(Hm)
+    if not bool(info.any()):
+        return torch.cholesky_solve(pg.unsqueeze(-1), L).squeeze(-1)
+    shift = (1e3 * reg) * scale.expand_as(pg)
+    shifted = Hm + torch.diag_embed(shift)
+    L, info = torch.linalg.cholesky_ex(shifted)
+    delta = torch.cholesky_solve(pg.unsqueeze(-1), L).squeeze(-1)
+    bad = info > 0
+    if bool(bad.any()):
+        diag = torch.maximum(torch.diagonal(shifted, dim1=-2, dim2=-1), shift)
+        delta = torch.where(bad.unsqueeze(-1), pg / diag, delta)
+    return delta
+
+
 def dual_solve(
     lay: Layout,
     G: Tensor,
@@ -143,12 +166,7 @@ def dual_solve(
             Hm = H * (fr.unsqueeze(-1) * fr.unsqueeze(1)) * ik
             scale = torch.diagonal(Hm, dim1=-2, dim2=-1).amax(-1, keepdim=True).clamp_min(1e-30)
             Hm.diagonal(dim1=-2, dim2=-1).add_((1.0 - fr) + reg * scale)  # Hm is fresh
-            L, info = torch.linalg.cholesky_ex(Hm)
-            if bool(info.any()):
-                L, _ = torch.linalg.cholesky_ex(
-                    Hm + torch.diag_embed((1e3 * reg) * scale.expand(T, E))
-                )
-            delta = torch.cholesky_solve(pg.view(T, E, 1), L).view(-1)
+            delta = newton_direction(Hm, pg.view(T, E), reg, scale).reshape(-1)
         livef = live.to(dt)
         alpha = livef  # per step: 0 for the solved ones (left as they are)
         # the rounding of the value is relative to its terms (each log-normaliser to about

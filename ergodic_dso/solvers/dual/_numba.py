@@ -508,10 +508,10 @@ def _sum_exp(z, top):
 
 
 @njit(error_model="numpy", cache=True)
-def _cholesky(H, L):
-    """``L L^T = H`` (lower ``L``); False where ``H`` is not positive definite."""
-    E = H.shape[0]
-    for i in range(E):
+def _cholesky(H, L, n):
+    """``L L^T = H`` on the leading ``n x n`` blocks (lower ``L``); False where ``H`` is not
+    positive definite."""
+    for i in range(n):
         for j in range(i + 1):
             s = H[i, j]
             for k in range(j):
@@ -522,24 +522,48 @@ def _cholesky(H, L):
                 L[i, i] = np.sqrt(s)
             else:
                 L[i, j] = s / L[j, j]
-        for j in range(i + 1, E):
+        for j in range(i + 1, n):
             L[i, j] = 0
     return True
 
 
 @njit(error_model="numpy", cache=True)
-def _cholesky_solve(L, b, x):
-    E = b.shape[0]
-    for i in range(E):
+def _cholesky_solve(L, b, x, n):
+    """``L L^T x = b`` on the leading ``n`` entries."""
+    for i in range(n):
         s = b[i]
         for k in range(i):
             s -= L[i, k] * x[k]
         x[i] = s / L[i, i]
-    for i in range(E - 1, -1, -1):
+    for i in range(n - 1, -1, -1):
         s = x[i]
-        for k in range(i + 1, E):
+        for k in range(i + 1, n):
             s -= L[k, i] * x[k]
         x[i] = s / L[i, i]
+
+
+@njit(error_model="numpy", cache=True)
+def newton_direction(H, L, g, x, n, reg, scale):
+    """The projected Newton step ``x = H^{-1} g`` on the leading ``n`` entries, ``H`` the
+    dual's curvature on the free set with ``reg scale`` already on its diagonal (``H`` and
+    ``L`` are work arrays of at least ``n x n``; ``H``'s diagonal may be shifted in place).
+
+    Where ``H`` is not positive definite (rounding in the covariances), the diagonal is
+    shifted by ``1e3 reg scale`` and factorised again; where that fails too, the factor is
+    partial and the step is the diagonal (Jacobi) one, ``x_a = g_a / max(H_aa, shift)``.
+    Returns 0 (factorised), 1 (after the shift) or 2 (the diagonal step)."""
+    if _cholesky(H, L, n):
+        _cholesky_solve(L, g, x, n)
+        return 0
+    shift = 1e3 * reg * scale
+    for a in range(n):
+        H[a, a] += shift
+    if _cholesky(H, L, n):
+        _cholesky_solve(L, g, x, n)
+        return 1
+    for a in range(n):
+        x[a] = g[a] / max(H[a, a], shift)
+    return 2
 
 
 @njit(error_model="numpy", cache=True)
@@ -563,13 +587,18 @@ def dual_matrix(src, gsrc, gcon, base, r, lam, ik, dtol, max_newton, T, E, reg, 
     lzc = np.empty(F, dtype=dt)
     w = np.empty(N, dtype=dt)
     m = np.empty((F, S), dtype=dt)
-    q2 = np.empty((F, S, S), dtype=dt)
     grad = np.empty(E, dtype=dt)
     pg = np.empty(E, dtype=dt)
     fr = np.empty(E, dtype=dt)
     H = np.empty((E, E), dtype=dt)
     L = np.empty((E, E), dtype=dt)
     delta = np.empty(E, dtype=dt)
+    pga = np.empty(E, dtype=dt)  # the step's gradient and solution on the free set
+    dla = np.empty(E, dtype=dt)
+    act = np.empty(E, dtype=np.int64)  # free set position -> constraint
+    pos = np.empty(E, dtype=np.int64)  # constraint -> free set position, or -1
+    slot = np.empty(S, dtype=np.int64)  # an agent's slots of free constraints
+    slot_a = np.empty(S, dtype=np.int64)  # ... and their free set positions
     lam_c = lam.copy()
     most = 0
     for t in range(T):
@@ -604,28 +633,16 @@ def dual_matrix(src, gsrc, gcon, base, r, lam, ik, dtol, max_newton, T, E, reg, 
                 break
             steps += 1
             # the Hessian of -D: sum_i Cov(g) / (1 + tau), on the free set
-            H[:, :] = 0
-            for f in range(F):
-                row = f * T + t
-                _shifted_exp(z[f], lz[f], w)
-                for s1 in range(S):
-                    if gcon[row, s1] >= nE:
-                        continue
-                    for s2 in range(s1 + 1):
-                        if gcon[row, s2] >= nE:
-                            continue
-                        g1, g2 = src[gsrc[row, s1]], src[gsrc[row, s2]]
-                        q2[f, s1, s2] = _dot3(g1, g2, w) - m[f, s1] * m[f, s2]
-                for s1 in range(S):
-                    e1 = gcon[row, s1] - o
-                    if e1 >= E or e1 < 0:
-                        continue
-                    for s2 in range(S):
-                        e2 = gcon[row, s2] - o
-                        if e2 >= E or e2 < 0:
-                            continue
-                        H[e1, e2] += q2[f, max(s1, s2), min(s1, s2)]
             if S == 1:  # diagonal: the variances
+                H[:, :] = 0
+                for f in range(F):
+                    row = f * T + t
+                    e1 = gcon[row, 0] - o
+                    if gcon[row, 0] >= nE or e1 >= E or e1 < 0:
+                        continue
+                    _shifted_exp(z[f], lz[f], w)
+                    g1 = src[gsrc[row, 0]]
+                    H[e1, e1] += _dot3(g1, g1, w) - m[f, 0] * m[f, 0]
                 hmax = 0.0
                 for e in range(E):
                     H[e, e] *= ik
@@ -633,19 +650,54 @@ def dual_matrix(src, gsrc, gcon, base, r, lam, ik, dtol, max_newton, T, E, reg, 
                 for e in range(E):
                     delta[e] = pg[e] / (H[e, e] + reg * max(hmax, 1e-30))
             else:
-                scale = 0.0
-                for e1 in range(E):
-                    for e2 in range(E):
-                        H[e1, e2] *= fr[e1] * fr[e2] * ik
-                    scale = max(scale, H[e1, e1])
-                scale = max(scale, 1e-30)
+                # only the free constraints' rows: the others have zero rows and columns, a
+                # unit diagonal and a zero step, so they are left out of the products and the
+                # factorisation (the same sums in the same order: the same numbers)
+                na = 0
                 for e in range(E):
-                    H[e, e] += (1.0 - fr[e]) + reg * scale
-                if not _cholesky(H, L):
-                    for e in range(E):
-                        H[e, e] += 1e3 * reg * scale
-                    _cholesky(H, L)
-                _cholesky_solve(L, pg, delta)
+                    if fr[e] > 0:
+                        pos[e] = na
+                        act[na] = e
+                        na += 1
+                    else:
+                        pos[e] = -1
+                for a1 in range(na):
+                    for a2 in range(na):
+                        H[a1, a2] = 0
+                for f in range(F):
+                    row = f * T + t
+                    nf = 0
+                    for s1 in range(S):
+                        q = gcon[row, s1]
+                        if q >= nE or q - o >= E or q - o < 0 or pos[q - o] < 0:
+                            continue
+                        slot[nf] = s1
+                        slot_a[nf] = pos[q - o]
+                        nf += 1
+                    if nf == 0:
+                        continue
+                    _shifted_exp(z[f], lz[f], w)
+                    for u1 in range(nf):
+                        s1 = slot[u1]
+                        g1 = src[gsrc[row, s1]]
+                        for u2 in range(u1 + 1):
+                            s2 = slot[u2]
+                            v = _dot3(g1, src[gsrc[row, s2]], w) - m[f, s1] * m[f, s2]
+                            H[slot_a[u1], slot_a[u2]] += v
+                            if u2 != u1:
+                                H[slot_a[u2], slot_a[u1]] += v
+                scale = 0.0
+                for a1 in range(na):
+                    for a2 in range(na):
+                        H[a1, a2] *= ik
+                    scale = max(scale, H[a1, a1])
+                scale = max(scale, 1e-30)
+                for a in range(na):
+                    H[a, a] += reg * scale
+                    pga[a] = pg[act[a]]
+                newton_direction(H, L, pga, dla, na, reg, scale)
+                for e in range(E):
+                    delta[e] = dla[pos[e]] if pos[e] >= 0 else 0.0
             # shorten the step until the dual value does not fall by more than its rounding
             lr = 0.0
             for e in range(E):
