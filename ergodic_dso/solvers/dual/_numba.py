@@ -30,7 +30,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from llvmlite import ir
 from numba import njit, types
+from numba.core import cgutils
 from numba.extending import intrinsic, overload
 
 # exp and elementwise loops: FMA contraction only; reductions: reassociation too
@@ -54,6 +56,32 @@ _f32_bits = _bitcast(types.int32, types.float32)
 _f64_bits = _bitcast(types.int64, types.float64)
 _bits_f32 = _bitcast(types.float32, types.int32)
 _bits_f64 = _bitcast(types.float64, types.int64)
+
+
+@intrinsic
+def _prefetch(typingctx, arr, idx):
+    """Hint the CPU to fetch the cache line of ``arr[idx]`` (a 1-D array) for reading
+    (``llvm.prefetch``; no effect on any value)."""
+
+    def codegen(context, builder, signature, args):
+        aryty = signature.args[0]
+        ary = context.make_array(aryty)(context, builder, args[0])
+        ptr = cgutils.get_item_pointer(
+            context, builder, aryty, ary, [args[1]], wraparound=False, boundscheck=False
+        )
+        i8p = ir.IntType(8).as_pointer()
+        i32 = ir.IntType(32)
+        fnty = ir.FunctionType(ir.VoidType(), [i8p, i32, i32, i32])
+        fn = cgutils.get_or_insert_function(builder.module, fnty, "llvm.prefetch.p0i8")
+        # read (0), keep in all cache levels (3), data (1)
+        builder.call(fn, [builder.bitcast(ptr, i8p), i32(0), i32(3), i32(1)])
+        return context.get_dummy_value()
+
+    return types.void(arr, idx), codegen
+
+
+_PREFETCH_ROWS = 8  # a pass asks for the table row this many rows ahead of the one it reads
+_PREFETCH_BYTES = 8 << 20  # ... where its tables hold more than this (beyond a cache's share)
 
 
 _f4 = np.float32
@@ -333,24 +361,54 @@ def build_blocks(xt, ya, floor, wi, wj, table, store, c, d, s):
             s[b, k] = _dot(wi[b, k], c[b, k])
 
 
+@njit(error_model="numpy", inline="always")
+def _fetch_ahead(Kb, Kn, more, n, N, step):
+    """Prefetch the row ``_PREFETCH_ROWS`` rows after row ``n`` of table ``Kb``, in the next
+    table ``Kn`` (where ``more``) once past ``Kb``'s last row: a pass streams its tables from
+    memory, and the hardware prefetcher alone reads them below the machine's read rate."""
+    ahead = n + _PREFETCH_ROWS
+    if ahead < N:
+        row = Kb[ahead]
+    elif more:
+        row = Kn[ahead - N]
+    else:
+        return
+    for off in range(0, N, step):
+        _prefetch(row, off)
+
+
 @njit(error_model="numpy", fastmath=_SUM, cache=True)
 def pass_blocks(K, blk, bi, bj, W, sel, c, d):
     """One pass: for every ``q`` with ``sel[q]``, ``c[q, k] = K[blk[q]] W[k, bj[q]]`` and
     ``d[q, k] = K[blk[q]]^T W[k, bi[q]]`` for the ``k`` weight sets of ``W (k, R, N)``,
     each table read once (row by row, both products and every weight set while the row
-    is in the L1 cache); the other rows of ``c, d (nq, k, N)`` are left as they are."""
+    is in the L1 cache; the row a few rows ahead prefetched); the other rows of ``c, d (nq,
+    k, N)`` are left as they are."""
     nq = blk.shape[0]
     kk, N = W.shape[0], W.shape[2]
+    step = max(64 // K.itemsize, 1)  # entries per 64-byte cache line
+    nsel = 0
+    for q in range(nq):
+        nsel += sel[q]
+    # prefetch only tables that stream from memory (in the cache it is pure overhead)
+    fetch = nsel * N * N * K.itemsize > _PREFETCH_BYTES
     for q in range(nq):
         if not sel[q]:
             continue
         Kb = K[blk[q]]
+        q2 = q + 1  # the next table read, for the prefetches past this one's end
+        while q2 < nq and not sel[q2]:
+            q2 += 1
+        more = q2 < nq
+        Kn = K[blk[q2]] if more else Kb
         i, j = bi[q], bj[q]
         for k in range(kk):
             d[q, k, :] = 0
         if kk == 1:
             v, acc = W[0, j], d[q, 0]
             for n in range(N):
+                if fetch:
+                    _fetch_ahead(Kb, Kn, more, n, N, step)
                 row = Kb[n]
                 u = W[0, i, n]
                 s0 = zero(row)
@@ -360,6 +418,8 @@ def pass_blocks(K, blk, bi, bj, W, sel, c, d):
         elif kk == 2:
             v0, v1, acc0, acc1 = W[0, j], W[1, j], d[q, 0], d[q, 1]
             for n in range(N):
+                if fetch:
+                    _fetch_ahead(Kb, Kn, more, n, N, step)
                 row = Kb[n]
                 u0, u1 = W[0, i, n], W[1, i, n]
                 s0 = zero(row)
@@ -370,6 +430,8 @@ def pass_blocks(K, blk, bi, bj, W, sel, c, d):
                 c[q, 1, n] = s1
         else:
             for n in range(N):
+                if fetch:
+                    _fetch_ahead(Kb, Kn, more, n, N, step)
                 for k in range(kk):
                     c[q, k, n] = _row1(Kb[n], W[k, i, n], W[k, j], d[q, k])
 
