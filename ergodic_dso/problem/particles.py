@@ -50,16 +50,24 @@ def max_log_kernel_ratio(problem: CouplingProblem) -> float:
     kernel table in ratio units, ``K / b``, can reach. The dual solvers, which work in those
     units, take a problem only while it is moderate."""
     w2 = 0.0 if problem.collision_width is None else problem.collision_width**2
-    best = -math.inf
-    for i, j in problem.pairs:
-        a, b = problem.init[i], problem.init[j]
-        if not (isinstance(a, ParticlePreference) and isinstance(b, ParticlePreference)):
-            continue
-        var = a.bandwidth.double() ** 2 + b.bandwidth.double() ** 2 + w2
-        log_kmax = -0.5 * problem.d * torch.log(2.0 * math.pi * var)
-        lb = problem.log_bounds[(i, j)].to(log_kmax)
-        best = max(best, float((log_kmax - lb).max()))
-    return best
+    init = problem.init
+    pairs = [
+        (i, j)
+        for i, j in problem.pairs
+        if isinstance(init[i], ParticlePreference) and isinstance(init[j], ParticlePreference)
+    ]
+    if not pairs:
+        return -math.inf
+    # every pair at once: the squared bandwidths per agent (A, T), the pairs' bounds (P, T)
+    agents = sorted({a for p in pairs for a in p})
+    row = {a: r for r, a in enumerate(agents)}
+    h2 = torch.stack([init[a].bandwidth.double() ** 2 for a in agents])
+    ii = torch.tensor([row[i] for i, _ in pairs])
+    jj = torch.tensor([row[j] for _, j in pairs])
+    var = h2[ii] + h2[jj] + w2
+    log_kmax = -0.5 * problem.d * torch.log(2.0 * math.pi * var)
+    lb = problem.log_bounds.stacked(pairs).to(log_kmax)
+    return float((log_kmax - lb).max())
 
 
 def per_particle_wall_mass(p: ParticlePreference, walls: Walls) -> Tensor:
