@@ -528,14 +528,19 @@ def dual_scalar(src, gidx, base, r, lam, ik, dtol, max_newton, reg, T, out):
 
 
 @njit(error_model="numpy", cache=True)
-def _primal(src, gsrc, gcon, base, t, T, lam_flat, ik, z, lz):
+def _primal(src, gsrc, gcon, base, t, T, lam_flat, ik, z, lz, only=None, lz_other=None):
     """``z_f = (base_f - sum_s lam[gcon_fs] G_fs) ik`` and ``lz_f = lse(z_f)`` for the rows
     ``f T + t`` of step ``t``, ``G_fs = src[gsrc_fs]`` (``lam_flat`` holds the step's
-    multipliers at ``t E ..``; a slot without a constraint, ``gcon = T E``, has none)."""
+    multipliers at ``t E ..``; a slot without a constraint, ``gcon = T E``, has none). With
+    ``only (F,)`` just the agents it marks; the others' ``lz_f`` are copied from
+    ``lz_other`` and their ``z_f`` left as they are."""
     F, N = z.shape
     S = gsrc.shape[1]
     nE = lam_flat.shape[0]
     for f in range(F):
+        if only is not None and not only[f]:
+            lz[f] = lz_other[f]
+            continue
         row = f * T + t
         zf = z[f]
         for n in range(N):
@@ -661,6 +666,10 @@ def dual_matrix(src, gsrc, gcon, base, r, lam, ik, dtol, max_newton, T, E, reg, 
     pos = np.empty(E, dtype=np.int64)  # constraint -> free set position, or -1
     slot = np.empty(S, dtype=np.int64)  # an agent's slots of free constraints
     slot_a = np.empty(S, dtype=np.int64)  # ... and their free set positions
+    # the agents a Newton step moves (a free constraint among their slots): the others keep
+    # their tilted weights, log-normaliser and moments, which are not computed again
+    touch = np.empty(F, dtype=np.bool_)
+    moved = np.empty(F, dtype=np.bool_)  # ... moved by the last step taken
     lam_c = lam.copy()
     most = 0
     for t in range(T):
@@ -671,9 +680,12 @@ def dual_matrix(src, gsrc, gcon, base, r, lam, ik, dtol, max_newton, T, E, reg, 
             cur -= lam[o + e] * r[o + e]
         failed = False
         steps = 0
+        moved[:] = True
         while True:
             # the moments of the fields under the tilted weights
             for f in range(F):
+                if not moved[f]:
+                    continue
                 row = f * T + t
                 _shifted_exp(z[f], lz[f], w)
                 for s in range(S):
@@ -694,6 +706,13 @@ def dual_matrix(src, gsrc, gcon, base, r, lam, ik, dtol, max_newton, T, E, reg, 
             if steps >= max_newton or not (worst > dtol[t]) or failed:
                 break
             steps += 1
+            for f in range(F):
+                touch[f] = False
+                for s in range(S):
+                    q = gcon[f * T + t, s]
+                    if q < nE and 0 <= q - o < E and fr[q - o] > 0:
+                        touch[f] = True
+                        break
             # the Hessian of -D: sum_i Cov(g) / (1 + tau), on the free set
             if S == 1:  # diagonal: the variances
                 H[:, :] = 0
@@ -773,7 +792,7 @@ def dual_matrix(src, gsrc, gcon, base, r, lam, ik, dtol, max_newton, T, E, reg, 
             for _ in range(8):
                 for e in range(E):
                     lam_c[o + e] = max(lam[o + e] + alpha * delta[e], 0.0)
-                _primal(src, gsrc, gcon, base, t, T, lam_c, ik, zc, lzc)
+                _primal(src, gsrc, gcon, base, t, T, lam_c, ik, zc, lzc, touch, lz)
                 vc = -k * lzc.sum()
                 for e in range(E):
                     vc -= lam_c[o + e] * r[o + e]
@@ -784,7 +803,10 @@ def dual_matrix(src, gsrc, gcon, base, r, lam, ik, dtol, max_newton, T, E, reg, 
             if ok:
                 for e in range(E):
                     lam[o + e] = lam_c[o + e]
-                z[:, :] = zc
+                for f in range(F):
+                    if touch[f]:
+                        z[f] = zc[f]
+                    moved[f] = touch[f]
                 lz[:] = lzc
                 cur = vc
             else:  # no ascent: the gain is below the value's rounding (left as it is)
