@@ -29,9 +29,11 @@ on agent ``i`` (``c``, ``d``, a fixed partner's ``tilde K w_j`` or ``tilde m_i``
 (``r_e = 1 + s_e`` for two free agents, 1 otherwise), a smooth concave function of the
 ``E`` multipliers of a step, maximised over ``lambda >= 0`` by projected Newton steps
 batched over the steps: ``grad D = sum_i E_{w_i'}[g_{e,i}] - r_e`` and ``-hess D = sum_i
-Cov_{w_i'}(g_{e,i}, g_{f,i}) / (1 + tau)``, no ``N^2`` work. One multiplier is shared by the
-two agents of a pair, so a fixed point is a KKT point of the joint problem (not a Nash
-point of per-agent problems).
+Cov_{w_i'}(g_{e,i}, g_{f,i}) / (1 + tau)``, no ``N^2`` work; the curvature is factorised on
+the free constraints only (``lambda_e > 0`` or a positive gradient), shifted where rounding
+leaves it indefinite, and replaced by its diagonal where the shifted one is still not
+positive definite. One multiplier is shared by the two agents of a pair, so a fixed point
+is a KKT point of the joint problem (not a Nash point of per-agent problems).
 
 Where many agents meet, the Jacobian of this iteration has eigenvalues near ``+1`` (slow
 progress along the constraints) and below ``-1`` (oscillation): the cross-curvature
@@ -66,7 +68,8 @@ pass (both products on a chunk of tables while it sits in cache):
 run as numba kernels beside the torch functions they replace (``_fused``, ``_numba``): one
 sweep per block computes its exponent from the augmented coordinates, a fast ``exp``
 (relative error below 1.5e-7 in float32, 1e-15 in float64) and both products; one pass
-reads each stored table once, row by row, for both products and both weight sets; the
+reads each stored table once, row by row, for both products and both weight sets (and
+prefetches the row a few rows ahead where the tables outgrow a cache); the
 subproblem's dual (its Newton steps and line search), the outer step (pass, model step,
 fields) and the per-step statistics are one kernel call each, so that a small problem is
 not a few thousand tensor operations. ``tests/solvers/test_fused.py`` holds them to the
