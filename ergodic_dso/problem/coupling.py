@@ -560,9 +560,9 @@ class CouplingProblem:
         with torch.no_grad():
             out: dict[str, Tensor] = {}
             if self.pairs:
-                lo = self.pair_log_overlaps(prefs)
                 lb = torch.stack([self._log_bounds[p] for p in self.pairs])
-                out["overlap"] = (torch.exp(lo - lb) - 1.0).clamp_min(0.0)
+                out["overlap"] = (torch.exp(self._report_log_overlaps(prefs, lb) - lb) - 1.0
+                                  ).clamp_min(0.0)  # fmt: skip
             if self.walls is not None:
                 out["wall"] = (self.wall_masses(prefs) / self.max_wall_mass - 1.0).clamp_min(0.0)
             if self.aggregate:
@@ -576,6 +576,24 @@ class CouplingProblem:
                     rel = torch.expm1(rows) if name == "substep_overlap" else rows
                     out[name] = rel.clamp_min(0.0)
             return out
+
+    def _report_log_overlaps(self, prefs: Sequence[Preference], lb: Tensor) -> Tensor:
+        """The pairs' log overlaps ``(P, T)`` for :meth:`violation_report`; a pair of fixed
+        particle clouds whose bounding boxes alone keep it below its bound at every step
+        (``evaluator.pairs_met``) gets ``lb - 1`` instead, without its kernel table: its
+        reported violation, 0, is exact either way (the other rows are evaluated as
+        :meth:`evaluate` does)."""
+        ev = self.evaluator
+        if isinstance(ev, GaussianEvaluator):
+            return ev.pair_log_overlaps(prefs)
+        met = ev.pairs_met(prefs)
+        if not any(met):
+            return ev.pair_log_overlaps(prefs)
+        rows = [
+            lb[n] - 1.0 if met[n] else ev.pair_log_overlap(prefs, i, j)
+            for n, (i, j) in enumerate(self.pairs)
+        ]
+        return torch.stack(rows)
 
     def agent_rows(self, agent: int) -> dict[str, list[int]]:
         """The rows of each family of :meth:`violation_report` that involve ``agent``:

@@ -24,6 +24,7 @@ started from other weights on the same particles (``CouplingProblem.with_init``)
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
 import torch
@@ -36,7 +37,14 @@ from ergodic_dso.measures.walls import Walls
 if TYPE_CHECKING:
     from ergodic_dso.problem.coupling import CouplingProblem
 
-__all__ = ["TABLE_MARGIN", "ParticleTables", "max_log_kernel_ratio", "per_particle_wall_mass"]
+__all__ = [
+    "BOX_MARGIN",
+    "TABLE_MARGIN",
+    "ParticleTables",
+    "box_log_kernel_bounds",
+    "max_log_kernel_ratio",
+    "per_particle_wall_mass",
+]
 
 #: Nats between a pair's log bound (relative to its largest log kernel ``c_t``) and the log of
 #: the dtype's smallest normal number within which its overlaps are evaluated in log space.
@@ -68,6 +76,42 @@ def max_log_kernel_ratio(problem: CouplingProblem) -> float:
     log_kmax = -0.5 * problem.d * torch.log(2.0 * math.pi * var)
     lb = problem.log_bounds.stacked(pairs).to(log_kmax)
     return float((log_kmax - lb).max())
+
+
+#: Nats added to :func:`box_log_kernel_bounds` for the rounding of the tables' own largest log
+#: entries (float32 exponents of far pairs: thousands of nats at about 1e-7 relative).
+BOX_MARGIN = 1e-2
+
+
+def box_log_kernel_bounds(
+    prefs: Sequence[ParticlePreference | None], pairs: Sequence[tuple[int, int]], extra_var: float
+) -> Tensor:
+    """Upper bounds on the pairs' largest log kernel entries per step, ``(P, T)`` float64:
+    ``log N(d_t; 0, (h_i^2 + h_j^2 + extra) I)`` at the distance ``d_t`` between the bounding
+    boxes of the two particle clouds (every particle, usable or not), plus
+    :data:`BOX_MARGIN` and ``1e-5`` of its size for the rounding of the tables' ``c_t``:
+    ``c_t <= bound_t`` for the table of :meth:`ParticleTables.kernel`, without building it.
+    ``prefs[i]`` must be particles for every agent of ``pairs`` (others may be ``None``).
+
+    So ``<P_i^t, P_j^t> <= exp(bound_t)`` (the weights sum to one): a pair whose bound lies
+    below its log bound at every step meets it, exactly."""
+    agents = sorted({a for p in pairs for a in p})
+    row = {a: r for r, a in enumerate(agents)}
+    lo, hi, h2 = [], [], []
+    for a in agents:
+        x = prefs[a].particles.detach().double()  # type: ignore[union-attr]
+        lo.append(x.amin(1))
+        hi.append(x.amax(1))
+        h2.append(prefs[a].bandwidth.detach().double() ** 2)  # type: ignore[union-attr]
+    lo_, hi_, h2_ = torch.stack(lo), torch.stack(hi), torch.stack(h2)  # (A', T, d), (A', T)
+    ii = torch.tensor([row[i] for i, _ in pairs])
+    jj = torch.tensor([row[j] for _, j in pairs])
+    gap = (lo_[ii] - hi_[jj]).clamp_min(0.0) + (lo_[jj] - hi_[ii]).clamp_min(0.0)
+    d2 = (gap * gap).sum(-1)  # (P, T)
+    var = h2_[ii] + h2_[jj] + extra_var
+    dim = lo_.shape[-1]
+    top = -0.5 * (dim * torch.log(2.0 * math.pi * var) + d2 / var)
+    return top + BOX_MARGIN + 1e-5 * top.abs()
 
 
 def per_particle_wall_mass(p: ParticlePreference, walls: Walls) -> Tensor:
@@ -107,6 +151,14 @@ class ParticleTables:
         extra = 0.0 if w is None else w**2
         with torch.no_grad():  # (positions do not move: no gradient through them)
             return log_cross_kernel(a.components(), b.components(), extra)
+
+    def log_kernel_bounds(
+        self, prefs: Sequence[ParticlePreference | None], pairs: Sequence[tuple[int, int]]
+    ) -> Tensor:
+        """:func:`box_log_kernel_bounds` with this problem's collision kernel width, ``(P,
+        T)``: above the ``c_t`` of each pair's table, which it does not build."""
+        w = self.collision_width
+        return box_log_kernel_bounds(prefs, pairs, 0.0 if w is None else w**2)
 
     def kernel(
         self, i: int, j: int, a: ParticlePreference, b: ParticlePreference

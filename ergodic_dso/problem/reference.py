@@ -166,6 +166,40 @@ class ReferenceEvaluator:
             return torch.zeros(0, pb.T, dtype=pb.dtype, device=pb.device)
         return torch.stack(rows)
 
+    def objective(self, prefs: Sequence[Preference]) -> Tensor:
+        """The objective ``()`` at ``prefs``: the free agents' divergences, plus the smoothness
+        term ``smoothness sum_i sum_t |mu_i^{t+1} - 2 mu_i^t + mu_i^{t-1}|^2`` where it is set."""
+        pb = self.problem
+        obj = self.divergence_terms(prefs).sum()
+        if pb.smoothness > 0:
+            for i in pb.free_agents:
+                mu = prefs[i].mean()
+                if mu.shape[0] >= 3:
+                    acc = mu[2:] - 2 * mu[1:-1] + mu[:-2]
+                    obj = obj + pb.smoothness * (acc * acc).sum()
+        return obj
+
+    def pairs_met(self, prefs: Sequence[Preference]) -> list[bool]:
+        """Per pair, whether it meets its bound at every step by the bounding boxes of two
+        fixed particle clouds alone (:meth:`~ergodic_dso.problem.particles.ParticleTables.
+        log_kernel_bounds` below the log bound), without a kernel table; ``False`` for every
+        other pair (not known without evaluating it)."""
+        pb = self.problem
+        fixed = [
+            isinstance(prefs[i], ParticlePreference)
+            and isinstance(prefs[j], ParticlePreference)
+            and pb.modes[i] in FIXED_POSITION_MODES
+            and pb.modes[j] in FIXED_POSITION_MODES
+            for i, j in pb.pairs
+        ]
+        pairs = [p for p, f in zip(pb.pairs, fixed, strict=True) if f]
+        if not pairs:
+            return [False] * len(pb.pairs)
+        bound = pb.particle_tables.log_kernel_bounds(prefs, pairs)  # type: ignore[arg-type]
+        lb = pb.log_bounds.stacked(pairs).double()
+        met = iter((bound < lb).all(-1).tolist())
+        return [next(met) if f else False for f in fixed]
+
     def pair_log_overlap(self, prefs: Sequence[Preference], i: int, j: int) -> Tensor:
         """``log <P_i^t, P_j^t>``, ``(T,)``: fixed particle pairs through their kernel
         table, others by :func:`~ergodic_dso.measures.overlaps.log_overlap`."""
@@ -299,13 +333,7 @@ class ReferenceEvaluator:
         pair, for every representation."""
         pb = self.problem
         prefs = pb.preferences(variables)
-        obj = self.divergence_terms(prefs).sum()
-        if pb.smoothness > 0:
-            for i in pb.free_agents:
-                mu = prefs[i].mean()
-                if mu.shape[0] >= 3:
-                    acc = mu[2:] - 2 * mu[1:-1] + mu[:-2]
-                    obj = obj + pb.smoothness * (acc * acc).sum()
+        obj = self.objective(prefs)
         lo = self.pair_log_overlaps_loop(prefs) if pb.pairs else None
         W = self.wall_masses_loop(prefs) if pb.walls is not None else None
         g = pb.assemble_constraints(lo, W)

@@ -10,6 +10,7 @@ Coupling for Crowd Navigation*, RSS 2021.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Sequence
 
@@ -19,12 +20,13 @@ from torch import Tensor
 from ergodic_dso.distributions.base import Preference
 from ergodic_dso.distributions.particles import ParticlePreference
 from ergodic_dso.problem.coupling import CouplingProblem
-from ergodic_dso.solvers.result import SolveResult, Status, result_from_state
+from ergodic_dso.solvers.result import SolveResult, Status, build_result
 from ergodic_dso.solvers.warm import init_for
 
 __all__ = ["solve_ibr"]
 
 _IBR_SKIP = 1e-7  # ibr leaves out steps whose scaled kernel entries all lie below this
+_SKIP_MARGIN = 0.01  # nats below log(_IBR_SKIP) a box bound must lie to skip a pair unbuilt
 
 
 def solve_ibr(
@@ -65,10 +67,20 @@ def solve_ibr(
         # below the float32 resolution of an O(1) cost.
         kdt = torch.float32
         left: dict[int, list[tuple[Tensor, Tensor, Tensor, int]]] = {i: [] for i in range(prob.A)}
-        for i, j in prob.pairs:
+        # pairs whose bounding boxes keep every scaled entry below _IBR_SKIP at every step
+        # are left out without building their tables
+        far = [False] * len(prob.pairs)
+        if prob.pairs:
+            bound = prob.particle_tables.log_kernel_bounds(prefs, prob.pairs)
+            lbs = prob.log_bounds.stacked(prob.pairs).double()
+            far = ((bound - lbs) < math.log(_IBR_SKIP) - _SKIP_MARGIN).all(-1).tolist()
+        for (i, j), skip in zip(prob.pairs, far, strict=True):
+            if skip:
+                continue
+            lb = prob.log_bounds[(i, j)]
             # (T, N_i, N_j), largest entry 1 per step, kept in the problem's tables
             K, c = prob.particle_tables.kernel(i, j, prefs[i], prefs[j])
-            scale = torch.exp(c - prob.log_bounds[(i, j)])
+            scale = torch.exp(c - lb)
             steps = torch.nonzero(scale > _IBR_SKIP).squeeze(-1)
             if steps.numel() == 0:
                 continue
@@ -104,10 +116,15 @@ def solve_ibr(
                 if stacked is not None:
                     stacked[1][i] = lw[i]
         out = [prefs[i].with_weights(lw[i]) if i in ref else prefs[i] for i in range(prob.A)]
-        state = prob.evaluate(prob.variables(out))
-    return result_from_state(
-        prob,
-        state,
+        # the objective and the violation report only (no constraint vector: the report
+        # leaves out the pairs the boxes certify, whose tables were never built)
+        final = [p.detach() for p in prob.preferences(prob.variables(out))]
+        objective = float(prob.evaluator.objective(final))
+        violations = prob.violation_report(final)
+    return build_result(
+        final,
+        objective,
+        violations,
         torch.zeros(0, dtype=prob.dtype),
         status=Status.UNCONSTRAINED,
         started=t0,
