@@ -41,9 +41,13 @@ def solve_ibr(
     the problem's pairs. The kernel ``K_ij`` is the overlap kernel of the problem; dividing
     by the bound makes ``beta`` dimensionless. Walls and the bounds as constraints are
     ignored. Each pair's ``(T, N, N)`` table is built once, into the problem's tables (the
-    final evaluation reuses it); the iteration reads float32 copies of it and of its
+    final violation report reuses it); the iteration reads float32 copies of it and of its
     transpose, so that every product is a row-vector product (``w^T K``, the fast form on
-    the CPU), and skips the steps where every entry of ``K_ij / b_ij`` is below 1e-7.
+    the CPU), and skips the steps where every entry of ``K_ij / b_ij`` is below 1e-7. A
+    pair whose bounding boxes keep every such entry below 1e-7 at every step
+    (:func:`~ergodic_dso.problem.particles.box_log_kernel_bounds`) is skipped without its
+    table; the report takes those pairs' violations, 0, from the same bound. The result
+    holds the objective and that report (``SolveResult.violations``).
     """
     t0 = time.perf_counter()
     warm_prefs = warm_start.preferences if isinstance(warm_start, SolveResult) else warm_start
