@@ -689,7 +689,8 @@ def dual_matrix(src, gsrc, gcon, base, r, lam, ik, dtol, max_newton, T, E, reg, 
                 row = f * T + t
                 _shifted_exp(z[f], lz[f], w)
                 for s in range(S):
-                    m[f, s] = _dot(src[gsrc[row, s]], w)
+                    if gcon[row, s] < nE:  # (a slot without a constraint has no moment)
+                        m[f, s] = _dot(src[gsrc[row, s]], w)
             for e in range(E):
                 grad[e] = -r[o + e]
             for f in range(F):
