@@ -70,8 +70,8 @@ def max_log_kernel_ratio(problem: CouplingProblem) -> float:
     agents = sorted({a for p in pairs for a in p})
     row = {a: r for r, a in enumerate(agents)}
     h2 = torch.stack([init[a].bandwidth.double() ** 2 for a in agents])
-    ii = torch.tensor([row[i] for i, _ in pairs])
-    jj = torch.tensor([row[j] for _, j in pairs])
+    ii = torch.tensor([row[i] for i, _ in pairs], device=h2.device)
+    jj = torch.tensor([row[j] for _, j in pairs], device=h2.device)
     var = h2[ii] + h2[jj] + w2
     log_kmax = -0.5 * problem.d * torch.log(2.0 * math.pi * var)
     lb = problem.log_bounds.stacked(pairs).to(log_kmax)
@@ -104,8 +104,8 @@ def box_log_kernel_bounds(
         hi.append(x.amax(1))
         h2.append(prefs[a].bandwidth.detach().double() ** 2)  # type: ignore[union-attr]
     lo_, hi_, h2_ = torch.stack(lo), torch.stack(hi), torch.stack(h2)  # (A', T, d), (A', T)
-    ii = torch.tensor([row[i] for i, _ in pairs])
-    jj = torch.tensor([row[j] for _, j in pairs])
+    ii = torch.tensor([row[i] for i, _ in pairs], device=lo_.device)
+    jj = torch.tensor([row[j] for _, j in pairs], device=lo_.device)
     gap = (lo_[ii] - hi_[jj]).clamp_min(0.0) + (lo_[jj] - hi_[ii]).clamp_min(0.0)
     d2 = (gap * gap).sum(-1)  # (P, T)
     var = h2_[ii] + h2_[jj] + extra_var
