@@ -54,7 +54,7 @@ class Layout:
     flatpos: Tensor  # (Cl,) local step * E + position within the step
     gsrc: Tensor  # (F*Tl, S) slot -> row of the local sources [c, d, cx, mw, zero]
     gcon: Tensor  # (F*Tl, S) slot -> flat (Tl*E) position, Tl*E for none
-    hidx: Tensor  # (F*Tl*S*S,) flat index into (Tl, E+1, E+1) (matrix dual only)
+    hidx: Tensor  # (F*Tl*S*S,) flat index into (Tl, E+1, E+1) (torch matrix dual only)
     both: Tensor  # (Tl*E,) 1 where the constraint couples two free agents
     dead: Tensor  # (F*Tl, N) NEG on unusable particles, 0 elsewhere
     rowstep: Tensor  # (F*Tl,) local step of every local row
@@ -100,7 +100,7 @@ def make_layout(tb: Tables, live: Tensor) -> Layout:
         gsrc[srows, srank] = srcs
         gcon[srows, srank] = scons
     hidx = gcon.new_zeros(0)
-    if E > 1:  # only the matrix dual needs it
+    if E > 1 and not tb.fused:  # only the torch matrix dual needs it
         rowt = torch.arange(FTl, device=dev) % max(Tl, 1)
         pslot = torch.where(gcon < Tl * E, gcon % E, E)
         hidx = (
