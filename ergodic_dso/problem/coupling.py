@@ -584,8 +584,6 @@ class CouplingProblem:
         reported violation, 0, is exact either way (the other rows are evaluated as
         :meth:`evaluate` does)."""
         ev = self.evaluator
-        if isinstance(ev, GaussianEvaluator):
-            return ev.pair_log_overlaps(prefs)
         met = ev.pairs_met(prefs)
         if not any(met):
             return ev.pair_log_overlaps(prefs)

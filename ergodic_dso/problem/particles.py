@@ -51,6 +51,18 @@ __all__ = [
 TABLE_MARGIN = 20.0
 
 
+def _pair_rows(
+    pairs: Sequence[tuple[int, int]], device: torch.device
+) -> tuple[list[int], Tensor, Tensor]:
+    """The agents of ``pairs`` (ascending) and, per pair, the rows of its two agents among
+    them, ``(P,)`` each: per-agent quantities stacked once, then gathered for every pair."""
+    agents = sorted({a for p in pairs for a in p})
+    row = {a: r for r, a in enumerate(agents)}
+    ii = torch.tensor([row[i] for i, _ in pairs], device=device)
+    jj = torch.tensor([row[j] for _, j in pairs], device=device)
+    return agents, ii, jj
+
+
 def max_log_kernel_ratio(problem: CouplingProblem) -> float:
     """The largest ``log(K_max / b_ij^t)`` over the constrained pairs of two particle agents
     and their steps (``-inf`` without such pairs), with ``K_max = (2 pi (h_i^2 + h_j^2 +
@@ -67,11 +79,8 @@ def max_log_kernel_ratio(problem: CouplingProblem) -> float:
     if not pairs:
         return -math.inf
     # every pair at once: the squared bandwidths per agent (A, T), the pairs' bounds (P, T)
-    agents = sorted({a for p in pairs for a in p})
-    row = {a: r for r, a in enumerate(agents)}
+    agents, ii, jj = _pair_rows(pairs, init[pairs[0][0]].device)
     h2 = torch.stack([init[a].bandwidth.double() ** 2 for a in agents])
-    ii = torch.tensor([row[i] for i, _ in pairs], device=h2.device)
-    jj = torch.tensor([row[j] for _, j in pairs], device=h2.device)
     var = h2[ii] + h2[jj] + w2
     log_kmax = -0.5 * problem.d * torch.log(2.0 * math.pi * var)
     lb = problem.log_bounds.stacked(pairs).to(log_kmax)
@@ -95,8 +104,7 @@ def box_log_kernel_bounds(
 
     So ``<P_i^t, P_j^t> <= exp(bound_t)`` (the weights sum to one): a pair whose bound lies
     below its log bound at every step meets it, exactly."""
-    agents = sorted({a for p in pairs for a in p})
-    row = {a: r for r, a in enumerate(agents)}
+    agents, ii, jj = _pair_rows(pairs, prefs[pairs[0][0]].device)  # type: ignore[union-attr]
     lo, hi, h2 = [], [], []
     for a in agents:
         x = prefs[a].particles.detach().double()  # type: ignore[union-attr]
@@ -104,8 +112,6 @@ def box_log_kernel_bounds(
         hi.append(x.amax(1))
         h2.append(prefs[a].bandwidth.detach().double() ** 2)  # type: ignore[union-attr]
     lo_, hi_, h2_ = torch.stack(lo), torch.stack(hi), torch.stack(h2)  # (A', T, d), (A', T)
-    ii = torch.tensor([row[i] for i, _ in pairs], device=lo_.device)
-    jj = torch.tensor([row[j] for _, j in pairs], device=lo_.device)
     gap = (lo_[ii] - hi_[jj]).clamp_min(0.0) + (lo_[jj] - hi_[ii]).clamp_min(0.0)
     d2 = (gap * gap).sum(-1)  # (P, T)
     var = h2_[ii] + h2_[jj] + extra_var

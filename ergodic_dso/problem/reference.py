@@ -185,13 +185,7 @@ class ReferenceEvaluator:
         log_kernel_bounds` below the log bound), without a kernel table; ``False`` for every
         other pair (not known without evaluating it)."""
         pb = self.problem
-        fixed = [
-            isinstance(prefs[i], ParticlePreference)
-            and isinstance(prefs[j], ParticlePreference)
-            and pb.modes[i] in FIXED_POSITION_MODES
-            and pb.modes[j] in FIXED_POSITION_MODES
-            for i, j in pb.pairs
-        ]
+        fixed = [self._tabled(prefs, i, j) for i, j in pb.pairs]
         pairs = [p for p, f in zip(pb.pairs, fixed, strict=True) if f]
         if not pairs:
             return [False] * len(pb.pairs)
@@ -200,18 +194,24 @@ class ReferenceEvaluator:
         met = iter((bound < lb).all(-1).tolist())
         return [next(met) if f else False for f in fixed]
 
+    def _tabled(self, prefs: Sequence[Preference], i: int, j: int) -> bool:
+        """Whether pair ``(i, j)`` is two particle clouds whose positions do not move, the
+        pairs evaluated through a kernel table (:class:`~ergodic_dso.problem.particles.
+        ParticleTables`)."""
+        modes = self.problem.modes
+        return (
+            isinstance(prefs[i], ParticlePreference)
+            and isinstance(prefs[j], ParticlePreference)
+            and modes[i] in FIXED_POSITION_MODES
+            and modes[j] in FIXED_POSITION_MODES
+        )
+
     def pair_log_overlap(self, prefs: Sequence[Preference], i: int, j: int) -> Tensor:
         """``log <P_i^t, P_j^t>``, ``(T,)``: fixed particle pairs through their kernel
         table, others by :func:`~ergodic_dso.measures.overlaps.log_overlap`."""
         pb = self.problem
         a, b = prefs[i], prefs[j]
-        fixed_pos = (
-            isinstance(a, ParticlePreference)
-            and isinstance(b, ParticlePreference)
-            and pb.modes[i] in FIXED_POSITION_MODES
-            and pb.modes[j] in FIXED_POSITION_MODES
-        )
-        if not fixed_pos:
+        if not self._tabled(prefs, i, j):
             return log_overlap(a, b, pb.collision_width)
         return pb.particle_tables.log_overlap(i, j, a, b, pb.log_bounds.get((i, j)))
 
