@@ -37,7 +37,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 #: The modules whose ``np.empty`` calls are rewritten (the numba kernels and their wrappers).
 REWRITTEN = (
-    "ergodic_dso/measures/_genz2_numba.py",
+    "ergodic_dso/measures/_bvn2_numba.py",
     "ergodic_dso/measures/_ops.py",
     "ergodic_dso/problem/_fused2.py",
     "ergodic_dso/problem/_fused2_numba.py",

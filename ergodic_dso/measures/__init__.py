@@ -6,8 +6,8 @@
 * :mod:`~ergodic_dso.measures.divergences`: KL, the kernel ergodic metric and ``W_2^2`` to a
   prior.
 
-The ``_``-modules hold the written-out internals (array namespaces, box masses, the 2-D Genz
-cubature) that the problem layer's fast paths share.
+The ``_``-modules hold the written-out internals (array namespaces, box masses, the 2-D box
+mass from the corner CDFs and Genz's cubature) that the problem layer's fast paths share.
 """
 
 from ergodic_dso.measures.divergences import *  # noqa: F403

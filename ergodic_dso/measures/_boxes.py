@@ -109,6 +109,41 @@ def box_mass_diag_vjp(means, std, cells, ops=TorchOps):
     return value, vjp
 
 
+#: the largest ``|rho|`` at which a 2-D box mass is computed from the corner CDFs
+#: (:func:`~ergodic_dso.measures._gauss2.bvn2_forward`); above it, Genz's cubature
+RHO_LIMIT = 0.925
+
+
+def corner_rules() -> tuple[np.ndarray, np.ndarray]:
+    """The Gauss-Legendre rules on ``[-1, 1]`` of the corner CDFs: row ``k`` the ``(6, 12,
+    20)[k]``-point rule for ``|rho|`` below ``(0.3, 0.75, RHO_LIMIT)[k]`` (Genz 2004's
+    choice), zero-padded to 20 nodes (a padded node has weight 0); nodes and weights ``(3,
+    20)`` float64."""
+    x = np.zeros((3, 20))
+    w = np.zeros((3, 20))
+    for k, n in enumerate((6, 12, 20)):
+        x[k, :n], w[k, :n] = np.polynomial.legendre.leggauss(n)
+    return x, w
+
+
+#: at most this many panels of ``log t`` in the integral of a correlation ``|rho| >=
+#: RHO_LIMIT`` (:mod:`~ergodic_dso.measures._bvn2_numba`), each a :func:`tail_rule`
+MAX_PANELS = 50
+
+
+def tail_rule() -> tuple[np.ndarray, np.ndarray]:
+    """The 12-point Gauss-Legendre rule on ``[-1, 1]`` of each panel of that integral:
+    nodes and weights ``(12,)`` float64."""
+    return np.polynomial.legendre.leggauss(12)
+
+
+def corner_rule_index(rho):
+    """The row of :func:`corner_rules` for each correlation: 0, 1 or 2 (an integer array or
+    tensor like ``rho``)."""
+    a = abs(rho)
+    return (a >= 0.3) * 1 + (a >= 0.75) * 1
+
+
 @functools.lru_cache(maxsize=32)
 def legendre(n: int, dtype, device) -> tuple[Tensor, Tensor]:
     """Gauss-Legendre nodes and weights on ``[0, 1]`` (cached)."""

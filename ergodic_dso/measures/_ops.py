@@ -1,6 +1,6 @@
 """Array namespaces of the written-out kernels: the same code on torch tensors or NumPy arrays.
 
-The box-mass and pair kernels (:func:`~ergodic_dso.measures._gauss2.genz2_forward`, the
+The box-mass and pair kernels (:func:`~ergodic_dso.measures._gauss2.bvn2_forward`, the
 problem's 2-D pair kernels, ...) are written once against the small namespace
 :class:`TorchOps`; :class:`NumpyOps` runs them on NumPy arrays, whose per-call overhead on
 the CPU is about a third of torch's, for the planning problems' tiny tensors.
@@ -24,6 +24,8 @@ class TorchOps:
     sqrt = staticmethod(torch.sqrt)
     ndtr = staticmethod(torch.special.ndtr)
     ndtri = staticmethod(torch.special.ndtri)
+    sin = staticmethod(torch.sin)
+    asin = staticmethod(torch.asin)
 
     @staticmethod
     def stack(arrays, axis: int = 0):
@@ -72,6 +74,8 @@ class NumpyOps:
     sqrt = staticmethod(np.sqrt)
     ndtr = staticmethod(_sp_ndtr)
     ndtri = staticmethod(_sp_ndtri)
+    sin = staticmethod(np.sin)
+    asin = staticmethod(np.arcsin)
 
     @staticmethod
     def stack(arrays, axis: int = 0):

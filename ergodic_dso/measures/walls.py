@@ -2,8 +2,10 @@
 
 :class:`Walls` stores the union as disjoint cells; :func:`wall_mass` sums the per-component
 box masses: products of normal CDFs for isotropic and diagonal components
-(:mod:`~ergodic_dso.measures._boxes`), Genz's conditioning for full covariances
-(:mod:`~ergodic_dso.measures._gauss2` in 2-D, :mod:`~ergodic_dso.measures._genz` beyond).
+(:mod:`~ergodic_dso.measures._boxes`); for full covariances in 2-D the bivariate normal CDF
+at the cells' corners (Genz's conditioning where the correlation exceeds 0.925;
+:mod:`~ergodic_dso.measures._gauss2`), beyond 2-D Genz's conditioning
+(:mod:`~ergodic_dso.measures._genz`).
 """
 
 from __future__ import annotations
@@ -158,19 +160,21 @@ def wall_mass(p: Preference, walls: Walls | Tensor, nodes: int = 24) -> Tensor:
     .. math:: P^t(W) = \\sum_k w_k \\int_W N(x; m_k, C_k) dx
 
     Exact (products of normal CDFs) for isotropic components (particles' kernels) and
-    diagonal covariances; for full covariances Genz's conditioning with Gauss-Legendre
-    quadrature (see :func:`~ergodic_dso.measures._genz.box_mass_full`), exact for diagonal
-    covariances and accurate to about ``1e-6`` for weak correlations in 2-D with the defaults.
-    The rule converges slowly when a correlated Gaussian's box edge passes near its mean (the
-    integrand's endpoint behaviour in ``u``): measured against adaptive quadrature and SciPy,
-    up to ``5e-5`` for ``|rho| <= 0.5`` and ``1.2e-4`` for ``|rho| <= 0.95`` on random boxes.
-    Differentiable.
+    diagonal covariances. For full covariances in 2-D, the bivariate normal CDF at each
+    cell's corners where the correlation ``|rho| < 0.925``
+    (:func:`~ergodic_dso.measures._gauss2.bvn2_forward`; within ``1e-14`` of adaptive
+    quadrature in ``tests/measures/test_bvn2.py``), and Genz's conditioning with ``nodes``
+    Gauss-Legendre points above it; beyond 2-D Genz's conditioning throughout (see
+    :func:`~ergodic_dso.measures._genz.box_mass_full`). Genz's rule converges slowly when a
+    correlated Gaussian's box edge passes near its mean (the integrand's endpoint behaviour
+    in ``u``): measured against adaptive quadrature in 2-D, up to ``5e-5`` absolute for
+    ``|rho| <= 0.5`` and ``5e-4`` for ``|rho|`` up to 0.99 on random boxes. Differentiable.
 
     Parameters
     ----------
     p : Preference
     walls : Walls or Tensor (R, 2, d)
-    nodes : int, quadrature points per axis for full covariances
+    nodes : int, quadrature points per axis of Genz's conditioning
     """
     check_preference("p", p)
     if isinstance(walls, (str, bytes)) or walls is None:

@@ -10,7 +10,8 @@ NumPy and the torch path to autograd, ``tests/problem/test_fast_gaussian.py`` an
 ``tests/problem/test_motion.py``) in two compiled loops. It applies to the problems the
 strategies build (:meth:`FusedGaussian2.applies`): ``d = 2``, the KL, constraints per step
 (not aggregated) and no smoothness term; with or without walls (agents whose spread moves
-by Genz's cubature, those of a constant per-axis spread by the exact products of CDFs),
+by the corner CDFs of :mod:`~ergodic_dso.measures._bvn2_numba`, those of a constant per-axis
+spread by the exact products of CDFs),
 pairs and motion rows. numba is
 optional: without it (or elsewhere) the array path runs.
 """
@@ -112,9 +113,8 @@ class FusedGaussian2:
         self.w2 = 0.0 if pb.collision_width is None else float(pb.collision_width) ** 2
         self.lb = _f64(pb.pair_log_bounds().detach().cpu()) if P else np.zeros((0, T))
         # walls
-        eps = float(torch.finfo(self.dtype).eps)
-        self.eps, self.thr = eps, skip_threshold(self.dtype)
-        # walls: per agent 1 (Genz's cubature), 2 (a constant per-axis spread) or 0 (none)
+        self.thr = skip_threshold(self.dtype)
+        # walls: per agent 1 (a full covariance), 2 (a constant per-axis spread) or 0 (none)
         self.kind = np.zeros(A, np.int8)
         self.walls = pb.walls is not None
         k = 0 if pb.motion is None else pb.motion.substeps
@@ -124,12 +124,10 @@ class FusedGaussian2:
             self.kind[list(st.moving)] = 1
             self.kind[list(st.const)] = 2
             self.cells = _f64(arr.cells)
-            self.u, self.w = _f64(arr.u), _f64(arr.w)
             for n, i in enumerate(st.const):
                 self.cstd[i] = arr.const_std[n]
         else:
             self.cells = np.zeros((0, 2, 2))
-            self.u = self.w = np.zeros(1)
         self.max_wall = float(pb.max_wall_mass)
         # motion
         if pb.motion is None:
@@ -201,8 +199,7 @@ class FusedGaussian2:
                 xn, self.mean_off, self.raw_off, self.M0, self.R0,
                 self.free, self.abc, self.mq, self.logdet_q,
                 self.I, self.J, self.w2, self.lb,
-                self.kind, self.cstd, self.cstd_sub, self.cells, self.u, self.w, self.eps,
-                self.thr, self.max_wall,
+                self.kind, self.cstd, self.cstd_sub, self.cells, self.thr, self.max_wall,
                 self.start, self.sidx, self.step2, self.aidx, self.last, self.turn2, self.s,
                 self.motion,
                 M, l0, l1, l2, g, pair_sv, wall_jac, D, E, Ms, s0, s1, s2, sub_sv, sub_jac,

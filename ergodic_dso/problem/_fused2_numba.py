@@ -12,7 +12,8 @@ Two sweeps per evaluation instead of some four hundred array operations:
   the flat variables (the formulas of :mod:`ergodic_dso.problem._gauss2` and
   :mod:`ergodic_dso.problem.motion`, summed per entry as they are met).
 
-Everything is float64; the wall cubature is :func:`~ergodic_dso.measures._genz2_numba.point_mass`.
+Everything is float64; the wall mass of a moving spread is
+:func:`~ergodic_dso.measures._bvn2_numba.box_mass`.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ import math
 import numpy as np
 from numba import njit
 
-from ergodic_dso.measures._genz2_numba import _ndtr_diff, point_mass
+from ergodic_dso.measures._bvn2_numba import _ndtr_diff, box_mass, cell_units
 
 _LOG_2PI = math.log(2.0 * math.pi)
 
@@ -97,10 +98,7 @@ def _diag_mass(m0, m1, s0, s1, cells, jac):
     tot = d0 = d1 = 0.0
     c = 1.0 / math.sqrt(2.0 * math.pi)
     for r in range(cells.shape[0]):
-        a0 = (cells[r, 0, 0] - m0) / s0
-        b0 = (cells[r, 1, 0] - m0) / s0
-        a1 = (cells[r, 0, 1] - m1) / s1
-        b1 = (cells[r, 1, 1] - m1) / s1
+        a0, b0, a1, b1 = cell_units(cells, r, m0, m1, s0, s1)
         p0 = _ndtr_diff(a0, b0)
         p1 = _ndtr_diff(a1, b1)
         tot += p0 * p1
@@ -113,12 +111,12 @@ def _diag_mass(m0, m1, s0, s1, cells, jac):
 
 
 @njit(cache=True, error_model="numpy")
-def _wall(kind, cstd, a, q, m, e0, e1, e2, cells, u, w, eps, thr, jac):
+def _wall(kind, cstd, a, q, m, e0, e1, e2, cells, thr, jac):
     """The wall mass of agent ``a`` at index ``q`` of the arrays (``kind`` 1: its spread
-    moves, Genz's cubature; 2: a constant per-axis spread ``cstd[a, q]``; 0: none)."""
+    moves, :func:`~ergodic_dso.measures._bvn2_numba.box_mass`; 2: a constant per-axis spread
+    ``cstd[a, q]``; 0: none)."""
     if kind[a] == 1:
-        return point_mass(m[a, q, 0], m[a, q, 1], e0[a, q], e1[a, q], e2[a, q], cells, u, w,
-                          eps, thr, jac)
+        return box_mass(m[a, q, 0], m[a, q, 1], e0[a, q], e1[a, q], e2[a, q], cells, thr, jac)
     if kind[a] == 2:
         return _diag_mass(m[a, q, 0], m[a, q, 1], cstd[a, q, 0], cstd[a, q, 1], cells, jac)
     return 0.0
@@ -129,7 +127,7 @@ def forward(
     x, mean_off, raw_off, M0, R0,  # variables
     free, abc, mq, logdet_q,  # KL
     I, J, w2, lb,  # pairs
-    kind, cstd, cstd_sub, cells, u, w, eps, thr, max_wall,  # walls (cells (0, 2, 2): none)
+    kind, cstd, cstd_sub, cells, thr, max_wall,  # walls (cells (0, 2, 2): none)
     start, sidx, step2, aidx, last, turn2, s, motion,  # motion (motion: 0/1)
     M, l0, l1, l2, g, pair_sv, wall_jac, D, E, Ms, s0_, s1_, s2_, sub_sv, sub_jac,
 ):
@@ -177,8 +175,7 @@ def forward(
     if walls:
         for a in range(A):
             for t in range(T):
-                mass = _wall(kind, cstd, a, t, M, l0, l1, l2, cells, u, w, eps, thr,
-                             wall_jac[a, t])
+                mass = _wall(kind, cstd, a, t, M, l0, l1, l2, cells, thr, wall_jac[a, t])
                 g[row] = mass / max_wall - 1.0
                 row += 1
     if not motion:
@@ -237,8 +234,8 @@ def forward(
                     if t == 0:
                         g[row] = -1.0
                     else:
-                        mass = _wall(kind, cstd_sub, a, q, Ms, s0_, s1_, s2_, cells, u, w,
-                                     eps, thr, sub_jac[a, q])
+                        mass = _wall(kind, cstd_sub, a, q, Ms, s0_, s1_, s2_, cells, thr,
+                                     sub_jac[a, q])
                         g[row] = mass / max_wall - 1.0
                     row += 1
     return obj

@@ -25,8 +25,8 @@ import torch
 from ergodic_dso.measures._boxes import active_cells as _active_cells
 from ergodic_dso.measures._boxes import box_mass_diag_vjp as _box_mass_diag_vjp
 from ergodic_dso.measures._boxes import skip_threshold as _skip_threshold
-from ergodic_dso.measures._gauss2 import genz2_backward as _genz2_backward
-from ergodic_dso.measures._gauss2 import genz2_forward as _genz2_forward
+from ergodic_dso.measures._gauss2 import bvn2_backward as _bvn2_backward
+from ergodic_dso.measures._gauss2 import bvn2_forward as _bvn2_forward
 from ergodic_dso.measures._ops import NumpyOps as _NumpyOps
 from ergodic_dso.measures._ops import TorchOps as _TorchOps
 from ergodic_dso.problem import motion as mk
@@ -69,8 +69,6 @@ class CoreArrays:
     moving: object  # indices of the moving-spread wall agents, or None (all agents)
     const_std: object
     cells: object
-    u: object
-    w: object
     n_moving: int = 0  # agents in the moving group
     n_const: int = 0  # agents in the constant group
     n_fixed: int = 0  # fixed agents (zero rows)
@@ -252,9 +250,10 @@ def walls2_vjp(ops, arr: CoreArrays, M, l0, l1, l2, const_std=None, fused=None):
     ``g_W (A, T) -> (g_M (A, T, 2), g_l0, g_l1, g_l2 (A, T))``, without autograd.
     ``T`` is read off ``M`` (the sub-steps of a motion have ``k T``), ``const_std``
     (default the stack's) is the constant-spread group's per-axis std ``(n, T, 2)``.
-    ``fused``: the numba twin of the moving group's cubature
+    ``fused``: the numba kernels of the moving group's masses
     (:func:`~ergodic_dso.measures._gauss2.fused_walls`, NumPy arrays only; ``None``: the
-    array kernels), which returns each point's mass and its five partials in one sweep."""
+    array kernels of :func:`~ergodic_dso.measures._gauss2.bvn2_forward`), which return each
+    point's mass and its five partials in one sweep."""
     T = M.shape[1]
     const_std = arr.const_std if const_std is None else const_std
     cells = arr.cells
@@ -270,7 +269,7 @@ def walls2_vjp(ops, arr: CoreArrays, M, l0, l1, l2, const_std=None, fused=None):
         B, R = m0.shape[0], cells.shape[0]
         if fused is not None:
             flat, jac = fused.walls(
-                m0, m1, f0, f1, f2, cells, arr.u, arr.w, ops.eps(m0), _skip_threshold(m0.dtype)
+                m0, m1, f0, f1, f2, cells, _skip_threshold(m0.dtype)
             )
             jac = jac.reshape((n, T, 5))
         else:
@@ -279,9 +278,7 @@ def walls2_vjp(ops, arr: CoreArrays, M, l0, l1, l2, const_std=None, fused=None):
             flat = ops.zeros((B,), m0)
             if act.shape[0]:
                 b, r = act // R, act % R
-                mass, saved = _genz2_forward(
-                    ops, m0[b], m1[b], f0[b], f1[b], f2[b], cells[r], arr.u, arr.w
-                )
+                mass, saved = _bvn2_forward(ops, m0[b], m1[b], f0[b], f1[b], f2[b], cells[r])
                 flat = ops.index_add(flat, b, mass)
                 genz = (saved, b, B, n)
         rows.append(flat.reshape((n, T)))
@@ -307,7 +304,7 @@ def walls2_vjp(ops, arr: CoreArrays, M, l0, l1, l2, const_std=None, fused=None):
             gm, ge = gj[..., :2], [gj[..., 2], gj[..., 3], gj[..., 4]]
         if genz is not None:
             saved, b, B, n = genz
-            parts = _genz2_backward(ops, saved, (g_W if mv is None else gw).reshape(-1)[b])
+            parts = _bvn2_backward(ops, saved, (g_W if mv is None else gw).reshape(-1)[b])
             flat = [ops.index_add(ops.zeros((B,), l0), b, q) for q in parts]
             gm = ops.stack(flat[:2], -1).reshape((n, T, 2))
             ge = [q.reshape((n, T)) for q in flat[2:]]

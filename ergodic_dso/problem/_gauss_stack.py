@@ -19,7 +19,6 @@ import torch
 from torch import Tensor
 
 from ergodic_dso.distributions.gaussian import GaussianPreference
-from ergodic_dso.measures._boxes import legendre as _legendre
 from ergodic_dso.problem._factors import raw_from_chol
 from ergodic_dso.problem._gauss2 import CoreArrays, Motion2Constants
 
@@ -96,8 +95,8 @@ class GaussianStack:
     kl : KLConstants or None, the stacked KL's references (``None``: the objective is the
         problem's ``divergence_terms`` on the preferences)
     I, J : Tensor (P,) or None, the pairs' agents
-    moving : list[int], agents whose wall mass goes through Genz's cubature (a spread that is
-        optimised or correlated)
+    moving : list[int], agents whose wall mass goes through the full-covariance box mass (a
+        spread that is optimised or correlated)
     const : list[int], agents with a constant per-axis spread ``const_std (n, T, d)`` (a
         trajectory point, or a fixed diagonal covariance): exact products of CDFs
     wall_perm : Tensor (A,) or None, the agent order of ``cat([moving, const, fixed])`` rows
@@ -208,10 +207,6 @@ def core_arrays(st: GaussianStack, cells: Tensor | None, numpy: bool) -> CoreArr
     A = len(st.mean_slot)
     kl = st.kl if st.kl is not None else KLConstants(F=0)
     dev = None if cells is None else cells.device
-    dtype = None if cells is None else cells.dtype
-    u = w = None
-    if cells is not None:
-        u, w = _legendre(24, dtype, dev)
     moving = None
     if st.moving and len(st.moving) < A:
         moving = torch.tensor(st.moving, dtype=torch.long, device=dev)
@@ -233,8 +228,6 @@ def core_arrays(st: GaussianStack, cells: Tensor | None, numpy: bool) -> CoreArr
         moving=conv(moving),
         const_std=conv(st.const_std),
         cells=conv(cells),
-        u=conv(u),
-        w=conv(w),
         n_moving=len(st.moving),
         n_const=len(st.const),
         n_fixed=A - len(st.moving) - len(st.const),

@@ -82,8 +82,8 @@ def gauss_log_overlaps(
 def gauss_wall_masses(problem: CouplingProblem, prefs: Sequence[GaussianPreference]) -> Tensor:
     """Stacked wall masses of Gaussian preferences ``(A, T)``: trajectory points (``"mean"``
     agents with ``trajectory_wall_std``) as exact products of CDFs, every other free agent by
-    Genz's cubature on its own covariance (exact for diagonal ones), zero rows for fixed
-    agents."""
+    the full-covariance box mass on its own covariance (exact for diagonal ones), zero rows
+    for fixed agents."""
     A, T, d = problem.A, problem.T, problem.d
     cells = problem.walls.cells
     W = torch.zeros(A, T, dtype=problem.dtype, device=problem.device)

@@ -252,11 +252,25 @@ def _dense_box_mass_full(means, chol, cells, nodes=24):
     return (prob * qw).sum(-1).sum(0)
 
 
+def _dense_box_mass_corners(means, chol, cells):
+    """The 2-D corner-CDF box mass (:class:`~ergodic_dso.measures._gauss2.Bvn2`) of every
+    point against every cell, none left out."""
+    from ergodic_dso.measures._gauss2 import Bvn2
+
+    B, R = means.shape[0], cells.shape[0]
+    b = torch.arange(B).repeat_interleave(R)
+    r = torch.arange(R).repeat(B)
+    mass = Bvn2.apply(means[b, 0], means[b, 1], chol[b, 0, 0], chol[b, 1, 0], chol[b, 1, 1],
+                      cells[r])
+    return torch.zeros(B, dtype=means.dtype).index_add(0, b, mass)
+
+
 @pytest.mark.parametrize("d", [2, 3])
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_sparse_genz_equals_dense(d, seed):
-    """Values and gradients of wall_mass against the dense cubature, with cells near and
-    far (left out by the sparse one) and strongly correlated spreads."""
+def test_sparse_box_mass_equals_dense(d, seed):
+    """Values and gradients of wall_mass against the dense evaluation of the same method
+    (the corner CDFs in 2-D, the cubature in 3-D), with cells near and far (left out by the
+    sparse one) and strongly correlated spreads."""
     g = torch.Generator().manual_seed(seed)
     T = 12
     mean = (2.0 * torch.randn(T, d, generator=g, dtype=F64)).requires_grad_(True)
@@ -267,7 +281,8 @@ def test_sparse_genz_equals_dense(d, seed):
     walls = eds.Walls(boxes)
     got = eds.wall_mass(eds.GaussianPreference(mean, cov, validate=False), walls)
     L = torch.linalg.cholesky(cov)
-    want = _dense_box_mass_full(mean, L, walls.cells)
+    dense = _dense_box_mass_corners if d == 2 else _dense_box_mass_full
+    want = dense(mean, L, walls.cells)
     torch.testing.assert_close(got, want, rtol=0, atol=1e-12)
     w = torch.linspace(1.0, 2.0, T, dtype=F64)
     ga = torch.autograd.grad((w * got).sum(), (mean, cov))

@@ -1,0 +1,269 @@
+"""The 2-D wall mass from the bivariate normal CDF at the cells' corners, with closed-form
+partials, the twin of :func:`~ergodic_dso.measures._gauss2.bvn2_forward`: the compiled
+evaluation of the Gaussian planning problem (:mod:`ergodic_dso.problem._fused2_numba`) calls
+:func:`box_mass`, the NumPy path (:func:`~ergodic_dso.measures._gauss2.fused_walls`)
+:func:`walls`.
+
+For ``X ~ N(m, L L^T)``, ``L = [[l0, 0], [l1, l2]]``, write ``s0 = l0``, ``s1 = sqrt(l1^2 +
+l2^2)`` (the marginal deviations) and ``rho = l1 / s1`` (the correlation). A cell ``[lo,
+hi]`` in standard units is ``[A0, B0] x [A1, B1]`` (``A0 = (lo0 - m0) / s0``, ...), and its
+mass is
+
+    G = F(B0, B1) - F(A0, B1) - F(B0, A1) + F(A0, A1),
+
+``F(h, k; rho) = P(Z0 <= h, Z1 <= k)`` for standard normals of correlation ``rho``. Since
+``dF / drho`` is the bivariate density ``phi2(h, k; rho)`` (Plackett's identity), ``F(h, k;
+rho) = Phi(h) Phi(k) + int_0^rho phi2(h, k; r) dr``, and with ``r = sin(theta)`` the integral
+is ``(1 / 2 pi) int_0^{asin rho} exp((h k sin(theta) - (h^2 + k^2) / 2) / cos^2(theta))
+dtheta`` (Drezner and Wesolowsky's form). The ``Phi(h) Phi(k)`` parts of the four corners sum
+to the product of the two axes' CDF differences, so
+
+    G = P0 P1 + asin(rho) / (4 pi) sum_corners +-1 sum_i w_i exp((h k s_i - (h^2 + k^2) / 2) c_i),
+
+``s_i = sin(asin(rho) (1 + x_i) / 2)``, ``c_i = 1 / (1 - s_i^2)``, with the ``n``-point
+Gauss-Legendre rule ``(x_i, w_i)`` on ``[-1, 1]``; ``n`` is 6 for ``|rho| < 0.3``, 12 for
+``|rho| < 0.75`` and 20 for ``|rho| < 0.925`` (``RHO_LIMIT``), the rule choice of Genz (2004,
+"Numerical computation of rectangular bivariate and trivariate normal and t probabilities",
+Statistics and Computing 14), which keeps the absolute error near double precision.
+
+For ``|rho| >= RHO_LIMIT`` that integrand peaks sharply near ``|r| = 1``; the integral runs
+from the other end instead. For ``rho > 0``, ``F(h, k; rho) = Phi(min(h, k)) - I(h, k)`` with
+
+    I(h, k) = int_rho^1 phi2(h, k; r) dr
+            = (1 / 2 pi) int_0^a exp(-b^2 / (2 t^2) - h k / (1 + r)) / r dt,
+
+``r = sqrt(1 - t^2)``, ``a = sqrt(1 - rho^2)``, ``b = h - k``; the four ``Phi(min)`` terms
+sum to the mass of the box on the diagonal ``P(Z in [A0, B0] and [A1, B1])``. For ``rho <
+0``, ``F(h, k; rho) = P(-k <= Z <= h) + I(h, -k)`` (``phi2(h, k; -r) = phi2(h, -k; r)``). The
+integrand of ``I`` rises like ``exp(-b^2 / (2 t^2))`` from zero at ``t = 0``, sharply where
+``|b|`` is small, so ``[0, a]`` is cut into the panels ``[a 2^-(j+1), a 2^-j]`` while ``a
+2^-j > |b| / 9`` (below, the rise leaves less than ``exp(-40)``; at most 50 panels), each a
+12-point Gauss-Legendre rule in ``log t``, and the rest ``[0, a 2^-J]`` one rule in ``t``.
+Against adaptive quadrature this is within ``4e-16`` on random boxes with ``0.925 <= |rho|
+<= 0.99999`` (``tests/measures/test_bvn2.py``).
+
+The partials are those of the exact mass (not of the quadrature):
+
+    dG / dB0 = phi(B0) [Phi((B1 - rho B0) / r) - Phi((A1 - rho B0) / r)],   r = sqrt(1 - rho^2)
+
+(``- phi(A0) [...]`` at ``A0``, and the same with the axes swapped), ``dG / drho = sum_corners
++-1 phi2(h, k; rho)``, chained to ``(m0, m1, l0, l1, l2)`` through ``s0, s1, rho``. With ``rho
+= 0`` the mass is exactly ``P0 P1``.
+
+The cells a point can reach are picked by the test of
+:func:`~ergodic_dso.measures._boxes.active_cells` (the smaller marginal mass above
+``threshold``). Per reachable cell and ``|rho| < RHO_LIMIT`` this is 12 normal CDFs and ``4 n
++ 8`` exponentials, where the 24-node Genz cubature this replaced took 24 inverse CDFs, 53
+CDFs and 72 exponentials.
+
+The normal CDF is SciPy's own (``scipy.special.cython_special``, called through its C entry
+point), the function :class:`~ergodic_dso.measures._ops.NumpyOps` uses; the arithmetic is in
+float64 whatever the input dtype.
+"""
+
+from __future__ import annotations
+
+import math
+
+import llvmlite.binding as _llvm
+import numpy as np
+from numba import njit, types
+from numba.extending import get_cython_function_address
+
+from ergodic_dso.measures._boxes import MAX_PANELS, RHO_LIMIT, corner_rules, tail_rule
+
+__all__ = ["RHO_LIMIT", "box_mass", "mass_jacobian", "walls"]
+
+# SciPy's double ndtr(double, int skip_dispatch), bound by symbol name (so that the compiled
+# kernels can be cached: the address is resolved when they are loaded)
+_llvm.add_symbol(
+    "ergodic_dso_ndtr",
+    get_cython_function_address("scipy.special.cython_special", "__pyx_fuse_1ndtr"),
+)
+_ndtr = types.ExternalFunction("ergodic_dso_ndtr", types.float64(types.float64, types.intc))
+
+_GX, _GW = corner_rules()
+_GN = np.array([6, 12, 20], np.int64)
+_HX, _HW = tail_rule()
+_INV_2PI = 1.0 / (2.0 * math.pi)
+_C = 1.0 / math.sqrt(2.0 * math.pi)
+_LN2 = math.log(2.0)
+
+
+@njit(cache=True, error_model="numpy")
+def _ndtr_diff(a: float, b: float) -> float:
+    """``Phi(b) - Phi(a)`` on the side of the origin that avoids cancellation."""
+    if a > 0.0:
+        return _ndtr(-a, 0) - _ndtr(-b, 0)
+    return _ndtr(b, 0) - _ndtr(a, 0)
+
+
+@njit(cache=True, error_model="numpy")
+def cell_units(cells, r, m0, m1, s0, s1):
+    """Cell ``r``'s bounds in the standard units of a point ``(m0, m1)`` with per-axis
+    deviations ``(s0, s1)``: ``(A0, B0, A1, B1)``."""
+    return ((cells[r, 0, 0] - m0) / s0, (cells[r, 1, 0] - m0) / s0,
+            (cells[r, 0, 1] - m1) / s1, (cells[r, 1, 1] - m1) / s1)
+
+
+@njit(cache=True, error_model="numpy")
+def _tail_integral(h, k, a):
+    """``I(h, k) = (1 / 2 pi) int_0^a exp(-b^2 / (2 t^2) - h k / (1 + r)) / r dt``, ``r =
+    sqrt(1 - t^2)``, ``b = h - k``, on the panels of the module docstring."""
+    b = abs(h - k)
+    hk = h * k
+    b2 = 0.5 * b * b
+    tmin = b / 9.0
+    tot = 0.0
+    top = a
+    j = 0
+    while b > 0.0 and top > tmin and j < MAX_PANELS:
+        hi = math.log(top)
+        c = hi - 0.5 * _LN2
+        for i in range(12):
+            t = math.exp(c + 0.5 * _LN2 * _HX[i])
+            r = math.sqrt(1.0 - t * t)
+            tot += 0.5 * _LN2 * _HW[i] * t * math.exp(-b2 / (t * t) - hk / (1.0 + r)) / r
+        top *= 0.5
+        j += 1
+    for i in range(12):
+        t = 0.5 * top * (1.0 + _HX[i])
+        r = math.sqrt(1.0 - t * t)
+        tot += 0.5 * top * _HW[i] * math.exp(-b2 / (t * t) - hk / (1.0 + r)) / r
+    return tot * _INV_2PI
+
+
+@njit(cache=True, error_model="numpy")
+def _diag_mass(lo0, hi0, lo1, hi1):
+    """``P(Z in [lo0, hi0] and Z in [lo1, hi1])`` for one standard normal ``Z``."""
+    lo, hi = max(lo0, lo1), min(hi0, hi1)
+    return _ndtr_diff(lo, hi) if lo < hi else 0.0
+
+
+@njit(cache=True, error_model="numpy")
+def _corner_sum(h, k, s, c, w, n):
+    """``sum_i w_i exp((h k s_i - (h^2 + k^2) / 2) c_i)`` over the first ``n`` nodes."""
+    hk = h * k
+    hs = 0.5 * (h * h + k * k)
+    tot = 0.0
+    for i in range(n):
+        tot += w[i] * math.exp((hk * s[i] - hs) * c[i])
+    return tot
+
+
+@njit(cache=True, error_model="numpy")
+def _phi2(h, k, rho, ir2, ir):
+    """The standard bivariate normal density at ``(h, k)``, correlation ``rho``, ``ir2 = 1 /
+    (1 - rho^2)``, ``ir = 1 / sqrt(1 - rho^2)``."""
+    return _INV_2PI * ir * math.exp(-0.5 * (h * h - 2.0 * rho * h * k + k * k) * ir2)
+
+
+@njit(cache=True, error_model="numpy")
+def box_mass(mb0, mb1, e0, e1, e2, cells, threshold, jac):
+    """The mass of ``N((mb0, mb1), L L^T)``, ``L = [[e0, 0], [e1, e2]]``, in the union of
+    ``cells (R, 2, 2)`` and its partials ``d / d (m0, m1, l0, l1, l2)`` written into ``jac
+    (5,)``, by the corner CDFs of the module docstring. The per-cell masses are clipped at
+    zero (round-off can leave ``-1e-17`` where the true mass is below it)."""
+    s1 = math.sqrt(e1 * e1 + e2 * e2)
+    rho = e1 / s1
+    high = not abs(rho) < RHO_LIMIT
+    k = 0 if abs(rho) < 0.3 else (1 if abs(rho) < 0.75 else 2)
+    n = _GN[k]
+    gx, gw = _GX[k], _GW[k]
+    asr = math.asin(rho)
+    s = np.empty(n)
+    c = np.empty(n)
+    for i in range(0 if high else n):
+        si = math.sin(0.5 * asr * (1.0 + gx[i]))
+        s[i] = si
+        c[i] = 1.0 / (1.0 - si * si)
+    scale = asr / (4.0 * math.pi)
+    r2 = (1.0 - rho) * (1.0 + rho)
+    a = math.sqrt(r2)
+    ir2 = 1.0 / r2
+    ir = 1.0 / a
+    tot = g_m0 = g_m1 = g_l0 = g_s1 = g_rho = 0.0
+    for r in range(cells.shape[0]):
+        # standard units, and the test of active_cells: both marginal masses above the
+        # threshold
+        A0, B0, A1, B1 = cell_units(cells, r, mb0, mb1, e0, s1)
+        p0 = _ndtr_diff(A0, B0)
+        p1 = _ndtr_diff(A1, B1)
+        if not min(p0, p1) > threshold:
+            continue
+        if high:
+            if rho > 0.0:
+                mass = _diag_mass(A0, B0, A1, B1) - (
+                    _tail_integral(B0, B1, a) - _tail_integral(A0, B1, a)
+                    - _tail_integral(B0, A1, a) + _tail_integral(A0, A1, a)
+                )
+            else:
+                mass = _diag_mass(A0, B0, -B1, -A1) + (
+                    _tail_integral(B0, -B1, a) - _tail_integral(A0, -B1, a)
+                    - _tail_integral(B0, -A1, a) + _tail_integral(A0, -A1, a)
+                )
+        else:
+            mass = p0 * p1 + scale * (
+                _corner_sum(B0, B1, s, c, gw, n)
+                - _corner_sum(A0, B1, s, c, gw, n)
+                - _corner_sum(B0, A1, s, c, gw, n)
+                + _corner_sum(A0, A1, s, c, gw, n)
+            )
+        tot += max(mass, 0.0)
+        g_rho += (
+            _phi2(B0, B1, rho, ir2, ir)
+            - _phi2(A0, B1, rho, ir2, ir)
+            - _phi2(B0, A1, rho, ir2, ir)
+            + _phi2(A0, A1, rho, ir2, ir)
+        )
+        # each edge: its density times the conditional mass of the other axis along it
+        gA0 = -_C * math.exp(-0.5 * A0 * A0) * _ndtr_diff((A1 - rho * A0) * ir,
+                                                          (B1 - rho * A0) * ir)
+        gB0 = _C * math.exp(-0.5 * B0 * B0) * _ndtr_diff((A1 - rho * B0) * ir,
+                                                         (B1 - rho * B0) * ir)
+        gA1 = -_C * math.exp(-0.5 * A1 * A1) * _ndtr_diff((A0 - rho * A1) * ir,
+                                                          (B0 - rho * A1) * ir)
+        gB1 = _C * math.exp(-0.5 * B1 * B1) * _ndtr_diff((A0 - rho * B1) * ir,
+                                                         (B0 - rho * B1) * ir)
+        # A0 = (lo0 - m0) / s0: d A0 / d m0 = -1 / s0, d A0 / d s0 = -A0 / s0 (axis 1 alike)
+        g_m0 -= (gA0 + gB0) / e0
+        g_l0 -= (gA0 * A0 + gB0 * B0) / e0
+        g_m1 -= (gA1 + gB1) / s1
+        g_s1 -= (gA1 * A1 + gB1 * B1) / s1
+    # s1 = sqrt(l1^2 + l2^2), rho = l1 / s1: d rho / d l1 = l2^2 / s1^3, d rho / d l2 =
+    # -l1 l2 / s1^3
+    is3 = 1.0 / (s1 * s1 * s1)
+    jac[0] = g_m0
+    jac[1] = g_m1
+    jac[2] = g_l0
+    jac[3] = g_s1 * e1 / s1 + g_rho * e2 * e2 * is3
+    jac[4] = g_s1 * e2 / s1 - g_rho * e1 * e2 * is3
+    return tot
+
+
+@njit(cache=True, error_model="numpy")
+def mass_jacobian(m0, m1, l0, l1, l2, cells, threshold, mass, jac):
+    """:func:`box_mass` of every point ``b``: ``m0, m1, l0, l1, l2 (B,)`` float64, into
+    ``mass (B,)`` and ``jac (B, 5)``."""
+    for b in range(m0.shape[0]):
+        mass[b] = box_mass(m0[b], m1[b], l0[b], l1[b], l2[b], cells, threshold, jac[b])
+
+
+def walls(m0, m1, l0, l1, l2, cells, threshold: float):
+    """:func:`mass_jacobian` on NumPy arrays of any float dtype (computed in float64):
+    returns ``mass (B,)`` and ``jac (B, 5)`` in the input dtype."""
+    dtype = m0.dtype
+    f = [np.ascontiguousarray(a, dtype=np.float64) for a in (m0, m1, l0, l1, l2)]
+    B = f[0].shape[0]
+    mass = np.empty(B)
+    jac = np.empty((B, 5))
+    mass_jacobian(
+        *f,
+        np.ascontiguousarray(cells, dtype=np.float64),
+        float(threshold),
+        mass,
+        jac,
+    )
+    if dtype != np.float64:
+        return mass.astype(dtype), jac.astype(dtype)
+    return mass, jac
