@@ -396,6 +396,28 @@ class _Dual:
         mu = (Gd[:, :F] * w).sum(-1)  # (n, F)
         return ((GF * w.reshape(-1)) @ GF.T - mu @ mu.T) / self.t1
 
+    def _newton_step(self, idx: Tensor, lam: Tensor, g: Tensor, w: Tensor) -> tuple[Tensor, Tensor]:
+        """The Newton step ``(-hess D)^{-1} grad D`` on the constraints ``idx`` (shifted until
+        the curvature factorises), with the multipliers at zero whose step would leave the
+        bound dropped from ``idx`` and the step solved again: their clamp would otherwise
+        turn the step into one along which ``D`` need not rise. Returns ``idx`` and the
+        step on it."""
+        for _ in range(8):
+            C = self.hessian(idx, w)
+            nu = 1e-10 * float(C.diagonal().max()) + 1e-14
+            C.diagonal().add_(nu)
+            L, info = torch.linalg.cholesky_ex(C)
+            while int(info) != 0:
+                nu *= 100.0
+                C.diagonal().add_(nu)
+                L, info = torch.linalg.cholesky_ex(C)
+            step = torch.cholesky_solve(g[idx, None], L).squeeze(1)
+            leaves = (lam[idx] <= 0) & (step < 0)
+            if not bool(leaves.any()) or bool(leaves.all()):
+                break
+            idx = idx[~leaves]
+        return idx, step
+
     def solve(self, lam: Tensor, dtol: float, max_newton: int = 60) -> tuple[Tensor, Tensor, int]:
         """Projected Newton ascent from ``lam``; returns ``lambda``, ``log w'``, iterations."""
         D, g, logw, w = self.evaluate(lam)
@@ -407,27 +429,28 @@ class _Dual:
             idx = ((lam > 0) | (g > 0)).nonzero().squeeze(1)
             if not idx.numel():  # a non-finite gradient (overflowing ratios): no step
                 break
-            C = self.hessian(idx, w)
-            diag = C.diagonal()
-            nu = 1e-10 * float(diag.max()) + 1e-14
-            C.diagonal().add_(nu)
-            L, info = torch.linalg.cholesky_ex(C)
-            while int(info) != 0:
-                nu *= 100.0
-                C.diagonal().add_(nu)
-                L, info = torch.linalg.cholesky_ex(C)
-            step = torch.cholesky_solve(g[idx, None], L).squeeze(1)
-            alpha, accepted = 1.0, False
-            lam_i = lam[idx]
-            for _ in range(30):
-                new = lam.clone()
-                new[idx] = (lam_i + alpha * step).clamp_(0.0, _LAM_CAP)
-                Dn, gn, logwn, wn = self.evaluate(new)
-                gain = float(g @ (new - lam))
-                if Dn >= D + 1e-4 * max(gain, 0.0) and Dn >= D - 1e-12 * abs(D):
-                    accepted = True
+            idx, step = self._newton_step(idx, lam, g, w)
+            accepted = False
+            # the Newton step, then (where no step length of it ascends) the projected
+            # gradient scaled by the curvature's diagonal
+            for direction in ("newton", "gradient"):
+                if direction == "gradient":
+                    idx = ((lam > 0) | (g > 0)).nonzero().squeeze(1)
+                    diag = self.hessian(idx, w).diagonal()
+                    step = g[idx] / diag.clamp_min(1e-12 * float(diag.max()) + 1e-300)
+                alpha = 1.0
+                lam_i = lam[idx]
+                for _ in range(30):
+                    new = lam.clone()
+                    new[idx] = (lam_i + alpha * step).clamp_(0.0, _LAM_CAP)
+                    Dn, gn, logwn, wn = self.evaluate(new)
+                    gain = float(g @ (new - lam))
+                    if Dn >= D + 1e-4 * max(gain, 0.0) and Dn >= D - 1e-12 * abs(D):
+                        accepted = True
+                        break
+                    alpha *= 0.5
+                if accepted:
                     break
-                alpha *= 0.5
             if not accepted:
                 break
             moved = float((new - lam).abs().max())

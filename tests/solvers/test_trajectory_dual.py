@@ -364,3 +364,49 @@ def test_cold_blocks_same_result_as_without(monkeypatch, dtype):
     # where the pruned run reports bounds, they hold; where it is exact, both runs agree
     ex = fast.overlap_exact
     assert torch.allclose(fast.overlaps[ex].double(), full.overlaps[ex].double(), atol=1e-2)
+
+
+def _random_dual(seed: int, E: int = 40, N: int = 16, tau: float = 0.5):
+    """A random dual of the proximal subproblem and a start: two free agents, ``E``
+    constraints (more than the ``N`` weights per agent) with peaked fields on one or both
+    agents (``F`` = 2 marks no agent), right-hand sides that a random other weighting meets
+    with a little slack (so the primal is feasible and the dual bounded), and a start with
+    about 70 % of the multipliers at zero."""
+    from ergodic_dso.solvers.trajectory_dual import _Dual
+
+    g = torch.Generator().manual_seed(seed)
+    F = 2
+    ga = torch.randint(0, F + 1, (E, 2), generator=g)
+    ga[:, 0] = torch.randint(0, F, (E,), generator=g)  # every constraint on some agent
+    gv = torch.rand(E, 2, N, generator=g, dtype=torch.float64) ** 4 * 30.0
+    gv[ga == F] = 0.0
+    base = torch.log_softmax(torch.randn(F, N, generator=g, dtype=torch.float64), 1)
+    w1 = torch.softmax(2.0 * torch.randn(F, N, generator=g, dtype=torch.float64), 1)
+    wp = torch.cat([w1, torch.zeros(1, N, dtype=torch.float64)])
+    rho = (gv * wp[ga]).sum((1, 2)) + 0.01
+    lam0 = torch.rand(E, generator=g, dtype=torch.float64) * (torch.rand(E, generator=g) < 0.3)
+    return _Dual(ga, gv, rho, base, tau), lam0
+
+
+# seeds on which the projected Newton ascent without the bound-leaving refinement stalled
+# (its line search found no ascent along the clamped step; projected gradient 12 to 28)
+@pytest.mark.parametrize("seed", [98, 386])
+def test_dual_subproblem_reaches_its_optimum(seed):
+    """Projected Newton ascent on random duals from starts with most multipliers at zero
+    (where a Newton step that pushes a zero multiplier below its bound, clamped, can point
+    downhill): the projected gradient below the tolerance, and at least the dual value of an
+    independent bound-constrained maximisation (SciPy's L-BFGS-B)."""
+    dual, lam0 = _random_dual(seed)
+    E = dual.rho.shape[0]
+    lam, _, _ = dual.solve(lam0, 1e-9, max_newton=200)
+    D, grad, _, _ = dual.evaluate(lam)
+    pg = torch.where(lam > 0, grad, grad.clamp_min(0.0))
+    assert float(pg.abs().max()) <= 1e-7
+
+    def neg(x):
+        Dx, gx, _, _ = dual.evaluate(torch.from_numpy(x))
+        return -Dx, -gx.numpy()
+
+    ref = minimize(neg, np.zeros(E), jac=True, method="L-BFGS-B", bounds=[(0, None)] * E,
+                   options={"ftol": 1e-15, "gtol": 1e-12, "maxiter": 5000})
+    assert D >= -ref.fun - 1e-9 * max(1.0, abs(ref.fun))
