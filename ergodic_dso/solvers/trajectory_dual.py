@@ -360,6 +360,11 @@ def _apply(ga: Tensor, gv: Tensor, w: Tensor) -> Tensor:
     return (gv * wp[ga]).sum((1, 2))
 
 
+#: at most this many Newton solves per step of the trajectory dual's inner ascent, each
+#: without the zero multipliers the previous one would have pushed below their bound
+_BOUND_ROUNDS = 8
+
+
 class _Dual:
     """Dual of the linearised, proximal subproblem over the free agents (float64).
 
@@ -400,9 +405,9 @@ class _Dual:
         """The Newton step ``(-hess D)^{-1} grad D`` on the constraints ``idx`` (shifted until
         the curvature factorises), with the multipliers at zero whose step would leave the
         bound dropped from ``idx`` and the step solved again: their clamp would otherwise
-        turn the step into one along which ``D`` need not rise. Returns ``idx`` and the
-        step on it."""
-        for _ in range(8):
+        turn the step into one along which ``D`` need not rise (at most ``_BOUND_ROUNDS``
+        solves). Returns ``idx`` and the step on it, of the same length."""
+        for rounds_left in range(_BOUND_ROUNDS - 1, -1, -1):
             C = self.hessian(idx, w)
             nu = 1e-10 * float(C.diagonal().max()) + 1e-14
             C.diagonal().add_(nu)
@@ -413,7 +418,7 @@ class _Dual:
                 L, info = torch.linalg.cholesky_ex(C)
             step = torch.cholesky_solve(g[idx, None], L).squeeze(1)
             leaves = (lam[idx] <= 0) & (step < 0)
-            if not bool(leaves.any()) or bool(leaves.all()):
+            if not rounds_left or not bool(leaves.any()) or bool(leaves.all()):
                 break
             idx = idx[~leaves]
         return idx, step

@@ -410,3 +410,25 @@ def test_dual_subproblem_reaches_its_optimum(seed):
     ref = minimize(neg, np.zeros(E), jac=True, method="L-BFGS-B", bounds=[(0, None)] * E,
                    options={"ftol": 1e-15, "gtol": 1e-12, "maxiter": 5000})
     assert D >= -ref.fun - 1e-9 * max(1.0, abs(ref.fun))
+
+
+@pytest.mark.parametrize("rounds", [1, 2, 8])
+def test_newton_step_and_its_set_have_one_length(monkeypatch, rounds):
+    """However many solves the bound refinement may take (``_BOUND_ROUNDS``), the step it
+    returns is the one solved on the set it returns (a step of the set before the last
+    drop once failed in the line search on an ETH episode), and it ascends: ``g . step >
+    0`` on that set."""
+    import ergodic_dso.solvers.trajectory_dual as td
+
+    monkeypatch.setattr(td, "_BOUND_ROUNDS", rounds)
+    dropped = 0
+    for seed in range(12):
+        dual, lam0 = _random_dual(seed)
+        D, g, _, w = dual.evaluate(lam0)
+        idx0 = ((lam0 > 0) | (g > 0)).nonzero().squeeze(1)
+        idx, step = dual._newton_step(idx0, lam0, g, w)
+        assert idx.shape == step.shape
+        dropped += idx0.numel() - idx.numel()
+        assert float(g[idx] @ step) > 0
+    if rounds > 1:
+        assert dropped > 0  # the refinement ran
