@@ -126,6 +126,11 @@ def corner_rules() -> tuple[np.ndarray, np.ndarray]:
     return x, w
 
 
+#: correlations are clipped to ``[-RHO_MAX, RHO_MAX]`` in the corner CDFs (a factor with
+#: ``l2`` below ``1e-8 |l1|`` rounds ``rho`` to exactly 1, where ``1 / sqrt(1 - rho^2)`` is
+#: infinite); the mass moves by less than ``1e-6 sqrt(1 - RHO_MAX)``
+RHO_MAX = 1.0 - 1e-12
+
 #: at most this many panels of ``log t`` in the integral of a correlation ``|rho| >=
 #: RHO_LIMIT`` (:mod:`~ergodic_dso.measures._bvn2_numba`), each a :func:`tail_rule`
 MAX_PANELS = 50

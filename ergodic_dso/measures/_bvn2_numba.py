@@ -70,7 +70,7 @@ import numpy as np
 from numba import njit, types
 from numba.extending import get_cython_function_address
 
-from ergodic_dso.measures._boxes import MAX_PANELS, RHO_LIMIT, corner_rules, tail_rule
+from ergodic_dso.measures._boxes import MAX_PANELS, RHO_LIMIT, RHO_MAX, corner_rules, tail_rule
 
 __all__ = ["RHO_LIMIT", "box_mass", "mass_jacobian", "walls"]
 
@@ -165,7 +165,7 @@ def box_mass(mb0, mb1, e0, e1, e2, cells, threshold, jac):
     (5,)``, by the corner CDFs of the module docstring. The per-cell masses are clipped at
     zero (round-off can leave ``-1e-17`` where the true mass is below it)."""
     s1 = math.sqrt(e1 * e1 + e2 * e2)
-    rho = e1 / s1
+    rho = max(-RHO_MAX, min(RHO_MAX, e1 / s1))
     high = not abs(rho) < RHO_LIMIT
     k = 0 if abs(rho) < 0.3 else (1 if abs(rho) < 0.75 else 2)
     n = _GN[k]

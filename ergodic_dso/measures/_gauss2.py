@@ -28,6 +28,7 @@ from ergodic_dso._compat import optional_module
 from ergodic_dso.measures._boxes import (
     MAX_PANELS,
     RHO_LIMIT,
+    RHO_MAX,
     active_cells,
     corner_rule_index,
     corner_rules,
@@ -159,7 +160,7 @@ def bvn2_forward(ops, m0, m1, l0, l1, l2, c):
     masses ``(E,)`` and the saved intermediates.
     """
     s1 = ops.sqrt(l1 * l1 + l2 * l2)
-    rho = l1 / s1
+    rho = ops.clip(l1 / s1, -RHO_MAX, RHO_MAX)
     A0 = (c[:, 0, 0] - m0) / l0
     B0 = (c[:, 1, 0] - m0) / l0
     A1 = (c[:, 0, 1] - m1) / s1

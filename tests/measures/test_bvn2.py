@@ -260,3 +260,22 @@ def test_numba_twin_equals_the_array_kernels():
                        CELLS.astype(np.float32), skip_threshold(np.float32))
     assert g32.dtype == np.float32 and j32.dtype == np.float32
     np.testing.assert_allclose(g32, got, rtol=0, atol=1e-6)
+
+
+def test_a_correlation_that_rounds_to_one_gives_finite_values():
+    # l2 below 1e-8 l1: rho = l1 / sqrt(l1^2 + l2^2) is exactly 1 in float64
+    m0, m1, l0, _, _, c = _pairs(10, 17)
+    l1 = np.full_like(m0, 0.3)
+    l2 = np.full_like(m0, 1e-10)
+    assert (l1 / np.hypot(l1, l2) == 1.0).all()
+    mass, saved = bvn2_forward(NumpyOps, m0, m1, l0, l1, l2, c)
+    parts = bvn2_backward(NumpyOps, saved, np.ones_like(mass))
+    assert np.isfinite(mass).all() and all(np.isfinite(q).all() for q in parts)
+    # the limit: the box's mass on the line through the mean (rho = 1, s1 = l1)
+    want = np.array([_quad_mass(m0[k], m1[k], l0[k], 0.3, 1e-7, c[k]) for k in range(m0.shape[0])])
+    np.testing.assert_allclose(mass, want, rtol=0, atol=1e-6)
+    pytest.importorskip("numba")
+    from ergodic_dso.measures import _bvn2_numba as B
+
+    got, jac = B.walls(m0[::4], m1[::4], l0[::4], l1[::4], l2[::4], CELLS, 0.0)
+    assert np.isfinite(got).all() and np.isfinite(jac).all()
