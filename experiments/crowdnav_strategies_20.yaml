@@ -1,8 +1,8 @@
 # The library's strategies in the most crowded CrowdNav setting: circle crossing with 20
 # invisible ORCA people, on CrowdNav++'s 6 sqrt(2) m circle with its 50 s limit (as in
-# crowdnav_settings.yaml, where the ORCA and social-force robots' 500-case rows are). One
-# case of the five policies takes about 77 s on one core here (2026-12-24, case 1 alone:
-# ibr 32 s, dsc-particle 19 s, tsc 15 s): 500 cases are about 11 core-hours.
+# crowdnav_settings.yaml, where the ORCA and social-force robots' 500-case rows are). On
+# 2026-12-24 the last 1648 of the 2500 runs took 55 min with two workers on the 2-core AMD
+# EPYC (about 20 s per case of the five policies on one core); the whole sweep about 2 h.
 # The strategies use the per-step planner (PlannerConfig(motion=False), no passing-side
 # search) and predict every person at constant velocity, as in crowdnav_circle_strategies.yaml.
 # Every policy runs on a case before the next case starts (order: seeds), so a run cut short
