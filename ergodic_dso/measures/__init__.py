@@ -7,7 +7,8 @@
   prior.
 
 The ``_``-modules hold the written-out internals (array namespaces, box masses, the 2-D box
-mass from the corner CDFs and Genz's cubature) that the problem layer's fast paths share.
+mass from the corner CDFs, Genz's cubature beyond 2-D) that the problem layer's fast paths
+share.
 """
 
 from ergodic_dso.measures.divergences import *  # noqa: F403

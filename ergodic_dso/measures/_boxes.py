@@ -109,8 +109,9 @@ def box_mass_diag_vjp(means, std, cells, ops=TorchOps):
     return value, vjp
 
 
-#: the largest ``|rho|`` at which a 2-D box mass is computed from the corner CDFs
-#: (:func:`~ergodic_dso.measures._gauss2.bvn2_forward`); above it, Genz's cubature
+#: the largest ``|rho|`` at which the corner CDFs of a 2-D box mass
+#: (:func:`~ergodic_dso.measures._gauss2.bvn2_forward`) integrate over the correlation from
+#: zero; above it, from ``|rho| = 1`` (the tail integral)
 RHO_LIMIT = 0.925
 
 

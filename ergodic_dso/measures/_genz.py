@@ -25,8 +25,8 @@ def box_mass_full(means: Tensor, chol: Tensor, cells: Tensor, nodes: int = 24) -
     4096 points for ``d > 3``. Differentiable in ``m`` and ``L``. Only the (point, cell) pairs
     whose mass can exceed ``eps^2`` are computed (see
     :func:`~ergodic_dso.measures._boxes.active_cells`); in 2-D the entries of ``L`` go to
-    :func:`~ergodic_dso.measures._gauss2.box_mass_chol2` (the corner CDFs where the
-    correlation is below 0.925, this conditioning above).
+    :func:`~ergodic_dso.measures._gauss2.box_mass_chol2` (the corner CDFs, not this
+    conditioning).
 
     ``means (B, d)``, ``chol (B, d, d)``, ``cells (R, 2, d)``; returns ``(B,)``.
     """

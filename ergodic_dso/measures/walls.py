@@ -3,9 +3,8 @@
 :class:`Walls` stores the union as disjoint cells; :func:`wall_mass` sums the per-component
 box masses: products of normal CDFs for isotropic and diagonal components
 (:mod:`~ergodic_dso.measures._boxes`); for full covariances in 2-D the bivariate normal CDF
-at the cells' corners (Genz's conditioning where the correlation exceeds 0.925;
-:mod:`~ergodic_dso.measures._gauss2`), beyond 2-D Genz's conditioning
-(:mod:`~ergodic_dso.measures._genz`).
+at the cells' corners (:mod:`~ergodic_dso.measures._gauss2`), beyond 2-D Genz's
+conditioning (:mod:`~ergodic_dso.measures._genz`).
 """
 
 from __future__ import annotations
@@ -161,20 +160,21 @@ def wall_mass(p: Preference, walls: Walls | Tensor, nodes: int = 24) -> Tensor:
 
     Exact (products of normal CDFs) for isotropic components (particles' kernels) and
     diagonal covariances. For full covariances in 2-D, the bivariate normal CDF at each
-    cell's corners where the correlation ``|rho| < 0.925``
+    cell's corners, for every correlation
     (:func:`~ergodic_dso.measures._gauss2.bvn2_forward`; within ``1e-14`` of adaptive
-    quadrature in ``tests/measures/test_bvn2.py``), and Genz's conditioning with ``nodes``
-    Gauss-Legendre points above it; beyond 2-D Genz's conditioning throughout (see
-    :func:`~ergodic_dso.measures._genz.box_mass_full`). Genz's rule converges slowly when a
+    quadrature in ``tests/measures/test_bvn2.py``); beyond 2-D Genz's conditioning with
+    ``nodes`` Gauss-Legendre points per axis (see
+    :func:`~ergodic_dso.measures._genz.box_mass_full`). That rule converges slowly when a
     correlated Gaussian's box edge passes near its mean (the integrand's endpoint behaviour
-    in ``u``): measured against adaptive quadrature in 2-D, up to ``5e-5`` absolute for
-    ``|rho| <= 0.5`` and ``5e-4`` for ``|rho|`` up to 0.99 on random boxes. Differentiable.
+    in ``u``): in 2-D, where it was used before the corner CDFs, it was off by up to ``5e-5``
+    absolute for ``|rho| <= 0.5`` and ``5e-4`` for ``|rho|`` up to 0.99 on random boxes.
+    Differentiable.
 
     Parameters
     ----------
     p : Preference
     walls : Walls or Tensor (R, 2, d)
-    nodes : int, quadrature points per axis of Genz's conditioning
+    nodes : int, quadrature points per axis of Genz's conditioning (``d > 2``)
     """
     check_preference("p", p)
     if isinstance(walls, (str, bytes)) or walls is None:

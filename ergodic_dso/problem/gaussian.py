@@ -8,8 +8,8 @@ With ``M (A, T, d)`` and ``L (A, T, d, d)`` every agent's means and Cholesky fac
   ``0.5 [|L_q^{-1} L|_F^2 + |L_q^{-1} (m_q - m)|^2 - d + log|S_q| - log|S|]``;
 * pairs ``(i, j)``: ``log N(m_i - m_j; 0, S_i + S_j + w^2 I)``;
 * walls: ``P(W)`` for agents whose spread moves (or is correlated) from the bivariate normal
-  CDF at the cells' corners in 2-D (Genz's conditioning above a correlation of 0.925, and
-  beyond 2-D), exact products of CDFs for a constant per-axis spread.
+  CDF at the cells' corners in 2-D (Genz's conditioning beyond 2-D), exact products of CDFs
+  for a constant per-axis spread.
 
 :class:`GaussianEvaluator` is built once from the problem and holds the stack's constants
 (:mod:`ergodic_dso.problem._gauss_stack`: the stack, the KL's references, the 2-D kernels'
@@ -362,8 +362,7 @@ class GaussianEvaluator(ReferenceEvaluator):
     def _evaluate_vjp2(self, x: Tensor) -> tuple[ProblemState, VJP]:
         """:meth:`evaluate_vjp` of a 2-D Gaussian problem with the KL: the kernels of
         :mod:`~ergodic_dso.problem._gauss2` (:class:`~ergodic_dso.problem._gauss2.Gauss2Core`'s
-        core, the corner CDFs (or Genz's cubature) and the exact CDF products of the walls,
-        the motion rows)
+        core, the corner CDFs and the exact CDF products of the walls, the motion rows)
         called directly and chained by hand; on the CPU in NumPy
         (:class:`~ergodic_dso.measures._ops.NumpyOps`, a third of torch's per-call
         overhead), on other devices in torch."""
