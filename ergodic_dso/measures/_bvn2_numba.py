@@ -134,7 +134,7 @@ def _tail_integral(h, k, a):
 
 
 @njit(cache=True, error_model="numpy")
-def _diag_mass(lo0, hi0, lo1, hi1):
+def _line_mass(lo0, hi0, lo1, hi1):
     """``P(Z in [lo0, hi0] and Z in [lo1, hi1])`` for one standard normal ``Z``."""
     lo, hi = max(lo0, lo1), min(hi0, hi1)
     return _ndtr_diff(lo, hi) if lo < hi else 0.0
@@ -193,12 +193,12 @@ def box_mass(mb0, mb1, e0, e1, e2, cells, threshold, jac):
             continue
         if high:
             if rho > 0.0:
-                mass = _diag_mass(A0, B0, A1, B1) - (
+                mass = _line_mass(A0, B0, A1, B1) - (
                     _tail_integral(B0, B1, a) - _tail_integral(A0, B1, a)
                     - _tail_integral(B0, A1, a) + _tail_integral(A0, A1, a)
                 )
             else:
-                mass = _diag_mass(A0, B0, -B1, -A1) + (
+                mass = _line_mass(A0, B0, -B1, -A1) + (
                     _tail_integral(B0, -B1, a) - _tail_integral(A0, -B1, a)
                     - _tail_integral(B0, -A1, a) + _tail_integral(A0, -A1, a)
                 )

@@ -166,11 +166,12 @@ def bvn2_forward(ops, m0, m1, l0, l1, l2, c):
     A1 = (c[:, 0, 1] - m1) / s1
     B1 = (c[:, 1, 1] - m1) / s1
     base = ndtr_diff_ops(ops, A0, B0) * ndtr_diff_ops(ops, A1, B1)
-    high = ops.flatnonzero(~(abs(rho) < RHO_LIMIT))
+    below = abs(rho) < RHO_LIMIT
+    high = ops.flatnonzero(~below)
     if high.shape[0] == 0:
         mass = base + _low_corners(ops, A0, B0, A1, B1, rho)
     else:
-        low = ops.flatnonzero(abs(rho) < RHO_LIMIT)
+        low = ops.flatnonzero(below)
         mass = ops.zeros(m0.shape, m0)
         mass[low] = base[low] + _low_corners(ops, A0[low], B0[low], A1[low], B1[low], rho[low])
         mass[high] = _high_mass(ops, A0[high], B0[high], A1[high], B1[high], rho[high])

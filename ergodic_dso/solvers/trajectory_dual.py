@@ -423,6 +423,23 @@ class _Dual:
             idx = idx[~leaves]
         return idx, step
 
+    def _ascend(self, lam: Tensor, D: float, g: Tensor, idx: Tensor, step: Tensor):
+        """Backtracking (30 halvings) along ``step`` on the constraints ``idx``, the
+        multipliers clamped to ``[0, _LAM_CAP]``, until ``D`` rises by the Armijo fraction
+        ``1e-4`` of the first-order gain (or falls by no more than ``1e-12 |D|``). Returns
+        the new multipliers and their :meth:`evaluate`, or ``None``."""
+        alpha = 1.0
+        lam_i = lam[idx]
+        for _ in range(30):
+            new = lam.clone()
+            new[idx] = (lam_i + alpha * step).clamp_(0.0, _LAM_CAP)
+            Dn, gn, logwn, wn = self.evaluate(new)
+            gain = float(g @ (new - lam))
+            if Dn >= D + 1e-4 * max(gain, 0.0) and Dn >= D - 1e-12 * abs(D):
+                return new, Dn, gn, logwn, wn
+            alpha *= 0.5
+        return None
+
     def solve(self, lam: Tensor, dtol: float, max_newton: int = 60) -> tuple[Tensor, Tensor, int]:
         """Projected Newton ascent from ``lam``; returns ``lambda``, ``log w'``, iterations."""
         D, g, logw, w = self.evaluate(lam)
@@ -431,33 +448,19 @@ class _Dual:
             pg = torch.where(lam > 0, g, g.clamp_min(0.0))
             if float(pg.abs().max()) <= dtol:
                 break
-            idx = ((lam > 0) | (g > 0)).nonzero().squeeze(1)
-            if not idx.numel():  # a non-finite gradient (overflowing ratios): no step
+            free = ((lam > 0) | (g > 0)).nonzero().squeeze(1)
+            if not free.numel():  # a non-finite gradient (overflowing ratios): no step
                 break
-            idx, step = self._newton_step(idx, lam, g, w)
-            accepted = False
             # the Newton step, then (where no step length of it ascends) the projected
             # gradient scaled by the curvature's diagonal
-            for direction in ("newton", "gradient"):
-                if direction == "gradient":
-                    idx = ((lam > 0) | (g > 0)).nonzero().squeeze(1)
-                    diag = self.hessian(idx, w).diagonal()
-                    step = g[idx] / diag.clamp_min(1e-12 * float(diag.max()) + 1e-300)
-                alpha = 1.0
-                lam_i = lam[idx]
-                for _ in range(30):
-                    new = lam.clone()
-                    new[idx] = (lam_i + alpha * step).clamp_(0.0, _LAM_CAP)
-                    Dn, gn, logwn, wn = self.evaluate(new)
-                    gain = float(g @ (new - lam))
-                    if Dn >= D + 1e-4 * max(gain, 0.0) and Dn >= D - 1e-12 * abs(D):
-                        accepted = True
-                        break
-                    alpha *= 0.5
-                if accepted:
-                    break
-            if not accepted:
+            found = self._ascend(lam, D, g, *self._newton_step(free, lam, g, w))
+            if found is None:
+                diag = self.hessian(free, w).diagonal()
+                step = g[free] / diag.clamp_min(1e-12 * float(diag.max()) + 1e-300)
+                found = self._ascend(lam, D, g, free, step)
+            if found is None:
                 break
+            new, Dn, gn, logwn, wn = found
             moved = float((new - lam).abs().max())
             lam, D, g, logw, w = new, Dn, gn, logwn, wn
             if moved <= 1e-12 * (1.0 + float(lam.abs().max())):
