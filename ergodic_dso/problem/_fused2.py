@@ -138,6 +138,8 @@ class FusedGaussian2:
             self.step2 = self.turn2 = np.zeros(0)
             self.last = np.zeros((0, 2))
             self.s = np.zeros(0)
+            self.pair_first = np.zeros(P, np.int8)
+            self.wall_first = np.zeros(A, np.int8)
         else:
             c = ev.motion_constants(True)
             self.motion = 1
@@ -149,6 +151,9 @@ class FusedGaussian2:
             self.turn2 = np.zeros(0) if c.aidx is None else _f64(c.turn2)
             self.last = np.zeros((0, 2)) if c.aidx is None else _f64(c.last)
             self.s = _f64(c.s) if self.k else np.zeros(0)
+            first_pairs, first_walls = pb.first_interval_checked()
+            self.pair_first = first_pairs.cpu().numpy().astype(np.int8)
+            self.wall_first = first_walls.cpu().numpy().astype(np.int8)
             if self.walls and st.const and self.k:
                 for n, i in enumerate(st.const):
                     self.cstd_sub[i] = c.sub_std[n]
@@ -201,7 +206,7 @@ class FusedGaussian2:
                 self.I, self.J, self.w2, self.lb,
                 self.kind, self.cstd, self.cstd_sub, self.cells, self.thr, self.max_wall,
                 self.start, self.sidx, self.step2, self.aidx, self.last, self.turn2, self.s,
-                self.motion,
+                self.motion, self.pair_first, self.wall_first,
                 M, l0, l1, l2, g, pair_sv, wall_jac, D, E, Ms, s0, s1, s2, sub_sv, sub_jac,
             )
 
@@ -214,6 +219,7 @@ class FusedGaussian2:
                     self.I, self.J,
                     self.kind, self.walls, self.max_wall,
                     self.sidx, self.step2, self.aidx, self.turn2, self.s, self.motion,
+                    self.pair_first, self.wall_first,
                     M, l0, l1, l2, pair_sv, wall_jac, D, E, s0, s1, s2, sub_sv, sub_jac,
                     out,
                 )

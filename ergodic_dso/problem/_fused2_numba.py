@@ -5,7 +5,9 @@ Two sweeps per evaluation instead of some four hundred array operations:
 * :func:`forward` reads the flat variables, builds every agent's mean and Cholesky entries
   ``l0 = exp(R00)``, ``l1 = R10``, ``l2 = exp(R11)``, and writes the objective (the free
   agents' KL), the constraint vector in the problem's row order (pairs, walls, speed,
-  acceleration, sub-step pairs, sub-step walls) and what the backward sweep needs: the
+  acceleration, sub-step pairs, sub-step walls; a first interval that
+  :meth:`~ergodic_dso.CouplingProblem.first_interval_checked` leaves unchecked reads -1)
+  and what the backward sweep needs: the
   pairs' ``(s0, s1, s2, 1/det, v0, v1)``, the walls' five partials, the steps and step
   changes;
 * :func:`backward` takes the weights of the objective and of every row to the gradient of
@@ -129,6 +131,7 @@ def forward(
     I, J, w2, lb,  # pairs
     kind, cstd, cstd_sub, cells, thr, max_wall,  # walls (cells (0, 2, 2): none)
     start, sidx, step2, aidx, last, turn2, s, motion,  # motion (motion: 0/1)
+    pair_first, wall_first,  # (P,), (A,) 1 where the first interval is checked
     M, l0, l1, l2, g, pair_sv, wall_jac, D, E, Ms, s0_, s1_, s2_, sub_sv, sub_jac,
 ):
     """One evaluation; returns the objective and fills ``g`` and the work arrays."""
@@ -220,7 +223,7 @@ def forward(
         for j in range(k):
             for t in range(T):
                 q = j * T + t
-                if t == 0:  # the first interval is not checked
+                if t == 0 and not pair_first[p]:  # an unchecked first interval
                     g[row] = -1.0
                 else:
                     lo = _pair(Ms, s0_, s1_, s2_, I[p], J[p], q, w2, sub_sv[p, q])
@@ -231,7 +234,7 @@ def forward(
             for j in range(k):
                 for t in range(T):
                     q = j * T + t
-                    if t == 0:
+                    if t == 0 and not wall_first[a]:
                         g[row] = -1.0
                     else:
                         mass = _wall(kind, cstd_sub, a, q, Ms, s0_, s1_, s2_, cells, thr,
@@ -247,7 +250,7 @@ def backward(
     free, abc, mq,
     I, J,
     kind, walls, max_wall,
-    sidx, step2, aidx, turn2, s, motion,
+    sidx, step2, aidx, turn2, s, motion, pair_first, wall_first,
     M, l0, l1, l2, pair_sv, wall_jac, D, E, s0_, s1_, s2_, sub_sv, sub_jac,
     out,
 ):
@@ -321,7 +324,7 @@ def backward(
                 for j in range(k):
                     for t in range(T):
                         q = j * T + t
-                        if t > 0 and wc[row] != 0.0:
+                        if (t > 0 or pair_first[p]) and wc[row] != 0.0:
                             _pair_back(wc[row], sub_sv[p, q], s0_, s1_, s2_, I[p], J[p], q,
                                        gms, gs0, gs1, gs2)
                         row += 1
@@ -331,7 +334,7 @@ def backward(
                         for t in range(T):
                             q = j * T + t
                             gw = wc[row] / max_wall
-                            if kind[a] and t > 0 and gw != 0.0:
+                            if kind[a] and (t > 0 or wall_first[a]) and gw != 0.0:
                                 _wall_back(gw, sub_jac[a, q], a, q, gms, gs0, gs1, gs2)
                             row += 1
             # the transpose of the interpolation (step t - 1 weighs 1 - s, step t weighs s)

@@ -97,7 +97,8 @@ class Motion2Constants:
     I: object
     J: object
     sub_std: object  # (n, k T, 2) constant-spread group's std at the sub-steps, or None
-    first_mask: object  # (T,) zero weight on the unchecked first interval
+    pair_first: object  # (P, 1, T) 1, or 0 on the pairs' unchecked first intervals
+    wall_first: object  # (A, 1, T) 1, or 0 on the agents' unchecked first intervals
 
 
 def core2_forward(
@@ -345,13 +346,14 @@ def motion2_vjp(
         if P:
             lo, sv = mk.pair_log_overlaps2(ops, *sub, c.I, c.J, w2)
             lo = lo.reshape((P, k, T)) - c.lb[:, None, :]
-            lo[..., 0] = -1.0  # the first interval is not checked (skip_first_interval)
+            # -1 (met) on the unchecked first intervals (CouplingProblem.skip_first_interval)
+            lo = lo * c.pair_first + (c.pair_first - 1.0)
             values.append(lo.reshape(-1))
             saved["pairs"] = sv
         if c.walls:
             W, wvjp = walls2_vjp(ops, arr, *sub, const_std=c.sub_std, fused=fused)
             W = (W / c.max_wall_mass - 1.0).reshape((A, k, T))
-            W[..., 0] = -1.0
+            W = W * c.wall_first + (c.wall_first - 1.0)
             values.append(W.reshape(-1))
             saved["walls"] = wvjp
     out = (np.concatenate(values) if numpy else torch.cat(values)) if values else (
@@ -376,7 +378,7 @@ def motion2_vjp(
             gs = [ops.zeros(sub[1].shape, M) for _ in range(3)]
             if "pairs" in saved:
                 n = P * k * T
-                wp = w[off : off + n].reshape((P, k, T)) * c.first_mask
+                wp = w[off : off + n].reshape((P, k, T)) * c.pair_first
                 parts = mk.pair_log_overlaps2_vjp(
                     ops, saved["pairs"], wp.reshape((P, k * T)), *sub[1:], c.I, c.J,
                 )
@@ -385,7 +387,7 @@ def motion2_vjp(
                 off += n
             if "walls" in saved:
                 n = A * k * T
-                ww = w[off : off + n].reshape((A, k, T)) * c.first_mask
+                ww = w[off : off + n].reshape((A, k, T)) * c.wall_first
                 parts = saved["walls"](ww.reshape((A, k * T)) / c.max_wall_mass)
                 gMs = gMs + parts[0]
                 gs = [a if b is None else a + b for a, b in zip(gs, parts[1:], strict=True)]

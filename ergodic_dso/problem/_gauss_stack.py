@@ -235,12 +235,21 @@ def core_arrays(st: GaussianStack, cells: Tensor | None, numpy: bool) -> CoreArr
     )
 
 
+def _first_mask(checked: Tensor, T: int, dtype: torch.dtype) -> Tensor:
+    """``(R, 1, T)``: 1, and 0 at step 0 of the rows whose first interval is unchecked
+    (``checked (R,)`` bool, :meth:`~ergodic_dso.CouplingProblem.first_interval_checked`)."""
+    mask = torch.ones(checked.shape[0], 1, T, dtype=dtype, device=checked.device)
+    mask[:, 0, 0] = checked.to(dtype)
+    return mask
+
+
 def motion2_constants(pb: CouplingProblem, st: GaussianStack, numpy: bool) -> Motion2Constants:
     """:class:`~ergodic_dso.problem._gauss2.Motion2Constants` of ``pb`` (with ``motion``),
     torch tensors or NumPy arrays."""
     mo, T, k = pb.motion, pb.T, pb.motion.substeps
     agents = pb.speed_agents()
     acc = pb.accel_agents()
+    first_pairs, first_walls = pb.first_interval_checked()
     s = torch.arange(1, k + 1, dtype=pb.dtype, device=pb.device) / (k + 1)
     sub_std = None
     if pb.walls is not None and st.const and k:
@@ -276,7 +285,8 @@ def motion2_constants(pb: CouplingProblem, st: GaussianStack, numpy: bool) -> Mo
         I=conv(st.I),
         J=conv(st.J),
         sub_std=conv(sub_std),
-        # zero weight on the unchecked first interval (CouplingProblem.skip_first_interval)
-        first_mask=conv((torch.arange(T, device=pb.device) > 0).to(pb.dtype)),
+        # zero weight on the unchecked first intervals (CouplingProblem.skip_first_interval)
+        pair_first=conv(_first_mask(first_pairs, T, pb.dtype)),
+        wall_first=conv(_first_mask(first_walls, T, pb.dtype)),
     )
 

@@ -676,14 +676,51 @@ class CouplingProblem:
             return []
         return [i for i in self.free_agents if bool(torch.isfinite(turns[i]))]
 
-    def skip_first_interval(self, g: Tensor) -> Tensor:
-        """``g (R, k, T)`` with the interval from the current positions to step 0 set to -1
-        (met): the plan cannot move the current positions, and an agent that stands within
-        a wall's inflation or touches another would otherwise make every plan infeasible.
-        Step 0 itself is checked, and the interval is at most ``v dt`` long."""
-        keep = torch.ones(g.shape[-1], dtype=torch.bool, device=g.device)
-        keep[0] = False
-        return torch.where(keep, g, torch.full_like(g, -1.0))
+    def first_interval_checked(self) -> tuple[Tensor, Tensor]:
+        """Which rows of the first interval, from the current positions to step 0, are
+        checked at its sub-steps: ``(pairs (P,), walls (A,))`` bool.
+
+        The interval starts at a state the plan cannot change (the agents' positions, points
+        of zero spread), and it is the one the robot executes. Its rows are checked where
+        that state meets the bound: for pair ``(i, j)`` where ``log N(x_i - x_j; 0, w^2 I)
+        <= log b_ij^0`` at the current positions ``x`` (``w`` the collision kernel's width;
+        without a kernel, where the two positions differ); for agent ``i``'s walls where
+        ``x_i`` lies outside every (inflated) wall cell. An agent that stands within a
+        wall's inflation, as people do passing a door frame, or that touches another
+        would otherwise make every plan infeasible; for those rows the interval is not
+        checked (its end, step 0, is). Without ``motion`` nothing is checked."""
+        P, A = len(self.pairs), self.A
+        none = (torch.zeros(P, dtype=torch.bool, device=self.device),
+                torch.zeros(A, dtype=torch.bool, device=self.device))
+        if self.motion is None:
+            return none
+        x = self.motion.start.to(torch.float64)
+        pairs = none[0]
+        if P:
+            i = [a for a, _ in self.pairs]
+            j = [b for _, b in self.pairs]
+            d2 = (x[i] - x[j]).pow(2).sum(-1)
+            w = self.collision_width
+            if w is None:
+                lo = torch.where(d2 > 0, -math.inf, math.inf).to(torch.float64)
+            else:
+                w2 = float(w) ** 2
+                lo = -0.5 * d2 / w2 - 0.5 * self.d * math.log(2.0 * math.pi * w2)
+            pairs = lo <= self.pair_log_bounds()[:, 0].to(torch.float64)
+        walls = none[1]
+        if self.walls is not None:
+            c = self.walls.cells.to(torch.float64)
+            inside = ((x[:, None] >= c[None, :, 0]) & (x[:, None] <= c[None, :, 1])).all(-1)
+            walls = ~inside.any(-1)
+        return pairs, walls
+
+    def skip_first_interval(self, g: Tensor, checked: Tensor) -> Tensor:
+        """``g (R, k, T)`` with the first interval (``g[r, :, 0]``) set to -1 (met) for the
+        rows ``r`` that :meth:`first_interval_checked` leaves unchecked (``checked (R,)``
+        bool, one of its two masks)."""
+        skip = torch.zeros(g.shape, dtype=torch.bool, device=g.device)
+        skip[..., 0] = ~checked.to(g.device)[:, None]
+        return torch.where(skip, torch.full_like(g, -1.0), g)
 
 
     def log_rows(self) -> Tensor:

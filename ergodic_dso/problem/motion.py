@@ -22,7 +22,9 @@ three families of constraints (``g <= 0`` when met, rows of ``T``):
 * **safety between the steps**: the pair overlaps ``log <P_i, P_j> - log b_ij`` and the wall
   masses ``P_i(W) / p_wall - 1`` also at ``k = substeps`` interpolated instants
   ``s = 1/(k+1) .. k/(k+1)`` of every interval ``(t - 1, t)``, the first from the agents'
-  current positions (see :func:`interpolate`).
+  current positions (see :func:`interpolate`); that first interval, the one the robot
+  executes, is checked for the pairs and agents whose present state meets the bound
+  (:meth:`~ergodic_dso.CouplingProblem.first_interval_checked`).
 
 Why the sub-steps suffice: with the speed bound two agents move at most ``(v_i + v_j) dt``
 relative to each other per step, so between two checked instants their relative intent moves
@@ -30,7 +32,9 @@ at most ``(v_i + v_j) dt / (k + 1)``. With ``k = 1`` in the bottleneck case stud
 ``(1.5 + 1.8) 0.2 / 2 = 0.33 m``, below the contact distance of ``0.6 m``: the two intents
 cannot pass through each other between checks without a checked instant at which they
 are closer than half the contact distance, where the overlap bound fails. The same holds
-for a wall thicker than ``v_i dt / (k + 1)`` plus the inflation radius.
+for a wall thicker than ``v_i dt / (k + 1)`` plus the inflation radius. The recorded
+pedestrians' 0.4 s steps and speed limits up to 3 m/s need ``k = 3``
+(:func:`~ergodic_dso.studies.crowd_eval.study_substeps`).
 
 The interpolation is that of sample paths: a Gaussian ``x = mu + L z`` with ``z`` held fixed
 moves on a straight line, so the interpolated preference is ``N((1-s) mu^{t-1} + s mu^t,

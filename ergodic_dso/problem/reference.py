@@ -289,6 +289,7 @@ class ReferenceEvaluator:
             )
         k = mo.substeps
         if k and (pb.pairs or pb.walls is not None):
+            first_pairs, first_walls = pb.first_interval_checked()
             sub = [interpolate(p, mo.start[i], k) for i, p in enumerate(prefs)]
             if pb.pairs:
                 if all(type(p) is GaussianPreference for p in sub):
@@ -298,10 +299,10 @@ class ReferenceEvaluator:
                         [log_overlap(sub[i], sub[j], pb.collision_width) for i, j in pb.pairs]
                     )
                 lo = lo.view(len(pb.pairs), k, pb.T) - pb.pair_log_bounds()[:, None, :]
-                out.append(pb.skip_first_interval(lo).flatten())
+                out.append(pb.skip_first_interval(lo, first_pairs).flatten())
             if pb.walls is not None:
                 W = (self.substep_walls(sub) / pb.max_wall_mass - 1.0).view(pb.A, k, pb.T)
-                out.append(pb.skip_first_interval(W).flatten())
+                out.append(pb.skip_first_interval(W, first_walls).flatten())
         if not out:
             return torch.zeros(0, dtype=pb.dtype, device=pb.device)
         return torch.cat(out)

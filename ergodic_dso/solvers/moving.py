@@ -582,7 +582,8 @@ def _substep_walls(setup: _Setup, log_pi: dict[int, Tensor]) -> dict[tuple[int, 
     Delta^t)`` with ``Delta^t = m^t - m^{t-1}`` at the current densities, its kernel width
     interpolated (``(1 - s) h^{t-1} + s h^t``): the field ``f(x) = P_{N(x - (1 - s)
     Delta^t, h_s^2 I)}(W)`` at the nodes. The first interval (from a point, where every
-    particle starts) is not checked, as the trajectory-weight solve does not check it."""
+    particle starts) is not checked here, unlike in the trajectory-weight solve and the
+    Gaussian problem (:meth:`~ergodic_dso.CouplingProblem.first_interval_checked`)."""
     k = setup.substeps
     out: dict[tuple[int, int], Tensor] = {}
     if not (k and setup.start and setup.cells is not None):

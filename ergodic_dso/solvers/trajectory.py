@@ -3,8 +3,10 @@
 A :class:`~ergodic_dso.CouplingProblem` whose particle agents are optimised with one weight
 per trajectory sample (``optimize="trajectory-weights"``, as DistNav and BRNE do) and whose
 ``motion`` asks for the speed bound and the sub-step checks is a problem in one weight vector
-per agent with constraints at ``S = T + k (T - 1)`` check times: the steps and the sub-steps
-of every interval after the first (:mod:`ergodic_dso.problem.motion`). It is handed to
+per agent with constraints at ``S = T + k T`` check times: the steps and the sub-steps of
+every interval (:mod:`ergodic_dso.problem.motion`), the first from the current positions
+where :meth:`~ergodic_dso.CouplingProblem.first_interval_checked` checks it (elsewhere
+its pair rows have no bound and its wall mass counts zero). It is handed to
 :func:`~ergodic_dso.solvers.trajectory_dual.solve_trajectory_weights`.
 
 **Why the speed bound needs no constraint.** The weighted mean ``sum_n w_n x_n^t`` of
@@ -125,17 +127,14 @@ def _samples_error(problem: CouplingProblem, tol: float) -> str | None:
 def check_times(problem: CouplingProblem, p: ParticlePreference, i: int
                 ) -> tuple[Tensor, Tensor]:
     """Agent ``i``'s particle positions ``(S, N, d)`` and widths ``(S,)`` at the check
-    times: the ``T`` steps, then the sub-steps of the intervals ``t = 1..T-1`` (``j``-major,
-    as :func:`~ergodic_dso.problem.motion.interpolate` orders them)."""
+    times: the ``T`` steps, then the sub-steps of the intervals ``t = 0..T-1`` (``j``-major,
+    as :func:`~ergodic_dso.problem.motion.interpolate` orders them; interval 0 from the
+    current position)."""
     mo = problem.motion
-    T = problem.T
     if mo is None or not mo.substeps:
         return p.particles, p.bandwidth
-    k = mo.substeps
-    sub = interpolate(p, mo.start[i], k)
-    xs = sub.particles.view(k, T, *p.particles.shape[1:])[:, 1:].reshape(-1, *p.particles.shape[1:])
-    hs = sub.bandwidth.view(k, T)[:, 1:].reshape(-1)
-    return torch.cat([p.particles, xs]), torch.cat([p.bandwidth, hs])
+    sub = interpolate(p, mo.start[i], mo.substeps)
+    return torch.cat([p.particles, sub.particles]), torch.cat([p.bandwidth, sub.bandwidth])
 
 
 def solve_trajectory_dual(
@@ -175,9 +174,14 @@ def solve_trajectory_dual(
                                     log_ref[i] + math.log(1e-9))
             log_init[i] = mixed - torch.logsumexp(mixed, 0)
     pairs = list(problem.pairs)
+    first_pairs, first_walls = problem.first_interval_checked()
     if pairs:
         lb = problem.pair_log_bounds()  # (P, T)
-        sub = lb[:, 1:].repeat(1, k) if k else lb[:, :0]
+        sub = lb.repeat(1, k) if k else lb[:, :0]
+        if k:  # an unchecked first interval: no bound (+inf)
+            sub = sub.view(len(pairs), k, T).clone()
+            sub[~first_pairs.to(sub.device), :, 0] = math.inf
+            sub = sub.view(len(pairs), k * T)
         log_bounds = torch.cat([lb, sub], 1)
     else:
         log_bounds = torch.zeros(0, S, dtype=problem.dtype, device=problem.device)
@@ -189,6 +193,9 @@ def solve_trajectory_dual(
             if problem.modes[i] != "fixed" else None
             for i in range(A)
         ]
+        for i in range(A):
+            if k and wall_mass[i] is not None and not bool(first_walls[i]):
+                wall_mass[i][T::T] = 0.0  # an unchecked first interval: no mass counted
     tw = TrajectoryWeightsProblem(
         particles=list(xs),
         log_ref=[r - torch.logsumexp(r, 0) for r in log_ref],
@@ -233,20 +240,16 @@ def _report(problem: CouplingProblem, prefs, res, k: int) -> dict[str, Tensor]:
         ratio = res.overlaps.to(torch.float64)
         out["overlap"] = (ratio[:, :T] - 1.0).clamp_min(0.0)
         if k:
-            sub = (ratio[:, T:] - 1.0).clamp_min(0.0).view(len(problem.pairs), k, T - 1)
-            full = torch.zeros(len(problem.pairs), k, T, dtype=torch.float64)
-            full[..., 1:] = sub
-            out["substep_overlap"] = full.flatten(0, 1)
+            sub = (ratio[:, T:] - 1.0).clamp_min(0.0).view(len(problem.pairs), k, T).clone()
+            sub[~problem.first_interval_checked()[0].to(sub.device), :, 0] = 0.0
+            out["substep_overlap"] = sub.flatten(0, 1)
     if problem.walls is not None and res.wall_ratio is not None:
         wr = res.wall_ratio.to(torch.float64)
         free = torch.tensor([m != "fixed" for m in problem.modes])
         rel = (wr - 1.0).clamp_min(0.0) * free[:, None]
         out["wall"] = rel[:, :T]
         if k:
-            sub = rel[:, T:].view(problem.A, k, T - 1)
-            full = torch.zeros(problem.A, k, T, dtype=torch.float64)
-            full[..., 1:] = sub
-            out["substep_wall"] = full.flatten(0, 1)
+            out["substep_wall"] = rel[:, T:].reshape(problem.A * k, T)
     if problem.motion is not None:
         rows = [n for n, _ in problem.motion_rows()]
         if "speed" in rows:

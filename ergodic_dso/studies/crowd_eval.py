@@ -143,15 +143,28 @@ SUMMARY_KEYS = (
 HUMAN_ACCEL_LIMIT = 3.0
 
 
+def study_substeps(dt: float, contact: float = 0.6) -> int:
+    """The sub-steps per planning step that this evaluation's speeds need: the smallest
+    ``k >= 1`` with ``2 v_max dt / (k + 1) <= contact``, ``v_max`` the fastest speed limit
+    of anybody here (:data:`SPEED_LIMIT_FACTOR` times the top of :data:`SPEED_RANGE`, 3 m/s),
+    ``contact`` the contact distance of two 0.3 m bodies: two intents head-on at their
+    limits then move at most the contact distance towards each other between two checked
+    instants (:mod:`ergodic_dso.problem.motion`). 3 at the recordings' 0.4 s."""
+    v_max = SPEED_LIMIT_FACTOR * SPEED_RANGE[1]
+    return max(1, math.ceil(2.0 * v_max * float(dt) / contact - 1e-9) - 1)
+
+
 def default_planner(dt: float = 0.4, **overrides: Any) -> PlannerConfig:
     """The planner settings of this evaluation: ``horizon=12`` (4.8 s at 0.4 s),
-    ``n_particles=128``, ``human_accel_limit`` :data:`HUMAN_ACCEL_LIMIT`, ``dt`` the
-    recording's; anything else as :class:`PlannerConfig`."""
+    ``n_particles=128``, ``human_accel_limit`` :data:`HUMAN_ACCEL_LIMIT`, ``substeps``
+    :func:`study_substeps` of ``dt``, ``dt`` the recording's; anything else as
+    :class:`PlannerConfig`."""
     kw: dict[str, Any] = {
         "horizon": 12,
         "n_particles": 128,
         "dt": float(dt),
         "human_accel_limit": HUMAN_ACCEL_LIMIT,
+        "substeps": study_substeps(float(dt)),
     }
     kw.update(overrides)
     return PlannerConfig(**kw)

@@ -13,6 +13,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import fields
 
 import pytest
@@ -124,7 +125,13 @@ def test_motion_rows_layout_and_report():
     assert rows["speed"] == 2  # free agents with a finite step bound (agent 2 is fixed)
     assert rows["substep_overlap"] == 2 * len(problem.pairs)
     first = problem.motion_values(problem.init)[2 * problem.T :].view(-1, problem.T)[:, 0]
-    assert bool((first == -1).all())  # the interval from the current positions: unchecked
+    # the interval from the current positions: -1 (met) exactly where it is unchecked
+    pairs, walls = problem.first_interval_checked()
+    free = torch.tensor([m != "fixed" for m in problem.modes])  # (fixed agents: no walls)
+    checked = torch.cat([pairs.repeat_interleave(2), (walls & free).repeat_interleave(2)])
+    assert bool(checked.any()) and not bool(checked.all())  # (both kinds in this problem)
+    assert bool((first[~checked] == -1).all())
+    assert bool((first[checked] != -1).all())
     g = problem.constraint_values(problem.init)
     assert g.numel() == (len(problem.pairs) + problem.A + sum(rows.values())) * problem.T
     report = problem.violation_report(problem.init)
@@ -429,3 +436,87 @@ def test_batch_refuses_motion_problems():
     problem = _problem(["mean+cov", "mean"])
     with pytest.raises(ValueError, match="motion constraints"):
         solve_batch([problem, problem])
+
+
+def test_first_interval_is_checked_where_the_present_meets_the_bound():
+    """The interval from the current positions to step 0 is checked for a pair whose
+    positions now meet its bound with the kernel alone (zero spreads), and for an agent
+    that stands outside every wall cell; the decision flips at the bound's distance."""
+    T, w = 4, 0.21
+    prior = eds.GaussianPreference(torch.zeros(T, 2, dtype=F64),
+                                   0.01 * torch.eye(2, dtype=F64).expand(T, 2, 2).clone())
+
+    def problem(start, walls=None, width=w, motion=True):
+        mo = Motion.from_speeds(start, [1.0] * len(start), 0.4, 1) if motion else None
+        return eds.CouplingProblem([prior] * len(start), collision_probability=0.01,
+                                   radius=0.21, collision_width=width, walls=walls, motion=mo)
+
+    lb = float(problem([[0.0, 0.0], [1.0, 0.0]]).pair_log_bounds()[0, 0])
+    # log N(d; 0, w^2 I) = log b  <=>  d^2 = -2 w^2 (log b + log(2 pi w^2))
+    d = math.sqrt(-2 * w * w * (lb + math.log(2 * math.pi * w * w)))
+    cell = torch.tensor([[[-0.1, 0.9 * d], [0.1, 1.1 * d]]], dtype=F64)
+    pb = problem([[0.0, 0.0], [d * (1 + 1e-6), 0.0], [0.0, d * (1 - 1e-6)]], walls=cell)
+    pairs, walls = pb.first_interval_checked()
+    assert pb.pairs == [(0, 1), (0, 2), (1, 2)]
+    assert pairs.tolist() == [True, False, True]
+    assert walls.tolist() == [True, True, False]  # agent 2 stands inside the cell
+    # without a kernel (a Dirac) two distinct points never overlap
+    pairs, _ = problem([[0.0, 0.0], [0.01, 0.0]], width=None).first_interval_checked()
+    assert pairs.tolist() == [True]
+    # without motion there is no interval
+    pairs, walls = problem([[0.0, 0.0], [1.0, 0.0]], motion=False).first_interval_checked()
+    assert not bool(pairs.any()) and not bool(walls.any())
+
+
+def _standing_person(T, at):
+    return eds.GaussianPreference(torch.tensor([at], dtype=F64).expand(T, 2).clone(),
+                                  (0.05 ** 2 * torch.eye(2, dtype=F64)).expand(T, 2, 2).clone())
+
+
+@pytest.mark.parametrize("representation", ["gaussian", "particles"])
+def test_first_interval_cannot_pass_through_a_person(representation):
+    """A robot fast enough to pass a standing person within its first step (4 m/s, 0.4 s):
+    its prior's first interval runs through the person while step 0 itself is clear (the
+    Gaussian's; the samples' wider spread overlaps the person at step 0 too). The
+    first interval's sub-steps see it (the prior violates them), and the solved plan,
+    Gaussian (``method="al"``) or trajectory weights (``method="trajectory-dual"``), meets
+    them: its intent keeps off the person all the way from where the robot stands."""
+    from ergodic_dso.navigation.strategies import PlannerConfig, straight_line_prior
+
+    T, dt = 8, 0.4
+    cfg = PlannerConfig(horizon=T, dt=dt)
+    person_at = [0.75, 0.08]
+    # (the samples need a spread that puts some of them beside the person)
+    std = 0.05 if representation == "gaussian" else 0.5
+    robot = straight_line_prior(torch.tensor([0.0, 0.0]), torch.tensor([20.0, 0.0]), 4.0, cfg,
+                                std=std)
+    person = _standing_person(T, person_at)
+    mo = Motion.from_speeds([[0.0, 0.0], person_at], [4.5, 1.0], dt, 1)
+    opts = dict(collision_probability=0.01, radius=0.21, collision_width=0.21, motion=mo)
+    if representation == "gaussian":
+        pb = eds.CouplingProblem([robot, person], optimize=["mean", "fixed"], **opts)
+        res = eds.solve(pb, tol=1e-3, max_outer=30, penalty=10.0)
+    else:
+        g = torch.Generator().manual_seed(0)
+        parts = eds.ParticlePreference.from_preference(robot, 256, g, dt=dt)
+        parts = eds.ParticlePreference(
+            project_trajectories(parts.particles, mo.start[0], float(mo.max_step[0])),
+            parts.log_weights, parts.bandwidth, validate=False)
+        other = eds.ParticlePreference.from_preference(person, 64, g, dt=dt, anchored=True)
+        pb = eds.CouplingProblem([robot, person], init=[parts, other],
+                                 optimize=["trajectory-weights", "fixed"], **opts)
+        res = eds.solve(pb, method="trajectory-dual", tol=1e-3)
+    assert bool(pb.first_interval_checked()[0].all())
+    before = pb.violation_report(pb.init)
+    if representation == "gaussian":
+        assert float(before["overlap"].max()) == 0.0  # step 0 is clear ...
+    assert float(before["substep_overlap"][:, 0].max()) > 10.0  # ... its interval is not
+    assert res.converged, res
+    after = pb.violation_report(res.preferences)
+    assert float(after["substep_overlap"].max()) <= 1e-3
+    # the intent from the present to step 0 passes the person farther than 0.2 m
+    m0 = res.preferences[0].mean()[0]
+    s = torch.linspace(0, 1, 101, dtype=F64)[:, None]
+    path = s * m0
+    assert float(torch.linalg.vector_norm(path - torch.tensor(person_at, dtype=F64), dim=-1)
+                 .min()) > 0.2
