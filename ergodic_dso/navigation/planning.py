@@ -116,6 +116,13 @@ class PlannerConfig:
         its velocity by at most this (m/s^2) per second, starting from the person's observed
         velocity (the ``"accel"`` rows of :mod:`ergodic_dso.problem.motion`); the robot's
         is not bounded. ``None`` (default): no acceleration rows
+    spread_rate : float or None, with ``motion``: a Gaussian plan's spread changes from one
+        step to the next by at most this multiple of the agent's step bound ``v dt``
+        (``||L^t - L^{t-1}||_F``, the mean-square change of a sample path's deviation from
+        the intent; step 0 from the prior's; the ``"spread"`` rows of
+        :mod:`ergodic_dso.problem.motion`): a spread that changes no faster than the agent
+        walks. Without it a plan can meet a sub-step's bounds by widening the next step's
+        spread instead of moving its intent (``docs/motion.md``). ``None``: unbounded
     passing_sides : bool, solve from a start in each passing basin (left, right, yield) of
         the pairs that meet (:mod:`ergodic_dso.navigation.passing`) and keep the best feasible plan;
         with a warm start the basins are tried again every ``side_check_every`` plans while
@@ -163,6 +170,7 @@ class PlannerConfig:
     substeps: int = 1
     human_speed_limit: float = 1.8
     human_accel_limit: float | None = None
+    spread_rate: float | None = 1.0
     passing_sides: bool = True
     side_check_every: int = 10
     stop_violation: float | None = 0.1
@@ -185,9 +193,10 @@ class PlannerConfig:
             raise ValueError(f"time_limit must be positive or None, got {self.time_limit}")
         if not self.human_speed_limit > 0:
             raise ValueError(f"human_speed_limit must be positive, got {self.human_speed_limit}")
-        a = self.human_accel_limit
-        if a is not None and not (isinstance(a, (int, float)) and math.isfinite(a) and a > 0):
-            raise ValueError(f"human_accel_limit must be a positive number or None, got {a!r}")
+        for name in ("human_accel_limit", "spread_rate"):
+            a = getattr(self, name)
+            if a is not None and not (isinstance(a, (int, float)) and math.isfinite(a) and a > 0):
+                raise ValueError(f"{name} must be a positive number or None, got {a!r}")
         if self.substeps < 0:
             raise ValueError(f"substeps must be non-negative, got {self.substeps}")
         if self.side_check_every < 1:
@@ -309,7 +318,9 @@ def plan_motion(state: PlanningState, priors: list[Preference], config: PlannerC
     or ``config.human_speed_limit``, raised to the speed of a human's own prior where that
     is faster: a prediction is never held below what its prior says). With
     ``config.human_accel_limit`` ``a`` every person's step may change by at most ``a dt^2 /
-    sqrt(1 + tol)`` per step, from the observed step ``state.humans_vel dt``."""
+    sqrt(1 + tol)`` per step, from the observed step ``state.humans_vel dt``. With
+    ``config.spread_rate`` ``r`` a Gaussian plan's Cholesky factor changes by at most ``r``
+    times the agent's step bound per step (``Motion.max_spread_step``)."""
     H = len(state.human_priors)
     start = np.concatenate(
         [
@@ -326,8 +337,9 @@ def plan_motion(state: PlanningState, priors: list[Preference], config: PlannerC
         own = float(torch.linalg.vector_norm(m - prev, dim=-1).max()) / config.dt
         limits.append(max(v, own * (1 + 1e-3)))
     step = torch.as_tensor(limits, dtype=torch.float64) * config.dt / np.sqrt(1 + config.tol)
+    spread = None if config.spread_rate is None else config.spread_rate * step
     if config.human_accel_limit is None:
-        return Motion(torch.as_tensor(start), step, config.substeps)
+        return Motion(torch.as_tensor(start), step, config.substeps, max_spread_step=spread)
     vel = np.concatenate(
         [
             np.asarray(state.robot_vel, dtype=np.float64).reshape(1, 2),
@@ -342,7 +354,7 @@ def plan_motion(state: PlanningState, priors: list[Preference], config: PlannerC
     # first acceleration row could not be met)
     n = torch.linalg.vector_norm(last, dim=-1)
     last = last * torch.clamp(step / n.clamp_min(1e-300), max=1.0)[:, None]
-    return Motion(torch.as_tensor(start), step, config.substeps, last, turn)
+    return Motion(torch.as_tensor(start), step, config.substeps, last, turn, spread)
 
 
 def robot_violation(problem: CouplingProblem, violations: dict[str, Tensor]) -> float:

@@ -140,6 +140,9 @@ class FusedGaussian2:
             self.s = np.zeros(0)
             self.pair_first = np.zeros(P, np.int8)
             self.wall_first = np.zeros(A, np.int8)
+            self.pidx = np.zeros(0, _I64)
+            self.anchor = np.zeros((0, 3))
+            self.spread2 = np.zeros(0)
         else:
             c = ev.motion_constants(True)
             self.motion = 1
@@ -151,6 +154,9 @@ class FusedGaussian2:
             self.turn2 = np.zeros(0) if c.aidx is None else _f64(c.turn2)
             self.last = np.zeros((0, 2)) if c.aidx is None else _f64(c.last)
             self.s = _f64(c.s) if self.k else np.zeros(0)
+            self.pidx = np.zeros(0, _I64) if c.pidx is None else np.asarray(c.pidx, _I64)
+            self.anchor = np.zeros((0, 3)) if c.pidx is None else _f64(c.anchor)
+            self.spread2 = np.zeros(0) if c.pidx is None else _f64(c.spread2)
             first_pairs, first_walls = pb.first_interval_checked()
             self.pair_first = first_pairs.cpu().numpy().astype(np.int8)
             self.wall_first = first_walls.cpu().numpy().astype(np.int8)
@@ -159,7 +165,7 @@ class FusedGaussian2:
                     self.cstd_sub[i] = c.sub_std[n]
         rows = P * T + (A * T if self.walls else 0)
         if self.motion:
-            rows += (len(self.sidx) + len(self.aidx)) * T
+            rows += (len(self.sidx) + len(self.aidx) + len(self.pidx)) * T
             if self.k and P:
                 rows += P * self.k * T
             if self.k and self.walls:
@@ -206,7 +212,8 @@ class FusedGaussian2:
                 self.I, self.J, self.w2, self.lb,
                 self.kind, self.cstd, self.cstd_sub, self.cells, self.thr, self.max_wall,
                 self.start, self.sidx, self.step2, self.aidx, self.last, self.turn2, self.s,
-                self.motion, self.pair_first, self.wall_first,
+                self.motion, self.pidx, self.anchor, self.spread2,
+                self.pair_first, self.wall_first,
                 M, l0, l1, l2, g, pair_sv, wall_jac, D, E, Ms, s0, s1, s2, sub_sv, sub_jac,
             )
 
@@ -219,7 +226,7 @@ class FusedGaussian2:
                     self.I, self.J,
                     self.kind, self.walls, self.max_wall,
                     self.sidx, self.step2, self.aidx, self.turn2, self.s, self.motion,
-                    self.pair_first, self.wall_first,
+                    self.pidx, self.anchor, self.spread2, self.pair_first, self.wall_first,
                     M, l0, l1, l2, pair_sv, wall_jac, D, E, s0, s1, s2, sub_sv, sub_jac,
                     out,
                 )

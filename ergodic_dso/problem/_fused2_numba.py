@@ -5,7 +5,7 @@ Two sweeps per evaluation instead of some four hundred array operations:
 * :func:`forward` reads the flat variables, builds every agent's mean and Cholesky entries
   ``l0 = exp(R00)``, ``l1 = R10``, ``l2 = exp(R11)``, and writes the objective (the free
   agents' KL), the constraint vector in the problem's row order (pairs, walls, speed,
-  acceleration, sub-step pairs, sub-step walls; a first interval that
+  acceleration, spread, sub-step pairs, sub-step walls; a first interval that
   :meth:`~ergodic_dso.CouplingProblem.first_interval_checked` leaves unchecked reads -1)
   and what the backward sweep needs: the
   pairs' ``(s0, s1, s2, 1/det, v0, v1)``, the walls' five partials, the steps and step
@@ -80,6 +80,15 @@ def _wall_back(gw, jac, a, q, gm, g0, g1, g2):
 
 
 @njit(cache=True, error_model="numpy")
+def _spread_change(l0, l1, l2, anchor, n, a, t):
+    """``L^t - L^{t-1}`` of agent ``a`` (spread agent ``n``) as its entries ``(d0, d1,
+    d2)``, ``L^{-1}`` the anchor ``anchor[n]``."""
+    if t == 0:
+        return l0[a, 0] - anchor[n, 0], l1[a, 0] - anchor[n, 1], l2[a, 0] - anchor[n, 2]
+    return (l0[a, t] - l0[a, t - 1], l1[a, t] - l1[a, t - 1], l2[a, t] - l2[a, t - 1])
+
+
+@njit(cache=True, error_model="numpy")
 def _kl_terms(abc, mq, M, l0, l1, l2, n, a, t):
     """The KL's terms of free agent ``n`` (agent ``a``) at step ``t``: ``L_q^{-1} L =
     [[t0, 0], [t1, t2]]`` and ``z = L_q^{-1} (m_q - m) = (z0, z1)``, with ``L_q^{-1} = [[qa,
@@ -131,6 +140,7 @@ def forward(
     I, J, w2, lb,  # pairs
     kind, cstd, cstd_sub, cells, thr, max_wall,  # walls (cells (0, 2, 2): none)
     start, sidx, step2, aidx, last, turn2, s, motion,  # motion (motion: 0/1)
+    pidx, anchor, spread2,  # the spread rows' agents, L^{-1} entries (F_s, 3), bounds^2
     pair_first, wall_first,  # (P,), (A,) 1 where the first interval is checked
     M, l0, l1, l2, g, pair_sv, wall_jac, D, E, Ms, s0_, s1_, s2_, sub_sv, sub_jac,
 ):
@@ -201,6 +211,12 @@ def forward(
                 E[n, t, c] = D[a, t, c] - (last[n, c] if t == 0 else D[a, t - 1, c])
             g[row] = (E[n, t, 0] ** 2 + E[n, t, 1] ** 2) / turn2[n] - 1.0
             row += 1
+    for n in range(pidx.shape[0]):
+        a = pidx[n]
+        for t in range(T):
+            d0, d1, d2 = _spread_change(l0, l1, l2, anchor, n, a, t)
+            g[row] = (d0 * d0 + d1 * d1 + d2 * d2) / spread2[n] - 1.0
+            row += 1
     if k == 0 or (P == 0 and not walls):
         return obj
     # the sub-steps: means and factor entries interpolated (from the start and a zero
@@ -250,7 +266,7 @@ def backward(
     free, abc, mq,
     I, J,
     kind, walls, max_wall,
-    sidx, step2, aidx, turn2, s, motion, pair_first, wall_first,
+    sidx, step2, aidx, turn2, s, motion, pidx, anchor, spread2, pair_first, wall_first,
     M, l0, l1, l2, pair_sv, wall_jac, D, E, s0_, s1_, s2_, sub_sv, sub_jac,
     out,
 ):
@@ -308,6 +324,20 @@ def backward(
                     gD[a, t, c] += ge
                     if t > 0:
                         gD[a, t - 1, c] -= ge
+                row += 1
+        for n in range(pidx.shape[0]):
+            a = pidx[n]
+            for t in range(T):
+                c_ = 2.0 * wc[row] / spread2[n]
+                if c_ != 0.0:
+                    d0, d1, d2 = _spread_change(l0, l1, l2, anchor, n, a, t)
+                    g0[a, t] += c_ * d0
+                    g1[a, t] += c_ * d1
+                    g2[a, t] += c_ * d2
+                    if t > 0:
+                        g0[a, t - 1] -= c_ * d0
+                        g1[a, t - 1] -= c_ * d1
+                        g2[a, t - 1] -= c_ * d2
                 row += 1
         for a in range(A):
             for t in range(T):

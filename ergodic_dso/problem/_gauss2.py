@@ -92,6 +92,9 @@ class Motion2Constants:
     aidx: object  # (F_a,) agents with an acceleration bound, or None
     last: object  # (F_a, 2) their steps before the present, or None
     turn2: object  # (F_a,) their squared bounds on the change of the step, or None
+    pidx: object  # (F_s,) agents with a spread bound, or None
+    anchor: object  # (F_s, 3) their references' step-0 factor entries, or None
+    spread2: object  # (F_s,) their squared bounds on the change of the factor, or None
     s: object  # (k,) sub-step fractions i / (k + 1)
     lb: object  # (P, T) pair log bounds, or None
     I: object
@@ -340,6 +343,11 @@ def motion2_vjp(
         ga, E = mk.accel_rows2(ops, M[c.aidx], c.start[c.aidx], c.last, c.turn2)
         values.append(ga.reshape(-1))
         saved["accel"] = E
+    if c.pidx is not None:
+        gp, diffs = mk.spread_rows2(ops, l0[c.pidx], l1[c.pidx], l2[c.pidx], c.anchor,
+                                    c.spread2)
+        values.append(gp.reshape(-1))
+        saved["spread"] = diffs
     sub = None
     if k and (P or c.walls):
         sub = mk.interpolate2(ops, M, l0, l1, l2, c.start, c.s)
@@ -373,6 +381,14 @@ def motion2_vjp(
                 gm = rows_vjp(ops, saved[key], scale, w[off : off + n].reshape((-1, T)))
                 gM = ops.index_add(gM, idx, gm)
                 off += n
+        if "spread" in saved:
+            n = len(c.pidx) * T
+            parts = mk.spread_rows2_vjp(saved["spread"], c.spread2,
+                                        w[off : off + n].reshape((-1, T)))
+            g0 = ops.index_add(g0, c.pidx, parts[0])
+            g1 = ops.index_add(g1, c.pidx, parts[1])
+            g2 = ops.index_add(g2, c.pidx, parts[2])
+            off += n
         if sub is not None:
             gMs = ops.zeros(sub[0].shape, M)
             gs = [ops.zeros(sub[1].shape, M) for _ in range(3)]

@@ -235,6 +235,11 @@ def core_arrays(st: GaussianStack, cells: Tensor | None, numpy: bool) -> CoreArr
     )
 
 
+def _factor_entries(chol: Tensor) -> Tensor:
+    """``(l0, l1, l2)`` of 2-D Cholesky factors ``chol (F, 2, 2)``, as ``(F, 3)``."""
+    return torch.stack([chol[:, 0, 0], chol[:, 1, 0], chol[:, 1, 1]], -1)
+
+
 def _first_mask(checked: Tensor, T: int, dtype: torch.dtype) -> Tensor:
     """``(R, 1, T)``: 1, and 0 at step 0 of the rows whose first interval is unchecked
     (``checked (R,)`` bool, :meth:`~ergodic_dso.CouplingProblem.first_interval_checked`)."""
@@ -249,6 +254,7 @@ def motion2_constants(pb: CouplingProblem, st: GaussianStack, numpy: bool) -> Mo
     mo, T, k = pb.motion, pb.T, pb.motion.substeps
     agents = pb.speed_agents()
     acc = pb.accel_agents()
+    spr = pb.spread_agents()
     first_pairs, first_walls = pb.first_interval_checked()
     s = torch.arange(1, k + 1, dtype=pb.dtype, device=pb.device) / (k + 1)
     sub_std = None
@@ -280,6 +286,9 @@ def motion2_constants(pb: CouplingProblem, st: GaussianStack, numpy: bool) -> Mo
         aidx=conv(torch.tensor(acc, dtype=torch.long, device=pb.device) if acc else None),
         last=conv(mo.last_step[acc] if acc else None),
         turn2=conv(mo.max_turn[acc] ** 2 if acc else None),
+        pidx=conv(torch.tensor(spr, dtype=torch.long, device=pb.device) if spr else None),
+        anchor=conv(_factor_entries(pb.spread_anchor()) if spr else None),
+        spread2=conv(mo.max_spread_step[spr] ** 2 if spr else None),
         s=conv(s),
         lb=conv(pb.pair_log_bounds() if pb.pairs else None),
         I=conv(st.I),

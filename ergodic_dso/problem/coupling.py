@@ -613,6 +613,8 @@ class CouplingProblem:
         }
         if self.motion is not None and self.accel_agents():
             rows["accel"] = [n for n, a in enumerate(self.accel_agents()) if a == agent]
+        if self.motion is not None and self.spread_agents():
+            rows["spread"] = [n for n, a in enumerate(self.spread_agents()) if a == agent]
         return rows
 
     # -- constraint layout -------------------------------------------------------------
@@ -652,12 +654,14 @@ class CouplingProblem:
     def motion_rows(self) -> list[tuple[str, int]]:
         """The motion constraints' families and their numbers of rows of ``T``, in order:
         ``("speed", F)`` (free agents with a finite step bound), ``("accel", F_a)`` (free
-        agents with a finite ``motion.max_turn``), ``("substep_overlap", k P)``,
+        agents with a finite ``motion.max_turn``), ``("spread", F_s)``
+        (:meth:`spread_agents`), ``("substep_overlap", k P)``,
         ``("substep_wall", k A)`` (with walls); empty without ``motion``."""
         if self.motion is None:
             return []
         k = self.motion.substeps
-        rows = [("speed", len(self.speed_agents())), ("accel", len(self.accel_agents()))]
+        rows = [("speed", len(self.speed_agents())), ("accel", len(self.accel_agents())),
+                ("spread", len(self.spread_agents()))]
         if k and self.pairs:
             rows.append(("substep_overlap", k * len(self.pairs)))
         if k and self.walls is not None:
@@ -668,6 +672,23 @@ class CouplingProblem:
         """The free agents with a finite step bound (``motion.max_step``)."""
         steps = self.motion.max_step
         return [i for i in self.free_agents if bool(torch.isfinite(steps[i]))]
+
+    def spread_agents(self) -> list[int]:
+        """The agents whose covariance is optimised (``"mean+cov"``) with a finite spread
+        bound (``motion.max_spread_step``)."""
+        bounds = self.motion.max_spread_step
+        if bounds is None:
+            return []
+        return [i for i in self.free_agents
+                if self.modes[i] == "mean+cov" and bool(torch.isfinite(bounds[i]))]
+
+    def spread_anchor(self) -> Tensor:
+        """The ``L^{-1}`` of the spread rows: the references' step-0 Cholesky factors of
+        :meth:`spread_agents`, ``(F_s, d, d)``."""
+        agents = self.spread_agents()
+        if not agents:
+            return torch.zeros(0, self.d, self.d, dtype=self.dtype, device=self.device)
+        return torch.stack([self.references[i].cholesky[0].to(self.dtype) for i in agents])
 
     def accel_agents(self) -> list[int]:
         """The free agents with a finite acceleration bound (``motion.max_turn``)."""

@@ -1,7 +1,7 @@
 """Plans that are motions: the temporal coupling of a :class:`~ergodic_dso.CouplingProblem`.
 
 The per-step problem has no term linking step ``t`` to step ``t + 1``; :class:`Motion` adds
-three families of constraints (``g <= 0`` when met, rows of ``T``):
+these families of constraints (``g <= 0`` when met, rows of ``T``):
 
 * **speed of the intent**, for every free agent ``i`` and step ``t = 0..T-1``:
 
@@ -19,6 +19,18 @@ three families of constraints (``g <= 0`` when met, rows of ``T``):
 
   (also a cone in the means: the intent's velocity changes by at most ``a_i dt`` per
   step, starting from the agent's observed velocity);
+* **rate of the spread** (optional, for the Gaussian agents whose covariance is optimised
+  and that have a finite ``max_spread_step``): with ``x = mu + L z`` (``z`` fixed, the
+  sample paths of the interpolation below), the deviation ``L z`` of a path from the
+  intent changes by ``(L^t - L^{t-1}) z``, whose mean square is ``||L^t - L^{t-1}||_F^2``:
+
+  .. math:: g = \\frac{\\|L_i^t - L_i^{t-1}\\|_F^2}{c_i^2} - 1 \\le 0,
+            \\qquad L_i^{-1} = \\text{the reference's } L_i^0
+
+  so the spread cannot collapse or blow up faster than ``c_i`` per step (the strategies
+  take ``c_i`` = the step bound ``v_i dt``: a spread that changes no faster than the agent
+  can walk). Without it a sub-step's overlap can be met by widening the next step's
+  spread instead of moving the intent;
 * **safety between the steps**: the pair overlaps ``log <P_i, P_j> - log b_ij`` and the wall
   masses ``P_i(W) / p_wall - 1`` also at ``k = substeps`` interpolated instants
   ``s = 1/(k+1) .. k/(k+1)`` of every interval ``(t - 1, t)``, the first from the agents'
@@ -47,7 +59,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 from torch import Tensor
@@ -56,7 +68,14 @@ from ergodic_dso.distributions.base import Preference
 from ergodic_dso.distributions.gaussian import GaussianPreference
 from ergodic_dso.distributions.particles import ParticlePreference
 
-__all__ = ["Motion", "accel_rows", "interpolate", "max_planned_speed", "project_trajectories"]
+__all__ = [
+    "Motion",
+    "accel_rows",
+    "interpolate",
+    "max_planned_speed",
+    "project_trajectories",
+    "spread_rows",
+]
 
 
 @dataclass(frozen=True)
@@ -78,6 +97,12 @@ class Motion:
     max_turn : Tensor (A,) or None
         The largest change of an agent's step from one step to the next, ``a dt^2`` (m);
         ``inf`` leaves an agent's acceleration unbounded; ``None``: nobody's is bounded.
+    max_spread_step : Tensor (A,) or None
+        The largest change of an agent's spread from one step to the next, ``c_i`` (m):
+        ``||L^t - L^{t-1}||_F <= c_i`` for the Cholesky factors of a Gaussian whose
+        covariance is optimised, ``L^{-1}`` the reference's (prior's) step 0 (the
+        ``"spread"`` rows). ``inf`` leaves an agent's spread free; ``None``: nobody's is
+        bounded.
     """
 
     start: Tensor
@@ -85,6 +110,7 @@ class Motion:
     substeps: int = 1
     last_step: Tensor | None = None
     max_turn: Tensor | None = None
+    max_spread_step: Tensor | None = None
 
     @classmethod
     def from_speeds(
@@ -134,10 +160,20 @@ class Motion:
         if turn is not None:
             last = _points(last, "last_step", A, d).to(dtype=dtype, device=device)
             turn = _bounds(turn, "max_turn", A).to(dtype=dtype, device=device)
+        spread = self.max_spread_step
+        if spread is not None:
+            spread = _bounds(spread, "max_spread_step", A).to(dtype=dtype, device=device)
         return Motion(
             start.to(dtype=dtype, device=device), step.to(dtype=dtype, device=device), k,
-            last, turn,
+            last, turn, spread,
         )
+
+    def with_spread_step(self, max_spread_step: float | Sequence[float] | Tensor | None
+                         ) -> Motion:
+        """This motion with ``max_spread_step`` (m per step; a scalar is every agent's)."""
+        spread = None if max_spread_step is None else _per_agent(max_spread_step,
+                                                                 self.start.shape[0])
+        return replace(self, max_spread_step=spread)
 
 
 def _points(value, name: str, A: int, d: int) -> Tensor:
@@ -213,6 +249,15 @@ def interpolate(p: Preference, start: Tensor, k: int) -> Preference:
         lws = lw.expand(k, -1, -1).reshape(-1, lw.shape[-1])
         return ParticlePreference(xs, lws, hs, validate=False)
     raise ValueError(f"cannot interpolate a {type(p).__name__} (Gaussian or particles only)")
+
+
+def spread_rows(chol: Tensor, anchor: Tensor, max_spread_step: Tensor) -> Tensor:
+    """``||L^t - L^{t-1}||_F^2 / c^2 - 1`` for Cholesky factors ``chol (F, T, d, d)``,
+    ``L^{-1}`` = ``anchor (F, d, d)`` (the reference's step 0), ``max_spread_step (F,)``;
+    returns ``(F, T)``."""
+    prev = torch.cat([anchor.unsqueeze(1), chol[:, :-1]], 1)
+    diff = chol - prev
+    return (diff * diff).sum((-2, -1)) / (max_spread_step * max_spread_step)[:, None] - 1.0
 
 
 def speed_rows(means: Tensor, start: Tensor, max_step: Tensor) -> Tensor:
@@ -412,6 +457,21 @@ def _steps_transpose(g):
     out = g.copy() if hasattr(g, "copy") else g.clone()
     out[:, :-1] = out[:, :-1] - g[:, 1:]
     return out
+
+
+def spread_rows2(ops, l0, l1, l2, anchor, spread2):
+    """:func:`spread_rows` on the factor entries ``l0, l1, l2 (F, T)`` of the spread agents,
+    ``anchor (F, 3)`` the reference's step-0 entries: ``(F, T)`` values and the entry
+    changes ``(d0, d1, d2)``, each ``(F, T)``."""
+    diffs = [e - _shift_in(ops, e, anchor[:, n]) for n, e in enumerate((l0, l1, l2))]
+    sq = diffs[0] * diffs[0] + diffs[1] * diffs[1] + diffs[2] * diffs[2]
+    return sq / spread2.reshape((-1, 1)) - 1.0, diffs
+
+
+def spread_rows2_vjp(diffs, spread2, g):
+    """Gradients ``(g_l0, g_l1, g_l2)``, each ``(F, T)``, of ``sum g * spread_rows2``."""
+    c = 2.0 * g / spread2.reshape((-1, 1))
+    return [_steps_transpose(c * d) for d in diffs]
 
 
 def speed_rows2_vjp(ops, D, step2, g):

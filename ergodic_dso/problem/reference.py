@@ -36,7 +36,7 @@ from ergodic_dso.measures.overlaps import log_overlap
 from ergodic_dso.measures.walls import wall_mass
 from ergodic_dso.problem._factors import LOG_2PI
 from ergodic_dso.problem.modes import FIXED_POSITION_MODES
-from ergodic_dso.problem.motion import accel_rows, interpolate, speed_rows
+from ergodic_dso.problem.motion import accel_rows, interpolate, speed_rows, spread_rows
 from ergodic_dso.problem.state import ProblemState
 
 if TYPE_CHECKING:
@@ -270,7 +270,8 @@ class ReferenceEvaluator:
         """The motion constraints ``g (R T,)`` at ``prefs`` in the order of
         :meth:`~ergodic_dso.problem.coupling.CouplingProblem.motion_rows`:
         ``|mu_i^t - mu_i^{t-1}|^2 / l_i^2 - 1`` for the speed, the acceleration rows of
-        :func:`~ergodic_dso.problem.motion.accel_rows`, then ``log <P_i^s, P_j^s> -
+        :func:`~ergodic_dso.problem.motion.accel_rows`, the spread rows of
+        :func:`~ergodic_dso.problem.motion.spread_rows`, then ``log <P_i^s, P_j^s> -
         log b_ij^t`` and ``P_i^s(W) / p_wall - 1`` at the sub-steps ``s`` of the interval
         ending at step ``t`` (:func:`~ergodic_dso.problem.motion.interpolate`)."""
         pb = self.problem
@@ -287,6 +288,10 @@ class ReferenceEvaluator:
                 accel_rows(M, mo.start[agents], mo.last_step[agents], mo.max_turn[agents])
                 .flatten()
             )
+        agents = pb.spread_agents()
+        if agents:
+            L = torch.stack([prefs[i].cholesky for i in agents])
+            out.append(spread_rows(L, pb.spread_anchor(), mo.max_spread_step[agents]).flatten())
         k = mo.substeps
         if k and (pb.pairs or pb.walls is not None):
             first_pairs, first_walls = pb.first_interval_checked()

@@ -11,6 +11,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -133,15 +135,20 @@ def test_an_infeasible_plan_falls_back_to_waiting():
     """The prior runs straight into a thick wall 0.2 m ahead of the robot, and nobody meets
     it, so the prior is the only start; its solve ends far inside the wall's inflation
     (relative violation above 1). The strategy then also solves from the robot waiting
-    where it stands, which ends near the bound, and keeps that plan."""
+    where it stands, which ends near the bound, and keeps that plan. (Without the spread
+    rows: with them the prior's own solve reaches the bound here, which the end checks.)"""
     state, cfg = _walled_state([-0.5, 0.0], [6.0, 0.0])
-    plan = make_strategy("dsc-gaussian", cfg).plan(state)
+    plan = make_strategy("dsc-gaussian", replace(cfg, spread_rate=None)).plan(state)
     starts = plan.diagnostics["passing_starts"]
     assert list(starts) == ["prior", "yield"]
     assert starts["prior"]["max_violation"] > 1.0
     assert starts["yield"]["max_violation"] < 0.1 * starts["prior"]["max_violation"]
     assert plan.diagnostics["passing"] == "yield"
     assert plan.diagnostics["max_violation"] == starts["yield"]["max_violation"]
+    # with the spread rows (the default) the solve from the prior stays out of the wall
+    plan = make_strategy("dsc-gaussian", cfg).plan(state)
+    assert list(plan.diagnostics["passing_starts"]) == ["prior"]
+    assert plan.diagnostics["max_violation"] <= cfg.tol
 
 
 def test_a_feasible_plan_tries_no_extra_start():

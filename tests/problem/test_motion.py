@@ -41,7 +41,7 @@ def _random_gaussian(T, d, g, shift):
 
 
 def _problem(modes, d=2, seed=0, walls=True, k=1, trajectory_wall_std=None, width=0.2,
-             dtype=F64, T=6, accel=False):
+             dtype=F64, T=6, accel=False, spread=False):
     g = torch.Generator().manual_seed(seed)
     A = len(modes)
     priors, init = [], []
@@ -72,8 +72,15 @@ def _problem(modes, d=2, seed=0, walls=True, k=1, trajectory_wall_std=None, widt
         walls=boxes if walls else None,
         collision_width=width,
         trajectory_wall_std=trajectory_wall_std,
-        motion=Motion(start, step, k, last, turn),
+        motion=Motion(start, step, k, last, turn, _spread_steps(A) if spread else None),
     )
+
+
+def _spread_steps(A):
+    """Spread bounds per agent, one of them free (``inf``)."""
+    c = torch.tensor([0.05 + 0.05 * a for a in range(A)], dtype=F64)
+    c[-1] = float("inf")
+    return c
 
 
 MOTION_CASES = {
@@ -86,6 +93,9 @@ MOTION_CASES = {
     "accel": dict(modes=["mean+cov", "mean+cov"], accel=True),
     "accel-mixed": dict(modes=["mean+cov", "mean", "mean+cov", "fixed"], accel=True,
                         trajectory_wall_std=0.05),
+    "spread": dict(modes=["mean+cov", "mean+cov", "mean", "mean+cov"], spread=True),
+    "spread-accel": dict(modes=["mean+cov", "mean", "mean+cov"], spread=True, accel=True,
+                         trajectory_wall_std=0.05),
 }
 
 
@@ -140,15 +150,19 @@ def test_motion_rows_layout_and_report():
     assert float(rel.max()) == pytest.approx(max(float(r.max()) for r in report.values()))
 
 
-def test_agent_rows_are_the_rows_an_agent_moves():
+@pytest.mark.parametrize("spread", [False, True])
+def test_agent_rows_are_the_rows_an_agent_moves(spread):
     """``agent_rows(a)`` lists exactly the rows of each family that change when agent ``a``
-    alone moves (the evaluator's own layout), for three free agents and two sub-steps."""
-    problem = _problem(["mean+cov", "mean+cov", "mean+cov"], k=2)
+    alone moves (the evaluator's own layout), for three free agents and two sub-steps
+    (with spread rows: it also widens)."""
+    problem = _problem(["mean+cov", "mean+cov", "mean+cov"], k=2, spread=spread)
     assert set(problem.violation_report(problem.init)) == set(problem.agent_rows(0))
+    assert ("spread" in problem.agent_rows(0)) == spread
     for a in range(problem.A):
         prefs = list(problem.init)
         p = prefs[a]
-        prefs[a] = eds.GaussianPreference(p.mean() + 0.37, p.covariance())
+        prefs[a] = eds.GaussianPreference(p.mean() + 0.37,
+                                          p.covariance() * (1.3 if spread else 1.0))
         rows = problem.agent_rows(a)
         for name in rows:
             # the raw values (the relative violations, floored at 0, would hide changes)
@@ -425,8 +439,12 @@ def test_bad_motion_is_refused():
                             **problem_args)
     with pytest.raises(ValueError, match="velocity is needed"):
         Motion.from_speeds(torch.zeros(2, 2), 1.0, 0.2, accel_limit=2.0)
+    with pytest.raises(ValueError, match="motion.max_spread_step"):
+        eds.CouplingProblem([p, p], motion=Motion(torch.zeros(2, 2), torch.ones(2), 1,
+                                                  max_spread_step=torch.tensor([1.0, -1.0])),
+                            **problem_args)
     assert [f.name for f in fields(Motion)] == [
-        "start", "max_step", "substeps", "last_step", "max_turn"
+        "start", "max_step", "substeps", "last_step", "max_turn", "max_spread_step"
     ]
 
 
@@ -520,3 +538,47 @@ def test_first_interval_cannot_pass_through_a_person(representation):
     path = s * m0
     assert float(torch.linalg.vector_norm(path - torch.tensor(person_at, dtype=F64), dim=-1)
                  .min()) > 0.2
+
+
+def test_spread_rows_stop_a_plan_widening_past_a_person():
+    """A person standing on the robot's line, the robot fast enough to pass them within its
+    first step. Its spread free, the solve meets the first interval's rows by widening step
+    0 (to metres) with its intent still through the person, and calls that converged; with
+    the spread rows (``Motion.max_spread_step``) no plan through the person is reported
+    feasible (this solve, on the saddle of the line, reports none)."""
+    from ergodic_dso.navigation.strategies import PlannerConfig, straight_line_prior
+    from ergodic_dso.problem.motion import spread_rows
+
+    T, dt = 8, 0.4
+    cfg = PlannerConfig(horizon=T, dt=dt)
+    at = [0.75, 0.0]
+    robot = straight_line_prior(torch.tensor([0.0, 0.0]), torch.tensor([20.0, 0.0]), 4.0, cfg,
+                                std=0.05)
+    person = _standing_person(T, at)
+
+    def plan(spread):
+        mo = Motion.from_speeds([[0.0, 0.0], at], [4.5, 1.0], dt, 1).with_spread_step(spread)
+        pb = eds.CouplingProblem([robot, person], optimize=["mean+cov", "fixed"],
+                                 collision_probability=0.01, radius=0.21,
+                                 collision_width=0.21, motion=mo)
+        res = eds.solve(pb, tol=1e-3, max_outer=30, penalty=10.0)
+        m0 = res.preferences[0].mean()[0]
+        s = torch.linspace(0, 1, 101, dtype=F64)[:, None]
+        through = float(torch.linalg.vector_norm(s * m0 - torch.tensor(at, dtype=F64),
+                                                 dim=-1).min()) < 0.2
+        return pb, res, through
+
+    def widest(res):
+        return float(res.preferences[0].covariance()[0].diagonal().sqrt().max())
+
+    _, free, through = plan(None)
+    assert free.converged and through
+    assert widest(free) > 1.0  # (from 0.05)
+    c = 4.5 * dt
+    pb, res, through = plan(c)
+    assert "spread" in pb.violation_report(pb.init)
+    assert not (through and res.max_violation <= 1e-3), res
+    # (the solve reports no feasible plan here; the spread of its best one stays nearer c)
+    L = res.preferences[0].cholesky.unsqueeze(0)
+    assert float(spread_rows(L, pb.spread_anchor(), torch.tensor([c], dtype=F64)).max()) < 0.5
+    assert widest(res) < 0.5 * widest(free)
