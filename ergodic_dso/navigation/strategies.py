@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from torch import Tensor
 
 from ergodic_dso.distributions.base import Preference
 from ergodic_dso.distributions.gaussian import GaussianPreference
@@ -139,6 +140,9 @@ class Strategy(ABC):
         problem = self.build_problem(priors, radii, walls)
         if self._plan_motion is not None and problem.motion is None:
             problem = problem.with_motion(self._plan_motion)
+        anchor = _spread_anchor(problem, self._last if cfg.warm_start else None)
+        if anchor is not None:
+            problem = problem.with_motion(replace(problem.motion, spread_anchor=anchor))
         warm = self._warm_start(problem)
         if cfg.keep_right > 0 and problem.motion is None:
             warm = nudge_right(warm if warm is not None else problem.init, cfg.keep_right)
@@ -289,6 +293,29 @@ class Strategy(ABC):
 #: study, warm-started re-plans at 1 stall between 1 and 3 % violation for 8 outer
 #: iterations (the multiplier steps are too small), at 10 they converge in 2 to 5
 MOTION_PENALTY = 10.0
+
+
+def _spread_anchor(problem: CouplingProblem, last: SolveResult | None) -> Tensor | None:
+    """The spread rows' ``L^{-1}`` of a re-plan (``Motion.spread_anchor``): each agent's
+    factor at step 1 of the last plan, what it said for the present (the agents have moved
+    a step along it), where that plan has one; the prior's step 0 for the others. ``None``
+    (the priors' step 0 for everybody) without spread rows or a last plan of these agents."""
+    mo = problem.motion
+    if mo is None or last is None or not problem.spread_agents():
+        return None
+    if len(last.preferences) != problem.A:
+        return None
+    rows = []
+    for i, p in enumerate(last.preferences):
+        ref = problem.references[i]
+        if isinstance(p, GaussianPreference) and p.T >= 2 and p.d == problem.d:
+            rows.append(p.cholesky[1].to(problem.dtype))
+        elif isinstance(ref, GaussianPreference):
+            rows.append(ref.cholesky[0].to(problem.dtype))
+        else:  # (no spread rows for this agent)
+            rows.append(torch.zeros(problem.d, problem.d, dtype=problem.dtype))
+    return torch.stack(rows)
+
 
 def _collision_width(width: Any, radii: list[float]) -> float | None:
     """The collision kernel width: ``"disc"`` -> ``rho / 2`` for the largest pair radius."""

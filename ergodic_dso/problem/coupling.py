@@ -683,11 +683,14 @@ class CouplingProblem:
                 if self.modes[i] == "mean+cov" and bool(torch.isfinite(bounds[i]))]
 
     def spread_anchor(self) -> Tensor:
-        """The ``L^{-1}`` of the spread rows: the references' step-0 Cholesky factors of
-        :meth:`spread_agents`, ``(F_s, d, d)``."""
+        """The ``L^{-1}`` of the spread rows of :meth:`spread_agents`, ``(F_s, d, d)``:
+        ``motion.spread_anchor`` where given, else the references' step-0 Cholesky
+        factors."""
         agents = self.spread_agents()
         if not agents:
             return torch.zeros(0, self.d, self.d, dtype=self.dtype, device=self.device)
+        if self.motion.spread_anchor is not None:
+            return self.motion.spread_anchor[agents]
         return torch.stack([self.references[i].cholesky[0].to(self.dtype) for i in agents])
 
     def accel_agents(self) -> list[int]:

@@ -25,7 +25,7 @@ these families of constraints (``g <= 0`` when met, rows of ``T``):
   intent changes by ``(L^t - L^{t-1}) z``, whose mean square is ``||L^t - L^{t-1}||_F^2``:
 
   .. math:: g = \\frac{\\|L_i^t - L_i^{t-1}\\|_F^2}{c_i^2} - 1 \\le 0,
-            \\qquad L_i^{-1} = \\text{the reference's } L_i^0
+            \\qquad L_i^{-1} = \\text{the anchor (default: the reference's } L_i^0)
 
   so the spread cannot collapse or blow up faster than ``c_i`` per step (the strategies
   take ``c_i`` = the step bound ``v_i dt``: a spread that changes no faster than the agent
@@ -100,9 +100,11 @@ class Motion:
     max_spread_step : Tensor (A,) or None
         The largest change of an agent's spread from one step to the next, ``c_i`` (m):
         ``||L^t - L^{t-1}||_F <= c_i`` for the Cholesky factors of a Gaussian whose
-        covariance is optimised, ``L^{-1}`` the reference's (prior's) step 0 (the
-        ``"spread"`` rows). ``inf`` leaves an agent's spread free; ``None``: nobody's is
-        bounded.
+        covariance is optimised (the ``"spread"`` rows). ``inf`` leaves an agent's spread
+        free; ``None``: nobody's is bounded.
+    spread_anchor : Tensor (A, d, d) or None
+        The factors ``L^{-1}`` the spread rows start from (a receding-horizon plan: what
+        the last plan said for the present); ``None``: the references' (priors') step 0.
     """
 
     start: Tensor
@@ -111,6 +113,7 @@ class Motion:
     last_step: Tensor | None = None
     max_turn: Tensor | None = None
     max_spread_step: Tensor | None = None
+    spread_anchor: Tensor | None = None
 
     @classmethod
     def from_speeds(
@@ -163,9 +166,16 @@ class Motion:
         spread = self.max_spread_step
         if spread is not None:
             spread = _bounds(spread, "max_spread_step", A).to(dtype=dtype, device=device)
+        anchor = self.spread_anchor
+        if anchor is not None:
+            anchor = torch.as_tensor(anchor)
+            if anchor.shape != (A, d, d) or not bool(torch.isfinite(anchor).all()):
+                raise ValueError(f"motion.spread_anchor must be finite (A, d, d) = {(A, d, d)}, "
+                                 f"got {tuple(anchor.shape)}")
+            anchor = anchor.to(dtype=dtype, device=device)
         return Motion(
             start.to(dtype=dtype, device=device), step.to(dtype=dtype, device=device), k,
-            last, turn, spread,
+            last, turn, spread, anchor,
         )
 
     def with_spread_step(self, max_spread_step: float | Sequence[float] | Tensor | None

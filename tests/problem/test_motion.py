@@ -443,8 +443,14 @@ def test_bad_motion_is_refused():
         eds.CouplingProblem([p, p], motion=Motion(torch.zeros(2, 2), torch.ones(2), 1,
                                                   max_spread_step=torch.tensor([1.0, -1.0])),
                             **problem_args)
+    with pytest.raises(ValueError, match="motion.spread_anchor"):
+        eds.CouplingProblem([p, p], motion=Motion(torch.zeros(2, 2), torch.ones(2), 1,
+                                                  max_spread_step=torch.ones(2),
+                                                  spread_anchor=torch.zeros(2, 2)),
+                            **problem_args)
     assert [f.name for f in fields(Motion)] == [
-        "start", "max_step", "substeps", "last_step", "max_turn", "max_spread_step"
+        "start", "max_step", "substeps", "last_step", "max_turn", "max_spread_step",
+        "spread_anchor",
     ]
 
 
@@ -582,3 +588,29 @@ def test_spread_rows_stop_a_plan_widening_past_a_person():
     L = res.preferences[0].cholesky.unsqueeze(0)
     assert float(spread_rows(L, pb.spread_anchor(), torch.tensor([c], dtype=F64)).max()) < 0.5
     assert widest(res) < 0.5 * widest(free)
+
+
+def test_spread_rows_start_from_the_anchor():
+    """With ``Motion.spread_anchor`` the first spread row measures step 0 from the anchor,
+    not from the reference, on every evaluation path (the problem's rows equal those of
+    :func:`spread_rows` at the anchor)."""
+    from ergodic_dso.problem.motion import spread_rows
+
+    base = _problem(["mean+cov", "mean+cov"], spread=True, walls=False)
+    anchor = 0.2 * torch.eye(2, dtype=F64).expand(2, 2, 2).clone()
+    anchor[1, 1, 0] = 0.05
+    mo = Motion(base.motion.start, base.motion.max_step, 1, None, None,
+                base.motion.max_spread_step, anchor)
+    pb = eds.CouplingProblem(base.references, init=base.init, optimize=base.modes,
+                             max_overlap=0.05, collision_width=0.2, motion=mo)
+    agents = pb.spread_agents()
+    assert agents == [0]  # (agent 1's bound is inf)
+    torch.testing.assert_close(pb.spread_anchor(), anchor[agents])
+    want = spread_rows(torch.stack([pb.init[i].cholesky for i in agents]), anchor[agents],
+                       mo.max_spread_step[agents])
+    got = pb.violation_report(pb.init)["spread"]
+    torch.testing.assert_close(got, want.clamp_min(0.0))
+    assert float(want[0, 0]) != float(spread_rows(
+        torch.stack([pb.init[i].cholesky for i in agents]),
+        torch.stack([pb.references[i].cholesky[0] for i in agents]),
+        mo.max_spread_step[agents])[0, 0])
