@@ -112,6 +112,9 @@ class FusedGaussian2:
         self.J = np.array([j for _, j in pb.pairs], _I64)
         self.w2 = 0.0 if pb.collision_width is None else float(pb.collision_width) ** 2
         self.lb = _f64(pb.pair_log_bounds().detach().cpu()) if P else np.zeros((0, T))
+        # the first interval's bounds (0 where unchecked: those rows read -1)
+        self.lb_first = (_f64(pb.substep_pair_log_bounds()[:, 0, 0].detach().cpu()) if P
+                         else np.zeros(0))
         # walls
         self.thr = skip_threshold(self.dtype)
         # walls: per agent 1 (a full covariance), 2 (a constant per-axis spread) or 0 (none)
@@ -209,7 +212,7 @@ class FusedGaussian2:
             obj = K.forward(
                 xn, self.mean_off, self.raw_off, self.M0, self.R0,
                 self.free, self.abc, self.mq, self.logdet_q,
-                self.I, self.J, self.w2, self.lb,
+                self.I, self.J, self.w2, self.lb, self.lb_first,
                 self.kind, self.cstd, self.cstd_sub, self.cells, self.thr, self.max_wall,
                 self.start, self.sidx, self.step2, self.aidx, self.last, self.turn2, self.s,
                 self.motion, self.pidx, self.anchor, self.spread2,

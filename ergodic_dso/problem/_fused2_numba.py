@@ -137,7 +137,7 @@ def _wall(kind, cstd, a, q, m, e0, e1, e2, cells, thr, jac):
 def forward(
     x, mean_off, raw_off, M0, R0,  # variables
     free, abc, mq, logdet_q,  # KL
-    I, J, w2, lb,  # pairs
+    I, J, w2, lb, lb_first,  # pairs (lb_first (P,): the first interval's bounds)
     kind, cstd, cstd_sub, cells, thr, max_wall,  # walls (cells (0, 2, 2): none)
     start, sidx, step2, aidx, last, turn2, s, motion,  # motion (motion: 0/1)
     pidx, anchor, spread2,  # the spread rows' agents, L^{-1} entries (F_s, 3), bounds^2
@@ -243,7 +243,7 @@ def forward(
                     g[row] = -1.0
                 else:
                     lo = _pair(Ms, s0_, s1_, s2_, I[p], J[p], q, w2, sub_sv[p, q])
-                    g[row] = lo - lb[p, t]
+                    g[row] = lo - (lb_first[p] if t == 0 else lb[p, t])
                 row += 1
     if walls:
         for a in range(A):

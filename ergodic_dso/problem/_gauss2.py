@@ -97,6 +97,7 @@ class Motion2Constants:
     spread2: object  # (F_s,) their squared bounds on the change of the factor, or None
     s: object  # (k,) sub-step fractions i / (k + 1)
     lb: object  # (P, T) pair log bounds, or None
+    sub_lb: object  # (P, 1, T) their bounds at the sub-steps (the first interval's own), or None
     I: object
     J: object
     sub_std: object  # (n, k T, 2) constant-spread group's std at the sub-steps, or None
@@ -353,7 +354,7 @@ def motion2_vjp(
         sub = mk.interpolate2(ops, M, l0, l1, l2, c.start, c.s)
         if P:
             lo, sv = mk.pair_log_overlaps2(ops, *sub, c.I, c.J, w2)
-            lo = lo.reshape((P, k, T)) - c.lb[:, None, :]
+            lo = lo.reshape((P, k, T)) - c.sub_lb
             # -1 (met) on the unchecked first intervals (CouplingProblem.skip_first_interval)
             lo = lo * c.pair_first + (c.pair_first - 1.0)
             values.append(lo.reshape(-1))

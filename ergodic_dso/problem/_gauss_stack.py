@@ -291,6 +291,7 @@ def motion2_constants(pb: CouplingProblem, st: GaussianStack, numpy: bool) -> Mo
         spread2=conv(mo.max_spread_step[spr] ** 2 if spr else None),
         s=conv(s),
         lb=conv(pb.pair_log_bounds() if pb.pairs else None),
+        sub_lb=conv(pb.substep_pair_log_bounds().to(pb.dtype) if pb.pairs else None),
         I=conv(st.I),
         J=conv(st.J),
         sub_std=conv(sub_std),

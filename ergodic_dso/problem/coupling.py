@@ -705,38 +705,61 @@ class CouplingProblem:
         checked at its sub-steps: ``(pairs (P,), walls (A,))`` bool.
 
         The interval starts at a state the plan cannot change (the agents' positions, points
-        of zero spread), and it is the one the robot executes. Its rows are checked where
-        that state meets the bound: for pair ``(i, j)`` where ``log N(x_i - x_j; 0, w^2 I)
-        <= log b_ij^0`` at the current positions ``x`` (``w`` the collision kernel's width;
-        without a kernel, where the two positions differ); for agent ``i``'s walls where
-        ``x_i`` lies outside every (inflated) wall cell. An agent that stands within a
-        wall's inflation, as people do passing a door frame, or that touches another
-        would otherwise make every plan infeasible; for those rows the interval is not
-        checked (its end, step 0, is). Without ``motion`` nothing is checked."""
+        of zero spread), and it is the one the robot executes. Every pair is checked, against
+        :meth:`first_interval_log_bounds` (a pair already closer than its bound allows may
+        not come closer), but two agents at the very same point without a collision kernel
+        (a bound of ``+inf``); an agent's walls are checked where it stands outside every
+        (inflated) wall cell: one that stands within a wall's inflation, as people do
+        passing a door frame, would otherwise make every plan infeasible (its step 0 is
+        checked). Without ``motion`` nothing is checked."""
         P, A = len(self.pairs), self.A
         none = (torch.zeros(P, dtype=torch.bool, device=self.device),
                 torch.zeros(A, dtype=torch.bool, device=self.device))
         if self.motion is None:
             return none
-        x = self.motion.start.to(torch.float64)
-        pairs = none[0]
-        if P:
-            i = [a for a, _ in self.pairs]
-            j = [b for _, b in self.pairs]
-            d2 = (x[i] - x[j]).pow(2).sum(-1)
-            w = self.collision_width
-            if w is None:
-                lo = torch.where(d2 > 0, -math.inf, math.inf).to(torch.float64)
-            else:
-                w2 = float(w) ** 2
-                lo = -0.5 * d2 / w2 - 0.5 * self.d * math.log(2.0 * math.pi * w2)
-            pairs = lo <= self.pair_log_bounds()[:, 0].to(torch.float64)
+        pairs = torch.isfinite(self.first_interval_log_bounds())
         walls = none[1]
         if self.walls is not None:
+            x = self.motion.start.to(torch.float64)
             c = self.walls.cells.to(torch.float64)
             inside = ((x[:, None] >= c[None, :, 0]) & (x[:, None] <= c[None, :, 1])).all(-1)
             walls = ~inside.any(-1)
         return pairs, walls
+
+    def first_interval_log_bounds(self) -> Tensor:
+        """The log bounds ``(P,)`` of the pairs' rows in the first interval: ``max(log
+        b_ij^0, lo_ij^now)``, ``lo^now = log N(x_i - x_j; 0, w^2 I)`` the overlap of the
+        current positions ``x`` with the collision kernel alone (``w`` its width; without a
+        kernel ``-inf`` for distinct points, ``+inf`` for one point). Where the present
+        meets the bound this is the bound; where two agents already stand closer, the
+        interval may not bring them closer than they are (its sub-steps' spreads are wider
+        than the present's points, so keeping the distance meets it). Float64; ``(0,)``
+        without pairs or ``motion``."""
+        P = len(self.pairs)
+        if self.motion is None or not P:
+            return torch.zeros(0 if self.motion is None else P, dtype=torch.float64,
+                               device=self.device)
+        x = self.motion.start.to(torch.float64)
+        i = [a for a, _ in self.pairs]
+        j = [b for _, b in self.pairs]
+        d2 = (x[i] - x[j]).pow(2).sum(-1)
+        w = self.collision_width
+        if w is None:
+            lo = torch.where(d2 > 0, -math.inf, math.inf).to(torch.float64)
+        else:
+            w2 = float(w) ** 2
+            lo = -0.5 * d2 / w2 - 0.5 * self.d * math.log(2.0 * math.pi * w2)
+        return torch.maximum(lo, self.pair_log_bounds()[:, 0].to(torch.float64))
+
+    def substep_pair_log_bounds(self) -> Tensor:
+        """The pairs' log bounds at the sub-steps ``(P, 1, T)``: step ``t``'s for the
+        interval ending at ``t``, :meth:`first_interval_log_bounds` for the first (0 where
+        that is ``+inf``: the row is not checked, :meth:`first_interval_checked`)."""
+        lb = self.pair_log_bounds().clone()
+        first = self.first_interval_log_bounds()
+        if lb.shape[0] and first.shape[0] == lb.shape[0]:
+            lb[:, 0] = torch.where(torch.isfinite(first), first, torch.zeros_like(first)).to(lb)
+        return lb[:, None, :]
 
     def skip_first_interval(self, g: Tensor, checked: Tensor) -> Tensor:
         """``g (R, k, T)`` with the first interval (``g[r, :, 0]``) set to -1 (met) for the

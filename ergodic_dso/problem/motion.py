@@ -35,8 +35,9 @@ these families of constraints (``g <= 0`` when met, rows of ``T``):
   masses ``P_i(W) / p_wall - 1`` also at ``k = substeps`` interpolated instants
   ``s = 1/(k+1) .. k/(k+1)`` of every interval ``(t - 1, t)``, the first from the agents'
   current positions (see :func:`interpolate`); that first interval, the one the robot
-  executes, is checked for the pairs and agents whose present state meets the bound
-  (:meth:`~ergodic_dso.CouplingProblem.first_interval_checked`).
+  executes, is checked against :meth:`~ergodic_dso.CouplingProblem.first_interval_log_bounds`
+  (a pair already closer than its bound may not come closer), its walls where the agent
+  stands outside them (:meth:`~ergodic_dso.CouplingProblem.first_interval_checked`).
 
 Why the sub-steps suffice: with the speed bound two agents move at most ``(v_i + v_j) dt``
 relative to each other per step, so between two checked instants their relative intent moves

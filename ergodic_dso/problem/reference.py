@@ -303,7 +303,7 @@ class ReferenceEvaluator:
                     lo = torch.stack(
                         [log_overlap(sub[i], sub[j], pb.collision_width) for i, j in pb.pairs]
                     )
-                lo = lo.view(len(pb.pairs), k, pb.T) - pb.pair_log_bounds()[:, None, :]
+                lo = lo.view(len(pb.pairs), k, pb.T) - pb.substep_pair_log_bounds()
                 out.append(pb.skip_first_interval(lo, first_pairs).flatten())
             if pb.walls is not None:
                 W = (self.substep_walls(sub) / pb.max_wall_mass - 1.0).view(pb.A, k, pb.T)

@@ -4,9 +4,10 @@ A :class:`~ergodic_dso.CouplingProblem` whose particle agents are optimised with
 per trajectory sample (``optimize="trajectory-weights"``, as DistNav and BRNE do) and whose
 ``motion`` asks for the speed bound and the sub-step checks is a problem in one weight vector
 per agent with constraints at ``S = T + k T`` check times: the steps and the sub-steps of
-every interval (:mod:`ergodic_dso.problem.motion`), the first from the current positions
-where :meth:`~ergodic_dso.CouplingProblem.first_interval_checked` checks it (elsewhere
-its pair rows have no bound and its wall mass counts zero). It is handed to
+every interval (:mod:`ergodic_dso.problem.motion`), the first from the current positions,
+its pair rows against :meth:`~ergodic_dso.CouplingProblem.first_interval_log_bounds` and
+its wall rows where :meth:`~ergodic_dso.CouplingProblem.first_interval_checked` checks
+them (elsewhere the wall mass counts zero). It is handed to
 :func:`~ergodic_dso.solvers.trajectory_dual.solve_trajectory_weights`.
 
 **Why the speed bound needs no constraint.** The weighted mean ``sum_n w_n x_n^t`` of
@@ -178,10 +179,10 @@ def solve_trajectory_dual(
     if pairs:
         lb = problem.pair_log_bounds()  # (P, T)
         sub = lb.repeat(1, k) if k else lb[:, :0]
-        if k:  # an unchecked first interval: no bound (+inf)
+        if k:  # the first interval's own bounds (+inf: unchecked)
             sub = sub.view(len(pairs), k, T).clone()
-            sub[~first_pairs.to(sub.device), :, 0] = math.inf
-            sub = sub.view(len(pairs), k * T)
+            sub[:, :, 0] = problem.first_interval_log_bounds().to(sub)[:, None]
+            sub = sub.reshape(len(pairs), k * T)
         log_bounds = torch.cat([lb, sub], 1)
     else:
         log_bounds = torch.zeros(0, S, dtype=problem.dtype, device=problem.device)

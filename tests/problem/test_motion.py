@@ -462,10 +462,11 @@ def test_batch_refuses_motion_problems():
         solve_batch([problem, problem])
 
 
-def test_first_interval_is_checked_where_the_present_meets_the_bound():
-    """The interval from the current positions to step 0 is checked for a pair whose
-    positions now meet its bound with the kernel alone (zero spreads), and for an agent
-    that stands outside every wall cell; the decision flips at the bound's distance."""
+def test_first_interval_bounds_follow_the_present():
+    """The interval from the current positions to step 0 is checked for every pair: against
+    the pair's bound where its positions now meet it with the kernel alone (zero spreads),
+    else against the present's own overlap (no closer than now); the choice flips at the
+    bound's distance. An agent's walls are checked where it stands outside every cell."""
     T, w = 4, 0.21
     prior = eds.GaussianPreference(torch.zeros(T, 2, dtype=F64),
                                    0.01 * torch.eye(2, dtype=F64).expand(T, 2, 2).clone())
@@ -479,17 +480,67 @@ def test_first_interval_is_checked_where_the_present_meets_the_bound():
     # log N(d; 0, w^2 I) = log b  <=>  d^2 = -2 w^2 (log b + log(2 pi w^2))
     d = math.sqrt(-2 * w * w * (lb + math.log(2 * math.pi * w * w)))
     cell = torch.tensor([[[-0.1, 0.9 * d], [0.1, 1.1 * d]]], dtype=F64)
-    pb = problem([[0.0, 0.0], [d * (1 + 1e-6), 0.0], [0.0, d * (1 - 1e-6)]], walls=cell)
+    near = d * (1 - 1e-6)
+    pb = problem([[0.0, 0.0], [d * (1 + 1e-6), 0.0], [0.0, near]], walls=cell)
     pairs, walls = pb.first_interval_checked()
     assert pb.pairs == [(0, 1), (0, 2), (1, 2)]
-    assert pairs.tolist() == [True, False, True]
+    assert pairs.tolist() == [True, True, True]
     assert walls.tolist() == [True, True, False]  # agent 2 stands inside the cell
-    # without a kernel (a Dirac) two distinct points never overlap
-    pairs, _ = problem([[0.0, 0.0], [0.01, 0.0]], width=None).first_interval_checked()
-    assert pairs.tolist() == [True]
+    bounds = pb.first_interval_log_bounds()
+    now = -0.5 * near * near / (w * w) - math.log(2 * math.pi * w * w)
+    assert float(bounds[0]) == pytest.approx(lb, abs=1e-12)  # farther than d: the bound
+    assert float(bounds[2]) == pytest.approx(lb, abs=1e-12)
+    assert float(bounds[1]) == pytest.approx(now, abs=1e-12)  # closer: no closer than now
+    assert float(bounds[1]) > lb
+    torch.testing.assert_close(pb.substep_pair_log_bounds()[:, 0, 0], bounds)
+    torch.testing.assert_close(pb.substep_pair_log_bounds()[:, 0, 1:], pb.pair_log_bounds()[:, 1:])
+    # without a kernel (a Dirac) two distinct points never overlap; one point is unchecked
+    pairs, _ = problem([[0.0, 0.0], [0.01, 0.0], [0.0, 0.0]], width=None).first_interval_checked()
+    assert pairs.tolist() == [True, False, True]
     # without motion there is no interval
     pairs, walls = problem([[0.0, 0.0], [1.0, 0.0]], motion=False).first_interval_checked()
     assert not bool(pairs.any()) and not bool(walls.any())
+
+
+@pytest.mark.parametrize("representation", ["gaussian", "particles"])
+def test_first_interval_keeps_a_close_pair_from_closing(representation):
+    """Two agents already closer than their bound allows, one walking at the other: the
+    first interval's rows (against the present's own overlap) keep the walker from passing
+    through the one who stands, where a rule that skipped such pairs let it through."""
+    from ergodic_dso.navigation.strategies import PlannerConfig, straight_line_prior
+
+    T, dt = 8, 0.4
+    cfg = PlannerConfig(horizon=T, dt=dt)
+    person_at = [0.5, 0.05]  # 0.5 m ahead, inside the 0.68 m the bound needs
+    std = 0.05 if representation == "gaussian" else 1.0
+    robot = straight_line_prior(torch.tensor([0.0, 0.0]), torch.tensor([20.0, 0.0]), 4.0, cfg,
+                                std=std)
+    person = _standing_person(T, person_at)
+    # 5 sub-steps: 1.8 m steps need them to keep 0.3 m between checked instants
+    mo = Motion.from_speeds([[0.0, 0.0], person_at], [4.5, 1.0], dt, 5)
+    opts = dict(collision_probability=0.01, radius=0.21, collision_width=0.21, motion=mo)
+    if representation == "gaussian":
+        pb = eds.CouplingProblem([robot, person], optimize=["mean", "fixed"], **opts)
+        res = eds.solve(pb, tol=1e-3, max_outer=30, penalty=10.0)
+    else:
+        g = torch.Generator().manual_seed(0)
+        parts = eds.ParticlePreference.from_preference(robot, 256, g, dt=dt)
+        parts = eds.ParticlePreference(
+            project_trajectories(parts.particles, mo.start[0], float(mo.max_step[0])),
+            parts.log_weights, parts.bandwidth, validate=False)
+        other = eds.ParticlePreference.from_preference(person, 64, g, dt=dt, anchored=True)
+        pb = eds.CouplingProblem([robot, person], init=[parts, other],
+                                 optimize=["trajectory-weights", "fixed"], **opts)
+        res = eds.solve(pb, method="trajectory-dual", tol=1e-3)
+    assert float(pb.first_interval_log_bounds()[0]) > float(pb.pair_log_bounds()[0, 0])
+    assert float(pb.violation_report(pb.init)["substep_overlap"][:, 0].max()) > 1.0
+    assert res.converged, res
+    assert float(pb.violation_report(res.preferences)["substep_overlap"].max()) <= 1e-3
+    m0 = res.preferences[0].mean()[0]
+    s = torch.linspace(0, 1, 101, dtype=F64)[:, None]
+    closest = float(torch.linalg.vector_norm(s * m0 - torch.tensor(person_at, dtype=F64),
+                                             dim=-1).min())
+    assert closest > 0.3
 
 
 def _standing_person(T, at):
