@@ -502,45 +502,55 @@ def test_first_interval_bounds_follow_the_present():
     assert not bool(pairs.any()) and not bool(walls.any())
 
 
-@pytest.mark.parametrize("representation", ["gaussian", "particles"])
-def test_first_interval_keeps_a_close_pair_from_closing(representation):
-    """Two agents already closer than their bound allows, one walking at the other: the
-    first interval's rows (against the present's own overlap) keep the walker from passing
-    through the one who stands, where a rule that skipped such pairs let it through."""
+def _past_a_standing_person(representation, person_at, std, substeps):
+    """A robot at 4 m/s (limit 4.5) with 0.4 s steps, heading along ``y = 0`` towards a
+    person standing at ``person_at``, solved as Gaussian means (``method="al"``) or
+    trajectory weights of 256 samples of spread ``std`` (``method="trajectory-dual"``):
+    ``(problem, result)``."""
     from ergodic_dso.navigation.strategies import PlannerConfig, straight_line_prior
 
     T, dt = 8, 0.4
     cfg = PlannerConfig(horizon=T, dt=dt)
-    person_at = [0.5, 0.05]  # 0.5 m ahead, inside the 0.68 m the bound needs
-    std = 0.05 if representation == "gaussian" else 1.0
     robot = straight_line_prior(torch.tensor([0.0, 0.0]), torch.tensor([20.0, 0.0]), 4.0, cfg,
-                                std=std)
+                                std=0.05 if representation == "gaussian" else std)
     person = _standing_person(T, person_at)
-    # 5 sub-steps: 1.8 m steps need them to keep 0.3 m between checked instants
-    mo = Motion.from_speeds([[0.0, 0.0], person_at], [4.5, 1.0], dt, 5)
+    mo = Motion.from_speeds([[0.0, 0.0], person_at], [4.5, 1.0], dt, substeps)
     opts = dict(collision_probability=0.01, radius=0.21, collision_width=0.21, motion=mo)
     if representation == "gaussian":
         pb = eds.CouplingProblem([robot, person], optimize=["mean", "fixed"], **opts)
-        res = eds.solve(pb, tol=1e-3, max_outer=30, penalty=10.0)
-    else:
-        g = torch.Generator().manual_seed(0)
-        parts = eds.ParticlePreference.from_preference(robot, 256, g, dt=dt)
-        parts = eds.ParticlePreference(
-            project_trajectories(parts.particles, mo.start[0], float(mo.max_step[0])),
-            parts.log_weights, parts.bandwidth, validate=False)
-        other = eds.ParticlePreference.from_preference(person, 64, g, dt=dt, anchored=True)
-        pb = eds.CouplingProblem([robot, person], init=[parts, other],
-                                 optimize=["trajectory-weights", "fixed"], **opts)
-        res = eds.solve(pb, method="trajectory-dual", tol=1e-3)
+        return pb, eds.solve(pb, tol=1e-3, max_outer=30, penalty=10.0)
+    g = torch.Generator().manual_seed(0)
+    parts = eds.ParticlePreference.from_preference(robot, 256, g, dt=dt)
+    parts = eds.ParticlePreference(
+        project_trajectories(parts.particles, mo.start[0], float(mo.max_step[0])),
+        parts.log_weights, parts.bandwidth, validate=False)
+    other = eds.ParticlePreference.from_preference(person, 64, g, dt=dt, anchored=True)
+    pb = eds.CouplingProblem([robot, person], init=[parts, other],
+                             optimize=["trajectory-weights", "fixed"], **opts)
+    return pb, eds.solve(pb, method="trajectory-dual", tol=1e-3)
+
+
+def _closest_in_first_interval(res, person_at):
+    """The smallest distance from the person to the robot's intent on its first interval."""
+    m0 = res.preferences[0].mean()[0]
+    s = torch.linspace(0, 1, 101, dtype=F64)[:, None]
+    return float(torch.linalg.vector_norm(s * m0 - torch.tensor(person_at, dtype=F64),
+                                          dim=-1).min())
+
+
+@pytest.mark.parametrize("representation", ["gaussian", "particles"])
+def test_first_interval_keeps_a_close_pair_from_closing(representation):
+    """Two agents already closer than their bound allows, one walking at the other: the
+    first interval's rows (against the present's own overlap) keep the walker from passing
+    through the one who stands, where a rule that skipped such pairs let it through. (5
+    sub-steps: 1.8 m steps need them to keep 0.3 m between checked instants.)"""
+    person_at = [0.5, 0.05]  # 0.5 m ahead, inside the 0.68 m the bound needs
+    pb, res = _past_a_standing_person(representation, person_at, 1.0, 5)
     assert float(pb.first_interval_log_bounds()[0]) > float(pb.pair_log_bounds()[0, 0])
     assert float(pb.violation_report(pb.init)["substep_overlap"][:, 0].max()) > 1.0
     assert res.converged, res
     assert float(pb.violation_report(res.preferences)["substep_overlap"].max()) <= 1e-3
-    m0 = res.preferences[0].mean()[0]
-    s = torch.linspace(0, 1, 101, dtype=F64)[:, None]
-    closest = float(torch.linalg.vector_norm(s * m0 - torch.tensor(person_at, dtype=F64),
-                                             dim=-1).min())
-    assert closest > 0.3
+    assert _closest_in_first_interval(res, person_at) > 0.3
 
 
 def _standing_person(T, at):
@@ -556,31 +566,9 @@ def test_first_interval_cannot_pass_through_a_person(representation):
     first interval's sub-steps see it (the prior violates them), and the solved plan,
     Gaussian (``method="al"``) or trajectory weights (``method="trajectory-dual"``), meets
     them: its intent keeps off the person all the way from where the robot stands."""
-    from ergodic_dso.navigation.strategies import PlannerConfig, straight_line_prior
-
-    T, dt = 8, 0.4
-    cfg = PlannerConfig(horizon=T, dt=dt)
     person_at = [0.75, 0.08]
     # (the samples need a spread that puts some of them beside the person)
-    std = 0.05 if representation == "gaussian" else 0.5
-    robot = straight_line_prior(torch.tensor([0.0, 0.0]), torch.tensor([20.0, 0.0]), 4.0, cfg,
-                                std=std)
-    person = _standing_person(T, person_at)
-    mo = Motion.from_speeds([[0.0, 0.0], person_at], [4.5, 1.0], dt, 1)
-    opts = dict(collision_probability=0.01, radius=0.21, collision_width=0.21, motion=mo)
-    if representation == "gaussian":
-        pb = eds.CouplingProblem([robot, person], optimize=["mean", "fixed"], **opts)
-        res = eds.solve(pb, tol=1e-3, max_outer=30, penalty=10.0)
-    else:
-        g = torch.Generator().manual_seed(0)
-        parts = eds.ParticlePreference.from_preference(robot, 256, g, dt=dt)
-        parts = eds.ParticlePreference(
-            project_trajectories(parts.particles, mo.start[0], float(mo.max_step[0])),
-            parts.log_weights, parts.bandwidth, validate=False)
-        other = eds.ParticlePreference.from_preference(person, 64, g, dt=dt, anchored=True)
-        pb = eds.CouplingProblem([robot, person], init=[parts, other],
-                                 optimize=["trajectory-weights", "fixed"], **opts)
-        res = eds.solve(pb, method="trajectory-dual", tol=1e-3)
+    pb, res = _past_a_standing_person(representation, person_at, 0.5, 1)
     assert bool(pb.first_interval_checked()[0].all())
     before = pb.violation_report(pb.init)
     if representation == "gaussian":
@@ -590,11 +578,7 @@ def test_first_interval_cannot_pass_through_a_person(representation):
     after = pb.violation_report(res.preferences)
     assert float(after["substep_overlap"].max()) <= 1e-3
     # the intent from the present to step 0 passes the person farther than 0.2 m
-    m0 = res.preferences[0].mean()[0]
-    s = torch.linspace(0, 1, 101, dtype=F64)[:, None]
-    path = s * m0
-    assert float(torch.linalg.vector_norm(path - torch.tensor(person_at, dtype=F64), dim=-1)
-                 .min()) > 0.2
+    assert _closest_in_first_interval(res, person_at) > 0.2
 
 
 def test_spread_rows_stop_a_plan_widening_past_a_person():
