@@ -33,7 +33,6 @@ from typing import Any
 
 import numpy as np
 import torch
-from torch import Tensor
 
 from ergodic_dso.distributions.base import Preference
 from ergodic_dso.distributions.gaussian import GaussianPreference
@@ -139,10 +138,8 @@ class Strategy(ABC):
         self._plan_motion = plan_motion(state, priors, cfg) if cfg.motion else None
         problem = self.build_problem(priors, radii, walls)
         if self._plan_motion is not None and problem.motion is None:
-            problem = problem.with_motion(self._plan_motion)
-        anchor = _spread_anchor(problem, self._last if cfg.warm_start else None)
-        if anchor is not None:
-            problem = problem.with_motion(replace(problem.motion, spread_anchor=anchor))
+            last = self._last if cfg.warm_start else None
+            problem = problem.with_motion(_anchored(self._plan_motion, problem, last))
         warm = self._warm_start(problem)
         if cfg.keep_right > 0 and problem.motion is None:
             warm = nudge_right(warm if warm is not None else problem.init, cfg.keep_right)
@@ -295,16 +292,16 @@ class Strategy(ABC):
 MOTION_PENALTY = 10.0
 
 
-def _spread_anchor(problem: CouplingProblem, last: SolveResult | None) -> Tensor | None:
-    """The spread rows' ``L^{-1}`` of a re-plan (``Motion.spread_anchor``): each agent's
-    factor at step 1 of the last plan, what it said for the present (the agents have moved
-    a step along it), where that plan has one; the prior's step 0 for the others. ``None``
-    (the priors' step 0 for everybody) without spread rows or a last plan of these agents."""
-    mo = problem.motion
-    if mo is None or last is None or not problem.spread_agents():
-        return None
-    if len(last.preferences) != problem.A:
-        return None
+def _anchored(motion: Motion, problem: CouplingProblem, last: SolveResult | None) -> Motion:
+    """``motion`` with the spread rows' ``L^{-1}`` of a re-plan (``Motion.spread_anchor``):
+    each agent's factor at step 1 of the last plan, what it said for the present (the agents
+    have moved a step along it), where that plan has one; the prior's step 0 for the others.
+    ``motion`` itself (the priors' step 0 for everybody) without a spread bound, an agent
+    whose covariance is optimised, or a last plan of these agents. ``problem``: the plan's
+    problem before its motion is attached."""
+    if (motion.max_spread_step is None or last is None or len(last.preferences) != problem.A
+            or "mean+cov" not in problem.modes):
+        return motion
     rows = []
     for i, p in enumerate(last.preferences):
         ref = problem.references[i]
@@ -314,7 +311,7 @@ def _spread_anchor(problem: CouplingProblem, last: SolveResult | None) -> Tensor
             rows.append(ref.cholesky[0].to(problem.dtype))
         else:  # (no spread rows for this agent)
             rows.append(torch.zeros(problem.d, problem.d, dtype=problem.dtype))
-    return torch.stack(rows)
+    return replace(motion, spread_anchor=torch.stack(rows))
 
 
 def _collision_width(width: Any, radii: list[float]) -> float | None:

@@ -112,9 +112,6 @@ class FusedGaussian2:
         self.J = np.array([j for _, j in pb.pairs], _I64)
         self.w2 = 0.0 if pb.collision_width is None else float(pb.collision_width) ** 2
         self.lb = _f64(pb.pair_log_bounds().detach().cpu()) if P else np.zeros((0, T))
-        # the first interval's bounds (0 where unchecked: those rows read -1)
-        self.lb_first = (_f64(pb.substep_pair_log_bounds()[:, 0, 0].detach().cpu()) if P
-                         else np.zeros(0))
         # walls
         self.thr = skip_threshold(self.dtype)
         # walls: per agent 1 (a full covariance), 2 (a constant per-axis spread) or 0 (none)
@@ -141,6 +138,7 @@ class FusedGaussian2:
             self.step2 = self.turn2 = np.zeros(0)
             self.last = np.zeros((0, 2))
             self.s = np.zeros(0)
+            self.lb_first = np.zeros(P)
             self.pair_first = np.zeros(P, np.int8)
             self.wall_first = np.zeros(A, np.int8)
             self.pidx = np.zeros(0, _I64)
@@ -160,9 +158,11 @@ class FusedGaussian2:
             self.pidx = np.zeros(0, _I64) if c.pidx is None else np.asarray(c.pidx, _I64)
             self.anchor = np.zeros((0, 3)) if c.pidx is None else _f64(c.anchor)
             self.spread2 = np.zeros(0) if c.pidx is None else _f64(c.spread2)
-            first_pairs, first_walls = pb.first_interval_checked()
-            self.pair_first = first_pairs.cpu().numpy().astype(np.int8)
-            self.wall_first = first_walls.cpu().numpy().astype(np.int8)
+            # the first interval (the masks of the array path, 1 where checked; the bounds
+            # 0 where unchecked: those rows read -1)
+            self.lb_first = _f64(c.sub_lb[:, 0, 0]) if P else np.zeros(0)
+            self.pair_first = np.asarray(c.pair_first[:, 0, 0]).astype(np.int8)
+            self.wall_first = np.asarray(c.wall_first[:, 0, 0]).astype(np.int8)
             if self.walls and st.const and self.k:
                 for n, i in enumerate(st.const):
                     self.cstd_sub[i] = c.sub_std[n]

@@ -93,11 +93,10 @@ class Motion2Constants:
     last: object  # (F_a, 2) their steps before the present, or None
     turn2: object  # (F_a,) their squared bounds on the change of the step, or None
     pidx: object  # (F_s,) agents with a spread bound, or None
-    anchor: object  # (F_s, 3) their references' step-0 factor entries, or None
+    anchor: object  # (F_s, 3) their spread rows' L^{-1} entries (CouplingProblem.spread_anchor)
     spread2: object  # (F_s,) their squared bounds on the change of the factor, or None
     s: object  # (k,) sub-step fractions i / (k + 1)
-    lb: object  # (P, T) pair log bounds, or None
-    sub_lb: object  # (P, 1, T) their bounds at the sub-steps (the first interval's own), or None
+    sub_lb: object  # (P, 1, T) pair log bounds at the sub-steps (the first interval's own), or None
     I: object
     J: object
     sub_std: object  # (n, k T, 2) constant-spread group's std at the sub-steps, or None

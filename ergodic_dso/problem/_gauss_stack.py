@@ -290,7 +290,6 @@ def motion2_constants(pb: CouplingProblem, st: GaussianStack, numpy: bool) -> Mo
         anchor=conv(_factor_entries(pb.spread_anchor()) if spr else None),
         spread2=conv(mo.max_spread_step[spr] ** 2 if spr else None),
         s=conv(s),
-        lb=conv(pb.pair_log_bounds() if pb.pairs else None),
         sub_lb=conv(pb.substep_pair_log_bounds().to(pb.dtype) if pb.pairs else None),
         I=conv(st.I),
         J=conv(st.J),

@@ -756,8 +756,8 @@ class CouplingProblem:
         interval ending at ``t``, :meth:`first_interval_log_bounds` for the first (0 where
         that is ``+inf``: the row is not checked, :meth:`first_interval_checked`)."""
         lb = self.pair_log_bounds().clone()
-        first = self.first_interval_log_bounds()
-        if lb.shape[0] and first.shape[0] == lb.shape[0]:
+        if self.motion is not None and lb.shape[0]:
+            first = self.first_interval_log_bounds()
             lb[:, 0] = torch.where(torch.isfinite(first), first, torch.zeros_like(first)).to(lb)
         return lb[:, None, :]
 

@@ -175,7 +175,7 @@ def solve_trajectory_dual(
                                     log_ref[i] + math.log(1e-9))
             log_init[i] = mixed - torch.logsumexp(mixed, 0)
     pairs = list(problem.pairs)
-    first_pairs, first_walls = problem.first_interval_checked()
+    first_walls = problem.first_interval_checked()[1]
     if pairs:
         lb = problem.pair_log_bounds()  # (P, T)
         sub = lb.repeat(1, k) if k else lb[:, :0]
