@@ -368,6 +368,8 @@ TABLE: dict[str, list[tuple[str, list, Callable]]] = {
         ("history_size", INT1, lambda v: eds.solve(_problem(), history_size=v)),
         ("time_limit", [c for c in NONNEG if c[1] is not None and c[0] != "inf"],
          lambda v: eds.solve(_problem(), time_limit=v)),
+        ("max_evaluations", INT1[:3] + INT1[4:],
+         lambda v: eds.solve(_problem(), method="al", max_evaluations=v)),
         ("threads", INT1[:3] + INT1[4:], lambda v: eds.solve(_problem(), threads=v)),
         ("multipliers", [("type", [0.0] * 6, TY), ("shape", torch.zeros(5, dtype=F64), V),
                          ("shape", torch.zeros(7, dtype=F64), V),

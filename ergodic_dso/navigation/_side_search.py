@@ -4,6 +4,7 @@ one per passing basin, one per side's samples) and the choice among their result
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -12,7 +13,14 @@ from ergodic_dso.distributions.particles import ParticlePreference
 from ergodic_dso.problem.coupling import CouplingProblem
 from ergodic_dso.solvers import SolveResult, solve
 
-__all__ = ["TIE_RTOL", "ZERO_LOG_WEIGHT", "best_result", "passing_record", "solve_on_samples"]
+__all__ = [
+    "TIE_RTOL",
+    "ZERO_LOG_WEIGHT",
+    "SideMemory",
+    "best_result",
+    "passing_record",
+    "solve_on_samples",
+]
 
 #: the log-weight of a sample left out of a side (finite: exp underflows to 0 in float32 and
 #: float64, and differences of log-weights stay finite)
@@ -25,13 +33,55 @@ ZERO_LOG_WEIGHT = -1e4
 TIE_RTOL = 0.02
 
 
+@dataclass
+class SideMemory:
+    """What a strategy remembers of its passing-side search between re-plans.
+
+    Attributes
+    ----------
+    basin : str or None, the start the current plan descends from (``"right"``, ``"left"``,
+        ``"yield"``, ``"prior"``; a re-plan from the warm start keeps it), ``None`` before
+        the first plan
+    since_check : int, re-plans since the last one that solved from another basin
+    turn : int, how many such checks were made (the next check takes the other basins in
+        turn)
+    """
+
+    basin: str | None = None
+    since_check: int = 0
+    turn: int = 0
+
+    def due(self, every: int) -> bool:
+        """Count a re-plan; whether it is the ``every``-th since the last check."""
+        self.since_check += 1
+        return self.since_check >= every
+
+    def pick(self, names: list[str]) -> str | None:
+        """The basin this check solves from: the names other than :attr:`basin`, in turn
+        (``None`` if there is none); resets the count."""
+        others = [n for n in names if n != self.basin]
+        self.since_check = 0
+        if not others:
+            return None
+        name = others[self.turn % len(others)]
+        self.turn += 1
+        return name
+
+    def chose(self, name: str) -> None:
+        """Record the start the plan came from (``"warm"`` keeps the basin)."""
+        if name != "warm":
+            self.basin = name
+
+
 def passing_record(chosen: str, tried: list[tuple[str, SolveResult]]) -> dict:
     """What the plan's diagnostics say of the passing-side search: the start chosen and what
-    each start reached."""
+    each start reached (objective, relative violation, status, evaluations, solver
+    seconds)."""
     return {
         "chosen": chosen,
         "starts": {n: {"objective": r.objective, "max_violation": r.max_violation,
-                       "status": r.status} for n, r in tried},
+                       "status": r.status, "evaluations": r.evaluations,
+                       "seconds": r.seconds} for n, r in tried},
     }
 
 

@@ -123,11 +123,24 @@ class PlannerConfig:
         :mod:`ergodic_dso.problem.motion`): a spread that changes no faster than the agent
         walks. Without it a plan can meet a sub-step's bounds by widening the next step's
         spread instead of moving its intent (``docs/motion.md``). ``None``: unbounded
-    passing_sides : bool, solve from a start in each passing basin (left, right, yield) of
-        the pairs that meet (:mod:`ergodic_dso.navigation.passing`) and keep the best feasible plan;
-        with a warm start the basins are tried again every ``side_check_every`` plans while
-        an encounter lies ahead, and whenever the warm-started solve does not converge
-    side_check_every : int, plans between two passing-side searches of a warm-started plan
+    passing_sides : bool, the first plan of an episode solves from a start in each passing
+        basin (left, right, yield) of the pairs that meet
+        (:mod:`ergodic_dso.navigation.passing`) and keeps the best feasible plan; a re-plan
+        solves from the warm start and, where pairs meet and that solve does not converge
+        or every ``side_check_every`` re-plans, from one other basin; from all of them (and
+        from waiting and the priors) when the warm plan's relative violation exceeds
+        ``stop_violation`` (``tol`` without a stop rule). ``dsc-particle`` likewise with
+        the samples on each side
+    side_check_every : int, re-plans between two checks of another passing basin (one
+        basin per check, the others in turn)
+    replan_evaluations : int or None, a budget of the Gaussian strategies' re-plans in
+        evaluations of the augmented Lagrangian (not seconds, so that the plans do not
+        depend on the machine's speed): a check from another basin gets what the warm solve
+        left of it (:func:`~ergodic_dso.solve`'s ``max_evaluations``), waits for a re-plan
+        that leaves ``max_inner``, and is kept only if it converges. ``None`` (default): no
+        budget. Measured on the case study (``docs/motion.md``): 500 kept every re-plan of
+        ``dsc-gaussian`` within about 500 evaluations, but the cooperative person's checks
+        waited past the moment that mattered and the ``tsc`` episode ended 2.8 s later
     stop_violation : float or None, a plan whose relative violation on the rows that involve
         the robot (:func:`robot_violation`) exceeds this is not executed: the robot holds its
         position for the step (``None``: always execute)
@@ -173,6 +186,7 @@ class PlannerConfig:
     spread_rate: float | None = 1.0
     passing_sides: bool = True
     side_check_every: int = 10
+    replan_evaluations: int | None = None
     stop_violation: float | None = 0.1
     pairs: str = "all"
 
@@ -201,6 +215,10 @@ class PlannerConfig:
             raise ValueError(f"substeps must be non-negative, got {self.substeps}")
         if self.side_check_every < 1:
             raise ValueError(f"side_check_every must be at least 1, got {self.side_check_every}")
+        if self.replan_evaluations is not None and not (
+                isinstance(self.replan_evaluations, int) and self.replan_evaluations >= 1):
+            raise ValueError("replan_evaluations must be a positive integer or None, got "
+                             f"{self.replan_evaluations!r}")
         if self.pairs not in PAIRS:
             raise ValueError(f"pairs must be one of {PAIRS}, got {self.pairs!r}")
         if self.particle_method not in PARTICLE_METHODS:

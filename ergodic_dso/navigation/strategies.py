@@ -41,6 +41,7 @@ from ergodic_dso.distributions.particles import ParticlePreference
 from ergodic_dso.measures.walls import Walls
 from ergodic_dso.navigation._side_search import (  # noqa: F401 (TIE_RTOL: importable here)
     TIE_RTOL,
+    SideMemory,
     best_result,
     passing_record,
     solve_on_samples,
@@ -108,7 +109,7 @@ class Strategy(ABC):
         self.config = replace(config or PlannerConfig(), **overrides)
         self._last: SolveResult | None = None
         self._passing: dict | None = None
-        self._plans_since_sides = 0
+        self._sides = SideMemory()
         self._plan_motion: Motion | None = None
         self._fallback_used = False  # whether the last plan came from a fallback planner
 
@@ -116,7 +117,7 @@ class Strategy(ABC):
         """Forget the warm start (a new episode)."""
         self._last = None
         self._passing = None
-        self._plans_since_sides = 0
+        self._sides = SideMemory()
         self._fallback_used = False
 
     def plan(self, state: PlanningState) -> Plan:
@@ -206,42 +207,73 @@ class Strategy(ABC):
 
     def _solve_motion(self, problem: CouplingProblem, warm: list[Preference] | None
                       ) -> SolveResult:
-        """A plan that is a motion: from the previous plan shifted by a step (with its
-        multipliers) and, where pairs meet, from a start in each passing
-        basin (:func:`~ergodic_dso.navigation.passing.passing_starts`), or from the priors when
-        there is neither; when none of these is feasible, also from the robot waiting where it
-        stands (``"yield"``) and from the priors. The feasible result of least objective is
-        kept (else the least violating one). Records the choice in ``self._passing``."""
+        """A plan that is a motion, solved from at most two starts on a re-plan.
+
+        * The first plan of an episode (no warm start): from a start in each passing basin
+          of the pairs that meet (:func:`~ergodic_dso.navigation.passing.passing_starts`),
+          else from the priors.
+        * A re-plan: from the previous plan shifted by a step (with its multipliers); where
+          pairs meet and that solve does not converge, or every ``side_check_every``
+          re-plans, also from *one* other basin, the basins other than the plan's own in
+          turn (:class:`SideMemory`). With ``replan_evaluations`` the check gets what the
+          warm solve left of it (it waits for a re-plan that leaves ``max_inner``), and
+          is kept only if it converges.
+        * When the best so far cannot be executed (relative violation above
+          ``stop_violation``, or ``tol`` without a stop rule): from every basin, then from
+          the robot waiting where it stands (``"yield"``) and from the priors.
+
+        The feasible result of least objective is kept (else the least violating one;
+        :func:`best_result`). Records the choice in ``self._passing``."""
         cfg = self.config
         opts = dict(cfg.solver_options(), penalty=max(self.penalty, MOTION_PENALTY))
         last = self._last if cfg.warm_start else None
+        limit = cfg.stop_violation if cfg.stop_violation is not None else cfg.tol
+        memory = self._sides
+        free = [m != "fixed" for m in problem.modes]
+        contact = [float(problem.radii[i] + problem.radii[j]) for i, j in problem.pairs]
+
+        def basins(prefs: list[Preference]) -> list:
+            if not cfg.passing_sides:
+                return []
+            return passing_starts(prefs, problem.motion.start, free, problem.pairs, contact)
+
         tried: list[tuple[str, SolveResult]] = []
         if warm is not None and last is not None and len(last.preferences) == problem.A:
             shifted = receding_candidates(last, problem.T)[0]
-            tried.append(("warm", solve(problem, candidates=[shifted], **opts)))
-        self._plans_since_sides += 1
-        search = cfg.passing_sides and (
-            not tried
-            or not tried[0][1].converged
-            or self._plans_since_sides >= cfg.side_check_every
-        )
-        free = [m != "fixed" for m in problem.modes]
-        if search:
-            contact = [float(problem.radii[i] + problem.radii[j]) for i, j in problem.pairs]
-            base = tried[0][1].preferences if tried else problem.init
-            starts = passing_starts(base, problem.motion.start, free, problem.pairs, contact)
-            if starts:
-                self._plans_since_sides = 0
-            for st in starts:
-                tried.append((st.name, solve(problem, warm_start=st.preferences, **opts)))
+            first = solve(problem, candidates=[shifted], **opts)
+            tried.append(("warm", first))
+            check: dict[str, Any] = {}
+            due = memory.due(cfg.side_check_every) or not first.converged
+            if first.max_violation > limit:
+                starts = basins(first.preferences)
+            elif cfg.passing_sides and due:
+                # the check gets what the warm solve left of the re-plan's budget; with less
+                # than an inner solve's worth left it waits for a cheaper re-plan
+                left = (None if cfg.replan_evaluations is None
+                        else cfg.replan_evaluations - first.evaluations)
+                starts = basins(first.preferences) if left is None or left >= cfg.max_inner \
+                    else []
+                pick = memory.pick([st.name for st in starts]) if starts else None
+                starts = [st for st in starts if st.name == pick]
+                check = {"max_evaluations": left} if left is not None else {}
+            else:
+                starts = []
+        else:
+            check = {}
+            starts = basins(problem.init)
+        for st in starts:
+            tried.append((st.name, solve(problem, warm_start=st.preferences, **check, **opts)))
         if not tried:
             tried.append(("prior", solve(problem, **opts)))
-        name, best = best_result(tried, cfg.tol)
-        if best.max_violation > cfg.tol:
-            # No start led to a feasible plan. A warm start, or the prior whose straight line
-            # may run into a door frame, can sit where a constraint has no gradient, deep
-            # inside a wall; the robot waiting where it stands cannot: solve from it (and from
-            # the prior, if not yet tried) and keep the best.
+        # a check cut short by its budget is not compared: an augmented Lagrangian iterate
+        # approaches the bound from outside, its objective below the optimum's
+        pool = [(n, r) for n, r in tried if not check or n == "warm" or r.converged]
+        name, best = best_result(pool, cfg.tol)
+        if best.max_violation > limit:
+            # No start led to a plan that can be executed. A warm start, or the prior whose
+            # straight line may run into a door frame, can sit where a constraint has no
+            # gradient, deep inside a wall; the robot waiting where it stands cannot: solve
+            # from it (and from the prior, if not yet tried) and keep the best.
             names = {n for n, _ in tried}
             held = yield_start(tried[0][1].preferences, problem.motion.start, free)
             if "yield" not in names and held is not None:
@@ -249,6 +281,7 @@ class Strategy(ABC):
             if "prior" not in names:
                 tried.append(("prior", solve(problem, **opts)))
             name, best = best_result(tried, cfg.tol)
+        memory.chose(name)
         self._passing = passing_record(name, tried)
         return best
 
@@ -462,11 +495,38 @@ class ParticleDSC(Strategy):
             best = solve(problem, method="trajectory-dual", **opts)
         else:
             # a mixture of samples on both sides of a person has its mean (the intent the
-            # robot walks to) between them: solve on each side's samples and keep the better
-            tried = [(name, solve_on_samples(problem, masks, opts)) for name, masks in sides]
-            name, best = best_result(tried, cfg.tol)
-            self._passing = passing_record(name, tried)
+            # robot walks to) between them: solve on one side's samples at a time
+            best = self._solve_sides(problem, dict(sides), opts)
         return self._gaussian_fallback(problem, best)
+
+    def _solve_sides(self, problem: CouplingProblem, sides: dict[str, Any], opts: dict
+                     ) -> SolveResult:
+        """The passing side of a particle plan (:func:`solve_on_samples` on each side's
+        samples ``sides``): the first plan of an episode solves both sides; a re-plan solves
+        the side of the last plan, and the other side too where that solve does not converge
+        to a feasible plan, or every ``side_check_every`` re-plans. Keeps the feasible result
+        of least objective (ties to the side solved first). Records the choice in
+        ``self._passing``."""
+        cfg = self.config
+        memory = self._sides
+        names = list(sides)
+        if cfg.warm_start and self._last is not None and memory.basin in sides:
+            own = memory.basin
+            tried = [(own, solve_on_samples(problem, sides[own], opts))]
+            first = tried[0][1]
+            if not (first.converged and first.max_violation <= cfg.tol):
+                rest = [n for n in names if n != own]
+            elif memory.due(cfg.side_check_every):
+                rest = [n for n in [memory.pick(names)] if n is not None]
+            else:
+                rest = []
+            tried += [(n, solve_on_samples(problem, sides[n], opts)) for n in rest]
+        else:
+            tried = [(n, solve_on_samples(problem, m, opts)) for n, m in sides.items()]
+        name, best = best_result(tried, cfg.tol)
+        memory.chose(name)
+        self._passing = passing_record(name, tried)
+        return best
 
     def _gaussian_fallback(self, problem: CouplingProblem, best: SolveResult) -> SolveResult:
         """``best``, or, where its rows that involve the robot violate

@@ -208,7 +208,9 @@ def solve(problem: CouplingProblem, method: str = "auto", **options) -> SolveRes
         ``multipliers``, ``history_size`` (L-BFGS pairs, where the per-step BFGS model does
         not apply), ``progress``, ``gtol`` (the inner gradient tolerance, max-norm),
         ``time_limit`` (a real-time budget in seconds: the best iterate so far, status
-        ``"time_limit"``), ``curvature``, ``candidates``. Every method: ``threads``
+        ``"time_limit"``), ``max_evaluations`` (the same budget counted in evaluations,
+        which does not depend on the machine's speed: status ``"max_iterations"``),
+        ``curvature``, ``candidates``. Every method: ``threads``
         (intra-op CPU threads during the solve, default 1; ``None`` leaves torch's setting).
         ``"ibr"``: ``warm_start``, ``n_iters``, ``beta``. The dual solvers: see theirs.
 

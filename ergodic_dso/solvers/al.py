@@ -98,6 +98,7 @@ OPTION_CHECKS = {
     "max_penalty": real_option(low=0.0, low_open=True, allow_inf=True),
     "history_size": int_option(1),
     "time_limit": optional(real_option(low=0.0, allow_inf=True)),
+    "max_evaluations": optional(int_option(1)),
 }
 
 
@@ -139,6 +140,7 @@ class _Settings(NamedTuple):
     max_penalty: float  # the penalty beyond which the problem is declared infeasible
     time_limit: float | None  # the real-time budget in seconds (None: none)
     deadline: float  # its end, a time.perf_counter() reading (inf: none)
+    max_evaluations: int | None  # the evaluation budget (None: none)
 
 
 class _Lagrangian:
@@ -274,6 +276,7 @@ def solve_al(
     time_limit: float | None = None,
     curvature: Tensor | None = None,
     candidates: Sequence[WarmStart] | None = None,
+    max_evaluations: int | None = None,
 ) -> SolveResult:
     """The PHR augmented Lagrangian (see the module docstring).
 
@@ -296,6 +299,11 @@ def solve_al(
     ``"time_limit"`` (not converged) at the best iterate met at the end of an inner solve:
     the feasible one (relative violation at most ``tol``) of least objective, else the
     least violating one. Its multipliers are the latest ones (for the next warm start).
+    ``max_evaluations`` (``None``: none) is the same budget counted in evaluations of the
+    augmented Lagrangian (those of ``candidates`` included), so that where it stops does
+    not depend on the machine's speed: no inner solve goes past it, and a solve that
+    spends it before converging returns the best iterate so far with status
+    ``"max_iterations"``.
 
     The inner minimiser (:func:`~ergodic_dso.solvers.quasi_newton.lbfgs`) is a quasi-Newton
     iteration with a strong Wolfe line search on the flattened variables, its model per-step
@@ -310,7 +318,7 @@ def solve_al(
     check_options(OPTION_CHECKS, dict(
         tol=tol, ftol=ftol, gtol=gtol, max_outer=max_outer, max_inner=max_inner,
         penalty=penalty, penalty_growth=penalty_growth, max_penalty=max_penalty,
-        history_size=history_size, time_limit=time_limit,
+        history_size=history_size, time_limit=time_limit, max_evaluations=max_evaluations,
     ))  # fmt: skip
     if gtol is None:
         gtol = 1e-9 if problem.dtype == torch.float64 else 1e-6
@@ -341,6 +349,7 @@ def solve_al(
         max_penalty=max_penalty,
         time_limit=time_limit,
         deadline=math.inf if time_limit is None else t0 + float(time_limit),
+        max_evaluations=max_evaluations,
     )
     fast = prob.array_path() if ARRAY_PATH else None
     fg = _Lagrangian(prob, mu) if fast is None else _ArrayLagrangian(prob, fast, mu)
@@ -401,11 +410,17 @@ def _iterate(
     """The outer iterations from ``it``: an inner solve, the multiplier step, the stopping
     rules (see :func:`solve_al`) and the penalty schedule; ``it`` holds where they end."""
     tol, ftol = cfg.tol, cfg.ftol
+    budget = cfg.max_evaluations
     for outer in range(cfg.max_outer):
+        if budget is not None and fg.evaluations >= budget:
+            _stop_at_best(it, f"evaluation budget of {budget} spent after {outer} outer "
+                              "iterations")
+            break
         f, grad, aux = fg(it.x)
         res = lbfgs(
             fg, it.x, f, grad, aux, memory, cfg.max_inner, cfg.gtol, cfg.tol_change,
             cfg.deadline, restart=RESTART,
+            max_eval=None if budget is None else budget - fg.evaluations + 1,
         )  # fmt: skip
         if not math.isfinite(res.f):
             it.status, it.message = Status.FAILED, "non-finite augmented Lagrangian"
@@ -441,21 +456,16 @@ def _iterate(
         if bar is not None:
             bar.update(1)
             bar.set_postfix(objective=f"{obj:.4g}", violation=f"{viol:.2g}")
-        settled = abs(obj - it.prev_obj) <= ftol * (1.0 + abs(obj)) or inner <= 1
+        # (an inner solve cut short by the evaluation budget has not settled)
+        cut = budget is not None and fg.evaluations >= budget
+        settled = abs(obj - it.prev_obj) <= ftol * (1.0 + abs(obj)) or (inner <= 1 and not cut)
         kkt = KKT_STOP and stationary and comp <= ftol * (1.0 + abs(obj))
         if viol <= tol and (settled or kkt or C == 0):
             it.status = Status.CONVERGED
             break
         if time.perf_counter() > cfg.deadline:
-            it.status = Status.TIME_LIMIT
-            it.state = it.best[2]
-            it.message = (
-                f"time limit of {cfg.time_limit:.3g} s reached after {outer + 1} outer "
-            ) + (
-                f"iterations; no feasible iterate, the least violating one ({it.best[1]:.3g})"
-                if it.best[0]
-                else "iterations; the best feasible iterate"
-            )
+            _stop_at_best(it, f"time limit of {cfg.time_limit:.3g} s reached after "
+                              f"{outer + 1} outer iterations", Status.TIME_LIMIT)
             break
         # the penalty grows while the violation stays well above tol, and also when it is
         # between tol and PENALTY_FLOOR tol but the inner solve no longer moves (at most one
@@ -481,6 +491,20 @@ def _iterate(
             else:
                 memory.reset()  # another penalty: another curvature
         it.prev_viol, it.prev_obj = viol, obj
+
+
+def _stop_at_best(it: _Outer, why: str, status: Status = Status.MAX_ITERATIONS) -> None:
+    """End the solve at the best iterate of the inner solves so far (the feasible one of
+    least objective, else the least violating one), with ``status`` and a message that says
+    ``why``; the starting point if no inner solve ended yet."""
+    it.status = status
+    if it.best is None:
+        it.message = f"{why}; the starting point"
+        return
+    it.state = it.best[2]
+    it.message = f"{why}; " + (
+        f"no feasible iterate, the least violating one ({it.best[1]:.3g})"
+        if it.best[0] else "the best feasible iterate")
 
 
 def _violation(prob: CouplingProblem, g: Tensor) -> float:

@@ -499,6 +499,7 @@ def lbfgs(
     tolerance_change: float,
     deadline: float = math.inf,
     restart: bool = True,
+    max_eval: int | None = None,
 ) -> InnerResult:
     """Minimise from ``x`` (``f, g, aux = fg(x)`` given) by L-BFGS with the strong Wolfe
     line search, the iteration and stopping rules of :class:`torch.optim.LBFGS` (``lr = 1``,
@@ -511,13 +512,15 @@ def lbfgs(
     which the line search finds no decrease, discards the model (the next step is steepest
     descent); without, the first stops the iteration and the second is taken.
     Stops early (after a completed iteration) once ``time.perf_counter()`` passes
-    ``deadline``. Returns the point reached, its ``f, g, aux``, the iterations and the
-    evaluations made (not counting the one at ``x``).
+    ``deadline``, and makes at most ``max_eval`` evaluations (counting the one at ``x``;
+    default ``1.25 max_iter``). Returns the point reached, its ``f, g, aux``, the
+    iterations and the evaluations made (not counting the one at ``x``).
     """
-    max_eval = max_iter * 5 // 4
+    cap = max_iter * 5 // 4
+    max_eval = cap if max_eval is None else min(cap, max_eval)
     evals = 1  # the evaluation at x, as torch counts it
     n_iter = 0
-    if max_abs(g) <= tolerance_grad:
+    if max_abs(g) <= tolerance_grad or max_eval <= 1:
         return InnerResult(x, f, g, aux, 0, 0)
     prev_g: Vector | None = None
     d = g

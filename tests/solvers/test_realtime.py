@@ -3,7 +3,9 @@
 * ``solve(..., time_limit=...)`` is an honest real-time budget: past it the solve returns
   status ``"time_limit"`` (not converged) at the best iterate met at the end of an inner
   solve (the feasible one of least objective, else the least violating one), with the
-  numbers of that iterate; a generous limit changes nothing.
+  numbers of that iterate; a generous limit changes nothing. ``max_evaluations`` is the
+  same budget in evaluations: never exceeded, the best iterate, nothing changed when it
+  suffices.
 * The KKT stopping rule: a converged solve meets stationarity ``|grad f + J^T lam|_inf <=
   gtol`` at the returned multipliers and the complementarity gap ``|lam^T g| <= ftol (1 +
   |f|)``, or stopped on the settled objective; either way near the optimum.
@@ -101,6 +103,40 @@ def test_time_limit_returns_best_iterate(monkeypatch, budget):
     else:
         want = min(hist, key=lambda h: h["max_violation"])
         assert res.objective == pytest.approx(want["objective"], rel=1e-12)
+
+
+def test_generous_evaluation_budget_changes_nothing():
+    problem = door_problem()
+    free = eds.solve(problem, **OPTIONS)
+    budgeted = eds.solve(problem, max_evaluations=free.evaluations, **OPTIONS)
+    assert budgeted.status == free.status
+    assert budgeted.objective == free.objective
+    assert budgeted.evaluations == free.evaluations
+    torch.testing.assert_close(budgeted.multipliers, free.multipliers, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("budget", [1, 7, 30, 45, 90])
+def test_evaluation_budget_is_never_exceeded_and_returns_the_best_iterate(budget):
+    """``max_evaluations``: the solve spends at most the budget, stops before it converges
+    (the door problem needs more than 90 evaluations), and returns the feasible inner end
+    point of least objective (else the least violating one), its numbers those of the
+    returned preferences; the same budget gives the same iterate twice."""
+    problem = door_problem()
+    opts = dict(OPTIONS, ftol=0.0, gtol=0.0)
+    res = eds.solve(problem, max_evaluations=budget, **opts)
+    assert res.evaluations <= budget
+    assert res.status == "max_iterations" and not res.converged
+    assert "evaluation budget" in res.message
+    hist = res.history
+    if hist:
+        feasible = [h for h in hist if h["max_violation"] <= OPTIONS["tol"]]
+        want = (min(feasible, key=lambda h: h["objective"]) if feasible
+                else min(hist, key=lambda h: h["max_violation"]))
+        assert res.objective == pytest.approx(want["objective"], rel=1e-12)
+    report = problem.violation_report(res.preferences)
+    assert res.max_violation == pytest.approx(max(float(v.max()) for v in report.values()))
+    again = eds.solve(problem, max_evaluations=budget, **opts)
+    assert again.objective == res.objective and again.evaluations == res.evaluations
 
 
 def test_kkt_stopping_rule():
