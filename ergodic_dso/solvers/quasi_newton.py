@@ -383,11 +383,15 @@ def cubic_min(x1, f1, g1, x2, f2, g2, bounds=None) -> float:
 
 
 def strong_wolfe(
-    fg, x, t, d, f, g, gtd, aux=None, c1=1e-4, c2=0.9, tolerance_change=1e-9, max_ls=25
+    fg, x, t, d, f, g, gtd, aux=None, c1=1e-4, c2=0.9, tolerance_change=1e-9, max_ls=25,
+    capped=False,
 ):
     """Strong Wolfe line search along ``d`` from ``x`` (``f, g, gtd`` at ``x``): the
     bracketing and cubic zoom of :func:`torch.optim.lbfgs._strong_wolfe` (same steps, same
     decisions), on Python floats. ``fg(x) -> (f, g, aux)``; ``aux`` is the one at ``x``.
+    It makes up to ``max_ls + 1`` evaluations, and more after non-finite values (the
+    back-off steps are not counted, as torch's); with ``capped`` they are, so that
+    ``max_ls + 1`` is a hard limit.
 
     Returns ``(f, g, aux, t, evaluations)`` at the accepted step ``t``.
     """
@@ -402,7 +406,7 @@ def strong_wolfe(
     gtd_new = _dot(g_new, d)
     t_prev, f_prev, g_prev, gtd_prev, aux_prev = 0.0, f, g, gtd, aux
     done = False
-    ls_iter = 0
+    ls_iter = evals - 1 if capped else 0
     bracket = bracket_f = bracket_g = bracket_gtd = bracket_aux = None
     while ls_iter < max_ls:
         if f_new > (f + c1 * t * gtd) or (ls_iter > 1 and f_new >= f_prev):
@@ -512,11 +516,14 @@ def lbfgs(
     which the line search finds no decrease, discards the model (the next step is steepest
     descent); without, the first stops the iteration and the second is taken.
     Stops early (after a completed iteration) once ``time.perf_counter()`` passes
-    ``deadline``, and makes at most ``max_eval`` evaluations (counting the one at ``x``;
-    default ``1.25 max_iter``). Returns the point reached, its ``f, g, aux``, the
+    ``deadline``. ``max_eval`` (default ``1.25 max_iter``, counting the evaluation at
+    ``x``): up to the default it is a hard budget; torch's own rule, kept without one,
+    lets the last line search make one more. Returns the point reached, its ``f, g, aux``, the
     iterations and the evaluations made (not counting the one at ``x``).
     """
     cap = max_iter * 5 // 4
+    # (torch's rule lets a line search make one evaluation past max_eval; a budget may not)
+    hard = max_eval is not None and max_eval <= cap
     max_eval = cap if max_eval is None else min(cap, max_eval)
     evals = 1  # the evaluation at x, as torch counts it
     n_iter = 0
@@ -552,7 +559,7 @@ def lbfgs(
                 continue
             break
         f_new, g_new, aux_new, t, ls_evals = strong_wolfe(
-            fg, x, t, d, f, g, gtd, aux, max_ls=max_eval - evals
+            fg, x, t, d, f, g, gtd, aux, max_ls=max_eval - evals - hard, capped=hard
         )
         evals += ls_evals
         if restart and model and not f_new < f and evals < max_eval:

@@ -72,8 +72,12 @@ the iterate is a KKT point to ``gtol``: with the current multipliers ``lambda`` 
 the simplex, ``w_i^*(lambda) = softmax(log r_i - sum_e lambda_e g_{e,i})``, are within
 ``||w_i - w_i^*||_1 <= gtol`` of ``w_i`` for every free agent, and complementarity
 ``lambda_e max(1 - value_e, 0) <= gtol``. ``"infeasible"`` when detected up front, when the
-multipliers run to their cap, or when the iteration stalls violated; ``"max_iterations"``
-otherwise. Reported multipliers are in objective units: ``mu = weight * lambda``, so that
+dual of a subproblem rises past the largest primal objective on the simplices (weak
+duality: no weights meet its constraints, ``_Dual``; a proof for a problem whose
+constraints are all linear, fixed partners and walls; for two free agents a statement
+about the linearisation at the current weights, as the next rule), when the multipliers
+run to their cap, or when the iteration stalls violated; ``"max_iterations"`` otherwise.
+Reported multipliers are in objective units: ``mu = weight * lambda``, so that
 ``weight * grad KL + sum_e mu_e grad(value_e)`` is constant on the support of each ``w_i``.
 
 References: Boyd & Vandenberghe, *Convex Optimization* (2004), ch. 5 (duality, entropy);
@@ -372,11 +376,21 @@ class _Dual:
     their indices (``F``: no agent), ``gv`` ``(E, 2, Nmax)`` the fields; ``rho`` ``(E,)`` the
     right-hand sides, ``base`` ``(F, Nmax)`` the logits ``log r + tau log w`` (``-inf`` off
     support).
+
+    **An infeasibility certificate.** The primal objective ``sum_i [KL(w_i' || r_i) + tau
+    KL(w_i' || w_i)]`` is convex on the simplices, so its largest value is at a vertex,
+    ``-base_{i,n}``: every feasible point, the optimum included, has an objective at most
+    ``cap = sum_i max_n (-base_{i,n})`` (over the supports). By weak duality a feasible
+    subproblem has ``D(lambda) <= cap`` for every ``lambda >= 0``; an ascent that passes
+    ``cap`` proves that no weights meet the linear constraints (:attr:`certified`).
     """
 
     def __init__(self, ga: Tensor, gv: Tensor, rho: Tensor, base: Tensor, tau: float) -> None:
         self.ga, self.gv, self.rho, self.base, self.t1 = ga, gv, rho, base, 1.0 + tau
         self.F, self.Nmax = base.shape
+        finite = torch.isfinite(base)
+        self.cap = float(-base.masked_fill(~finite, math.inf).amin(1).sum()) if self.F else 0.0
+        self.certified = False  # whether the last solve proved the subproblem infeasible
 
     def evaluate(self, lam: Tensor) -> tuple[float, Tensor, Tensor, Tensor]:
         """``D(lambda)``, ``grad D`` ``(E,)``, ``log w'`` and ``w'`` ``(F, Nmax)``."""
@@ -463,6 +477,9 @@ class _Dual:
             new, Dn, gn, logwn, wn = found
             moved = float((new - lam).abs().max())
             lam, D, g, logw, w = new, Dn, gn, logwn, wn
+            if D > self.cap + 1e-9 * (1.0 + abs(self.cap)):  # (weak duality: infeasible)
+                self.certified = True
+                break
             if moved <= 1e-12 * (1.0 + float(lam.abs().max())):
                 break
         return lam, logw, it
@@ -914,6 +931,18 @@ def solve_trajectory_weights(
             dtol = 0.1 * min(tol, gtol * 10) if Eff == 0 else 0.1 * tol
             lam, lwf, nit = dual.solve(lam, dtol)
             newton_total += nit
+            if dual.certified:
+                # no weights meet the subproblem's constraints: a proof where they are all
+                # linear and exact (fixed partners, walls), whatever the cold blocks do; for
+                # two free agents the rule the multipliers' cap applied before, reached at
+                # once (measured on ETH: going on with the SCP found few more plans and took
+                # up to 20 s a call)
+                logw = logw.clone()
+                logw[fl] = lwf
+                vals = values(logw)
+                viol = float((vals - 1.0).clamp_min(0.0).max()) if st["E"] else 0.0
+                status = Status.INFEASIBLE
+                break
             if Eff and _AA_MEMORY > 0:
                 lwf, fnorm = accel.step(logw[fl], lwf)
             step = float((torch.exp(lwf) - torch.exp(logw[fl])).abs().sum(1).max())

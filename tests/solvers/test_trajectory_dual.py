@@ -232,6 +232,95 @@ def test_jointly_infeasible_detected():
     assert res.max_violation > 1e-2
 
 
+def _two_walls(ratio_a: float, ratio_b: float, ref: list[float]):
+    """One free agent, four samples, two check times with a wall row each: samples 0 and 1
+    graze the wall at check time 1 (``ratio_b`` of the bound each) and not much at 0
+    (``ratio_a``), samples 2 and 3 the other way round. With ``a`` the weight on samples 0
+    and 1, the rows read ``ratio_a a + ratio_b (1 - a) <= 1`` and ``ratio_b a + ratio_a (1 -
+    a) <= 1``."""
+    S, N, pw = 2, 4, 0.02
+    mass = torch.tensor([[ratio_a, ratio_a, ratio_b, ratio_b],
+                         [ratio_b, ratio_b, ratio_a, ratio_a]], dtype=torch.float64) * pw
+    r = torch.tensor(ref, dtype=torch.float64)
+    X = [torch.zeros(S, N, 2, dtype=torch.float64)]
+    return TrajectoryWeightsProblem(
+        X, [r.log()], [torch.full((S,), 0.3, dtype=torch.float64)], [True], [],
+        torch.zeros(0, S, dtype=torch.float64), wall_mass=[mass], max_wall_mass=pw,
+    )
+
+
+def test_linearly_infeasible_rows_are_detected():
+    """Each wall row alone can be met (its smallest entry is half the bound: not detected up
+    front), both together cannot (``a >= 0.8`` and ``a <= 0.2``): "infeasible" in the first
+    iteration."""
+    pr = _two_walls(0.5, 3.0, [0.25] * 4)
+    res = solve_trajectory_weights(pr, tol=1e-3)
+    assert res.status == "infeasible"
+    assert res.iterations == 1
+    assert res.max_violation > 0.5  # (the best mixture violates a row by 3/4 at least)
+
+
+def _two_wall_dual(ratio_b: float, ref: list[float]):
+    """The dual of :func:`_two_walls`' rows (``ratio_a = 0.5``) and their matrix ``G``."""
+    from ergodic_dso.solvers.trajectory_dual import _Dual
+
+    G = torch.tensor([[0.5, 0.5, ratio_b, ratio_b], [ratio_b, ratio_b, 0.5, 0.5]],
+                     dtype=torch.float64)
+    ga = torch.tensor([[0, 1], [0, 1]])  # agent 0, and no second agent (index F = 1)
+    gv = torch.zeros(2, 2, 4, dtype=torch.float64)
+    gv[:, 0] = G
+    base = torch.tensor(ref, dtype=torch.float64).log()[None]
+    return _Dual(ga, gv, torch.ones(2, dtype=torch.float64), base, 0.0), G
+
+
+@pytest.mark.parametrize("ratio_b, feasible", [(3.0, False), (1.6, False), (1.4, True)])
+def test_dual_certificate_agrees_with_a_linear_program(ratio_b, feasible):
+    """``_Dual.certified`` (the ascent passed the largest primal objective on the simplex)
+    exactly when SciPy's ``linprog`` finds no weights with ``G w <= 1``; on the feasible
+    rows the dual's optimum is the closed-form KL projection (strong duality), below the
+    cap."""
+    from scipy.optimize import linprog
+
+    ref = [0.45, 0.45, 0.05, 0.05]
+    dual, G = _two_wall_dual(ratio_b, ref)
+    lp = linprog(np.zeros(4), A_ub=G.numpy(), b_ub=np.ones(2), A_eq=np.ones((1, 4)),
+                 b_eq=[1.0], bounds=[(0, None)] * 4)
+    assert (lp.status == 0) == feasible
+    lam, _, _ = dual.solve(torch.zeros(2, dtype=torch.float64), 1e-12, max_newton=200)
+    assert dual.certified == (not feasible)
+    D = dual.evaluate(lam)[0]
+    if feasible:
+        # the reference (a = 0.9) projected onto the row ratio_b a + 0.5 (1 - a) <= 1
+        a = min(0.9, 0.5 / (ratio_b - 0.5))
+        want = a * math.log(a / 0.9) + (1 - a) * math.log((1 - a) / 0.1)
+        assert D == pytest.approx(want, rel=1e-8) and D <= dual.cap
+    else:
+        assert D > dual.cap
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 98, 386])
+def test_dual_certificate_never_fires_on_random_feasible_duals(seed):
+    dual, lam0 = _random_dual(seed)
+    lam, _, _ = dual.solve(lam0, 1e-9, max_newton=200)
+    assert not dual.certified
+    assert dual.evaluate(lam)[0] <= dual.cap
+
+
+def test_linearly_feasible_rows_reach_the_closed_form():
+    """The same rows with ``ratio_b = 1.4``: feasible for ``4/9 <= a <= 5/9``. From a
+    reference with ``a = 0.9`` the optimum is its KL projection onto ``a = 5/9`` (the
+    binding row), ``KL = a log(a / 0.9) + (1 - a) log((1 - a) / 0.1)``: the certificate
+    never fires on a feasible problem."""
+    pr = _two_walls(0.5, 1.4, [0.45, 0.45, 0.05, 0.05])
+    res = solve_trajectory_weights(pr, tol=1e-6, gtol=1e-8)
+    assert res.status == "converged"
+    a = 5.0 / 9.0
+    want = a * math.log(a / 0.9) + (1 - a) * math.log((1 - a) / 0.1)
+    assert res.objective == pytest.approx(want, rel=1e-6)
+    w = res.log_weights[0].double().exp()
+    assert float(w[:2].sum()) == pytest.approx(a, rel=1e-6)
+
+
 def test_wall_constraint():
     pr = _scene(A=2, N=16, S=3, frac=0.6, seed=4)
     mass = torch.zeros(3, 16, dtype=torch.float64)
