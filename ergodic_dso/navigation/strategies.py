@@ -207,20 +207,26 @@ class Strategy(ABC):
 
     def _solve_motion(self, problem: CouplingProblem, warm: list[Preference] | None
                       ) -> SolveResult:
-        """A plan that is a motion, solved from at most two starts on a re-plan.
+        """A plan that is a motion; a re-plan whose warm plan can be executed makes at most
+        two solves.
 
-        * The first plan of an episode (no warm start): from a start in each passing basin
-          of the pairs that meet (:func:`~ergodic_dso.navigation.passing.passing_starts`),
-          else from the priors.
-        * A re-plan: from the previous plan shifted by a step (with its multipliers); where
-          pairs meet and that solve does not converge, or every ``side_check_every``
-          re-plans, also from *one* other basin, the basins other than the plan's own in
-          turn (:class:`SideMemory`). With ``replan_evaluations`` the check gets what the
-          warm solve left of it (it waits for a re-plan that leaves ``max_inner``), and
-          is kept only if it converges.
+        The starts: the passing basins of the pairs that meet
+        (:func:`~ergodic_dso.navigation.passing.passing_starts`: ``"right"``, ``"left"``,
+        ``"yield"``), the robot waiting where it stands (``"yield"``) and the priors
+        (``"prior"``).
+
+        * The first plan of an episode (no warm start): from every basin (from the priors
+          where nobody meets); from waiting and the priors too when the best of these
+          misses ``tol``.
+        * A re-plan: from the previous plan shifted by a step (with its multipliers). When
+          that solve does not converge, or misses ``tol``, also from *one* other start,
+          the starts other than the plan's own in turn (:class:`SideMemory`); while pairs
+          meet, every ``side_check_every`` re-plans, from one other basin likewise. With
+          ``replan_evaluations`` such a check gets what the warm solve left of it (it
+          waits for a re-plan that leaves ``max_inner``), and is kept only if it
+          converges.
         * When the best so far cannot be executed (relative violation above
-          ``stop_violation``, or ``tol`` without a stop rule): from every basin, then from
-          the robot waiting where it stands (``"yield"``) and from the priors.
+          ``stop_violation``, or ``tol`` without a stop rule): from every start.
 
         The feasible result of least objective is kept (else the least violating one;
         :func:`best_result`). Records the choice in ``self._passing``."""
@@ -232,54 +238,65 @@ class Strategy(ABC):
         free = [m != "fixed" for m in problem.modes]
         contact = [float(problem.radii[i] + problem.radii[j]) for i, j in problem.pairs]
 
-        def basins(prefs: list[Preference]) -> list:
-            if not cfg.passing_sides:
-                return []
-            return passing_starts(prefs, problem.motion.start, free, problem.pairs, contact)
+        def starts(prefs: list[Preference], extra: bool) -> dict[str, dict[str, Any]]:
+            """The starts from ``prefs`` (name: the keywords of its solve): the passing
+            basins and, with ``extra``, waiting and the priors."""
+            out: dict[str, dict[str, Any]] = {}
+            if cfg.passing_sides:
+                for st in passing_starts(prefs, problem.motion.start, free, problem.pairs,
+                                         contact):
+                    out[st.name] = {"warm_start": st.preferences}
+            if extra:
+                held = yield_start(prefs, problem.motion.start, free)
+                if "yield" not in out and held is not None:
+                    out["yield"] = {"warm_start": held.preferences}
+                out["prior"] = {}
+            return out
+
+        def one(cands: dict[str, dict[str, Any]], first: SolveResult) -> dict[str, dict]:
+            """One start of ``cands`` (the next in turn), within the re-plan's budget."""
+            nonlocal check
+            if cfg.replan_evaluations is not None:
+                left = cfg.replan_evaluations - first.evaluations
+                if left < cfg.max_inner:  # too little left: the check waits
+                    return {}
+                check = {"max_evaluations": left}
+            pick = memory.pick(list(cands)) if cands else None
+            return {} if pick is None else {pick: cands[pick]}
 
         tried: list[tuple[str, SolveResult]] = []
-        if warm is not None and last is not None and len(last.preferences) == problem.A:
+        check: dict[str, Any] = {}
+        replan = warm is not None and last is not None and len(last.preferences) == problem.A
+        if replan:
             shifted = receding_candidates(last, problem.T)[0]
             first = solve(problem, candidates=[shifted], **opts)
             tried.append(("warm", first))
-            check: dict[str, Any] = {}
-            due = memory.due(cfg.side_check_every) or not first.converged
+            due = memory.due(cfg.side_check_every)  # (counts the re-plan)
             if first.max_violation > limit:
-                starts = basins(first.preferences)
-            elif cfg.passing_sides and due:
-                # the check gets what the warm solve left of the re-plan's budget; with less
-                # than an inner solve's worth left it waits for a cheaper re-plan
-                left = (None if cfg.replan_evaluations is None
-                        else cfg.replan_evaluations - first.evaluations)
-                starts = basins(first.preferences) if left is None or left >= cfg.max_inner \
-                    else []
-                pick = memory.pick([st.name for st in starts]) if starts else None
-                starts = [st for st in starts if st.name == pick]
-                check = {"max_evaluations": left} if left is not None else {}
+                todo = starts(first.preferences, extra=True)
+            elif not first.converged or first.max_violation > cfg.tol:
+                todo = one(starts(first.preferences, extra=True), first)
+            elif due:
+                todo = one(starts(first.preferences, extra=False), first)
             else:
-                starts = []
+                todo = {}
         else:
-            check = {}
-            starts = basins(problem.init)
-        for st in starts:
-            tried.append((st.name, solve(problem, warm_start=st.preferences, **check, **opts)))
-        if not tried:
-            tried.append(("prior", solve(problem, **opts)))
+            todo = starts(problem.init, extra=False) or {"prior": {}}
+        for n, kw in todo.items():
+            tried.append((n, solve(problem, **kw, **check, **opts)))
         # a check cut short by its budget is not compared: an augmented Lagrangian iterate
         # approaches the bound from outside, its objective below the optimum's
         pool = [(n, r) for n, r in tried if not check or n == "warm" or r.converged]
         name, best = best_result(pool, cfg.tol)
-        if best.max_violation > limit:
-            # No start led to a plan that can be executed. A warm start, or the prior whose
-            # straight line may run into a door frame, can sit where a constraint has no
-            # gradient, deep inside a wall; the robot waiting where it stands cannot: solve
-            # from it (and from the prior, if not yet tried) and keep the best.
+        if best.max_violation > (limit if replan else cfg.tol):
+            # No start led to a plan that can be executed (the first plan: none met the
+            # bounds). A warm start, or the prior whose straight line may run into a door
+            # frame, can sit where a constraint has no gradient, deep inside a wall; the
+            # robot waiting where it stands cannot: solve from every start not yet tried.
             names = {n for n, _ in tried}
-            held = yield_start(tried[0][1].preferences, problem.motion.start, free)
-            if "yield" not in names and held is not None:
-                tried.append(("yield", solve(problem, warm_start=held.preferences, **opts)))
-            if "prior" not in names:
-                tried.append(("prior", solve(problem, **opts)))
+            for n, kw in starts(tried[0][1].preferences, extra=True).items():
+                if n not in names:
+                    tried.append((n, solve(problem, **kw, **opts)))
             name, best = best_result(tried, cfg.tol)
         memory.chose(name)
         self._passing = passing_record(name, tried)

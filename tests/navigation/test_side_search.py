@@ -3,10 +3,10 @@
 * :class:`SideMemory` counts the re-plans between checks and takes the basins other than the
   plan's own in turn.
 * A warm-started re-plan whose plan can be executed solves from the warm start and at most
-  one other basin (none between the checks); the first plan of an episode solves from every
-  basin.
+  one other start (none between the checks while the warm solve converges within ``tol``);
+  the first plan of an episode solves from every basin.
 * A re-plan whose warm plan cannot be executed (relative violation above the stop rule's)
-  solves from every basin (and from the priors where none of them can be executed).
+  solves from every start: the basins, waiting and the priors.
 * With ``replan_evaluations`` the check spends at most what the warm solve left, and a
   check cut short is never the plan.
 * ``dsc-particle``: a re-plan solves the samples of its own side, the other side only on a
@@ -94,14 +94,18 @@ def test_a_replan_solves_from_the_warm_start_and_at_most_one_basin(gaussian_epis
         since += 1
         others = starts[1:]
         assert len(others) <= 1
-        warm_converged = d["passing_starts"]["warm"]["status"] == "converged"
+        warm = d["passing_starts"]["warm"]
+        sound = warm["status"] == "converged" and warm["max_violation"] <= cfg.tol
         if others:
-            # a check: due, or the warm solve did not converge; never the plan's own basin
-            assert since >= cfg.side_check_every or not warm_converged
-            assert others[0] in BASINS and others[0] != basin
+            # a check: due, or the warm solve did not converge or missed tol; never from
+            # the plan's own basin; waiting and the priors only after a missed tol
+            assert since >= cfg.side_check_every or not sound
+            assert others[0] != basin
+            assert others[0] in BASINS or (others[0] == "prior"
+                                           and warm["max_violation"] > cfg.tol)
             since = 0
         else:
-            assert since < cfg.side_check_every and warm_converged
+            assert since < cfg.side_check_every and sound
         if d["passing"] != "warm":
             basin = d["passing"]
     assert any(len(d["passing_starts"]) == 2 for d in diags[1:])  # some check was made
@@ -109,9 +113,8 @@ def test_a_replan_solves_from_the_warm_start_and_at_most_one_basin(gaussian_epis
 
 def test_a_replan_that_cannot_be_executed_searches_every_basin(monkeypatch):
     """The warm solve reported beyond the stop rule (its violation inflated by a wrapper of
-    the strategies' ``solve``): the re-plan then solves from every basin (the right, left
-    and yield starts) and keeps one of them; the priors only where none of these can be
-    executed either."""
+    the strategies' ``solve``): the re-plan then solves from every start, the basins
+    (right, left, yield) and the priors, and keeps one of them."""
     cfg = PlannerConfig(horizon=12)
     strategy = make_strategy("dsc-gaussian", cfg)
     robot, person = np.array([-2.5, 0.0]), np.array([2.5, 0.0])
@@ -126,11 +129,7 @@ def test_a_replan_that_cannot_be_executed_searches_every_basin(monkeypatch):
 
     monkeypatch.setattr(strategies, "solve", reported_unsafe)
     plan = strategy.plan(_head_on(robot + [0.2, 0.0], person - [0.24, 0.0], cfg))
-    starts = plan.diagnostics["passing_starts"]
-    assert set(starts) == {"warm"} | BASINS or (
-        set(starts) == {"warm", "prior"} | BASINS
-        and min(st["max_violation"] for n, st in starts.items() if n in BASINS)
-        > cfg.stop_violation)
+    assert set(plan.diagnostics["passing_starts"]) == {"warm", "prior"} | BASINS
     assert plan.diagnostics["passing"] != "warm"
 
 
