@@ -126,11 +126,11 @@ class PlannerConfig:
     passing_sides : bool, the first plan of an episode solves from a start in each passing
         basin (left, right, yield) of the pairs that meet
         (:mod:`ergodic_dso.navigation.passing`) and keeps the best feasible plan; a re-plan
-        solves from the warm start and, where pairs meet and that solve does not converge
-        or every ``side_check_every`` re-plans, from one other basin; from all of them (and
-        from waiting and the priors) when the warm plan's relative violation exceeds
-        ``stop_violation`` (``tol`` without a stop rule). ``dsc-particle`` likewise with
-        the samples on each side
+        solves from the warm start and, when that solve does not converge or misses
+        ``tol``, from one other start (a basin, waiting or the priors, in turn), and every
+        ``side_check_every`` re-plans while pairs meet from one other basin; from all of
+        them when the warm plan's relative violation exceeds ``stop_violation`` (``tol``
+        without a stop rule). ``dsc-particle`` likewise with the samples on each side
     side_check_every : int, re-plans between two checks of another passing basin (one
         basin per check, the others in turn)
     replan_evaluations : int or None, a budget of the Gaussian strategies' re-plans in
