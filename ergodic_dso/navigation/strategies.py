@@ -253,19 +253,21 @@ class Strategy(ABC):
                 out["prior"] = {}
             return out
 
-        def one(cands: dict[str, dict[str, Any]], first: SolveResult) -> dict[str, dict]:
-            """One start of ``cands`` (the next in turn), within the re-plan's budget."""
-            nonlocal check
+        def one(cands: dict[str, dict[str, Any]], first: SolveResult
+                ) -> tuple[dict[str, dict[str, Any]], dict[str, Any]]:
+            """One start of ``cands`` (the next in turn) and the budget of its solve (the
+            evaluations the warm solve ``first`` left of ``replan_evaluations``)."""
+            budget: dict[str, Any] = {}
             if cfg.replan_evaluations is not None:
                 left = cfg.replan_evaluations - first.evaluations
                 if left < cfg.max_inner:  # too little left: the check waits
-                    return {}
-                check = {"max_evaluations": left}
+                    return {}, {}
+                budget = {"max_evaluations": left}
             pick = memory.pick(list(cands)) if cands else None
-            return {} if pick is None else {pick: cands[pick]}
+            return ({}, {}) if pick is None else ({pick: cands[pick]}, budget)
 
         tried: list[tuple[str, SolveResult]] = []
-        check: dict[str, Any] = {}
+        check: dict[str, Any] = {}  # the budget of a check (empty: none)
         replan = warm is not None and last is not None and len(last.preferences) == problem.A
         if replan:
             shifted = receding_candidates(last, problem.T)[0]
@@ -275,9 +277,9 @@ class Strategy(ABC):
             if first.max_violation > limit:
                 todo = starts(first.preferences, extra=True)
             elif not first.converged or first.max_violation > cfg.tol:
-                todo = one(starts(first.preferences, extra=True), first)
+                todo, check = one(starts(first.preferences, extra=True), first)
             elif due:
-                todo = one(starts(first.preferences, extra=False), first)
+                todo, check = one(starts(first.preferences, extra=False), first)
             else:
                 todo = {}
         else:
@@ -360,7 +362,8 @@ def _anchored(motion: Motion, problem: CouplingProblem, last: SolveResult | None
         elif isinstance(ref, GaussianPreference):
             rows.append(ref.cholesky[0].to(problem.dtype))
         else:  # (no spread rows for this agent)
-            rows.append(torch.zeros(problem.d, problem.d, dtype=problem.dtype))
+            rows.append(torch.zeros(problem.d, problem.d, dtype=problem.dtype,
+                                    device=problem.device))
     return replace(motion, spread_anchor=torch.stack(rows))
 
 

@@ -264,8 +264,8 @@ def interpolate(p: Preference, start: Tensor, k: int) -> Preference:
 
 def spread_rows(chol: Tensor, anchor: Tensor, max_spread_step: Tensor) -> Tensor:
     """``||L^t - L^{t-1}||_F^2 / c^2 - 1`` for Cholesky factors ``chol (F, T, d, d)``,
-    ``L^{-1}`` = ``anchor (F, d, d)`` (the reference's step 0), ``max_spread_step (F,)``;
-    returns ``(F, T)``."""
+    ``L^{-1}`` = ``anchor (F, d, d)`` (:meth:`~ergodic_dso.CouplingProblem.spread_anchor`),
+    ``max_spread_step (F,)``; returns ``(F, T)``."""
     prev = torch.cat([anchor.unsqueeze(1), chol[:, :-1]], 1)
     diff = chol - prev
     return (diff * diff).sum((-2, -1)) / (max_spread_step * max_spread_step)[:, None] - 1.0
@@ -472,7 +472,7 @@ def _steps_transpose(g):
 
 def spread_rows2(ops, l0, l1, l2, anchor, spread2):
     """:func:`spread_rows` on the factor entries ``l0, l1, l2 (F, T)`` of the spread agents,
-    ``anchor (F, 3)`` the reference's step-0 entries: ``(F, T)`` values and the entry
+    ``anchor (F, 3)`` the anchor's entries: ``(F, T)`` values and the entry
     changes ``(d0, d1, d2)``, each ``(F, T)``."""
     diffs = [e - _shift_in(ops, e, anchor[:, n]) for n, e in enumerate((l0, l1, l2))]
     sq = diffs[0] * diffs[0] + diffs[1] * diffs[1] + diffs[2] * diffs[2]

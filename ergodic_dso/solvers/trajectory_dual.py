@@ -455,7 +455,9 @@ class _Dual:
         return None
 
     def solve(self, lam: Tensor, dtol: float, max_newton: int = 60) -> tuple[Tensor, Tensor, int]:
-        """Projected Newton ascent from ``lam``; returns ``lambda``, ``log w'``, iterations."""
+        """Projected Newton ascent from ``lam``; returns ``lambda``, ``log w'``, iterations
+        (and sets :attr:`certified`)."""
+        self.certified = False
         D, g, logw, w = self.evaluate(lam)
         it = 0
         for it in range(1, max_newton + 1):  # noqa: B007
