@@ -5,6 +5,7 @@ Run from the repository root::
 
     OMP_NUM_THREADS=1 python benchmarks/bench_gaussian_motion.py                 # both parts
     OMP_NUM_THREADS=1 python benchmarks/bench_gaussian_motion.py --no-closed-loop
+    OMP_NUM_THREADS=1 python benchmarks/bench_gaussian_motion.py --walls --walls-closed-loop
 
 **One evaluation.** The robot's first warm-started ``solve`` call of the case study's
 ``dsc-gaussian`` closed loop (the bottleneck, the cooperative person, the defaults of
@@ -15,6 +16,14 @@ compiled sweeps of :mod:`ergodic_dso.problem._fused2`; ``numpy``: the array kern
 ``torch``). ``--rounds`` interleaved rounds of ``--calls`` evaluations per path; it prints
 the median per evaluation, its ratio to ``numpy``, and the largest differences of the
 values and the gradient between the paths.
+
+**The walls' negligible terms** (``--walls``). The same evaluation, and the robot's
+evaluations at the start of every solve of its first ``--time`` simulated seconds of the
+case study (``ptp``: a constant spread; ``dsc-gaussian``: a moving one), with the wall
+masses' negligible terms left out (the default, ``measures/_bvn2_numba.py``, "Negligible
+terms") and kept (``FusedGaussian2.neglect = inf``), interleaved rounds; then, with
+``--walls-closed-loop``, each strategy's closed loop both ways one after the other (the
+module default :data:`~ergodic_dso.problem._fused2.NEGLIGIBLE`), like the comparison below.
 
 **The closed loop.** ``--strategies`` (default ``ptp``, ``tsc``, ``dsc-gaussian``) each
 drive the robot through the case study (``simulate`` on its defaults, ``--time`` simulated
@@ -98,6 +107,85 @@ def bench_evaluation(args) -> None:
               f"{float((g - f_g).abs().max()):.1e}, gradient {dg:.1e} (largest entry {scale:.1f})")
 
 
+def bench_walls(args) -> None:
+    """The fused evaluation with the walls' negligible terms left out and kept."""
+    import math
+
+    from diagnose_motion import robot_calls
+
+    from ergodic_dso.measures._boxes import NEGLIGIBLE
+
+    print("\nthe fused evaluation and its VJP at the start of the robot's solves, the walls' "
+          "negligible terms left out (default) and kept (neglect = inf), us per evaluation")
+    print(f"{'strategy':14s} {'calls':>5s} {'left out':>9s} {'kept':>7s} {'kept / left out':>16s}"
+          f" {'|d constraints|':>16s} {'|d gradient|':>13s}")
+    for name in ("ptp", "dsc-gaussian"):
+        problems = [c[0] for c in robot_calls(name, args.time)]
+        cases = []
+        for problem in problems:
+            fast = problem.evaluator.array_path()
+            if fast is None or not fast.walls:
+                continue
+            x = torch.cat([v.detach().reshape(-1) for v in problem.variables()]).double().numpy()
+            cases.append((fast, x, np.linspace(0.5, 1.5, fast.rows)))
+        times: dict[str, list[float]] = {"left out": [], "kept": []}
+        dc = dgrad = 0.0
+        for fast, x, w in cases:
+            fast.neglect = NEGLIGIBLE
+            e = fast.evaluate_array(x)
+            fast.neglect = math.inf
+            f = fast.evaluate_array(x)
+            dc = max(dc, float(np.abs(e.constraints - f.constraints).max()))
+            dgrad = max(dgrad, float(np.abs(e.backward(0.7, w) - f.backward(0.7, w)).max()))
+        for _ in range(args.rounds):
+            for label, q in (("left out", NEGLIGIBLE), ("kept", math.inf)):
+                per = []
+                for fast, x, w in cases:
+                    fast.neglect = q
+                    fast.evaluate_array(x).backward(0.7, w)
+                    t0 = time.perf_counter()
+                    for _ in range(args.calls):
+                        fast.evaluate_array(x).backward(0.7, w)
+                    per.append((time.perf_counter() - t0) / args.calls * 1e6)
+                times[label].append(statistics.median(per))
+        for fast, _, _ in cases:
+            fast.neglect = NEGLIGIBLE
+        a, b = statistics.median(times["left out"]), statistics.median(times["kept"])
+        print(f"{name:14s} {len(cases):5d} {a:9.1f} {b:7.1f} {b / a:16.2f} {dc:16.1e} "
+              f"{dgrad:13.1e}")
+
+
+def bench_walls_closed_loop(args) -> None:
+    """The closed loop with the walls' negligible terms left out and kept."""
+    import math
+
+    import ergodic_dso.problem._fused2 as fused2
+
+    torch.set_num_threads(1)
+    default = fused2.NEGLIGIBLE
+    print(f"\nthe case study's closed loop ({args.time:g} s simulated), the walls' negligible "
+          "terms left out (default) and kept, every planning call of the robot, ms")
+    try:
+        for name in args.strategies:
+            runs: dict[str, list[dict]] = {"left out": [], "kept": []}
+            for k in range(args.loop_rounds):
+                for label, q in (("left out", default), ("kept", math.inf)):
+                    fused2.NEGLIGIBLE = q
+                    r = _episode(name, args.time)
+                    runs[label].append(r)
+                    print(f"{name:14s} {label:9s} round {k + 1} {r['calls']:3d} calls, median "
+                          f"{r['median']:4.0f} mean {r['mean']:4.0f} max {r['max']:4.0f} ms, "
+                          f"<100ms {100 * r['under100']:3.0f}%, episode {r['wall']:5.1f} s  "
+                          f"{r['status']}, goal {r['goal']:.2f} s, door gap {r['gap']:.2f} s",
+                          flush=True)
+            ratios = [a["wall"] / b["wall"] for a, b in zip(runs["kept"], runs["left out"],
+                                                            strict=True)]
+            print(f"{name:14s} kept / left out, episode wall time per round: "
+                  + ", ".join(f"{x:.2f}x" for x in ratios))
+    finally:
+        fused2.NEGLIGIBLE = default
+
+
 def _episode(name: str, seconds: float) -> dict:
     from ergodic_dso.navigation.scenes import bottleneck
     from ergodic_dso.navigation.simulation import SimulationConfig, simulate
@@ -165,6 +253,12 @@ def main(argv=None) -> None:
     ap.add_argument("--no-closed-loop", action="store_true")
     ap.add_argument("--time", type=float, default=20.0, help="simulated seconds per episode")
     ap.add_argument("--strategies", nargs="+", default=["ptp", "tsc", "dsc-gaussian"])
+    ap.add_argument("--walls", action="store_true",
+                    help="only the walls' negligible terms, left out and kept (evaluations)")
+    ap.add_argument("--walls-closed-loop", action="store_true",
+                    help="with --walls: also the closed loop both ways")
+    ap.add_argument("--loop-rounds", type=int, default=2,
+                    help="alternating rounds of the closed loop with --walls-closed-loop")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     from ergodic_dso.problem._fused2 import kernels
@@ -174,6 +268,11 @@ def main(argv=None) -> None:
     from ergodic_dso.problem import compile_kernels
 
     print(f"compiling (or loading) the fused kernels: {compile_kernels():.2f} s")
+    if args.walls:
+        bench_walls(args)
+        if args.walls_closed_loop:
+            bench_walls_closed_loop(args)
+        return
     if not args.no_evaluation:
         bench_evaluation(args)
     if not args.no_closed_loop:

@@ -22,6 +22,7 @@ from torch import Tensor
 from ergodic_dso.measures._ops import TorchOps
 
 __all__ = [
+    "NEGLIGIBLE",
     "active_cells",
     "box_mass_diag",
     "box_mass_diag_vjp",
@@ -131,6 +132,10 @@ def corner_rules() -> tuple[np.ndarray, np.ndarray]:
 #: ``l2`` below ``1e-8 |l1|`` rounds ``rho`` to exactly 1, where ``1 / sqrt(1 - rho^2)`` is
 #: infinite); the mass moves by less than ``1e-6 sqrt(1 - RHO_MAX)``
 RHO_MAX = 1.0 - 1e-12
+
+#: The compiled wall masses leave out terms bounded by ``exp(-NEGLIGIBLE)`` (5.7e-19;
+#: :mod:`~ergodic_dso.measures._bvn2_numba`, "Negligible terms").
+NEGLIGIBLE = 42.0
 
 #: at most this many panels of ``log t`` in the integral of a correlation ``|rho| >=
 #: RHO_LIMIT`` (:mod:`~ergodic_dso.measures._bvn2_numba`), each a :func:`tail_rule`

@@ -52,9 +52,34 @@ The partials are those of the exact mass (not of the quadrature):
 
 The cells a point can reach are picked by the test of
 :func:`~ergodic_dso.measures._boxes.active_cells` (the smaller marginal mass above
-``threshold``). Per reachable cell and ``|rho| < RHO_LIMIT`` this is 12 normal CDFs and ``4 n
-+ 8`` exponentials, where the 24-node Genz cubature this replaced took 24 inverse CDFs, 53
-CDFs and 72 exponentials.
+``threshold``). Per reachable cell and ``|rho| < RHO_LIMIT`` this is at most 12 normal CDFs
+and ``4 n + 8`` exponentials, where the 24-node Genz cubature this replaced took 24 inverse
+CDFs, 53 CDFs and 72 exponentials.
+
+**Negligible terms.** Most cells are walls far longer than a spread, so most corners and
+edges lie many deviations away, where their terms are below the resolution of any wall
+constraint. :func:`box_mass` leaves out a term when a bound on it is below ``exp(-Q)``
+(``Q = NEGLIGIBLE = 42``, ``exp(-42) = 5.7e-19``; ``neglect = inf`` keeps every term), by
+these bounds:
+
+* a cell with an axis interval entirely beyond ``z = sqrt(2 Q) = 9.17`` standard units
+  (``A_k >= z`` or ``B_k <= -z``) is left out: its mass is at most ``Phi(-z) = 2.4e-20``;
+* an axis interval from below ``-z`` to beyond ``z`` has the CDF difference 1, what ``Phi(b)
+  - Phi(a)`` rounds to in float64 there;
+* below ``RHO_LIMIT``, a corner ``(h, k)`` with ``h^2 + k^2 >= 2 Q (1 + |rho|)`` is left out
+  of both the corner sum and ``dG / drho``: every node's exponent ``(h k s_i - (h^2 + k^2) /
+  2) c_i = -(h^2 - 2 s_i h k + k^2) / (2 (1 - s_i^2))`` is at most ``-(h^2 + k^2) / (2 (1 +
+  |s_i|)) <= -Q`` (``|s_i| <= |rho|``), so the corner's share of the mass is at most
+  ``|asin rho| / (4 pi) sum_i w_i exp(-Q) <= exp(-Q) / 4``, and its density ``phi2`` at most
+  ``exp(-Q) / (2 pi sqrt(1 - RHO_LIMIT^2)) < 0.42 exp(-Q)``;
+* an edge at ``A^2 >= 2 Q`` is left out of the partials: its density times a conditional
+  mass is at most ``phi(A) < 0.4 exp(-Q)``, and ``|A| phi(A) < 3.7 exp(-Q)``.
+
+So a mass moves by less than ``exp(-Q)`` per cell, a partial by less than ``10 exp(-Q)``
+per cell over the deviation it is divided by: at a wall bound ``p_wall = 0.01``, a
+constraint ``P(W) / p_wall - 1`` by less than ``6e-17`` per cell, below its own round-off.
+Above ``RHO_LIMIT`` (rare) the first two rules apply. On the case study's problems this
+halves the time of an evaluation's walls (``benchmarks/bench_gaussian_motion.py``).
 
 The normal CDF is SciPy's own (``scipy.special.cython_special``, called through its C entry
 point), the function :class:`~ergodic_dso.measures._ops.NumpyOps` uses; the arithmetic is in
@@ -70,9 +95,16 @@ import numpy as np
 from numba import njit, types
 from numba.extending import get_cython_function_address
 
-from ergodic_dso.measures._boxes import MAX_PANELS, RHO_LIMIT, RHO_MAX, corner_rules, tail_rule
+from ergodic_dso.measures._boxes import (
+    MAX_PANELS,
+    NEGLIGIBLE,
+    RHO_LIMIT,
+    RHO_MAX,
+    corner_rules,
+    tail_rule,
+)
 
-__all__ = ["RHO_LIMIT", "box_mass", "mass_jacobian", "walls"]
+__all__ = ["NEGLIGIBLE", "RHO_LIMIT", "box_mass", "mass_jacobian", "walls"]
 
 # SciPy's double ndtr(double, int skip_dispatch), bound by symbol name (so that the compiled
 # kernels can be cached: the address is resolved when they are loaded)
@@ -96,6 +128,22 @@ def _ndtr_diff(a: float, b: float) -> float:
     if a > 0.0:
         return _ndtr(-a, 0) - _ndtr(-b, 0)
     return _ndtr(b, 0) - _ndtr(a, 0)
+
+
+@njit(cache=True, error_model="numpy")
+def axis_mass(a: float, b: float, zf: float) -> float:
+    """``Phi(b) - Phi(a)``; 1 for ``a <= -zf`` and ``b >= zf`` (``zf >= 9``: what it rounds
+    to)."""
+    if a <= -zf and b >= zf:
+        return 1.0
+    return _ndtr_diff(a, b)
+
+
+@njit(cache=True, error_model="numpy")
+def far_cell(A0: float, B0: float, A1: float, B1: float, zf: float) -> bool:
+    """Whether a cell ``[A0, B0] x [A1, B1]`` in standard units lies beyond ``zf`` on an
+    axis (its mass at most ``Phi(-zf)``)."""
+    return A0 >= zf or B0 <= -zf or A1 >= zf or B1 <= -zf
 
 
 @njit(cache=True, error_model="numpy")
@@ -159,11 +207,19 @@ def _phi2(h, k, rho, ir2, ir):
 
 
 @njit(cache=True, error_model="numpy")
-def box_mass(mb0, mb1, e0, e1, e2, cells, threshold, jac):
+def _edge(e, ee, lo, hi, rho, ir, zf):
+    """The mass's partial along an edge at ``e`` (``ee = e^2``) in standard units: the
+    density ``phi(e)`` times the conditional mass of the other axis's ``[lo, hi]`` there."""
+    return _C * math.exp(-0.5 * ee) * axis_mass((lo - rho * e) * ir, (hi - rho * e) * ir, zf)
+
+
+@njit(cache=True, error_model="numpy")
+def box_mass(mb0, mb1, e0, e1, e2, cells, threshold, jac, neglect=NEGLIGIBLE):
     """The mass of ``N((mb0, mb1), L L^T)``, ``L = [[e0, 0], [e1, e2]]``, in the union of
     ``cells (R, 2, 2)`` and its partials ``d / d (m0, m1, l0, l1, l2)`` written into ``jac
     (5,)``, by the corner CDFs of the module docstring. The per-cell masses are clipped at
-    zero (round-off can leave ``-1e-17`` where the true mass is below it)."""
+    zero (round-off can leave ``-1e-17`` where the true mass is below it); terms bounded
+    by ``exp(-neglect)`` are left out (the module docstring; ``inf``: none)."""
     s1 = math.sqrt(e1 * e1 + e2 * e2)
     rho = max(-RHO_MAX, min(RHO_MAX, e1 / s1))
     high = not abs(rho) < RHO_LIMIT
@@ -182,15 +238,21 @@ def box_mass(mb0, mb1, e0, e1, e2, cells, threshold, jac):
     a = math.sqrt(r2)
     ir2 = 1.0 / r2
     ir = 1.0 / a
+    qe = 2.0 * neglect  # an edge beyond this A^2 is left out
+    qc = qe * (1.0 + abs(rho))  # a corner beyond this h^2 + k^2
+    zf = math.sqrt(qe)  # a cell beyond this on an axis
     tot = g_m0 = g_m1 = g_l0 = g_s1 = g_rho = 0.0
     for r in range(cells.shape[0]):
         # standard units, and the test of active_cells: both marginal masses above the
         # threshold
         A0, B0, A1, B1 = cell_units(cells, r, mb0, mb1, e0, s1)
-        p0 = _ndtr_diff(A0, B0)
-        p1 = _ndtr_diff(A1, B1)
+        if far_cell(A0, B0, A1, B1, zf):
+            continue
+        p0 = axis_mass(A0, B0, zf)
+        p1 = axis_mass(A1, B1, zf)
         if not min(p0, p1) > threshold:
             continue
+        a0, b0, a1, b1 = A0 * A0, B0 * B0, A1 * A1, B1 * B1
         if high:
             if rho > 0.0:
                 mass = _line_mass(A0, B0, A1, B1) - (
@@ -202,29 +264,37 @@ def box_mass(mb0, mb1, e0, e1, e2, cells, threshold, jac):
                     _tail_integral(B0, -B1, a) - _tail_integral(A0, -B1, a)
                     - _tail_integral(B0, -A1, a) + _tail_integral(A0, -A1, a)
                 )
-        else:
-            mass = p0 * p1 + scale * (
-                _corner_sum(B0, B1, s, c, gw, n)
-                - _corner_sum(A0, B1, s, c, gw, n)
-                - _corner_sum(B0, A1, s, c, gw, n)
-                + _corner_sum(A0, A1, s, c, gw, n)
+            g_rho += (
+                _phi2(B0, B1, rho, ir2, ir)
+                - _phi2(A0, B1, rho, ir2, ir)
+                - _phi2(B0, A1, rho, ir2, ir)
+                + _phi2(A0, A1, rho, ir2, ir)
             )
+        else:
+            # the corners, each with its share of the mass and of dG / drho
+            # (summed in the order of the full expression, so that nothing left out gives
+            # the same rounding)
+            corners = dens = 0.0
+            if b0 + b1 < qc:
+                corners += _corner_sum(B0, B1, s, c, gw, n)
+                dens += _phi2(B0, B1, rho, ir2, ir)
+            if a0 + b1 < qc:
+                corners -= _corner_sum(A0, B1, s, c, gw, n)
+                dens -= _phi2(A0, B1, rho, ir2, ir)
+            if b0 + a1 < qc:
+                corners -= _corner_sum(B0, A1, s, c, gw, n)
+                dens -= _phi2(B0, A1, rho, ir2, ir)
+            if a0 + a1 < qc:
+                corners += _corner_sum(A0, A1, s, c, gw, n)
+                dens += _phi2(A0, A1, rho, ir2, ir)
+            mass = p0 * p1 + scale * corners
+            g_rho += dens
         tot += max(mass, 0.0)
-        g_rho += (
-            _phi2(B0, B1, rho, ir2, ir)
-            - _phi2(A0, B1, rho, ir2, ir)
-            - _phi2(B0, A1, rho, ir2, ir)
-            + _phi2(A0, A1, rho, ir2, ir)
-        )
         # each edge: its density times the conditional mass of the other axis along it
-        gA0 = -_C * math.exp(-0.5 * A0 * A0) * _ndtr_diff((A1 - rho * A0) * ir,
-                                                          (B1 - rho * A0) * ir)
-        gB0 = _C * math.exp(-0.5 * B0 * B0) * _ndtr_diff((A1 - rho * B0) * ir,
-                                                         (B1 - rho * B0) * ir)
-        gA1 = -_C * math.exp(-0.5 * A1 * A1) * _ndtr_diff((A0 - rho * A1) * ir,
-                                                          (B0 - rho * A1) * ir)
-        gB1 = _C * math.exp(-0.5 * B1 * B1) * _ndtr_diff((A0 - rho * B1) * ir,
-                                                         (B0 - rho * B1) * ir)
+        gA0 = -_edge(A0, a0, A1, B1, rho, ir, zf) if a0 < qe else 0.0
+        gB0 = _edge(B0, b0, A1, B1, rho, ir, zf) if b0 < qe else 0.0
+        gA1 = -_edge(A1, a1, A0, B0, rho, ir, zf) if a1 < qe else 0.0
+        gB1 = _edge(B1, b1, A0, B0, rho, ir, zf) if b1 < qe else 0.0
         # A0 = (lo0 - m0) / s0: d A0 / d m0 = -1 / s0, d A0 / d s0 = -A0 / s0 (axis 1 alike)
         g_m0 -= (gA0 + gB0) / e0
         g_l0 -= (gA0 * A0 + gB0 * B0) / e0
@@ -242,16 +312,18 @@ def box_mass(mb0, mb1, e0, e1, e2, cells, threshold, jac):
 
 
 @njit(cache=True, error_model="numpy")
-def mass_jacobian(m0, m1, l0, l1, l2, cells, threshold, mass, jac):
+def mass_jacobian(m0, m1, l0, l1, l2, cells, threshold, mass, jac, neglect=NEGLIGIBLE):
     """:func:`box_mass` of every point ``b``: ``m0, m1, l0, l1, l2 (B,)`` float64, into
     ``mass (B,)`` and ``jac (B, 5)``."""
     for b in range(m0.shape[0]):
-        mass[b] = box_mass(m0[b], m1[b], l0[b], l1[b], l2[b], cells, threshold, jac[b])
+        mass[b] = box_mass(m0[b], m1[b], l0[b], l1[b], l2[b], cells, threshold, jac[b],
+                           neglect)
 
 
-def walls(m0, m1, l0, l1, l2, cells, threshold: float):
+def walls(m0, m1, l0, l1, l2, cells, threshold: float, neglect: float = NEGLIGIBLE):
     """:func:`mass_jacobian` on NumPy arrays of any float dtype (computed in float64):
-    returns ``mass (B,)`` and ``jac (B, 5)`` in the input dtype."""
+    returns ``mass (B,)`` and ``jac (B, 5)`` in the input dtype; ``neglect``: the terms left
+    out (the module docstring; ``inf``: none)."""
     dtype = m0.dtype
     f = [np.ascontiguousarray(a, dtype=np.float64) for a in (m0, m1, l0, l1, l2)]
     B = f[0].shape[0]
@@ -263,6 +335,7 @@ def walls(m0, m1, l0, l1, l2, cells, threshold: float):
         float(threshold),
         mass,
         jac,
+        float(neglect),
     )
     if dtype != np.float64:
         return mass.astype(dtype), jac.astype(dtype)

@@ -30,7 +30,7 @@ from torch import Tensor
 
 from ergodic_dso._compat import optional_module
 from ergodic_dso.distributions.base import Preference
-from ergodic_dso.measures._boxes import skip_threshold
+from ergodic_dso.measures._boxes import NEGLIGIBLE, skip_threshold
 from ergodic_dso.problem.state import LazyState, ProblemState
 
 if TYPE_CHECKING:
@@ -114,6 +114,9 @@ class FusedGaussian2:
         self.lb = _f64(pb.pair_log_bounds().detach().cpu()) if P else np.zeros((0, T))
         # walls
         self.thr = skip_threshold(self.dtype)
+        # wall terms bounded by exp(-neglect) are left out (_bvn2_numba, "Negligible terms";
+        # inf keeps them all)
+        self.neglect = NEGLIGIBLE
         # walls: per agent 1 (a full covariance), 2 (a constant per-axis spread) or 0 (none)
         self.kind = np.zeros(A, np.int8)
         self.walls = pb.walls is not None
@@ -213,7 +216,8 @@ class FusedGaussian2:
                 xn, self.mean_off, self.raw_off, self.M0, self.R0,
                 self.free, self.abc, self.mq, self.logdet_q,
                 self.I, self.J, self.w2, self.lb, self.lb_first,
-                self.kind, self.cstd, self.cstd_sub, self.cells, self.thr, self.max_wall,
+                self.kind, self.cstd, self.cstd_sub, self.cells, self.thr, self.neglect,
+                self.max_wall,
                 self.start, self.sidx, self.step2, self.aidx, self.last, self.turn2, self.s,
                 self.motion, self.pidx, self.anchor, self.spread2,
                 self.pair_first, self.wall_first,

@@ -25,7 +25,7 @@ import math
 import numpy as np
 from numba import njit
 
-from ergodic_dso.measures._bvn2_numba import _ndtr_diff, box_mass, cell_units
+from ergodic_dso.measures._bvn2_numba import axis_mass, box_mass, cell_units, far_cell
 
 _LOG_2PI = math.log(2.0 * math.pi)
 
@@ -101,17 +101,22 @@ def _kl_terms(abc, mq, M, l0, l1, l2, n, a, t):
 
 
 @njit(cache=True, error_model="numpy")
-def _diag_mass(m0, m1, s0, s1, cells, jac):
+def _diag_mass(m0, m1, s0, s1, cells, neglect, jac):
     """The exact mass of ``N((m0, m1), diag(s0^2, s1^2))`` in the union of ``cells``,
     ``sum_r P_r0 P_r1`` with ``P_rk = Phi(b_rk) - Phi(a_rk)``, and its partials in the mean
     (``d / d m_k = -sum_r P_r,1-k (phi(b_rk) - phi(a_rk)) / s_k``) written into ``jac[0:2]``
-    (the spread is constant: ``jac[2:5] = 0``)."""
+    (the spread is constant: ``jac[2:5] = 0``). A cell beyond ``sqrt(2 neglect)``
+    deviations on an axis is left out (its mass is at most ``Phi(-sqrt(2 neglect))``, 2.4e-20
+    at the default; :mod:`~ergodic_dso.measures._bvn2_numba`, "Negligible terms")."""
     tot = d0 = d1 = 0.0
     c = 1.0 / math.sqrt(2.0 * math.pi)
+    zf = math.sqrt(2.0 * neglect)
     for r in range(cells.shape[0]):
         a0, b0, a1, b1 = cell_units(cells, r, m0, m1, s0, s1)
-        p0 = _ndtr_diff(a0, b0)
-        p1 = _ndtr_diff(a1, b1)
+        if far_cell(a0, b0, a1, b1, zf):
+            continue
+        p0 = axis_mass(a0, b0, zf)
+        p1 = axis_mass(a1, b1, zf)
         tot += p0 * p1
         d0 -= p1 * c * (math.exp(-0.5 * b0 * b0) - math.exp(-0.5 * a0 * a0)) / s0
         d1 -= p0 * c * (math.exp(-0.5 * b1 * b1) - math.exp(-0.5 * a1 * a1)) / s1
@@ -122,14 +127,16 @@ def _diag_mass(m0, m1, s0, s1, cells, jac):
 
 
 @njit(cache=True, error_model="numpy")
-def _wall(kind, cstd, a, q, m, e0, e1, e2, cells, thr, jac):
+def _wall(kind, cstd, a, q, m, e0, e1, e2, cells, thr, neglect, jac):
     """The wall mass of agent ``a`` at index ``q`` of the arrays (``kind`` 1: its spread
     moves, :func:`~ergodic_dso.measures._bvn2_numba.box_mass`; 2: a constant per-axis spread
-    ``cstd[a, q]``; 0: none)."""
+    ``cstd[a, q]``; 0: none), terms bounded by ``exp(-neglect)`` left out."""
     if kind[a] == 1:
-        return box_mass(m[a, q, 0], m[a, q, 1], e0[a, q], e1[a, q], e2[a, q], cells, thr, jac)
+        return box_mass(m[a, q, 0], m[a, q, 1], e0[a, q], e1[a, q], e2[a, q], cells, thr, jac,
+                        neglect)
     if kind[a] == 2:
-        return _diag_mass(m[a, q, 0], m[a, q, 1], cstd[a, q, 0], cstd[a, q, 1], cells, jac)
+        return _diag_mass(m[a, q, 0], m[a, q, 1], cstd[a, q, 0], cstd[a, q, 1], cells, neglect,
+                          jac)
     return 0.0
 
 
@@ -138,7 +145,7 @@ def forward(
     x, mean_off, raw_off, M0, R0,  # variables
     free, abc, mq, logdet_q,  # KL
     I, J, w2, lb, lb_first,  # pairs (lb_first (P,): the first interval's bounds)
-    kind, cstd, cstd_sub, cells, thr, max_wall,  # walls (cells (0, 2, 2): none)
+    kind, cstd, cstd_sub, cells, thr, neglect, max_wall,  # walls (cells (0, 2, 2): none)
     start, sidx, step2, aidx, last, turn2, s, motion,  # motion (motion: 0/1)
     pidx, anchor, spread2,  # the spread rows' agents, L^{-1} entries (F_s, 3), bounds^2
     pair_first, wall_first,  # (P,), (A,) 1 where the first interval is checked
@@ -188,7 +195,8 @@ def forward(
     if walls:
         for a in range(A):
             for t in range(T):
-                mass = _wall(kind, cstd, a, t, M, l0, l1, l2, cells, thr, wall_jac[a, t])
+                mass = _wall(kind, cstd, a, t, M, l0, l1, l2, cells, thr, neglect,
+                             wall_jac[a, t])
                 g[row] = mass / max_wall - 1.0
                 row += 1
     if not motion:
@@ -253,7 +261,7 @@ def forward(
                     if t == 0 and not wall_first[a]:
                         g[row] = -1.0
                     else:
-                        mass = _wall(kind, cstd_sub, a, q, Ms, s0_, s1_, s2_, cells, thr,
+                        mass = _wall(kind, cstd_sub, a, q, Ms, s0_, s1_, s2_, cells, thr, neglect,
                                      sub_jac[a, q])
                         g[row] = mass / max_wall - 1.0
                     row += 1

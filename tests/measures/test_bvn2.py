@@ -279,3 +279,39 @@ def test_a_correlation_that_rounds_to_one_gives_finite_values():
 
     got, jac = B.walls(m0[::4], m1[::4], l0[::4], l1[::4], l2[::4], CELLS, 0.0)
     assert np.isfinite(got).all() and np.isfinite(jac).all()
+
+
+@pytest.mark.parametrize("rho_max", [RHO_LIMIT, 0.999])
+def test_negligible_terms_left_out_stay_below_their_bound(rho_max):
+    """The compiled mass leaves out corners, edges and cells bounded by ``exp(-Q)``
+    (``_bvn2_numba``, "Negligible terms"): against the same kernel keeping every term, a mass
+    moves by at most ``exp(-Q)`` per cell and a partial by at most ``10 exp(-Q)`` per cell
+    over the smaller deviation; a point with nothing beyond the bounds gets the same bits."""
+    pytest.importorskip("numba")
+    from ergodic_dso.measures import _bvn2_numba as B
+
+    g = np.random.default_rng(21)
+    n = 400
+    # points spread over the cells and up to 12 deviations from them, narrow and wide
+    m0, m1 = g.uniform(-9.0, 4.0, n), g.uniform(-4.0, 3.0, n)
+    l0 = np.exp(g.uniform(-3.0, 0.0, n))
+    s1 = np.exp(g.uniform(-3.0, 0.0, n))
+    rho = g.uniform(-rho_max, rho_max, n)
+    l1, l2 = rho * s1, np.sqrt(1 - rho * rho) * s1
+    thr = skip_threshold(np.float64)
+    q = B.NEGLIGIBLE
+    kept, kept_jac = B.walls(m0, m1, l0, l1, l2, CELLS, thr, neglect=np.inf)
+    got, jac = B.walls(m0, m1, l0, l1, l2, CELLS, thr)
+    R = CELLS.shape[0]
+    bound = R * np.exp(-q)
+    dm = np.abs(got - kept)
+    dj = np.abs(jac - kept_jac) * np.minimum(l0, s1)[:, None]
+    moved = (dm > 0) | (dj > 0).any(1)
+    # the rule is in effect (terms left out move some points), and stays within its bound
+    assert moved.sum() > 20 and (~moved).sum() > 20
+    assert dm.max() <= bound, dm.max() / bound
+    assert dj.max() <= 10 * bound, dj.max() / bound
+    # the masses that matter are the same to the last bits
+    big = kept > 1e-3
+    assert big.sum() > 20
+    np.testing.assert_allclose(got[big], kept[big], rtol=4e-16, atol=0)

@@ -521,3 +521,57 @@ def test_evaluate_vjp_float32(case, path, use_path):
     assert (p32.evaluator._fused2 is not None) == fused
     scale = float(g64.abs().max())
     assert float((g32.double() - g64).abs().max()) <= F32_GRAD_RTOL * max(scale, 1.0)
+
+
+def test_fused_walls_leave_out_only_negligible_terms():
+    """The fused evaluation's wall rows leave out terms bounded by ``exp(-NEGLIGIBLE)``
+    (``measures/_bvn2_numba.py``, "Negligible terms"): on the bottleneck's walls (long
+    walls, most of them far from the agents), with a moving spread, a constant one and the
+    sub-steps, the constraints and the gradient move by less than that bound allows against
+    the same evaluation keeping every term, and the objective not at all."""
+    pytest.importorskip("numba")
+    from ergodic_dso.measures._boxes import NEGLIGIBLE
+    from ergodic_dso.navigation.scenes import bottleneck
+    from ergodic_dso.problem.motion import Motion
+
+    T = 12
+    g = torch.Generator().manual_seed(5)
+    walls = bottleneck().walls.to(F64)
+    line = torch.linspace(0.0, 1.0, T, dtype=F64)[:, None]
+    priors = []
+    for a, (x0, x1) in enumerate([(-5.0, 4.0), (4.5, -5.0), (-1.5, 1.5)]):
+        m = torch.cat([x0 + (x1 - x0) * line, 0.3 * a - 0.3 + 0.1 * torch.randn(T, 1, generator=g,
+                                                                           dtype=F64)], 1)
+        C = torch.tensor([[0.09, 0.02 * a], [0.02 * a, 0.06]], dtype=F64).expand(T, 2, 2)
+        priors.append(eds.GaussianPreference(m, C))
+    start = torch.stack([p.mean()[0] for p in priors]) - 0.05
+    motion = Motion(start, torch.full((3,), 2.0, dtype=F64), 1)
+    problem = eds.CouplingProblem(
+        priors, optimize=["mean+cov", "mean", "mean+cov"], max_overlap=0.05, walls=walls,
+        max_wall_mass=0.01, collision_width=0.2, trajectory_wall_std=0.2, motion=motion,
+    )
+    fast = problem.evaluator.array_path()
+    assert fast is not None and fast.neglect == NEGLIGIBLE
+    x0 = torch.cat([v.detach().reshape(-1) for v in problem.variables()]).numpy()
+    rng = np.random.default_rng(3)
+    cells = walls.shape[0]
+    for _ in range(5):
+        x = x0 + 0.05 * rng.standard_normal(x0.size)
+        fast.neglect = NEGLIGIBLE
+        e = fast.evaluate_array(x)
+        fast.neglect = math.inf
+        full = fast.evaluate_array(x)
+        assert e.objective == full.objective
+        w = rng.uniform(0.5, 1.5, e.constraints.size)
+        grad, grad_full = e.backward(0.7, w), full.backward(0.7, w)
+        dg = np.abs(e.constraints - full.constraints).max()
+        # a mass by at most exp(-Q) per cell, over max_wall
+        assert dg <= cells * math.exp(-NEGLIGIBLE) / 0.01
+        # a partial by at most 10 exp(-Q) per cell over the deviation (>= 0.1 here; the
+        # sub-step of the first interval halves it), times the rows' weights
+        bound = w.sum() * 10 * cells * math.exp(-NEGLIGIBLE) / (0.01 * 0.05)
+        assert np.abs(grad - grad_full).max() <= bound
+        # the setting reaches the kernels: leaving out terms up to exp(-2) moves the rows
+        fast.neglect = 2.0
+        assert np.abs(fast.evaluate_array(x).constraints - full.constraints).max() > 1e-6
+        fast.neglect = NEGLIGIBLE
