@@ -31,7 +31,7 @@ from torch import Tensor
 from ergodic_dso._compat import optional_module
 from ergodic_dso.distributions.base import Preference
 from ergodic_dso.measures._boxes import NEGLIGIBLE, skip_threshold
-from ergodic_dso.problem.state import LazyState, ProblemState
+from ergodic_dso.problem.state import ArrayState, LazyState, ProblemState
 
 if TYPE_CHECKING:
     from ergodic_dso.problem.gaussian import GaussianEvaluator
@@ -211,41 +211,40 @@ class FusedGaussian2:
         s0, s1, s2 = np.empty((A, kT)), np.empty((A, kT)), np.empty((A, kT))
         sub_sv = np.empty((P, kT, 6))
         sub_jac = np.zeros((A, kT, 5))
-        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-            obj = K.forward(
-                xn, self.mean_off, self.raw_off, self.M0, self.R0,
-                self.free, self.abc, self.mq, self.logdet_q,
-                self.I, self.J, self.w2, self.lb, self.lb_first,
-                self.kind, self.cstd, self.cstd_sub, self.cells, self.thr, self.neglect,
-                self.max_wall,
-                self.start, self.sidx, self.step2, self.aidx, self.last, self.turn2, self.s,
-                self.motion, self.pidx, self.anchor, self.spread2,
-                self.pair_first, self.wall_first,
-                M, l0, l1, l2, g, pair_sv, wall_jac, D, E, Ms, s0, s1, s2, sub_sv, sub_jac,
-            )
+        # (the kernels compute with numba's IEEE semantics: no NumPy error state to set)
+        obj = K.forward(
+            xn, self.mean_off, self.raw_off, self.M0, self.R0,
+            self.free, self.abc, self.mq, self.logdet_q,
+            self.I, self.J, self.w2, self.lb, self.lb_first,
+            self.kind, self.cstd, self.cstd_sub, self.cells, self.thr, self.neglect,
+            self.max_wall,
+            self.start, self.sidx, self.step2, self.aidx, self.last, self.turn2, self.s,
+            self.motion, self.pidx, self.anchor, self.spread2,
+            self.pair_first, self.wall_first,
+            M, l0, l1, l2, g, pair_sv, wall_jac, D, E, Ms, s0, s1, s2, sub_sv, sub_jac,
+        )
 
         def backward(w_obj: float, wc: np.ndarray) -> np.ndarray:
             out = np.empty(self.n)
-            with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-                K.backward(
-                    float(w_obj), _f64(wc), self.mean_off, self.raw_off,
-                    self.free, self.abc, self.mq,
-                    self.I, self.J,
-                    self.kind, self.walls, self.max_wall,
-                    self.sidx, self.step2, self.aidx, self.turn2, self.s, self.motion,
-                    self.pidx, self.anchor, self.spread2, self.pair_first, self.wall_first,
-                    M, l0, l1, l2, pair_sv, wall_jac, D, E, s0, s1, s2, sub_sv, sub_jac,
-                    out,
-                )
+            K.backward(
+                float(w_obj), _f64(wc), self.mean_off, self.raw_off,
+                self.free, self.abc, self.mq,
+                self.I, self.J,
+                self.kind, self.walls, self.max_wall,
+                self.sidx, self.step2, self.aidx, self.turn2, self.s, self.motion,
+                self.pidx, self.anchor, self.spread2, self.pair_first, self.wall_first,
+                M, l0, l1, l2, pair_sv, wall_jac, D, E, s0, s1, s2, sub_sv, sub_jac,
+                out,
+            )
             return out
 
         return ArrayEvaluation(float(obj), g, backward, (l0, l1, l2))
 
-    def state(self, x: Tensor, e: ArrayEvaluation) -> LazyState:
+    def state(self, x: Tensor | np.ndarray, e: ArrayEvaluation) -> LazyState:
         """The :class:`~ergodic_dso.problem.state.ProblemState` of the evaluation ``e`` at
-        ``x (n,)`` (a tensor holding the same variables, which the state's preferences view):
-        the objective and constraints as tensors of the problem's dtype, the preferences
-        built when first read."""
+        ``x (n,)`` (a tensor or float64 array holding the same variables, which the state's
+        preferences view): the objective and constraints as tensors of the problem's dtype
+        and the preferences, each built when first read."""
         dtype = self.dtype
         ev, pb = self.ev, self.ev.problem
         A, T = self.A, self.T
@@ -254,7 +253,8 @@ class FusedGaussian2:
         def make_prefs() -> list[Preference]:
             # built only when a caller reads the preferences (most evaluations of a solve
             # read the objective, the constraints and the VJP alone)
-            tvars = [v.view(sh) for v, sh in zip(x.split(self.sizes), self.shapes, strict=True)]
+            xt = torch.from_numpy(x) if isinstance(x, np.ndarray) else x
+            tvars = [v.view(sh) for v, sh in zip(xt.split(self.sizes), self.shapes, strict=True)]
             Cf = Lf = None
             if "mean+cov" in pb.modes:
                 c01 = l0 * l1
@@ -263,11 +263,7 @@ class FusedGaussian2:
                 Cf, Lf = torch.from_numpy(Cf).to(dtype), torch.from_numpy(Lf).to(dtype)
             return ev._preferences(tvars, Cf, Lf)
 
-        return LazyState(
-            torch.tensor(e.objective, dtype=dtype),
-            torch.from_numpy(e.constraints).to(dtype),
-            make_prefs,
-        )
+        return ArrayState(e.objective, e.constraints, dtype, make_prefs)
 
     def evaluate_vjp(self, x: Tensor) -> tuple[ProblemState, object]:
         """The problem's value at the flat variables ``x (n,)`` and its vector-Jacobian

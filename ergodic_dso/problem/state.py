@@ -5,11 +5,13 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numpy as np
+import torch
 from torch import Tensor
 
 from ergodic_dso.distributions.base import Preference
 
-__all__ = ["LazyState", "ProblemState"]
+__all__ = ["ArrayState", "LazyState", "ProblemState"]
 
 
 @dataclass
@@ -49,3 +51,40 @@ class LazyState(ProblemState):
     @preferences.setter
     def preferences(self, value: list[Preference]) -> None:
         self._prefs = value
+
+
+class ArrayState(LazyState):
+    """A :class:`LazyState` of an evaluation in NumPy: the objective (a float) and the
+    constraints ``(C,)`` become tensors of ``dtype`` at first access (the line search of an
+    array-level solver reads most evaluations' values as NumPy and never their tensors)."""
+
+    def __init__(
+        self, objective: float, constraints: np.ndarray, dtype: torch.dtype,
+        make: Callable[[], list],
+    ):
+        self._value = (objective, constraints, dtype)
+        self._tensors: tuple[Tensor, Tensor] | None = None
+        self._make = make
+        self._prefs = None
+
+    def _built(self) -> tuple[Tensor, Tensor]:
+        if self._tensors is None:
+            f, g, dtype = self._value
+            self._tensors = (torch.tensor(f, dtype=dtype), torch.from_numpy(g).to(dtype))
+        return self._tensors
+
+    @property  # type: ignore[override]
+    def objective(self) -> Tensor:
+        return self._built()[0]
+
+    @objective.setter
+    def objective(self, value: Tensor) -> None:
+        self._tensors = (value, self._built()[1])
+
+    @property  # type: ignore[override]
+    def constraints(self) -> Tensor:
+        return self._built()[1]
+
+    @constraints.setter
+    def constraints(self, value: Tensor) -> None:
+        self._tensors = (self._built()[0], value)

@@ -225,7 +225,7 @@ class _ArrayLagrangian(_Lagrangian):
             self._lam = lam
             self.lam_sq = float(lam @ lam)
         f = e.objective
-        state = self.fast.state(torch.from_numpy(z), e)
+        state = self.fast.state(z, e)
         if g_c.size:
             shifted = np.maximum(self._lam + self.mu * g_c, 0.0)
             f += (float(shifted @ shifted) - self.lam_sq) / (2.0 * self.mu)
