@@ -76,3 +76,23 @@ def test_pair_log_bounds_follow_a_written_bound():
     assert first is prob.pair_log_bounds()  # stacked once
     prob.log_bounds[(0, 1)] = torch.linspace(-2.0, -1.0, T, dtype=F64)
     torch.testing.assert_close(prob.pair_log_bounds()[0], torch.linspace(-2.0, -1.0, T, dtype=F64))
+
+
+def test_array_state_builds_its_tensors_when_read():
+    """:class:`~ergodic_dso.problem.state.ArrayState` (the state of an array-path
+    evaluation): the objective and constraints of the evaluation as tensors of the
+    problem's dtype, the preferences from their builder, each made at first access."""
+    import numpy as np
+
+    from ergodic_dso.problem.state import ArrayState
+
+    made = []
+    g = np.array([-0.5, 0.25, 1.0])
+    st = ArrayState(1.5, g, torch.float32, lambda: made.append(1) or ["p"])
+    assert st._tensors is None and not made
+    assert st.constraints.dtype == torch.float32 and st.objective.dtype == torch.float32
+    torch.testing.assert_close(st.constraints, torch.tensor([-0.5, 0.25, 1.0]))
+    assert float(st.objective) == 1.5 and st.constraints is st.constraints
+    assert st.preferences == ["p"] and st.preferences == ["p"] and made == [1]
+    st.objective = torch.tensor(2.0)
+    assert float(st.objective) == 2.0 and st.constraints.shape == (3,)
