@@ -2,8 +2,8 @@
 
 Layer order (imports go downward only; same-layer imports are fine):
 
-    kernels -> ergodic_dso._validation/_compat -> distributions -> measures -> problem
-    -> solvers -> navigation -> studies
+    kernels -> ergodic_dso._validation/_compat/_numba_cache -> distributions -> measures
+    -> problem -> solvers -> navigation -> studies
 
 Every import of every module of ``ergodic_dso/`` and ``kernels/`` counts: module-level and
 function-level, ``import x``, ``from x import y`` and relative imports (resolved against the
@@ -35,7 +35,7 @@ FACE = "ergodic_dso"
 # The layers, lowest first; a module belongs to the layer of its longest matching prefix.
 LAYERS: tuple[tuple[str, ...], ...] = (
     ("kernels",),
-    ("ergodic_dso._validation", "ergodic_dso._compat"),
+    ("ergodic_dso._validation", "ergodic_dso._compat", "ergodic_dso._numba_cache"),
     ("ergodic_dso.distributions",),
     ("ergodic_dso.measures",),
     ("ergodic_dso.problem",),

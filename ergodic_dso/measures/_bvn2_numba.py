@@ -95,6 +95,8 @@ import numpy as np
 from numba import njit, types
 from numba.extending import get_cython_function_address
 
+from ergodic_dso._numba_cache import drop_stale
+from ergodic_dso.measures import _boxes
 from ergodic_dso.measures._boxes import (
     MAX_PANELS,
     NEGLIGIBLE,
@@ -103,6 +105,9 @@ from ergodic_dso.measures._boxes import (
     corner_rules,
     tail_rule,
 )
+
+# the kernels below compile in the rules and constants of _boxes
+drop_stale(__file__, [_boxes.__file__])
 
 __all__ = ["NEGLIGIBLE", "RHO_LIMIT", "box_mass", "mass_jacobian", "walls"]
 

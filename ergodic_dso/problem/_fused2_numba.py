@@ -25,7 +25,12 @@ import math
 import numpy as np
 from numba import njit
 
+from ergodic_dso._numba_cache import drop_stale
+from ergodic_dso.measures import _boxes, _bvn2_numba
 from ergodic_dso.measures._bvn2_numba import axis_mass, box_mass, cell_units, far_cell
+
+# the kernels below compile in the wall masses' helpers and constants
+drop_stale(__file__, [_bvn2_numba.__file__, _boxes.__file__])
 
 _LOG_2PI = math.log(2.0 * math.pi)
 
