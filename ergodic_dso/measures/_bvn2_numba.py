@@ -78,8 +78,8 @@ these bounds:
 So a mass moves by less than ``exp(-Q)`` per cell, a partial by less than ``10 exp(-Q)``
 per cell over the deviation it is divided by: at a wall bound ``p_wall = 0.01``, a
 constraint ``P(W) / p_wall - 1`` by less than ``6e-17`` per cell, below its own round-off.
-Above ``RHO_LIMIT`` (rare) the first two rules apply. On the case study's problems this
-halves the time of an evaluation's walls (``benchmarks/bench_gaussian_motion.py``).
+Above ``RHO_LIMIT`` (rare) the first two rules apply. ``benchmarks/bench_gaussian_motion.py
+--walls`` times the fused evaluation with and without these terms.
 
 The normal CDF is SciPy's own (``scipy.special.cython_special``, called through its C entry
 point), the function :class:`~ergodic_dso.measures._ops.NumpyOps` uses; the arithmetic is in
