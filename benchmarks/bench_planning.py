@@ -415,7 +415,8 @@ def bench_paired(args, sizes, device, dtype) -> dict | None:
     try:
         import distnav  # noqa: F401
         import numba  # noqa: F401
-    except ImportError:
+    except ImportError as exc:
+        print(f"paired comparison skipped: {exc} (pip install -e '.[bench]')", flush=True)
         return None
     import ergodic_dso as eds
 
