@@ -138,9 +138,8 @@ class PlannerConfig:
         depend on the machine's speed): a check from another basin gets what the warm solve
         left of it (:func:`~ergodic_dso.solve`'s ``max_evaluations``), waits for a re-plan
         that leaves ``max_inner``, and is kept only if it converges. ``None`` (default): no
-        budget. Measured on the case study (``docs/motion.md``): 500 kept every re-plan of
-        ``dsc-gaussian`` within about 500 evaluations, but the cooperative person's checks
-        waited past the moment that mattered and the ``tsc`` episode ended 2.8 s later
+        budget; a budget changes which checks run and so the episodes (``docs/motion.md``
+        and ``CHANGELOG.md`` give the measurements)
     stop_violation : float or None, a plan whose relative violation on the rows that involve
         the robot (:func:`robot_violation`) exceeds this is not executed: the robot holds its
         position for the step (``None``: always execute)
