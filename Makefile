@@ -31,9 +31,10 @@ test: setup
 	$(PYTEST)
 
 # the solver, problem and strategy tests again on another CPU's rounding (no AVX-512 or AVX2
-# kernels in torch, AVX2 in MKL): a test tied to one machine's iterates fails here
+# kernels in torch, AVX2 in MKL, OpenBLAS's kernels of an SSE3 core): a test tied to one
+# machine's iterates fails here
 test-other-cpu: setup
-	ATEN_CPU_CAPABILITY=default MKL_ENABLE_INSTRUCTIONS=AVX2 \
+	ATEN_CPU_CAPABILITY=default MKL_ENABLE_INSTRUCTIONS=AVX2 OPENBLAS_CORETYPE=Prescott \
 		$(PYTEST) tests/solvers tests/problem tests/navigation
 
 bench: setup

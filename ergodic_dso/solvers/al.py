@@ -49,7 +49,13 @@ from ergodic_dso.distributions.base import Preference
 from ergodic_dso.distributions.components import log_cross_kernel
 from ergodic_dso.distributions.particles import ParticlePreference
 from ergodic_dso.problem.coupling import CouplingProblem, ProblemState
-from ergodic_dso.solvers.quasi_newton import BlockBFGS, LBFGSMemory, lbfgs, max_abs
+from ergodic_dso.solvers.quasi_newton import (
+    BlockBFGS,
+    LBFGSMemory,
+    array_dot,
+    lbfgs,
+    max_abs,
+)
 from ergodic_dso.solvers.result import SolveResult, Status, result_from_state
 from ergodic_dso.solvers.warm import WarmStart, init_for, select_warm
 
@@ -223,12 +229,12 @@ class _ArrayLagrangian(_Lagrangian):
             if start is not None and start.numel() == g_c.size:
                 lam = np.maximum(start.detach().cpu().double().numpy(), 0.0)
             self._lam = lam
-            self.lam_sq = float(lam @ lam)
+            self.lam_sq = array_dot(lam, lam)
         f = e.objective
         state = self.fast.state(z, e)
         if g_c.size:
             shifted = np.maximum(self._lam + self.mu * g_c, 0.0)
-            f += (float(shifted @ shifted) - self.lam_sq) / (2.0 * self.mu)
+            f += (array_dot(shifted, shifted) - self.lam_sq) / (2.0 * self.mu)
         else:
             shifted = g_c
         if not math.isfinite(f):
@@ -238,7 +244,7 @@ class _ArrayLagrangian(_Lagrangian):
     def update(self, g: Tensor) -> None:
         """The multiplier step ``lam <- max(0, lam + mu g)`` at the constraint values ``g``."""
         self._lam = np.maximum(self._lam + self.mu * g.detach().numpy(), 0.0)
-        self.lam_sq = float(self._lam @ self._lam)
+        self.lam_sq = array_dot(self._lam, self._lam)
 
 
 @dataclass

@@ -23,8 +23,8 @@ from torch import Tensor
 from ergodic_dso._compat import optional_module
 
 __all__ = [
-    "BlockBFGS", "InnerResult", "LBFGSMemory", "Vector", "cubic_min", "lbfgs", "max_abs",
-    "strong_wolfe",
+    "BlockBFGS", "InnerResult", "LBFGSMemory", "Vector", "array_dot", "cubic_min", "lbfgs",
+    "max_abs", "strong_wolfe",
 ]
 
 #: A flat vector: a tensor, or a float64 NumPy array on the array path of the solvers
@@ -38,14 +38,32 @@ def max_abs(v: Vector) -> float:
     return float(np.abs(v).max()) if isinstance(v, np.ndarray) else float(v.abs().max())
 
 
+def _kernels():
+    """:mod:`ergodic_dso.solvers._lbfgs_numba` (compiled, or loaded from numba's cache, on
+    first use), ``None`` without numba."""
+    return optional_module("ergodic_dso.solvers._lbfgs_numba")
+
+
 def _asum(v: Vector) -> float:
-    """``sum_i |v_i|``."""
-    return float(np.abs(v).sum()) if isinstance(v, np.ndarray) else float(v.abs().sum())
+    """``sum_i |v_i|`` (on arrays, summed in index order where numba is installed: the same
+    rounding on every CPU, :mod:`~ergodic_dso.solvers._lbfgs_numba`)."""
+    if isinstance(v, np.ndarray):
+        K = _kernels()
+        return K.asum(v) if K is not None else float(np.abs(v).sum())
+    return float(v.abs().sum())
+
+
+def array_dot(a: np.ndarray, b: np.ndarray) -> float:
+    """``a^T b`` of two float64 vectors, summed in index order where numba is installed (the
+    same rounding on every CPU; NumPy's ``a @ b`` calls the CPU's own BLAS kernel,
+    :mod:`~ergodic_dso.solvers._lbfgs_numba`), ``a @ b`` without it."""
+    K = _kernels()
+    return K.dot(a, b) if K is not None else float(a @ b)
 
 
 def _dot(a: Vector, b: Vector) -> float:
-    """``a^T b``."""
-    return float(a @ b) if isinstance(a, np.ndarray) else float(a.dot(b))
+    """``a^T b`` (:func:`array_dot` on arrays)."""
+    return array_dot(a, b) if isinstance(a, np.ndarray) else float(a.dot(b))
 
 
 class LBFGSMemory:
@@ -118,7 +136,7 @@ class LBFGSMemory:
             V[0, slot] = s
             V[1, slot] = y
             self.rho[slot] = 1.0 / ys
-            self.gamma = ys / float(y @ y)
+            self.gamma = ys / array_dot(y, y)
             return
         V[0, slot].copy_(s)
         V[1, slot].copy_(y)
@@ -176,7 +194,7 @@ class LBFGSMemory:
         if not self.k:
             return -g
         if isinstance(g, np.ndarray):
-            K = optional_module("ergodic_dso.solvers._lbfgs_numba")
+            K = _kernels()
             if K is None:
                 return self.two_loop(g)
             return K.two_loop(

@@ -163,3 +163,66 @@ def test_array_path_solves_like_the_tensor_path(monkeypatch, motion):
         torch.testing.assert_close(a.multipliers, b.multipliers, rtol=0, atol=1e-3 * scale)
     cold, warm = runs[True]
     assert warm.evaluations < cold.evaluations
+
+
+def test_array_dot_sums_in_index_order():
+    """The array path's inner products add one term after another in index order (the
+    BLAS ``ddot`` behind NumPy's ``a @ b`` keeps several partial sums, in an order that
+    depends on the CPU): on terms where the order decides the rounding, the result is the
+    sequential sum, not the reversed one."""
+    a = np.array([1e16, 1.0, -1e16, 1.0])
+    ones = np.ones(4)
+    assert qn.array_dot(a, ones) == 1.0  # ((1e16 + 1) - 1e16) + 1: the first 1 is lost
+    assert qn._asum(np.array([1e16, 1.0, 1.0])) == 1e16  # each 1 lost in turn
+    rng = np.random.default_rng(3)
+    x = rng.standard_normal(301) * 10.0 ** rng.integers(-8, 9, 301)
+    y = rng.standard_normal(301)
+    seq = 0.0
+    for u, v in zip(x.tolist(), y.tolist(), strict=True):
+        seq += u * v
+    assert qn.array_dot(x, y) == seq
+    seq = 0.0
+    for u in x.tolist():
+        seq += abs(u)
+    assert qn._asum(x) == seq
+
+
+_DIGEST = """
+import hashlib, sys
+sys.path.insert(0, sys.argv[1])
+import ergodic_dso as eds
+import test_array_path as t
+res = eds.solve(t._head_on(T=12, motion=True), method="al", tol=1e-8, ftol=1e-12,
+                max_outer=30)
+h = hashlib.sha256()
+for p in res.preferences:
+    h.update(p.mean().detach().double().numpy().tobytes())
+    h.update(p.covariance().detach().double().numpy().tobytes())
+print(res.evaluations, h.hexdigest())
+"""
+
+
+def test_array_path_rounds_the_same_on_every_blas_kernel(tmp_path):
+    """A tight solve on the array path gives the same plan to the bit whichever kernels
+    OpenBLAS picks for the CPU (``OPENBLAS_CORETYPE`` makes it take those of another core:
+    Prescott, SSE3 only, against this machine's own). With NumPy's ``a @ b`` in the line
+    search the two took 749 and 812 evaluations to different plans."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = tmp_path / "digest.py"
+    script.write_text(_DIGEST)
+    here = str(Path(__file__).resolve().parent)
+    out = []
+    for core in (None, "Prescott"):
+        env = dict(os.environ, OMP_NUM_THREADS="1")
+        env.pop("OPENBLAS_CORETYPE", None)
+        if core is not None:
+            env["OPENBLAS_CORETYPE"] = core
+        run = subprocess.run([sys.executable, str(script), here], env=env,
+                             capture_output=True, text=True, timeout=300)
+        assert run.returncode == 0, run.stderr[-2000:]
+        out.append(run.stdout.strip().splitlines()[-1])
+    assert out[0] == out[1]

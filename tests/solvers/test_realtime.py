@@ -86,13 +86,19 @@ class _Clock:
         return float(next(self.ticks))
 
 
-@pytest.mark.parametrize("budget", [40, 80, 120, 160])
-def test_time_limit_returns_best_iterate(monkeypatch, budget):
+@pytest.mark.parametrize("fraction", [0.2, 0.4, 0.6, 0.8])
+def test_time_limit_returns_best_iterate(monkeypatch, fraction):
     """The returned iterate is the feasible inner end point of least objective (else the
-    least violating one), whatever the last one was."""
-    monkeypatch.setattr(time, "perf_counter", _Clock())
+    least violating one), whatever the last one was. The budgets are fractions of the
+    clock's ticks in the whole solve (how many depends on the iterates)."""
     problem = door_problem()
-    res = eds.solve(problem, time_limit=float(budget), **dict(OPTIONS, ftol=0.0, gtol=0.0))
+    options = dict(OPTIONS, ftol=0.0, gtol=0.0)
+    clock = _Clock()
+    monkeypatch.setattr(time, "perf_counter", clock)
+    eds.solve(problem, time_limit=1e12, **options)  # (a limit never reached: same ticks)
+    budget = int(fraction * clock())
+    monkeypatch.setattr(time, "perf_counter", _Clock())
+    res = eds.solve(problem, time_limit=float(budget), **options)
     assert res.status == "time_limit" and not res.converged
     hist = res.history
     feasible = [h for h in hist if h["max_violation"] <= OPTIONS["tol"]]
