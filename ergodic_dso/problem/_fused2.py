@@ -36,7 +36,7 @@ from ergodic_dso.problem.state import ArrayState, LazyState, ProblemState
 if TYPE_CHECKING:
     from ergodic_dso.problem.gaussian import GaussianEvaluator
 
-__all__ = ["ArrayEvaluation", "FusedGaussian2", "kernels", "warm_up"]
+__all__ = ["ArrayEvaluation", "FusedGaussian2", "kernels", "warm_problem", "warm_up"]
 
 _I64 = np.int64
 
@@ -178,6 +178,24 @@ class FusedGaussian2:
                 rows += A * self.k * T
         self.rows = rows
 
+    @property
+    def constants(self) -> tuple:
+        """:func:`~ergodic_dso.problem._fused2_numba.forward`'s constants (its arguments
+        after ``x``, before the work arrays), then ``walls``, ``rows`` and ``n``: what the
+        compiled inner solve (:mod:`~ergodic_dso.solvers._al_numba`) evaluates with (read
+        when asked, so that a changed :attr:`neglect` is seen)."""
+        return (
+            self.mean_off, self.raw_off, self.M0, self.R0,
+            self.free, self.abc, self.mq, self.logdet_q,
+            self.I, self.J, self.w2, self.lb, self.lb_first,
+            self.kind, self.cstd, self.cstd_sub, self.cells, self.thr, float(self.neglect),
+            self.max_wall,
+            self.start, self.sidx, self.step2, self.aidx, self.last, self.turn2, self.s,
+            self.motion, self.pidx, self.anchor, self.spread2,
+            self.pair_first, self.wall_first,
+            bool(self.walls), int(self.rows), int(self.n),
+        )  # fmt: skip
+
     @staticmethod
     def applies(ev: GaussianEvaluator) -> bool:
         """Whether the fused sweeps compute this problem: 2-D, the KL, per-step constraints,
@@ -280,20 +298,13 @@ class FusedGaussian2:
         return self.state(x, e), vjp
 
 
-def warm_up() -> float:
-    """Compile the fused kernels (or load them from numba's cache) now, by evaluating a
-    small problem with walls, a pair and motion rows once; returns the seconds it took (0
-    without numba). The first evaluation of a fresh install otherwise pays the compilation
-    (about ten seconds), inside whatever it times."""
-    if kernels() is None:
-        return 0.0
-    import time
-
+def warm_problem():
+    """A small problem with walls, a pair and motion rows (three steps, one sub-step): what
+    :func:`warm_up` evaluates, and the compiled inner solve's warm-up solves."""
     from ergodic_dso.distributions.gaussian import GaussianPreference
     from ergodic_dso.problem.coupling import CouplingProblem
     from ergodic_dso.problem.motion import Motion
 
-    t0 = time.perf_counter()
     T = 3
     line = torch.linspace(0.0, 1.0, T, dtype=torch.float64)[:, None]
     cov = 0.1 * torch.eye(2, dtype=torch.float64).expand(T, 2, 2)
@@ -306,8 +317,21 @@ def warm_up() -> float:
     motion = Motion(start, torch.tensor([0.6, 0.6], dtype=torch.float64), 1,
                     torch.zeros(2, 2, dtype=torch.float64),
                     torch.tensor([0.5, 0.5], dtype=torch.float64))
-    problem = CouplingProblem(priors, max_overlap=0.05, walls=walls, collision_width=0.2,
-                              motion=motion)
+    return CouplingProblem(priors, max_overlap=0.05, walls=walls, collision_width=0.2,
+                           motion=motion)
+
+
+def warm_up() -> float:
+    """Compile the fused kernels (or load them from numba's cache) now, by evaluating
+    :func:`warm_problem` once; returns the seconds it took (0 without numba). The first
+    evaluation of a fresh install otherwise pays the compilation (about ten seconds),
+    inside whatever it times."""
+    if kernels() is None:
+        return 0.0
+    import time
+
+    t0 = time.perf_counter()
+    problem = warm_problem()
     x = torch.cat([v.detach().reshape(-1) for v in problem.variables()])
     state, vjp = problem.evaluate_vjp(x)
     vjp(1.0, torch.ones_like(state.constraints))

@@ -8,6 +8,7 @@ starts), :mod:`~.quasi_newton`, :mod:`~.al` (the augmented Lagrangian), :mod:`~.
 """
 
 from ergodic_dso.solvers._front import AUTO, SOLVERS, pick_method, solve
+from ergodic_dso.solvers.al import compile_kernels
 from ergodic_dso.solvers.result import SolveResult, Status
 from ergodic_dso.solvers.warm import (
     WarmStart,
@@ -23,6 +24,7 @@ __all__ = [
     "SolveResult",
     "Status",
     "WarmStart",
+    "compile_kernels",
     "pick_method",
     "receding_candidates",
     "shift_curvature",

@@ -39,6 +39,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ergodic_dso._compat import optional_module
 from ergodic_dso._validation import (
     check_options,
     int_option,
@@ -48,9 +49,12 @@ from ergodic_dso._validation import (
 from ergodic_dso.distributions.base import Preference
 from ergodic_dso.distributions.components import log_cross_kernel
 from ergodic_dso.distributions.particles import ParticlePreference
+from ergodic_dso.problem import compile_kernels as compile_evaluation
+from ergodic_dso.problem._fused2 import ArrayEvaluation, warm_problem
 from ergodic_dso.problem.coupling import CouplingProblem, ProblemState
 from ergodic_dso.solvers.quasi_newton import (
     BlockBFGS,
+    InnerResult,
     LBFGSMemory,
     array_dot,
     lbfgs,
@@ -62,7 +66,7 @@ from ergodic_dso.solvers.warm import WarmStart, init_for, select_warm
 if TYPE_CHECKING:
     from ergodic_dso.problem._fused2 import FusedGaussian2
 
-__all__ = ["solve_al", "step_blocks"]
+__all__ = ["compile_kernels", "solve_al", "step_blocks"]
 
 
 #: Use the per-step block BFGS model (:class:`~ergodic_dso.solvers.quasi_newton.BlockBFGS`)
@@ -82,6 +86,10 @@ ARRAY_PATH = True
 #: Restart from steepest descent when a quasi-Newton step fails (the ``restart`` option of
 #: :func:`~ergodic_dso.solvers.quasi_newton.lbfgs`).
 RESTART = True
+#: On the array path with the L-BFGS model and no time limit, run each inner solve as one
+#: compiled loop (:mod:`~ergodic_dso.solvers._al_numba`, where numba is installed): the same
+#: iterates to the bit as :func:`~ergodic_dso.solvers.quasi_newton.lbfgs` in Python.
+COMPILED_INNER = True
 #: Stop on the KKT conditions as well as on the settled objective (see :func:`solve_al`).
 KKT_STOP = True
 #: On a penalty increase, forget the per-step curvature only where a constraint is active.
@@ -218,18 +226,24 @@ class _ArrayLagrangian(_Lagrangian):
     def lam(self, value: Tensor | None) -> None:
         self._lam = None if value is None else value.detach().cpu().double().numpy().copy()
 
+    def init_multipliers(self, C: int) -> None:
+        """Set the ``C`` multipliers (from :attr:`start` where it has ``C``, else zeros) if
+        they are not set yet."""
+        if self._lam is not None:
+            return
+        lam = np.zeros(C)
+        start = self.start
+        if start is not None and start.numel() == C:
+            lam = np.maximum(start.detach().cpu().double().numpy(), 0.0)
+        self._lam = lam
+        self.lam_sq = array_dot(lam, lam)
+
     def __call__(self, z: np.ndarray) -> tuple[float, np.ndarray, ProblemState]:
         """Augmented Lagrangian, its gradient and the problem state at ``z``."""
         self.evaluations += 1
         e = self.fast.evaluate_array(z)
         g_c = e.constraints
-        if self._lam is None:
-            lam = np.zeros(g_c.size)
-            start = self.start
-            if start is not None and start.numel() == g_c.size:
-                lam = np.maximum(start.detach().cpu().double().numpy(), 0.0)
-            self._lam = lam
-            self.lam_sq = array_dot(lam, lam)
+        self.init_multipliers(g_c.size)
         f = e.objective
         state = self.fast.state(z, e)
         if g_c.size:
@@ -422,12 +436,16 @@ def _iterate(
             _stop_at_best(it, f"evaluation budget of {budget} spent after {outer} outer "
                               "iterations")
             break
-        f, grad, aux = fg(it.x)
-        res = lbfgs(
-            fg, it.x, f, grad, aux, memory, cfg.max_inner, cfg.gtol, cfg.tol_change,
-            cfg.deadline, restart=RESTART,
-            max_eval=None if budget is None else budget - fg.evaluations + 1,
-        )  # fmt: skip
+        K = _compiled_inner(fg, memory, cfg)
+        if K is None:
+            f, grad, aux = fg(it.x)
+            res = lbfgs(
+                fg, it.x, f, grad, aux, memory, cfg.max_inner, cfg.gtol, cfg.tol_change,
+                cfg.deadline, restart=RESTART,
+                max_eval=None if budget is None else budget - fg.evaluations + 1,
+            )  # fmt: skip
+        else:
+            res = _inner_compiled(K, fg, memory, it.x, cfg, budget)
         if not math.isfinite(res.f):
             it.status, it.message = Status.FAILED, "non-finite augmented Lagrangian"
             break
@@ -497,6 +515,61 @@ def _iterate(
             else:
                 memory.reset()  # another penalty: another curvature
         it.prev_viol, it.prev_obj = viol, obj
+
+
+def compile_kernels() -> float:
+    """Compile the fused evaluation's kernels and the compiled inner solve's
+    (:mod:`~ergodic_dso.solvers._al_numba`) now, or load them from numba's cache, so that
+    no planning call pays it (about half a minute on a fresh install, well under a second
+    after); returns the seconds it took (0 without numba)."""
+    seconds = compile_evaluation()
+    if optional_module("ergodic_dso.solvers._al_numba") is None:
+        return seconds
+    t0 = time.perf_counter()
+    solve_al(warm_problem(), max_outer=1, max_inner=2)
+    return seconds + time.perf_counter() - t0
+
+
+def _compiled_inner(fg: _Lagrangian, memory: BlockBFGS | LBFGSMemory, cfg: _Settings):
+    """The compiled inner solve's kernels (:mod:`~ergodic_dso.solvers._al_numba`) where
+    they apply (the array path, the L-BFGS model, restarts, no deadline), else ``None``."""
+    if not (COMPILED_INNER and RESTART and isinstance(fg, _ArrayLagrangian)
+            and isinstance(memory, LBFGSMemory) and not math.isfinite(cfg.deadline)):
+        return None
+    return optional_module("ergodic_dso.solvers._al_numba")
+
+
+def _inner_compiled(K, fg: _ArrayLagrangian, memory: LBFGSMemory, x: np.ndarray,
+                    cfg: _Settings, budget: int | None) -> InnerResult:
+    """The evaluation at ``x`` and the inner solve from it (:func:`lbfgs` with the same
+    arguments as :func:`_iterate` gives it), in the compiled loop; ``fg`` counts the
+    evaluations and ``memory`` holds the pairs afterwards, as after :func:`lbfgs`."""
+    fast = fg.fast
+    C = fast.constants
+    fg.init_multipliers(fast.rows)
+    lam, lam_sq, mu = fg._lam, fg.lam_sq, float(fg.mu)
+    fg.evaluations += 1
+    f, g, aux = K.evaluate(x, C, lam, lam_sq, mu)
+    # lbfgs's budget: max_eval evaluations, counting the one at x
+    cap = cfg.max_inner * 5 // 4
+    max_eval = None if budget is None else budget - fg.evaluations + 1
+    hard = max_eval is not None and max_eval <= cap
+    max_eval = cap if max_eval is None else min(cap, max_eval)
+    if not isinstance(memory.V, np.ndarray) or memory.V.shape[-1] != x.size:
+        memory.V = np.zeros((2, memory.size, x.size))  # (LBFGSMemory.push's fresh arrays)
+        memory.rho = np.zeros(memory.size)
+        memory._alpha = np.zeros(memory.size)
+        memory.k = memory.start = 0
+    mem = np.array([memory.k, memory.start, memory.gamma], dtype=np.float64)
+    x, f, g, aux, iters, evals = K.inner_solve(
+        C, lam, lam_sq, mu, x, f, g, aux, memory.V, memory.rho, memory._alpha, mem,
+        cfg.max_inner, cfg.gtol, cfg.tol_change, max_eval, hard,
+    )  # fmt: skip
+    memory.k, memory.start, memory.gamma = int(mem[0]), int(mem[1]), float(mem[2])
+    fg.evaluations += evals
+    obj, g_c, l0, l1, l2 = aux
+    state = fast.state(x, ArrayEvaluation(obj, g_c, None, (l0, l1, l2)))
+    return InnerResult(x, f, g, state, iters, evals)
 
 
 def _stop_at_best(it: _Outer, why: str, status: Status = Status.MAX_ITERATIONS) -> None:

@@ -23,8 +23,8 @@ from torch import Tensor
 from ergodic_dso._compat import optional_module
 
 __all__ = [
-    "BlockBFGS", "InnerResult", "LBFGSMemory", "Vector", "array_dot", "cubic_min", "lbfgs",
-    "max_abs", "strong_wolfe",
+    "BlockBFGS", "InnerResult", "LBFGSMemory", "Vector", "array_dot", "cubic_min",
+    "cubic_min_between", "lbfgs", "max_abs", "strong_wolfe",
 ]
 
 #: A flat vector: a tensor, or a float64 NumPy array on the array path of the solvers
@@ -386,7 +386,14 @@ def cubic_min(x1, f1, g1, x2, f2, g2, bounds=None) -> float:
     """Minimiser of the cubic through ``(x1, f1, g1)`` and ``(x2, f2, g2)``, clipped to
     ``bounds`` (default the interval), as in :func:`torch.optim.lbfgs._cubic_interpolate`."""
     lo, hi = bounds if bounds is not None else (min(x1, x2), max(x1, x2))
-    if not all(math.isfinite(v) for v in (f1, g1, f2, g2)):  # a step too far: bisect
+    return cubic_min_between(x1, f1, g1, x2, f2, g2, lo, hi)
+
+
+def cubic_min_between(x1, f1, g1, x2, f2, g2, lo, hi) -> float:
+    """:func:`cubic_min` clipped to ``[lo, hi]``; plain arithmetic on floats, which
+    :mod:`~ergodic_dso.solvers._al_numba` compiles as it is."""
+    if not (math.isfinite(f1) and math.isfinite(g1) and math.isfinite(f2)
+            and math.isfinite(g2)):  # a step too far: bisect
         return (lo + hi) / 2.0
     d1 = g1 + g2 - 3 * (f1 - f2) / (x1 - x2)
     d2_square = d1 * d1 - g1 * g2

@@ -24,7 +24,7 @@ from ergodic_dso.navigation.simulation import (
     simulate,
 )
 from ergodic_dso.navigation.strategies import PlannerConfig, make_strategy
-from ergodic_dso.problem import compile_kernels
+from ergodic_dso.solvers import compile_kernels
 from ergodic_dso.studies._json import to_jsonable
 
 __all__ = ["CASE_STUDY_STRATEGIES", "initial_plans", "run_case_study", "to_jsonable"]

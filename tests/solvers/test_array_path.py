@@ -226,3 +226,58 @@ def test_array_path_rounds_the_same_on_every_blas_kernel(tmp_path):
         assert run.returncode == 0, run.stderr[-2000:]
         out.append(run.stdout.strip().splitlines()[-1])
     assert out[0] == out[1]
+
+
+def _same_solve(a: eds.SolveResult, b: eds.SolveResult) -> None:
+    """Two solves that took the same steps: every number of the result equal to the bit."""
+    assert (a.status, a.evaluations, a.iterations, a.inner_iterations) == (
+        b.status, b.evaluations, b.iterations, b.inner_iterations)
+    assert a.objective == b.objective and a.max_violation == b.max_violation
+    assert a.history == b.history
+    torch.testing.assert_close(a.multipliers, b.multipliers, rtol=0, atol=0)
+    for p, q in zip(a.preferences, b.preferences, strict=True):
+        torch.testing.assert_close(p.mean(), q.mean(), rtol=0, atol=0)
+        torch.testing.assert_close(p.covariance(), q.covariance(), rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("case", ["tight", "budget", "penalty"])
+def test_compiled_inner_solve_takes_the_python_steps(monkeypatch, case):
+    """``COMPILED_INNER``: each inner solve as one compiled loop gives the iterates of
+    :func:`~ergodic_dso.solvers.quasi_newton.lbfgs` in Python to the bit (the same formulas
+    in the same order), on a tight solve (752 evaluations, L-BFGS restarts across the outer
+    iterations), one cut short by an evaluation budget inside a line search, and one from a
+    large penalty."""
+    kw = {"tight": dict(tol=1e-8, ftol=1e-12, max_outer=30),
+          "budget": dict(tol=1e-8, ftol=1e-12, max_evaluations=137),
+          "penalty": dict(tol=1e-6, penalty=300.0)}[case]
+    calls = []
+    inner = al._inner_compiled
+    monkeypatch.setattr(al, "_inner_compiled", lambda *a: calls.append(1) or inner(*a))
+    runs = []
+    for flag in (True, False):
+        monkeypatch.setattr(al, "COMPILED_INNER", flag)
+        runs.append(eds.solve(_head_on(T=12, motion=True), method="al", **kw))
+    assert calls and len(calls) == runs[0].iterations  # every inner solve compiled, once
+    _same_solve(*runs)
+    if case == "budget":
+        assert runs[0].evaluations == 137 and runs[0].status == "max_iterations"
+
+
+def test_compiled_inner_solve_plans_the_case_study_start_as_python(monkeypatch):
+    """The robot's first ``dsc-gaussian`` plan of the bottleneck (the door's walls, the
+    cooperative person, every passing start) is the same plan either way."""
+    from ergodic_dso.navigation.scenes import bottleneck
+    from ergodic_dso.navigation.simulation import initial_planning_state
+    from ergodic_dso.navigation.strategies import PlannerConfig, make_strategy
+
+    scene = bottleneck()
+    planner = PlannerConfig(dt=scene.dt, horizon=scene.horizon)
+    plans = []
+    for flag in (True, False):
+        monkeypatch.setattr(al, "COMPILED_INNER", flag)
+        state = initial_planning_state(scene, planner)
+        plans.append(make_strategy("dsc-gaussian", planner).plan(state))
+    for p, q in zip([plans[0].robot, *plans[0].humans], [plans[1].robot, *plans[1].humans],
+                    strict=True):
+        torch.testing.assert_close(p.mean(), q.mean(), rtol=0, atol=0)
+        torch.testing.assert_close(p.covariance(), q.covariance(), rtol=0, atol=0)
