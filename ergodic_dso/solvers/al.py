@@ -20,7 +20,10 @@ to the next while the penalty stays. The gradient is the problem's vector-Jacobi
 (:meth:`CouplingProblem.evaluate_vjp`). Where the problem has an array path
 (:meth:`CouplingProblem.array_path`: the fused 2-D Gaussian sweeps, float64 on the CPU) the
 same iteration runs on NumPy vectors (:data:`ARRAY_PATH`): no tensor per evaluation, the
-same decisions, other roundings.
+same decisions, other roundings (its inner products summed in index order, the same on
+every CPU); there, with the L-BFGS model and no time limit, each inner solve is one
+compiled loop (:data:`COMPILED_INNER`, :mod:`~ergodic_dso.solvers._al_numba`) that takes
+the Python loop's steps to the bit.
 
 Reference: Nocedal & Wright, *Numerical Optimization*, 2nd ed., section 17.4 (PHR augmented
 Lagrangian).
