@@ -281,3 +281,13 @@ def test_compiled_inner_solve_plans_the_case_study_start_as_python(monkeypatch):
                     strict=True):
         torch.testing.assert_close(p.mean(), q.mean(), rtol=0, atol=0)
         torch.testing.assert_close(p.covariance(), q.covariance(), rtol=0, atol=0)
+
+
+def test_compile_kernels_compiles_the_inner_solve():
+    """``solvers.compile_kernels()`` leaves the compiled inner solve ready (a signature
+    compiled or loaded from the cache) and returns the seconds it took."""
+    from ergodic_dso.solvers import _al_numba, compile_kernels
+
+    seconds = compile_kernels()
+    assert isinstance(seconds, float) and seconds >= 0.0
+    assert _al_numba.inner_solve.signatures and _al_numba.evaluate.signatures
