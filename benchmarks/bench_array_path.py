@@ -5,6 +5,7 @@ Run from the repository root::
 
     OMP_NUM_THREADS=1 python benchmarks/bench_array_path.py            # about 4 min
     OMP_NUM_THREADS=1 python benchmarks/bench_array_path.py --rounds 3 --seconds 1
+    OMP_NUM_THREADS=1 python benchmarks/bench_array_path.py --compiled  # about 1 min
 
 Where a problem has an array path (the fused 2-D Gaussian sweeps, float64 on the CPU),
 ``solve(method="al")`` iterates on NumPy vectors: the evaluation, the augmented Lagrangian,
@@ -24,6 +25,12 @@ setting it prints the calls, the median time per call on each path, the ratio of
 medians and of the totals, the evaluations per call, and how far the two paths' results
 lie apart (status, objective, largest violation). The paths differ in rounding only, so
 their iterates part at round-off; the evaluations per call can differ by a few.
+
+``--compiled`` compares instead, on the case study's calls (problems with motion rows, the
+L-BFGS model), each inner solve as one compiled loop against the same loop in Python
+(:data:`ergodic_dso.solvers.al.COMPILED_INNER`), both on the array path: the median per
+call, the ratios, the microseconds per evaluation, and how many calls gave the same result
+to the bit (all of them: the two take the same steps).
 """
 
 from __future__ import annotations
@@ -121,12 +128,77 @@ def measure(calls: list, rounds: int) -> dict:
     }
 
 
+def measure_compiled(calls: list, rounds: int) -> dict:
+    """The recorded ``calls`` solved ``rounds`` times with the compiled inner solve and with
+    the Python one, alternating: medians, ratios, time per evaluation, identical results."""
+    import ergodic_dso.solvers.al as al
+    from ergodic_dso.solvers import solve
+
+    times = {False: [[] for _ in calls], True: [[] for _ in calls]}
+    results: dict = {}
+    for r in range(rounds):
+        for flag in ((False, True) if r % 2 == 0 else (True, False)):
+            al.COMPILED_INNER = flag
+            for c, (problem, options) in enumerate(calls):
+                t0 = time.perf_counter()
+                res = solve(problem, **options)
+                times[flag][c].append(time.perf_counter() - t0)
+                results[flag, c] = res
+    al.COMPILED_INNER = True
+    med = {f: [statistics.median(t) for t in times[f]] for f in times}
+    same = sum(
+        results[False, c].objective == results[True, c].objective
+        and results[False, c].evaluations == results[True, c].evaluations
+        and bool((results[False, c].multipliers == results[True, c].multipliers).all())
+        for c in range(len(calls))
+    )
+    evals = sum(results[True, c].evaluations for c in range(len(calls)))
+    return {
+        "calls": len(calls),
+        "python_ms": 1e3 * statistics.median(med[False]),
+        "compiled_ms": 1e3 * statistics.median(med[True]),
+        "ratio_median": statistics.median(
+            a / b for a, b in zip(med[False], med[True], strict=True)
+        ),
+        "ratio_total": sum(med[False]) / sum(med[True]),
+        "python_us_per_eval": 1e6 * sum(med[False]) / evals,
+        "compiled_us_per_eval": 1e6 * sum(med[True]) / evals,
+        "same": same,
+    }
+
+
+def main_compiled(rounds: int, seconds: float) -> int:
+    """``--compiled``: the compiled inner solve against the Python loop."""
+    from ergodic_dso.solvers import compile_kernels
+
+    print(f"compiling (or loading) the kernels: {compile_kernels():.2f} s")
+    print(f"median per call over {rounds} solves of each recorded call, each inner solve "
+          "compiled or in Python (both on the array path)")
+    print(f"{'setting':<26}{'calls':>6}{'python ms':>11}{'compiled ms':>13}{'ratio':>7}"
+          f"{'total':>7}{'us/eval p/c':>14}{'same':>9}")
+    for strategy in ("dsc-gaussian", "tsc", "ptp"):
+        calls = case_study_calls(strategy, seconds)
+        m = measure_compiled(calls, rounds)
+        print(
+            f"{'case study ' + strategy:<26}{m['calls']:>6}{m['python_ms']:>11.2f}"
+            f"{m['compiled_ms']:>13.2f}{m['ratio_median']:>6.2f}x{m['ratio_total']:>6.2f}x"
+            f"{m['python_us_per_eval']:>8.0f}/{m['compiled_us_per_eval']:<5.0f}"
+            f"{m['same']:>5}/{m['calls']:<3}",
+            flush=True,
+        )
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--rounds", type=int, default=5, help="solves per call and path")
     parser.add_argument("--seconds", type=float, default=2.0, help="closed-loop seconds recorded")
+    parser.add_argument("--compiled", action="store_true",
+                        help="the compiled inner solve against the Python loop instead")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
+    if args.compiled:
+        return main_compiled(args.rounds, args.seconds)
     from ergodic_dso.problem._fused2 import kernels, warm_up
 
     if kernels() is None:
