@@ -467,7 +467,11 @@ def _iterate(
             if C:
                 fg.update(g)
                 # complementarity gap |lam+^T g| = |f - L(x, lam+)|, in objective units
-                comp = float((fg.lam * g).sum().abs())
+                # (on the array path summed in index order, as every inner product there)
+                if isinstance(fg, _ArrayLagrangian):
+                    comp = abs(array_dot(fg._lam, _f64_view(g)))
+                else:
+                    comp = float((fg.lam * g).sum().abs())
         key = (viol > tol, obj if viol <= tol else viol)
         if it.best is None or key < it.best[:2]:
             it.best = (*key, state)
@@ -531,6 +535,11 @@ def compile_kernels() -> float:
     t0 = time.perf_counter()
     solve_al(warm_problem(), max_outer=1, max_inner=2)
     return seconds + time.perf_counter() - t0
+
+
+def _f64_view(t: Tensor) -> np.ndarray:
+    """A float64 NumPy view (or copy) of a CPU tensor."""
+    return np.ascontiguousarray(t.detach().cpu().numpy(), dtype=np.float64)
 
 
 def _compiled_inner(fg: _Lagrangian, memory: BlockBFGS | LBFGSMemory, cfg: _Settings):
