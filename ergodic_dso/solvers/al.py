@@ -580,8 +580,16 @@ def _inner_compiled(K, fg: _ArrayLagrangian, memory: LBFGSMemory, x: np.ndarray,
     memory.k, memory.start, memory.gamma = int(mem[0]), int(mem[1]), float(mem[2])
     fg.evaluations += evals
     obj, g_c, l0, l1, l2 = aux
-    state = fast.state(x, ArrayEvaluation(obj, g_c, None, (l0, l1, l2)))
+    state = fast.state(x, ArrayEvaluation(obj, g_c, _no_backward, (l0, l1, l2)))
     return InnerResult(x, f, g, state, iters, evals)
+
+
+def _no_backward(w_obj: float, wc: np.ndarray) -> np.ndarray:
+    """The ``backward`` of an evaluation made inside the compiled inner solve, whose work
+    arrays stayed there: its state needs none (the gradient at that point is the inner
+    solve's ``g``)."""
+    raise RuntimeError("this evaluation was made inside the compiled inner solve and keeps "
+                       "no vector-Jacobian product; evaluate the problem again for one")
 
 
 def _stop_at_best(it: _Outer, why: str, status: Status = Status.MAX_ITERATIONS) -> None:
