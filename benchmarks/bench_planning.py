@@ -935,7 +935,7 @@ def bench_case_study(args) -> dict:
     torch = _torch()
     from ergodic_dso.navigation.scenes import bottleneck
     from ergodic_dso.navigation.simulation import SimulationConfig, simulate
-    from ergodic_dso.problem import compile_kernels
+    from ergodic_dso.solvers import compile_kernels  # (the fused sweeps and the inner solve)
 
     torch.set_num_threads(args.threads)
     scene = bottleneck()
