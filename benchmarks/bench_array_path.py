@@ -80,21 +80,30 @@ def case_study_calls(strategy: str, seconds: float) -> list:
     return [(p, o) for p, o, _, _ in robot_calls(strategy, seconds)]
 
 
-def measure(calls: list, rounds: int) -> dict:
-    import ergodic_dso.solvers.al as al
+def alternate(calls: list, rounds: int, set_flag) -> tuple[dict, dict]:
+    """The recorded ``calls`` solved ``rounds`` times with ``set_flag(False)`` and with
+    ``set_flag(True)``, alternating which goes first; ``set_flag(True)`` after. Returns the
+    seconds per flag and call, and the last result per ``(flag, call)``."""
     from ergodic_dso.solvers import solve
 
     times = {False: [[] for _ in calls], True: [[] for _ in calls]}
     results: dict = {}
     for r in range(rounds):
         for flag in ((False, True) if r % 2 == 0 else (True, False)):
-            al.ARRAY_PATH = flag
+            set_flag(flag)
             for c, (problem, options) in enumerate(calls):
                 t0 = time.perf_counter()
                 res = solve(problem, **options)
                 times[flag][c].append(time.perf_counter() - t0)
                 results[flag, c] = res
-    al.ARRAY_PATH = True
+    set_flag(True)
+    return times, results
+
+
+def measure(calls: list, rounds: int) -> dict:
+    import ergodic_dso.solvers.al as al
+
+    times, results = alternate(calls, rounds, lambda f: setattr(al, "ARRAY_PATH", f))
     med = {f: [statistics.median(t) for t in times[f]] for f in times}
     same_status = sum(
         results[False, c].status == results[True, c].status for c in range(len(calls))
@@ -132,19 +141,8 @@ def measure_compiled(calls: list, rounds: int) -> dict:
     """The recorded ``calls`` solved ``rounds`` times with the compiled inner solve and with
     the Python one, alternating: medians, ratios, time per evaluation, identical results."""
     import ergodic_dso.solvers.al as al
-    from ergodic_dso.solvers import solve
 
-    times = {False: [[] for _ in calls], True: [[] for _ in calls]}
-    results: dict = {}
-    for r in range(rounds):
-        for flag in ((False, True) if r % 2 == 0 else (True, False)):
-            al.COMPILED_INNER = flag
-            for c, (problem, options) in enumerate(calls):
-                t0 = time.perf_counter()
-                res = solve(problem, **options)
-                times[flag][c].append(time.perf_counter() - t0)
-                results[flag, c] = res
-    al.COMPILED_INNER = True
+    times, results = alternate(calls, rounds, lambda f: setattr(al, "COMPILED_INNER", f))
     med = {f: [statistics.median(t) for t in times[f]] for f in times}
     same = sum(
         results[False, c].objective == results[True, c].objective

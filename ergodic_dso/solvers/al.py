@@ -60,6 +60,7 @@ from ergodic_dso.solvers.quasi_newton import (
     InnerResult,
     LBFGSMemory,
     array_dot,
+    eval_budget,
     lbfgs,
     max_abs,
 )
@@ -208,6 +209,11 @@ class _Lagrangian:
         self.lam = (self.lam + self.mu * g).clamp_min(0.0)
         self.lam_sq = float(self.lam.square().sum())
 
+    def gap(self, g: Tensor) -> float:
+        """The complementarity gap ``|lam^T g| = |f - L(x, lam)|`` at the constraint values
+        ``g``, in objective units."""
+        return float((self.lam * g).sum().abs())
+
 
 class _ArrayLagrangian(_Lagrangian):
     """:class:`_Lagrangian` on NumPy float64 vectors, for a problem with an
@@ -262,6 +268,10 @@ class _ArrayLagrangian(_Lagrangian):
         """The multiplier step ``lam <- max(0, lam + mu g)`` at the constraint values ``g``."""
         self._lam = np.maximum(self._lam + self.mu * g.detach().numpy(), 0.0)
         self.lam_sq = array_dot(self._lam, self._lam)
+
+    def gap(self, g: Tensor) -> float:
+        """:meth:`_Lagrangian.gap`, summed in index order as every inner product here."""
+        return abs(array_dot(self._lam, g.detach().numpy()))
 
 
 @dataclass
@@ -439,7 +449,7 @@ def _iterate(
             _stop_at_best(it, f"evaluation budget of {budget} spent after {outer} outer "
                               "iterations")
             break
-        K = _compiled_inner(fg, memory, cfg)
+        K = _inner_kernels(fg, memory, cfg)
         if K is None:
             f, grad, aux = fg(it.x)
             res = lbfgs(
@@ -466,12 +476,7 @@ def _iterate(
             comp = 0.0
             if C:
                 fg.update(g)
-                # complementarity gap |lam+^T g| = |f - L(x, lam+)|, in objective units
-                # (on the array path summed in index order, as every inner product there)
-                if isinstance(fg, _ArrayLagrangian):
-                    comp = abs(array_dot(fg._lam, _f64_view(g)))
-                else:
-                    comp = float((fg.lam * g).sum().abs())
+                comp = fg.gap(g)  # |lam+^T g| = |f - L(x, lam+)|
         key = (viol > tol, obj if viol <= tol else viol)
         if it.best is None or key < it.best[:2]:
             it.best = (*key, state)
@@ -537,12 +542,7 @@ def compile_kernels() -> float:
     return seconds + time.perf_counter() - t0
 
 
-def _f64_view(t: Tensor) -> np.ndarray:
-    """A float64 NumPy view (or copy) of a CPU tensor."""
-    return np.ascontiguousarray(t.detach().cpu().numpy(), dtype=np.float64)
-
-
-def _compiled_inner(fg: _Lagrangian, memory: BlockBFGS | LBFGSMemory, cfg: _Settings):
+def _inner_kernels(fg: _Lagrangian, memory: BlockBFGS | LBFGSMemory, cfg: _Settings):
     """The compiled inner solve's kernels (:mod:`~ergodic_dso.solvers._al_numba`) where
     they apply (the array path, the L-BFGS model, restarts, no deadline), else ``None``."""
     if not (COMPILED_INNER and RESTART and isinstance(fg, _ArrayLagrangian)
@@ -563,15 +563,9 @@ def _inner_compiled(K, fg: _ArrayLagrangian, memory: LBFGSMemory, x: np.ndarray,
     fg.evaluations += 1
     f, g, aux = K.evaluate(x, C, lam, lam_sq, mu)
     # lbfgs's budget: max_eval evaluations, counting the one at x
-    cap = cfg.max_inner * 5 // 4
-    max_eval = None if budget is None else budget - fg.evaluations + 1
-    hard = max_eval is not None and max_eval <= cap
-    max_eval = cap if max_eval is None else min(cap, max_eval)
-    if not isinstance(memory.V, np.ndarray) or memory.V.shape[-1] != x.size:
-        memory.V = np.zeros((2, memory.size, x.size))  # (LBFGSMemory.push's fresh arrays)
-        memory.rho = np.zeros(memory.size)
-        memory._alpha = np.zeros(memory.size)
-        memory.k = memory.start = 0
+    max_eval, hard = eval_budget(
+        cfg.max_inner, None if budget is None else budget - fg.evaluations + 1)
+    memory.array_buffers(x.size)
     mem = np.array([memory.k, memory.start, memory.gamma], dtype=np.float64)
     x, f, g, aux, iters, evals = K.inner_solve(
         C, lam, lam_sq, mu, x, f, g, aux, memory.V, memory.rho, memory._alpha, mem,

@@ -24,7 +24,7 @@ from ergodic_dso._compat import optional_module
 
 __all__ = [
     "BlockBFGS", "InnerResult", "LBFGSMemory", "Vector", "array_dot", "cubic_min",
-    "cubic_min_between", "lbfgs", "max_abs", "strong_wolfe",
+    "cubic_min_between", "eval_budget", "lbfgs", "max_abs", "strong_wolfe",
 ]
 
 #: A flat vector: a tensor, or a float64 NumPy array on the array path of the solvers
@@ -106,6 +106,17 @@ class LBFGSMemory:
         self.mid: Tensor | None = None  # (2k, 2k), ring order, Gamma folded in
         self.gamma = 1.0
 
+    def array_buffers(self, n: int) -> None:
+        """Make the NumPy ring buffers of pairs of ``n`` variables (``V (2, size, n)``,
+        ``rho``, the two-loop scratch), dropping every pair, unless they are there already."""
+        if isinstance(self.V, np.ndarray) and self.V.shape[-1] == n:
+            return
+        m = self.size
+        self.V = np.zeros((2, m, n))
+        self.rho = np.zeros(m)
+        self._alpha = np.zeros(m)
+        self.k = self.start = 0
+
     def push(self, s: Vector, y: Vector, ys: float) -> None:
         """Store the pair ``(s, y)`` (``ys = s^T y > 0``), dropping the oldest when full.
         Tensors or NumPy arrays (then the pairs are kept in NumPy)."""
@@ -118,12 +129,10 @@ class LBFGSMemory:
             fresh = not isinstance(V, Tensor) or V.shape[-1] != s.numel() or V.dtype != s.dtype
         if fresh:
             if array:
-                self.V = np.zeros((2, m, s.size))
-                self.rho = np.zeros(m)
-                self._alpha = np.zeros(m)
+                self.array_buffers(s.size)
             else:
                 self.V = torch.zeros(2, m, s.numel(), dtype=s.dtype, device=s.device)
-            self.k = self.start = 0
+                self.k = self.start = 0
         if self.k < m:
             slot = self.k
             self.k += 1
@@ -516,6 +525,15 @@ class InnerResult:
     evaluations: int  # evaluations made, not counting the one at the start
 
 
+def eval_budget(max_iter: int, max_eval: int | None) -> tuple[int, bool]:
+    """:func:`lbfgs`'s evaluation limit and whether it is hard: ``1.25 max_iter`` (torch's
+    ``max_eval``), or ``max_eval`` where that is smaller, hard (a budget: torch's rule lets
+    the last line search make one evaluation past its limit, a budget may not)."""
+    cap = max_iter * 5 // 4
+    hard = max_eval is not None and max_eval <= cap
+    return (cap if max_eval is None else min(cap, max_eval)), hard
+
+
 def lbfgs(
     fg,
     x: Vector,
@@ -546,10 +564,7 @@ def lbfgs(
     lets the last line search make one more. Returns the point reached, its ``f, g, aux``, the
     iterations and the evaluations made (not counting the one at ``x``).
     """
-    cap = max_iter * 5 // 4
-    # (torch's rule lets a line search make one evaluation past max_eval; a budget may not)
-    hard = max_eval is not None and max_eval <= cap
-    max_eval = cap if max_eval is None else min(cap, max_eval)
+    max_eval, hard = eval_budget(max_iter, max_eval)
     evals = 1  # the evaluation at x, as torch counts it
     n_iter = 0
     if max_abs(g) <= tolerance_grad or max_eval <= 1:
