@@ -36,7 +36,9 @@ from ergodic_dso.problem.state import ArrayState, LazyState, ProblemState
 if TYPE_CHECKING:
     from ergodic_dso.problem.gaussian import GaussianEvaluator
 
-__all__ = ["ArrayEvaluation", "FusedGaussian2", "kernels", "warm_problem", "warm_up"]
+__all__ = [
+    "ArrayEvaluation", "FusedConstants", "FusedGaussian2", "kernels", "warm_problem", "warm_up",
+]
 
 _I64 = np.int64
 
@@ -59,6 +61,56 @@ class ArrayEvaluation(NamedTuple):
     #: ``(w_obj, w_c (C,)) -> (n,)``: ``d (w_obj f + w_c^T g) / dx`` at this evaluation
     backward: Callable[[float, np.ndarray], np.ndarray]
     factors: tuple[np.ndarray, np.ndarray, np.ndarray]  # (A, T) each: l0, l1, l2 of L
+
+
+class FusedConstants(NamedTuple):
+    """A problem's constants as the compiled inner solve (:mod:`~ergodic_dso.solvers._al_numba`)
+    reads them: :func:`~ergodic_dso.problem._fused2_numba.forward`'s arguments after ``x``
+    (in its order), then what sizes the work arrays (:attr:`FusedGaussian2` attributes of the
+    same names)."""
+
+    # variables
+    mean_off: np.ndarray
+    raw_off: np.ndarray
+    M0: np.ndarray
+    R0: np.ndarray
+    # the KL
+    free: np.ndarray
+    abc: np.ndarray
+    mq: np.ndarray
+    logdet_q: float
+    # pairs
+    I: np.ndarray  # noqa: E741
+    J: np.ndarray
+    w2: float
+    lb: np.ndarray
+    lb_first: np.ndarray
+    # walls
+    kind: np.ndarray
+    cstd: np.ndarray
+    cstd_sub: np.ndarray
+    cells: np.ndarray
+    thr: float
+    neglect: float
+    max_wall: float
+    # motion
+    start: np.ndarray
+    sidx: np.ndarray
+    step2: np.ndarray
+    aidx: np.ndarray
+    last: np.ndarray
+    turn2: np.ndarray
+    s: np.ndarray
+    motion: int
+    pidx: np.ndarray
+    anchor: np.ndarray
+    spread2: np.ndarray
+    pair_first: np.ndarray
+    wall_first: np.ndarray
+    # not forward's
+    walls: bool
+    rows: int
+    n: int
 
 
 class FusedGaussian2:
@@ -179,22 +231,13 @@ class FusedGaussian2:
         self.rows = rows
 
     @property
-    def constants(self) -> tuple:
-        """:func:`~ergodic_dso.problem._fused2_numba.forward`'s constants (its arguments
-        after ``x``, before the work arrays), then ``walls``, ``rows`` and ``n``: what the
-        compiled inner solve (:mod:`~ergodic_dso.solvers._al_numba`) evaluates with (read
-        when asked, so that a changed :attr:`neglect` is seen)."""
-        return (
-            self.mean_off, self.raw_off, self.M0, self.R0,
-            self.free, self.abc, self.mq, self.logdet_q,
-            self.I, self.J, self.w2, self.lb, self.lb_first,
-            self.kind, self.cstd, self.cstd_sub, self.cells, self.thr, float(self.neglect),
-            self.max_wall,
-            self.start, self.sidx, self.step2, self.aidx, self.last, self.turn2, self.s,
-            self.motion, self.pidx, self.anchor, self.spread2,
-            self.pair_first, self.wall_first,
-            bool(self.walls), int(self.rows), int(self.n),
-        )  # fmt: skip
+    def constants(self) -> FusedConstants:
+        """The constants the compiled inner solve evaluates with (read when asked, so that a
+        changed :attr:`neglect` is seen)."""
+        c = FusedConstants(*(getattr(self, name) for name in FusedConstants._fields))
+        # (scalar types fixed, so that every problem reaches the same compiled signature)
+        return c._replace(neglect=float(self.neglect), walls=bool(self.walls),
+                          rows=int(self.rows), n=int(self.n))
 
     @staticmethod
     def applies(ev: GaussianEvaluator) -> bool:

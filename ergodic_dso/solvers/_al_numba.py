@@ -12,9 +12,8 @@ same order, the inner products summed in index order as
 :func:`~ergodic_dso.solvers._lbfgs_numba.dot` sums them for the Python iteration, so the
 two give the same iterates to the bit (``tests/solvers/test_array_path.py``).
 
-``C`` is the problem's constants (:meth:`~ergodic_dso.problem._fused2.FusedGaussian2.constants`,
-in the order of :func:`~ergodic_dso.problem._fused2_numba.forward`'s arguments after ``x``,
-then ``walls``, the number of constraint rows and of variables). An evaluation's ``aux`` is
+``C`` is the problem's constants, a :class:`~ergodic_dso.problem._fused2.FusedConstants`
+(:attr:`~ergodic_dso.problem._fused2.FusedGaussian2.constants`). An evaluation's ``aux`` is
 ``(objective, constraints, l0, l1, l2)``, what its problem state is built from.
 """
 
@@ -45,27 +44,27 @@ def evaluate(z, C, lam, lam_sq, mu):
     """The augmented Lagrangian ``L = f + (|max(0, lam + mu g)|^2 - |lam|^2) / (2 mu)`` at
     ``z (n,)``, its gradient and the evaluation's ``aux`` (``inf`` and a NaN gradient where
     ``L`` is not finite)."""
-    M0 = C[2]
-    A, T = M0.shape[0], M0.shape[1]
-    P = C[8].shape[0]
-    k = C[26].shape[0]
-    kT = k * T
-    rows, n = C[34], C[35]
+    A, T = C.M0.shape[0], C.M0.shape[1]
+    P = C.I.shape[0]
+    kT = C.s.shape[0] * T
     M = np.empty((A, T, 2))
     l0, l1, l2 = np.empty((A, T)), np.empty((A, T)), np.empty((A, T))
-    g = np.empty(rows)
+    g = np.empty(C.rows)
     pair_sv = np.empty((P, T, 6))
     wall_jac = np.zeros((A, T, 5))
     D = np.empty((A, T, 2))
-    E = np.empty((C[23].shape[0], T, 2))
+    E = np.empty((C.aidx.shape[0], T, 2))
     Ms = np.empty((A, kT, 2))
     s0, s1, s2 = np.empty((A, kT)), np.empty((A, kT)), np.empty((A, kT))
     sub_sv = np.empty((P, kT, 6))
     sub_jac = np.zeros((A, kT, 5))
     obj = forward(
-        z, C[0], C[1], C[2], C[3], C[4], C[5], C[6], C[7], C[8], C[9], C[10], C[11], C[12],
-        C[13], C[14], C[15], C[16], C[17], C[18], C[19], C[20], C[21], C[22], C[23], C[24],
-        C[25], C[26], C[27], C[28], C[29], C[30], C[31], C[32],
+        z, C.mean_off, C.raw_off, C.M0, C.R0,
+        C.free, C.abc, C.mq, C.logdet_q,
+        C.I, C.J, C.w2, C.lb, C.lb_first,
+        C.kind, C.cstd, C.cstd_sub, C.cells, C.thr, C.neglect, C.max_wall,
+        C.start, C.sidx, C.step2, C.aidx, C.last, C.turn2, C.s, C.motion,
+        C.pidx, C.anchor, C.spread2, C.pair_first, C.wall_first,
         M, l0, l1, l2, g, pair_sv, wall_jac, D, E, Ms, s0, s1, s2, sub_sv, sub_jac,
     )
     aux = (obj, g, l0, l1, l2)
@@ -76,11 +75,13 @@ def evaluate(z, C, lam, lam_sq, mu):
     else:
         shifted = g
     if not math.isfinite(f):
-        return math.inf, np.full(n, np.nan), aux
-    out = np.empty(n)
+        return math.inf, np.full(C.n, np.nan), aux
+    out = np.empty(C.n)
     backward(
-        1.0, shifted, C[0], C[1], C[4], C[5], C[6], C[8], C[9], C[13], C[33], C[19],
-        C[21], C[22], C[23], C[25], C[26], C[27], C[28], C[29], C[30], C[31], C[32],
+        1.0, shifted, C.mean_off, C.raw_off, C.free, C.abc, C.mq, C.I, C.J,
+        C.kind, C.walls, C.max_wall,
+        C.sidx, C.step2, C.aidx, C.turn2, C.s, C.motion, C.pidx, C.anchor, C.spread2,
+        C.pair_first, C.wall_first,
         M, l0, l1, l2, pair_sv, wall_jac, D, E, s0, s1, s2, sub_sv, sub_jac, out,
     )
     return f, out, aux
