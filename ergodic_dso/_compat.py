@@ -15,6 +15,7 @@ import functools
 import importlib
 import sys
 import warnings
+from collections.abc import Callable
 from types import ModuleType
 
 
@@ -26,6 +27,30 @@ def optional_module(name: str) -> ModuleType | None:
         return importlib.import_module(name)
     except ImportError:
         return None
+
+
+#: the backends of the solvers with compiled CPU kernels
+KERNEL_BACKENDS = ("auto", "numba", "torch")
+
+
+def kernel_module(backend: str, device, load: Callable[[], ModuleType | None]
+                  ) -> ModuleType | None:
+    """The compiled kernels that ``load()`` imports (``None`` where numba is missing) for a
+    solve on ``device`` (a ``torch.device``) with ``backend``: ``"auto"``, the module where
+    numba is installed and the device is the CPU (else ``None``); ``"numba"``, the module
+    (a ``ValueError`` without numba or off the CPU); ``"torch"``, ``None`` (the tensor
+    operations)."""
+    if backend not in KERNEL_BACKENDS:
+        raise ValueError(f"backend must be one of {KERNEL_BACKENDS}, got {backend!r}")
+    if backend == "torch":
+        return None
+    cpu = device.type == "cpu"
+    module = load() if cpu else None
+    if backend == "auto" or module is not None:
+        return module
+    if not cpu:
+        raise ValueError(f"backend='numba' runs on the CPU only, got device {device}")
+    raise ValueError("backend='numba' needs numba (pip install numba), which is not installed")
 
 
 def moved(old: str, new: str) -> None:

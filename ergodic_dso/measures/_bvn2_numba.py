@@ -109,7 +109,7 @@ from ergodic_dso.measures._boxes import (
 # the kernels below compile in the rules and constants of _boxes
 drop_stale(__file__, [_boxes.__file__])
 
-__all__ = ["NEGLIGIBLE", "RHO_LIMIT", "box_mass", "mass_jacobian", "walls"]
+__all__ = ["NEGLIGIBLE", "RHO_LIMIT", "box_mass", "iso_masses", "mass_jacobian", "walls"]
 
 # SciPy's double ndtr(double, int skip_dispatch), bound by symbol name (so that the compiled
 # kernels can be cached: the address is resolved when they are loaded)
@@ -142,6 +142,34 @@ def axis_mass(a: float, b: float, zf: float) -> float:
     if a <= -zf and b >= zf:
         return 1.0
     return _ndtr_diff(a, b)
+
+
+@njit(cache=True, error_model="numpy")
+def iso_masses(means, std, cells, zf):
+    """The twin of :func:`~ergodic_dso.measures._boxes.box_mass_iso` on points: the mass of
+    ``N(means[p], std[p]^2 I)`` in the cells, ``sum_r prod_k [Phi((hi_rk - m_k) / s) -
+    Phi((lo_rk - m_k) / s)]``, ``means (M, d)``, ``std (M,)``, ``cells (R, 2, d)``, all
+    float64; returns ``(M,)``. A cell beyond ``zf`` standard units on an axis is left out
+    (its mass is below ``Phi(-zf)``), an axis interval from below ``-zf`` to beyond ``zf``
+    counts 1 (the module docstring's rules)."""
+    M, d = means.shape
+    R = cells.shape[0]
+    out = np.zeros(M)
+    for p in range(M):
+        s = std[p]
+        tot = 0.0
+        for r in range(R):
+            prod = 1.0
+            for k in range(d):
+                a = (cells[r, 0, k] - means[p, k]) / s
+                b = (cells[r, 1, k] - means[p, k]) / s
+                if a >= zf or b <= -zf:
+                    prod = 0.0
+                    break
+                prod *= axis_mass(a, b, zf)
+            tot += prod
+        out[p] = tot
+    return out
 
 
 @njit(cache=True, error_model="numpy")

@@ -7,8 +7,8 @@ starts), :mod:`~.quasi_newton`, :mod:`~.al` (the augmented Lagrangian), :mod:`~.
 (:data:`SOLVERS`).
 """
 
+from ergodic_dso.solvers._compile import compile_kernels
 from ergodic_dso.solvers._front import AUTO, SOLVERS, pick_method, solve
-from ergodic_dso.solvers.al import compile_kernels
 from ergodic_dso.solvers.result import SolveResult, Status
 from ergodic_dso.solvers.warm import (
     WarmStart,

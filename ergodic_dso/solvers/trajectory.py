@@ -33,16 +33,22 @@ import time
 import torch
 from torch import Tensor
 
+from ergodic_dso._compat import optional_module
 from ergodic_dso.distributions.particles import ParticlePreference
 from ergodic_dso.measures._boxes import box_mass_iso as _box_mass_iso
 from ergodic_dso.problem.coupling import CouplingProblem
 from ergodic_dso.problem.motion import accel_rows, interpolate
 from ergodic_dso.problem.particles import max_log_kernel_ratio
 from ergodic_dso.solvers.result import SolveResult, Status, build_result, max_violation
-from ergodic_dso.solvers.trajectory_dual import TrajectoryWeightsProblem, solve_trajectory_weights
+from ergodic_dso.solvers.trajectory_dual import (
+    TrajectoryWeightsProblem,
+    dual_backend,
+    solve_trajectory_weights,
+)
+from ergodic_dso.solvers.trajectory_dual import compile_kernels as _compile_dual
 from ergodic_dso.solvers.warm import check_warm_start
 
-__all__ = ["solve_trajectory_dual"]
+__all__ = ["compile_kernels", "solve_trajectory_dual"]
 
 #: The largest ``log(K_max / b)`` (nats, :func:`~ergodic_dso.problem.particles.
 #: max_log_kernel_ratio`) taken, in float32 and float64: the tables hold ``K / b`` in the
@@ -138,11 +144,42 @@ def check_times(problem: CouplingProblem, p: ParticlePreference, i: int
     return torch.cat([p.particles, sub.particles]), torch.cat([p.bandwidth, sub.bandwidth])
 
 
+def compile_kernels() -> float:
+    """Compile (or load from numba's cache) the kernels of this solver: the table sweep and
+    the subproblem dual (:func:`~ergodic_dso.solvers.trajectory_dual.compile_kernels`) and
+    the particles' wall masses; returns the seconds it took (0 without numba)."""
+    K = optional_module("ergodic_dso.measures._bvn2_numba")
+    if K is None:
+        return 0.0
+    t0 = time.perf_counter()
+    cells = torch.tensor([[[0.0, 0.0], [1.0, 1.0]]], dtype=torch.float64)
+    _particle_wall_mass(torch.zeros(2, 3, 2), torch.ones(2), cells, True)
+    return time.perf_counter() - t0 + _compile_dual()
+
+
+def _particle_wall_mass(x: Tensor, h: Tensor, cells: Tensor, compiled: bool) -> Tensor:
+    """The wall mass of each particle at each check time, ``(S, N)``: of ``N(x[s, n],
+    h[s]^2 I)`` in the cells (``x (S, N, d)``, ``h (S,)``), clamped to ``[0, 1]``; with
+    ``compiled`` (the CPU, numba installed) in one sweep that skips the cells many
+    deviations away (:func:`~ergodic_dso.measures._bvn2_numba.iso_masses`, within
+    ``Phi(-9.17) = 2.4e-20`` per cell of the exact mass), else in tensor operations."""
+    K = optional_module("ergodic_dso.measures._bvn2_numba") if compiled else None
+    if K is None:
+        return _box_mass_iso(x, h.unsqueeze(-1), cells).clamp(0.0, 1.0)
+    S, N, d = x.shape
+    means = x.detach().reshape(S * N, d).double().contiguous().numpy()
+    std = h.detach().double().repeat_interleave(N).numpy()
+    out = K.iso_masses(means, std, cells.detach().double().contiguous().numpy(),
+                       math.sqrt(2.0 * K.NEGLIGIBLE))
+    return torch.from_numpy(out).view(S, N).to(x.dtype).clamp_(0.0, 1.0)
+
+
 def solve_trajectory_dual(
     problem: CouplingProblem,
     tol: float = 1e-2,
     max_iter: int = 200,
     warm_start=None,
+    backend: str = "auto",
 ) -> SolveResult:
     """Solve a trajectory-weight particle problem (see the module docstring).
 
@@ -154,11 +191,14 @@ def solve_trajectory_dual(
     max_iter : int, iterations of the sequential convex programme
     warm_start : list of Preference or SolveResult, optional: start weights (step 0's of each
         free agent; a result's preferences)
+    backend : ``"auto"``, ``"numba"`` or ``"torch"``: where the subproblem duals run
+        (:func:`~ergodic_dso.solvers.trajectory_dual.dual_backend`)
     """
     t0 = time.perf_counter()
     error = problem_error(problem, tol)
     if error is not None:
         raise ValueError(error)
+    dual_backend(backend, problem.device)  # (a bad backend named before any work)
     A, T = problem.A, problem.T
     k = 0 if problem.motion is None else problem.motion.substeps
     xs, hs = zip(*(check_times(problem, p, i) for i, p in enumerate(problem.init)), strict=True)
@@ -189,8 +229,9 @@ def solve_trajectory_dual(
     wall_mass = None
     if problem.walls is not None:
         cells = problem.walls.cells
+        compiled = dual_backend(backend, problem.device) is not None
         wall_mass = [
-            _box_mass_iso(xs[i], hs[i].unsqueeze(-1), cells).clamp(0.0, 1.0)
+            _particle_wall_mass(xs[i], hs[i], cells, compiled)
             if problem.modes[i] != "fixed" else None
             for i in range(A)
         ]
@@ -210,7 +251,7 @@ def solve_trajectory_dual(
         weight=float(T),
         log_init=[r - torch.logsumexp(r, 0) for r in log_init],
     )
-    res = solve_trajectory_weights(tw, tol=tol, max_iter=max_iter)
+    res = solve_trajectory_weights(tw, tol=tol, max_iter=max_iter, backend=backend)
     prefs = [
         q.with_weights(lw.to(q.dtype).expand(T, -1)) if problem.modes[i] != "fixed" else q
         for i, (q, lw) in enumerate(zip(problem.init, res.log_weights, strict=True))

@@ -88,16 +88,20 @@ SIAM J. Control Optim. 20 (1982); Nocedal & Wright, *Numerical Optimization* (20
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, field
+from types import ModuleType
 
 import torch
 from torch import Tensor
 
+from ergodic_dso._compat import kernel_module, optional_module
 from ergodic_dso.solvers.result import Status
 
 __all__ = [
     "TrajectoryWeightsProblem",
     "TrajectoryWeightsResult",
+    "compile_kernels",
     "solve_trajectory_weights",
 ]
 
@@ -367,6 +371,8 @@ def _apply(ga: Tensor, gv: Tensor, w: Tensor) -> Tensor:
 #: at most this many Newton solves per step of the trajectory dual's inner ascent, each
 #: without the zero multipliers the previous one would have pushed below their bound
 _BOUND_ROUNDS = 8
+#: Newton steps of one subproblem dual
+_MAX_NEWTON = 60
 
 
 class _Dual:
@@ -454,7 +460,8 @@ class _Dual:
             alpha *= 0.5
         return None
 
-    def solve(self, lam: Tensor, dtol: float, max_newton: int = 60) -> tuple[Tensor, Tensor, int]:
+    def solve(self, lam: Tensor, dtol: float, max_newton: int = _MAX_NEWTON
+              ) -> tuple[Tensor, Tensor, int]:
         """Projected Newton ascent from ``lam``; returns ``lambda``, ``log w'``, iterations
         (and sets :attr:`certified`)."""
         self.certified = False
@@ -485,6 +492,36 @@ class _Dual:
             if moved <= 1e-12 * (1.0 + float(lam.abs().max())):
                 break
         return lam, logw, it
+
+
+def _solve_dual(ga: Tensor, gv: Tensor, rho: Tensor, base: Tensor, tau: float, lam: Tensor,
+                dtol: float, compiled: ModuleType | None) -> tuple[Tensor, Tensor, int, bool]:
+    """``_Dual(ga, gv, rho, base, tau).solve(lam, dtol)``: the multipliers, ``log w'``, the
+    Newton steps and whether the subproblem was proved infeasible; in one call of the
+    compiled twin (:mod:`~ergodic_dso.solvers._trajectory_dual_numba`) where ``compiled`` is
+    given (the CPU, float64 throughout)."""
+    if compiled is None:
+        dual = _Dual(ga, gv, rho, base, tau)
+        lam, lwf, nit = dual.solve(lam, dtol)
+        return lam, lwf, nit, dual.certified
+    lam_n, lwf_n, nit, certified = compiled.dual_solve(
+        ga.numpy(), gv.numpy(), rho.numpy(), base.numpy(), 1.0 + tau, lam.numpy(), dtol,
+        _MAX_NEWTON, _LAM_CAP, _BOUND_ROUNDS)
+    return torch.from_numpy(lam_n), torch.from_numpy(lwf_n), int(nit), bool(certified)
+
+
+def dual_backend(backend: str, device: torch.device) -> ModuleType | None:
+    """The compiled kernels of this solver (:mod:`~ergodic_dso.solvers.
+    _trajectory_dual_numba`) for a solve on ``device`` with ``backend`` (``"auto"``: where
+    numba is installed and the device is the CPU; ``"numba"``: always, a ``ValueError``
+    without numba or off the CPU; ``"torch"``: never), or ``None`` (tensor operations)."""
+    return kernel_module(backend, device, _kernels)
+
+
+def _kernels() -> ModuleType | None:
+    """The compiled twins (:mod:`~ergodic_dso.solvers._trajectory_dual_numba`), ``None``
+    without numba."""
+    return optional_module("ergodic_dso.solvers._trajectory_dual_numba")
 
 
 # --------------------------------------------------------------------------- acceleration
@@ -552,6 +589,7 @@ def solve_trajectory_weights(
     max_iter: int = 200,
     *,
     gtol: float = 1e-3,
+    backend: str = "auto",
 ) -> TrajectoryWeightsResult:
     """Solve the shared-weight coupling problem (module docstring) by SCP with an exact dual.
 
@@ -562,6 +600,8 @@ def solve_trajectory_weights(
     max_iter : maximum outer iterations.
     gtol : KKT tolerance: ``||w_i - w_i^*(lambda)||_1`` and ``lambda_e * slack_e`` (per unit
         ``weight``) at most ``gtol``.
+    backend : ``"auto"`` (default), ``"numba"`` or ``"torch"``: where the subproblem duals
+        run (:func:`dual_backend`; the compiled twin on the CPU where numba is installed).
 
     Returns
     -------
@@ -574,6 +614,7 @@ def solve_trajectory_weights(
     v = _validate(problem)
     A, S, d, Ns = v["A"], v["S"], v["d"], v["Ns"]
     dtype, device = v["dtype"], v["device"]
+    compiled = dual_backend(backend, device)
     free = v["free"]
     pairs = v["pairs"]
     P = len(pairs)
@@ -631,13 +672,11 @@ def solve_trajectory_weights(
         lub = lconst - 0.5 * gap2 / var
         overlaps = torch.exp(lub.to(f64)).clamp_max(1.0)
 
-    def build(blk: Tensor) -> Tensor:
-        """Tables ``K~`` ``(B, Nmax, Nmax)`` of the blocks ``blk`` ``(B, 2)`` (pair, s).
-
-        One batched product of augmented coordinates (centred on the block, so that the
-        expansion of the squared distance loses no precision) gives the exponent; entries
-        below ``exp(floor)`` and off the supports are exact zeros.
-        """
+    def augmented(blk: Tensor) -> tuple[Tensor, Tensor]:
+        """The augmented coordinates ``xa (B, Nmax, d + 2)``, ``ya (B, d + 2, Nmax)`` of the
+        blocks ``blk`` ``(B, 2)`` (pair, s): ``log K~[n, m] = xa[n] . ya[:, m]``, centred on
+        the block (so that the expansion of the squared distance loses no precision),
+        ``-inf`` off the supports."""
         bp, bs = blk[:, 0], blk[:, 1]
         bi, bj = pi[bp], pj[bp]
         xi, xj = pos[bi, bs], pos[bj, bs]  # (B, Nmax, d)
@@ -656,14 +695,20 @@ def solve_trajectory_weights(
         if not full_support:
             xa[:, :, d].masked_fill_(~support[bi], ninf)
             ya[:, d + 1].masked_fill_(~support[bj], ninf)
-        K = torch.bmm(xa, ya)
+        return xa, ya
+
+    def build(blk: Tensor) -> Tensor:
+        """Tables ``K~`` ``(B, Nmax, Nmax)`` of the blocks ``blk`` ``(B, 2)`` (pair, s): one
+        batched product of the augmented coordinates gives the exponent; entries below
+        ``exp(floor)`` and off the supports are exact zeros."""
+        K = torch.bmm(*augmented(blk))
         # entries that would be subnormal (slow arithmetic) are negligible: exact zeros
         torch.nn.functional.threshold_(K, floor, ninf)
         return K.exp_()
 
-    def flushed(lw: Tensor) -> Tensor:
-        """Weights in the tables' dtype, those below ``exp(floor)`` flushed to 0."""
-        wt = torch.exp(lw.clamp_min(floor - 1.0)).to(dtype)
+    def flushed(lw: Tensor, dt: torch.dtype = dtype) -> Tensor:
+        """Weights in ``dt`` (the tables' dtype), those below ``exp(floor)`` flushed to 0."""
+        wt = torch.exp(lw.clamp_min(floor - 1.0)).to(dt)
         return wt.masked_fill_(lw < floor, 0.0)
 
     def fields(K: Tensor, blk: Tensor, lw: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -672,8 +717,31 @@ def solve_trajectory_weights(
         wt = flushed(lw)
         c = torch.bmm(K, wt[bj][:, :, None]).squeeze(2).to(f64)
         dd = torch.bmm(wt[bi][:, None, :], K).squeeze(1).to(f64)
-        s = 0.5 * ((c * torch.exp(lw[bi])).sum(1) + (dd * torch.exp(lw[bj])).sum(1))
-        return c, dd, s
+        return c, dd, overlap(c, dd, blk, lw)
+
+    def overlap(c: Tensor, dd: Tensor, blk: Tensor, lw: Tensor) -> Tensor:
+        """``s = w_i^T K~ w_j`` of blocks from their fields (the mean of both sides)."""
+        bi, bj = pi[blk[:, 0]], pj[blk[:, 0]]
+        return 0.5 * ((c * torch.exp(lw[bi])).sum(1) + (dd * torch.exp(lw[bj])).sum(1))
+
+    def build_scan(blk: Tensor, lw: Tensor
+                   ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
+        """The tables of ``blk``, their largest entries, their smallest on the supports,
+        and their fields and overlaps at ``lw`` (:func:`fields`), in one compiled sweep per
+        table (``compiled``: the CPU with numba)."""
+        bi, bj = pi[blk[:, 0]], pj[blk[:, 0]]
+        xa, ya = augmented(blk)
+        B = blk.shape[0]
+        K = torch.empty(B, Nmax, Nmax, dtype=dtype, device=device)
+        kmax = torch.empty(B, dtype=f64)
+        kmin = torch.empty(B, dtype=f64)
+        c = torch.empty(B, Nmax, dtype=f64)
+        dd = torch.empty(B, Nmax, dtype=f64)
+        wt = flushed(lw, f64)
+        compiled.build_blocks(xa.numpy(), ya.numpy(), floor, wt[bi].numpy(), wt[bj].numpy(),
+                              support[bi].numpy(), support[bj].numpy(), K.numpy(),
+                              kmax.numpy(), kmin.numpy(), c.numpy(), dd.numpy())
+        return K, kmax, kmin, c, dd, overlap(c, dd, blk, lw)
 
     if P > 0:
         cand = (lub > 0).nonzero()
@@ -686,13 +754,16 @@ def solve_trajectory_weights(
             blk = cff[c0 : c0 + chunk]
             bp, bs = blk[:, 0], blk[:, 1]
             bi, bj = pi[bp], pj[bp]
-            K = build(blk)
-            kmax = K.amax((1, 2))
-            if full_support:
-                kmin = K.amin((1, 2))
+            if compiled is not None:
+                K, kmax, kmin, c, dd, s = build_scan(blk, logw)
             else:
-                mask = support[bi][:, :, None] & support[bj][:, None, :]
-                kmin = K.masked_fill(~mask, math.inf).amin((1, 2))
+                K = build(blk)
+                kmax = K.amax((1, 2))
+                if full_support:
+                    kmin = K.amin((1, 2))
+                else:
+                    mask = support[bi][:, :, None] & support[bj][:, None, :]
+                    kmin = K.masked_fill(~mask, math.inf).amin((1, 2))
             if bool((kmin > 1.0).any()):
                 infeasible = True
             keep = kmax > 1.0
@@ -700,9 +771,12 @@ def solve_trajectory_weights(
             overlaps[bp[drop], bs[drop]] = kmax[drop].to(f64).clamp_max(1.0)
             if not bool(keep.any()):
                 continue
-            if not bool(keep.all()):
-                K, blk = K[keep], blk[keep]
-            c, dd, s = fields(K, blk, logw)
+            if compiled is None:
+                if not bool(keep.all()):
+                    K, blk = K[keep], blk[keep]
+                c, dd, s = fields(K, blk, logw)
+            elif not bool(keep.all()):
+                K, blk, c, dd, s = K[keep], blk[keep], c[keep], dd[keep], s[keep]
             hot = s >= _HOT
             if bool(hot.all()):
                 ff_tables.append(K)
@@ -865,8 +939,11 @@ def solve_trajectory_weights(
             return False
         st["rebuilt"] += need.numel()
         blk = cps[need]
-        K = build(blk)
-        c, dd, s = fields(K, blk, lw)
+        if compiled is not None:
+            K, _, _, c, dd, s = build_scan(blk, lw)
+        else:
+            K = build(blk)
+            c, dd, s = fields(K, blk, lw)
         up = s >= _HOT
         stay = need[~up]
         if stay.numel():
@@ -929,11 +1006,11 @@ def solve_trajectory_weights(
             it += 1
             Eff = st["Eff"]
             base = logr_f + tau * logw[fl] if tau > 0 else logr_f.clone()
-            dual = _Dual(st["ga"], st["gv"], st["rho"], base, tau)
             dtol = 0.1 * min(tol, gtol * 10) if Eff == 0 else 0.1 * tol
-            lam, lwf, nit = dual.solve(lam, dtol)
+            lam, lwf, nit, certified = _solve_dual(st["ga"], st["gv"], st["rho"], base, tau,
+                                                   lam, dtol, compiled)
             newton_total += nit
-            if dual.certified:
+            if certified:
                 # no weights meet the subproblem's constraints: a proof where they are all
                 # linear and exact (fixed partners, walls), whatever the cold blocks do; for
                 # two free agents the rule the multipliers' cap applied before, reached at
@@ -1015,3 +1092,23 @@ def solve_trajectory_weights(
             rebuilt=st["rebuilt"],
         ),
     )
+
+
+def compile_kernels() -> float:
+    """Compile the compiled twins of this solver (the table sweep for float32 and float64
+    tables, the subproblem dual; :mod:`~ergodic_dso.solvers._trajectory_dual_numba`) now,
+    or load them from numba's cache, by solving two small crossings; returns the seconds it
+    took (0 without numba)."""
+    if _kernels() is None:
+        return 0.0
+    t0 = time.perf_counter()
+    g = torch.Generator().manual_seed(0)
+    for dt in (torch.float32, torch.float64):
+        x0 = torch.randn(3, 6, 2, generator=g, dtype=torch.float64) * 0.3
+        parts = [x0.to(dt), (x0 + 0.1).to(dt)]
+        lr = [torch.full((6,), -math.log(6.0), dtype=dt)] * 2
+        h = [torch.full((3,), 0.3, dtype=dt)] * 2
+        lb = torch.full((1, 3), -1.0, dtype=dt)  # (a bound well under the start's overlap)
+        solve_trajectory_weights(
+            TrajectoryWeightsProblem(parts, lr, h, [True, True], [(0, 1)], lb), max_iter=3)
+    return time.perf_counter() - t0

@@ -23,7 +23,7 @@ import torch
 from scipy import integrate
 from scipy.special import ndtr
 
-from ergodic_dso.measures._boxes import RHO_LIMIT, skip_threshold
+from ergodic_dso.measures._boxes import RHO_LIMIT, box_mass_iso, skip_threshold
 from ergodic_dso.measures._gauss2 import Bvn2, bvn2_backward, bvn2_forward
 from ergodic_dso.measures._ops import NumpyOps, TorchOps
 from ergodic_dso.measures.walls import wall_mass
@@ -315,3 +315,28 @@ def test_negligible_terms_left_out_stay_below_their_bound(rho_max):
     big = kept > 1e-3
     assert big.sum() > 20
     np.testing.assert_allclose(got[big], kept[big], rtol=4e-16, atol=0)
+
+
+@pytest.mark.parametrize("d", [1, 2, 3])
+def test_iso_masses_equal_the_product_of_axis_cdfs(d):
+    """The compiled isotropic masses (the trajectory solver's particle wall masses) against
+    the product of SciPy's axis CDF differences, summed over the cells, to 1e-15: points
+    inside, at the edge of and many deviations from the cells (where cells are left out
+    and wide intervals count 1)."""
+    K = pytest.importorskip("ergodic_dso.measures._bvn2_numba")
+    rng = np.random.default_rng(d)
+    lo = rng.uniform(-3.0, 2.0, (6, d))
+    cells = np.stack([lo, lo + rng.uniform(0.05, 4.0, (6, d))], 1)  # (R, 2, d)
+    cells[0, 0, 0], cells[0, 1, 0] = -50.0, 50.0  # an axis interval wider than 9 deviations
+    m = rng.uniform(-6.0, 6.0, (300, d))
+    m[:6] = cells[:, 0]  # on corners
+    m[-6:] = 80.0  # beyond every cell
+    s = rng.uniform(0.02, 1.5, 300)
+    got = K.iso_masses(m, s, cells, np.sqrt(2.0 * K.NEGLIGIBLE))
+    a = (cells[None, :, 0] - m[:, None]) / s[:, None, None]
+    b = (cells[None, :, 1] - m[:, None]) / s[:, None, None]
+    want = np.where(a > 0, ndtr(-a) - ndtr(-b), ndtr(b) - ndtr(a)).prod(-1).sum(-1)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-15)
+    assert (got > 0.5).any() and (got == 0.0).any()  # (both kinds of point were drawn)
+    torch_mass = box_mass_iso(torch.from_numpy(m), torch.from_numpy(s), torch.from_numpy(cells))
+    np.testing.assert_allclose(got, torch_mass.numpy(), rtol=0, atol=1e-15)

@@ -649,3 +649,41 @@ def test_spread_rows_start_from_the_anchor():
         torch.stack([pb.init[i].cholesky for i in agents]),
         torch.stack([pb.references[i].cholesky[0] for i in agents]),
         mo.max_spread_step[agents])[0, 0])
+
+
+def test_trajectory_dual_backends_agree_through_a_door():
+    """Robot and person head-on through a door (walls, two free agents of 128 and 96
+    samples, the speed-bounded sub-steps): ``method="trajectory-dual"`` with its compiled
+    kernels (the particles' wall masses, the table sweep, the subproblem duals) and with
+    torch operations ends at the same plan: both converged within ``tol``, objectives
+    within 1e-4 (relative), weights within 1e-3 (l1) per agent."""
+    pytest.importorskip("numba")
+    from ergodic_dso.navigation.strategies import PlannerConfig, straight_line_prior
+
+    T, dt = 12, 0.4
+    cfg = PlannerConfig(horizon=T, dt=dt)
+    robot = straight_line_prior(torch.tensor([-3.0, 0.0]), torch.tensor([3.0, 0.0]), 1.2, cfg,
+                                std=0.4)
+    person = straight_line_prior(torch.tensor([3.0, 0.1]), torch.tensor([-3.0, 0.1]), 1.2, cfg,
+                                 std=0.4)
+    door = torch.tensor([[[-0.2, -4.0], [0.2, -1.0]], [[-0.2, 1.0], [0.2, 4.0]]], dtype=F64)
+    mo = Motion.from_speeds([[-3.0, 0.0], [3.0, 0.1]], [1.5, 1.8], dt, 2)
+    g = torch.Generator().manual_seed(1)
+    parts = [eds.ParticlePreference.from_preference(p, n, g, dt=dt)
+             for p, n in ((robot, 128), (person, 96))]
+    parts = [eds.ParticlePreference(project_trajectories(q.particles, mo.start[i],
+                                                         float(mo.max_step[i])),
+                                    q.log_weights, q.bandwidth, validate=False)
+             for i, q in enumerate(parts)]
+    pb = eds.CouplingProblem([robot, person], init=parts, walls=door, max_wall_mass=0.02,
+                             optimize=["trajectory-weights"] * 2, collision_probability=0.02,
+                             radius=0.3, collision_width=0.3, motion=mo)
+    a = eds.solve(pb, method="trajectory-dual", tol=1e-3, backend="numba")
+    b = eds.solve(pb, method="trajectory-dual", tol=1e-3, backend="torch")
+    assert a.converged and b.converged, (a, b)
+    assert a.max_violation <= 1e-3 and b.max_violation <= 1e-3
+    assert a.objective == pytest.approx(b.objective, rel=1e-4)
+    assert a.objective > 1e-3  # (the bounds bind: the weights moved)
+    for p, q in zip(a.preferences, b.preferences, strict=True):
+        wp, wq = p.log_weights[0].double().exp(), q.log_weights[0].double().exp()
+        assert float((wp - wq).abs().sum()) <= 1e-3

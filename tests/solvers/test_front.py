@@ -194,10 +194,11 @@ def test_an_option_of_another_method_names_it_and_why_auto_chose():
         eds.solve(gaussian, backend="numba")
     msg = str(info.value)
     assert "solve(method='al') takes no option 'backend'" in msg
-    assert "an option of method='dual'" in msg
+    assert "an option of method='dual'/'trajectory-dual'" in msg
     # method="auto" says why the dual solver declined the problem
     assert "'dual':" in msg and "ParticlePreference" in msg
-    with pytest.raises(ValueError, match="'backend' \\(an option of method='dual'\\)$"):
+    with pytest.raises(ValueError,
+                       match="'backend' \\(an option of method='dual'/'trajectory-dual'\\)$"):
         eds.solve(gaussian, method="al", backend="numba")
     with pytest.raises(ValueError, match="'n_iterations' \\(an option of no method\\)"):
         eds.solve(_weights_problem(), method="ibr", n_iterations=3)

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -521,3 +522,145 @@ def test_newton_step_and_its_set_have_one_length(monkeypatch, rounds):
         assert float(g[idx] @ step) > 0
     if rounds > 1:
         assert dropped > 0  # the refinement ran
+
+
+# ---------------------------------------------------------------- the compiled subproblem dual
+
+_compiled = pytest.importorskip  # (numba is an optional dependency)
+
+
+def _dual_kernel():
+    return _compiled("ergodic_dso.solvers._trajectory_dual_numba")
+
+
+def _compiled_solve(dual, lam0, dtol, max_newton=200):
+    """The compiled twin on ``dual``'s arrays: ``(lam, log w', iterations, certified)``."""
+    from ergodic_dso.solvers.trajectory_dual import _BOUND_ROUNDS, _LAM_CAP
+
+    K = _dual_kernel()
+    lam, lw, it, cert = K.dual_solve(dual.ga.numpy(), dual.gv.numpy(), dual.rho.numpy(),
+                                     dual.base.numpy(), dual.t1, lam0.numpy(), dtol,
+                                     max_newton, _LAM_CAP, _BOUND_ROUNDS)
+    return torch.from_numpy(lam), torch.from_numpy(lw), it, cert
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3, 98, 386])
+def test_compiled_dual_reaches_the_torch_dual_optimum(seed):
+    """The compiled subproblem dual on random duals: its projected gradient below the
+    tolerance, its dual value that of the torch class to 1e-10 (relative; a concave
+    maximum, reached by both), and the primal weights of both within 1e-6."""
+    dual, lam0 = _random_dual(seed)
+    lam_t, lw_t, _ = dual.solve(lam0.clone(), 1e-9, max_newton=200)
+    lam_c, lw_c, it, cert = _compiled_solve(dual, lam0, 1e-9)
+    assert not cert and 0 < it <= 200
+    assert torch.equal(lam0, _random_dual(seed)[1])  # the start is not written to
+    D, grad, lw, _ = dual.evaluate(lam_c)
+    pg = torch.where(lam_c > 0, grad, grad.clamp_min(0.0))
+    assert float(pg.abs().max()) <= 1e-7
+    assert torch.allclose(lw, lw_c, atol=1e-12)  # (its log w' is that of its multipliers)
+    D_t = dual.evaluate(lam_t)[0]
+    assert D == pytest.approx(D_t, rel=1e-10, abs=1e-12)
+    assert torch.allclose(lw_c.exp(), lw_t.exp(), atol=1e-6)
+
+
+@pytest.mark.parametrize("ratio_b, feasible", [(3.0, False), (1.6, False), (1.4, True)])
+def test_compiled_dual_certificate_agrees(ratio_b, feasible):
+    """The compiled twin proves the same rows infeasible as the torch class (and SciPy's
+    linear program, :func:`test_dual_certificate_agrees_with_a_linear_program`)."""
+    dual, _ = _two_wall_dual(ratio_b, [0.45, 0.45, 0.05, 0.05])
+    lam, _, _, cert = _compiled_solve(dual, torch.zeros(2, dtype=torch.float64), 1e-12)
+    assert cert == (not feasible)
+    assert (dual.evaluate(lam)[0] > dual.cap) == (not feasible)
+
+
+def _uneven(pr: TrajectoryWeightsProblem) -> TrajectoryWeightsProblem:
+    """``pr`` with agent 0's first two thirds of its particles only (padded supports)."""
+    n = 2 * pr.particles[0].shape[1] // 3
+    lr0 = pr.log_ref[0][:n] - torch.logsumexp(pr.log_ref[0][:n], 0)
+    return dataclasses.replace(pr, particles=[pr.particles[0][:, :n], *pr.particles[1:]],
+                               log_ref=[lr0, *pr.log_ref[1:]])
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("scene", ["crossing", "uneven", "four"])
+def test_compiled_and_torch_backends_solve_alike(dtype, scene):
+    """The whole solve with the compiled kernels (tables and subproblem duals) and with the
+    torch operations: the same status, objectives within 1e-5 (relative), both within
+    ``tol``, and weights within 1e-3 (l1) per agent; on agents of as many particles each
+    and of different numbers (padded supports)."""
+    _dual_kernel()
+    if scene == "crossing":
+        pr = _crossing(dtype=dtype)
+    elif scene == "uneven":
+        pr = _uneven(_crossing(dtype=dtype))
+    else:
+        pr = _scene(A=4, N=24, S=4, frac=0.7, seed=3, free=[True, True, False, True],
+                    dtype=dtype)
+    tol = 1e-3
+    a = solve_trajectory_weights(pr, tol=tol, backend="numba")
+    b = solve_trajectory_weights(pr, tol=tol, backend="torch")
+    assert a.status == b.status == "converged"
+    assert a.objective == pytest.approx(b.objective, rel=1e-5, abs=1e-8)
+    assert a.max_violation <= tol and b.max_violation <= tol
+    for la, lb in zip(a.log_weights, b.log_weights, strict=True):
+        assert float((la.double().exp() - lb.double().exp()).abs().sum()) <= 1e-3
+    # the same blocks pruned, iterated and left cold (the tables' largest entries, the
+    # overlaps at the start), and the same overlaps where they are exact
+    assert a.hot_blocks == b.hot_blocks and a.info["cold_blocks"] == b.info["cold_blocks"]
+    assert torch.equal(a.overlap_exact, b.overlap_exact)
+    ex = a.overlap_exact
+    assert torch.allclose(a.overlaps[ex].double(), b.overlaps[ex].double(), rtol=1e-3,
+                          atol=1e-6)
+
+
+def test_bad_backend_is_named():
+    pr = _scene()
+    with pytest.raises(ValueError, match="backend"):
+        solve_trajectory_weights(pr, backend="cuda")
+
+
+@pytest.mark.parametrize("dtype, eps_exp", [(torch.float32, 1.5e-7), (torch.float64, 1e-15)])
+def test_compiled_table_sweep_against_torch(dtype, eps_exp):
+    """One compiled sweep per table (``build_blocks``): the entries ``exp(xa . ya)`` (0 at
+    or below the floor and off the supports), the largest entry, the smallest on the
+    supports and both products, against the float64 formula. An entry's relative error
+    is at most that of its exponent, a dot product of ``D`` terms in the tables' dtype
+    (``D u sum_k |x_k y_k|``, ``u`` the unit round-off), plus the fast exp's and the
+    rounding of the entry (``u``); the products are float64 sums of those entries."""
+    K = _dual_kernel()
+    g = torch.Generator().manual_seed(7)
+    B, N, D = 3, 37, 4  # (N not a multiple of 4: the partial sums' tail)
+    xa = (torch.randn(B, N, D, generator=g, dtype=torch.float64) * 2.0).to(dtype)
+    ya = (torch.randn(B, D, N, generator=g, dtype=torch.float64) * 2.0).to(dtype)
+    xa[:, :, 0] = -3.0
+    ya[:, 0, :] = 4.0  # exponents from about -50 to 20: some entries below the floor
+    ya[0, 1, :] = 1.0  # (a column of ones, as in the augmented coordinates)
+    xa[0, -5:, 1] = -math.inf  # rows off the support of agent i
+    floor = -25.0
+    si = torch.ones(B, N, dtype=torch.bool)
+    si[0, -5:] = False
+    sj = torch.rand(B, N, generator=g) > 0.2
+    wi = torch.softmax(torch.randn(B, N, generator=g, dtype=torch.float64), 1)
+    wj = torch.softmax(torch.randn(B, N, generator=g, dtype=torch.float64), 1)
+    table = torch.empty(B, N, N, dtype=dtype)
+    kmax, kmin = torch.empty(B, dtype=torch.float64), torch.empty(B, dtype=torch.float64)
+    c, d = torch.empty(B, N, dtype=torch.float64), torch.empty(B, N, dtype=torch.float64)
+    K.build_blocks(xa.numpy(), ya.numpy(), floor, wi.numpy(), wj.numpy(), si.numpy(),
+                   sj.numpy(), table.numpy(), kmax.numpy(), kmin.numpy(), c.numpy(), d.numpy())
+    e = torch.bmm(xa.double(), ya.double())
+    want = torch.where(e > floor, e.exp(), torch.zeros_like(e))
+    assert (want == 0).any() and (want > 0).any() and bool(torch.isfinite(want).all())
+    T = table.double()
+    near = (e - floor).abs() < 1e-3  # (where the exponent's rounding may cross the floor)
+    assert torch.all(((T == 0) == (want == 0)) | near)
+    u = torch.finfo(dtype).eps / 2
+    size = torch.bmm(xa.double().abs().nan_to_num(posinf=0.0),
+                     ya.double().abs().nan_to_num(posinf=0.0))
+    bound = (D * u * size * 1.01 + eps_exp + u) * want
+    ok = ~near & (want > 0)
+    assert torch.all((T - want).abs()[ok] <= bound[ok])
+    assert torch.allclose(kmax, T.amax((1, 2)), rtol=0, atol=0)
+    mask = si[:, :, None] & sj[:, None, :]
+    assert torch.equal(kmin, T.masked_fill(~mask, math.inf).amin((1, 2)))
+    assert torch.allclose(c, torch.bmm(T, wj[:, :, None]).squeeze(2), rtol=1e-14, atol=0)
+    assert torch.allclose(d, torch.bmm(wi[:, None, :], T).squeeze(1), rtol=1e-14, atol=0)

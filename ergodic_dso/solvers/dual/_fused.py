@@ -19,10 +19,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ergodic_dso._compat import optional_module
+from ergodic_dso._compat import KERNEL_BACKENDS, kernel_module, optional_module
 from ergodic_dso.solvers.dual._kernels import EXP_FLOOR
 
-BACKENDS = ("auto", "numba", "torch")
+BACKENDS = KERNEL_BACKENDS
 
 
 def kernels() -> ModuleType | None:
@@ -35,18 +35,7 @@ def use_fused(backend: str, device: torch.device) -> bool:
     """Whether a solve on ``device`` with ``backend`` runs the fused kernels: ``"auto"``
     where numba is installed and the device is the CPU, ``"numba"`` always (a
     ``ValueError`` without numba or off the CPU), ``"torch"`` never."""
-    if backend not in BACKENDS:
-        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
-    if backend == "torch":
-        return False
-    cpu = device.type == "cpu"
-    if backend == "auto":
-        return cpu and kernels() is not None
-    if not cpu:
-        raise ValueError(f"backend='numba' runs on the CPU only, got device {device}")
-    if kernels() is None:
-        raise ValueError("backend='numba' needs numba (pip install numba), which is not installed")
-    return True
+    return kernel_module(backend, device, kernels) is not None
 
 
 def _np(t: Tensor) -> np.ndarray:

@@ -1,0 +1,18 @@
+""":func:`compile_kernels`: every compiled kernel the solvers run, ready before planning."""
+
+from __future__ import annotations
+
+from ergodic_dso.solvers import al, trajectory
+
+__all__ = ["compile_kernels"]
+
+
+def compile_kernels() -> float:
+    """Compile now, or load from numba's cache, the kernels of the augmented Lagrangian
+    (the fused Gaussian evaluation and its compiled inner solve,
+    :func:`~ergodic_dso.solvers.al.compile_kernels`) and of the trajectory-weight solver
+    (the table sweep, the subproblem dual and the particles' wall masses,
+    :func:`~ergodic_dso.solvers.trajectory.compile_kernels`), so that no planning call
+    pays it (about a minute on a fresh install, a second or so after); returns the seconds
+    it took (0 without numba)."""
+    return al.compile_kernels() + trajectory.compile_kernels()
