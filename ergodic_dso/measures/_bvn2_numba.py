@@ -48,7 +48,10 @@ The partials are those of the exact mass (not of the quadrature):
 
 (``- phi(A0) [...]`` at ``A0``, and the same with the axes swapped), ``dG / drho = sum_corners
 +-1 phi2(h, k; rho)``, chained to ``(m0, m1, l0, l1, l2)`` through ``s0, s1, rho``. With ``rho
-= 0`` the mass is exactly ``P0 P1``.
+= 0`` (an axis-aligned spread, ``l1 = 0``) the mass is exactly ``P0 P1`` and the conditional
+masses along the edges are the axis masses: :func:`box_mass` then leaves out the corner
+sums and their nodes and reuses ``P0``, ``P1``, with the same numbers to the bit (about a
+third of the work per reachable cell).
 
 The cells a point can reach are picked by the test of
 :func:`~ergodic_dso.measures._boxes.active_cells` (the smaller marginal mass above
@@ -256,13 +259,17 @@ def box_mass(mb0, mb1, e0, e1, e2, cells, threshold, jac, neglect=NEGLIGIBLE):
     s1 = math.sqrt(e1 * e1 + e2 * e2)
     rho = max(-RHO_MAX, min(RHO_MAX, e1 / s1))
     high = not abs(rho) < RHO_LIMIT
+    # uncorrelated (an axis-aligned spread, l1 = 0): the mass is P0 P1 and the conditional
+    # masses along the edges are the axis masses, so the corner sums (whose weight asin(rho)
+    # / (4 pi) is 0) are left out and the axis masses reused; the same numbers to the bit
+    flat = rho == 0.0
     k = 0 if abs(rho) < 0.3 else (1 if abs(rho) < 0.75 else 2)
     n = _GN[k]
     gx, gw = _GX[k], _GW[k]
     asr = math.asin(rho)
     s = np.empty(n)
     c = np.empty(n)
-    for i in range(0 if high else n):
+    for i in range(0 if high or flat else n):
         si = math.sin(0.5 * asr * (1.0 + gx[i]))
         s[i] = si
         c[i] = 1.0 / (1.0 - si * si)
@@ -309,25 +316,36 @@ def box_mass(mb0, mb1, e0, e1, e2, cells, threshold, jac, neglect=NEGLIGIBLE):
             # the same rounding)
             corners = dens = 0.0
             if b0 + b1 < qc:
-                corners += _corner_sum(B0, B1, s, c, gw, n)
+                if not flat:
+                    corners += _corner_sum(B0, B1, s, c, gw, n)
                 dens += _phi2(B0, B1, rho, ir2, ir)
             if a0 + b1 < qc:
-                corners -= _corner_sum(A0, B1, s, c, gw, n)
+                if not flat:
+                    corners -= _corner_sum(A0, B1, s, c, gw, n)
                 dens -= _phi2(A0, B1, rho, ir2, ir)
             if b0 + a1 < qc:
-                corners -= _corner_sum(B0, A1, s, c, gw, n)
+                if not flat:
+                    corners -= _corner_sum(B0, A1, s, c, gw, n)
                 dens -= _phi2(B0, A1, rho, ir2, ir)
             if a0 + a1 < qc:
-                corners += _corner_sum(A0, A1, s, c, gw, n)
+                if not flat:
+                    corners += _corner_sum(A0, A1, s, c, gw, n)
                 dens += _phi2(A0, A1, rho, ir2, ir)
-            mass = p0 * p1 + scale * corners
+            mass = p0 * p1 if flat else p0 * p1 + scale * corners
             g_rho += dens
         tot += max(mass, 0.0)
         # each edge: its density times the conditional mass of the other axis along it
-        gA0 = -_edge(A0, a0, A1, B1, rho, ir, zf) if a0 < qe else 0.0
-        gB0 = _edge(B0, b0, A1, B1, rho, ir, zf) if b0 < qe else 0.0
-        gA1 = -_edge(A1, a1, A0, B0, rho, ir, zf) if a1 < qe else 0.0
-        gB1 = _edge(B1, b1, A0, B0, rho, ir, zf) if b1 < qe else 0.0
+        # (uncorrelated: that axis's own mass, (lo - 0 e) / 1 = lo)
+        if flat:
+            gA0 = -(_C * math.exp(-0.5 * a0) * p1) if a0 < qe else 0.0
+            gB0 = _C * math.exp(-0.5 * b0) * p1 if b0 < qe else 0.0
+            gA1 = -(_C * math.exp(-0.5 * a1) * p0) if a1 < qe else 0.0
+            gB1 = _C * math.exp(-0.5 * b1) * p0 if b1 < qe else 0.0
+        else:
+            gA0 = -_edge(A0, a0, A1, B1, rho, ir, zf) if a0 < qe else 0.0
+            gB0 = _edge(B0, b0, A1, B1, rho, ir, zf) if b0 < qe else 0.0
+            gA1 = -_edge(A1, a1, A0, B0, rho, ir, zf) if a1 < qe else 0.0
+            gB1 = _edge(B1, b1, A0, B0, rho, ir, zf) if b1 < qe else 0.0
         # A0 = (lo0 - m0) / s0: d A0 / d m0 = -1 / s0, d A0 / d s0 = -A0 / s0 (axis 1 alike)
         g_m0 -= (gA0 + gB0) / e0
         g_l0 -= (gA0 * A0 + gB0 * B0) / e0

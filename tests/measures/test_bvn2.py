@@ -244,9 +244,14 @@ def test_numba_twin_equals_the_array_kernels():
     l0 = np.exp(g.uniform(-2.5, 0.0, n))
     s1 = np.exp(g.uniform(-2.5, 0.0, n))
     rho = g.uniform(-0.999, 0.999, n)
+    rho[::3] = 0.0  # uncorrelated points (l1 = 0): the kernel's shortcut, P0 P1
     l1, l2 = rho * s1, np.sqrt(1 - rho * rho) * s1
     thr = skip_threshold(np.float64)
     got, jac = B.walls(m0, m1, l0, l1, l2, CELLS, thr)
+    # the shortcut against the general corner CDFs just off it (rho = 1e-13)
+    near, near_jac = B.walls(m0[::3], m1[::3], l0[::3], 1e-13 * s1[::3], s1[::3], CELLS, thr)
+    np.testing.assert_allclose(got[::3], near, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(jac[::3], near_jac, rtol=0, atol=1e-10)
     # the array kernels on every (point, cell) pair, summed per point
     R = CELLS.shape[0]
     args = [np.repeat(a, R) for a in (m0, m1, l0, l1, l2)]
