@@ -80,6 +80,19 @@ run to their cap, or when the iteration stalls violated; ``"max_iterations"`` ot
 Reported multipliers are in objective units: ``mu = weight * lambda``, so that
 ``weight * grad KL + sum_e mu_e grad(value_e)`` is constant on the support of each ``w_i``.
 
+**Compiled CPU kernels.** Where numba is installed and the problem is on the CPU
+(``backend="auto"``, the default; ``"torch"`` forces tensor operations), three hot parts run
+as numba kernels (:mod:`~ergodic_dso.solvers._trajectory_dual_numba`): the subproblem's
+dual (its projected Newton steps, factorisations and line search: one call instead of about
+a hundred tensor operations per Newton step), the table build of the free-free blocks (one
+sweep per table computes its exponents, their exponentials with the fast exp of the
+per-step dual's kernels, the largest entry, the smallest on the supports and both fields),
+and, in :func:`~ergodic_dso.solvers.trajectory.solve_trajectory_dual`, the particles' wall
+masses (a cell many deviations away left out, as in the Gaussian wall masses). Their sums
+run in index order (four fixed partial sums in the table sweep), with no reassociation.
+``tests/solvers/test_trajectory_dual.py`` holds them to the tensor operations: the duals'
+optima to 1e-10, the tables to the fast exp's accuracy, whole solves to 1e-5.
+
 References: Boyd & Vandenberghe, *Convex Optimization* (2004), ch. 5 (duality, entropy);
 Bertsekas, *Projected Newton methods for optimization problems with simple constraints*,
 SIAM J. Control Optim. 20 (1982); Nocedal & Wright, *Numerical Optimization* (2006), ch. 18.
