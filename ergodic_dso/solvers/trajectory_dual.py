@@ -104,6 +104,7 @@ import math
 import time
 from dataclasses import dataclass, field
 from types import ModuleType
+from typing import NamedTuple
 
 import torch
 from torch import Tensor
@@ -366,6 +367,18 @@ def _validate(p: TrajectoryWeightsProblem) -> dict:
 # --------------------------------------------------------------------------- dual solver
 
 
+class _BlockScan(NamedTuple):
+    """What one compiled sweep gives of ``B`` free-free blocks (``build_scan`` in
+    :func:`solve_trajectory_weights`)."""
+
+    K: Tensor  # (B, Nmax, Nmax) the tables K~, in the problem's dtype
+    kmax: Tensor  # (B,) float64, each table's largest entry
+    kmin: Tensor  # (B,) float64, its smallest on the supports of both agents
+    c: Tensor  # (B, Nmax) float64, K~ w_j
+    d: Tensor  # (B, Nmax) float64, K~^T w_i
+    s: Tensor  # (B,) float64, the overlaps w_i^T K~ w_j
+
+
 def _lam_field(ga: Tensor, gv: Tensor, lam: Tensor, F: int) -> Tensor:
     """``sum_e lam_e g_{e,i}`` ``(F, Nmax)`` from per-constraint fields on their agents."""
     N = gv.shape[2]
@@ -507,20 +520,29 @@ class _Dual:
         return lam, logw, it
 
 
+class _DualSolution(NamedTuple):
+    """A subproblem dual's solution (:func:`_solve_dual`)."""
+
+    lam: Tensor  # (E,) float64, the multipliers
+    log_w: Tensor  # (F, Nmax) float64, the subproblem's weights log w'(lam)
+    newton: int  # projected Newton steps taken
+    certified: bool  # whether the ascent proved the subproblem infeasible
+
+
 def _solve_dual(ga: Tensor, gv: Tensor, rho: Tensor, base: Tensor, tau: float, lam: Tensor,
-                dtol: float, compiled: ModuleType | None) -> tuple[Tensor, Tensor, int, bool]:
+                dtol: float, compiled: ModuleType | None) -> _DualSolution:
     """``_Dual(ga, gv, rho, base, tau).solve(lam, dtol)``: the multipliers, ``log w'``, the
     Newton steps and whether the subproblem was proved infeasible; in one call of the
     compiled twin (:mod:`~ergodic_dso.solvers._trajectory_dual_numba`) where ``compiled`` is
     given (the CPU, float64 throughout)."""
     if compiled is None:
         dual = _Dual(ga, gv, rho, base, tau)
-        lam, lwf, nit = dual.solve(lam, dtol)
-        return lam, lwf, nit, dual.certified
+        return _DualSolution(*dual.solve(lam, dtol), dual.certified)
     lam_n, lwf_n, nit, certified = compiled.dual_solve(
         ga.numpy(), gv.numpy(), rho.numpy(), base.numpy(), 1.0 + tau, lam.numpy(), dtol,
         _MAX_NEWTON, _LAM_CAP, _BOUND_ROUNDS)
-    return torch.from_numpy(lam_n), torch.from_numpy(lwf_n), int(nit), bool(certified)
+    return _DualSolution(torch.from_numpy(lam_n), torch.from_numpy(lwf_n), int(nit),
+                         bool(certified))
 
 
 def dual_backend(backend: str, device: torch.device) -> ModuleType | None:
@@ -737,8 +759,7 @@ def solve_trajectory_weights(
         bi, bj = pi[blk[:, 0]], pj[blk[:, 0]]
         return 0.5 * ((c * torch.exp(lw[bi])).sum(1) + (dd * torch.exp(lw[bj])).sum(1))
 
-    def build_scan(blk: Tensor, lw: Tensor
-                   ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
+    def build_scan(blk: Tensor, lw: Tensor) -> _BlockScan:
         """The tables of ``blk``, their largest entries, their smallest on the supports,
         and their fields and overlaps at ``lw`` (:func:`fields`), in one compiled sweep per
         table (``compiled``: the CPU with numba)."""
@@ -754,7 +775,7 @@ def solve_trajectory_weights(
         compiled.build_blocks(xa.numpy(), ya.numpy(), floor, wt[bi].numpy(), wt[bj].numpy(),
                               support[bi].numpy(), support[bj].numpy(), K.numpy(),
                               kmax.numpy(), kmin.numpy(), c.numpy(), dd.numpy())
-        return K, kmax, kmin, c, dd, overlap(c, dd, blk, lw)
+        return _BlockScan(K, kmax, kmin, c, dd, overlap(c, dd, blk, lw))
 
     if P > 0:
         cand = (lub > 0).nonzero()
@@ -953,7 +974,8 @@ def solve_trajectory_weights(
         st["rebuilt"] += need.numel()
         blk = cps[need]
         if compiled is not None:
-            K, _, _, c, dd, s = build_scan(blk, lw)
+            sc = build_scan(blk, lw)
+            K, c, dd, s = sc.K, sc.c, sc.d, sc.s
         else:
             K = build(blk)
             c, dd, s = fields(K, blk, lw)
