@@ -13,6 +13,6 @@ def compile_kernels() -> float:
     :func:`~ergodic_dso.solvers.al.compile_kernels`) and of the trajectory-weight solver
     (the table sweep, the subproblem dual and the particles' wall masses,
     :func:`~ergodic_dso.solvers.trajectory.compile_kernels`), so that no planning call
-    pays it (about a minute on a fresh install, a second or so after); returns the seconds
-    it took (0 without numba)."""
+    pays it (about half a minute on a fresh install, under a second from the cache); returns
+    the seconds it took (0 without numba)."""
     return al.compile_kernels() + trajectory.compile_kernels()

@@ -286,8 +286,14 @@ def test_compiled_inner_solve_plans_the_case_study_start_as_python(monkeypatch):
 def test_compile_kernels_compiles_the_inner_solve():
     """``solvers.compile_kernels()`` leaves the compiled inner solve ready (a signature
     compiled or loaded from the cache) and returns the seconds it took."""
-    from ergodic_dso.solvers import _al_numba, compile_kernels
+    from ergodic_dso.measures import _bvn2_numba
+    from ergodic_dso.solvers import _al_numba, _trajectory_dual_numba, compile_kernels
 
     seconds = compile_kernels()
     assert isinstance(seconds, float) and seconds >= 0.0
     assert _al_numba.inner_solve.signatures and _al_numba.evaluate.signatures
+    # the trajectory dual's: the subproblem dual, the table sweep for float32 and float64
+    # tables, the particles' wall masses
+    assert _trajectory_dual_numba.dual_solve.signatures
+    assert len(_trajectory_dual_numba.build_blocks.signatures) >= 2
+    assert _bvn2_numba.iso_masses.signatures

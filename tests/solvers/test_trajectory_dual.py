@@ -526,11 +526,9 @@ def test_newton_step_and_its_set_have_one_length(monkeypatch, rounds):
 
 # ---------------------------------------------------------------- the compiled subproblem dual
 
-_compiled = pytest.importorskip  # (numba is an optional dependency)
-
-
 def _dual_kernel():
-    return _compiled("ergodic_dso.solvers._trajectory_dual_numba")
+    """The compiled twins (skips the test where numba, an optional dependency, is missing)."""
+    return pytest.importorskip("ergodic_dso.solvers._trajectory_dual_numba")
 
 
 def _compiled_solve(dual, lam0, dtol, max_newton=200):
@@ -614,9 +612,15 @@ def test_compiled_and_torch_backends_solve_alike(dtype, scene):
 
 
 def test_bad_backend_is_named():
+    from ergodic_dso.solvers.trajectory_dual import dual_backend
+
     pr = _scene()
-    with pytest.raises(ValueError, match="backend"):
+    with pytest.raises(ValueError, match="backend must be one of"):
         solve_trajectory_weights(pr, backend="cuda")
+    with pytest.raises(ValueError, match="runs on the CPU only"):
+        dual_backend("numba", torch.device("meta"))
+    assert dual_backend("auto", torch.device("meta")) is None  # (tensor operations there)
+    assert dual_backend("torch", torch.device("cpu")) is None
 
 
 @pytest.mark.parametrize("dtype, eps_exp", [(torch.float32, 1.5e-7), (torch.float64, 1e-15)])
