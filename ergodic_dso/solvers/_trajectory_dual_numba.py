@@ -1,10 +1,11 @@
-"""The compiled subproblem dual of the trajectory-weight solver
-(:mod:`ergodic_dso.solvers.trajectory_dual`): :func:`dual_solve` is
-``_Dual(ga, gv, rho, base, tau).solve(lam, dtol, max_newton)`` as one numba call.
+"""Compiled twins of the trajectory-weight solver's hot loops
+(:mod:`ergodic_dso.solvers.trajectory_dual`), on the CPU where numba is installed.
 
-The maths is that of :class:`~ergodic_dso.solvers.trajectory_dual._Dual`, step for step:
-with ``F`` free agents of ``N`` (padded) particles and ``E`` constraints, each with a field
-on at most two agents (``ga (E, 2)``, ``F``: no agent; ``gv (E, 2, N)``),
+**The subproblem dual.** :func:`dual_solve` is ``_Dual(ga, gv, rho, base, tau).solve(lam,
+dtol, max_newton)`` as one numba call. The maths is that of
+:class:`~ergodic_dso.solvers.trajectory_dual._Dual`, step for step: with ``F`` free agents of
+``N`` (padded) particles and ``E`` constraints, each with a field on at most two agents
+(``ga (E, 2)``, ``F``: no agent; ``gv (E, 2, N)``),
 
     log w_i'(lam) = (base_i - sum_e lam_e g_{e,i}) / (1 + tau) - log Z_i(lam),
     D(lam) = -(1 + tau) sum_i log Z_i(lam) - lam . rho,
@@ -17,12 +18,19 @@ multipliers at zero whose step would leave the bound dropped, at most ``bound_ro
 factorisations), an Armijo backtracking of 30 halvings, the curvature's diagonal where no
 Newton step length ascends, and the weak-duality certificate ``D > cap`` of an infeasible
 subproblem. The torch class does the same in about a hundred tensor operations per Newton
-step; in the closed loop of ``dsc-particle`` that dispatch was half of a planning call.
+step.
 
-Every loop runs in index order, in float64, without reassociation (numba's default), so
-a result is the same on every CPU that rounds IEEE float64 the same way; it is not the
-torch class's to the bit (its sums run in another order): ``tests/solvers/
-test_trajectory_dual.py`` holds the two to each other within a tolerance.
+**The tables.** :func:`build_blocks` builds the tables ``K~[n, m] = exp(xa[n] . ya[:, m])``
+of free-free blocks from their augmented coordinates (entries at or below the floor are 0)
+and, reading each row once while it is in the cache, each table's largest entry, its
+smallest on the supports and both fields ``K~ w_j`` and ``K~^T w_i``.
+
+Every loop runs in index order without reassociation (numba's default; a row product is
+four partial sums in a fixed order), the dual and the fields in float64, so a result does
+not depend on the CPU's vector width; the exponentials of the tables are the per-step
+dual's fast exp (``solvers/dual/_numba.py``), compiled with FMA contraction like its other
+callers. The results are not the torch path's to the bit (its sums run in another order):
+``tests/solvers/test_trajectory_dual.py`` holds the two to each other within tolerances.
 """
 
 from __future__ import annotations
