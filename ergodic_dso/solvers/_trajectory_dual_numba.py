@@ -42,7 +42,7 @@ from numba import njit
 
 from ergodic_dso._numba_cache import drop_stale
 from ergodic_dso.solvers.dual import _numba as _dual_numba
-from ergodic_dso.solvers.dual._numba import fast_exp
+from ergodic_dso.solvers.dual._numba import exponent_row, fast_exp
 
 # the table sweep compiles in the fast exp of the per-step dual's kernels
 drop_stale(__file__, [_dual_numba.__file__])
@@ -337,14 +337,8 @@ def dual_solve(ga, gv, rho, base, t1, lam, dtol, max_newton, lam_cap, bound_roun
 def _table_row(x, ya, floor, row):
     """``row[m] = exp(e_m)`` for ``e_m = sum_k x[k] ya[k, m] > floor``, else 0 (``x (D,)``,
     ``ya (D, N)``, in the tables' dtype; the fast exp of the per-step dual's kernels)."""
-    N = row.shape[0]
-    for m in range(N):
-        row[m] = x[0] * ya[0, m]
-    for k in range(1, x.shape[0]):
-        a = x[k]
-        for m in range(N):
-            row[m] += a * ya[k, m]
-    for m in range(N):
+    exponent_row(x, ya, row)
+    for m in range(row.shape[0]):
         e = row[m]
         row[m] = fast_exp(e) if e > floor else row.dtype.type(0.0)
 

@@ -241,8 +241,9 @@ def exp_into(x, out):
 
 
 @njit(error_model="numpy", fastmath=_ELEM, cache=True)
-def _exp_row(x, ya, floor, out):
-    """``out[m] = exp(max(sum_k x[k] ya[k, m], floor))`` (``x (D,)``, ``ya (D, N)``)."""
+def exponent_row(x, ya, out):
+    """``out[m] = sum_k x[k] ya[k, m]`` (``x (D,)``, ``ya (D, N)``), the ``k`` in order: a
+    row of a table's exponent from augmented coordinates."""
     N = out.shape[0]
     for m in range(N):
         out[m] = x[0] * ya[0, m]
@@ -250,7 +251,13 @@ def _exp_row(x, ya, floor, out):
         a = x[k]
         for m in range(N):
             out[m] += a * ya[k, m]
-    for m in range(N):
+
+
+@njit(error_model="numpy", fastmath=_ELEM, cache=True)
+def _exp_row(x, ya, floor, out):
+    """``out[m] = exp(max(sum_k x[k] ya[k, m], floor))`` (``x (D,)``, ``ya (D, N)``)."""
+    exponent_row(x, ya, out)
+    for m in range(out.shape[0]):
         out[m] = fast_exp(max(out[m], floor))
 
 
