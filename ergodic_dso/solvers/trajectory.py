@@ -191,14 +191,15 @@ def solve_trajectory_dual(
     max_iter : int, iterations of the sequential convex programme
     warm_start : list of Preference or SolveResult, optional: start weights (step 0's of each
         free agent; a result's preferences)
-    backend : ``"auto"``, ``"numba"`` or ``"torch"``: where the subproblem duals run
+    backend : ``"auto"``, ``"numba"`` or ``"torch"``: where the particles' wall masses, the
+        table sweeps and the subproblem duals run
         (:func:`~ergodic_dso.solvers.trajectory_dual.dual_backend`)
     """
     t0 = time.perf_counter()
     error = problem_error(problem, tol)
     if error is not None:
         raise ValueError(error)
-    dual_backend(backend, problem.device)  # (a bad backend named before any work)
+    compiled = dual_backend(backend, problem.device) is not None  # (named before any work)
     A, T = problem.A, problem.T
     k = 0 if problem.motion is None else problem.motion.substeps
     xs, hs = zip(*(check_times(problem, p, i) for i, p in enumerate(problem.init)), strict=True)
@@ -229,7 +230,6 @@ def solve_trajectory_dual(
     wall_mass = None
     if problem.walls is not None:
         cells = problem.walls.cells
-        compiled = dual_backend(backend, problem.device) is not None
         wall_mass = [
             _particle_wall_mass(xs[i], hs[i], cells, compiled)
             if problem.modes[i] != "fixed" else None

@@ -635,8 +635,9 @@ def solve_trajectory_weights(
     max_iter : maximum outer iterations.
     gtol : KKT tolerance: ``||w_i - w_i^*(lambda)||_1`` and ``lambda_e * slack_e`` (per unit
         ``weight``) at most ``gtol``.
-    backend : ``"auto"`` (default), ``"numba"`` or ``"torch"``: where the subproblem duals
-        run (:func:`dual_backend`; the compiled twin on the CPU where numba is installed).
+    backend : ``"auto"`` (default), ``"numba"`` or ``"torch"``: where the table sweeps and
+        the subproblem duals run (:func:`dual_backend`; the compiled twins on the CPU where
+        numba is installed).
 
     Returns
     -------
@@ -761,9 +762,18 @@ def solve_trajectory_weights(
 
     def build_scan(blk: Tensor, lw: Tensor) -> _BlockScan:
         """The tables of ``blk``, their largest entries, their smallest on the supports,
-        and their fields and overlaps at ``lw`` (:func:`fields`), in one compiled sweep per
-        table (``compiled``: the CPU with numba)."""
+        and their fields and overlaps at ``lw`` (:func:`fields`): in one compiled sweep per
+        table where ``compiled`` is given (the CPU with numba), else :func:`build`, two
+        reductions and :func:`fields`."""
         bi, bj = pi[blk[:, 0]], pj[blk[:, 0]]
+        if compiled is None:
+            K = build(blk)
+            if full_support:
+                kmin = K.amin((1, 2))
+            else:
+                mask = support[bi][:, :, None] & support[bj][:, None, :]
+                kmin = K.masked_fill(~mask, math.inf).amin((1, 2))
+            return _BlockScan(K, K.amax((1, 2)).to(f64), kmin.to(f64), *fields(K, blk, lw))
         xa, ya = augmented(blk)
         B = blk.shape[0]
         K = torch.empty(B, Nmax, Nmax, dtype=dtype, device=device)
@@ -787,29 +797,15 @@ def solve_trajectory_weights(
         for c0 in range(0, cff.shape[0], chunk):
             blk = cff[c0 : c0 + chunk]
             bp, bs = blk[:, 0], blk[:, 1]
-            bi, bj = pi[bp], pj[bp]
-            if compiled is not None:
-                K, kmax, kmin, c, dd, s = build_scan(blk, logw)
-            else:
-                K = build(blk)
-                kmax = K.amax((1, 2))
-                if full_support:
-                    kmin = K.amin((1, 2))
-                else:
-                    mask = support[bi][:, :, None] & support[bj][:, None, :]
-                    kmin = K.masked_fill(~mask, math.inf).amin((1, 2))
+            K, kmax, kmin, c, dd, s = build_scan(blk, logw)
             if bool((kmin > 1.0).any()):
                 infeasible = True
             keep = kmax > 1.0
             drop = ~keep
-            overlaps[bp[drop], bs[drop]] = kmax[drop].to(f64).clamp_max(1.0)
+            overlaps[bp[drop], bs[drop]] = kmax[drop].clamp_max(1.0)
             if not bool(keep.any()):
                 continue
-            if compiled is None:
-                if not bool(keep.all()):
-                    K, blk = K[keep], blk[keep]
-                c, dd, s = fields(K, blk, logw)
-            elif not bool(keep.all()):
+            if not bool(keep.all()):
                 K, blk, c, dd, s = K[keep], blk[keep], c[keep], dd[keep], s[keep]
             hot = s >= _HOT
             if bool(hot.all()):
@@ -973,12 +969,8 @@ def solve_trajectory_weights(
             return False
         st["rebuilt"] += need.numel()
         blk = cps[need]
-        if compiled is not None:
-            sc = build_scan(blk, lw)
-            K, c, dd, s = sc.K, sc.c, sc.d, sc.s
-        else:
-            K = build(blk)
-            c, dd, s = fields(K, blk, lw)
+        sc = build_scan(blk, lw)
+        K, c, dd, s = sc.K, sc.c, sc.d, sc.s
         up = s >= _HOT
         stay = need[~up]
         if stay.numel():
