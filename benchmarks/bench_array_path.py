@@ -100,6 +100,17 @@ def alternate(calls: list, rounds: int, set_flag) -> tuple[dict, dict]:
     return times, results
 
 
+def _ratios(med: dict) -> dict:
+    """Per-call medians ``med[False]``, ``med[True]`` (old, new) as the median of their
+    per-call ratios and the ratio of their totals (old / new)."""
+    return {
+        "ratio_median": statistics.median(
+            a / b for a, b in zip(med[False], med[True], strict=True)
+        ),
+        "ratio_total": sum(med[False]) / sum(med[True]),
+    }
+
+
 def measure(calls: list, rounds: int) -> dict:
     import ergodic_dso.solvers.al as al
 
@@ -125,10 +136,7 @@ def measure(calls: list, rounds: int) -> dict:
         "calls": len(calls),
         "tensor_ms": 1e3 * statistics.median(med[False]),
         "array_ms": 1e3 * statistics.median(med[True]),
-        "ratio_median": statistics.median(
-            a / b for a, b in zip(med[False], med[True], strict=True)
-        ),
-        "ratio_total": sum(med[False]) / sum(med[True]),
+        **_ratios(med),
         "evals_tensor": evals[False],
         "evals_array": evals[True],
         "same_status": same_status,
@@ -155,10 +163,7 @@ def measure_compiled(calls: list, rounds: int) -> dict:
         "calls": len(calls),
         "python_ms": 1e3 * statistics.median(med[False]),
         "compiled_ms": 1e3 * statistics.median(med[True]),
-        "ratio_median": statistics.median(
-            a / b for a, b in zip(med[False], med[True], strict=True)
-        ),
-        "ratio_total": sum(med[False]) / sum(med[True]),
+        **_ratios(med),
         "python_us_per_eval": 1e6 * sum(med[False]) / evals,
         "compiled_us_per_eval": 1e6 * sum(med[True]) / evals,
         "same": same,
