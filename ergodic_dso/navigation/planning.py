@@ -135,11 +135,15 @@ class PlannerConfig:
         basin per check, the others in turn)
     replan_evaluations : int or None, a budget of the Gaussian strategies' re-plans in
         evaluations of the augmented Lagrangian (not seconds, so that the plans do not
-        depend on the machine's speed): a check from another basin gets what the warm solve
-        left of it (:func:`~ergodic_dso.solve`'s ``max_evaluations``), waits for a re-plan
-        that leaves ``max_inner``, and is kept only if it converges. ``None`` (default): no
-        budget; a budget changes which checks run and so the episodes (``docs/motion.md``
-        and ``CHANGELOG.md`` give the measurements)
+        depend on the machine's speed): when the warm solve meets ``tol``, the check from
+        another start (the periodic one, or the one after a warm solve that ended at its
+        iteration limit) gets what the warm solve left of it (:func:`~ergodic_dso.solve`'s
+        ``max_evaluations``), waits for a re-plan that leaves ``max_inner``, and is kept only
+        if it converges. A warm solve that misses ``tol`` is repaired by a full solve from
+        one other start, outside the budget. Default 600: a warm solve at its iteration limit
+        (``max_outer`` x ``max_inner`` = 480 iterations) makes 480 to 560 evaluations, so a
+        re-plan that meets ``tol`` stops at about 600 (``docs/motion.md``, "How many solves a
+        re-plan makes"). ``None``: no budget
     stop_violation : float or None, a plan whose relative violation on the rows that involve
         the robot (:func:`robot_violation`) exceeds this is not executed: the robot holds its
         position for the step (``None``: always execute)
@@ -185,7 +189,7 @@ class PlannerConfig:
     spread_rate: float | None = 1.0
     passing_sides: bool = True
     side_check_every: int = 10
-    replan_evaluations: int | None = None
+    replan_evaluations: int | None = 600
     stop_violation: float | None = 0.1
     pairs: str = "all"
 

@@ -222,9 +222,9 @@ class Strategy(ABC):
           that solve does not converge, or misses ``tol``, also from *one* other start,
           the starts other than the plan's own in turn (:class:`SideMemory`); while pairs
           meet, every ``side_check_every`` re-plans, from one other basin likewise. With
-          ``replan_evaluations`` such a check gets what the warm solve left of it (it
-          waits for a re-plan that leaves ``max_inner``), and is kept only if it
-          converges.
+          ``replan_evaluations``, when the warm solve meets ``tol``, such a check gets what
+          the warm solve left of it (it waits for a re-plan that leaves ``max_inner``), and
+          is kept only if it converges; a warm solve that misses ``tol`` gets a full solve.
         * When the best so far cannot be executed (relative violation above
           ``stop_violation``, or ``tol`` without a stop rule): from every start.
 
@@ -253,12 +253,13 @@ class Strategy(ABC):
                 out["prior"] = {}
             return out
 
-        def one(cands: dict[str, dict[str, Any]], first: SolveResult
+        def one(cands: dict[str, dict[str, Any]], first: SolveResult, budgeted: bool
                 ) -> tuple[dict[str, dict[str, Any]], dict[str, Any]]:
-            """One start of ``cands`` (the next in turn) and the budget of its solve (the
-            evaluations the warm solve ``first`` left of ``replan_evaluations``)."""
+            """One start of ``cands`` (the next in turn) and, when ``budgeted``, the budget
+            of its solve (the evaluations the warm solve ``first`` left of
+            ``replan_evaluations``)."""
             budget: dict[str, Any] = {}
-            if cfg.replan_evaluations is not None:
+            if budgeted and cfg.replan_evaluations is not None:
                 left = cfg.replan_evaluations - first.evaluations
                 if left < cfg.max_inner:  # too little left: the check waits
                     return {}, {}
@@ -276,10 +277,12 @@ class Strategy(ABC):
             due = memory.due(cfg.side_check_every)  # (counts the re-plan)
             if first.max_violation > limit:
                 todo = starts(first.preferences, extra=True)
-            elif not first.converged or first.max_violation > cfg.tol:
-                todo, check = one(starts(first.preferences, extra=True), first)
+            elif first.max_violation > cfg.tol:  # a repair: never budgeted
+                todo, check = one(starts(first.preferences, extra=True), first, False)
+            elif not first.converged:  # within tol: the other start may improve it
+                todo, check = one(starts(first.preferences, extra=True), first, True)
             elif due:
-                todo, check = one(starts(first.preferences, extra=False), first)
+                todo, check = one(starts(first.preferences, extra=False), first, True)
             else:
                 todo = {}
         else:

@@ -7,8 +7,9 @@
   the first plan of an episode solves from every basin.
 * A re-plan whose warm plan cannot be executed (relative violation above the stop rule's)
   solves from every start: the basins, waiting and the priors.
-* With ``replan_evaluations`` the check spends at most what the warm solve left, and a
-  check cut short is never the plan.
+* With ``replan_evaluations`` (default 600) a check after a warm solve within ``tol``
+  spends at most what the warm solve left, and a check cut short is never the plan; a warm
+  solve that misses ``tol`` is repaired by a full solve.
 * ``dsc-particle``: a re-plan solves the samples of its own side, the other side only on a
   check.
 
@@ -104,8 +105,10 @@ def test_a_replan_solves_from_the_warm_start_and_at_most_one_basin(gaussian_epis
             assert others[0] in BASINS or (others[0] == "prior"
                                            and warm["max_violation"] > cfg.tol)
             since = 0
-        else:
-            assert since < cfg.side_check_every and sound
+        else:  # none due, or the budget left too little (a sound warm solve only)
+            waited = warm["evaluations"] > cfg.replan_evaluations - cfg.max_inner
+            assert sound or (waited and warm["max_violation"] <= cfg.tol)
+            assert since < cfg.side_check_every or waited
         if d["passing"] != "warm":
             basin = d["passing"]
     assert any(len(d["passing_starts"]) == 2 for d in diags[1:])  # some check was made
@@ -149,6 +152,29 @@ def test_a_budgeted_check_spends_what_the_warm_solve_left():
             if st[n]["status"] != "converged":
                 assert d["passing"] != n  # cut short: not the plan
     assert checked
+
+
+def test_a_warm_plan_that_misses_tol_is_repaired_outside_the_budget(monkeypatch):
+    """The warm solve reported above ``tol`` (below the stop rule): the re-plan solves from
+    one other start in full, whatever the budget (here one evaluation)."""
+    cfg = PlannerConfig(horizon=12, replan_evaluations=1)
+    strategy = make_strategy("dsc-gaussian", cfg)
+    robot, person = np.array([-2.5, 0.0]), np.array([2.5, 0.0])
+    strategy.plan(_head_on(robot, person, cfg))
+    real = strategies.solve
+    calls: list[dict] = []
+
+    def missed_tol(problem, **options):
+        calls.append(options)
+        res = real(problem, **options)
+        if "candidates" in options:  # the warm start's solve
+            res.max_violation = 3 * cfg.tol
+        return res
+
+    monkeypatch.setattr(strategies, "solve", missed_tol)
+    plan = strategy.plan(_head_on(robot + [0.2, 0.0], person - [0.24, 0.0], cfg))
+    assert len(plan.diagnostics["passing_starts"]) == 2
+    assert len(calls) == 2 and "max_evaluations" not in calls[1]
 
 
 def test_replan_evaluations_is_checked():
