@@ -140,7 +140,8 @@ class PlannerConfig:
         iteration limit) gets what the warm solve left of it (:func:`~ergodic_dso.solve`'s
         ``max_evaluations``), waits for a re-plan that leaves ``max_inner``, and is kept only
         if it converges. A warm solve that misses ``tol`` is repaired by a full solve from
-        one other start, outside the budget. Default 600: a warm solve at its iteration limit
+        one other start, outside the budget, and so is ``dsc-particle``'s Gaussian fallback.
+        Default 600: a warm solve at its iteration limit
         (``max_outer`` x ``max_inner`` = 480 iterations) makes 480 to 560 evaluations, so a
         re-plan that meets ``tol`` stops at about 600 (``docs/motion.md``, "How many solves a
         re-plan makes"). ``None``: no budget

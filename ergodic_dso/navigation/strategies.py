@@ -558,7 +558,8 @@ class ParticleDSC(Strategy):
         special case of the same problem (``dsc-gaussian``'s means and spreads, the same
         priors, bounds and motion, solved from its starts: passing sides, waiting, the
         priors) when that violates the robot's rows less. The Gaussian planner keeps its own
-        warm start only over consecutive fallbacks."""
+        warm start only over consecutive fallbacks; a fallback is a repair, so its solves are
+        outside ``PlannerConfig.replan_evaluations``."""
         cfg = self.config
         used = self._fallback_used
         self._fallback_used = False
@@ -568,8 +569,8 @@ class ParticleDSC(Strategy):
         own = robot_violation(problem, best.violations)
         if own <= limit:
             return best
-        if self._fallback is None:
-            self._fallback = GaussianDSC(cfg)
+        if self._fallback is None:  # a repair: outside the re-plans' evaluation budget
+            self._fallback = GaussianDSC(replace(cfg, replan_evaluations=None))
         if not used:
             self._fallback.reset()
         gaussian = self._fallback.build_problem(

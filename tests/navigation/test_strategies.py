@@ -178,5 +178,8 @@ def test_particle_plan_falls_back_to_the_gaussian_special_case():
         assert isinstance(plan.robot, eds.GaussianPreference)
         assert np.linalg.norm(plan.command) > 0.1
     assert strategy._fallback._last is not None
+    # the fallback is a repair: its solves are outside the re-plans' evaluation budget
+    assert cfg.replan_evaluations is not None
+    assert strategy._fallback.config.replan_evaluations is None
     strategy.reset()
     assert strategy._fallback._last is None and not strategy._fallback_used
