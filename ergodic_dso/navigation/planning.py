@@ -141,10 +141,9 @@ class PlannerConfig:
         ``max_evaluations``), waits for a re-plan that leaves ``max_inner``, and is kept only
         if it converges. A warm solve that misses ``tol`` is repaired by a full solve from
         one other start, outside the budget, and so is ``dsc-particle``'s Gaussian fallback.
-        Default 600: a warm solve at its iteration limit
-        (``max_outer`` x ``max_inner`` = 480 iterations) makes 480 to 560 evaluations, so a
-        re-plan that meets ``tol`` stops at about 600 (``docs/motion.md``, "How many solves a
-        re-plan makes"). ``None``: no budget
+        ``None`` (default): no budget. A budget bounds a re-plan's work but changes which
+        checks run and so the episodes, not always for the better (``docs/motion.md``, "The
+        budget of a re-plan", gives the measurements)
     stop_violation : float or None, a plan whose relative violation on the rows that involve
         the robot (:func:`robot_violation`) exceeds this is not executed: the robot holds its
         position for the step (``None``: always execute)
@@ -190,7 +189,7 @@ class PlannerConfig:
     spread_rate: float | None = 1.0
     passing_sides: bool = True
     side_check_every: int = 10
-    replan_evaluations: int | None = 600
+    replan_evaluations: int | None = None
     stop_violation: float | None = 0.1
     pairs: str = "all"
 

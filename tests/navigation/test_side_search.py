@@ -7,7 +7,7 @@
   the first plan of an episode solves from every basin.
 * A re-plan whose warm plan cannot be executed (relative violation above the stop rule's)
   solves from every start: the basins, waiting and the priors.
-* With ``replan_evaluations`` (default 600) a check after a warm solve within ``tol``
+* With ``replan_evaluations`` a check after a warm solve within ``tol``
   spends at most what the warm solve left, and a check cut short is never the plan; a warm
   solve that misses ``tol`` is repaired by a full solve.
 * ``dsc-particle``: a re-plan solves the samples of its own side, the other side only on a
@@ -105,10 +105,8 @@ def test_a_replan_solves_from_the_warm_start_and_at_most_one_basin(gaussian_epis
             assert others[0] in BASINS or (others[0] == "prior"
                                            and warm["max_violation"] > cfg.tol)
             since = 0
-        else:  # none due, or the budget left too little (a sound warm solve only)
-            waited = warm["evaluations"] > cfg.replan_evaluations - cfg.max_inner
-            assert sound or (waited and warm["max_violation"] <= cfg.tol)
-            assert since < cfg.side_check_every or waited
+        else:
+            assert since < cfg.side_check_every and sound
         if d["passing"] != "warm":
             basin = d["passing"]
     assert any(len(d["passing_starts"]) == 2 for d in diags[1:])  # some check was made

@@ -150,10 +150,11 @@ def test_predicted_people_accelerate_within_the_limit(strategy):
 def test_particle_plan_falls_back_to_the_gaussian_special_case():
     """Sixteen samples of a 5 cm prior spread, a person head-on 1.6 m ahead: no reweighting
     meets the bound (the robot would hold its position); with ``particle_fallback`` the plan
-    is the Gaussian special case, which does, and says so; warm over consecutive calls."""
+    is the Gaussian special case, which does, and says so; warm over consecutive calls, and
+    outside a re-plan's evaluation budget."""
     def plan_twice(fallback):
         cfg = PlannerConfig(horizon=10, n_particles=16, prior_std=0.05,
-                            particle_fallback=fallback)
+                            particle_fallback=fallback, replan_evaluations=600)
         h0 = np.array([0.8, 0.0])
         ph = straight_line_prior(h0, np.array([-8.0, 0.0]), 1.0, cfg)
         state = PlanningState(
@@ -179,7 +180,7 @@ def test_particle_plan_falls_back_to_the_gaussian_special_case():
         assert np.linalg.norm(plan.command) > 0.1
     assert strategy._fallback._last is not None
     # the fallback is a repair: its solves are outside the re-plans' evaluation budget
-    assert cfg.replan_evaluations is not None
+    assert strategy.config.replan_evaluations == 600
     assert strategy._fallback.config.replan_evaluations is None
     strategy.reset()
     assert strategy._fallback._last is None and not strategy._fallback_used
