@@ -76,6 +76,28 @@ def _episode(strategy, cfg: PlannerConfig, steps: int) -> list[dict]:
     return out
 
 
+def _replan_with_warm_violation(monkeypatch, cfg: PlannerConfig, violation: float,
+                                calls: list | None = None):
+    """A head-on ``dsc-gaussian`` re-plan whose warm solve is reported at the relative
+    ``violation`` (a wrapper of the strategies' ``solve``; ``calls`` records the options of
+    every solve of the re-plan)."""
+    strategy = make_strategy("dsc-gaussian", cfg)
+    robot, person = np.array([-2.5, 0.0]), np.array([2.5, 0.0])
+    strategy.plan(_head_on(robot, person, cfg))
+    real = strategies.solve
+
+    def reported(problem, **options):
+        if calls is not None:
+            calls.append(options)
+        res = real(problem, **options)
+        if "candidates" in options:  # the warm start's solve
+            res.max_violation = violation
+        return res
+
+    monkeypatch.setattr(strategies, "solve", reported)
+    return strategy.plan(_head_on(robot + [0.2, 0.0], person - [0.24, 0.0], cfg))
+
+
 @pytest.fixture(scope="module")
 def gaussian_episode():
     cfg = PlannerConfig(horizon=12, side_check_every=3)
@@ -117,19 +139,7 @@ def test_a_replan_that_cannot_be_executed_searches_every_basin(monkeypatch):
     the strategies' ``solve``): the re-plan then solves from every start, the basins
     (right, left, yield) and the priors, and keeps one of them."""
     cfg = PlannerConfig(horizon=12)
-    strategy = make_strategy("dsc-gaussian", cfg)
-    robot, person = np.array([-2.5, 0.0]), np.array([2.5, 0.0])
-    strategy.plan(_head_on(robot, person, cfg))
-    real = strategies.solve
-
-    def reported_unsafe(problem, **options):
-        res = real(problem, **options)
-        if "candidates" in options:  # the warm start's solve
-            res.max_violation = 10 * cfg.stop_violation
-        return res
-
-    monkeypatch.setattr(strategies, "solve", reported_unsafe)
-    plan = strategy.plan(_head_on(robot + [0.2, 0.0], person - [0.24, 0.0], cfg))
+    plan = _replan_with_warm_violation(monkeypatch, cfg, 10 * cfg.stop_violation)
     assert set(plan.diagnostics["passing_starts"]) == {"warm", "prior"} | BASINS
     assert plan.diagnostics["passing"] != "warm"
 
@@ -156,21 +166,8 @@ def test_a_warm_plan_that_misses_tol_is_repaired_outside_the_budget(monkeypatch)
     """The warm solve reported above ``tol`` (below the stop rule): the re-plan solves from
     one other start in full, whatever the budget (here one evaluation)."""
     cfg = PlannerConfig(horizon=12, replan_evaluations=1)
-    strategy = make_strategy("dsc-gaussian", cfg)
-    robot, person = np.array([-2.5, 0.0]), np.array([2.5, 0.0])
-    strategy.plan(_head_on(robot, person, cfg))
-    real = strategies.solve
     calls: list[dict] = []
-
-    def missed_tol(problem, **options):
-        calls.append(options)
-        res = real(problem, **options)
-        if "candidates" in options:  # the warm start's solve
-            res.max_violation = 3 * cfg.tol
-        return res
-
-    monkeypatch.setattr(strategies, "solve", missed_tol)
-    plan = strategy.plan(_head_on(robot + [0.2, 0.0], person - [0.24, 0.0], cfg))
+    plan = _replan_with_warm_violation(monkeypatch, cfg, 3 * cfg.tol, calls)
     assert len(plan.diagnostics["passing_starts"]) == 2
     assert len(calls) == 2 and "max_evaluations" not in calls[1]
 
