@@ -9,7 +9,11 @@ remaining ideas of issue 18 would buy: one thread, the fused CPU kernels (numba)
   every outer step's pass (blocks, MB, ms), the share of the solve the passes take, the
   blocks of live steps that are inactive (multiplier 0, overlap below 0.8 of the bound:
   what dropping them from the passes could save), and the iterations of a solve started
-  from its own optimal multipliers (what a better start could save).
+  from its own optimal multipliers (what a better start could save);
+* where a default ``solve(problem)``'s time goes by stage (``--sections A,N,T ...``,
+  default (2, 256, 20) and (8, 196, 25)): the front (``solve``'s method choice), the
+  problem's checks, the tables' build, the outer loop, the result; means over the repeats,
+  the stages timed by wrapping the solver's functions (about a microsecond each).
 
     OMP_NUM_THREADS=1 NUMBA_NUM_THREADS=1 python benchmarks/bench_dual_limits.py [--size A,N,T]
 
@@ -122,10 +126,76 @@ def solve_anatomy(size: tuple[int, int, int], repeats: int) -> dict:
             "warm_objective": warm.objective, "N": N}  # fmt: skip
 
 
+def solve_sections(size: tuple[int, int, int], repeats: int) -> dict:
+    """Mean milliseconds per default ``solve(problem)`` at ``size`` and per stage of it:
+    ``front`` (``solve`` around ``solve_dual``), ``checks`` (``check_problem`` and the
+    kernel-ratio test), ``tables`` (``build_tables``), ``loop`` (``run_loop``), ``result``
+    (``_finish``); the rest of ``solve_dual`` is ``other``."""
+    import bench_planning as bp
+    import torch
+    from distnav_adapter import make_test_particles
+
+    import ergodic_dso as eds
+    from ergodic_dso.solvers.dual import _solver
+
+    A, N, T = size
+    parts = bp.particle_priors(make_test_particles(A, N, T, seed=0), 0.3 / 2**0.5,
+                               dtype=torch.float32)  # fmt: skip
+    bound = 0.25 * bp.prior_max_overlap(parts)
+    names = {"check_problem": "checks", "max_log_kernel_ratio": "checks",
+             "build_tables": "tables", "run_loop": "loop", "_finish": "result"}  # fmt: skip
+    acc = dict.fromkeys(["front", "checks", "tables", "loop", "result", "other"], 0.0)
+    saved = {n: getattr(_solver, n) for n in [*names, "solve_dual"]}
+
+    def timed(fn, key):
+        def wrapper(*a, **k):
+            t0 = time.perf_counter()
+            try:
+                return fn(*a, **k)
+            finally:
+                acc[key] += time.perf_counter() - t0
+        return wrapper
+
+    def solve():
+        return eds.solve(bp.build_particle_problem(parts, bound))
+
+    for _ in range(3):  # warm-up: lazy imports, numba loads
+        solve()
+    inner = [0.0]
+
+    def dual(*a, **k):
+        t0 = time.perf_counter()
+        try:
+            return saved["solve_dual"](*a, **k)
+        finally:
+            inner[0] += time.perf_counter() - t0
+
+    total = 0.0
+    try:
+        for n, key in names.items():
+            setattr(_solver, n, timed(saved[n], key))
+        from ergodic_dso.solvers import _front
+        front_dual = _front.SOLVERS["dual"]
+        _front.SOLVERS["dual"] = dual
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            solve()
+            total += time.perf_counter() - t0
+    finally:
+        for n, fn in saved.items():
+            setattr(_solver, n, fn)
+        _front.SOLVERS["dual"] = front_dual
+    acc["front"] = total - inner[0]
+    acc["other"] = inner[0] - sum(acc[k] for k in ("checks", "tables", "loop", "result"))
+    return {"total": 1e3 * total / repeats, **{k: 1e3 * v / repeats for k, v in acc.items()}}
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--size", default="8,196,25", help="A,N,T of the solve (default 8,196,25)")
     ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--sections", nargs="*", default=["2,256,20", "8,196,25"],
+                    help="A,N,T sizes of the stage breakdown (default 2,256,20 8,196,25)")
     args = ap.parse_args(argv)
     size = tuple(int(v) for v in args.size.split(","))
     if len(size) != 3 or min(size) < 1:
@@ -171,6 +241,15 @@ def main(argv=None) -> None:
     print("  per pass: blocks, inactive, ms")
     for r in p:
         print(f"    {r[0]:4d} {r[1]:4d} {1e3 * r[2]:6.2f}")
+    print("\nwhere a default solve's time goes (mean ms per call, share):")
+    for spec in args.sections:
+        sz = tuple(int(v) for v in spec.split(","))
+        if len(sz) != 3 or min(sz) < 1:
+            ap.error(f"--sections takes A,N,T sizes, got {spec!r}")
+        sec = solve_sections(sz, max(args.repeats, 20))
+        parts = ", ".join(f"{k} {sec[k]:.2f} ({sec[k] / sec['total']:.0%})"
+                          for k in ("front", "checks", "tables", "loop", "result", "other"))
+        print(f"  {sz}: {sec['total']:.2f} ms: {parts}")
 
 
 if __name__ == "__main__":
