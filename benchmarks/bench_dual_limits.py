@@ -136,6 +136,7 @@ def solve_sections(size: tuple[int, int, int], repeats: int) -> dict:
     from distnav_adapter import make_test_particles
 
     import ergodic_dso as eds
+    from ergodic_dso.solvers import _front
     from ergodic_dso.solvers.dual import _solver
 
     A, N, T = size
@@ -144,8 +145,7 @@ def solve_sections(size: tuple[int, int, int], repeats: int) -> dict:
     bound = 0.25 * bp.prior_max_overlap(parts)
     names = {"check_problem": "checks", "max_log_kernel_ratio": "checks",
              "build_tables": "tables", "run_loop": "loop", "_finish": "result"}  # fmt: skip
-    acc = dict.fromkeys(["front", "checks", "tables", "loop", "result", "other"], 0.0)
-    saved = {n: getattr(_solver, n) for n in [*names, "solve_dual"]}
+    acc = dict.fromkeys(["dual", "checks", "tables", "loop", "result"], 0.0)
 
     def timed(fn, key):
         def wrapper(*a, **k):
@@ -161,22 +161,13 @@ def solve_sections(size: tuple[int, int, int], repeats: int) -> dict:
 
     for _ in range(3):  # warm-up: lazy imports, numba loads
         solve()
-    inner = [0.0]
-
-    def dual(*a, **k):
-        t0 = time.perf_counter()
-        try:
-            return saved["solve_dual"](*a, **k)
-        finally:
-            inner[0] += time.perf_counter() - t0
-
+    saved = {n: getattr(_solver, n) for n in names}
+    front_dual = _front.SOLVERS["dual"]
     total = 0.0
     try:
         for n, key in names.items():
             setattr(_solver, n, timed(saved[n], key))
-        from ergodic_dso.solvers import _front
-        front_dual = _front.SOLVERS["dual"]
-        _front.SOLVERS["dual"] = dual
+        _front.SOLVERS["dual"] = timed(front_dual, "dual")
         for _ in range(repeats):
             t0 = time.perf_counter()
             solve()
@@ -185,8 +176,9 @@ def solve_sections(size: tuple[int, int, int], repeats: int) -> dict:
         for n, fn in saved.items():
             setattr(_solver, n, fn)
         _front.SOLVERS["dual"] = front_dual
-    acc["front"] = total - inner[0]
-    acc["other"] = inner[0] - sum(acc[k] for k in ("checks", "tables", "loop", "result"))
+    dual = acc.pop("dual")
+    acc["front"] = total - dual
+    acc["other"] = dual - sum(acc[k] for k in ("checks", "tables", "loop", "result"))
     return {"total": 1e3 * total / repeats, **{k: 1e3 * v / repeats for k, v in acc.items()}}
 
 
