@@ -112,7 +112,10 @@ from ergodic_dso.measures._boxes import (
 # the kernels below compile in the rules and constants of _boxes
 drop_stale(__file__, [_boxes.__file__])
 
-__all__ = ["NEGLIGIBLE", "RHO_LIMIT", "box_mass", "iso_masses", "mass_jacobian", "walls"]
+__all__ = [
+    "MAX_NODES", "NEGLIGIBLE", "RHO_LIMIT", "box_mass", "box_mass_into", "iso_masses",
+    "mass_jacobian", "walls",
+]
 
 # SciPy's double ndtr(double, int skip_dispatch), bound by symbol name (so that the compiled
 # kernels can be cached: the address is resolved when they are loaded)
@@ -124,10 +127,16 @@ _ndtr = types.ExternalFunction("ergodic_dso_ndtr", types.float64(types.float64, 
 
 _GX, _GW = corner_rules()
 _GN = np.array([6, 12, 20], np.int64)
+MAX_NODES = 20  # the largest rule of _GN
 _HX, _HW = tail_rule()
 _INV_2PI = 1.0 / (2.0 * math.pi)
 _C = 1.0 / math.sqrt(2.0 * math.pi)
 _LN2 = math.log(2.0)
+# axis_mass's one-CDF intervals: an end beyond _FAR has Phi(_FAR) = 1.05e-21, below half
+# the spacing of floats under any Phi >= Phi(_NEAR) = 1.35e-3 (>= 2^-10: spacing >= 2^-63),
+# so the difference rounds to the other end's CDF exactly
+_FAR = -9.5
+_NEAR = -3.0
 
 
 @njit(cache=True, error_model="numpy")
@@ -141,9 +150,16 @@ def _ndtr_diff(a: float, b: float) -> float:
 @njit(cache=True, error_model="numpy")
 def axis_mass(a: float, b: float, zf: float) -> float:
     """``Phi(b) - Phi(a)``; 1 for ``a <= -zf`` and ``b >= zf`` (``zf >= 9``: what it rounds
-    to)."""
+    to). With one end beyond 9.5 deviations and the other within 3 of the far side, one CDF:
+    the difference :func:`_ndtr_diff` would round to, to the bit (the left-out CDF is below
+    half an ulp of the kept one)."""
     if a <= -zf and b >= zf:
         return 1.0
+    if a <= _FAR:
+        if b >= _NEAR:
+            return _ndtr(b, 0)
+    elif b >= -_FAR and a <= -_NEAR:
+        return _ndtr(-a, 0) if a > 0.0 else 1.0 - _ndtr(a, 0)
     return _ndtr_diff(a, b)
 
 
@@ -256,6 +272,16 @@ def box_mass(mb0, mb1, e0, e1, e2, cells, threshold, jac, neglect=NEGLIGIBLE):
     (5,)``, by the corner CDFs of the module docstring. The per-cell masses are clipped at
     zero (round-off can leave ``-1e-17`` where the true mass is below it); terms bounded
     by ``exp(-neglect)`` are left out (the module docstring; ``inf``: none)."""
+    return box_mass_into(mb0, mb1, e0, e1, e2, cells, threshold, jac, neglect,
+                         np.empty((2, MAX_NODES)))
+
+
+@njit(cache=True, error_model="numpy")
+def box_mass_into(mb0, mb1, e0, e1, e2, cells, threshold, jac, neglect, nodes):
+    """:func:`box_mass` with the quadrature's nodes ``sin(theta_i)`` and ``1 / cos^2(theta_i)``
+    written into ``nodes (2, >= MAX_NODES)``, a work array the caller keeps (an evaluation
+    of the fused problem calls this a hundred times; two small allocations per call were
+    about a tenth of its wall masses' time)."""
     s1 = math.sqrt(e1 * e1 + e2 * e2)
     rho = max(-RHO_MAX, min(RHO_MAX, e1 / s1))
     high = not abs(rho) < RHO_LIMIT
@@ -267,12 +293,9 @@ def box_mass(mb0, mb1, e0, e1, e2, cells, threshold, jac, neglect=NEGLIGIBLE):
     n = _GN[k]
     gx, gw = _GX[k], _GW[k]
     asr = math.asin(rho)
-    s = np.empty(n)
-    c = np.empty(n)
-    for i in range(0 if high or flat else n):
-        si = math.sin(0.5 * asr * (1.0 + gx[i]))
-        s[i] = si
-        c[i] = 1.0 / (1.0 - si * si)
+    s = nodes[0]
+    c = nodes[1]
+    ready = False  # the nodes, computed for the first corner that needs them
     scale = asr / (4.0 * math.pi)
     r2 = (1.0 - rho) * (1.0 + rho)
     a = math.sqrt(r2)
@@ -315,6 +338,12 @@ def box_mass(mb0, mb1, e0, e1, e2, cells, threshold, jac, neglect=NEGLIGIBLE):
             # (summed in the order of the full expression, so that nothing left out gives
             # the same rounding)
             corners = dens = 0.0
+            if not (flat or ready) and min(b0 + b1, a0 + b1, b0 + a1, a0 + a1) < qc:
+                for i in range(n):
+                    si = math.sin(0.5 * asr * (1.0 + gx[i]))
+                    s[i] = si
+                    c[i] = 1.0 / (1.0 - si * si)
+                ready = True
             if b0 + b1 < qc:
                 if not flat:
                     corners += _corner_sum(B0, B1, s, c, gw, n)

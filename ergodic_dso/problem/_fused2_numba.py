@@ -27,7 +27,13 @@ from numba import njit
 
 from ergodic_dso._numba_cache import drop_stale
 from ergodic_dso.measures import _boxes, _bvn2_numba
-from ergodic_dso.measures._bvn2_numba import axis_mass, box_mass, cell_units, far_cell
+from ergodic_dso.measures._bvn2_numba import (
+    MAX_NODES,
+    axis_mass,
+    box_mass_into,
+    cell_units,
+    far_cell,
+)
 
 # the kernels below compile in the wall masses' helpers and constants
 drop_stale(__file__, [_bvn2_numba.__file__, _boxes.__file__])
@@ -132,13 +138,13 @@ def _diag_mass(m0, m1, s0, s1, cells, neglect, jac):
 
 
 @njit(cache=True, error_model="numpy")
-def _wall(kind, cstd, a, q, m, e0, e1, e2, cells, thr, neglect, jac):
+def _wall(kind, cstd, a, q, m, e0, e1, e2, cells, thr, neglect, jac, nodes):
     """The wall mass of agent ``a`` at index ``q`` of the arrays (``kind`` 1: its spread
     moves, :func:`~ergodic_dso.measures._bvn2_numba.box_mass`; 2: a constant per-axis spread
     ``cstd[a, q]``; 0: none), terms bounded by ``exp(-neglect)`` left out."""
     if kind[a] == 1:
-        return box_mass(m[a, q, 0], m[a, q, 1], e0[a, q], e1[a, q], e2[a, q], cells, thr, jac,
-                        neglect)
+        return box_mass_into(m[a, q, 0], m[a, q, 1], e0[a, q], e1[a, q], e2[a, q], cells, thr,
+                             jac, neglect, nodes)
     if kind[a] == 2:
         return _diag_mass(m[a, q, 0], m[a, q, 1], cstd[a, q, 0], cstd[a, q, 1], cells, neglect,
                           jac)
@@ -161,6 +167,7 @@ def forward(
     P = I.shape[0]
     k = s.shape[0]
     walls = cells.shape[0] > 0
+    nodes = np.empty((2, MAX_NODES))  # box_mass_into's work array
     r00 = np.empty((A, T))
     r11 = np.empty((A, T))
     for a in range(A):
@@ -201,7 +208,7 @@ def forward(
         for a in range(A):
             for t in range(T):
                 mass = _wall(kind, cstd, a, t, M, l0, l1, l2, cells, thr, neglect,
-                             wall_jac[a, t])
+                             wall_jac[a, t], nodes)
                 g[row] = mass / max_wall - 1.0
                 row += 1
     if not motion:
@@ -266,8 +273,8 @@ def forward(
                     if t == 0 and not wall_first[a]:
                         g[row] = -1.0
                     else:
-                        mass = _wall(kind, cstd_sub, a, q, Ms, s0_, s1_, s2_, cells, thr, neglect,
-                                     sub_jac[a, q])
+                        mass = _wall(kind, cstd_sub, a, q, Ms, s0_, s1_, s2_, cells, thr,
+                                     neglect, sub_jac[a, q], nodes)
                         g[row] = mass / max_wall - 1.0
                     row += 1
     return obj

@@ -267,6 +267,47 @@ def test_numba_twin_equals_the_array_kernels():
     np.testing.assert_allclose(g32, got, rtol=0, atol=1e-6)
 
 
+def test_axis_mass_shortcuts_give_the_two_cdf_difference_to_the_bit():
+    """An interval with one end beyond 9.5 deviations and the other within 3 of the far
+    side costs one CDF: the left-out one is below half an ulp of the kept one, so the
+    difference is the kept CDF exactly (the shortcuts of ``axis_mass``)."""
+    from ergodic_dso.measures import _bvn2_numba as B
+
+    g = np.random.default_rng(12)
+    ends = np.concatenate([g.uniform(-40.0, 40.0, 4000), [-9.5, -3.0, 3.0, 9.5, 0.0],
+                           np.nextafter(np.array([-9.5, -3.0, 3.0, 9.5]), 0.0)])
+    a = g.choice(ends, 20000)
+    b = a + np.abs(g.choice(ends, 20000))
+    zf = float(np.sqrt(2.0 * B.NEGLIGIBLE))
+
+    def reference(lo, hi):  # _ndtr_diff's formula, on SciPy's CDF
+        if lo <= -zf and hi >= zf:
+            return 1.0
+        return ndtr(-lo) - ndtr(-hi) if lo > 0.0 else ndtr(hi) - ndtr(lo)
+
+    got = np.array([B.axis_mass(lo, hi, zf) for lo, hi in zip(a, b, strict=True)])
+    want = np.array([reference(lo, hi) for lo, hi in zip(a, b, strict=True)])
+    assert ((a <= -9.5) & (b >= -3.0)).sum() > 1000 and ((b >= 9.5) & (a <= 3.0)).sum() > 1000
+    assert np.array_equal(got, want)
+
+
+def test_box_mass_into_a_kept_work_array_equals_box_mass():
+    from ergodic_dso.measures import _bvn2_numba as B
+
+    g = np.random.default_rng(13)
+    nodes = np.full((2, B.MAX_NODES), np.nan)  # stale values must not leak into a call
+    thr = skip_threshold(np.float64)
+    for _ in range(200):
+        m0, m1 = g.uniform(-2.0, 3.0, 2)
+        l0, s1 = np.exp(g.uniform(-2.5, 0.0, 2))
+        rho = g.choice([0.0, g.uniform(-0.99, 0.99)])
+        j0, j1 = np.empty(5), np.empty(5)
+        want = B.box_mass(m0, m1, l0, rho * s1, np.sqrt(1 - rho * rho) * s1, CELLS, thr, j0)
+        got = B.box_mass_into(m0, m1, l0, rho * s1, np.sqrt(1 - rho * rho) * s1, CELLS, thr,
+                              j1, B.NEGLIGIBLE, nodes)
+        assert got == want and np.array_equal(j0, j1)
+
+
 def test_a_correlation_that_rounds_to_one_gives_finite_values():
     # l2 below 1e-8 l1: rho = l1 / sqrt(l1^2 + l2^2) is exactly 1 in float64
     m0, m1, l0, _, _, c = _pairs(10, 17)
