@@ -30,7 +30,9 @@ with ``--batched`` times ``solve_batch`` against one-by-one solves. ``dsc-partic
 compared with DistNav interleaved (``--paired-rounds``: both timed in alternating blocks,
 DistNav in a persistent subprocess), so that a shared machine's drifts hit both alike;
 ``--case-study`` times every planning call of the closed loop, after a probe of how long
-the machine stalls a fixed small workload.
+the machine stalls a fixed small workload, once per ``--case-study-solve-threads`` value
+(``PlannerConfig.solve_threads``: the plans are the same for any; the first value is the
+one the ratios are taken against).
 """
 
 from __future__ import annotations
@@ -931,8 +933,11 @@ def bench_case_study(args) -> dict:
     against the cooperative person (``simulate`` on its defaults, ``--case-study-time``
     seconds at most). Every planning call of the robot is timed as the simulator records it
     (``Plan.diagnostics["seconds"]``: priors, problem construction and solve), so the
-    target "replanning at 10 Hz" reads as every call under 100 ms."""
+    target "replanning at 10 Hz" reads as every call under 100 ms. Each strategy runs once
+    per ``--case-study-solve-threads`` value, one after the other (so that a drift of the
+    machine hits them alike), keyed ``"name/threads"``."""
     torch = _torch()
+    from ergodic_dso.navigation.planning import PlannerConfig
     from ergodic_dso.navigation.scenes import bottleneck
     from ergodic_dso.navigation.simulation import SimulationConfig, simulate
     from ergodic_dso.solvers import compile_kernels  # (the fused sweeps and the inner solve)
@@ -943,15 +948,21 @@ def bench_case_study(args) -> dict:
            "compile_seconds": compile_kernels()}
     if args.stall_probe > 0:
         out["stalls"] = machine_stalls(args.stall_probe)
-    for name in args.case_study_strategies:
+    for name, threads in [(n, k) for n in args.case_study_strategies
+                          for k in args.case_study_solve_threads]:
+        planner = PlannerConfig(dt=scene.dt, horizon=scene.horizon, solve_threads=threads)
         t0 = time.perf_counter()
-        ep = simulate(scene, name, "cooperative", SimulationConfig(max_time=args.case_study_time))
+        ep = simulate(scene, name, "cooperative", SimulationConfig(max_time=args.case_study_time),
+                      planner)
         wall = time.perf_counter() - t0
         s = np.array([p.diagnostics["seconds"] for p in ep.plans]) * 1e3
         ev = np.array([p.diagnostics["evaluations"] for p in ep.plans])
         m = ep.metrics
-        out["strategies"][name] = {
+        out["strategies"][f"{name}/{threads}"] = {
+            "strategy": name,
+            "solve_threads": threads,
             "calls": int(s.size),
+            "replan_max_ms": float(s[1:].max()) if s.size > 1 else float("nan"),
             "first_ms": float(s[0]),
             "median_ms": float(np.median(s)),
             "mean_ms": float(s.mean()),
@@ -966,8 +977,8 @@ def bench_case_study(args) -> dict:
             "episode_seconds": wall,
         }
         print(
-            f"  case study {name}: median {np.median(s):.0f} ms, max {s.max():.0f} ms over "
-            f"{s.size} calls ({ep.status})",
+            f"  case study {name}, {threads} solve thread(s): median {np.median(s):.0f} ms, "
+            f"max {s.max():.0f} ms over {s.size} calls ({ep.status})",
             flush=True,
         )
     return out
@@ -1181,23 +1192,36 @@ def print_report(res: dict) -> None:
             "ms; target: replanning at 10 Hz, i.e. every call after the first under 100 ms"
         )
         hdr = (
-            f"{'strategy':<14}{'calls':>6}{'first':>8}{'median':>8}{'mean':>8}{'p95':>8}"
-            f"{'max':>8}{'<100ms':>8}{'evals':>7}{'unconv':>7}  outcome"
+            f"{'strategy':<14}{'thr':>4}{'calls':>6}{'first':>8}{'median':>8}{'mean':>8}"
+            f"{'p95':>8}{'re-max':>8}{'<100ms':>8}{'evals':>7}{'unconv':>7}  outcome"
         )
         print(hdr)
         print("-" * len(hdr))
-        for name, x in c["strategies"].items():
+        base: dict[str, dict] = {}
+        for x in c["strategies"].values():
+            base.setdefault(x["strategy"], x)
             print(
-                f"{name:<14}{x['calls']:>6}{x['first_ms']:>8.0f}{x['median_ms']:>8.0f}"
-                f"{x['mean_ms']:>8.0f}{x['p95_ms']:>8.0f}{x['max_ms']:>8.0f}"
+                f"{x['strategy']:<14}{x['solve_threads']:>4}{x['calls']:>6}{x['first_ms']:>8.0f}"
+                f"{x['median_ms']:>8.0f}{x['mean_ms']:>8.0f}{x['p95_ms']:>8.0f}"
+                f"{x['replan_max_ms']:>8.0f}"
                 f"{100 * x['replans_under_100ms']:>7.0f}%{x['median_evaluations']:>7.0f}"
                 f"{x['unconverged']:>7}  {x['status']}, min separation "
                 f"{x['min_separation']:.2f} m, contacts {x['collisions']:.0f}"
             )
         print(
-            "<100ms: share of the calls after the first under 100 ms; evals: median objective "
-            "evaluations (dual: passes over the kernel tables); unconv: calls not converged"
+            "thr: PlannerConfig.solve_threads; re-max: the largest re-plan (a call after the "
+            "first); <100ms: share of the calls after the first under 100 ms; evals: median "
+            "objective evaluations (dual: passes over the kernel tables); unconv: calls not "
+            "converged"
         )
+        for x in c["strategies"].values():
+            b = base[x["strategy"]]
+            if x is not b:
+                print(
+                    f"  {x['strategy']}: {x['solve_threads']} threads against "
+                    f"{b['solve_threads']}: first call {b['first_ms'] / x['first_ms']:.2f}x, "
+                    f"largest re-plan {b['replan_max_ms'] / x['replan_max_ms']:.2f}x faster"
+                )
         st = c.get("stalls")
         if st:
             print(
@@ -1267,6 +1291,13 @@ def main(argv=None) -> None:
         type=float,
         default=10.0,
         help="seconds of the machine-stall probe run before the case study (0: none)",
+    )
+    ap.add_argument(
+        "--case-study-solve-threads",
+        type=int,
+        nargs="+",
+        default=[2, 1],
+        help="PlannerConfig.solve_threads values, each strategy run once per value",
     )
     ap.add_argument(
         "--case-study-strategies",

@@ -126,9 +126,10 @@ class PlannerConfig:
     passing_sides : bool, the first plan of an episode solves from a start in each passing
         basin (left, right, yield) of the pairs that meet
         (:mod:`ergodic_dso.navigation.passing`) and keeps the best feasible plan; a re-plan
-        solves from the warm start and, when that solve does not converge or misses
-        ``tol``, from one other start (a basin, waiting or the priors, in turn), and every
-        ``side_check_every`` re-plans while pairs meet from one other basin; from all of
+        solves from the warm start and, every ``side_check_every`` re-plans while pairs meet,
+        from one other basin of the warm start beside it (``solve_threads``), else, when the
+        warm solve does not converge or misses ``tol``, from one other start of its result
+        (a basin, waiting or the priors, in turn); from all of
         them when the warm plan's relative violation exceeds ``stop_violation`` (``tol``
         without a stop rule). ``dsc-particle`` likewise with the samples on each side
     side_check_every : int, re-plans between two checks of another passing basin (one
@@ -144,6 +145,10 @@ class PlannerConfig:
         ``None`` (default): no budget. A budget bounds a re-plan's work but changes which
         checks run and so the episodes, not always for the better (``docs/motion.md``, "The
         budget of a re-plan", gives the measurements)
+    solve_threads : int, threads for a plan's independent solves (the first plan's starts,
+        a periodic check beside the warm solve, the search from every start): each solve
+        runs alone on its thread, so the plans are the same to the bit for any number; 1
+        solves them one after another
     stop_violation : float or None, a plan whose relative violation on the rows that involve
         the robot (:func:`robot_violation`) exceeds this is not executed: the robot holds its
         position for the step (``None``: always execute)
@@ -190,6 +195,7 @@ class PlannerConfig:
     passing_sides: bool = True
     side_check_every: int = 10
     replan_evaluations: int | None = None
+    solve_threads: int = 2
     stop_violation: float | None = 0.1
     pairs: str = "all"
 
@@ -218,6 +224,9 @@ class PlannerConfig:
             raise ValueError(f"substeps must be non-negative, got {self.substeps}")
         if self.side_check_every < 1:
             raise ValueError(f"side_check_every must be at least 1, got {self.side_check_every}")
+        if not (isinstance(self.solve_threads, int) and self.solve_threads >= 1):
+            raise ValueError("solve_threads must be a positive integer, got "
+                             f"{self.solve_threads!r}")
         if self.replan_evaluations is not None and not (
                 isinstance(self.replan_evaluations, int) and self.replan_evaluations >= 1):
             raise ValueError("replan_evaluations must be a positive integer or None, got "

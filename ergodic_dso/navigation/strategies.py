@@ -28,6 +28,7 @@ from __future__ import annotations
 import math
 import time
 from abc import ABC, abstractmethod
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import replace
 from typing import Any
 
@@ -218,17 +219,22 @@ class Strategy(ABC):
         * The first plan of an episode (no warm start): from every basin (from the priors
           where nobody meets); from waiting and the priors too when the best of these
           misses ``tol``.
-        * A re-plan: from the previous plan shifted by a step (with its multipliers). When
-          that solve does not converge, or misses ``tol``, also from *one* other start,
-          the starts other than the plan's own in turn (:class:`SideMemory`); while pairs
-          meet, every ``side_check_every`` re-plans, from one other basin likewise. With
-          ``replan_evaluations``, when the warm solve meets ``tol``, such a check gets what
-          the warm solve left of it (it waits for a re-plan that leaves ``max_inner``), and
-          is kept only if it converges; a warm solve that misses ``tol`` gets a full solve.
+        * A re-plan: from the previous plan shifted by a step (with its multipliers). While
+          pairs meet, every ``side_check_every`` re-plans, also from one basin of that warm
+          start other than the plan's own (in turn, :class:`SideMemory`), solved beside the
+          warm solve (``solve_threads``). Otherwise, when the warm solve does not converge,
+          or misses ``tol``, from *one* other start of its result, the starts other than
+          the plan's own in turn. With ``replan_evaluations`` every check follows the warm
+          solve: when that meets ``tol``, the check gets what it left (it waits for a
+          re-plan that leaves ``max_inner``) and is kept only if it converges; a warm solve
+          that misses ``tol`` gets a full solve.
         * When the best so far cannot be executed (relative violation above
           ``stop_violation``, or ``tol`` without a stop rule): from every start.
 
-        The feasible result of least objective is kept (else the least violating one;
+        The solves of a plan that do not depend on each other (the first plan's starts, a
+        due check and the warm solve, the search from every start) run on up to
+        ``solve_threads`` threads; each is the same solve on any number. The feasible
+        result of least objective is kept (else the least violating one;
         :func:`best_result`). Records the choice in ``self._passing``."""
         cfg = self.config
         opts = dict(cfg.solver_options(), penalty=max(self.penalty, MOTION_PENALTY))
@@ -253,13 +259,13 @@ class Strategy(ABC):
                 out["prior"] = {}
             return out
 
-        def one(cands: dict[str, dict[str, Any]], first: SolveResult, budgeted: bool
+        def one(cands: dict[str, dict[str, Any]], first: SolveResult | None, budgeted: bool
                 ) -> tuple[dict[str, dict[str, Any]], dict[str, Any]]:
             """One start of ``cands`` (the next in turn) and, when ``budgeted``, the budget
             of its solve (the evaluations the warm solve ``first`` left of
             ``replan_evaluations``)."""
             budget: dict[str, Any] = {}
-            if budgeted and cfg.replan_evaluations is not None:
+            if budgeted and cfg.replan_evaluations is not None and first is not None:
                 left = cfg.replan_evaluations - first.evaluations
                 if left < cfg.max_inner:  # too little left: the check waits
                     return {}, {}
@@ -272,11 +278,21 @@ class Strategy(ABC):
         replan = warm is not None and last is not None and len(last.preferences) == problem.A
         if replan:
             shifted = receding_candidates(last, problem.T)[0]
-            first = solve(problem, candidates=[shifted], **opts)
-            tried.append(("warm", first))
             due = memory.due(cfg.side_check_every)  # (counts the re-plan)
+            # without a budget, a due check starts from a basin of the warm start and runs
+            # beside the warm solve
+            beside: dict[str, dict[str, Any]] = {}
+            if due and cfg.replan_evaluations is None:
+                beside, _ = one(starts(shifted.preferences, extra=False), None, False)
+            solved = self._solve_all(problem, {"warm": {"candidates": [shifted]}, **beside},
+                                     {}, opts)
+            first = solved[0][1]
+            tried += solved
             if first.max_violation > limit:
-                todo = starts(first.preferences, extra=True)
+                todo = {n: kw for n, kw in starts(first.preferences, extra=True).items()
+                        if n not in beside}
+            elif beside:
+                todo = {}
             elif first.max_violation > cfg.tol:  # a repair: never budgeted
                 todo, check = one(starts(first.preferences, extra=True), first, False)
             elif not first.converged:  # within tol: the other start may improve it
@@ -287,8 +303,7 @@ class Strategy(ABC):
                 todo = {}
         else:
             todo = starts(problem.init, extra=False) or {"prior": {}}
-        for n, kw in todo.items():
-            tried.append((n, solve(problem, **kw, **check, **opts)))
+        tried += self._solve_all(problem, todo, check, opts)
         # a check cut short by its budget is not compared: an augmented Lagrangian iterate
         # approaches the bound from outside, its objective below the optimum's
         pool = [(n, r) for n, r in tried if not check or n == "warm" or r.converged]
@@ -299,13 +314,28 @@ class Strategy(ABC):
             # frame, can sit where a constraint has no gradient, deep inside a wall; the
             # robot waiting where it stands cannot: solve from every start not yet tried.
             names = {n for n, _ in tried}
-            for n, kw in starts(tried[0][1].preferences, extra=True).items():
-                if n not in names:
-                    tried.append((n, solve(problem, **kw, **opts)))
+            rest = {n: kw for n, kw in starts(tried[0][1].preferences, extra=True).items()
+                    if n not in names}
+            tried += self._solve_all(problem, rest, {}, opts)
             name, best = best_result(tried, cfg.tol)
         memory.chose(name)
         self._passing = passing_record(name, tried)
         return best
+
+    def _solve_all(self, problem: CouplingProblem, todo: dict[str, dict[str, Any]],
+                   check: dict[str, Any], opts: dict[str, Any]
+                   ) -> list[tuple[str, SolveResult]]:
+        """``solve(problem, **kw, **check, **opts)`` for each start ``name: kw`` of ``todo``,
+        in its order, on up to ``solve_threads`` threads (the compiled inner solves release
+        the GIL). The solves share nothing, so the results do not depend on the threads."""
+        items = list(todo.items())
+        threads = min(self.config.solve_threads, len(items))
+        if threads <= 1:
+            return [(n, solve(problem, **kw, **check, **opts)) for n, kw in items]
+        problem.array_path()  # (the problem's evaluator and fast path, built once, here)
+        with ThreadPoolExecutor(threads) as pool:
+            futures = [pool.submit(solve, problem, **kw, **check, **opts) for _, kw in items]
+            return [(n, f.result()) for (n, _), f in zip(items, futures, strict=True)]
 
     def _warm_start(self, problem: CouplingProblem) -> list[Preference] | None:
         if not self.config.warm_start or self._last is None:

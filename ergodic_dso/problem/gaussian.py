@@ -354,9 +354,10 @@ class GaussianEvaluator(ReferenceEvaluator):
         """The fused evaluation of this problem (built at the first call), or ``None`` where
         it does not apply or numba is not installed."""
         if not self._fused2_tried:
-            self._fused2_tried = True
+            # (set before the flag: a solve on another thread that sees the flag sees it)
             if FusedGaussian2.applies(self) and _fused_kernels() is not None:
                 self._fused2 = FusedGaussian2(self)
+            self._fused2_tried = True
         return self._fused2
 
     def _evaluate_vjp2(self, x: Tensor) -> tuple[ProblemState, VJP]:

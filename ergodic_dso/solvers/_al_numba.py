@@ -12,6 +12,9 @@ same order, the inner products summed in index order as
 :func:`~ergodic_dso.solvers._lbfgs_numba.dot` sums them for the Python iteration, so the
 two give the same iterates to the bit (``tests/solvers/test_array_path.py``).
 
+:func:`inner_solve` releases the GIL (``nogil``): the solves of one plan from different
+starts run on threads side by side (``PlannerConfig.solve_threads``).
+
 ``C`` is the problem's constants, a :class:`~ergodic_dso.problem._fused2.FusedConstants`
 (:attr:`~ergodic_dso.problem._fused2.FusedGaussian2.constants`). An evaluation's ``aux`` is
 ``(objective, constraints, l0, l1, l2)``, what its problem state is built from.
@@ -207,7 +210,7 @@ def _strong_wolfe(C, lam, lam_sq, mu, x, t, d, f, g, gtd, aux, c1, c2, tolerance
     return bf1, bg1, baux1, b1, evals
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", nogil=True)
 def inner_solve(C, lam, lam_sq, mu, x, f, g, aux, V, rho, alpha, mem, max_iter,
                 tolerance_grad, tolerance_change, max_eval, hard):
     """:func:`~ergodic_dso.solvers.quasi_newton.lbfgs` (``restart``, no deadline) from

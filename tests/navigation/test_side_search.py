@@ -19,6 +19,7 @@ plan's diagnostics) and on budgets, not on where a solve ends: they hold on any 
 
 from __future__ import annotations
 
+import threading
 from dataclasses import replace
 
 import numpy as np
@@ -132,6 +133,58 @@ def test_a_replan_solves_from_the_warm_start_and_at_most_one_basin(gaussian_epis
         if d["passing"] != "warm":
             basin = d["passing"]
     assert any(len(d["passing_starts"]) == 2 for d in diags[1:])  # some check was made
+
+
+def test_the_plans_do_not_depend_on_the_solve_threads():
+    """One thread or two: the same starts, objectives, evaluations and commands to the bit
+    (each solve runs alone on its thread; a due check starts from the warm start's basins
+    whichever)."""
+    runs = []
+    for threads in (1, 2):
+        cfg = PlannerConfig(horizon=12, side_check_every=2, solve_threads=threads)
+        strategy = make_strategy("dsc-gaussian", cfg)
+        robot, person = np.array([-2.5, 0.0]), np.array([2.5, 0.0])
+        out = []
+        for _ in range(6):
+            plan = strategy.plan(_head_on(robot, person, cfg))
+            out.append((plan.command.tolist(), plan.diagnostics["passing"],
+                        {n: (r["objective"], r["max_violation"], r["evaluations"])
+                         for n, r in plan.diagnostics["passing_starts"].items()}))
+            robot = robot + plan.command * cfg.dt
+            person = person + np.array([-1.2, 0.0]) * cfg.dt
+        runs.append(out)
+    assert runs[0] == runs[1]
+    assert sum(len(starts) == 2 for _, _, starts in runs[0][1:]) >= 2  # due checks were made
+
+
+def test_a_due_check_runs_beside_the_warm_solve(monkeypatch):
+    """At a due re-plan the warm solve and the check are in flight together: each solve
+    waits at a two-party barrier before it starts (run one after the other, the first
+    would wait alone and the barrier break)."""
+    cfg = PlannerConfig(horizon=12, side_check_every=1)
+    strategy = make_strategy("dsc-gaussian", cfg)
+    robot, person = np.array([-2.5, 0.0]), np.array([2.5, 0.0])
+    strategy.plan(_head_on(robot, person, cfg))
+    real = strategies.solve
+    barrier = threading.Barrier(2, timeout=30.0)
+    calls: list[dict] = []
+
+    def together(problem, **options):
+        calls.append(options)
+        barrier.wait()
+        return real(problem, **options)
+
+    monkeypatch.setattr(strategies, "solve", together)
+    plan = strategy.plan(_head_on(robot + [0.2, 0.0], person - [0.24, 0.0], cfg))
+    assert list(plan.diagnostics["passing_starts"])[0] == "warm"
+    assert len(calls) == 2 and not barrier.broken
+    assert "candidates" in calls[0] and "warm_start" in calls[1]
+
+
+def test_solve_threads_is_checked():
+    for bad in (0, 1.5):
+        with pytest.raises(ValueError, match="solve_threads"):
+            PlannerConfig(solve_threads=bad)
 
 
 def test_a_replan_that_cannot_be_executed_searches_every_basin(monkeypatch):
