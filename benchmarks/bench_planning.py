@@ -31,8 +31,8 @@ compared with DistNav interleaved (``--paired-rounds``: both timed in alternatin
 DistNav in a persistent subprocess), so that a shared machine's drifts hit both alike;
 ``--case-study`` times every planning call of the closed loop, after a probe of how long
 the machine stalls a fixed small workload, once per ``--case-study-solve-threads`` value
-(``PlannerConfig.solve_threads``: the plans are the same for any; the first value is the
-one the ratios are taken against).
+(``PlannerConfig.solve_threads``: the plans are the same for any; the times of the others
+are printed as ratios to the first value's).
 """
 
 from __future__ import annotations
@@ -1218,9 +1218,9 @@ def print_report(res: dict) -> None:
             b = base[x["strategy"]]
             if x is not b:
                 print(
-                    f"  {x['strategy']}: {x['solve_threads']} threads against "
-                    f"{b['solve_threads']}: first call {b['first_ms'] / x['first_ms']:.2f}x, "
-                    f"largest re-plan {b['replan_max_ms'] / x['replan_max_ms']:.2f}x faster"
+                    f"  {x['strategy']}: time with {x['solve_threads']} solve thread(s) / "
+                    f"with {b['solve_threads']}: first call {x['first_ms'] / b['first_ms']:.2f}, "
+                    f"largest re-plan {x['replan_max_ms'] / b['replan_max_ms']:.2f}"
                 )
         st = c.get("stalls")
         if st:

@@ -19,10 +19,18 @@ Every step of length ``dt`` at time ``t = t0 + k dt`` (``t0`` the world's start 
 
 :mod:`ergodic_dso.navigation.simulation` gives the world of a scene with simulated people;
 a world may as well replay recorded people (the pedestrian study's).
+
+While the loop runs, every object alive when it starts is frozen out of Python's cyclic
+garbage collector (:func:`gc.freeze`, undone at the end): a full collection then visits the
+episode's own objects only, not every loaded module's. Without it a full collection visits
+torch's, SciPy's and numba's objects too and took 0.16 s on the 2-core AMD EPYC, a pause
+inside whichever planning call triggers it (a 90 ms `dsc-gaussian` re-plan of the case study
+took 213 ms so). Nothing else changes: the plans are the same.
 """
 
 from __future__ import annotations
 
+import gc
 import traceback
 from abc import ABC, abstractmethod
 from typing import Any
@@ -158,6 +166,10 @@ def closed_loop(
         from tqdm.auto import tqdm
 
         bar = tqdm(total=n_steps, desc=f"{strategy.name} vs {world.name}", leave=False)
+    # (a caller who froze objects already keeps them frozen: only an own freeze is undone)
+    frozen = gc.get_freeze_count() == 0
+    if frozen:
+        gc.freeze()
     try:
         strategy.reset()
         world.reset(t0, robot_pos, robot_vel)
@@ -197,6 +209,8 @@ def closed_loop(
         status = "failed"
         error = f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=6)}"
     finally:
+        if frozen:
+            gc.unfreeze()
         if bar is not None:
             bar.close()
     return Episode(

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import gc
+
 import numpy as np
 import pytest
 
@@ -78,3 +80,38 @@ def test_loop_records_or_raises_a_failure():
 def test_loop_times_out():
     ep = closed_loop(_Straight(), ROBOT, _Crowd(), DT, 2)
     assert ep.status == "timeout" and len(ep.plans) == 2
+
+
+class _Probe(_Straight):
+    """:class:`_Straight` that records what a full collection would visit at each plan:
+    whether an object made before the loop is frozen out of it."""
+
+    def __init__(self, old: object, **kw):
+        super().__init__(**kw)
+        self.old = old
+        self.tracked: list[bool] = []
+
+    def plan(self, state):
+        self.tracked.append(any(o is self.old for o in gc.get_objects(generation=2)))
+        return super().plan(state)
+
+
+@pytest.mark.parametrize("fail_at", [None, 1.0])
+def test_loop_freezes_the_older_objects_out_of_the_collector_and_restores_it(fail_at):
+    old = [object()]  # a tracked container made before the loop
+    gc.collect()  # (survivors of a full collection are in the oldest generation)
+    assert any(o is old for o in gc.get_objects(generation=2))
+    probe = _Probe(old, fail_at=fail_at)
+    closed_loop(probe, ROBOT, _Crowd(), DT, 20, goal_tolerance=0.1, catch_errors=True)
+    assert probe.tracked and not any(probe.tracked)  # frozen while the loop ran
+    assert gc.get_freeze_count() == 0  # undone, after a failure too
+
+
+def test_loop_leaves_a_callers_freeze_alone():
+    gc.freeze()
+    try:
+        frozen = gc.get_freeze_count()
+        closed_loop(_Straight(), ROBOT, _Crowd(), DT, 20, goal_tolerance=0.1)
+        assert gc.get_freeze_count() == frozen
+    finally:
+        gc.unfreeze()
