@@ -113,7 +113,8 @@ from ergodic_dso.measures._boxes import (
 drop_stale(__file__, [_boxes.__file__])
 
 __all__ = [
-    "MAX_NODES", "NEGLIGIBLE", "RHO_LIMIT", "box_mass", "box_mass_into", "iso_masses",
+    "MAX_NODES", "NEGLIGIBLE", "RHO_LIMIT", "box_mass", "box_mass_into", "box_mass_terms",
+    "iso_masses",
     "mass_jacobian", "walls",
 ]
 
@@ -139,7 +140,7 @@ _FAR = -9.5
 _NEAR = -3.0
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def _ndtr_diff(a: float, b: float) -> float:
     """``Phi(b) - Phi(a)`` on the side of the origin that avoids cancellation."""
     if a > 0.0:
@@ -147,7 +148,7 @@ def _ndtr_diff(a: float, b: float) -> float:
     return _ndtr(b, 0) - _ndtr(a, 0)
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def axis_mass(a: float, b: float, zf: float) -> float:
     """``Phi(b) - Phi(a)``; 1 for ``a <= -zf`` and ``b >= zf`` (``zf >= 9``: what it rounds
     to). With one end beyond 9.5 deviations and the other within 3 of the far side, one CDF:
@@ -191,14 +192,14 @@ def iso_masses(means, std, cells, zf):
     return out
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def far_cell(A0: float, B0: float, A1: float, B1: float, zf: float) -> bool:
     """Whether a cell ``[A0, B0] x [A1, B1]`` in standard units lies beyond ``zf`` on an
     axis (its mass at most ``Phi(-zf)``)."""
     return A0 >= zf or B0 <= -zf or A1 >= zf or B1 <= -zf
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def cell_units(cells, r, m0, m1, s0, s1):
     """Cell ``r``'s bounds in the standard units of a point ``(m0, m1)`` with per-axis
     deviations ``(s0, s1)``: ``(A0, B0, A1, B1)``."""
@@ -233,32 +234,34 @@ def _tail_integral(h, k, a):
     return tot * _INV_2PI
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def _line_mass(lo0, hi0, lo1, hi1):
     """``P(Z in [lo0, hi0] and Z in [lo1, hi1])`` for one standard normal ``Z``."""
     lo, hi = max(lo0, lo1), min(hi0, hi1)
     return _ndtr_diff(lo, hi) if lo < hi else 0.0
 
 
-@njit(cache=True, error_model="numpy")
-def _corner_sum(h, k, s, c, w, n):
-    """``sum_i w_i exp((h k s_i - (h^2 + k^2) / 2) c_i)`` over the first ``n`` nodes."""
+@njit(cache=True, error_model="numpy", inline="always")
+def _corner_sum(h, k, nodes, rule, n):
+    """``sum_i w_i exp((h k s_i - (h^2 + k^2) / 2) c_i)`` over the first ``n`` nodes, ``s_i =
+    nodes[0, i]``, ``c_i = nodes[1, i]``, ``w_i`` of row ``rule`` of the weights (indexed in
+    place: a row taken as an array would count a reference per call)."""
     hk = h * k
     hs = 0.5 * (h * h + k * k)
     tot = 0.0
     for i in range(n):
-        tot += w[i] * math.exp((hk * s[i] - hs) * c[i])
+        tot += _GW[rule, i] * math.exp((hk * nodes[0, i] - hs) * nodes[1, i])
     return tot
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def _phi2(h, k, rho, ir2, ir):
     """The standard bivariate normal density at ``(h, k)``, correlation ``rho``, ``ir2 = 1 /
     (1 - rho^2)``, ``ir = 1 / sqrt(1 - rho^2)``."""
     return _INV_2PI * ir * math.exp(-0.5 * (h * h - 2.0 * rho * h * k + k * k) * ir2)
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def _edge(e, ee, lo, hi, rho, ir, zf):
     """The mass's partial along an edge at ``e`` (``ee = e^2``) in standard units: the
     density ``phi(e)`` times the conditional mass of the other axis's ``[lo, hi]`` there."""
@@ -279,9 +282,21 @@ def box_mass(mb0, mb1, e0, e1, e2, cells, threshold, jac, neglect=NEGLIGIBLE):
 @njit(cache=True, error_model="numpy")
 def box_mass_into(mb0, mb1, e0, e1, e2, cells, threshold, jac, neglect, nodes):
     """:func:`box_mass` with the quadrature's nodes ``sin(theta_i)`` and ``1 / cos^2(theta_i)``
-    written into ``nodes (2, >= MAX_NODES)``, a work array the caller keeps (an evaluation
-    of the fused problem calls this a hundred times; two small allocations per call were
-    about a tenth of its wall masses' time)."""
+    written into ``nodes (2, >= MAX_NODES)``, a work array the caller keeps."""
+    tot, j0, j1, j2, j3, j4 = box_mass_terms(mb0, mb1, e0, e1, e2, cells, threshold, neglect,
+                                             nodes)
+    jac[0], jac[1], jac[2], jac[3], jac[4] = j0, j1, j2, j3, j4
+    return tot
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def box_mass_terms(mb0, mb1, e0, e1, e2, cells, threshold, neglect, nodes):
+    """:func:`box_mass_into` returning ``(mass, d/dm0, d/dm1, d/dl0, d/dl1, d/dl2)``, for the
+    fused evaluation (:mod:`~ergodic_dso.problem._fused2_numba`), which calls it a hundred
+    times per evaluation: inlined there, with the partials returned as numbers and the nodes
+    in a work array it keeps, a call takes no reference to an array and allocates none
+    (numba counts references atomically; two small allocations per call were about a tenth
+    of the walls' time, the reference counts another tenth)."""
     s1 = math.sqrt(e1 * e1 + e2 * e2)
     rho = max(-RHO_MAX, min(RHO_MAX, e1 / s1))
     high = not abs(rho) < RHO_LIMIT
@@ -291,10 +306,7 @@ def box_mass_into(mb0, mb1, e0, e1, e2, cells, threshold, jac, neglect, nodes):
     flat = rho == 0.0
     k = 0 if abs(rho) < 0.3 else (1 if abs(rho) < 0.75 else 2)
     n = _GN[k]
-    gx, gw = _GX[k], _GW[k]
     asr = math.asin(rho)
-    s = nodes[0]
-    c = nodes[1]
     ready = False  # the nodes, computed for the first corner that needs them
     scale = asr / (4.0 * math.pi)
     r2 = (1.0 - rho) * (1.0 + rho)
@@ -340,25 +352,25 @@ def box_mass_into(mb0, mb1, e0, e1, e2, cells, threshold, jac, neglect, nodes):
             corners = dens = 0.0
             if not (flat or ready) and min(b0 + b1, a0 + b1, b0 + a1, a0 + a1) < qc:
                 for i in range(n):
-                    si = math.sin(0.5 * asr * (1.0 + gx[i]))
-                    s[i] = si
-                    c[i] = 1.0 / (1.0 - si * si)
+                    si = math.sin(0.5 * asr * (1.0 + _GX[k, i]))
+                    nodes[0, i] = si
+                    nodes[1, i] = 1.0 / (1.0 - si * si)
                 ready = True
             if b0 + b1 < qc:
                 if not flat:
-                    corners += _corner_sum(B0, B1, s, c, gw, n)
+                    corners += _corner_sum(B0, B1, nodes, k, n)
                 dens += _phi2(B0, B1, rho, ir2, ir)
             if a0 + b1 < qc:
                 if not flat:
-                    corners -= _corner_sum(A0, B1, s, c, gw, n)
+                    corners -= _corner_sum(A0, B1, nodes, k, n)
                 dens -= _phi2(A0, B1, rho, ir2, ir)
             if b0 + a1 < qc:
                 if not flat:
-                    corners -= _corner_sum(B0, A1, s, c, gw, n)
+                    corners -= _corner_sum(B0, A1, nodes, k, n)
                 dens -= _phi2(B0, A1, rho, ir2, ir)
             if a0 + a1 < qc:
                 if not flat:
-                    corners += _corner_sum(A0, A1, s, c, gw, n)
+                    corners += _corner_sum(A0, A1, nodes, k, n)
                 dens += _phi2(A0, A1, rho, ir2, ir)
             mass = p0 * p1 if flat else p0 * p1 + scale * corners
             g_rho += dens
@@ -383,12 +395,8 @@ def box_mass_into(mb0, mb1, e0, e1, e2, cells, threshold, jac, neglect, nodes):
     # s1 = sqrt(l1^2 + l2^2), rho = l1 / s1: d rho / d l1 = l2^2 / s1^3, d rho / d l2 =
     # -l1 l2 / s1^3
     is3 = 1.0 / (s1 * s1 * s1)
-    jac[0] = g_m0
-    jac[1] = g_m1
-    jac[2] = g_l0
-    jac[3] = g_s1 * e1 / s1 + g_rho * e2 * e2 * is3
-    jac[4] = g_s1 * e2 / s1 - g_rho * e1 * e2 * is3
-    return tot
+    return (tot, g_m0, g_m1, g_l0, g_s1 * e1 / s1 + g_rho * e2 * e2 * is3,
+            g_s1 * e2 / s1 - g_rho * e1 * e2 * is3)
 
 
 @njit(cache=True, error_model="numpy")

@@ -239,6 +239,16 @@ class FusedGaussian2:
         return c._replace(neglect=float(self.neglect), walls=bool(self.walls),
                           rows=int(self.rows), n=int(self.n))
 
+    def own_constants(self) -> FusedConstants:
+        """:attr:`constants` with every array copied: what one solve evaluates with. numba
+        counts the references to an array's memory atomically at each compiled call that
+        takes it (two counts per array per evaluation), so two solves of one problem on
+        two threads that read the same arrays contend for those counters' cache lines;
+        with copies each solve counts its own (``docs/motion.md``, "Solves side by
+        side")."""
+        return FusedConstants(*(v.copy() if isinstance(v, np.ndarray) else v
+                                for v in self.constants))
+
     @staticmethod
     def applies(ev: GaussianEvaluator) -> bool:
         """Whether the fused sweeps compute this problem: 2-D, the KL, per-step constraints,

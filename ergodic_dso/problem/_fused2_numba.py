@@ -30,7 +30,7 @@ from ergodic_dso.measures import _boxes, _bvn2_numba
 from ergodic_dso.measures._bvn2_numba import (
     MAX_NODES,
     axis_mass,
-    box_mass_into,
+    box_mass_terms,
     cell_units,
     far_cell,
 )
@@ -41,10 +41,11 @@ drop_stale(__file__, [_bvn2_numba.__file__, _boxes.__file__])
 _LOG_2PI = math.log(2.0 * math.pi)
 
 
-@njit(cache=True, error_model="numpy")
-def _pair(m, l0, l1, l2, i, j, t, w2, out):
+@njit(cache=True, error_model="numpy", inline="always")
+def _pair(m, l0, l1, l2, i, j, t, w2, out, p):
     """``log N(m_i - m_j; 0, S_i + S_j + w2 I)`` at index ``t`` of the arrays, with ``(s0,
-    s1, s2, 1/det, v0, v1)`` written into ``out (6,)``."""
+    s1, s2, 1/det, v0, v1)`` written into ``out[p, t] (6,)`` (indexed in place here and in
+    the helpers below: a row taken as an array would count a reference per call)."""
     c00i, c01i, c11i = l0[i, t] ** 2, l0[i, t] * l1[i, t], l1[i, t] ** 2 + l2[i, t] ** 2
     c00j, c01j, c11j = l0[j, t] ** 2, l0[j, t] * l1[j, t], l1[j, t] ** 2 + l2[j, t] ** 2
     s0 = c00i + c00j + w2
@@ -56,15 +57,17 @@ def _pair(m, l0, l1, l2, i, j, t, w2, out):
     idet = 1.0 / det
     v0 = (s2 * dx - s1 * dy) * idet
     v1 = (s0 * dy - s1 * dx) * idet
-    out[0], out[1], out[2], out[3], out[4], out[5] = s0, s1, s2, idet, v0, v1
+    out[p, t, 0], out[p, t, 1], out[p, t, 2] = s0, s1, s2
+    out[p, t, 3], out[p, t, 4], out[p, t, 5] = idet, v0, v1
     return -0.5 * (2.0 * _LOG_2PI + math.log(det) + (dx * v0 + dy * v1))
 
 
-@njit(cache=True, error_model="numpy")
-def _pair_back(g, sv, l0, l1, l2, i, j, t, gm, g0, g1, g2):
-    """Add the gradient of ``g * lo`` (saved ``sv (6,)``) to ``gm (.., 2)``, ``g0, g1, g2``
-    at index ``t`` of agents ``i`` and ``j``."""
-    s0, s1, s2, idet, v0, v1 = sv[0], sv[1], sv[2], sv[3], sv[4], sv[5]
+@njit(cache=True, error_model="numpy", inline="always")
+def _pair_back(g, sv, p, l0, l1, l2, i, j, t, gm, g0, g1, g2):
+    """Add the gradient of ``g * lo`` (saved ``sv[p, t] (6,)``) to ``gm (.., 2)``, ``g0, g1,
+    g2`` at index ``t`` of agents ``i`` and ``j``."""
+    s0, s1, s2 = sv[p, t, 0], sv[p, t, 1], sv[p, t, 2]
+    idet, v0, v1 = sv[p, t, 3], sv[p, t, 4], sv[p, t, 5]
     h0 = -0.5 * g * (s2 * idet - v0 * v0)
     h1 = g * (s1 * idet + v0 * v1)
     h2 = -0.5 * g * (s0 * idet - v1 * v1)
@@ -79,18 +82,18 @@ def _pair_back(g, sv, l0, l1, l2, i, j, t, gm, g0, g1, g2):
         g2[a, t] += 2.0 * e2 * h2
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def _wall_back(gw, jac, a, q, gm, g0, g1, g2):
-    """Add ``gw`` times a wall row's partials ``jac (5,)`` (in ``m0, m1, l0, l1, l2``) to
-    ``gm``, ``g0``, ``g1``, ``g2`` at index ``q`` of agent ``a``."""
-    gm[a, q, 0] += gw * jac[0]
-    gm[a, q, 1] += gw * jac[1]
-    g0[a, q] += gw * jac[2]
-    g1[a, q] += gw * jac[3]
-    g2[a, q] += gw * jac[4]
+    """Add ``gw`` times a wall row's partials ``jac[a, q] (5,)`` (in ``m0, m1, l0, l1, l2``)
+    to ``gm``, ``g0``, ``g1``, ``g2`` at index ``q`` of agent ``a``."""
+    gm[a, q, 0] += gw * jac[a, q, 0]
+    gm[a, q, 1] += gw * jac[a, q, 1]
+    g0[a, q] += gw * jac[a, q, 2]
+    g1[a, q] += gw * jac[a, q, 3]
+    g2[a, q] += gw * jac[a, q, 4]
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def _spread_change(l0, l1, l2, anchor, n, a, t):
     """``L^t - L^{t-1}`` of agent ``a`` (spread agent ``n``) as its entries ``(d0, d1,
     d2)``, ``L^{-1}`` the anchor ``anchor[n]``."""
@@ -99,7 +102,7 @@ def _spread_change(l0, l1, l2, anchor, n, a, t):
     return (l0[a, t] - l0[a, t - 1], l1[a, t] - l1[a, t - 1], l2[a, t] - l2[a, t - 1])
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def _kl_terms(abc, mq, M, l0, l1, l2, n, a, t):
     """The KL's terms of free agent ``n`` (agent ``a``) at step ``t``: ``L_q^{-1} L =
     [[t0, 0], [t1, t2]]`` and ``z = L_q^{-1} (m_q - m) = (z0, z1)``, with ``L_q^{-1} = [[qa,
@@ -111,12 +114,12 @@ def _kl_terms(abc, mq, M, l0, l1, l2, n, a, t):
             qb * d0 + qc * d1)
 
 
-@njit(cache=True, error_model="numpy")
-def _diag_mass(m0, m1, s0, s1, cells, neglect, jac):
+@njit(cache=True, error_model="numpy", inline="always")
+def _diag_mass(m0, m1, s0, s1, cells, neglect):
     """The exact mass of ``N((m0, m1), diag(s0^2, s1^2))`` in the union of ``cells``,
     ``sum_r P_r0 P_r1`` with ``P_rk = Phi(b_rk) - Phi(a_rk)``, and its partials in the mean
-    (``d / d m_k = -sum_r P_r,1-k (phi(b_rk) - phi(a_rk)) / s_k``) written into ``jac[0:2]``
-    (the spread is constant: ``jac[2:5] = 0``). A cell beyond ``sqrt(2 neglect)``
+    (``d / d m_k = -sum_r P_r,1-k (phi(b_rk) - phi(a_rk)) / s_k``): ``(mass, d / d m0, d /
+    d m1)`` (the spread is constant). A cell beyond ``sqrt(2 neglect)``
     deviations on an axis is left out (its mass is at most ``Phi(-sqrt(2 neglect))``, 2.4e-20
     at the default; :mod:`~ergodic_dso.measures._bvn2_numba`, "Negligible terms")."""
     tot = d0 = d1 = 0.0
@@ -131,24 +134,26 @@ def _diag_mass(m0, m1, s0, s1, cells, neglect, jac):
         tot += p0 * p1
         d0 -= p1 * c * (math.exp(-0.5 * b0 * b0) - math.exp(-0.5 * a0 * a0)) / s0
         d1 -= p0 * c * (math.exp(-0.5 * b1 * b1) - math.exp(-0.5 * a1 * a1)) / s1
-    jac[0] = d0
-    jac[1] = d1
-    jac[2] = jac[3] = jac[4] = 0.0
-    return tot
+    return tot, d0, d1
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def _wall(kind, cstd, a, q, m, e0, e1, e2, cells, thr, neglect, jac, nodes):
     """The wall mass of agent ``a`` at index ``q`` of the arrays (``kind`` 1: its spread
     moves, :func:`~ergodic_dso.measures._bvn2_numba.box_mass`; 2: a constant per-axis spread
-    ``cstd[a, q]``; 0: none), terms bounded by ``exp(-neglect)`` left out."""
+    ``cstd[a, q]``; 0: none), terms bounded by ``exp(-neglect)`` left out; its partials
+    written into ``jac[a, q] (5,)`` (kinds 1 and 2)."""
     if kind[a] == 1:
-        return box_mass_into(m[a, q, 0], m[a, q, 1], e0[a, q], e1[a, q], e2[a, q], cells, thr,
-                             jac, neglect, nodes)
-    if kind[a] == 2:
-        return _diag_mass(m[a, q, 0], m[a, q, 1], cstd[a, q, 0], cstd[a, q, 1], cells, neglect,
-                          jac)
-    return 0.0
+        tot, j0, j1, j2, j3, j4 = box_mass_terms(m[a, q, 0], m[a, q, 1], e0[a, q], e1[a, q],
+                                                 e2[a, q], cells, thr, neglect, nodes)
+    elif kind[a] == 2:
+        tot, j0, j1 = _diag_mass(m[a, q, 0], m[a, q, 1], cstd[a, q, 0], cstd[a, q, 1], cells,
+                                 neglect)
+        j2 = j3 = j4 = 0.0
+    else:
+        return 0.0
+    jac[a, q, 0], jac[a, q, 1], jac[a, q, 2], jac[a, q, 3], jac[a, q, 4] = j0, j1, j2, j3, j4
+    return tot
 
 
 @njit(cache=True, error_model="numpy")
@@ -202,13 +207,13 @@ def forward(
     row = 0
     for p in range(P):
         for t in range(T):
-            g[row] = _pair(M, l0, l1, l2, I[p], J[p], t, w2, pair_sv[p, t]) - lb[p, t]
+            g[row] = _pair(M, l0, l1, l2, I[p], J[p], t, w2, pair_sv, p) - lb[p, t]
             row += 1
     if walls:
         for a in range(A):
             for t in range(T):
                 mass = _wall(kind, cstd, a, t, M, l0, l1, l2, cells, thr, neglect,
-                             wall_jac[a, t], nodes)
+                             wall_jac, nodes)
                 g[row] = mass / max_wall - 1.0
                 row += 1
     if not motion:
@@ -262,7 +267,7 @@ def forward(
                 if t == 0 and not pair_first[p]:  # an unchecked first interval
                     g[row] = -1.0
                 else:
-                    lo = _pair(Ms, s0_, s1_, s2_, I[p], J[p], q, w2, sub_sv[p, q])
+                    lo = _pair(Ms, s0_, s1_, s2_, I[p], J[p], q, w2, sub_sv, p)
                     g[row] = lo - (lb_first[p] if t == 0 else lb[p, t])
                 row += 1
     if walls:
@@ -274,7 +279,7 @@ def forward(
                         g[row] = -1.0
                     else:
                         mass = _wall(kind, cstd_sub, a, q, Ms, s0_, s1_, s2_, cells, thr,
-                                     neglect, sub_jac[a, q], nodes)
+                                     neglect, sub_jac, nodes)
                         g[row] = mass / max_wall - 1.0
                     row += 1
     return obj
@@ -317,14 +322,14 @@ def backward(
     for p in range(P):
         for t in range(T):
             if wc[row] != 0.0:
-                _pair_back(wc[row], pair_sv[p, t], l0, l1, l2, I[p], J[p], t, gm, g0, g1, g2)
+                _pair_back(wc[row], pair_sv, p, l0, l1, l2, I[p], J[p], t, gm, g0, g1, g2)
             row += 1
     if walls:
         for a in range(A):
             for t in range(T):
                 gw = wc[row] / max_wall
                 if kind[a] and gw != 0.0:
-                    _wall_back(gw, wall_jac[a, t], a, t, gm, g0, g1, g2)
+                    _wall_back(gw, wall_jac, a, t, gm, g0, g1, g2)
                 row += 1
     if motion:
         gD = np.zeros((A, T, 2))
@@ -375,7 +380,7 @@ def backward(
                     for t in range(T):
                         q = j * T + t
                         if (t > 0 or pair_first[p]) and wc[row] != 0.0:
-                            _pair_back(wc[row], sub_sv[p, q], s0_, s1_, s2_, I[p], J[p], q,
+                            _pair_back(wc[row], sub_sv, p, s0_, s1_, s2_, I[p], J[p], q,
                                        gms, gs0, gs1, gs2)
                         row += 1
             if walls:
@@ -385,7 +390,7 @@ def backward(
                             q = j * T + t
                             gw = wc[row] / max_wall
                             if kind[a] and (t > 0 or wall_first[a]) and gw != 0.0:
-                                _wall_back(gw, sub_jac[a, q], a, q, gms, gs0, gs1, gs2)
+                                _wall_back(gw, sub_jac, a, q, gms, gs0, gs1, gs2)
                             row += 1
             # the transpose of the interpolation (step t - 1 weighs 1 - s, step t weighs s)
             for a in range(A):

@@ -68,7 +68,7 @@ from ergodic_dso.solvers.result import SolveResult, Status, result_from_state
 from ergodic_dso.solvers.warm import WarmStart, init_for, select_warm
 
 if TYPE_CHECKING:
-    from ergodic_dso.problem._fused2 import FusedGaussian2
+    from ergodic_dso.problem._fused2 import FusedConstants, FusedGaussian2
 
 __all__ = ["compile_kernels", "solve_al", "step_blocks"]
 
@@ -225,6 +225,7 @@ class _ArrayLagrangian(_Lagrangian):
     def __init__(self, prob: CouplingProblem, fast: FusedGaussian2, mu: float) -> None:
         super().__init__(prob, mu)
         self.fast = fast
+        self._constants: FusedConstants | None = None  # this solve's, at the first inner solve
         self._lam: np.ndarray | None = None
 
     @property  # type: ignore[override]
@@ -557,7 +558,9 @@ def _inner_compiled(K, fg: _ArrayLagrangian, memory: LBFGSMemory, x: np.ndarray,
     arguments as :func:`_iterate` gives it), in the compiled loop; ``fg`` counts the
     evaluations and ``memory`` holds the pairs afterwards, as after :func:`lbfgs`."""
     fast = fg.fast
-    C = fast.constants
+    if fg._constants is None:
+        fg._constants = fast.own_constants()
+    C = fg._constants
     fg.init_multipliers(fast.rows)
     lam, lam_sq, mu = fg._lam, fg.lam_sq, float(fg.mu)
     fg.evaluations += 1
