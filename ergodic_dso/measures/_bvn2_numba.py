@@ -199,14 +199,6 @@ def far_cell(A0: float, B0: float, A1: float, B1: float, zf: float) -> bool:
     return A0 >= zf or B0 <= -zf or A1 >= zf or B1 <= -zf
 
 
-@njit(cache=True, error_model="numpy", inline="always")
-def cell_units(cells, r, m0, m1, s0, s1):
-    """Cell ``r``'s bounds in the standard units of a point ``(m0, m1)`` with per-axis
-    deviations ``(s0, s1)``: ``(A0, B0, A1, B1)``."""
-    return ((cells[r, 0, 0] - m0) / s0, (cells[r, 1, 0] - m0) / s0,
-            (cells[r, 0, 1] - m1) / s1, (cells[r, 1, 1] - m1) / s1)
-
-
 @njit(cache=True, error_model="numpy")
 def _tail_integral(h, k, a):
     """``I(h, k) = (1 / 2 pi) int_0^a exp(-b^2 / (2 t^2) - h k / (1 + r)) / r dt``, ``r =
@@ -239,19 +231,6 @@ def _line_mass(lo0, hi0, lo1, hi1):
     """``P(Z in [lo0, hi0] and Z in [lo1, hi1])`` for one standard normal ``Z``."""
     lo, hi = max(lo0, lo1), min(hi0, hi1)
     return _ndtr_diff(lo, hi) if lo < hi else 0.0
-
-
-@njit(cache=True, error_model="numpy", inline="always")
-def _corner_sum(h, k, nodes, rule, n):
-    """``sum_i w_i exp((h k s_i - (h^2 + k^2) / 2) c_i)`` over the first ``n`` nodes, ``s_i =
-    nodes[0, i]``, ``c_i = nodes[1, i]``, ``w_i`` of row ``rule`` of the weights (indexed in
-    place: a row taken as an array would count a reference per call)."""
-    hk = h * k
-    hs = 0.5 * (h * h + k * k)
-    tot = 0.0
-    for i in range(n):
-        tot += _GW[rule, i] * math.exp((hk * nodes[0, i] - hs) * nodes[1, i])
-    return tot
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -320,7 +299,9 @@ def box_mass_terms(mb0, mb1, e0, e1, e2, cells, threshold, neglect, nodes):
     for r in range(cells.shape[0]):
         # standard units, and the test of active_cells: both marginal masses above the
         # threshold
-        A0, B0, A1, B1 = cell_units(cells, r, mb0, mb1, e0, s1)
+        # (written out: an inlined call that takes an array counts a reference)
+        A0, B0 = (cells[r, 0, 0] - mb0) / e0, (cells[r, 1, 0] - mb0) / e0
+        A1, B1 = (cells[r, 0, 1] - mb1) / s1, (cells[r, 1, 1] - mb1) / s1
         if far_cell(A0, B0, A1, B1, zf):
             continue
         p0 = axis_mass(A0, B0, zf)
@@ -356,22 +337,22 @@ def box_mass_terms(mb0, mb1, e0, e1, e2, cells, threshold, neglect, nodes):
                     nodes[0, i] = si
                     nodes[1, i] = 1.0 / (1.0 - si * si)
                 ready = True
-            if b0 + b1 < qc:
-                if not flat:
-                    corners += _corner_sum(B0, B1, nodes, k, n)
-                dens += _phi2(B0, B1, rho, ir2, ir)
-            if a0 + b1 < qc:
-                if not flat:
-                    corners -= _corner_sum(A0, B1, nodes, k, n)
-                dens -= _phi2(A0, B1, rho, ir2, ir)
-            if b0 + a1 < qc:
-                if not flat:
-                    corners -= _corner_sum(B0, A1, nodes, k, n)
-                dens -= _phi2(B0, A1, rho, ir2, ir)
-            if a0 + a1 < qc:
-                if not flat:
-                    corners += _corner_sum(A0, A1, nodes, k, n)
-                dens += _phi2(A0, A1, rho, ir2, ir)
+            # the corners (B0, B1) +, (A0, B1) -, (B0, A1) -, (A0, A1) +, each sum that of
+            # sum_i w_i exp((h k s_i - (h^2 + k^2) / 2) c_i) over the first n nodes
+            for ci in range(4):
+                h = B0 if ci == 0 or ci == 2 else A0
+                kk = B1 if ci < 2 else A1
+                if (b0 if ci == 0 or ci == 2 else a0) + (b1 if ci < 2 else a1) < qc:
+                    plus = ci == 0 or ci == 3
+                    if not flat:
+                        hk = h * kk
+                        hs = 0.5 * (h * h + kk * kk)
+                        cs = 0.0
+                        for i in range(n):
+                            cs += _GW[k, i] * math.exp((hk * nodes[0, i] - hs) * nodes[1, i])
+                        corners = corners + cs if plus else corners - cs
+                    d = _phi2(h, kk, rho, ir2, ir)
+                    dens = dens + d if plus else dens - d
             mass = p0 * p1 if flat else p0 * p1 + scale * corners
             g_rho += dens
         tot += max(mass, 0.0)

@@ -31,7 +31,6 @@ from ergodic_dso.measures._bvn2_numba import (
     MAX_NODES,
     axis_mass,
     box_mass_terms,
-    cell_units,
     far_cell,
 )
 
@@ -44,10 +43,15 @@ _LOG_2PI = math.log(2.0 * math.pi)
 @njit(cache=True, error_model="numpy", inline="always")
 def _pair(m, l0, l1, l2, i, j, t, w2, out, p):
     """``log N(m_i - m_j; 0, S_i + S_j + w2 I)`` at index ``t`` of the arrays, with ``(s0,
-    s1, s2, 1/det, v0, v1)`` written into ``out[p, t] (6,)`` (indexed in place here and in
-    the helpers below: a row taken as an array would count a reference per call)."""
-    c00i, c01i, c11i = l0[i, t] ** 2, l0[i, t] * l1[i, t], l1[i, t] ** 2 + l2[i, t] ** 2
-    c00j, c01j, c11j = l0[j, t] ** 2, l0[j, t] * l1[j, t], l1[j, t] ** 2 + l2[j, t] ** 2
+    s1, s2, 1/det, v0, v1)`` written into ``out[p, t] (6,)``.
+
+    The helpers called per point take numbers where they can, index rows in place and are
+    inlined: numba counts a reference to each array a compiled call takes (atomically, at
+    its start and end), which at a hundred wall points and fifty pairs per evaluation was
+    a tenth of its time."""
+    li0, li1, li2, lj0, lj1, lj2 = l0[i, t], l1[i, t], l2[i, t], l0[j, t], l1[j, t], l2[j, t]
+    c00i, c01i, c11i = li0 ** 2, li0 * li1, li1 ** 2 + li2 ** 2
+    c00j, c01j, c11j = lj0 ** 2, lj0 * lj1, lj1 ** 2 + lj2 ** 2
     s0 = c00i + c00j + w2
     s1 = c01i + c01j
     s2 = c11i + c11j + w2
@@ -103,15 +107,11 @@ def _spread_change(l0, l1, l2, anchor, n, a, t):
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _kl_terms(abc, mq, M, l0, l1, l2, n, a, t):
-    """The KL's terms of free agent ``n`` (agent ``a``) at step ``t``: ``L_q^{-1} L =
-    [[t0, 0], [t1, t2]]`` and ``z = L_q^{-1} (m_q - m) = (z0, z1)``, with ``L_q^{-1} = [[qa,
-    0], [qb, qc]]``."""
-    qa, qb, qc = abc[0, n, t], abc[1, n, t], abc[2, n, t]
-    d0 = mq[n, t, 0] - M[a, t, 0]
-    d1 = mq[n, t, 1] - M[a, t, 1]
-    return (qa * l0[a, t], qb * l0[a, t] + qc * l1[a, t], qc * l2[a, t], qa * d0,
-            qb * d0 + qc * d1)
+def _kl_terms(qa, qb, qc, d0, d1, e0, e1, e2):
+    """The KL's terms of a free agent at a step: ``L_q^{-1} L = [[t0, 0], [t1, t2]]`` and ``z
+    = L_q^{-1} (m_q - m) = (z0, z1)``, with ``L_q^{-1} = [[qa, 0], [qb, qc]]``, ``m_q - m =
+    (d0, d1)``, ``L = [[e0, 0], [e1, e2]]``."""
+    return (qa * e0, qb * e0 + qc * e1, qc * e2, qa * d0, qb * d0 + qc * d1)
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -126,7 +126,8 @@ def _diag_mass(m0, m1, s0, s1, cells, neglect):
     c = 1.0 / math.sqrt(2.0 * math.pi)
     zf = math.sqrt(2.0 * neglect)
     for r in range(cells.shape[0]):
-        a0, b0, a1, b1 = cell_units(cells, r, m0, m1, s0, s1)
+        a0, b0 = (cells[r, 0, 0] - m0) / s0, (cells[r, 1, 0] - m0) / s0
+        a1, b1 = (cells[r, 0, 1] - m1) / s1, (cells[r, 1, 1] - m1) / s1
         if far_cell(a0, b0, a1, b1, zf):
             continue
         p0 = axis_mass(a0, b0, zf)
@@ -138,17 +139,16 @@ def _diag_mass(m0, m1, s0, s1, cells, neglect):
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _wall(kind, cstd, a, q, m, e0, e1, e2, cells, thr, neglect, jac, nodes):
-    """The wall mass of agent ``a`` at index ``q`` of the arrays (``kind`` 1: its spread
-    moves, :func:`~ergodic_dso.measures._bvn2_numba.box_mass`; 2: a constant per-axis spread
-    ``cstd[a, q]``; 0: none), terms bounded by ``exp(-neglect)`` left out; its partials
-    written into ``jac[a, q] (5,)`` (kinds 1 and 2)."""
-    if kind[a] == 1:
-        tot, j0, j1, j2, j3, j4 = box_mass_terms(m[a, q, 0], m[a, q, 1], e0[a, q], e1[a, q],
-                                                 e2[a, q], cells, thr, neglect, nodes)
-    elif kind[a] == 2:
-        tot, j0, j1 = _diag_mass(m[a, q, 0], m[a, q, 1], cstd[a, q, 0], cstd[a, q, 1], cells,
-                                 neglect)
+def _wall(kind, m0, m1, e0, e1, e2, c0, c1, cells, thr, neglect, jac, a, q, nodes):
+    """The wall mass of a point ``(m0, m1)`` with factor entries ``(e0, e1, e2)`` (``kind``
+    1: its spread moves, :func:`~ergodic_dso.measures._bvn2_numba.box_mass`; 2: the constant
+    per-axis spread ``(c0, c1)``; 0: none), terms bounded by ``exp(-neglect)`` left out; its
+    partials written into ``jac[a, q] (5,)`` (kinds 1 and 2)."""
+    if kind == 1:
+        tot, j0, j1, j2, j3, j4 = box_mass_terms(m0, m1, e0, e1, e2, cells, thr, neglect,
+                                                 nodes)
+    elif kind == 2:
+        tot, j0, j1 = _diag_mass(m0, m1, c0, c1, cells, neglect)
         j2 = j3 = j4 = 0.0
     else:
         return 0.0
@@ -200,7 +200,9 @@ def forward(
         for n in range(F):
             a_ = free[n]
             for t in range(T):
-                t0, t1, t2, z0, z1 = _kl_terms(abc, mq, M, l0, l1, l2, n, a_, t)
+                t0, t1, t2, z0, z1 = _kl_terms(
+                    abc[0, n, t], abc[1, n, t], abc[2, n, t], mq[n, t, 0] - M[a_, t, 0],
+                    mq[n, t, 1] - M[a_, t, 1], l0[a_, t], l1[a_, t], l2[a_, t])
                 total += t0 * t0 + t1 * t1 + t2 * t2 + z0 * z0 + z1 * z1
                 total -= 2.0 * (r00[a_, t] + r11[a_, t])
         obj = 0.5 * (total + (logdet_q - 2.0 * F * T))
@@ -212,8 +214,9 @@ def forward(
     if walls:
         for a in range(A):
             for t in range(T):
-                mass = _wall(kind, cstd, a, t, M, l0, l1, l2, cells, thr, neglect,
-                             wall_jac, nodes)
+                mass = _wall(kind[a], M[a, t, 0], M[a, t, 1], l0[a, t], l1[a, t], l2[a, t],
+                             cstd[a, t, 0], cstd[a, t, 1], cells, thr, neglect, wall_jac, a, t,
+                             nodes)
                 g[row] = mass / max_wall - 1.0
                 row += 1
     if not motion:
@@ -278,8 +281,9 @@ def forward(
                     if t == 0 and not wall_first[a]:
                         g[row] = -1.0
                     else:
-                        mass = _wall(kind, cstd_sub, a, q, Ms, s0_, s1_, s2_, cells, thr,
-                                     neglect, sub_jac, nodes)
+                        mass = _wall(kind[a], Ms[a, q, 0], Ms[a, q, 1], s0_[a, q], s1_[a, q],
+                                     s2_[a, q], cstd_sub[a, q, 0], cstd_sub[a, q, 1], cells,
+                                     thr, neglect, sub_jac, a, q, nodes)
                         g[row] = mass / max_wall - 1.0
                     row += 1
     return obj
@@ -312,7 +316,9 @@ def backward(
             glog[a_] = w_obj
             for t in range(T):
                 qa, qb, qc = abc[0, n, t], abc[1, n, t], abc[2, n, t]
-                t0, t1, t2, z0, z1 = _kl_terms(abc, mq, M, l0, l1, l2, n, a_, t)
+                t0, t1, t2, z0, z1 = _kl_terms(
+                    qa, qb, qc, mq[n, t, 0] - M[a_, t, 0], mq[n, t, 1] - M[a_, t, 1],
+                    l0[a_, t], l1[a_, t], l2[a_, t])
                 g0[a_, t] += w_obj * (qa * t0 + qb * t1)
                 g1[a_, t] += w_obj * (qc * t1)
                 g2[a_, t] += w_obj * (qc * t2)
