@@ -22,10 +22,9 @@ a world may as well replay recorded people (the pedestrian study's).
 
 While the loop runs, every object alive when it starts is frozen out of Python's cyclic
 garbage collector (:func:`gc.freeze`, undone at the end): a full collection then visits the
-episode's own objects only, not every loaded module's. Without it a full collection visits
-torch's, SciPy's and numba's objects too and took 0.16 s on the 2-core AMD EPYC, a pause
-inside whichever planning call triggers it (a 90 ms `dsc-gaussian` re-plan of the case study
-took 213 ms so). Nothing else changes: the plans are the same.
+episode's own objects only. Without it a full collection also visits torch's, SciPy's and
+numba's objects, a pause of a tenth of a second or more inside whichever planning call
+triggers it (measured in `CHANGELOG.md`). Nothing else changes: the plans are the same.
 """
 
 from __future__ import annotations
