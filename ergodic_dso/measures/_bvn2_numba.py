@@ -1,8 +1,8 @@
 """The 2-D wall mass from the bivariate normal CDF at the cells' corners, with closed-form
 partials, the twin of :func:`~ergodic_dso.measures._gauss2.bvn2_forward`: the compiled
 evaluation of the Gaussian planning problem (:mod:`ergodic_dso.problem._fused2_numba`) calls
-:func:`box_mass`, the NumPy path (:func:`~ergodic_dso.measures._gauss2.fused_walls`)
-:func:`walls`.
+:func:`box_mass_terms` (the kernel of :func:`box_mass`), the NumPy path
+(:func:`~ergodic_dso.measures._gauss2.fused_walls`) :func:`walls`.
 
 For ``X ~ N(m, L L^T)``, ``L = [[l0, 0], [l1, l2]]``, write ``s0 = l0``, ``s1 = sqrt(l1^2 +
 l2^2)`` (the marginal deviations) and ``rho = l1 / s1`` (the correlation). A cell ``[lo,
@@ -114,8 +114,7 @@ drop_stale(__file__, [_boxes.__file__])
 
 __all__ = [
     "MAX_NODES", "NEGLIGIBLE", "RHO_LIMIT", "box_mass", "box_mass_into", "box_mass_terms",
-    "iso_masses",
-    "mass_jacobian", "walls",
+    "iso_masses", "mass_jacobian", "walls",
 ]
 
 # SciPy's double ndtr(double, int skip_dispatch), bound by symbol name (so that the compiled
@@ -273,9 +272,10 @@ def box_mass_terms(mb0, mb1, e0, e1, e2, cells, threshold, neglect, nodes):
     """:func:`box_mass_into` returning ``(mass, d/dm0, d/dm1, d/dl0, d/dl1, d/dl2)``, for the
     fused evaluation (:mod:`~ergodic_dso.problem._fused2_numba`), which calls it a hundred
     times per evaluation: inlined there, with the partials returned as numbers and the nodes
-    in a work array it keeps, a call takes no reference to an array and allocates none
-    (numba counts references atomically; two small allocations per call were about a tenth
-    of the walls' time, the reference counts another tenth)."""
+    in a work array it keeps, a call allocates nothing and counts references to two arrays
+    only (numba counts them atomically; two small allocations per call were about a tenth
+    of the walls' time, the reference counts of its helpers' array arguments another
+    tenth)."""
     s1 = math.sqrt(e1 * e1 + e2 * e2)
     rho = max(-RHO_MAX, min(RHO_MAX, e1 / s1))
     high = not abs(rho) < RHO_LIMIT
