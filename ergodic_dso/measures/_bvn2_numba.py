@@ -296,15 +296,25 @@ def box_mass_terms(mb0, mb1, e0, e1, e2, cells, threshold, neglect, nodes):
     qc = qe * (1.0 + abs(rho))  # a corner beyond this h^2 + k^2
     zf = math.sqrt(qe)  # a cell beyond this on an axis
     tot = g_m0 = g_m1 = g_l0 = g_s1 = g_rho = 0.0
+    # cells one above the other share their first axis's interval (a wall cut into cells
+    # around a door): its mass and its edges' densities are kept from the last cell that
+    # computed them (the same numbers: the same interval, point and deviation)
+    mx_lo = mx_hi = dx_lo = dx_hi = math.nan
+    p0_kept = dA0 = dB0 = 0.0
     for r in range(cells.shape[0]):
         # standard units, and the test of active_cells: both marginal masses above the
         # threshold
         # (written out: an inlined call that takes an array counts a reference)
-        A0, B0 = (cells[r, 0, 0] - mb0) / e0, (cells[r, 1, 0] - mb0) / e0
+        lo0, hi0 = cells[r, 0, 0], cells[r, 1, 0]
+        A0, B0 = (lo0 - mb0) / e0, (hi0 - mb0) / e0
         A1, B1 = (cells[r, 0, 1] - mb1) / s1, (cells[r, 1, 1] - mb1) / s1
         if far_cell(A0, B0, A1, B1, zf):
             continue
-        p0 = axis_mass(A0, B0, zf)
+        if lo0 == mx_lo and hi0 == mx_hi:
+            p0 = p0_kept
+        else:
+            p0 = axis_mass(A0, B0, zf)
+            mx_lo, mx_hi, p0_kept = lo0, hi0, p0
         p1 = axis_mass(A1, B1, zf)
         if not min(p0, p1) > threshold:
             continue
@@ -357,15 +367,22 @@ def box_mass_terms(mb0, mb1, e0, e1, e2, cells, threshold, neglect, nodes):
             g_rho += dens
         tot += max(mass, 0.0)
         # each edge: its density times the conditional mass of the other axis along it
-        # (uncorrelated: that axis's own mass, (lo - 0 e) / 1 = lo)
+        # (uncorrelated: that axis's own mass, (lo - 0 e) / 1 = lo); the first axis's
+        # densities _C phi(A0), _C phi(B0) as _edge computes them, kept per interval
+        if not (lo0 == dx_lo and hi0 == dx_hi):
+            dA0 = _C * math.exp(-0.5 * a0) if a0 < qe else 0.0
+            dB0 = _C * math.exp(-0.5 * b0) if b0 < qe else 0.0
+            dx_lo, dx_hi = lo0, hi0
         if flat:
-            gA0 = -(_C * math.exp(-0.5 * a0) * p1) if a0 < qe else 0.0
-            gB0 = _C * math.exp(-0.5 * b0) * p1 if b0 < qe else 0.0
+            gA0 = -(dA0 * p1) if a0 < qe else 0.0
+            gB0 = dB0 * p1 if b0 < qe else 0.0
             gA1 = -(_C * math.exp(-0.5 * a1) * p0) if a1 < qe else 0.0
             gB1 = _C * math.exp(-0.5 * b1) * p0 if b1 < qe else 0.0
         else:
-            gA0 = -_edge(A0, a0, A1, B1, rho, ir, zf) if a0 < qe else 0.0
-            gB0 = _edge(B0, b0, A1, B1, rho, ir, zf) if b0 < qe else 0.0
+            gA0 = (-(dA0 * axis_mass((A1 - rho * A0) * ir, (B1 - rho * A0) * ir, zf))
+                   if a0 < qe else 0.0)
+            gB0 = (dB0 * axis_mass((A1 - rho * B0) * ir, (B1 - rho * B0) * ir, zf)
+                   if b0 < qe else 0.0)
             gA1 = -_edge(A1, a1, A0, B0, rho, ir, zf) if a1 < qe else 0.0
             gB1 = _edge(B1, b1, A0, B0, rho, ir, zf) if b1 < qe else 0.0
         # A0 = (lo0 - m0) / s0: d A0 / d m0 = -1 / s0, d A0 / d s0 = -A0 / s0 (axis 1 alike)

@@ -308,6 +308,35 @@ def test_box_mass_into_a_kept_work_array_equals_box_mass():
         assert got == want and np.array_equal(j0, j1)
 
 
+def test_stacked_cells_give_the_sum_of_each_cell_alone_to_the_bit():
+    """Two cells one above the other (a wall cut around a door) share their first axis's
+    interval, whose mass and edge densities the kernel keeps from one to the next: the
+    mass and the partials summed over the cells (in ``m0``, ``m1``, ``l0``) are, to the
+    bit, those of each cell computed alone; the spread's other partials, which combine
+    the sums, to round-off."""
+    from ergodic_dso.measures import _bvn2_numba as B
+
+    door = np.array([[[-0.4, -3.7], [0.4, -0.6]], [[-0.4, 0.6], [0.4, 5.3]]])
+    # and a cell of another column between them (what is kept must not carry over)
+    apart = np.stack([door[0], [[0.6, -0.3], [1.2, 0.3]], door[1]])
+    g = np.random.default_rng(14)
+    thr = skip_threshold(np.float64)
+    for cells in (door, apart):
+        for _ in range(300):
+            m0, m1 = g.uniform(-1.5, 1.5), g.uniform(-1.0, 1.0)
+            l0, s1 = np.exp(g.uniform(-2.5, -0.5, 2))
+            rho = g.choice([0.0, g.uniform(-0.9, 0.9)])
+            args = (m0, m1, l0, rho * s1, np.sqrt(1 - rho * rho) * s1)
+            jac = np.empty(5)
+            mass = B.box_mass(*args, cells, thr, jac)
+            parts = [np.empty(5) for _ in cells]
+            alone = [B.box_mass(*args, cells[r:r + 1], thr, parts[r]) for r in range(len(cells))]
+            assert mass == sum(alone)
+            assert np.array_equal(jac[:3], sum(p[:3] for p in parts))
+            np.testing.assert_allclose(jac[3:], sum(p[3:] for p in parts), rtol=1e-13,
+                                       atol=1e-15)
+
+
 def test_a_correlation_that_rounds_to_one_gives_finite_values():
     # l2 below 1e-8 l1: rho = l1 / sqrt(l1^2 + l2^2) is exactly 1 in float64
     m0, m1, l0, _, _, c = _pairs(10, 17)
