@@ -198,6 +198,14 @@ def far_cell(A0: float, B0: float, A1: float, B1: float, zf: float) -> bool:
     return A0 >= zf or B0 <= -zf or A1 >= zf or B1 <= -zf
 
 
+@njit(cache=True, error_model="numpy", inline="always")
+def axis_units(lo: float, hi: float, m: float, s: float) -> tuple[float, float]:
+    """An axis interval ``[lo, hi]`` in the standard units of mean ``m`` and deviation ``s``
+    (numbers, not the cells' array: an inlined call that takes an array counts a
+    reference)."""
+    return (lo - m) / s, (hi - m) / s
+
+
 @njit(cache=True, error_model="numpy")
 def _tail_integral(h, k, a):
     """``I(h, k) = (1 / 2 pi) int_0^a exp(-b^2 / (2 t^2) - h k / (1 + r)) / r dt``, ``r =
@@ -240,10 +248,16 @@ def _phi2(h, k, rho, ir2, ir):
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _edge(e, ee, lo, hi, rho, ir, zf):
-    """The mass's partial along an edge at ``e`` (``ee = e^2``) in standard units: the
-    density ``phi(e)`` times the conditional mass of the other axis's ``[lo, hi]`` there."""
-    return _C * math.exp(-0.5 * ee) * axis_mass((lo - rho * e) * ir, (hi - rho * e) * ir, zf)
+def _density(ee):
+    """The standard normal density ``phi(e)`` from ``ee = e^2``."""
+    return _C * math.exp(-0.5 * ee)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _edge(d, e, lo, hi, rho, ir, zf):
+    """The mass's partial along an edge at ``e`` in standard units: its density ``d =
+    phi(e)`` times the conditional mass of the other axis's ``[lo, hi]`` there."""
+    return d * axis_mass((lo - rho * e) * ir, (hi - rho * e) * ir, zf)
 
 
 @njit(cache=True, error_model="numpy")
@@ -304,10 +318,9 @@ def box_mass_terms(mb0, mb1, e0, e1, e2, cells, threshold, neglect, nodes):
     for r in range(cells.shape[0]):
         # standard units, and the test of active_cells: both marginal masses above the
         # threshold
-        # (written out: an inlined call that takes an array counts a reference)
         lo0, hi0 = cells[r, 0, 0], cells[r, 1, 0]
-        A0, B0 = (lo0 - mb0) / e0, (hi0 - mb0) / e0
-        A1, B1 = (cells[r, 0, 1] - mb1) / s1, (cells[r, 1, 1] - mb1) / s1
+        A0, B0 = axis_units(lo0, hi0, mb0, e0)
+        A1, B1 = axis_units(cells[r, 0, 1], cells[r, 1, 1], mb1, s1)
         if far_cell(A0, B0, A1, B1, zf):
             continue
         if lo0 == mx_lo and hi0 == mx_hi:
@@ -368,23 +381,23 @@ def box_mass_terms(mb0, mb1, e0, e1, e2, cells, threshold, neglect, nodes):
         tot += max(mass, 0.0)
         # each edge: its density times the conditional mass of the other axis along it
         # (uncorrelated: that axis's own mass, (lo - 0 e) / 1 = lo); the first axis's
-        # densities _C phi(A0), _C phi(B0) as _edge computes them, kept per interval
+        # densities kept per interval
         if not (lo0 == dx_lo and hi0 == dx_hi):
-            dA0 = _C * math.exp(-0.5 * a0) if a0 < qe else 0.0
-            dB0 = _C * math.exp(-0.5 * b0) if b0 < qe else 0.0
+            dA0 = _density(a0) if a0 < qe else 0.0
+            dB0 = _density(b0) if b0 < qe else 0.0
             dx_lo, dx_hi = lo0, hi0
+        dA1 = _density(a1) if a1 < qe else 0.0
+        dB1 = _density(b1) if b1 < qe else 0.0
         if flat:
             gA0 = -(dA0 * p1) if a0 < qe else 0.0
             gB0 = dB0 * p1 if b0 < qe else 0.0
-            gA1 = -(_C * math.exp(-0.5 * a1) * p0) if a1 < qe else 0.0
-            gB1 = _C * math.exp(-0.5 * b1) * p0 if b1 < qe else 0.0
+            gA1 = -(dA1 * p0) if a1 < qe else 0.0
+            gB1 = dB1 * p0 if b1 < qe else 0.0
         else:
-            gA0 = (-(dA0 * axis_mass((A1 - rho * A0) * ir, (B1 - rho * A0) * ir, zf))
-                   if a0 < qe else 0.0)
-            gB0 = (dB0 * axis_mass((A1 - rho * B0) * ir, (B1 - rho * B0) * ir, zf)
-                   if b0 < qe else 0.0)
-            gA1 = -_edge(A1, a1, A0, B0, rho, ir, zf) if a1 < qe else 0.0
-            gB1 = _edge(B1, b1, A0, B0, rho, ir, zf) if b1 < qe else 0.0
+            gA0 = -_edge(dA0, A0, A1, B1, rho, ir, zf) if a0 < qe else 0.0
+            gB0 = _edge(dB0, B0, A1, B1, rho, ir, zf) if b0 < qe else 0.0
+            gA1 = -_edge(dA1, A1, A0, B0, rho, ir, zf) if a1 < qe else 0.0
+            gB1 = _edge(dB1, B1, A0, B0, rho, ir, zf) if b1 < qe else 0.0
         # A0 = (lo0 - m0) / s0: d A0 / d m0 = -1 / s0, d A0 / d s0 = -A0 / s0 (axis 1 alike)
         g_m0 -= (gA0 + gB0) / e0
         g_l0 -= (gA0 * A0 + gB0 * B0) / e0

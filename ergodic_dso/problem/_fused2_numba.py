@@ -30,6 +30,7 @@ from ergodic_dso.measures import _boxes, _bvn2_numba
 from ergodic_dso.measures._bvn2_numba import (
     MAX_NODES,
     axis_mass,
+    axis_units,
     box_mass_terms,
     far_cell,
 )
@@ -126,8 +127,8 @@ def _diag_mass(m0, m1, s0, s1, cells, neglect):
     c = 1.0 / math.sqrt(2.0 * math.pi)
     zf = math.sqrt(2.0 * neglect)
     for r in range(cells.shape[0]):
-        a0, b0 = (cells[r, 0, 0] - m0) / s0, (cells[r, 1, 0] - m0) / s0
-        a1, b1 = (cells[r, 0, 1] - m1) / s1, (cells[r, 1, 1] - m1) / s1
+        a0, b0 = axis_units(cells[r, 0, 0], cells[r, 1, 0], m0, s0)
+        a1, b1 = axis_units(cells[r, 0, 1], cells[r, 1, 1], m1, s1)
         if far_cell(a0, b0, a1, b1, zf):
             continue
         p0 = axis_mass(a0, b0, zf)
@@ -172,7 +173,7 @@ def forward(
     P = I.shape[0]
     k = s.shape[0]
     walls = cells.shape[0] > 0
-    nodes = np.empty((2, MAX_NODES))  # box_mass_into's work array
+    nodes = np.empty((2, MAX_NODES))  # box_mass_terms's work array
     r00 = np.empty((A, T))
     r11 = np.empty((A, T))
     for a in range(A):
