@@ -13,7 +13,9 @@ remaining ideas of issue 18 would buy: one thread, the fused CPU kernels (numba)
 * where a default ``solve(problem)``'s time goes by stage (``--sections A,N,T ...``,
   default (2, 256, 20) and (8, 196, 25)): the front (``solve``'s method choice), the
   problem's checks, the tables' build, the outer loop, the result; means over the repeats,
-  the stages timed by wrapping the solver's functions (about a microsecond each).
+  the stages timed by wrapping the solver's functions (about a microsecond each);
+* the outer loop compiled (one kernel call per layout, the default) against its Python
+  body on the same kernels (``--loops A,N,T ...``), in alternating blocks of calls.
 
     OMP_NUM_THREADS=1 NUMBA_NUM_THREADS=1 python benchmarks/bench_dual_limits.py [--size A,N,T]
 
@@ -93,7 +95,7 @@ def solve_anatomy(size: tuple[int, int, int], repeats: int) -> dict:
     from distnav_adapter import make_test_particles
 
     import ergodic_dso as eds
-    from ergodic_dso.solvers.dual import _fused
+    from ergodic_dso.solvers.dual import _fused, _loop
 
     A, N, T = size
     parts = bp.particle_priors(make_test_particles(A, N, T, seed=0), 0.3 / 2**0.5,
@@ -115,10 +117,12 @@ def solve_anatomy(size: tuple[int, int, int], repeats: int) -> dict:
 
     whole = _median_time(solve, repeats)
     _fused.advance = advance
+    _loop.COMPILED_LOOP = False  # one call per pass (the compiled loop's passes to the bit)
     try:
         res = solve()
     finally:
         _fused.advance = orig
+        _loop.COMPILED_LOOP = True
     warm = eds.solve(bp.build_particle_problem(parts, bound), method="dual",
                      multipliers=res.multipliers)  # fmt: skip
     return {"seconds": whole, "passes": rows, "iterations": res.iterations,
@@ -182,12 +186,57 @@ def solve_sections(size: tuple[int, int, int], repeats: int) -> dict:
     return {"total": 1e3 * total / repeats, **{k: 1e3 * v / repeats for k, v in acc.items()}}
 
 
+def loop_paths(size: tuple[int, int, int], blocks: int, calls: int) -> dict:
+    """A default ``solve(problem)`` at ``size`` with the outer iterations compiled (one
+    call per layout, the default) and as the Python loop over the same fused kernels (one
+    call per kernel; the same numbers to the bit), in alternating blocks of ``calls``
+    calls; medians over all calls (ms) and the median of the per-block ratios."""
+    import bench_planning as bp
+    import torch
+    from distnav_adapter import make_test_particles
+
+    import ergodic_dso as eds
+    from ergodic_dso.solvers.dual import _loop
+
+    A, N, T = size
+    parts = bp.particle_priors(make_test_particles(A, N, T, seed=0), 0.3 / 2**0.5,
+                               dtype=torch.float32)  # fmt: skip
+    prob = bp.build_particle_problem(parts, 0.25 * bp.prior_max_overlap(parts))
+    times: dict[bool, list[float]] = {True: [], False: []}
+    ratios = []
+    try:
+        for flag in (True, False):  # warm-up: numba loads
+            _loop.COMPILED_LOOP = flag
+            eds.solve(prob)
+        for b in range(blocks):
+            med = {}
+            for flag in (True, False) if b % 2 == 0 else (False, True):
+                _loop.COMPILED_LOOP = flag
+                ts = []
+                for _ in range(calls):
+                    t0 = time.perf_counter()
+                    eds.solve(prob)
+                    ts.append(time.perf_counter() - t0)
+                times[flag] += ts
+                med[flag] = statistics.median(ts)
+            ratios.append(med[False] / med[True])
+    finally:
+        _loop.COMPILED_LOOP = True
+    return {"compiled": 1e3 * statistics.median(times[True]),
+            "python": 1e3 * statistics.median(times[False]),
+            "ratio": statistics.median(ratios), "ratio_min": min(ratios),
+            "ratio_max": max(ratios)}  # fmt: skip
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--size", default="8,196,25", help="A,N,T of the solve (default 8,196,25)")
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--sections", nargs="*", default=["2,256,20", "8,196,25"],
                     help="A,N,T sizes of the stage breakdown (default 2,256,20 8,196,25)")
+    ap.add_argument("--loops", nargs="*", default=["2,256,20", "4,256,20", "8,196,25"],
+                    help="A,N,T sizes of the compiled loop against the Python loop "
+                         "(default 2,256,20 4,256,20 8,196,25; none: skipped)")  # fmt: skip
     args = ap.parse_args(argv)
     size = tuple(int(v) for v in args.size.split(","))
     if len(size) != 3 or min(size) < 1:
@@ -242,6 +291,16 @@ def main(argv=None) -> None:
         parts = ", ".join(f"{k} {sec[k]:.2f} ({sec[k] / sec['total']:.0%})"
                           for k in ("front", "checks", "tables", "loop", "result", "other"))
         print(f"  {sz}: {sec['total']:.2f} ms: {parts}")
+    if args.loops:
+        print("\nthe outer loop compiled against its Python body on the same kernels "
+              "(medians, ms; Python / compiled per block of calls):")  # fmt: skip
+    for spec in args.loops:
+        sz = tuple(int(v) for v in spec.split(","))
+        if len(sz) != 3 or min(sz) < 1:
+            ap.error(f"--loops takes A,N,T sizes, got {spec!r}")
+        lp = loop_paths(sz, 6, max(args.repeats, 5))
+        print(f"  {sz}: compiled {lp['compiled']:.2f}, Python loop {lp['python']:.2f}: "
+              f"{lp['ratio']:.2f}x ({lp['ratio_min']:.2f} to {lp['ratio_max']:.2f})")
 
 
 if __name__ == "__main__":

@@ -374,9 +374,10 @@ def solve_work(problem, options: dict) -> dict:
     and table bytes read by the passes, counted on the fused kernels' entry points (the
     torch path does the same work). The floor of that solve on this machine is ``entries
     / exp rate + bytes / read rate`` (:func:`machine_floor`): its exps and one read of
-    every table a pass reads, nothing else."""
+    every table a pass reads, nothing else. Counted with the loop's Python body (one call
+    per kernel), whose passes are the compiled loop's to the bit."""
     import ergodic_dso as eds
-    from ergodic_dso.solvers.dual import _fused
+    from ergodic_dso.solvers.dual import _fused, _loop
 
     count = {"entries": 0, "bytes": 0}
     orig = {k: getattr(_fused, k) for k in ("scan", "pass_local", "advance")}
@@ -396,10 +397,13 @@ def solve_work(problem, options: dict) -> dict:
         return orig["advance"](tb, lay, st, lt, keep, opts, floor)
 
     torch = _torch()
+    compiled = _loop.COMPILED_LOOP
     try:
         _fused.scan, _fused.pass_local, _fused.advance = scan, pass_local, advance
+        _loop.COMPILED_LOOP = False
         res = eds.solve(problem, **{**options, "backend": "numba"})
     finally:
+        _loop.COMPILED_LOOP = compiled
         for k, v in orig.items():
             setattr(_fused, k, v)
     return {**count, "evaluations": res.evaluations, "iterations": res.iterations}

@@ -506,6 +506,9 @@ def test_closed_loop_dual_subproblems_are_solved(monkeypatch, backend):
     from ergodic_dso.navigation.strategies import PlannerConfig
 
     monkeypatch.setattr(_loop, "_subproblem", recorded)
+    # the Python loop calls _subproblem (the compiled one makes the same calls to the bit:
+    # tests/solvers/test_fused.py)
+    monkeypatch.setattr(_loop, "COMPILED_LOOP", False)
     # the per-step problem (motion=False): what method="dual" solves
     ep = simulate(
         bottleneck(),

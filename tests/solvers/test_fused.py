@@ -386,26 +386,116 @@ def test_fused_solve_matches_torch(name, tol):
         assert float((p.weights - q.weights).abs().sum(-1).max()) <= 100 * tol
 
 
+def _loop_cases():
+    """Problems whose loops meet every event of ``_loop.run_loop``: cold blocks checked and
+    promoted, layouts shrunk (many steps), the iteration limit, stuck steps (jointly
+    infeasible bounds), and the small problems of every kind."""
+    out = {name: (prob, {}) for name, prob in PROBLEMS.items()}
+    out["crossing-limit"] = (PROBLEMS["crossing"], {"max_iter": 3})
+    out["walls-tight"] = (PROBLEMS["walls"], {"tol": 1e-7})
+    parts = _crossing(6, 48, 16, seed=8, spread=0.3, h=0.12)
+    out["crowd"] = (eds.CouplingProblem(parts, max_overlap=0.25 * _max_overlap(parts)), {})
+    out["crowd-closed-loop"] = (out["crowd"][0], {"tol": 1e-2})
+    x = torch.tensor([[[-1.0], [1.0]]], dtype=F64)
+    free = eds.ParticlePreference(x, None, 0.1)
+    left = eds.ParticlePreference(torch.tensor([[[-1.0]]], dtype=F64), None, 0.1)
+    right = eds.ParticlePreference(torch.tensor([[[1.0]]], dtype=F64), None, 0.1)
+    near = float(eds.overlap(eds.ParticlePreference(x[:, :1], None, 0.1), left)[0])
+    out["stuck"] = (
+        eds.CouplingProblem([free, left, right], max_overlap=0.3 * near,
+                            free=[True, False, False]),  # fmt: skip
+        {},
+    )
+    return out
+
+
+LOOP_CASES = _loop_cases()
+
+
+@needs_numba
+@pytest.mark.parametrize("name", sorted(LOOP_CASES))
+@pytest.mark.parametrize("dtype", [F32, F64])
+def test_compiled_loop_gives_the_python_loop_to_the_bit(monkeypatch, name, dtype):
+    """The outer iterations as one compiled run per layout (``_numba.run_segment``, the
+    default) and as the Python loop calling the same fused kernels one by one: the same
+    weights, multipliers, violations, history, status and counts to the bit, on float32
+    and float64 (the compiled loop makes the same calls in the same order, and its
+    bookkeeping rounds as Python's does; a check of the cold blocks that rebuilds none is
+    made inside the run). Also checks that the cases meet the loop's events they are there
+    for."""
+    prob, opts = LOOP_CASES[name]
+    opts = {**opts, "dtype": dtype}
+    if dtype == F32 and name == "stuck":
+        pytest.skip("its bound is too far below its kernel values for float32")
+    segments = []
+    orig = _fused.segment
+
+    def counted(*args):
+        out = orig(*args)
+        segments.append(int(out[0]))
+        return out
+
+    checks = []
+    orig_check = _fused.cold_check
+
+    def check(*args):
+        checks.append(_loop.COMPILED_LOOP)
+        return orig_check(*args)
+
+    monkeypatch.setattr(_fused, "segment", counted)
+    monkeypatch.setattr(_fused, "cold_check", check)
+    a = solve_dual(prob, backend="numba", **opts)
+    monkeypatch.setattr(_loop, "COMPILED_LOOP", False)
+    b = solve_dual(prob, backend="numba", **opts)
+    assert segments, "the compiled loop did not run"
+    assert a.history == b.history
+    assert (a.status, a.message, a.iterations, a.inner_iterations, a.evaluations) == (
+        b.status, b.message, b.iterations, b.inner_iterations, b.evaluations
+    )  # fmt: skip
+    assert a.objective == b.objective and torch.equal(a.multipliers, b.multipliers)
+    for p, q in zip(a.preferences, b.preferences, strict=True):
+        assert torch.equal(p.log_weights, q.log_weights)
+    for k in a.violations:
+        assert torch.equal(a.violations[k], b.violations[k])
+    ev = _loop.Event
+    if name == "crossing-limit":
+        assert a.status == "max_iterations" and segments[-1] == ev.LAST
+    if name == "stuck":
+        assert a.status == "infeasible" and segments[-1] == ev.DONE
+    if name.startswith("crowd"):  # checks that rebuild blocks, and checks made in the run
+        assert ev.CHECK in segments
+        assert 0 < checks.count(True) < checks.count(False)
+    if name == "crowd":
+        assert ev.SHRINK in segments
+
+
+@needs_numba
+def test_compiled_loop_event_codes_are_the_loops():
+    K = _fused.kernels()
+    names = ["CHECK", "DONE", "DIVERGED", "LAST", "SHRINK", "FAILED", "END"]
+    assert [getattr(K, f"_EV_{n}") for n in names] == [_loop.Event[n].value for n in names]
+
+
 @needs_numba
 def test_auto_picks_numba_on_the_cpu_and_torch_when_asked():
     prob = PROBLEMS["crossing"]
     assert _fused.use_fused("auto", torch.device("cpu"))
     assert not _fused.use_fused("torch", torch.device("cpu"))
     calls = []
-    orig = _fused.subproblem
+    orig = _fused.scan
 
     def counted(*args):
         calls.append(1)
         return orig(*args)
 
     try:
-        _fused.subproblem = counted
+        _fused.scan = counted
         eds.solve(prob)  # method auto, backend auto
         n_auto = len(calls)
         eds.solve(prob, backend="torch")
         assert n_auto > 0 and len(calls) == n_auto
     finally:
-        _fused.subproblem = orig
+        _fused.scan = orig
 
 
 def test_bad_backend_is_refused():

@@ -156,7 +156,7 @@ def _scalar(x: float, dt: torch.dtype):
 # ------------------------------------------------------------ the loop's pieces, fused
 
 _LAYOUT = ("blk", "bi", "bj", "bt", "xi", "cx", "wi", "mw", "con_t", "rowstep", "dead",
-           "flatpos", "both", "gsrc", "gcon")  # fmt: skip
+           "flatpos", "both", "gsrc", "gcon", "rows")  # fmt: skip
 
 
 def _layout_arrays(lay) -> dict:
@@ -283,3 +283,74 @@ def cold_check(tb, W: Tensor, thr: float) -> tuple[Tensor, int]:
     tb.cold_wi0 = tb.cold_wi0.index_copy(0, idx, wi)
     tb.cold_wj0 = tb.cold_wj0.index_copy(0, idx, wj)
     return ub.index_copy(0, idx, s[:, 0].to(tb.wdt)), idx.numel()
+
+
+_SEGMENT_STATE = ("l", "w", "c", "d", "s")
+
+
+def segment(tb, lay, st, run, opts, it: int, tail: bool, rest_viol: float, rest_obj: float,
+            floor: float):  # fmt: skip
+    """:func:`ergodic_dso.solvers.dual._loop._segment` (same arguments, results and
+    updates of ``st`` and ``run``) as one compiled run (``_numba.run_segment``): the
+    iterations on a layout until the loop has something to do. The live steps' state
+    moves into two buffers kept in ``st.arrays`` (each pass writes the other one); ``st``'s
+    tensors are views of the current one when it returns. A check of the cold blocks that
+    rebuilds none is made in the run (their bounds into ``tb.s_cold``, as
+    :func:`cold_check` writes them); one that rebuilds blocks is left to the loop. The
+    event is returned as its code (``_loop.Event``'s value)."""
+    a = _layout_arrays(lay)
+    seg = st.arrays.get("segment")
+    wdt = tb.wdt
+    dt = _NP[wdt]
+    if seg is None:  # the first run on this layout: the state into the buffers
+        seg = {}
+        for k in _SEGMENT_STATE:
+            x = _np(getattr(st, k).contiguous())
+            buf = np.empty((2, *x.shape), dtype=x.dtype)
+            buf[0] = x
+            seg[k] = buf
+        for k, src in (("pw", "w"), ("pc", "c"), ("pd", "d")):
+            seg[k] = np.zeros_like(seg[src])
+        if st.prev is not None:
+            for k, x in zip(("pw", "pc", "pd"), st.prev, strict=True):
+                seg[k][0] = _np(x.contiguous())
+        seg["cur"], seg["has_prev"] = 0, st.prev is not None
+        seg["lam"] = _np(st.lam.contiguous()).copy()
+        seg["lt"] = np.zeros(seg["l"].shape[1:], dtype=dt)
+        seg["lsteps"] = np.asarray(st.steps, dtype=np.int64)
+        seg["fw"] = _np(run.full.w.contiguous()).copy()  # the full weights, for the checks
+        seg["s_cold"] = np.empty(tb.cold.bt.numel(), dtype=dt)
+        st.arrays["segment"] = seg
+    steps = run.steps
+    dual_rel, gtol_floor, stall_max, check_every, shrink, shrink_min, promote = run.rules
+    reg, tiny = _REG_MATRIX[wdt]
+    v = tb.arrays
+    event, it, cur, has_prev, since, n_pass, inner, last, checked = kernels().run_segment(
+        _view(tb.arrays, "K", tb.hot.K), a["blk"], a["bi"], a["bj"], a["bt"], a["xi"],
+        a["cx"], a["wi"], a["mw"], a["con_t"], a["rowstep"], a["dead"], a["flatpos"],
+        a["both"], a["gsrc"], a["gsrc0"], a["gcon"], int(lay.E), len(tb.free), int(lay.Tl),
+        seg["lsteps"], seg["l"], seg["w"], seg["c"], seg["d"], seg["s"], seg["pw"],
+        seg["pc"], seg["pd"], seg["cur"], seg["has_prev"], seg["lam"], _view(st.arrays,
+        "lv", st.lv), seg["lt"], steps.vprev, steps.stall, steps.stuck, run.live,
+        float(opts.tol), float(opts.gtol), float(opts.tau), float(opts.rho),
+        bool(opts.accelerate), int(opts.max_newton), float(floor), _REG_SCALAR[wdt], reg,
+        tiny, int(it), bool(tail), int(opts.max_iter), int(run.since_check),
+        int(check_every), bool(tb.cold.bt.numel()), int(run.n_pass), float(rest_viol),
+        bool(np.isfinite(rest_obj)), float(shrink), int(shrink_min), int(stall_max),
+        float(dual_rel), float(gtol_floor), run.rec, run.rec_kl, seg["fw"], a["rows"],
+        _view(v, "cold_bi", tb.cold.bi), _view(v, "cold_bj", tb.cold.bj),
+        _view(v, "cold_c0", tb.cold_c0), _view(v, "cold_d0", tb.cold_d0),
+        _view(v, "cold_wi0", tb.cold_wi0), _view(v, "cold_wj0", tb.cold_wj0),
+        _view(v, "cold_alive", tb.cold_alive), _scalar(promote, wdt), seg["s_cold"],
+    )  # fmt: skip
+    if checked:  # a check made in the run (no block rebuilt): its bounds
+        tb.s_cold = torch.from_numpy(seg["s_cold"].copy())
+    seg["cur"], seg["has_prev"] = cur, has_prev
+    run.since_check, run.n_pass, run.inner = since, n_pass, run.inner + inner
+    for k in _SEGMENT_STATE:
+        setattr(st, k, torch.from_numpy(seg[k][cur]))
+    st.prev = (tuple(torch.from_numpy(seg[k][cur]) for k in ("pw", "pc", "pd"))
+               if has_prev else None)  # fmt: skip
+    st.lam = torch.from_numpy(seg["lam"])
+    st.lt = torch.from_numpy(seg["lt"])
+    return event, it, last

@@ -5,9 +5,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from enum import IntEnum
 from types import SimpleNamespace
 from typing import NamedTuple
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -59,6 +61,7 @@ class _Local(_State):
 
     lv: Tensor | None = None  # (F*Tl, N) the reference log-weights of the local rows
     steps: list[int] | None = None  # the steps
+    lt: Tensor | None = None  # (F*Tl, N) the last subproblem's solution, log w'
     arrays: dict = field(default_factory=dict)  # numpy views for the fused kernels
 
 
@@ -77,11 +80,12 @@ class LoopOptions(NamedTuple):
 
 @dataclass
 class _Steps:
-    """Per-step bookkeeping, in Python lists (a few dozen steps: cheaper than tensor ops)."""
+    """Per-step bookkeeping, ``(T,)`` numpy arrays (a few dozen steps: cheaper than
+    tensor operations, and the compiled loop updates them in place)."""
 
-    vprev: list[float]  # the last violation
-    stall: list[int]  # iterations stuck
-    stuck: list[bool]  # given up as infeasible
+    vprev: np.ndarray  # float64: the last violation
+    stall: np.ndarray  # int64: iterations stuck
+    stuck: np.ndarray  # bool: given up as infeasible
 
 
 class Outcome(NamedTuple):
@@ -100,6 +104,45 @@ class Outcome(NamedTuple):
     message: str
 
 
+class Event(IntEnum):
+    """Where :func:`_segment` (and its compiled twin, whose ``_EV_*`` codes these are)
+    hands the loop back to :func:`run_loop`."""
+
+    CHECK = 0  # an iteration's first half made: the cold blocks are due for a check
+    DONE = 1  # every step frozen
+    DIVERGED = 2  # multipliers above 1e12
+    LAST = 3  # the last iteration's first half made
+    SHRINK = 4  # an iteration made: the live steps fit a smaller layout
+    FAILED = 5  # non-finite objective or stationarity
+    END = 6  # the iterations spent
+
+
+# the outer iterations of the fused path as one compiled run per layout (False: the
+# Python body below on the fused kernels, one call per kernel; the two give the same
+# numbers, tests/solvers/test_fused.py)
+COMPILED_LOOP = True
+
+
+@dataclass
+class _Run:
+    """What the iterations of one solve carry from layout to layout: the per-step records
+    (numpy, so that the compiled loop updates them in place), the counters and the
+    history (one row per outer iteration)."""
+
+    steps: _Steps
+    live: np.ndarray  # (T,) bool: the steps still iterated
+    n_pass: int
+    since_check: int = 0
+    inner: int = 0
+    # rec[it] = (violation, stationarity, dual steps, passes, live steps, Tl) and
+    # rec_kl[it, :Tl] the KL of every local step (the objective is their exact sum)
+    rec: np.ndarray = field(default_factory=lambda: np.zeros((0, 6)))
+    rec_kl: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
+    # the loop's constants, for the compiled loop (which has no access to this module)
+    rules: tuple = (_DUAL_REL, _GTOL_FLOOR, _STALL, _CHECK_EVERY, _SHRINK, _SHRINK_MIN, _PROMOTE)
+    full: _State | None = None  # the full state (its weights: the cold blocks' checks)
+
+
 def run_loop(
     problem: CouplingProblem, tb: Tables, multipliers: Tensor | None, opts: LoopOptions
 ) -> Outcome:
@@ -110,10 +153,12 @@ def run_loop(
     steps that meet ``tol`` and their stationarity tolerance are frozen; one pass at ``w'``
     (and at ``w' - w``) gives the fields there; the model step combines ``w' - w`` with the
     previous step; the fields follow by linearity. The cold blocks are checked every few
-    iterations and at the end.
+    iterations and at the end. The iterations run in :func:`_segment` (with the fused
+    kernels: one compiled call per layout, :func:`._fused.segment`) until one of the
+    :class:`Event` s handled here.
     """
-    tol, max_iter, gtol, tau = opts.tol, opts.max_iter, opts.gtol, opts.tau
-    T, N = tb.T, tb.N
+    max_iter = opts.max_iter
+    T = tb.T
     wdt = tb.wdt
     lv = tb.lv
     n_pass = tb.passes
@@ -135,58 +180,54 @@ def run_loop(
     full, live, vprev, n_pass = _start(problem, tb, multipliers)
     history: list[dict] = []
     status, message = Status.MAX_ITERATIONS, ""
-    inner = 0
     bar = None
     if opts.progress:
         from tqdm.auto import tqdm
 
         bar = tqdm(total=max_iter, desc="dual SCP", leave=False)
-    since_check, cold_reads = 0, 0
+    cold_reads = 0
     # a weight that underflowed may grow again (half the exponent range: no subnormals)
     floor = 0.5 * math.log(torch.finfo(wdt).tiny)
-    steps = _Steps(vprev=vprev, stall=[0] * T, stuck=[False] * T)
-
+    steps = _Steps(
+        vprev=np.array(vprev, dtype=np.float64),
+        stall=np.zeros(T, dtype=np.int64),
+        stuck=np.zeros(T, dtype=np.bool_),
+    )
+    run = _Run(
+        steps=steps,
+        live=np.array(live, dtype=np.bool_),
+        n_pass=n_pass,
+        rec=np.zeros((max_iter, 6)),
+        rec_kl=np.zeros((max_iter, T)),
+        full=full,
+    )
+    live = run.live
+    segment = _fused.segment if (tb.fused and COMPILED_LOOP) else _segment
     lay, st, rest_obj, rest_viol = _enter(tb, full, live)
-    stats = _fused.step_stats if tb.fused else _step_stats
-    advance = _fused.advance if tb.fused else _advance
-    for it in range(max_iter):
-        steps_l = st.steps
-        Tl = lay.Tl
-        lt, ns = _subproblem(tb, lay, st, steps.vprev, opts)
-        inner += ns
-        lam_l = st.lam
-        viol_p, res_p, kl_p = stats(lay, st, lt, tau)
-        done_steps = _judge(steps, steps_l, viol_p, res_p, kl_p, tol, gtol)
-        viol = max(max(viol_p, default=-1.0), rest_viol, 0.0)
-        obj = math.fsum(kl_p) + rest_obj
-        res = max(res_p, default=0.0)
-        if not all(math.isfinite(x) for x in res_p):
-            res = math.nan
-        history.append(
-            {
-                "outer": it,
-                "objective": obj,
-                "max_violation": viol,
-                "stationarity": res,
-                "dual_steps": ns,
-                "passes": n_pass,
-                "live_steps": sum(live),
-            }
-        )
-        if bar is not None:
-            bar.update(1)
-            bar.set_postfix(objective=f"{obj:.4g}", violation=f"{viol:.2g}")
-        if not (math.isfinite(obj) and math.isfinite(res)):
-            status, message = Status.FAILED, "non-finite weights or multipliers"
-            break
-        for t in done_steps:
-            live[t] = False
-        done = not any(live)
-        since_check += 1
-        last = done or it == max_iter - 1
-        if tb.cold.bt.numel() and (last or since_check >= _CHECK_EVERY):
+    it, tail = 0, False
+    while True:
+        code, it, last = segment(tb, lay, st, run, opts, it, tail, rest_viol, rest_obj, floor)
+        event = Event(code)
+        for k in range(len(history), last + 1):  # the iterations recorded meanwhile
+            viol, res, ns, np_, nl, Tl = run.rec[k].tolist()
+            obj = math.fsum(run.rec_kl[k, : int(Tl)].tolist()) + rest_obj
+            history.append(
+                {
+                    "outer": k,
+                    "objective": obj,
+                    "max_violation": viol,
+                    "stationarity": res,
+                    "dual_steps": int(ns),
+                    "passes": int(np_),
+                    "live_steps": int(nl),
+                }
+            )
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(objective=f"{obj:.4g}", violation=f"{viol:.2g}")
+        tail = False
+        if event == Event.CHECK:
             # the blocks left out of the passes: those close to their bound join them
-            since_check = 0
             tb.s_cold, read = cold_check(tb, full.w.index_copy(0, lay.rows, st.w), _PROMOTE)
             cold_reads += read
             up = (tb.s_cold > _PROMOTE) & tb.cold_alive
@@ -196,31 +237,33 @@ def run_loop(
                     live[t] = True
                 cold_reads += _take_cold(tb, full, up)
                 lay, st, rest_obj, rest_viol = _enter(tb, full, live)
-                continue
-        if done:
+                it += 1
+            else:
+                tail = True  # the iteration goes on where it stopped
+        elif event == Event.DONE:
             status = Status.CONVERGED
-            if any(steps.stuck):
-                bad = [t for t in range(T) if steps.stuck[t]]
+            if steps.stuck.any():
+                bad = np.flatnonzero(steps.stuck).tolist()
                 status = Status.INFEASIBLE
                 message = (
                     f"the bounds cannot be met together at steps {bad}: the violation "
                     "stays while the weights no longer move"
                 )
             break
-        if float(lam_l.max()) > 1e12:
-            bad = torch.unique(lay.steps[lay.con_t[lam_l > 1e12]]).tolist()
+        elif event == Event.DIVERGED:
+            bad = torch.unique(lay.steps[lay.con_t[st.lam > 1e12]]).tolist()
             status = Status.INFEASIBLE
             message = f"the multipliers diverge: the bounds cannot be met together at steps {bad}"
             break
-        if it == max_iter - 1:
+        elif event == Event.FAILED:
+            status, message = Status.FAILED, "non-finite weights or multipliers"
             break
-        advance(tb, lay, st, lt, [live[t] for t in steps_l], opts, floor)
-        n_pass += 1
-        n_live = sum(live)
-        frozen = (Tl - n_live) * lay.gsrc.numel() // max(Tl, 1) * N  # entries (F S N)
-        if n_live <= _SHRINK * Tl and frozen >= _SHRINK_MIN:  # a smaller layout pays off
+        elif event == Event.SHRINK:  # a smaller layout pays off
             _leave(full, lay, st)
             lay, st, rest_obj, rest_viol = _enter(tb, full, live)
+            it += 1
+        else:  # Event.LAST, Event.END
+            break
     if bar is not None:
         bar.close()
     _leave(full, lay, st)
@@ -228,6 +271,7 @@ def run_loop(
         tb.s_cold, read = cold_check(tb, full.w, 1.0)
         cold_reads += read
     # tables of cold blocks read one by one count as (a fraction of) passes
+    n_pass = run.n_pass
     stored = tb.hot.bt.numel() + int(tb.cold_alive.sum())
     n_pass += math.ceil(cold_reads / stored) if cold_reads else 0
     return Outcome(
@@ -236,14 +280,81 @@ def run_loop(
         lam_e=full.lam,
         history=history,
         iterations=len(history),
-        inner_iterations=inner,
+        inner_iterations=run.inner,
         passes=n_pass,
         status=status,
         message=message,
     )
 
 
-
+def _segment(
+    tb: Tables,
+    lay: Layout,
+    st: _Local,
+    run: _Run,
+    opts: LoopOptions,
+    it: int,
+    tail: bool,
+    rest_viol: float,
+    rest_obj: float,
+    floor: float,
+) -> tuple[Event, int, int]:
+    """Outer iterations on the layout ``lay`` from iteration ``it`` (from its second half,
+    the convergence checks, where ``tail``) until an :class:`Event`; returns it, the
+    iteration it happened at and the last iteration recorded in ``run`` (-1: none). Per
+    iteration: the subproblem, the per-step statistics and the judgement of every step
+    (the first half), then the checks and the pass (the second)."""
+    tol, max_iter, gtol, tau = opts.tol, opts.max_iter, opts.gtol, opts.tau
+    steps, live = run.steps, run.live
+    stats = _fused.step_stats if tb.fused else _step_stats
+    advance = _fused.advance if tb.fused else _advance
+    check_cold = bool(tb.cold.bt.numel())
+    N = tb.N
+    last = -1
+    while True:
+        if not tail:
+            if it >= max_iter:
+                return Event.END, it, last
+            steps_l = st.steps
+            Tl = lay.Tl
+            lt, ns = _subproblem(tb, lay, st, steps.vprev, opts)
+            st.lt = lt
+            run.inner += ns
+            viol_p, res_p, kl_p = stats(lay, st, lt, tau)
+            viol = max(max(viol_p, default=-1.0), rest_viol, 0.0)
+            obj = math.fsum(kl_p) + rest_obj
+            res = max(res_p, default=0.0)
+            if not all(math.isfinite(x) for x in res_p):
+                res = math.nan
+            run.rec[it] = (viol, res, ns, run.n_pass, int(live.sum()), Tl)
+            run.rec_kl[it, :Tl] = kl_p
+            last = it
+            if not (math.isfinite(obj) and math.isfinite(res)):
+                return Event.FAILED, it, last
+            done_steps = _judge(steps, steps_l, viol_p, res_p, kl_p, tol, gtol)
+            for t in done_steps:
+                live[t] = False
+            run.since_check += 1
+            if check_cold and (
+                not live.any() or it == max_iter - 1 or run.since_check >= _CHECK_EVERY
+            ):
+                run.since_check = 0
+                return Event.CHECK, it, last
+        tail = False
+        if not live.any():
+            return Event.DONE, it, last
+        if float(st.lam.max()) > 1e12:
+            return Event.DIVERGED, it, last
+        if it == max_iter - 1:
+            return Event.LAST, it, last
+        Tl = lay.Tl
+        advance(tb, lay, st, st.lt, [bool(live[t]) for t in st.steps], opts, floor)
+        run.n_pass += 1
+        n_live = int(live.sum())
+        frozen = (Tl - n_live) * lay.gsrc.numel() // max(Tl, 1) * N  # entries (F S N)
+        if n_live <= _SHRINK * Tl and frozen >= _SHRINK_MIN:
+            return Event.SHRINK, it, last
+        it += 1
 
 
 def _step_stats(lay: Layout, st: _Local, lt: Tensor, tau: float) -> tuple[list, list, list]:

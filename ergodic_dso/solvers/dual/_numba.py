@@ -1113,3 +1113,174 @@ def cold_bounds(W, bi, bj, c0, d0, wi0, wj0, alive, thr):
         ub[b] = min(rj * si, ri * sj)
         need[b] = ub[b] > thr and alive[b]
     return ub, need
+
+
+# ------------------------------------------------------------------- the loop, compiled
+
+# where a run of :func:`run_segment` stops (``_loop.Event`` names them)
+_EV_CHECK, _EV_DONE, _EV_DIVERGED, _EV_LAST, _EV_SHRINK, _EV_FAILED, _EV_END = range(7)
+
+
+@njit(inline="always")
+def _pmax(a, b):
+    """Python's ``max(a, b)``: ``a`` unless ``b > a`` (so a NaN first stays)."""
+    return b if b > a else a
+
+
+@njit(inline="always")
+def _pmin(a, b):
+    """Python's ``min(a, b)``: ``a`` unless ``b < a``."""
+    return b if b < a else a
+
+
+@njit(error_model="numpy", cache=True)
+def run_segment(
+    K, blk, bi, bj, bt, xi, cx, wi, mw, con_t, rowstep, dead, flatpos, both, gsrc, gsrc0,
+    gcon, E, F, Tl, lsteps, L, Wt, C, Dd, S, PW, PC, PD, cur, has_prev, lam, lv, lt,
+    vprev, stall, stuck, live, tol, gtol, tau, rho, accelerate, max_newton, floor,
+    reg_scalar, reg_matrix, tiny, it, tail, max_iter, since_check, check_every, check_cold,
+    n_pass, rest_viol, rest_finite, shrink, shrink_min, stall_max, dual_rel, gtol_floor, rec,
+    rec_kl, fw, rows, cbi, cbj, c0, d0, wi0, wj0, alive, thr, s_cold,
+):  # fmt: skip
+    """Outer iterations of the loop on one layout (``_loop.run_loop``), until something
+    the kernels cannot do is due: the same kernels, in the same order, on the same values
+    as the loop's Python body, without returning to Python between iterations.
+
+    The state of the live steps is in two buffers (``L, Wt (2, F*Tl, N)`` log-weights and
+    weights, ``C, Dd (2, nb, N)`` fields, ``S (2, Cl)`` values, ``PW, PC, PD`` the previous
+    step), ``cur`` the current one, each pass writing the other; ``lam (Cl,)`` the
+    multipliers and ``lt (F*Tl, N)`` the subproblem's solution are updated in place, as are
+    the per-step records ``vprev, stall, stuck, live (T,)``. A due check of the cold
+    blocks is made here when their bounds (``cold_bounds`` at the full weights ``fw (F*T,
+    N)``, whose local ``rows`` take the current ones; ``thr`` the promotion threshold)
+    need no block rebuilt: no block can then be promoted, the bounds go into ``s_cold``
+    and the iteration goes on; otherwise the loop makes the check. From iteration ``it`` (its
+    second half, from the convergence checks on, where ``tail``): per iteration the
+    subproblem's dual, the per-step statistics and the judgement of every step (history
+    into ``rec[it] = (violation, stationarity, dual steps, passes, live steps, Tl)`` and
+    ``rec_kl[it, :Tl]``), then the pass and model step. Returns ``(event, it, cur,
+    has_prev, since_check, n_pass, dual steps made, last iteration recorded, whether
+    ``s_cold`` was written)``; ``event`` is one of the ``_EV_*`` codes: a check of the cold
+    blocks due that rebuilds blocks (``it``'s first half made), every step frozen,
+    diverging multipliers, the last iteration, a smaller layout due (``it``'s pass made),
+    non-finite iterates, the iterations spent.
+    """
+    FT, N = lv.shape
+    nS = gsrc.shape[1]
+    inner = 0
+    last_rec = -1
+    checked = False
+    dtol = np.empty(Tl, dtype=lv.dtype)
+    ik = like(lv, 1.0 / (1.0 + tau))
+    keep = np.empty(Tl, dtype=np.bool_)
+    Fs = FT // max(Tl, 1)
+    T = live.shape[0]
+    while True:
+        if not tail:
+            if it >= max_iter:
+                return _EV_END, it, cur, has_prev, since_check, n_pass, inner, last_rec, checked
+            l, w, c, d, s = L[cur], Wt[cur], C[cur], Dd[cur], S[cur]
+            for j in range(Tl):
+                dtol[j] = _pmax(dual_rel * vprev[lsteps[j]], 0.1 * tol)
+            src, r, lamg, base = subproblem_inputs(
+                c, d, cx, mw, s, lam, flatpos, both, lv, l, tau, Tl * E
+            )
+            if E == 1:
+                ns = dual_scalar(src, gsrc0, base, r, lamg, ik, dtol, max_newton, reg_scalar,
+                                 Tl, lt)  # fmt: skip
+            else:
+                ns = dual_matrix(src, gsrc, gcon, base, r, lamg, ik, dtol, max_newton, Tl, E,
+                                 reg_matrix, tiny, lt)  # fmt: skip
+            for e in range(lam.shape[0]):
+                lam[e] = lamg[flatpos[e]]
+            inner += ns
+            stats = step_stats(lt, l, w, lv, s, con_t, Fs, Tl, tau)
+            # the history: viol = max(max(viol_p, default=-1), rest_viol, 0), as Python's max
+            viol = -1.0
+            res = 0.0
+            finite = rest_finite
+            res_finite = True
+            for j in range(Tl):
+                viol = stats[0, j] if j == 0 else _pmax(viol, stats[0, j])
+                res = stats[1, j] if j == 0 else _pmax(res, stats[1, j])
+                res_finite = res_finite and np.isfinite(stats[1, j])
+                finite = finite and np.isfinite(stats[2, j])
+                rec_kl[it, j] = stats[2, j]
+            viol = _pmax(_pmax(viol, rest_viol), 0.0)
+            if not res_finite:
+                res = np.nan
+            n_live = 0
+            for t in range(T):
+                n_live += live[t]
+            rec[it, 0], rec[it, 1], rec[it, 2] = viol, res, ns
+            rec[it, 3], rec[it, 4], rec[it, 5] = n_pass, n_live, Tl
+            last_rec = it
+            if not (finite and res_finite):
+                return _EV_FAILED, it, cur, has_prev, since_check, n_pass, inner, last_rec, checked
+            # the steps done (``_loop._judge``)
+            for j in range(Tl):
+                t = lsteps[j]
+                v, rs, kl = stats[0, j], stats[1, j], stats[2, j]
+                gt = _pmin(_pmax(gtol * math.sqrt(_pmax(2.0 * kl, 0.0)), gtol_floor * gtol), gtol)
+                if v > tol and rs <= gt and v >= 0.99 * vprev[t]:
+                    stall[t] += 1
+                else:
+                    stall[t] = 0
+                vprev[t] = v
+                if stall[t] >= stall_max:
+                    stuck[t] = True
+                keep[j] = not ((v <= tol and rs <= gt) or stall[t] >= stall_max)
+            for j in range(Tl):
+                if not keep[j]:
+                    live[lsteps[j]] = False
+            any_live = False
+            for t in range(T):
+                any_live = any_live or live[t]
+            since_check += 1
+            if check_cold and (not any_live or it == max_iter - 1 or since_check >= check_every):
+                since_check = 0
+                w = Wt[cur]
+                for r in range(FT):
+                    fw[rows[r]] = w[r]
+                ub, need = cold_bounds(fw, cbi, cbj, c0, d0, wi0, wj0, alive, thr)
+                if need.any():
+                    return (_EV_CHECK, it, cur, has_prev, since_check, n_pass, inner, last_rec,
+                            checked)  # fmt: skip
+                s_cold[:] = ub
+                checked = True
+        tail = False
+        any_live = False
+        for t in range(T):
+            any_live = any_live or live[t]
+        if not any_live:
+            return _EV_DONE, it, cur, has_prev, since_check, n_pass, inner, last_rec, checked
+        top = lam[0] if lam.shape[0] else like(lam, -np.inf)
+        for e in range(lam.shape[0]):  # torch's max: a NaN wins
+            if np.isnan(lam[e]):
+                top = lam[e]
+                break
+            top = _pmax(top, lam[e])
+        if top > 1e12:
+            return _EV_DIVERGED, it, cur, has_prev, since_check, n_pass, inner, last_rec, checked
+        if it == max_iter - 1:
+            return _EV_LAST, it, cur, has_prev, since_check, n_pass, inner, last_rec, checked
+        for j in range(Tl):
+            keep[j] = live[lsteps[j]]
+        o = 1 - cur
+        mr = FT if has_prev else 0  # no previous step: empty, as ``_fused.advance`` passes
+        mb = C.shape[1] if has_prev else 0
+        pw, pc, pd = PW[cur][:mr], PC[cur][:mb], PD[cur][:mb]
+        advance(K, blk, bi, bj, bt, xi, cx, wi, mw, con_t, rowstep, dead, keep, lt, L[cur],
+                Wt[cur], C[cur], Dd[cur], S[cur], lam, lv, pw, pc, pd, has_prev, accelerate,
+                rho, floor, F, Tl, L[o], Wt[o], C[o], Dd[o], S[o], PW[o], PC[o],
+                PD[o])  # fmt: skip
+        cur = o
+        has_prev = True
+        n_pass += 1
+        n_live = 0
+        for t in range(T):
+            n_live += live[t]
+        frozen = (Tl - n_live) * (FT * nS) // max(Tl, 1) * N
+        if n_live <= shrink * Tl and frozen >= shrink_min:
+            return _EV_SHRINK, it, cur, has_prev, since_check, n_pass, inner, last_rec, checked
+        it += 1
