@@ -132,9 +132,9 @@ def solve_anatomy(size: tuple[int, int, int], repeats: int) -> dict:
 
 def solve_sections(size: tuple[int, int, int], repeats: int) -> dict:
     """Mean milliseconds per default ``solve(problem)`` at ``size`` and per stage of it:
-    ``front`` (``solve`` around ``solve_dual``), ``checks`` (``check_problem`` and the
-    kernel-ratio test), ``tables`` (``build_tables``), ``loop`` (``run_loop``), ``result``
-    (``_finish``); the rest of ``solve_dual`` is ``other``."""
+    ``front`` (``solve`` around ``solve_dual``), ``checks`` (``check_problem``, the
+    kernel-ratio test included), ``tables`` (``build_tables``), ``loop`` (``run_loop``),
+    ``result`` (``_finish``); the rest of ``solve_dual`` is ``other``."""
     import bench_planning as bp
     import torch
     from distnav_adapter import make_test_particles
@@ -147,8 +147,8 @@ def solve_sections(size: tuple[int, int, int], repeats: int) -> dict:
     parts = bp.particle_priors(make_test_particles(A, N, T, seed=0), 0.3 / 2**0.5,
                                dtype=torch.float32)  # fmt: skip
     bound = 0.25 * bp.prior_max_overlap(parts)
-    names = {"check_problem": "checks", "max_log_kernel_ratio": "checks",
-             "build_tables": "tables", "run_loop": "loop", "_finish": "result"}  # fmt: skip
+    names = {"check_problem": "checks", "build_tables": "tables", "run_loop": "loop",
+             "_finish": "result"}  # fmt: skip
     acc = dict.fromkeys(["dual", "checks", "tables", "loop", "result"], 0.0)
 
     def timed(fn, key):

@@ -107,11 +107,35 @@ def test_loop_freezes_the_older_objects_out_of_the_collector_and_restores_it(fai
     assert gc.get_freeze_count() == 0  # undone, after a failure too
 
 
+class _Seen(_Straight):
+    """:class:`_Straight` that records, at each plan, which of two objects the collector
+    sees (frozen objects it does not)."""
+
+    def __init__(self, kept: object, fresh: object, **kw):
+        super().__init__(**kw)
+        self.kept, self.fresh = kept, fresh
+        self.seen: list[tuple[bool, bool]] = []
+
+    def plan(self, state):
+        live = gc.get_objects()
+        self.seen.append((any(o is self.kept for o in live), any(o is self.fresh for o in live)))
+        return super().plan(state)
+
+
 def test_loop_leaves_a_callers_freeze_alone():
+    """A caller's freeze is neither undone nor extended by the loop: an object the caller
+    froze stays out of the collector's view during and after the loop, one made after the
+    caller's freeze stays in it. (The freeze count itself is no test: frozen objects that
+    die leave the permanent generation.)"""
+    kept = [object()]
     gc.freeze()
     try:
-        frozen = gc.get_freeze_count()
-        closed_loop(_Straight(), ROBOT, _Crowd(), DT, 20, goal_tolerance=0.1)
-        assert gc.get_freeze_count() == frozen
+        fresh = [object()]
+        probe = _Seen(kept, fresh)
+        closed_loop(probe, ROBOT, _Crowd(), DT, 20, goal_tolerance=0.1)
+        assert probe.seen and all(s == (False, True) for s in probe.seen)
+        live = gc.get_objects()
+        assert not any(o is kept for o in live) and any(o is fresh for o in live)
+        assert gc.get_freeze_count() > 0
     finally:
         gc.unfreeze()

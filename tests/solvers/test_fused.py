@@ -470,6 +470,35 @@ def test_compiled_loop_gives_the_python_loop_to_the_bit(monkeypatch, name, dtype
 
 
 @needs_numba
+@pytest.mark.parametrize("name", sorted(LOOP_CASES))
+def test_fused_layout_is_the_torch_layout(name):
+    """The layout of the live steps from the fused kernel (``_numba.layout_maps``) and from
+    the tensor operations: every index map, field and run the same, for every step live,
+    none, and random subsets."""
+    from ergodic_dso.solvers.dual._passes import make_layout
+
+    prob, _ = LOOP_CASES[name]
+    with torch.inference_mode():
+        tb = build_tables(prob, F64, F64, [None] * prob.A, True)
+        g = torch.Generator().manual_seed(0)
+        masks = [torch.ones(prob.T, dtype=torch.bool), torch.zeros(prob.T, dtype=torch.bool)]
+        masks += [torch.rand(prob.T, generator=g) < 0.5 for _ in range(6)]
+        for live in masks:
+            a = make_layout(tb, live)
+            tb.fused = False
+            b = make_layout(tb, live)
+            tb.fused = True
+            for f in dataclasses.fields(a):
+                if f.name in ("hidx", "arrays"):  # (the torch matrix dual's map only)
+                    continue
+                x, y = getattr(a, f.name), getattr(b, f.name)
+                if isinstance(x, torch.Tensor):
+                    assert x.dtype == y.dtype and torch.equal(x, y), f.name
+                else:
+                    assert x == y, f.name
+
+
+@needs_numba
 def test_compiled_loop_event_codes_are_the_loops():
     K = _fused.kernels()
     names = ["CHECK", "DONE", "DIVERGED", "LAST", "SHRINK", "FAILED", "END"]

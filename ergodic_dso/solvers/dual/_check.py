@@ -24,6 +24,27 @@ MAX_LOG_RATIO_FLOAT32 = 25.0
 def problem_error(problem: CouplingProblem) -> str | None:
     """Why :func:`~ergodic_dso.solvers.dual.solve_dual` does not take ``problem`` (``None``
     where it does)."""
+    return _assess(problem)[0]
+
+
+def _assess(problem: CouplingProblem) -> tuple[str | None, float]:
+    """:func:`problem_error` and, where the checks reach it, the problem's
+    :func:`~ergodic_dso.problem.particles.max_log_kernel_ratio` (``nan`` before)."""
+    error = _shape_error(problem)
+    if error is not None:
+        return error, math.nan
+    ratio = max_log_kernel_ratio(problem)
+    if ratio > MAX_LOG_RATIO:
+        return (
+            f"solve_dual: the safety bound lies {ratio:.0f} nats (a factor {math.exp(ratio):.2g})"
+            f" below the largest kernel value of a pair, beyond the {MAX_LOG_RATIO:g} nats its"
+            " tables take; use method='al' (log-overlaps) for so small a bound"
+        ), ratio
+    return None, ratio
+
+
+def _shape_error(problem: CouplingProblem) -> str | None:
+    """What :func:`problem_error` finds before the kernel ratio."""
     if not isinstance(problem, CouplingProblem):
         return f"problem must be a CouplingProblem, got {type(problem).__name__}"
     if problem.divergence != "kl":
@@ -70,17 +91,13 @@ def problem_error(problem: CouplingProblem) -> str | None:
                     f"solve_dual: agent {i} must be reweighted on its reference's particles "
                     "(problem.references[i] holds other particles than problem.init[i])"
                 )
-    ratio = max_log_kernel_ratio(problem)
-    if ratio > MAX_LOG_RATIO:
-        return (
-            f"solve_dual: the safety bound lies {ratio:.0f} nats (a factor {math.exp(ratio):.2g})"
-            f" below the largest kernel value of a pair, beyond the {MAX_LOG_RATIO:g} nats its"
-            " tables take; use method='al' (log-overlaps) for so small a bound"
-        )
     return None
 
 
-def check_problem(problem: CouplingProblem) -> None:
-    error = problem_error(problem)
+def check_problem(problem: CouplingProblem) -> float:
+    """Raise :func:`problem_error`'s reason as a ``ValueError``; else return the problem's
+    :func:`~ergodic_dso.problem.particles.max_log_kernel_ratio`."""
+    error, ratio = _assess(problem)
     if error is not None:
         raise ValueError(error)
+    return ratio

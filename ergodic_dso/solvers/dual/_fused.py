@@ -354,3 +354,17 @@ def segment(tb, lay, st, run, opts, it: int, tail: bool, rest_viol: float, rest_
     st.lam = torch.from_numpy(seg["lam"])
     st.lt = torch.from_numpy(seg["lt"])
     return event, it, last
+
+
+def layout_maps(tb, live: Tensor) -> tuple:
+    """The integer maps of :func:`ergodic_dso.solvers.dual._passes.make_layout` for the
+    ``live (T,)`` steps in one kernel (``_numba.layout_maps``): ``steps, rows, cons, blk,
+    bi, bj, bt, xk, xi, wk, wi, con_t, flatpos, gsrc, gcon`` as tensors, the runs of
+    consecutive blocks as a list, and ``E``."""
+    v = tb.arrays
+    *maps, runs, E = kernels().layout_maps(
+        _np(live.contiguous()), len(tb.free), _view(v, "hot_bt", tb.hot.bt),
+        _view(v, "hot_bi", tb.hot.bi), _view(v, "hot_bj", tb.hot.bj), _view(v, "xt", tb.xt),
+        _view(v, "xi", tb.xi), _view(v, "wt", tb.wt), _view(v, "wi", tb.wi),
+    )  # fmt: skip
+    return (*(torch.from_numpy(m) for m in maps), [tuple(r) for r in runs.tolist()], int(E))

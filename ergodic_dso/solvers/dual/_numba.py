@@ -1284,3 +1284,120 @@ def run_segment(
         if n_live <= shrink * Tl and frozen >= shrink_min:
             return _EV_SHRINK, it, cur, has_prev, since_check, n_pass, inner, last_rec, checked
         it += 1
+
+
+# ------------------------------------------------------------------------ the layout
+
+
+@njit(cache=True)
+def _rank_in_group(key, groups):
+    """Stable position of every entry of ``key`` among those with the same key (the order
+    of appearance) and the largest group (``_passes._rank_in_group``)."""
+    counts = np.zeros(max(groups, 1), dtype=np.int64)
+    rank = np.empty(key.shape[0], dtype=np.int64)
+    most = 0
+    for e in range(key.shape[0]):
+        k = key[e]
+        rank[e] = counts[k]
+        counts[k] += 1
+        most = max(most, counts[k])
+    return rank, most
+
+
+@njit(cache=True)
+def layout_maps(live, F, hot_bt, hot_bi, hot_bj, xt, xi_full, wt, wi_full):
+    """The index maps of the layout of the ``live (T,)`` steps (``_passes.make_layout``):
+    returns ``steps, rows, cons, blk, bi, bj, bt, xk, xi, wk, wi, con_t, flatpos, gsrc,
+    gcon, runs (n, 3), E``; integers only, so the same as the tensor operations'."""
+    T = live.shape[0]
+    stepmap = np.full(T, -1, dtype=np.int64)
+    Tl = 0
+    for t in range(T):
+        if live[t]:
+            stepmap[t] = Tl
+            Tl += 1
+    steps = np.empty(Tl, dtype=np.int64)
+    for t in range(T):
+        if live[t]:
+            steps[stepmap[t]] = t
+    FTl = F * Tl
+    rows = np.empty(FTl, dtype=np.int64)
+    for f in range(F):
+        for j in range(Tl):
+            rows[f * Tl + j] = f * T + steps[j]
+    nh, nx = hot_bt.shape[0], xt.shape[0]
+
+    def pick(tt):
+        n = 0
+        for e in range(tt.shape[0]):
+            n += live[tt[e]]
+        out = np.empty(n, dtype=np.int64)
+        n = 0
+        for e in range(tt.shape[0]):
+            if live[tt[e]]:
+                out[n] = e
+                n += 1
+        return out
+
+    blk, xk, wk = pick(hot_bt), pick(xt), pick(wt)
+    nbl, nxl, nwl = blk.shape[0], xk.shape[0], wk.shape[0]
+    cons = np.empty(nbl + nxl + nwl, dtype=np.int64)
+    cons[:nbl] = blk
+    cons[nbl : nbl + nxl] = nh + xk
+    cons[nbl + nxl :] = nh + nx + wk
+    bi = np.empty(nbl, dtype=np.int64)
+    bj = np.empty(nbl, dtype=np.int64)
+    bt = np.empty(nbl, dtype=np.int64)
+    for q in range(nbl):
+        b = blk[q]
+        bi[q] = (hot_bi[b] // T) * Tl + stepmap[hot_bi[b] % T]
+        bj[q] = (hot_bj[b] // T) * Tl + stepmap[hot_bj[b] % T]
+        bt[q] = stepmap[hot_bt[b]]
+    xi = np.empty(nxl, dtype=np.int64)
+    for q in range(nxl):
+        r = xi_full[xk[q]]
+        xi[q] = (r // T) * Tl + stepmap[r % T]
+    wi = np.empty(nwl, dtype=np.int64)
+    for q in range(nwl):
+        r = wi_full[wk[q]]
+        wi[q] = (r // T) * Tl + stepmap[r % T]
+    con_t = np.empty(nbl + nxl + nwl, dtype=np.int64)
+    con_t[:nbl] = bt
+    for q in range(nxl):
+        con_t[nbl + q] = stepmap[xt[xk[q]]]
+    for q in range(nwl):
+        con_t[nbl + nxl + q] = stepmap[wt[wk[q]]]
+    pos, E = _rank_in_group(con_t, max(Tl, 1))
+    E = max(E, 1)
+    flatpos = con_t * E + pos
+    ns = 2 * nbl + nxl + nwl
+    srows = np.empty(ns, dtype=np.int64)
+    srcs = np.empty(ns, dtype=np.int64)
+    scons = np.empty(ns, dtype=np.int64)
+    for q in range(nbl):
+        srows[q], srcs[q], scons[q] = bi[q], q, flatpos[q]
+        srows[nbl + q], srcs[nbl + q], scons[nbl + q] = bj[q], nbl + q, flatpos[q]
+    for q in range(nxl + nwl):
+        srows[2 * nbl + q] = xi[q] if q < nxl else wi[q - nxl]
+        srcs[2 * nbl + q] = 2 * nbl + q
+        scons[2 * nbl + q] = flatpos[nbl + q]
+    srank, S = _rank_in_group(srows, max(FTl, 1))
+    S = max(S, 1)
+    gsrc = np.full((FTl, S), 2 * nbl + nxl + nwl, dtype=np.int64)
+    gcon = np.full((FTl, S), Tl * E, dtype=np.int64)
+    for q in range(ns):
+        gsrc[srows[q], srank[q]] = srcs[q]
+        gcon[srows[q], srank[q]] = scons[q]
+    # maximal runs of consecutive blocks: (first, end, offset)
+    nr = 0
+    for q in range(nbl):
+        nr += q == 0 or blk[q] != blk[q - 1] + 1
+    runs = np.empty((nr, 3), dtype=np.int64)
+    r = -1
+    for q in range(nbl):
+        if q == 0 or blk[q] != blk[q - 1] + 1:
+            r += 1
+            runs[r, 0], runs[r, 2] = blk[q], q
+        runs[r, 1] = blk[q] + 1
+    return (steps, rows, cons, blk, bi, bj, bt, xk, xi, wk, wi, con_t, flatpos, gsrc, gcon,
+            runs, E)  # fmt: skip

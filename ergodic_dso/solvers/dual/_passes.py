@@ -62,7 +62,10 @@ class Layout:
 
 
 def make_layout(tb: Tables, live: Tensor) -> Layout:
-    """The layout of the steps ``live (T,)`` (bool)."""
+    """The layout of the steps ``live (T,)`` (bool). (With ``tb.fused``: its index maps by
+    one kernel, :func:`._fused.layout_maps`, the same integers.)"""
+    if tb.fused:
+        return _fused_layout(tb, live)
     T, F = tb.T, len(tb.free)
     dev = tb.lv.device
     steps = torch.nonzero(live).squeeze(-1)
@@ -132,6 +135,39 @@ def make_layout(tb: Tables, live: Tensor) -> Layout:
         both=both,
         dead=(~tb.usable[rows]) * NEG,
         rowstep=torch.arange(FTl, device=dev) % max(Tl, 1),
+    )
+
+
+def _fused_layout(tb: Tables, live: Tensor) -> Layout:
+    """:func:`make_layout` with the index maps from the fused kernel."""
+    (steps, rows, cons, blk, bi, bj, bt, xk, xi, wk, wi, con_t, flatpos, gsrc, gcon, runs,
+     E) = _fused.layout_maps(tb, live)  # fmt: skip
+    Tl, nbl = steps.numel(), blk.numel()
+    both = torch.zeros(Tl * E, dtype=tb.wdt)
+    both[flatpos[:nbl]] = 1.0
+    return Layout(
+        Tl=Tl,
+        steps=steps,
+        rows=rows,
+        cons=cons,
+        blk=blk,
+        runs=runs,
+        bi=bi,
+        bj=bj,
+        bt=bt,
+        cx=tb.cx[xk],
+        xi=xi,
+        mw=tb.mw[wk],
+        wi=wi,
+        con_t=con_t,
+        E=E,
+        flatpos=flatpos,
+        gsrc=gsrc,
+        gcon=gcon,
+        hidx=gcon.new_zeros(0),
+        both=both,
+        dead=(~tb.usable[rows]) * NEG,
+        rowstep=torch.arange(len(tb.free) * Tl) % max(Tl, 1),
     )
 
 

@@ -13,7 +13,6 @@ from torch import Tensor
 from ergodic_dso.distributions.base import Preference
 from ergodic_dso.distributions.particles import ParticlePreference
 from ergodic_dso.problem.coupling import CouplingProblem
-from ergodic_dso.problem.particles import max_log_kernel_ratio
 from ergodic_dso.solvers.dual._check import MAX_LOG_RATIO_FLOAT32, check_problem
 from ergodic_dso.solvers.dual._fused import use_fused
 from ergodic_dso.solvers.dual._loop import LoopOptions, Outcome, run_loop
@@ -121,7 +120,7 @@ def solve_dual(
         largest kernel value (``method="al"`` takes those).
     """
     t0 = time.perf_counter()
-    check_problem(problem)
+    ratio = check_problem(problem)
     if isinstance(tol, bool) or not (isinstance(tol, (int, float)) and 0 < tol < 1):
         raise ValueError(f"tol must be a number in (0, 1), got {tol!r}")
     if isinstance(max_iter, bool) or not (isinstance(max_iter, int) and max_iter >= 1):
@@ -141,7 +140,7 @@ def solve_dual(
     fused = use_fused(backend, problem.device)
     if multipliers is not None and not isinstance(multipliers, Tensor):
         raise ValueError(f"multipliers must be a Tensor, got {type(multipliers).__name__}")
-    wide = max_log_kernel_ratio(problem) > MAX_LOG_RATIO_FLOAT32
+    wide = ratio > MAX_LOG_RATIO_FLOAT32
     if dtype == torch.float32 and wide:
         raise ValueError(
             f"dtype must be torch.float64 or None for this problem, got {dtype}: its bound lies "
