@@ -109,9 +109,19 @@ def make_layout(tb: Tables, live: Tensor) -> Layout:
         hidx = (
             (rowt[:, None, None] * (E + 1) + pslot[:, :, None]) * (E + 1) + pslot[:, None, :]
         ).reshape(-1)
+    runs = _runs(blk.tolist()) if nbl else []
+    return _assemble(tb, steps, rows, cons, blk, runs, bi, bj, bt, xk, xi, wk, wi, con_t, E,
+                     flatpos, gsrc, gcon, hidx)  # fmt: skip
+
+
+def _assemble(tb: Tables, steps, rows, cons, blk, runs, bi, bj, bt, xk, xi, wk, wi, con_t, E,
+              flatpos, gsrc, gcon, hidx) -> Layout:  # fmt: skip
+    """The :class:`Layout` of the index maps (:func:`make_layout`'s, or the fused
+    kernel's): the fields, weights and masks they select."""
+    Tl, nbl = steps.numel(), blk.numel()
+    dev = tb.lv.device
     both = torch.zeros(Tl * E, dtype=tb.wdt, device=dev)
     both[flatpos[:nbl]] = 1.0
-    runs = _runs(blk.tolist()) if nbl else []
     return Layout(
         Tl=Tl,
         steps=steps,
@@ -134,7 +144,7 @@ def make_layout(tb: Tables, live: Tensor) -> Layout:
         hidx=hidx,
         both=both,
         dead=(~tb.usable[rows]) * NEG,
-        rowstep=torch.arange(FTl, device=dev) % max(Tl, 1),
+        rowstep=torch.arange(len(tb.free) * Tl, device=dev) % max(Tl, 1),
     )
 
 
@@ -142,33 +152,8 @@ def _fused_layout(tb: Tables, live: Tensor) -> Layout:
     """:func:`make_layout` with the index maps from the fused kernel."""
     (steps, rows, cons, blk, bi, bj, bt, xk, xi, wk, wi, con_t, flatpos, gsrc, gcon, runs,
      E) = _fused.layout_maps(tb, live)  # fmt: skip
-    Tl, nbl = steps.numel(), blk.numel()
-    both = torch.zeros(Tl * E, dtype=tb.wdt)
-    both[flatpos[:nbl]] = 1.0
-    return Layout(
-        Tl=Tl,
-        steps=steps,
-        rows=rows,
-        cons=cons,
-        blk=blk,
-        runs=runs,
-        bi=bi,
-        bj=bj,
-        bt=bt,
-        cx=tb.cx[xk],
-        xi=xi,
-        mw=tb.mw[wk],
-        wi=wi,
-        con_t=con_t,
-        E=E,
-        flatpos=flatpos,
-        gsrc=gsrc,
-        gcon=gcon,
-        hidx=gcon.new_zeros(0),
-        both=both,
-        dead=(~tb.usable[rows]) * NEG,
-        rowstep=torch.arange(len(tb.free) * Tl) % max(Tl, 1),
-    )
+    return _assemble(tb, steps, rows, cons, blk, runs, bi, bj, bt, xk, xi, wk, wi, con_t, E,
+                     flatpos, gsrc, gcon, gcon.new_zeros(0))  # fmt: skip
 
 
 def pass_all(tb: Tables, W: Tensor) -> tuple[Tensor, Tensor]:
