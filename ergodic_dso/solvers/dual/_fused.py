@@ -322,7 +322,7 @@ def segment(tb, lay, st, run, opts, it: int, tail: bool, rest_viol: float, rest_
         seg["s_cold"] = np.empty(tb.cold.bt.numel(), dtype=dt)
         st.arrays["segment"] = seg
     steps = run.steps
-    dual_rel, gtol_floor, stall_max, check_every, shrink, shrink_min, promote = run.rules
+    rules = run.rules
     reg, tiny = _REG_MATRIX[wdt]
     v = tb.arrays
     event, it, cur, has_prev, since, n_pass, inner, last, checked = kernels().run_segment(
@@ -335,13 +335,14 @@ def segment(tb, lay, st, run, opts, it: int, tail: bool, rest_viol: float, rest_
         float(opts.tol), float(opts.gtol), float(opts.tau), float(opts.rho),
         bool(opts.accelerate), int(opts.max_newton), float(floor), _REG_SCALAR[wdt], reg,
         tiny, int(it), bool(tail), int(opts.max_iter), int(run.since_check),
-        int(check_every), bool(tb.cold.bt.numel()), int(run.n_pass), float(rest_viol),
-        bool(np.isfinite(rest_obj)), float(shrink), int(shrink_min), int(stall_max),
-        float(dual_rel), float(gtol_floor), run.rec, run.rec_kl, seg["fw"], a["rows"],
+        int(rules.check_every), bool(tb.cold.bt.numel()), int(run.n_pass), float(rest_viol),
+        bool(np.isfinite(rest_obj)), float(rules.shrink), int(rules.shrink_min),
+        int(rules.stall), float(rules.dual_rel), float(rules.gtol_floor), run.rec, run.rec_kl,
+        seg["fw"], a["rows"],
         _view(v, "cold_bi", tb.cold.bi), _view(v, "cold_bj", tb.cold.bj),
         _view(v, "cold_c0", tb.cold_c0), _view(v, "cold_d0", tb.cold_d0),
         _view(v, "cold_wi0", tb.cold_wi0), _view(v, "cold_wj0", tb.cold_wj0),
-        _view(v, "cold_alive", tb.cold_alive), _scalar(promote, wdt), seg["s_cold"],
+        _view(v, "cold_alive", tb.cold_alive), _scalar(rules.promote, wdt), seg["s_cold"],
     )  # fmt: skip
     if checked:  # a check made in the run (no block rebuilt): its bounds
         tb.s_cold = torch.from_numpy(seg["s_cold"].copy())

@@ -123,6 +123,19 @@ class Event(IntEnum):
 COMPILED_LOOP = True
 
 
+class _Rules(NamedTuple):
+    """The loop's constants, handed to the compiled loop (which cannot import this
+    module)."""
+
+    dual_rel: float = _DUAL_REL
+    gtol_floor: float = _GTOL_FLOOR
+    stall: int = _STALL
+    check_every: int = _CHECK_EVERY
+    shrink: float = _SHRINK
+    shrink_min: int = _SHRINK_MIN
+    promote: float = _PROMOTE
+
+
 @dataclass
 class _Run:
     """What the iterations of one solve carry from layout to layout: the per-step records
@@ -132,15 +145,14 @@ class _Run:
     steps: _Steps
     live: np.ndarray  # (T,) bool: the steps still iterated
     n_pass: int
-    since_check: int = 0
-    inner: int = 0
     # rec[it] = (violation, stationarity, dual steps, passes, live steps, Tl) and
     # rec_kl[it, :Tl] the KL of every local step (the objective is their exact sum)
-    rec: np.ndarray = field(default_factory=lambda: np.zeros((0, 6)))
-    rec_kl: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
-    # the loop's constants, for the compiled loop (which has no access to this module)
-    rules: tuple = (_DUAL_REL, _GTOL_FLOOR, _STALL, _CHECK_EVERY, _SHRINK, _SHRINK_MIN, _PROMOTE)
-    full: _State | None = None  # the full state (its weights: the cold blocks' checks)
+    rec: np.ndarray  # (max_iter, 6)
+    rec_kl: np.ndarray  # (max_iter, T)
+    full: _State  # the full state (its weights: the cold blocks' checks)
+    since_check: int = 0
+    inner: int = 0
+    rules: _Rules = _Rules()
 
 
 def run_loop(
