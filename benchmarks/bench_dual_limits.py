@@ -15,7 +15,9 @@ remaining ideas of issue 18 would buy: one thread, the fused CPU kernels (numba)
   problem's checks, the tables' build, the outer loop, the result; means over the repeats,
   the stages timed by wrapping the solver's functions (about a microsecond each);
 * the outer loop compiled (one kernel call per layout, the default) against its Python
-  body on the same kernels (``--loops A,N,T ...``), in alternating blocks of calls.
+  body on the same kernels (``--loops A,N,T ...``), and the cold blocks certified by
+  grids where that pays (the default) against all of them swept (``--grids A,N,T ...``),
+  each in alternating blocks of calls.
 
     OMP_NUM_THREADS=1 NUMBA_NUM_THREADS=1 python benchmarks/bench_dual_limits.py [--size A,N,T]
 
@@ -186,17 +188,16 @@ def solve_sections(size: tuple[int, int, int], repeats: int) -> dict:
     return {"total": 1e3 * total / repeats, **{k: 1e3 * v / repeats for k, v in acc.items()}}
 
 
-def loop_paths(size: tuple[int, int, int], blocks: int, calls: int) -> dict:
-    """A default ``solve(problem)`` at ``size`` with the outer iterations compiled (one
-    call per layout, the default) and as the Python loop over the same fused kernels (one
-    call per kernel; the same numbers to the bit), in alternating blocks of ``calls``
-    calls; medians over all calls (ms) and the median of the per-block ratios."""
+def _alternate(size: tuple[int, int, int], blocks: int, calls: int, setting) -> dict:
+    """A default ``solve(problem)`` at ``size`` under ``setting(True)`` and
+    ``setting(False)`` (two ways to the same numbers), in alternating blocks of ``calls``
+    calls; medians over all calls (ms) and the median of the per-block ratios (off / on).
+    ``setting(None)`` restores the default."""
     import bench_planning as bp
     import torch
     from distnav_adapter import make_test_particles
 
     import ergodic_dso as eds
-    from ergodic_dso.solvers.dual import _loop
 
     A, N, T = size
     parts = bp.particle_priors(make_test_particles(A, N, T, seed=0), 0.3 / 2**0.5,
@@ -206,12 +207,12 @@ def loop_paths(size: tuple[int, int, int], blocks: int, calls: int) -> dict:
     ratios = []
     try:
         for flag in (True, False):  # warm-up: numba loads
-            _loop.COMPILED_LOOP = flag
+            setting(flag)
             eds.solve(prob)
         for b in range(blocks):
             med = {}
             for flag in (True, False) if b % 2 == 0 else (False, True):
-                _loop.COMPILED_LOOP = flag
+                setting(flag)
                 ts = []
                 for _ in range(calls):
                     t0 = time.perf_counter()
@@ -221,11 +222,56 @@ def loop_paths(size: tuple[int, int, int], blocks: int, calls: int) -> dict:
                 med[flag] = statistics.median(ts)
             ratios.append(med[False] / med[True])
     finally:
-        _loop.COMPILED_LOOP = True
-    return {"compiled": 1e3 * statistics.median(times[True]),
-            "python": 1e3 * statistics.median(times[False]),
+        setting(None)
+    return {"on": 1e3 * statistics.median(times[True]),
+            "off": 1e3 * statistics.median(times[False]),
             "ratio": statistics.median(ratios), "ratio_min": min(ratios),
             "ratio_max": max(ratios)}  # fmt: skip
+
+
+def loop_paths(size: tuple[int, int, int], blocks: int, calls: int) -> dict:
+    """The outer iterations compiled (one call per layout, the default: ``on``) against
+    the Python loop over the same fused kernels (one call per kernel; the same numbers to
+    the bit: ``off``), :func:`_alternate`."""
+    from ergodic_dso.solvers.dual import _loop
+
+    def setting(flag):
+        _loop.COMPILED_LOOP = True if flag is None else flag
+
+    return _alternate(size, blocks, calls, setting)
+
+
+def grid_paths(size: tuple[int, int, int], blocks: int, calls: int) -> dict:
+    """The cold blocks certified by their grids' bounds where those pay (the default:
+    ``on``) against every cold block swept (``off``; the same numbers to the bit),
+    :func:`_alternate`; ``certified`` the cold blocks the grids certify (of ``cold``)."""
+    from ergodic_dso.solvers.dual import _fused, _tables
+
+    default = _fused.tile_cells
+    seen = {}
+    scan_cold = _tables._scan_cold
+
+    def counted(geo, blk, xa, *args):
+        out = scan_cold(geo, blk, xa, *args)
+        seen["cold"] = xa.shape[0] - blk.n_hot
+        return out
+
+    bounds = _fused.tile_bounds
+
+    def certified(*args):
+        out = bounds(*args)
+        seen["certified"] = int(((out[0][:, -1] < _tables.HOT) & (out[0][:, 0] <= 1.0)).sum())
+        return out
+
+    def setting(flag):
+        _fused.tile_cells = default if flag or flag is None else (lambda N, blocks: 0)
+
+    _tables._scan_cold, _fused.tile_bounds = counted, certified
+    try:
+        out = _alternate(size, blocks, calls, setting)
+    finally:
+        _tables._scan_cold, _fused.tile_bounds = scan_cold, bounds
+    return {**out, "cold": seen.get("cold", 0), "certified": seen.get("certified", 0)}
 
 
 def main(argv=None) -> None:
@@ -236,6 +282,9 @@ def main(argv=None) -> None:
                     help="A,N,T sizes of the stage breakdown (default 2,256,20 8,196,25)")
     ap.add_argument("--loops", nargs="*", default=["2,256,20", "4,256,20", "8,196,25"],
                     help="A,N,T sizes of the compiled loop against the Python loop "
+                         "(default 2,256,20 4,256,20 8,196,25; none: skipped)")  # fmt: skip
+    ap.add_argument("--grids", nargs="*", default=["2,256,20", "4,256,20", "8,196,25"],
+                    help="A,N,T sizes of the cold blocks' grids against sweeping them all "
                          "(default 2,256,20 4,256,20 8,196,25; none: skipped)")  # fmt: skip
     args = ap.parse_args(argv)
     size = tuple(int(v) for v in args.size.split(","))
@@ -291,16 +340,25 @@ def main(argv=None) -> None:
         parts = ", ".join(f"{k} {sec[k]:.2f} ({sec[k] / sec['total']:.0%})"
                           for k in ("front", "checks", "tables", "loop", "result", "other"))
         print(f"  {sz}: {sec['total']:.2f} ms: {parts}")
-    if args.loops:
-        print("\nthe outer loop compiled against its Python body on the same kernels "
-              "(medians, ms; Python / compiled per block of calls):")  # fmt: skip
-    for spec in args.loops:
-        sz = tuple(int(v) for v in spec.split(","))
-        if len(sz) != 3 or min(sz) < 1:
-            ap.error(f"--loops takes A,N,T sizes, got {spec!r}")
-        lp = loop_paths(sz, 6, max(args.repeats, 5))
-        print(f"  {sz}: compiled {lp['compiled']:.2f}, Python loop {lp['python']:.2f}: "
-              f"{lp['ratio']:.2f}x ({lp['ratio_min']:.2f} to {lp['ratio_max']:.2f})")
+    sides = {
+        "loops": ("the outer loop compiled against its Python body on the same kernels",
+                  "compiled", "Python loop", loop_paths),
+        "grids": ("the cold blocks certified by grids against all of them swept",
+                  "grids", "swept", grid_paths),
+    }  # fmt: skip
+    for opt, (title, on, off, paths) in sides.items():
+        specs = getattr(args, opt)
+        if specs:
+            print(f"\n{title} (medians, ms; {off} / {on} per block of calls):")
+        for spec in specs:
+            sz = tuple(int(v) for v in spec.split(","))
+            if len(sz) != 3 or min(sz) < 1:
+                ap.error(f"--{opt} takes A,N,T sizes, got {spec!r}")
+            r = paths(sz, 6, max(args.repeats, 5))
+            extra = (f"; {r['certified']} of {r['cold']} cold blocks certified"
+                     if "cold" in r else "")  # fmt: skip
+            print(f"  {sz}: {on} {r['on']:.2f}, {off} {r['off']:.2f}: {r['ratio']:.2f}x "
+                  f"({r['ratio_min']:.2f} to {r['ratio_max']:.2f}){extra}")
 
 
 if __name__ == "__main__":

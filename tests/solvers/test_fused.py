@@ -412,6 +412,21 @@ def _loop_cases():
 LOOP_CASES = _loop_cases()
 
 
+def _assert_same_solve(a, b) -> None:
+    """Two solve results equal to the bit: history, status, message, iteration counts,
+    objective, multipliers, weights and violations (the passes counted aside)."""
+    assert a.history == b.history
+    assert (a.status, a.message, a.iterations, a.inner_iterations) == (
+        b.status, b.message, b.iterations, b.inner_iterations
+    )  # fmt: skip
+    assert a.objective == b.objective and torch.equal(a.multipliers, b.multipliers)
+    for p, q in zip(a.preferences, b.preferences, strict=True):
+        assert torch.equal(p.log_weights, q.log_weights)
+    assert a.violations.keys() == b.violations.keys()
+    for k in a.violations:
+        assert torch.equal(a.violations[k], b.violations[k])
+
+
 @needs_numba
 @pytest.mark.parametrize("name", sorted(LOOP_CASES))
 @pytest.mark.parametrize("dtype", [F32, F64])
@@ -448,15 +463,8 @@ def test_compiled_loop_gives_the_python_loop_to_the_bit(monkeypatch, name, dtype
     monkeypatch.setattr(_loop, "COMPILED_LOOP", False)
     b = solve_dual(prob, backend="numba", **opts)
     assert segments, "the compiled loop did not run"
-    assert a.history == b.history
-    assert (a.status, a.message, a.iterations, a.inner_iterations, a.evaluations) == (
-        b.status, b.message, b.iterations, b.inner_iterations, b.evaluations
-    )  # fmt: skip
-    assert a.objective == b.objective and torch.equal(a.multipliers, b.multipliers)
-    for p, q in zip(a.preferences, b.preferences, strict=True):
-        assert torch.equal(p.log_weights, q.log_weights)
-    for k in a.violations:
-        assert torch.equal(a.violations[k], b.violations[k])
+    _assert_same_solve(a, b)
+    assert a.evaluations == b.evaluations
     ev = _loop.Event
     if name == "crossing-limit":
         assert a.status == "max_iterations" and segments[-1] == ev.LAST
@@ -496,6 +504,106 @@ def test_fused_layout_is_the_torch_layout(name):
                     assert x.dtype == y.dtype and torch.equal(x, y), f.name
                 else:
                     assert x == y, f.name
+
+
+# ------------------------------------------------------------ the cold blocks' grids
+
+
+def _tile_case(seed, N, S, k, spread):
+    """Two clouds of ``N`` planar particles at ``S`` steps, their centres from 0 to 2.5
+    kernel widths apart, some particles weightless; ``k`` weight sets."""
+    g = torch.Generator().manual_seed(seed)
+    var = torch.full((S,), 2 * 0.15**2, dtype=F64)
+    sep = torch.linspace(0.0, 2.5, S, dtype=F64) * var.sqrt()
+    X = spread * torch.randn(2, S, N, 2, generator=g, dtype=F64)
+    X[1, :, :, 0] += sep[:, None]
+    X[1, :, : N // 8] = X[1, :, : N // 8].mean(1, keepdim=True)  # a tight cluster
+    W = torch.rand(k, 2, S, N, generator=g, dtype=F64)
+    W[..., : N // 10] = 0.0
+    W = W / W.sum(-1, keepdim=True)
+    logc = -torch.log(2 * math.pi * var) + torch.linspace(-1.0, 2.0, S, dtype=F64)
+    return X, W, var, logc
+
+
+@needs_numba
+@pytest.mark.parametrize("kdt", [F32, F64])
+@pytest.mark.parametrize("cells", [1, 3, 8, 24])
+@pytest.mark.parametrize("k", [1, 2])
+def test_cold_grids_bound_the_tables(kdt, cells, k):
+    """``_fused.tile_bounds``: the grid bounds on a block's overlap (at every weight set)
+    and on its two fields (at the last) are at least what the table of the block gives
+    (built by the torch path in ``kdt``), for clouds from coincident to far apart, a tight
+    cluster, weightless particles and every grid size; and not far above it for
+    overlapping clouds on a fine grid (the bound at ``cells = 24`` within 2.5x the overlap
+    wherever that is above 1e-3)."""
+    N, S = 120, 9
+    X, W, var, logc = _tile_case(0, N, S, k, spread=0.2)
+    XT = X.transpose(-1, -2).contiguous()  # (2, S, 2, N)
+    a = torch.zeros(S, dtype=torch.long)
+    b = torch.ones(S, dtype=torch.long)
+    t = torch.arange(S)
+    ub, c0, d0 = _fused.tile_bounds(XT, XT.amin(-1), XT.amax(-1), W, a, b, t, var, logc, kdt,
+                                    cells)  # fmt: skip
+    mu = torch.zeros(2, S, 2, dtype=F64)
+    xa, ya = augmented(XT, a, b, t, mu, var, logc, kdt)
+    tab = torch.empty(S, N, N, dtype=kdt)
+    s, c, d = scan(xa, ya, W[:, 0].transpose(0, 1), W[:, 1].transpose(0, 1), kdt, tab)
+    s, c, d = s.double(), c[:, -1].double(), d[:, -1].double()
+    assert bool((ub >= s).all()), (ub / s).min()
+    assert bool((c0 >= c).all()) and bool((d0 >= d).all())
+    # the fields' bounds give the overlap's at the last weight set
+    wi, wj = W[-1, 0], W[-1, 1]
+    assert torch.allclose((wi * c0).sum(-1), ub[:, -1], rtol=1e-12)
+    assert torch.allclose((d0 * wj).sum(-1), ub[:, -1], rtol=1e-12)
+    if cells == 24:
+        big = s > 1e-3
+        assert bool(big.any()) and bool((ub[big] <= 2.5 * s[big]).all()), (ub / s)[big].max()
+
+
+def _grid_cases():
+    """The planar loop cases, and warm starts (weights away from the reference: two
+    weight sets per block)."""
+    out = {n: c for n, c in LOOP_CASES.items() if LOOP_CASES[n][0].d == 2}
+    prob = LOOP_CASES["crowd"][0]
+    out["crowd-warm"] = (prob, {"warm": True})
+    return out
+
+
+GRID_CASES = _grid_cases()
+
+
+@needs_numba
+@pytest.mark.parametrize("name", sorted(GRID_CASES))
+@pytest.mark.parametrize("dtype", [F32, F64])
+def test_cold_grids_give_the_same_solve_to_the_bit(monkeypatch, name, dtype):
+    """Cold blocks certified by the grids' bounds, not swept (the fused default where
+    they pay; here on every problem), against every cold block swept: the same weights,
+    multipliers, violations, history, status and message to the bit (the loop compares
+    the cold blocks' values only with thresholds and rebuilds a block whenever its bound
+    exceeds one; the grids' bounds are at least the swept values). The passes counted may
+    differ (a looser bound rebuilds a block more often). Checks that the grids certified
+    blocks."""
+    prob, opts = GRID_CASES[name]
+    opts = {**opts, "dtype": dtype}
+    if opts.pop("warm", False):
+        opts["warm_start"] = solve_dual(prob, backend="numba", max_iter=2, dtype=dtype)
+    certified = []
+    orig = _fused.tile_bounds
+
+    def counted(*args):
+        out = orig(*args)
+        certified.append(int((out[0][:, -1] < 0.9).sum()))
+        return out
+
+    monkeypatch.setattr(_fused, "tile_bounds", counted)
+    monkeypatch.setattr(_fused, "TILE_MIN_PARTICLES", 0)
+    monkeypatch.setattr(_fused, "TILE_MIN_ENTRIES", 0)
+    a = solve_dual(prob, backend="numba", **opts)
+    monkeypatch.setattr(_fused, "tile_cells", lambda N, blocks: 0)
+    b = solve_dual(prob, backend="numba", **opts)
+    _assert_same_solve(a, b)
+    if name.startswith("crowd"):
+        assert sum(certified) > 0
 
 
 @needs_numba

@@ -80,3 +80,21 @@ def test_episode_figure(tmp_path):
     assert png.stat().st_size > 0
     fig = plot_crowdnav_episode([ep, ep], None, ["a", "b"])
     assert [ax.get_title() for ax in fig.axes] == ["a", "b"]
+
+
+def test_the_runner_compiles_the_kernels_once_before_a_strategys_first_plan(monkeypatch):
+    """A strategy's first episode in a process compiles (or loads) the solvers' kernels
+    before its first timed plan, later ones do not; the reactive baselines never."""
+    from ergodic_dso.studies import crowdnav
+
+    calls = []
+    monkeypatch.setattr(crowdnav, "compile_kernels", lambda: calls.append(1) or 0.0)
+    monkeypatch.setattr(crowdnav, "_COMPILED", False)
+    short = {"setting": {"time_limit": 0.5}}
+    crowdnav.run_crowdnav_episode(policy="orca", **short)
+    assert calls == []
+    plan = {"planner": {"motion": False, "passing_sides": False}}
+    for seed in (0, 1):
+        m = crowdnav.run_crowdnav_episode(policy="ptp", seed=seed, **plan, **short)
+        assert m["plan_time_max"] > 0
+    assert calls == [1]

@@ -58,6 +58,15 @@ pass (both products on a chunk of tables while it sits in cache):
   w0_j,m`` bounds their overlap without the table; a cold block is rebuilt only when that
   bound exceeds 0.95 (checked every few iterations) or 1 (at the end, for the report), and
   joins the passes if its overlap does;
+* with the fused kernels, cold blocks are first bounded from grids, without their tables:
+  each cloud is cut into the cells of a grid over its box, the kernel between two cells is
+  at most ``C exp(-(g_x^2 + g_y^2) / (2 var))`` (``g`` the gaps between their columns' and
+  rows' extents), so ``tilde K w_j <= C E_x M_j E_y^T`` at a particle's cell (``M`` the
+  cells' masses); a block whose bound (inflated by 1e-3, far above the tables' rounding)
+  stays below 0.9 keeps the bounds in place of its overlap and fields and is not built.
+  The loop compares these only with thresholds and rebuilds a block whenever its bound
+  exceeds one, so the iterates are those of every cold block built (to the bit:
+  ``tests/solvers/test_fused.py``);
 * a step is *frozen* once it meets ``tol`` and ``gtol``, and from the start if its blocks
   are all cold and its weights start at the reference (its optimum); passes, dual and model
   steps run on the live steps only (their layout is rebuilt when they fall to 0.6 of it
@@ -98,6 +107,6 @@ programming).
 
 from ergodic_dso.solvers.dual._check import problem_error
 from ergodic_dso.solvers.dual._kernels import release_workspace
-from ergodic_dso.solvers.dual._solver import solve_dual
+from ergodic_dso.solvers.dual._solver import compile_kernels, solve_dual
 
-__all__ = ["problem_error", "release_workspace", "solve_dual"]
+__all__ = ["compile_kernels", "problem_error", "release_workspace", "solve_dual"]

@@ -13,6 +13,7 @@ torch functions (as it does on other devices, or with ``backend="torch"``).
 
 from __future__ import annotations
 
+import math
 from types import ModuleType
 
 import numpy as np
@@ -78,6 +79,52 @@ def scan(
         _np(wi.to(kdt).contiguous()), _np(wj.to(kdt).contiguous()), out, store, c, d, s,
     )  # fmt: skip
     return torch.from_numpy(s), torch.from_numpy(c), torch.from_numpy(d)
+
+
+# the grids of the cold blocks' certified bounds (``_numba.tile_fields``): cells per side
+# per sqrt(N), at most TILE_CELLS; the share the bounds are inflated by (far above the
+# tables' rounding, about 1e-6 in float32); where the grids pay: clouds of at least
+# TILE_MIN_PARTICLES (below, a grid's products cost what a table's few thousand entries
+# do) and cold blocks of at least TILE_MIN_ENTRIES entries in all (below, the Python
+# around the grids costs what they save)
+TILE_PER_ROOT = 1.2
+TILE_CELLS = 24
+TILE_MARGIN = 1e-3
+TILE_MIN_PARTICLES = 100
+TILE_MIN_ENTRIES = 1 << 20
+
+
+def tile_cells(N: int, blocks: int) -> int:
+    """Cells per side of the grid over a cloud of ``N`` particles (``1.2 sqrt(N)``, at
+    least 2, at most :data:`TILE_CELLS`) for ``blocks`` cold blocks; 0 where the grids do
+    not pay (fewer than :data:`TILE_MIN_PARTICLES` particles or
+    :data:`TILE_MIN_ENTRIES` entries in all)."""
+    if N < TILE_MIN_PARTICLES or blocks * N * N < TILE_MIN_ENTRIES:
+        return 0
+    return max(2, min(TILE_CELLS, int(TILE_PER_ROOT * math.sqrt(N))))
+
+
+def tile_bounds(
+    XT: Tensor, lo: Tensor, hi: Tensor, Wc: Tensor, a: Tensor, b: Tensor, t: Tensor,
+    var: Tensor, logc: Tensor, kdt: torch.dtype, cells: int,
+) -> tuple[Tensor, Tensor, Tensor]:  # fmt: skip
+    """Upper bounds on blocks' overlaps and fields without their tables
+    (``_numba.tile_fields``): ``XT (A, T, 2, N)``, ``lo, hi (A, T, 2)``, ``Wc (k, A, T,
+    N)`` float64; block ``q`` pairs agent ``a[q]`` with ``b[q]`` at step ``t[q]`` (kernel
+    ``exp(logc - |x - y|^2 / (2 var))``), each cloud on a grid of ``cells x cells`` (at
+    least 1). Returns ``ub (B, k)`` (at each weight set) and
+    ``c0, d0 (B, N)`` (``>= tilde K w_j`` and ``tilde K^T w_i`` at the last), float64, each
+    at least the value the tables of dtype ``kdt`` would give."""
+    B, k, N = a.numel(), Wc.shape[0], XT.shape[-1]
+    ub = np.empty((B, k))
+    c0 = np.empty((B, N))
+    d0 = np.empty((B, N))
+    kernels().tile_fields(
+        _np(XT.contiguous()), _np(lo.contiguous()), _np(hi.contiguous()), _np(Wc.contiguous()),
+        _np(a), _np(b), _np(t), _np(var.contiguous()), _np(logc.contiguous()), max(int(cells), 1),
+        TILE_MARGIN, math.exp(EXP_FLOOR[kdt]), c0, d0, ub,
+    )  # fmt: skip
+    return torch.from_numpy(ub), torch.from_numpy(c0), torch.from_numpy(d0)
 
 
 def build(xa: Tensor, ya: Tensor, kdt: torch.dtype, out: Tensor) -> None:

@@ -368,6 +368,137 @@ def build_blocks(xt, ya, floor, wi, wj, table, store, c, d, s):
             s[b, k] = _dot(wi[b, k], c[b, k])
 
 
+@njit(error_model="numpy", cache=True)
+def _grid(x, lo, hi, G, cell, iv, occ):
+    """The ``G x G`` grid over one cloud's bounding box ``[lo, hi]`` (``x (2, N)``,
+    coordinate-major): ``cell[k, n]`` the column (``k = 0``) and row (``k = 1``) of particle
+    ``n``, ``iv[k, 0/1, g]`` the least and largest coordinate ``k`` of the particles in
+    column/row ``g`` (``+inf, -inf`` where it is empty), ``occ (G, G)`` the cells that hold
+    a particle."""
+    N = x.shape[1]
+    occ[:, :] = False
+    for k in range(2):
+        span = hi[k] - lo[k]
+        scale = G / span if span > 0 else 0.0
+        for g in range(G):
+            iv[k, 0, g] = np.inf
+            iv[k, 1, g] = -np.inf
+        for n in range(N):
+            v = x[k, n]
+            g = min(max(int((v - lo[k]) * scale), 0), G - 1)
+            cell[k, n] = g
+            iv[k, 0, g] = min(iv[k, 0, g], v)
+            iv[k, 1, g] = max(iv[k, 1, g], v)
+    for n in range(N):
+        occ[cell[0, n], cell[1, n]] = True
+
+
+@njit(error_model="numpy", fastmath=_ELEM, cache=True)
+def _gaps(ivi, ivj, k, h, E):
+    """``E[a, b] = exp(-h g_ab^2)``, ``g_ab`` the gap between the intervals of column/row
+    ``a`` of one cloud and ``b`` of the other along coordinate ``k`` (about 0 where either
+    is empty: its gap is infinite, and it holds no mass)."""
+    G = E.shape[0]
+    lo_j, hi_j = ivj[k, 0], ivj[k, 1]
+    for a in range(G):
+        lo_i, hi_i = ivi[k, 0, a], ivi[k, 1, a]
+        row = E[a]
+        for b in range(G):
+            g = max(max(lo_j[b] - hi_i, lo_i - hi_j[b]), 0.0)
+            row[b] = fast_exp(max(-h * g * g, -745.0))
+
+
+@njit(error_model="numpy", fastmath=_SUM, cache=True)
+def _sandwich(L, M, RT, occ, tmp, tmpT, out):
+    """``out = L M RT`` for ``G x G`` matrices where ``occ`` (the cells of the other
+    cloud that hold particles) is set, ``M`` sparse (a cloud's cell masses: at most one
+    nonzero per particle), row by row (``tmp, tmpT`` buffers)."""
+    G = M.shape[0]
+    for a in range(G):
+        for c in range(G):
+            tmp[a, c] = 0.0
+    for a in range(G):
+        for b in range(G):
+            x = M[a, b]
+            if x != 0.0:
+                for c in range(G):
+                    tmp[a, c] += x * RT[b, c]
+    for a in range(G):
+        for c in range(G):
+            tmpT[c, a] = tmp[a, c]
+    for a in range(G):
+        for c in range(G):
+            if occ[a, c]:
+                x = 0.0
+                for b in range(G):
+                    x += L[a, b] * tmpT[c, b]
+                out[a, c] = x
+
+
+@njit(error_model="numpy", cache=True)
+def tile_fields(XT, lo, hi, Wc, a, b, t, var, logc, G, margin, floor, c0, d0, ub):
+    """Upper bounds on the overlaps and fields of blocks from a grid over each cloud,
+    without their tables (``_tables._pair_blocks``'s cold blocks, planar particles).
+
+    ``XT (A, T, 2, N)`` the particles, ``lo, hi (A, T, 2)`` their bounding boxes, ``Wc (k,
+    A, T, N)`` weight sets; block ``q`` pairs agent ``a[q]`` with ``b[q]`` at step ``t[q]``,
+    its kernel ``exp(logc - |x - y|^2 / (2 var))``. Each cloud is cut into the ``G x G``
+    cells of a grid over its box; for particles in columns ``a_x, b_x`` and rows ``a_y,
+    b_y`` the kernel is at most ``C E_x[a_x, b_x] E_y[a_y, b_y]`` (``C = exp(logc)``,
+    ``E = exp(-g^2 / (2 var))`` with ``g`` the gap between the columns' (rows') extents), so
+    with ``M`` the clouds' cell masses ``tilde K w_j <= F_i[cell(n)]``, ``F_i = C E_x M_j
+    E_y^T``, and ``w_i^T tilde K w_j <= sum M_i F_i``. Writes ``ub[q, k]`` that bound for
+    weight set ``k``, and for the last set the fields' bounds ``c0[q, n] >= (tilde K
+    w_j)_n`` and ``d0[q, m] >= (tilde K^T w_i)_m``; each is inflated by ``1 + margin`` and
+    by the tables' floor ``floor`` (an entry is at least that) so that it bounds the
+    tables' rounded values too."""
+    nq, k, N = a.shape[0], Wc.shape[0], XT.shape[3]
+    cell_i = np.empty((2, N), dtype=np.int64)
+    cell_j = np.empty((2, N), dtype=np.int64)
+    iv_i = np.empty((2, 2, G))
+    iv_j = np.empty((2, 2, G))
+    Mi, Mj, Ex, Ey = np.empty((G, G)), np.empty((G, G)), np.empty((G, G)), np.empty((G, G))
+    ExT, EyT, tmp = np.empty((G, G)), np.empty((G, G)), np.empty((G, G))
+    F, Fd, tmpT = np.empty((G, G)), np.empty((G, G)), np.empty((G, G))
+    occ_i, occ_j = np.empty((G, G), dtype=np.bool_), np.empty((G, G), dtype=np.bool_)
+    up = 1.0 + margin
+    for q in range(nq):
+        ai, bj, tq = a[q], b[q], t[q]
+        _grid(XT[ai, tq], lo[ai, tq], hi[ai, tq], G, cell_i, iv_i, occ_i)
+        _grid(XT[bj, tq], lo[bj, tq], hi[bj, tq], G, cell_j, iv_j, occ_j)
+        h = 0.5 / var[q]
+        C = math.exp(logc[q])
+        _gaps(iv_i, iv_j, 0, h, Ex)
+        _gaps(iv_i, iv_j, 1, h, Ey)
+        for g1 in range(G):
+            for g2 in range(G):
+                ExT[g1, g2] = Ex[g2, g1]
+                EyT[g1, g2] = Ey[g2, g1]
+        for kk in range(k):
+            wi, wj = Wc[kk, ai, tq], Wc[kk, bj, tq]
+            Mi[:, :] = 0.0
+            Mj[:, :] = 0.0
+            si = 0.0
+            sj = 0.0
+            for n in range(N):
+                Mi[cell_i[0, n], cell_i[1, n]] += wi[n]
+                Mj[cell_j[0, n], cell_j[1, n]] += wj[n]
+                si += wi[n]
+                sj += wj[n]
+            _sandwich(Ex, Mj, EyT, occ_i, tmp, tmpT, F)  # F = E_x M_j E_y^T
+            tot = 0.0
+            for gx in range(G):
+                for gy in range(G):
+                    if occ_i[gx, gy]:
+                        tot += Mi[gx, gy] * F[gx, gy]
+            ub[q, kk] = up * C * tot + floor * si * sj
+            if kk == k - 1:
+                _sandwich(ExT, Mi, Ey, occ_j, tmp, tmpT, Fd)  # the transposed block's
+                for n in range(N):
+                    c0[q, n] = up * C * F[cell_i[0, n], cell_i[1, n]] + floor * sj
+                    d0[q, n] = up * C * Fd[cell_j[0, n], cell_j[1, n]] + floor * si
+
+
 @njit(error_model="numpy", inline="always")
 def _fetch_ahead(Kb, Kn, more, n, N, step):
     """Prefetch the row ``_PREFETCH_ROWS`` rows after row ``n`` of table ``Kb``, in the next

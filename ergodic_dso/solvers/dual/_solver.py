@@ -256,3 +256,40 @@ def _finish(problem: CouplingProblem, tb: Tables, out: Outcome, t0: float) -> So
         evaluations=out.passes,
         message=out.message,
     )
+
+
+def _warm_problems() -> list[CouplingProblem]:
+    """Two small per-step problems whose solves call every kernel of the fused path: a
+    pair (one constraint per step: the scalar dual) and three agents in a crossing (the
+    matrix dual, cold blocks and their checks)."""
+    g = torch.Generator().manual_seed(0)
+    T, N = 4, 12
+    t = torch.linspace(0.0, 1.0, T, dtype=torch.float64)[:, None, None]
+    out = []
+    for A in (2, 3):
+        parts = []
+        for a in range(A):
+            ang = torch.tensor(2 * math.pi * a / A, dtype=torch.float64)
+            start = torch.stack([ang.cos(), ang.sin()])
+            x = start * (1.0 - 2.0 * t) + 0.3 * torch.randn(T, N, 2, generator=g,
+                                                            dtype=torch.float64)  # fmt: skip
+            parts.append(ParticlePreference(x, None, 0.2))
+        out.append(CouplingProblem(parts, max_overlap=0.05))
+    return out
+
+
+def compile_kernels() -> float:
+    """Compile now, or load from numba's cache, the fused kernels of :func:`solve_dual`
+    and its compiled loop for float32 and float64 (by solving two small problems), so
+    that no planning call pays it (about half a minute on a fresh install, under a second
+    from the cache); returns the seconds it took (0 without numba)."""
+    from ergodic_dso.solvers.dual import _fused
+
+    if _fused.kernels() is None:
+        return 0.0
+    t0 = time.perf_counter()
+    for problem in _warm_problems():
+        for dtype in (torch.float32, torch.float64):
+            solve_dual(problem, dtype=dtype, backend="numba")
+    return time.perf_counter() - t0
+

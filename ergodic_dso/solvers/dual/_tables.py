@@ -218,7 +218,7 @@ def build_tables(
     free, T, N = problem.free_agents, problem.T, geo.X.shape[2]
     dev = problem.device
     sweep = _fused.scan if fused else scan
-    pb = _pair_blocks(problem, geo, kdt, wdt, sweep)
+    pb = _pair_blocks(problem, geo, kdt, wdt, sweep, tiles=fused)
     fx = _fixed_blocks(problem, geo, kdt, wdt, sweep)
     wr = _wall_rows(problem, geo, wdt)
     cold, start = pb.cold, geo.start
@@ -374,12 +374,55 @@ def _candidates(
     )
 
 
+def _scan_cold(
+    geo: _Geometry, blk: _Candidates, xa: Tensor, ya: Tensor, wi: Tensor, wj: Tensor,
+    kdt: torch.dtype, scan, tiles: bool,
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:  # fmt: skip
+    """The cold group's (blocks ``n_hot:`` of ``blk``) overlaps at the reference and at
+    the start ``(B,)`` and fields at the start ``c0, d0 (B, N)``: swept from their
+    coordinates ``xa, ya`` (the weights ``wi, wj (B0, k, N)``: the reference, then the
+    start where it differs) and dropped. With ``tiles`` (the fused kernels, planar
+    particles), bounds from a grid over each cloud first (:func:`._fused.tile_bounds`):
+    a block whose bound stays below ``HOT`` at the start and 1 at the reference keeps the
+    bounds in place of its overlaps and fields and is not swept. The loop only compares
+    them with thresholds, and a block is rebuilt whenever its bound exceeds one, so its
+    decisions are those of the exact values."""
+    nh = blk.n_hot
+    XT = geo.XT
+    cells = _fused.tile_cells(XT.shape[3], xa.shape[0] - nh) if tiles else 0
+    if cells and XT.shape[2] == 2:
+        sl = slice(nh, None)
+        Wc = torch.stack([geo.Wall] if geo.start_is_ref else [geo.Wall, geo.Wstart])
+        ub, c0, d0 = _fused.tile_bounds(
+            XT, geo.lo, geo.hi, Wc, blk.a[sl], blk.b[sl], blk.t[sl], blk.var[sl], blk.logc[sl],
+            kdt, cells,
+        )  # fmt: skip
+        s_ref, s = ub[:, 0], ub[:, -1]
+        sweep = torch.nonzero((s >= HOT) | (s_ref > 1.0)).squeeze(-1)
+        if sweep.numel():
+            q = sweep + nh
+            ss, cs, ds = scan(xa[q], ya[q], wi[q], wj[q], kdt, None)
+            s_ref = s_ref.index_copy(0, sweep, ss[:, 0].double())
+            s = s.index_copy(0, sweep, ss[:, -1].double())
+            c0 = c0.index_copy(0, sweep, cs[:, -1].double())
+            d0 = d0.index_copy(0, sweep, ds[:, -1].double())
+        return s_ref, s, c0, d0
+    s, c, d = scan(xa[nh:], ya[nh:], wi[nh:], wj[nh:], kdt, None)
+    return s[:, 0], s[:, -1], c[:, -1], d[:, -1]
+
+
 def _pair_blocks(
-    problem: CouplingProblem, geo: _Geometry, kdt: torch.dtype, wdt: torch.dtype, scan=scan
+    problem: CouplingProblem,
+    geo: _Geometry,
+    kdt: torch.dtype,
+    wdt: torch.dtype,
+    scan=scan,
+    tiles: bool = False,
 ) -> _PairBlocks:
     """The free-free blocks: the hot ones built into the workspace, the cold ones scanned
-    (their overlaps and fields at the start) and dropped (``scan``: the torch sweep or its
-    fused twin)."""
+    (their overlaps and fields at the start, or bounds on them: :func:`_scan_cold`) and
+    dropped (``scan``: the torch sweep or its fused twin; ``tiles``: the cold blocks'
+    bounds from grids first)."""
     T, d, N = problem.T, problem.d, geo.X.shape[2]
     dev = problem.device
     fset = set(problem.free_agents)
@@ -410,17 +453,17 @@ def _pair_blocks(
             table = workspace(B0 * N * N, kdt, dev, "hot").view(B0, N, N)
             sh, ch_, dh = scan(xa[:nh], ya[:nh], wi[:nh], wj[:nh], kdt, table[:nh])
             # the cold blocks are not stored: rebuilt from their coordinates when needed
-            sc, cc_, dc_ = scan(xa[nh:], ya[nh:], wi[nh:], wj[nh:], kdt, None)
-            cold_c0, cold_d0 = cc_[:, -1].to(wdt), dc_[:, -1].to(wdt)
+            sc_ref, sc, cold_c0, cold_d0 = _scan_cold(geo, blk, xa, ya, wi, wj, kdt, scan, tiles)
+            cold_c0, cold_d0 = cold_c0.to(wdt), cold_d0.to(wdt)
             passes = 1
-            ref_ok = bool((sh[:, 0] <= 1.0).all()) and bool((sc[:, 0] <= 1.0).all())
+            ref_ok = bool((sh[:, 0] <= 1.0).all()) and bool((sc_ref <= 1.0).all())
             bi_all = afree[a_] * T + t_
             bj_all = afree[b_] * T + t_
             pr = blk.pair
             hot = _Blocks(table[:nh], bi_all[:nh], bj_all[:nh], t_[:nh], pr[:nh])
             cold = _Blocks(None, bi_all[nh:], bj_all[nh:], t_[nh:], pr[nh:])
             cold_xa, cold_ya = xa[nh:], ya[nh:]
-            s_cold = sc[:, -1].to(wdt)
+            s_cold = sc.to(wdt)
             c0, d0 = ch_[:, -1].to(wdt), dh[:, -1].to(wdt)
     return _PairBlocks(
         hot=hot, cold=cold, table=table, s_cold=s_cold, c0=c0, d0=d0, cold_c0=cold_c0,
