@@ -506,6 +506,30 @@ def test_fused_layout_is_the_torch_layout(name):
                     assert x == y, f.name
 
 
+@needs_numba
+@pytest.mark.parametrize("kdt", [F32, F64])
+@pytest.mark.parametrize("scale", [0.01, 1.0, 30.0])
+def test_fused_augmented_coordinates_are_the_torch_ones_to_the_bit(kdt, scale):
+    """``_fused.augmented`` (one kernel for planar particles) gives the coordinates of
+    ``_kernels.augmented`` to the bit (the same float64 expressions in the same order,
+    rounded once to the tables' dtype), for clouds and gaps from 0.01 to 30 units; other
+    dimensions go to the tensor operations."""
+    g = torch.Generator().manual_seed(int(scale * 100))
+    A, T, N, B = 5, 7, 50, 200
+    for d in (2, 3):
+        xc = scale * torch.randn(A, T, d, N, generator=g, dtype=F64)
+        mu = scale * torch.randn(A, T, d, generator=g, dtype=F64)
+        ia = torch.randint(0, A, (B,), generator=g)
+        ja = (ia + 1) % A
+        t = torch.randint(0, T, (B,), generator=g)
+        var = torch.rand(B, generator=g, dtype=F64) * 0.5 + 1e-3
+        logc = 5.0 * torch.randn(B, generator=g, dtype=F64)
+        xa, ya = augmented(xc, ia, ja, t, mu, var, logc, kdt)
+        fa, fy = _fused.augmented(xc, ia, ja, t, mu, var, logc, kdt)
+        assert fa.shape == xa.shape and fy.shape == ya.shape and fa.dtype == kdt
+        assert torch.equal(fa, xa) and torch.equal(fy, ya)
+
+
 # ------------------------------------------------------------ the cold blocks' grids
 
 

@@ -4,8 +4,11 @@ Each function here takes and returns what its torch twin does (named in its docs
 runs a numba kernel of :mod:`~ergodic_dso.solvers.dual._numba` on the CPU, one thread:
 one sweep per block builds its exponent, its fast ``exp`` and both products; one pass reads
 each table once for both products and every weight set; the subproblem's dual runs its
-Newton steps without a tensor operation per step. ``tests/solvers/test_fused.py`` holds them
-to their twins.
+Newton steps without a tensor operation per step; the blocks' augmented coordinates are
+one kernel with the tensor operations' roundings. :func:`tile_bounds` has no twin: it
+bounds the cold blocks from grids over the clouds so that most of them are never built
+(the torch path builds them all, and the two give the same iterates).
+``tests/solvers/test_fused.py`` holds them to their twins.
 
 numba is optional: :func:`kernels` is ``None`` without it, and the solver then uses the
 torch functions (as it does on other devices, or with ``backend="torch"``).
@@ -22,6 +25,7 @@ from torch import Tensor
 
 from ergodic_dso._compat import KERNEL_BACKENDS, kernel_module, optional_module
 from ergodic_dso.solvers.dual._kernels import EXP_FLOOR
+from ergodic_dso.solvers.dual._kernels import augmented as _augmented
 
 BACKENDS = KERNEL_BACKENDS
 
@@ -125,6 +129,25 @@ def tile_bounds(
         TILE_MARGIN, math.exp(EXP_FLOOR[kdt]), c0, d0, ub,
     )  # fmt: skip
     return torch.from_numpy(ub), torch.from_numpy(c0), torch.from_numpy(d0)
+
+
+def augmented(
+    xc: Tensor, ia: Tensor, ja: Tensor, t: Tensor, mu: Tensor, var: Tensor, logc: Tensor,
+    kdt: torch.dtype,
+) -> tuple[Tensor, Tensor]:  # fmt: skip
+    """:func:`ergodic_dso.solvers.dual._kernels.augmented` (the same values to the bit) in
+    one kernel for planar particles (``_numba.augmented_into``), the tensor operations
+    otherwise."""
+    if xc.shape[2] != 2:
+        return _augmented(xc, ia, ja, t, mu, var, logc, kdt)
+    B, N = ia.numel(), xc.shape[3]
+    xt = np.empty((B, 4, N), dtype=_NP[kdt])
+    ya = np.empty((B, 4, N), dtype=_NP[kdt])
+    kernels().augmented_into(
+        _np(xc.contiguous()), _np(ia), _np(ja), _np(t), _np(mu.contiguous()),
+        _np(var.contiguous()), _np(logc.contiguous()), xt, ya,
+    )  # fmt: skip
+    return torch.from_numpy(xt).transpose(1, 2), torch.from_numpy(ya)
 
 
 def build(xa: Tensor, ya: Tensor, kdt: torch.dtype, out: Tensor) -> None:

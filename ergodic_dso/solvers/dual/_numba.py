@@ -369,6 +369,40 @@ def build_blocks(xt, ya, floor, wi, wj, table, store, c, d, s):
 
 
 @njit(error_model="numpy", cache=True)
+def augmented_into(xc, ia, ja, t, mu, var, logc, xt, ya):
+    """``_kernels.augmented`` for planar particles (``d = 2``), the same roundings: every
+    value is the float64 expression the tensor operations evaluate, in their order and
+    without contraction, then rounded to the tables' dtype. ``xc (A, T, 2, N)`` the
+    centred particles, ``mu (A, T, 2)``, blocks ``(ia[b], ja[b], t[b])``, ``var, logc
+    (B,)``; writes ``xt, ya (B, 4, N)`` (``xt`` the transposed ``xa``)."""
+    B, N = ia.shape[0], xc.shape[3]
+    dt = xt.dtype
+    for b in range(B):
+        ai, aj, tb = ia[b], ja[b], t[b]
+        D0 = mu[ai, tb, 0] - mu[aj, tb, 0]
+        D1 = mu[ai, tb, 1] - mu[aj, tb, 1]
+        h = 0.5 / var[b]
+        h2 = 2.0 * h
+        dd = D0 * D0 + D1 * D1
+        lc = logc[b]
+        xi0, xi1 = xc[ai, tb, 0], xc[ai, tb, 1]
+        xj0, xj1 = xc[aj, tb, 0], xc[aj, tb, 1]
+        for n in range(N):
+            a0, a1 = xi0[n], xi1[n]
+            e0, e1 = a0 + D0, a1 + D1
+            xt[b, 0, n] = dt.type(a0 * h2)
+            xt[b, 1, n] = dt.type(a1 * h2)
+            xt[b, 2, n] = dt.type(lc - h * (e0 * e0 + e1 * e1))
+            xt[b, 3, n] = 1.0
+            c0, c1 = xj0[n], xj1[n]
+            f0, f1 = c0 - D0, c1 - D1
+            ya[b, 0, n] = dt.type(c0)
+            ya[b, 1, n] = dt.type(c1)
+            ya[b, 2, n] = 1.0
+            ya[b, 3, n] = dt.type(h * (dd - (f0 * f0 + f1 * f1)))
+
+
+@njit(error_model="numpy", cache=True)
 def _grid(x, lo, hi, G, cell, iv, occ):
     """The ``G x G`` grid over one cloud's bounding box ``[lo, hi]`` (``x (2, N)``,
     coordinate-major): ``cell[k, n]`` the column (``k = 0``) and row (``k = 1``) of particle

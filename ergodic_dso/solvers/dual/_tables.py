@@ -13,7 +13,9 @@ from torch import Tensor
 
 from ergodic_dso.problem.coupling import CouplingProblem
 from ergodic_dso.solvers.dual import _fused
-from ergodic_dso.solvers.dual._kernels import EXP_FLOOR, augmented, scan, workspace
+from ergodic_dso.solvers.dual._kernels import EXP_FLOOR, workspace
+from ergodic_dso.solvers.dual._kernels import augmented as _augmented
+from ergodic_dso.solvers.dual._kernels import scan as _scan
 
 NEG = -1e30  # log of a zero weight (finite, so that differences of logs stay finite)
 HOT = 0.9  # blocks starting below this fraction of their bound are only checked
@@ -217,9 +219,8 @@ def build_tables(
     geo = _geometry(problem, l0)
     free, T, N = problem.free_agents, problem.T, geo.X.shape[2]
     dev = problem.device
-    sweep = _fused.scan if fused else scan
-    pb = _pair_blocks(problem, geo, kdt, wdt, sweep, tiles=fused)
-    fx = _fixed_blocks(problem, geo, kdt, wdt, sweep)
+    pb = _pair_blocks(problem, geo, kdt, wdt, fused)
+    fx = _fixed_blocks(problem, geo, kdt, wdt, fused)
     wr = _wall_rows(problem, geo, wdt)
     cold, start = pb.cold, geo.start
     tb = Tables(
@@ -337,10 +338,15 @@ def _candidates(
     # where the boxes cannot rule out that every entry is above 1, a lower bound on
     # the largest distance (to one particle of the other cloud) nearly always can;
     # what is left is checked exactly
-    y0 = XT[ja].gather(3, first_ok[ja][..., None, None].expand(-1, -1, d, 1))
-    dx = XT[ia] - y0  # (P, T, d, N)
-    far = torch.where(usable[ia], sum(dx[:, :, k] ** 2 for k in range(d)), -big).amax(-1)
-    unsure = (far < thr) & cand
+    # (on the candidates only)
+    pc, tc = torch.nonzero(cand, as_tuple=True)
+    unsure = torch.zeros_like(cand)
+    if pc.numel():
+        ic, jc = ia[pc], ja[pc]
+        y0 = XT[jc, tc, :, first_ok[jc, tc]]  # (M, d)
+        dx = XT[ic, tc] - y0.unsqueeze(-1)  # (M, d, N)
+        far = torch.where(usable[ic, tc], sum(dx[:, k] ** 2 for k in range(d)), -big).amax(-1)
+        unsure[pc, tc] = far < thr[pc, tc]
     if bool(unsure.any()):
         pu, tu = torch.nonzero(unsure, as_tuple=True)
         xi, xj = X[ia[pu], tu], X[ja[pu], tu]
@@ -416,13 +422,13 @@ def _pair_blocks(
     geo: _Geometry,
     kdt: torch.dtype,
     wdt: torch.dtype,
-    scan=scan,
-    tiles: bool = False,
+    fused: bool = False,
 ) -> _PairBlocks:
     """The free-free blocks: the hot ones built into the workspace, the cold ones scanned
     (their overlaps and fields at the start, or bounds on them: :func:`_scan_cold`) and
-    dropped (``scan``: the torch sweep or its fused twin; ``tiles``: the cold blocks'
-    bounds from grids first)."""
+    dropped (``fused``: the fused kernels' coordinates and sweep, and the cold blocks'
+    bounds from grids first; else the tensor operations)."""
+    scan, augmented = (_fused.scan, _fused.augmented) if fused else (_scan, _augmented)
     T, d, N = problem.T, problem.d, geo.X.shape[2]
     dev = problem.device
     fset = set(problem.free_agents)
@@ -453,7 +459,7 @@ def _pair_blocks(
             table = workspace(B0 * N * N, kdt, dev, "hot").view(B0, N, N)
             sh, ch_, dh = scan(xa[:nh], ya[:nh], wi[:nh], wj[:nh], kdt, table[:nh])
             # the cold blocks are not stored: rebuilt from their coordinates when needed
-            sc_ref, sc, cold_c0, cold_d0 = _scan_cold(geo, blk, xa, ya, wi, wj, kdt, scan, tiles)
+            sc_ref, sc, cold_c0, cold_d0 = _scan_cold(geo, blk, xa, ya, wi, wj, kdt, scan, fused)
             cold_c0, cold_d0 = cold_c0.to(wdt), cold_d0.to(wdt)
             passes = 1
             ref_ok = bool((sh[:, 0] <= 1.0).all()) and bool((sc_ref <= 1.0).all())
@@ -472,9 +478,12 @@ def _pair_blocks(
 
 
 def _fixed_blocks(
-    problem: CouplingProblem, geo: _Geometry, kdt: torch.dtype, wdt: torch.dtype, scan=scan
-) -> _FixedBlocks:
-    """The blocks of a free agent with a fixed partner, reduced to their fields."""
+    problem: CouplingProblem, geo: _Geometry, kdt: torch.dtype, wdt: torch.dtype,
+    fused: bool = False,
+) -> _FixedBlocks:  # fmt: skip
+    """The blocks of a free agent with a fixed partner, reduced to their fields (``fused``:
+    by the fused kernels)."""
+    scan, augmented = (_fused.scan, _fused.augmented) if fused else (_scan, _augmented)
     T, N = problem.T, geo.X.shape[2]
     dev = problem.device
     fset = set(problem.free_agents)
