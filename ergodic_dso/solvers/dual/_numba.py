@@ -1026,9 +1026,11 @@ def _step_row(w, D1, D2, u0, u1, floor, dead, step, w_out, l_out):
 
 
 @njit(error_model="numpy", fastmath=_SUM, cache=True)
-def _model(w, lr, wt, D, Dc, c, s, lam, bi, bt, xi, cx, wi, mw, con_t, rowstep, rho, F, T):
+def _model(w, lr, wt, Da, Db, cc, pc, c, s, lam, bi, bt, xi, cx, wi, mw, con_t, rowstep, rho, F,
+           T):  # fmt: skip
     """The coefficients ``u (T, 2)`` of the two-direction step (``_newton.model_step``):
-    ``D (2, F*T, N)`` the directions, ``Dc (2, nb, N)`` their fields, ``lr = log w - log v``,
+    ``Da, Db (F*T, N)`` the directions (``w' - w`` and the previous step), their fields
+    ``cc[:, 1]`` and ``pc (nb, N)`` (``cc (nb, 2, N)`` the pass's), ``lr = log w - log v``,
     ``wt = w'``; ``c, s, lam`` the blocks' fields, the values and multipliers."""
     FT, N = w.shape
     nb, nx, nw = bi.shape[0], xi.shape[0], wi.shape[0]
@@ -1038,7 +1040,7 @@ def _model(w, lr, wt, D, Dc, c, s, lam, bi, bt, xi, cx, wi, mw, con_t, rowstep, 
     for r in range(FT):  # (local sums: the row loops vectorise)
         t = rowstep[r]
         g0 = g1 = h00 = h01 = h11 = 0.0
-        D0, D1, lrr, wr = D[0, r], D[1, r], lr[r], w[r]
+        D0, D1, lrr, wr = Da[r], Db[r], lr[r], w[r]
         for n in range(N):
             x = wr[n]
             winv = 1.0 / max(x, tiny) if x > 0 else 0.0
@@ -1058,7 +1060,7 @@ def _model(w, lr, wt, D, Dc, c, s, lam, bi, bt, xi, cx, wi, mw, con_t, rowstep, 
     for b in range(nb):
         i, t = bi[b], bt[b]
         a0 = a1 = B00 = B01 = B10 = B11 = 0.0
-        Di0, Di1, cb, wi_, E0, E1 = D[0, i], D[1, i], c[b], w[i], Dc[0, b], Dc[1, b]
+        Di0, Di1, cb, wi_, E0, E1 = Da[i], Db[i], c[b], w[i], cc[b, 1], pc[b]
         for n in range(N):
             a0 += Di0[n] * cb[n] + E0[n] * wi_[n]
             a1 += Di1[n] * cb[n] + E1[n] * wi_[n]
@@ -1073,11 +1075,11 @@ def _model(w, lr, wt, D, Dc, c, s, lam, bi, bt, xi, cx, wi, mw, con_t, rowstep, 
         H[t, 1, 0] += q * (B10 + B01)
         H[t, 1, 1] += q * 2.0 * B11
     for x in range(nx):
-        a[nb + x, 0] = _dot(D[0, xi[x]], cx[x])
-        a[nb + x, 1] = _dot(D[1, xi[x]], cx[x])
+        a[nb + x, 0] = _dot(Da[xi[x]], cx[x])
+        a[nb + x, 1] = _dot(Db[xi[x]], cx[x])
     for y in range(nw):
-        a[nb + nx + y, 0] = _dot(D[0, wi[y]], mw[y])
-        a[nb + nx + y, 1] = _dot(D[1, wi[y]], mw[y])
+        a[nb + nx + y, 0] = _dot(Da[wi[y]], mw[y])
+        a[nb + nx + y, 1] = _dot(Db[wi[y]], mw[y])
     for e in range(nb + nx + nw):
         t = con_t[e]
         act = 1.0 if (lam[e] > 0 or s[e] > 1.0) else 0.0
@@ -1106,7 +1108,7 @@ def _model(w, lr, wt, D, Dc, c, s, lam, bi, bt, xi, cx, wi, mw, con_t, rowstep, 
         t = rowstep[r]
         v0, v1 = v[t, 0], v[t, 1]
         for n in range(N):
-            delta = v0 * D[0, r, n] + v1 * D[1, r, n]
+            delta = v0 * Da[r, n] + v1 * Db[r, n]
             if delta < 0:
                 need[t] = max(need[t], -delta / (0.9 * wt[r, n] + tiny))
     u = np.empty((T, 2))
@@ -1137,26 +1139,22 @@ def advance(
             W[1, r, n] = W[0, r, n] - w[r, n]
     # the pass over the blocks of the live steps; the others keep their fields
     sel = np.empty(nb, dtype=np.bool_)
-    cc = np.zeros((nb, 2, N), dtype=dt)
-    dd = np.zeros((nb, 2, N), dtype=dt)
+    cc = np.empty((nb, 2, N), dtype=dt)  # (the pass writes the rows it selects)
+    dd = np.empty((nb, 2, N), dtype=dt)
     for b in range(nb):
         sel[b] = keep[bt[b]]
         if not sel[b]:
             cc[b, 0] = c[b]
             dd[b, 0] = d[b]
+            cc[b, 1] = 0.0
+            dd[b, 1] = 0.0
     pass_blocks(K, blk, bi, bj, W, sel, cc, dd)
     u = np.zeros((T, 2))
     u[:, 0] = 1.0
     if has_prev and accelerate:
-        D = np.empty((2, FT, N), dtype=dt)
-        D[0] = W[1]
-        D[1] = prev_w
-        Dc = np.empty((2, nb, N), dtype=dt)
-        Dc[0] = cc[:, 1]
-        Dc[1] = prev_c
         lr = l - lv
-        u = _model(w, lr, W[0], D, Dc, c, s, lam, bi, bt, xi, cx, wi, mw, con_t, rowstep, rho,
-                   F, T)  # fmt: skip
+        u = _model(w, lr, W[0], W[1], prev_w, cc, prev_c, c, s, lam, bi, bt, xi, cx, wi, mw,
+                   con_t, rowstep, rho, F, T)  # fmt: skip
     for t in range(T):
         if not keep[t]:
             u[t, 0] = 0.0
