@@ -33,6 +33,9 @@ _DUAL_REL = 0.03  # dual tolerance relative to the violation (inexact early)
 _SHRINK = 0.6  # rebuild the layout when the live steps fall to this fraction of it
 _SHRINK_MIN = 4096  # ... and the frozen steps hold this many gradient entries (F S N each)
 _GTOL_FLOOR = 0.1  # the stationarity tolerance of a step is at least this share of gtol
+_DUAL_FLOOR = 0.1  # ... and the dual tolerance at least this share of tol
+_STALLED = 0.99  # a violated, unmoving step whose violation keeps this share of the last: stalled
+_DIVERGE = 1e12  # multipliers above this diverge: the bounds cannot be met together
 _STALL = 8  # iterations a violated step may stay put before it is declared infeasible
 _CHECK_EVERY = 4  # outer iterations between checks of the blocks left out of the passes
 
@@ -110,7 +113,7 @@ class Event(IntEnum):
 
     CHECK = 0  # an iteration's first half made: the cold blocks are due for a check
     DONE = 1  # every step frozen
-    DIVERGED = 2  # multipliers above 1e12
+    DIVERGED = 2  # multipliers above _DIVERGE
     LAST = 3  # the last iteration's first half made
     SHRINK = 4  # an iteration made: the live steps fit a smaller layout
     FAILED = 5  # non-finite objective or stationarity
@@ -134,6 +137,9 @@ class _Rules(NamedTuple):
     shrink: float = _SHRINK
     shrink_min: int = _SHRINK_MIN
     promote: float = _PROMOTE
+    dual_floor: float = _DUAL_FLOOR
+    stalled: float = _STALLED
+    diverge: float = _DIVERGE
 
 
 @dataclass
@@ -263,7 +269,7 @@ def run_loop(
                 )
             break
         elif event == Event.DIVERGED:
-            bad = torch.unique(lay.steps[lay.con_t[st.lam > 1e12]]).tolist()
+            bad = torch.unique(lay.steps[lay.con_t[st.lam > _DIVERGE]]).tolist()
             status = Status.INFEASIBLE
             message = f"the multipliers diverge: the bounds cannot be met together at steps {bad}"
             break
@@ -355,7 +361,7 @@ def _segment(
         tail = False
         if not live.any():
             return Event.DONE, it, last
-        if float(st.lam.max()) > 1e12:
+        if float(st.lam.max()) > _DIVERGE:
             return Event.DIVERGED, it, last
         if it == max_iter - 1:
             return Event.LAST, it, last
@@ -393,7 +399,7 @@ def _subproblem(
     (warm-started from ``st.lam``, which takes the new multipliers): its solution ``log w'
     (F*Tl, N)`` and the Newton steps made. (With ``tb.fused``: its fused twin.)"""
     # per step: inexact while far from feasible, as accurate as needed close to it
-    dual_tol = [max(_DUAL_REL * vprev[t], 0.1 * opts.tol) for t in st.steps]
+    dual_tol = [max(_DUAL_REL * vprev[t], _DUAL_FLOOR * opts.tol) for t in st.steps]
     if tb.fused:
         return _fused.subproblem(tb, lay, st, dual_tol, opts)
     l_l, c_l, d_l, s_l, lam_l, lv_l = st.l, st.c, st.d, st.s, st.lam, st.lv
@@ -431,7 +437,7 @@ def _judge(
         gt = min(max(gtol * math.sqrt(max(2.0 * kl[j], 0.0)), _GTOL_FLOOR * gtol), gtol)
         # a violated step whose weights no longer move cannot be repaired: its
         # linearised constraints have no solution (the multipliers grow without bound)
-        if v > tol and rs <= gt and v >= 0.99 * vprev[t]:
+        if v > tol and rs <= gt and v >= _STALLED * vprev[t]:
             stall[t] += 1
         else:
             stall[t] = 0

@@ -1302,8 +1302,9 @@ def run_segment(
     gcon, E, F, Tl, lsteps, L, Wt, C, Dd, S, PW, PC, PD, cur, has_prev, lam, lv, lt,
     vprev, stall, stuck, live, tol, gtol, tau, rho, accelerate, max_newton, floor,
     reg_scalar, reg_matrix, tiny, it, tail, max_iter, since_check, check_every, check_cold,
-    n_pass, rest_viol, rest_finite, shrink, shrink_min, stall_max, dual_rel, gtol_floor, rec,
-    rec_kl, fw, rows, cbi, cbj, c0, d0, wi0, wj0, alive, thr, s_cold,
+    n_pass, rest_viol, rest_finite, shrink, shrink_min, stall_max, dual_rel, gtol_floor,
+    dual_floor, stalled, diverge, rec, rec_kl, fw, rows, cbi, cbj, c0, d0, wi0, wj0, alive, thr,
+    s_cold,
 ):  # fmt: skip
     """Outer iterations of the loop on one layout (``_loop.run_loop``), until something
     the kernels cannot do is due: the same kernels, in the same order, on the same values
@@ -1344,7 +1345,7 @@ def run_segment(
                 return _EV_END, it, cur, has_prev, since_check, n_pass, inner, last_rec, checked
             l, w, c, d, s = L[cur], Wt[cur], C[cur], Dd[cur], S[cur]
             for j in range(Tl):
-                dtol[j] = _pmax(dual_rel * vprev[lsteps[j]], 0.1 * tol)
+                dtol[j] = _pmax(dual_rel * vprev[lsteps[j]], dual_floor * tol)
             src, r, lamg, base = subproblem_inputs(
                 c, d, cx, mw, s, lam, flatpos, both, lv, l, tau, Tl * E
             )
@@ -1385,7 +1386,7 @@ def run_segment(
                 t = lsteps[j]
                 v, rs, kl = stats[0, j], stats[1, j], stats[2, j]
                 gt = _pmin(_pmax(gtol * math.sqrt(_pmax(2.0 * kl, 0.0)), gtol_floor * gtol), gtol)
-                if v > tol and rs <= gt and v >= 0.99 * vprev[t]:
+                if v > tol and rs <= gt and v >= stalled * vprev[t]:
                     stall[t] += 1
                 else:
                     stall[t] = 0
@@ -1423,7 +1424,7 @@ def run_segment(
                 top = lam[e]
                 break
             top = _pmax(top, lam[e])
-        if top > 1e12:
+        if top > diverge:
             return _EV_DIVERGED, it, cur, has_prev, since_check, n_pass, inner, last_rec, checked
         if it == max_iter - 1:
             return _EV_LAST, it, cur, has_prev, since_check, n_pass, inner, last_rec, checked
