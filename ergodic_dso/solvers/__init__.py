@@ -7,7 +7,7 @@ starts), :mod:`~.quasi_newton`, :mod:`~.al` (the augmented Lagrangian), :mod:`~.
 (:data:`SOLVERS`).
 """
 
-from ergodic_dso.solvers._compile import compile_kernels
+from ergodic_dso.solvers._compile import compile_kernels, ensure_compiled
 from ergodic_dso.solvers._front import AUTO, SOLVERS, pick_method, solve
 from ergodic_dso.solvers.result import SolveResult, Status
 from ergodic_dso.solvers.warm import (
@@ -25,6 +25,7 @@ __all__ = [
     "Status",
     "WarmStart",
     "compile_kernels",
+    "ensure_compiled",
     "pick_method",
     "receding_candidates",
     "shift_curvature",

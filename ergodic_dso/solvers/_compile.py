@@ -4,7 +4,9 @@ from __future__ import annotations
 
 from ergodic_dso.solvers import al, dual, trajectory
 
-__all__ = ["compile_kernels"]
+__all__ = ["compile_kernels", "ensure_compiled"]
+
+_COMPILED = False  # compile_kernels() has run in this process
 
 
 def compile_kernels() -> float:
@@ -17,3 +19,15 @@ def compile_kernels() -> float:
     so that no planning call pays it (about a minute on a fresh install, about a second
     from the cache); returns the seconds it took (0 without numba)."""
     return al.compile_kernels() + trajectory.compile_kernels() + dual.compile_kernels()
+
+
+def ensure_compiled() -> float:
+    """:func:`compile_kernels` the first time it is called in this process, nothing after
+    (the runners of the sweeps call it before an episode's first timed plan); returns the
+    seconds it took (0 after the first call)."""
+    global _COMPILED
+    if _COMPILED:
+        return 0.0
+    seconds = compile_kernels()
+    _COMPILED = True
+    return seconds

@@ -53,7 +53,7 @@ from ergodic_dso.navigation.loop import closed_loop
 from ergodic_dso.navigation.planning import PlannerConfig
 from ergodic_dso.navigation.records import Episode
 from ergodic_dso.navigation.strategies import STRATEGIES
-from ergodic_dso.solvers import compile_kernels
+from ergodic_dso.solvers import ensure_compiled
 from ergodic_dso.studies.episodes import ExperimentStrategy
 from ergodic_dso.studies.plotting import (
     HUMAN_COLOR,
@@ -98,18 +98,6 @@ def simulate_crowdnav_episode(**params: Any) -> tuple[Episode, dict[str, Any]]:
     return _simulate(dict(bound.arguments))
 
 
-_COMPILED = False  # this process has compiled (or loaded) the solvers' kernels
-
-
-def _compile_once() -> None:
-    """The solvers' kernels compiled (or loaded from numba's cache) before the first
-    episode of a strategy in this process, so that no timed plan carries it."""
-    global _COMPILED
-    if not _COMPILED:
-        compile_kernels()
-        _COMPILED = True
-
-
 def _simulate(a: dict[str, Any]) -> tuple[Episode, dict[str, Any]]:
     """:func:`simulate_crowdnav_episode` from every argument of :func:`run_crowdnav_episode`,
     by name."""
@@ -124,8 +112,8 @@ def _simulate(a: dict[str, Any]) -> tuple[Episode, dict[str, Any]]:
     planner_kw["dt"] = config.dt
     planner_kw.setdefault("horizon", int(a["horizon"]))
     cfg = PlannerConfig(**planner_kw)
-    if a["policy"] in STRATEGIES:
-        _compile_once()
+    if a["policy"] in STRATEGIES:  # no timed plan carries numba's compile or cache load
+        ensure_compiled()
     case = generate_case(config, case_seed(a["seed"]))
     world = CrowdNavWorld(config, case, cfg, a["prediction"])
     policy = make_policy(a["policy"], cfg, **dict(a["policy_kwargs"] or {}))

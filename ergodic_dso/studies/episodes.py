@@ -56,6 +56,7 @@ from ergodic_dso.navigation.strategies import (
     make_strategy,
     straight_line_prior,
 )
+from ergodic_dso.solvers import ensure_compiled
 
 __all__ = [
     "EpisodeSpec",
@@ -548,6 +549,7 @@ def run_episode(
     ``status`` (``"reached"``: everyone at their goal, or ``"timeout"``).
     """
     spec = EpisodeSpec.from_params(scene=scene, strategy=strategy, human=human, **params)
+    ensure_compiled()  # no timed plan carries numba's compile or cache load
     return episode_record(simulate_episode(spec))
 
 

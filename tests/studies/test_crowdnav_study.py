@@ -85,11 +85,12 @@ def test_episode_figure(tmp_path):
 def test_the_runner_compiles_the_kernels_once_before_a_strategys_first_plan(monkeypatch):
     """A strategy's first episode in a process compiles (or loads) the solvers' kernels
     before its first timed plan, later ones do not; the reactive baselines never."""
+    from ergodic_dso.solvers import _compile
     from ergodic_dso.studies import crowdnav
 
     calls = []
-    monkeypatch.setattr(crowdnav, "compile_kernels", lambda: calls.append(1) or 0.0)
-    monkeypatch.setattr(crowdnav, "_COMPILED", False)
+    monkeypatch.setattr(_compile, "compile_kernels", lambda: calls.append(1) or 0.0)
+    monkeypatch.setattr(_compile, "_COMPILED", False)
     short = {"setting": {"time_limit": 0.5}}
     crowdnav.run_crowdnav_episode(policy="orca", **short)
     assert calls == []

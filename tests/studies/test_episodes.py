@@ -61,6 +61,19 @@ def test_run_episode_bottleneck_returns_metrics():
     assert m["min_separation"] > 0
 
 
+def test_run_episode_compiles_the_kernels_once_before_its_first_plan(monkeypatch):
+    """The sweeps' episode runner compiles (or loads) the solvers' kernels before the first
+    episode of a process, so that its first timed plan does not carry them; not again."""
+    from ergodic_dso.solvers import _compile
+
+    calls = []
+    monkeypatch.setattr(_compile, "compile_kernels", lambda: calls.append(1) or 0.0)
+    monkeypatch.setattr(_compile, "_COMPILED", False)
+    for _ in range(2):
+        _check_metrics(run_episode("bottleneck", "tsc", "cooperative", **TINY))
+    assert calls == [1]
+
+
 @pytest.mark.parametrize("strategy", ["dsc-particle", "dsc-gaussian"])
 def test_run_episode_mixture_prior(strategy):
     prior = {"kind": "mixture", "via": "doors", "weights": [0.7, 0.3], "true_mode": 0}
