@@ -540,6 +540,8 @@ def compile_kernels() -> float:
         return seconds
     t0 = time.perf_counter()
     solve_al(warm_problem(), max_outer=1, max_inner=2)
+    # the Python L-BFGS's first step (a time limit keeps the Python loop) sums |g| there
+    optional_module("ergodic_dso.solvers._lbfgs_numba").asum(np.zeros(1))
     return seconds + time.perf_counter() - t0
 
 

@@ -99,3 +99,43 @@ def test_the_runner_compiles_the_kernels_once_before_a_strategys_first_plan(monk
         m = crowdnav.run_crowdnav_episode(policy="ptp", seed=seed, **plan, **short)
         assert m["plan_time_max"] > 0
     assert calls == [1]
+
+
+_NO_NEW_SIGNATURES = """
+import importlib, json
+from ergodic_dso.solvers import ensure_compiled
+ensure_compiled()
+MODS = ['ergodic_dso.solvers.dual._numba', 'ergodic_dso.solvers._al_numba',
+        'ergodic_dso.solvers._trajectory_dual_numba', 'ergodic_dso.solvers._lbfgs_numba',
+        'ergodic_dso.measures._bvn2_numba', 'ergodic_dso.problem._fused2_numba']
+def snap():
+    out = {}
+    for m in MODS:
+        for k, v in vars(importlib.import_module(m)).items():
+            if hasattr(v, 'signatures'):
+                out[m + '.' + k] = {str(s) for s in v.signatures}
+    return out
+before = snap()
+from ergodic_dso.studies.crowdnav import run_crowdnav_episode
+for policy in ('ptp', 'tsc', 'dsc-gaussian', 'dsc-particle', 'ibr'):
+    run_crowdnav_episode(policy=policy, robot_visible=True, seed=0,
+                         planner={'motion': False, 'passing_sides': False})
+after = snap()
+print(json.dumps(sorted(k for k in after if after[k] - before.get(k, set()))))
+"""
+
+
+def test_compile_kernels_covers_every_kernel_a_crowdnav_strategy_calls():
+    """After ``ensure_compiled()`` no CrowdNav strategy's episode compiles (or loads) a
+    numba kernel of a new type signature, so none of its timed plans carries one (checked
+    in a fresh process, whose kernels are only those loaded since it started)."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    pytest.importorskip("numba")
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    out = subprocess.run([sys.executable, "-c", _NO_NEW_SIGNATURES], capture_output=True,
+                         text=True, env=env, timeout=900, check=True)  # fmt: skip
+    assert json.loads(out.stdout.strip().splitlines()[-1]) == []

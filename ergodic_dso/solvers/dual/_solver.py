@@ -7,6 +7,7 @@ import math
 import time
 from collections.abc import Sequence
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -280,16 +281,24 @@ def _warm_problems() -> list[CouplingProblem]:
 
 def compile_kernels() -> float:
     """Compile now, or load from numba's cache, the fused kernels of :func:`solve_dual`
-    and its compiled loop for float32 and float64 (by solving two small problems), so
-    that no planning call pays it (about half a minute on a fresh install, under a second
-    from the cache); returns the seconds it took (0 without numba)."""
+    and its compiled loop for float32 and float64 (by solving two small problems, cold and
+    warm-started as a receding horizon re-plans), so that no planning call pays it (about
+    half a minute on a fresh install, under a second from the cache); returns the seconds
+    it took (0 without numba)."""
     from ergodic_dso.solvers.dual import _fused
 
     if _fused.kernels() is None:
         return 0.0
     t0 = time.perf_counter()
+    K = _fused.kernels()
     for problem in _warm_problems():
         for dtype in (torch.float32, torch.float64):
-            solve_dual(problem, dtype=dtype, backend="numba")
+            first = solve_dual(problem, dtype=dtype, backend="numba", max_iter=3)
+            solve_dual(problem, warm_start=first, dtype=dtype, backend="numba")
+    for dt in (np.float32, np.float64):  # the pass from Python (blocks that join the passes)
+        one = np.zeros(1, dtype=np.int64)
+        K.pass_blocks(np.ones((1, 2, 2), dtype=dt), one, one, one, np.ones((1, 1, 2), dtype=dt),
+                      np.ones(1, dtype=np.bool_), np.zeros((1, 1, 2), dtype=dt),
+                      np.zeros((1, 1, 2), dtype=dt))  # fmt: skip
     return time.perf_counter() - t0
 
