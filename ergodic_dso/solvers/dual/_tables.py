@@ -337,8 +337,7 @@ def _candidates(
         _raise_pair(int(ia[p]), int(ja[p]), t, float(logb[p, t].exp()))
     # where the boxes cannot rule out that every entry is above 1, a lower bound on
     # the largest distance (to one particle of the other cloud) nearly always can;
-    # what is left is checked exactly
-    # (on the candidates only)
+    # what is left is checked exactly (both on the candidate blocks only)
     pc, tc = torch.nonzero(cand, as_tuple=True)
     unsure = torch.zeros_like(cand)
     if pc.numel():
