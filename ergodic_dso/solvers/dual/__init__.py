@@ -91,7 +91,8 @@ to the Python loop on the same kernels (to the bit).
 The package: ``_check`` (the problems taken), ``_kernels`` (building and scanning blocks;
 the workspace), ``_tables`` (pruning and the tables of one solve), ``_passes`` (passes over
 the tables, the layout of the live steps), ``_newton`` (the dual and the model step),
-``_loop`` (the outer iteration), ``_fused`` and ``_numba`` (the fused CPU twins of the hot
+``_loop`` (the outer iteration), ``_judge`` (the judgement of its steps, which the compiled
+loop compiles), ``_fused`` and ``_numba`` (the fused CPU twins of the hot
 functions, and their numba kernels), ``_solver`` (:func:`solve_dual`).
 
 The tables live in a reusable per-thread workspace (:func:`release_workspace` frees it):

@@ -15,6 +15,7 @@ from torch import Tensor
 
 from ergodic_dso.problem.coupling import CouplingProblem
 from ergodic_dso.solvers.dual import _fused
+from ergodic_dso.solvers.dual._judge import judge_steps
 from ergodic_dso.solvers.dual._newton import dual_scalar, dual_solve, model_step
 from ergodic_dso.solvers.dual._passes import (
     Layout,
@@ -349,9 +350,13 @@ def _segment(
             last = it
             if not (math.isfinite(obj) and math.isfinite(res)):
                 return Event.FAILED, it, last
-            done_steps = _judge(steps, steps_l, viol_p, res_p, kl_p, tol, gtol)
-            for t in done_steps:
-                live[t] = False
+            local = np.asarray(steps_l, dtype=np.int64)
+            done = np.zeros(Tl, dtype=np.bool_)
+            judge_steps(local, np.asarray(viol_p, dtype=np.float64),
+                        np.asarray(res_p, dtype=np.float64), np.asarray(kl_p, dtype=np.float64),
+                        steps.vprev, steps.stall, steps.stuck, done, tol, gtol, _GTOL_FLOOR,
+                        _STALLED, _STALL)  # fmt: skip
+            live[local[done]] = False
             run.since_check += 1
             if check_cold and (
                 not live.any() or it == max_iter - 1 or run.since_check >= _CHECK_EVERY
@@ -416,37 +421,6 @@ def _subproblem(
         lt, lam, ns = dual_solve(lay, G, base, r, lam, tau, dtol, opts.max_newton)
     st.lam = lam[lay.flatpos]
     return lt, ns
-
-
-def _judge(
-    rec: _Steps,
-    steps: list[int],
-    viol: list[float],
-    res: list[float],
-    kl: list[float],
-    tol: float,
-    gtol: float,
-) -> list[int]:
-    """The steps done: those within ``tol`` and their stationarity tolerance, and those
-    stalled while violated (marked stuck in ``rec``, which is updated). Per local step
-    ``j`` (step ``steps[j]``): its violation, stationarity and objective."""
-    vprev, stall, stuck = rec.vprev, rec.stall, rec.stuck
-    done = []
-    for j, t in enumerate(steps):
-        v, rs = viol[j], res[j]
-        gt = min(max(gtol * math.sqrt(max(2.0 * kl[j], 0.0)), _GTOL_FLOOR * gtol), gtol)
-        # a violated step whose weights no longer move cannot be repaired: its
-        # linearised constraints have no solution (the multipliers grow without bound)
-        if v > tol and rs <= gt and v >= _STALLED * vprev[t]:
-            stall[t] += 1
-        else:
-            stall[t] = 0
-        vprev[t] = v
-        if stall[t] >= _STALL:
-            stuck[t] = True
-        if (v <= tol and rs <= gt) or stall[t] >= _STALL:
-            done.append(t)
-    return done
 
 
 def _advance(

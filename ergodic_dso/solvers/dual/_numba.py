@@ -35,6 +35,8 @@ from numba import njit, types
 from numba.core import cgutils
 from numba.extending import intrinsic, overload
 
+from ergodic_dso.solvers.dual._judge import judge_steps as _judge_steps
+
 # exp and elementwise loops: FMA contraction only; reductions: reassociation too
 _ELEM = {"contract"}
 _SUM = {"contract", "reassoc", "nsz"}
@@ -1280,6 +1282,9 @@ def cold_bounds(W, bi, bj, c0, d0, wi0, wj0, alive, thr):
 
 # ------------------------------------------------------------------- the loop, compiled
 
+# the judgement of the steps, the Python body's own function compiled
+judge_steps = njit(error_model="numpy", cache=True)(_judge_steps)
+
 # where a run of :func:`run_segment` stops (``_loop.Event`` names them)
 _EV_CHECK, _EV_DONE, _EV_DIVERGED, _EV_LAST, _EV_SHRINK, _EV_FAILED, _EV_END = range(7)
 
@@ -1288,12 +1293,6 @@ _EV_CHECK, _EV_DONE, _EV_DIVERGED, _EV_LAST, _EV_SHRINK, _EV_FAILED, _EV_END = r
 def _pmax(a, b):
     """Python's ``max(a, b)``: ``a`` unless ``b > a`` (so a NaN first stays)."""
     return b if b > a else a
-
-
-@njit(inline="always")
-def _pmin(a, b):
-    """Python's ``min(a, b)``: ``a`` unless ``b < a``."""
-    return b if b < a else a
 
 
 @njit(error_model="numpy", cache=True)
@@ -1337,6 +1336,7 @@ def run_segment(
     dtol = np.empty(Tl, dtype=lv.dtype)
     ik = like(lv, 1.0 / (1.0 + tau))
     keep = np.empty(Tl, dtype=np.bool_)
+    done = np.empty(Tl, dtype=np.bool_)
     Fs = FT // max(Tl, 1)
     T = live.shape[0]
     while True:
@@ -1381,21 +1381,12 @@ def run_segment(
             last_rec = it
             if not (finite and res_finite):
                 return _EV_FAILED, it, cur, has_prev, since_check, n_pass, inner, last_rec, checked
-            # the steps done (``_loop._judge``)
+            # the steps done
+            judge_steps(lsteps, stats[0], stats[1], stats[2], vprev, stall, stuck, done, tol,
+                        gtol, gtol_floor, stalled, stall_max)  # fmt: skip
             for j in range(Tl):
-                t = lsteps[j]
-                v, rs, kl = stats[0, j], stats[1, j], stats[2, j]
-                gt = _pmin(_pmax(gtol * math.sqrt(_pmax(2.0 * kl, 0.0)), gtol_floor * gtol), gtol)
-                if v > tol and rs <= gt and v >= stalled * vprev[t]:
-                    stall[t] += 1
-                else:
-                    stall[t] = 0
-                vprev[t] = v
-                if stall[t] >= stall_max:
-                    stuck[t] = True
-                keep[j] = not ((v <= tol and rs <= gt) or stall[t] >= stall_max)
-            for j in range(Tl):
-                if not keep[j]:
+                keep[j] = not done[j]
+                if done[j]:
                     live[lsteps[j]] = False
             any_live = False
             for t in range(T):
