@@ -204,12 +204,14 @@ def test_fused_scan_matches_torch(case):
 @needs_numba
 @pytest.mark.parametrize("dtype", [F32, F64])
 @pytest.mark.parametrize("k", [1, 2, 3])
-def test_fused_pass_matches_torch(dtype, k):
+@pytest.mark.parametrize("N", [1, 2, 45, 130])
+def test_fused_pass_matches_torch(dtype, k, N):
     """One pass over stored tables (every block, and a selection with the others kept
     from ``fill``), fused and torch, within ``(N + 2) eps`` of float64 (sums of positive
-    terms), including zero weights and an empty layout."""
+    terms), including zero weights and an empty layout; tables of odd and even sizes (the
+    fused pass takes two rows at a time for two weight sets, an odd table's last alone)."""
     g = torch.Generator().manual_seed(k)
-    nb, N, R = 7, 45, 5
+    nb, R = 7, 5
     K = torch.rand(nb + 2, N, N, generator=g, dtype=F64).pow(4).to(dtype)
     W = torch.rand(k, R, N, generator=g, dtype=F64)
     W[:, :, ::5] = 0.0

@@ -309,6 +309,15 @@ def _take2(x, m, v0, v1, acc0, acc1, u0, u1, s0, s1):
     return s0 + x * v0[m], s1 + x * v1[m]
 
 
+@njit(error_model="numpy", fastmath=_ELEM, cache=True)
+def _acc2(acc, m, u0, x0, u1, x1):
+    """``acc[m] += u0 x0``, then ``+= u1 x1``: two rows of a table into a column product in
+    the rows' order, as row by row (no reassociation: this function's flags, which its
+    instructions keep where LLVM inlines it)."""
+    a = acc[m] + u0 * x0
+    acc[m] = a + u1 * x1
+
+
 @njit(error_model="numpy", fastmath=_SUM, cache=True)
 def build_blocks(xt, ya, floor, wi, wj, table, store, c, d, s):
     """Build blocks from their augmented coordinates and read them while they are in cache.
@@ -555,9 +564,11 @@ def _fetch_ahead(Kb, Kn, more, n, N, step):
 def pass_blocks(K, blk, bi, bj, W, sel, c, d):
     """One pass: for every ``q`` with ``sel[q]``, ``c[q, k] = K[blk[q]] W[k, bj[q]]`` and
     ``d[q, k] = K[blk[q]]^T W[k, bi[q]]`` for the ``k`` weight sets of ``W (k, R, N)``,
-    each table read once (row by row, both products and every weight set while the row
-    is in the L1 cache; the row a few rows ahead prefetched); the other rows of ``c, d (nq,
-    k, N)`` are left as they are."""
+    each table read once (two rows at a time for two weight sets, else row by row; both
+    products and every weight set while the rows are in the L1 cache; the rows a few rows
+    ahead prefetched); the other rows of ``c, d (nq, k, N)`` are left as they are. The row
+    products' sums are vectorised (their order is the compiler's), the column products
+    summed row after row."""
     nq = blk.shape[0]
     kk, N = W.shape[0], W.shape[2]
     step = max(64 // K.itemsize, 1)  # entries per 64-byte cache line
@@ -590,16 +601,41 @@ def pass_blocks(K, blk, bi, bj, W, sel, c, d):
                     s0 = _take1(row[m], m, v, acc, u, s0)
                 c[q, 0, n] = s0
         elif kk == 2:
+            # two rows at a time: each entry of the weights and of the column products read
+            # once for both (half the loads and stores of one row at a time, which bound the
+            # pass in the cache); an odd table's last row alone
             v0, v1, acc0, acc1 = W[0, j], W[1, j], d[q, 0], d[q, 1]
-            for n in range(N):
+            w0, w1 = W[0, i], W[1, i]
+            for n in range(0, N - 1, 2):
                 if fetch:
                     _fetch_ahead(Kb, Kn, more, n, N, step)
+                    _fetch_ahead(Kb, Kn, more, n + 1, N, step)
+                r0, r1 = Kb[n], Kb[n + 1]
+                u00, u10, u01, u11 = w0[n], w1[n], w0[n + 1], w1[n + 1]
+                s00 = zero(r0)
+                s10 = zero(r0)
+                s01 = zero(r0)
+                s11 = zero(r0)
+                for m in range(N):
+                    x0, x1 = r0[m], r1[m]
+                    _acc2(acc0, m, u00, x0, u01, x1)
+                    _acc2(acc1, m, u10, x0, u11, x1)
+                    a, b = v0[m], v1[m]
+                    s00 += x0 * a
+                    s10 += x0 * b
+                    s01 += x1 * a
+                    s11 += x1 * b
+                c[q, 0, n] = s00
+                c[q, 1, n] = s10
+                c[q, 0, n + 1] = s01
+                c[q, 1, n + 1] = s11
+            if N % 2:
+                n = N - 1
                 row = Kb[n]
-                u0, u1 = W[0, i, n], W[1, i, n]
                 s0 = zero(row)
                 s1 = zero(row)
                 for m in range(N):
-                    s0, s1 = _take2(row[m], m, v0, v1, acc0, acc1, u0, u1, s0, s1)
+                    s0, s1 = _take2(row[m], m, v0, v1, acc0, acc1, w0[n], w1[n], s0, s1)
                 c[q, 0, n] = s0
                 c[q, 1, n] = s1
         else:
