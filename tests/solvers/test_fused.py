@@ -25,7 +25,7 @@ import pytest
 import torch
 
 import ergodic_dso as eds
-from ergodic_dso.solvers.dual import _fused, _loop, solve_dual
+from ergodic_dso.solvers.dual import _fused, _loop, _tables, solve_dual
 from ergodic_dso.solvers.dual._kernels import EXP_FLOOR, augmented, scan
 from ergodic_dso.solvers.dual._passes import pass_local
 from ergodic_dso.solvers.dual._tables import build_tables
@@ -240,6 +240,43 @@ def test_fused_pass_matches_torch(dtype, k, N):
     empty = SimpleNamespace(blk=blk[:0], bi=bi[:0], bj=bj[:0], runs=[])
     c, d = _fused.pass_local(tb, empty, W)
     assert c.shape == (0, k, N) and d.shape == (0, k, N)
+
+
+@needs_numba
+@pytest.mark.parametrize("d", [1, 2, 3])
+def test_fused_moments_and_gaussian_estimates_match_torch(d):
+    """The clouds' weighted means and covariances under one and two weight sets, and the
+    overlaps of the moment-matched Gaussians (the larger over the sets), in one kernel each
+    and by the tensor operations: the same float64 values within 1e-12 (relative), for
+    weights with zeros, a point mass and one agent's clouds away from the others'."""
+    g = torch.Generator().manual_seed(d)
+    A, T, N = 3, 4, 37
+    XT = torch.randn(A, T, d, N, generator=g, dtype=F64) * 0.7
+    XT[1] += 2.0  # agent 1 away from the others
+    W1 = torch.rand(A, T, N, generator=g, dtype=F64)
+    W1[:, :, ::4] = 0.0
+    W1[2, 1] = 0.0
+    W1[2, 1, 5] = 1.0  # a point mass: its covariance is zero
+    W1 = W1 / W1.sum(-1, keepdim=True)
+    W2 = torch.rand(A, T, N, generator=g, dtype=F64)
+    W2 = W2 / W2.sum(-1, keepdim=True)
+    ia, ja = torch.tensor([0, 0, 1]), torch.tensor([1, 2, 2])
+    var = 0.05 + torch.rand(3, T, generator=g, dtype=F64)
+    logb = torch.log(0.1 + torch.rand(3, T, generator=g, dtype=F64))
+    for Ws in ([W1], [W1, W2]):
+        got = _fused.moments(XT, Ws)
+        want = [_tables._moments(XT, W) for W in Ws]
+        for (gm, gc), (wm, wc) in zip(got, want, strict=True):
+            assert gm.shape == (A, T, d) and gc.shape == (A, T, d, d)
+            assert torch.allclose(gm, wm, rtol=1e-12, atol=1e-14)
+            assert torch.allclose(gc, wc, rtol=1e-12, atol=1e-14)
+        est = _fused.gauss_estimates(want, ia, ja, var, logb)
+        ref = torch.stack(
+            [_tables._gauss_overlap(m[ia], c[ia], m[ja], c[ja], var, logb) for m, c in want]
+        ).amax(0)
+        assert est.shape == (3, T)
+        assert torch.allclose(est, ref, rtol=1e-12, atol=0.0)
+        assert bool((est > 0).all()) and bool(torch.isfinite(est).all())
 
 
 # ------------------------------------------------------------- the iteration's pieces

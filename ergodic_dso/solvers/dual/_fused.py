@@ -131,6 +131,31 @@ def tile_bounds(
     return torch.from_numpy(ub), torch.from_numpy(c0), torch.from_numpy(d0)
 
 
+def moments(XT: Tensor, Ws: list[Tensor]) -> list[tuple[Tensor, Tensor]]:
+    """:func:`ergodic_dso.solvers.dual._tables._moments` of ``XT (A, T, d, N)`` under each
+    weight set of ``Ws`` (float64), in one kernel (``_numba.moments_into``)."""
+    W = torch.stack(Ws).contiguous()
+    K, A, T, _ = W.shape
+    d = XT.shape[2]
+    mu = np.empty((K, A, T, d))
+    cov = np.empty((K, A, T, d, d))
+    kernels().moments_into(_np(XT.contiguous()), _np(W), mu, cov)
+    return [(torch.from_numpy(mu[k]), torch.from_numpy(cov[k])) for k in range(K)]
+
+
+def gauss_estimates(mom: list[tuple[Tensor, Tensor]], ia: Tensor, ja: Tensor, var: Tensor,
+                    logb: Tensor) -> Tensor:  # fmt: skip
+    """The largest of :func:`ergodic_dso.solvers.dual._tables._gauss_overlap` over the
+    moment sets ``mom`` for the pairs ``(ia, ja)`` of agents, ``(P, T)`` float64, in one
+    kernel (``_numba.gauss_estimates``)."""
+    mu = torch.stack([m for m, _ in mom]).contiguous()
+    cov = torch.stack([c for _, c in mom]).contiguous()
+    out = np.empty(tuple(var.shape))
+    kernels().gauss_estimates(_np(mu), _np(cov), _np(ia), _np(ja), _np(var.contiguous()),
+                              _np(logb.contiguous()), out)  # fmt: skip
+    return torch.from_numpy(out)
+
+
 def augmented(
     xc: Tensor, ia: Tensor, ja: Tensor, t: Tensor, mu: Tensor, var: Tensor, logc: Tensor,
     kdt: torch.dtype,

@@ -414,6 +414,73 @@ def augmented_into(xc, ia, ja, t, mu, var, logc, xt, ya):
 
 
 @njit(error_model="numpy", cache=True)
+def moments_into(XT, W, mu, cov):
+    """Weighted means ``mu (K, A, T, d)`` and covariances ``cov (K, A, T, d, d)`` of the
+    particles ``XT (A, T, d, N)`` under the ``K`` weight sets ``W (K, A, T, N)``:
+    ``mu_k = sum_n w_n x_kn``, ``cov_kl = sum_n w_n (x_kn - mu_k)(x_ln - mu_l)``."""
+    K, A, T, N = W.shape
+    d = XT.shape[2]
+    for k in range(K):
+        for a in range(A):
+            for t in range(T):
+                w, x = W[k, a, t], XT[a, t]
+                for i in range(d):
+                    acc = 0.0
+                    for n in range(N):
+                        acc += x[i, n] * w[n]
+                    mu[k, a, t, i] = acc
+                for i in range(d):
+                    for j in range(i + 1):
+                        acc = 0.0
+                        mi, mj = mu[k, a, t, i], mu[k, a, t, j]
+                        for n in range(N):
+                            acc += (x[i, n] - mi) * w[n] * (x[j, n] - mj)
+                        cov[k, a, t, i, j] = acc
+                        cov[k, a, t, j, i] = acc
+
+
+@njit(error_model="numpy", cache=True)
+def gauss_estimates(mu, cov, ia, ja, var, logb, out):
+    """``out[p, t] = max_k N(mu_k[ia[p], t] - mu_k[ja[p], t]; 0, C_i + C_j + var[p, t] I)
+    / b[p, t]`` (``b = exp(logb)``) over the ``K`` moment sets ``mu (K, A, T, d)``, ``cov
+    (K, A, T, d, d)``: the overlaps of moment-matched Gaussians, by a Cholesky factor of the
+    ``d x d`` covariance."""
+    K, _, T, d = mu.shape
+    P = ia.shape[0]
+    L = np.empty((d, d))
+    z = np.empty(d)
+    half_log_2pi = 0.5 * d * math.log(2.0 * math.pi)
+    for p in range(P):
+        i, j = ia[p], ja[p]
+        for t in range(T):
+            best = -np.inf
+            for k in range(K):
+                for r in range(d):  # L L^T = C_i + C_j + var I
+                    for c in range(r + 1):
+                        acc = cov[k, i, t, r, c] + cov[k, j, t, r, c]
+                        if r == c:
+                            acc += var[p, t]
+                        for q in range(c):
+                            acc -= L[r, q] * L[c, q]
+                        if r == c:
+                            L[r, r] = math.sqrt(acc)
+                        else:
+                            L[r, c] = acc / L[c, c]
+                quad = 0.0
+                logdet = 0.0
+                for r in range(d):  # L z = mu_i - mu_j
+                    acc = mu[k, i, t, r] - mu[k, j, t, r]
+                    for q in range(r):
+                        acc -= L[r, q] * z[q]
+                    z[r] = acc / L[r, r]
+                    quad += z[r] * z[r]
+                    logdet += 2.0 * math.log(L[r, r])
+                v = -(half_log_2pi + 0.5 * logdet + 0.5 * quad) - logb[p, t]
+                best = v if v > best else best
+            out[p, t] = math.exp(best)
+
+
+@njit(error_model="numpy", cache=True)
 def _grid(x, lo, hi, G, cell, iv, occ):
     """The ``G x G`` grid over one cloud's bounding box ``[lo, hi]`` (``x (2, N)``,
     coordinate-major): ``cell[k, n]`` the column (``k = 0``) and row (``k = 1``) of particle

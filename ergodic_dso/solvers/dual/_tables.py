@@ -148,6 +148,7 @@ class _Geometry:
     umask: Tensor  # bool, the usable particles
     start: Tensor  # starting log-weights
     extra: float  # rho^2, the extra variance of the collision kernel
+    fused: bool  # the moments and estimates by the fused kernels
 
 
 class _Candidates(NamedTuple):
@@ -216,7 +217,7 @@ def build_tables(
     is computed in float64 whatever the working dtype. ``fused``: build with the fused CPU
     kernels (:mod:`ergodic_dso.solvers.dual._fused`), and mark the tables for them.
     """
-    geo = _geometry(problem, l0)
+    geo = _geometry(problem, l0, fused)
     free, T, N = problem.free_agents, problem.T, geo.X.shape[2]
     dev = problem.device
     pb = _pair_blocks(problem, geo, kdt, wdt, fused)
@@ -242,8 +243,9 @@ def build_tables(
     return tb
 
 
-def _geometry(problem: CouplingProblem, l0: list[Tensor | None]) -> _Geometry:
-    """Particles, weights, bounding boxes and moments of every agent and step."""
+def _geometry(problem: CouplingProblem, l0: list[Tensor | None], fused: bool = False) -> _Geometry:
+    """Particles, weights, bounding boxes and moments of every agent and step (``fused``:
+    the moments in one kernel, else the tensor operations)."""
     A, T, d = problem.A, problem.T, problem.d
     dev = problem.device
     gdt = torch.float64
@@ -298,14 +300,15 @@ def _geometry(problem: CouplingProblem, l0: list[Tensor | None]) -> _Geometry:
     um = usable.unsqueeze(-2)
     lo = torch.where(um, XT, big).amin(-1)  # (A, T, d)
     hi = torch.where(um, XT, -big).amax(-1)
-    mom = [_moments(XT, Wall)] + ([] if start_is_ref else [_moments(XT, Wstart)])
+    Ws = [Wall] + ([] if start_is_ref else [Wstart])
+    mom = _fused.moments(XT, Ws) if fused else [_moments(XT, W) for W in Ws]
     mu0 = mom[0][0]
     xc = XT - mu0.unsqueeze(-1)  # (A, T, d, N)
     extra = 0.0 if problem.collision_width is None else float(problem.collision_width) ** 2
     return _Geometry(
         X=X, XT=XT, h2=h2, usable=usable, first_ok=first_ok, lo=lo, hi=hi, mom=mom, mu0=mu0,
         xc=xc, Wall=Wall, Wstart=Wstart, start_is_ref=start_is_ref, afree=afree, lv=lv,
-        umask=umask, start=start, extra=extra,
+        umask=umask, start=start, extra=extra, fused=fused,
     )  # fmt: skip
 
 
@@ -357,9 +360,12 @@ def _candidates(
             _raise_pair(
                 int(ia[pu[q]]), int(ja[pu[q]]), int(tu[q]), float(logb[pu[q], tu[q]].exp())
             )
-    est = torch.stack(
-        [_gauss_overlap(m_[ia], c_[ia], m_[ja], c_[ja], var, logb) for m_, c_ in mom]
-    ).amax(0)  # (P, T)
+    if geo.fused:
+        est = _fused.gauss_estimates(mom, ia, ja, var, logb)
+    else:
+        est = torch.stack(
+            [_gauss_overlap(m_[ia], c_[ia], m_[ja], c_[ja], var, logb) for m_, c_ in mom]
+        ).amax(0)  # (P, T)
     hot_est = cand & (est >= 0.8 * HOT)
     groups = []
     for sel in (hot_est, cand & ~hot_est):
