@@ -670,9 +670,41 @@ def test_cold_grids_give_the_same_solve_to_the_bit(monkeypatch, name, dtype):
 
 
 @needs_numba
+@pytest.mark.parametrize("name", ["crowd", "crossing-limit", "walls-tight", "stuck"])
+def test_compiled_loop_paused_after_every_iteration_gives_the_same_solve(monkeypatch, name):
+    """The compiled run pauses (returns to the loop, which calls it again) once its passes
+    have read ``_fused.PAUSE_ENTRIES`` table entries; with the budget at one entry it pauses
+    before every iteration after its first, and the solve is the same to the bit as one
+    without pauses, whatever event follows (checks of the cold blocks, smaller layouts,
+    the iteration limit, stuck steps)."""
+    prob, opts = LOOP_CASES[name]
+    opts = {**opts, "dtype": F64}
+    events = []
+    orig = _fused.segment
+
+    def counted(*args):
+        out = orig(*args)
+        events.append(_loop.Event(int(out[0])))
+        return out
+
+    monkeypatch.setattr(_fused, "segment", counted)
+    a = solve_dual(prob, backend="numba", **opts)
+    assert _loop.Event.PAUSE not in events  # the default budget: no pause at these sizes
+    events.clear()
+    monkeypatch.setattr(_fused, "PAUSE_ENTRIES", 1)
+    b = solve_dual(prob, backend="numba", **opts)
+    _assert_same_solve(a, b)
+    assert a.evaluations == b.evaluations
+    pauses = events.count(_loop.Event.PAUSE)
+    # at most one iteration per call after a pause: every iteration but those that end in
+    # another event (or follow one) starts after a pause
+    assert pauses >= a.iterations - (len(events) - pauses) > 0
+
+
+@needs_numba
 def test_compiled_loop_event_codes_are_the_loops():
     K = _fused.kernels()
-    names = ["CHECK", "DONE", "DIVERGED", "LAST", "SHRINK", "FAILED", "END"]
+    names = ["CHECK", "DONE", "DIVERGED", "LAST", "SHRINK", "FAILED", "END", "PAUSE"]
     assert [getattr(K, f"_EV_{n}") for n in names] == [_loop.Event[n].value for n in names]
 
 

@@ -381,6 +381,11 @@ def cold_check(tb, W: Tensor, thr: float) -> tuple[Tensor, int]:
 
 
 _SEGMENT_STATE = ("l", "w", "c", "d", "s")
+#: Table entries the passes of one compiled run may read before it pauses (returns to the
+#: loop, which calls it again): 2^30, well under a second of passes on one core, so that a
+#: large solve takes Ctrl-C and updates its progress bar (Python handles signals only
+#: between calls); more than the benchmark's problems read in a run.
+PAUSE_ENTRIES = 1 << 30
 
 
 def segment(tb, lay, st, run, opts, it: int, tail: bool, rest_viol: float, rest_obj: float,
@@ -391,8 +396,9 @@ def segment(tb, lay, st, run, opts, it: int, tail: bool, rest_viol: float, rest_
     moves into two buffers kept in ``st.arrays`` (each pass writes the other one); ``st``'s
     tensors are views of the current one when it returns. A check of the cold blocks that
     rebuilds none is made in the run (their bounds into ``tb.s_cold``, as
-    :func:`cold_check` writes them); one that rebuilds blocks is left to the loop. The
-    event is returned as its code (``_loop.Event``'s value)."""
+    :func:`cold_check` writes them); one that rebuilds blocks is left to the loop. The run
+    pauses once its passes have read about :data:`PAUSE_ENTRIES` table entries (at least
+    one iteration). The event is returned as its code (``_loop.Event``'s value)."""
     a = _layout_arrays(lay)
     seg = st.arrays.get("segment")
     wdt = tb.wdt
@@ -419,6 +425,8 @@ def segment(tb, lay, st, run, opts, it: int, tail: bool, rest_viol: float, rest_
     steps = run.steps
     rules = run.rules
     reg, tiny = _REG_MATRIX[wdt]
+    per_pass = max(lay.blk.numel() * tb.N * tb.N, 1)  # the entries one pass reads
+    pause_at = it + max(1, PAUSE_ENTRIES // per_pass)
     v = tb.arrays
     event, it, cur, has_prev, since, n_pass, inner, last, checked = kernels().run_segment(
         _view(tb.arrays, "K", tb.hot.K), a["blk"], a["bi"], a["bj"], a["bt"], a["xi"],
@@ -429,7 +437,7 @@ def segment(tb, lay, st, run, opts, it: int, tail: bool, rest_viol: float, rest_
         "lv", st.lv), seg["lt"], steps.vprev, steps.stall, steps.stuck, run.live,
         float(opts.tol), float(opts.gtol), float(opts.tau), float(opts.rho),
         bool(opts.accelerate), int(opts.max_newton), float(floor), _REG_SCALAR[wdt], reg,
-        tiny, int(it), bool(tail), int(opts.max_iter), int(run.since_check),
+        tiny, int(it), bool(tail), int(opts.max_iter), int(pause_at), int(run.since_check),
         int(rules.check_every), bool(tb.cold.bt.numel()), int(run.n_pass), float(rest_viol),
         bool(np.isfinite(rest_obj)), float(rules.shrink), int(rules.shrink_min),
         int(rules.stall), float(rules.dual_rel), float(rules.gtol_floor),

@@ -119,6 +119,7 @@ class Event(IntEnum):
     SHRINK = 4  # an iteration made: the live steps fit a smaller layout
     FAILED = 5  # non-finite objective or stationarity
     END = 6  # the iterations spent
+    PAUSE = 7  # the compiled run's share of work made (nothing of the next iteration)
 
 
 # the outer iterations of the fused path as one compiled run per layout (False: the
@@ -277,6 +278,8 @@ def run_loop(
         elif event == Event.FAILED:
             status, message = Status.FAILED, "non-finite weights or multipliers"
             break
+        elif event == Event.PAUSE:  # back in Python (a Ctrl-C is taken here): go on
+            pass
         elif event == Event.SHRINK:  # a smaller layout pays off
             _leave(full, lay, st)
             lay, st, rest_obj, rest_viol = _enter(tb, full, live)

@@ -1389,7 +1389,7 @@ def cold_bounds(W, bi, bj, c0, d0, wi0, wj0, alive, thr):
 judge_steps = njit(error_model="numpy", cache=True)(_judge_steps)
 
 # where a run of :func:`run_segment` stops (``_loop.Event`` names them)
-_EV_CHECK, _EV_DONE, _EV_DIVERGED, _EV_LAST, _EV_SHRINK, _EV_FAILED, _EV_END = range(7)
+_EV_CHECK, _EV_DONE, _EV_DIVERGED, _EV_LAST, _EV_SHRINK, _EV_FAILED, _EV_END, _EV_PAUSE = range(8)
 
 
 @njit(inline="always")
@@ -1403,8 +1403,8 @@ def run_segment(
     K, blk, bi, bj, bt, xi, cx, wi, mw, con_t, rowstep, dead, flatpos, both, gsrc, gsrc0,
     gcon, E, F, Tl, lsteps, L, Wt, C, Dd, S, PW, PC, PD, cur, has_prev, lam, lv, lt,
     vprev, stall, stuck, live, tol, gtol, tau, rho, accelerate, max_newton, floor,
-    reg_scalar, reg_matrix, tiny, it, tail, max_iter, since_check, check_every, check_cold,
-    n_pass, rest_viol, rest_finite, shrink, shrink_min, stall_max, dual_rel, gtol_floor,
+    reg_scalar, reg_matrix, tiny, it, tail, max_iter, pause_at, since_check, check_every,
+    check_cold, n_pass, rest_viol, rest_finite, shrink, shrink_min, stall_max, dual_rel, gtol_floor,
     dual_floor, stalled, diverge, rec, rec_kl, fw, rows, cbi, cbj, c0, d0, wi0, wj0, alive, thr,
     s_cold,
 ):  # fmt: skip
@@ -1429,7 +1429,9 @@ def run_segment(
     ``s_cold`` was written)``; ``event`` is one of the ``_EV_*`` codes: a check of the cold
     blocks due that rebuilds blocks (``it``'s first half made), every step frozen,
     diverging multipliers, the last iteration, a smaller layout due (``it``'s pass made),
-    non-finite iterates, the iterations spent.
+    non-finite iterates, the iterations spent, or a pause before iteration ``pause_at``
+    (nothing of it made: the loop calls the run again, having had the chance to take a
+    signal such as Ctrl-C, which Python handles only between calls).
     """
     FT, N = lv.shape
     nS = gsrc.shape[1]
@@ -1446,6 +1448,8 @@ def run_segment(
         if not tail:
             if it >= max_iter:
                 return _EV_END, it, cur, has_prev, since_check, n_pass, inner, last_rec, checked
+            if it >= pause_at:
+                return _EV_PAUSE, it, cur, has_prev, since_check, n_pass, inner, last_rec, checked
             l, w, c, d, s = L[cur], Wt[cur], C[cur], Dd[cur], S[cur]
             for j in range(Tl):
                 dtol[j] = _pmax(dual_rel * vprev[lsteps[j]], dual_floor * tol)
