@@ -279,6 +279,37 @@ def test_fused_moments_and_gaussian_estimates_match_torch(d):
         assert bool((est > 0).all()) and bool(torch.isfinite(est).all())
 
 
+@needs_numba
+@pytest.mark.parametrize("d", [1, 2, 3])
+def test_fused_boxes_and_far_test_are_the_tensor_operations_to_the_bit(d):
+    """The clouds' bounding boxes over their usable particles and the candidates'
+    far-particle distances (to the other cloud's first usable particle), one kernel each:
+    the values of the tensor operations to the bit, with unusable particles and a cloud
+    with none usable (its box ``big, -big``, its distances ``-big``)."""
+    g = torch.Generator().manual_seed(10 + d)
+    A, T, N = 3, 4, 29
+    XT = torch.randn(A, T, d, N, generator=g, dtype=F64) * 3.0
+    usable = torch.rand(A, T, N, generator=g) > 0.3
+    usable[..., 0] = True
+    usable[1, 2] = False  # a cloud with no usable particle
+    first_ok = usable.to(torch.int64).argmax(-1)
+    big = torch.finfo(F64).max
+    um = usable.unsqueeze(-2)
+    lo, hi = _fused.boxes(XT, usable, big)
+    assert torch.equal(lo, torch.where(um, XT, big).amin(-1))
+    assert torch.equal(hi, torch.where(um, XT, -big).amax(-1))
+    assert bool((lo[1, 2] == big).all()) and bool((hi[1, 2] == -big).all())
+    ic = torch.tensor([0, 1, 2, 1, 0, 2])
+    jc = torch.tensor([1, 0, 0, 2, 2, 1])
+    tc = torch.tensor([0, 2, 3, 1, 2, 2])
+    y0 = XT[jc, tc, :, first_ok[jc, tc]]
+    dx = XT[ic, tc] - y0.unsqueeze(-1)
+    want = torch.where(usable[ic, tc], sum(dx[:, k] ** 2 for k in range(d)), -big).amax(-1)
+    got = _fused.far_from_first(XT, usable, first_ok, ic, jc, tc, big)
+    assert torch.equal(got, want)
+    assert float(got[1]) == -big
+
+
 # ------------------------------------------------------------- the iteration's pieces
 
 

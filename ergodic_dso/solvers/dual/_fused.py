@@ -131,6 +131,28 @@ def tile_bounds(
     return torch.from_numpy(ub), torch.from_numpy(c0), torch.from_numpy(d0)
 
 
+def boxes(XT: Tensor, usable: Tensor, big: float) -> tuple[Tensor, Tensor]:
+    """The bounding boxes ``lo, hi (A, T, d)`` of the usable particles of ``XT (A, T, d,
+    N)`` float64 (``big``, ``-big`` where none is), in one kernel (``_numba.boxes_into``)."""
+    A, T, d, _ = XT.shape
+    lo, hi = np.empty((A, T, d)), np.empty((A, T, d))
+    kernels().boxes_into(_np(XT.contiguous()), _np(usable.contiguous()), float(big), lo, hi)
+    return torch.from_numpy(lo), torch.from_numpy(hi)
+
+
+def far_from_first(XT: Tensor, usable: Tensor, first_ok: Tensor, ic: Tensor, jc: Tensor,
+                   tc: Tensor, big: float) -> Tensor:  # fmt: skip
+    """Per candidate block ``q``, the largest squared distance from the usable particles of
+    agent ``ic[q]`` at step ``tc[q]`` to agent ``jc[q]``'s first usable particle there,
+    ``(M,)`` float64 (``-big`` where none is usable), in one kernel
+    (``_numba.far_from_first``; the tensor operations' values to the bit)."""
+    out = np.empty(ic.numel())
+    kernels().far_from_first(_np(XT.contiguous()), _np(usable.contiguous()),
+                             _np(first_ok.contiguous()), _np(ic), _np(jc), _np(tc), float(big),
+                             out)  # fmt: skip
+    return torch.from_numpy(out)
+
+
 def moments(XT: Tensor, Ws: list[Tensor]) -> list[tuple[Tensor, Tensor]]:
     """:func:`ergodic_dso.solvers.dual._tables._moments` of ``XT (A, T, d, N)`` under each
     weight set of ``Ws`` (float64), in one kernel (``_numba.moments_into``)."""

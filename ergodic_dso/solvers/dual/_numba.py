@@ -414,6 +414,44 @@ def augmented_into(xc, ia, ja, t, mu, var, logc, xt, ya):
 
 
 @njit(error_model="numpy", cache=True)
+def boxes_into(XT, usable, big, lo, hi):
+    """The bounding boxes ``lo, hi (A, T, d)`` of the usable particles of ``XT (A, T, d,
+    N)`` (``usable (A, T, N)``; ``big`` and ``-big`` where none is)."""
+    A, T, d, N = XT.shape
+    for a in range(A):
+        for t in range(T):
+            for k in range(d):
+                mn, mx = big, -big
+                for n in range(N):
+                    if usable[a, t, n]:
+                        x = XT[a, t, k, n]
+                        mn = x if x < mn else mn
+                        mx = x if x > mx else mx
+                lo[a, t, k] = mn
+                hi[a, t, k] = mx
+
+
+@njit(error_model="numpy", cache=True)
+def far_from_first(XT, usable, first_ok, ic, jc, tc, big, out):
+    """``out[q]``: the largest squared distance from the usable particles of agent ``ic[q]``
+    at step ``tc[q]`` to the first usable particle of agent ``jc[q]`` there (``-big`` where
+    none is usable), summed over the coordinates in order as the tensor operations do."""
+    d, N = XT.shape[2], XT.shape[3]
+    for q in range(ic.shape[0]):
+        i, j, t = ic[q], jc[q], tc[q]
+        f = first_ok[j, t]
+        top = -big
+        for n in range(N):
+            if usable[i, t, n]:
+                acc = 0.0
+                for k in range(d):
+                    dx = XT[i, t, k, n] - XT[j, t, k, f]
+                    acc += dx * dx
+                top = acc if acc > top else top
+        out[q] = top
+
+
+@njit(error_model="numpy", fastmath=_SUM, cache=True)
 def moments_into(XT, W, mu, cov):
     """Weighted means ``mu (K, A, T, d)`` and covariances ``cov (K, A, T, d, d)`` of the
     particles ``XT (A, T, d, N)`` under the ``K`` weight sets ``W (K, A, T, N)``:

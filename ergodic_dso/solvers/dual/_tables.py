@@ -297,9 +297,12 @@ def _geometry(problem: CouplingProblem, l0: list[Tensor | None], fused: bool = F
     # (coordinate-major (A, T, d, N): reductions and elementwise work run along N)
     XT = X.transpose(-1, -2).contiguous()
     big = torch.finfo(gdt).max
-    um = usable.unsqueeze(-2)
-    lo = torch.where(um, XT, big).amin(-1)  # (A, T, d)
-    hi = torch.where(um, XT, -big).amax(-1)
+    if fused:
+        lo, hi = _fused.boxes(XT, usable, big)  # (A, T, d)
+    else:
+        um = usable.unsqueeze(-2)
+        lo = torch.where(um, XT, big).amin(-1)  # (A, T, d)
+        hi = torch.where(um, XT, -big).amax(-1)
     Ws = [Wall] + ([] if start_is_ref else [Wstart])
     mom = _fused.moments(XT, Ws) if fused else [_moments(XT, W) for W in Ws]
     mu0 = mom[0][0]
@@ -345,9 +348,13 @@ def _candidates(
     unsure = torch.zeros_like(cand)
     if pc.numel():
         ic, jc = ia[pc], ja[pc]
-        y0 = XT[jc, tc, :, first_ok[jc, tc]]  # (M, d)
-        dx = XT[ic, tc] - y0.unsqueeze(-1)  # (M, d, N)
-        far = torch.where(usable[ic, tc], sum(dx[:, k] ** 2 for k in range(d)), -big).amax(-1)
+        if geo.fused:
+            far = _fused.far_from_first(XT, usable, first_ok, ic, jc, tc, big)
+        else:
+            y0 = XT[jc, tc, :, first_ok[jc, tc]]  # (M, d)
+            dx = XT[ic, tc] - y0.unsqueeze(-1)  # (M, d, N)
+            far = torch.where(usable[ic, tc], sum(dx[:, k] ** 2 for k in range(d)), -big)
+            far = far.amax(-1)
         unsure[pc, tc] = far < thr[pc, tc]
     if bool(unsure.any()):
         pu, tu = torch.nonzero(unsure, as_tuple=True)
