@@ -148,7 +148,7 @@ class _Geometry:
     umask: Tensor  # bool, the usable particles
     start: Tensor  # starting log-weights
     extra: float  # rho^2, the extra variance of the collision kernel
-    fused: bool  # the moments and estimates by the fused kernels
+    fused: bool  # the blocks built, bounded and selected by the fused kernels
 
 
 class _Candidates(NamedTuple):
@@ -220,8 +220,8 @@ def build_tables(
     geo = _geometry(problem, l0, fused)
     free, T, N = problem.free_agents, problem.T, geo.X.shape[2]
     dev = problem.device
-    pb = _pair_blocks(problem, geo, kdt, wdt, fused)
-    fx = _fixed_blocks(problem, geo, kdt, wdt, fused)
+    pb = _pair_blocks(problem, geo, kdt, wdt)
+    fx = _fixed_blocks(problem, geo, kdt, wdt)
     wr = _wall_rows(problem, geo, wdt)
     cold, start = pb.cold, geo.start
     tb = Tables(
@@ -243,9 +243,12 @@ def build_tables(
     return tb
 
 
-def _geometry(problem: CouplingProblem, l0: list[Tensor | None], fused: bool = False) -> _Geometry:
+def _geometry(
+    problem: CouplingProblem, l0: list[Tensor | None], fused: bool = False
+) -> _Geometry:
     """Particles, weights, bounding boxes and moments of every agent and step (``fused``:
-    the moments in one kernel, else the tensor operations)."""
+    the boxes and moments by the fused kernels, else the tensor operations; the blocks
+    built from this geometry follow its choice)."""
     A, T, d = problem.A, problem.T, problem.d
     dev = problem.device
     gdt = torch.float64
@@ -394,20 +397,21 @@ def _candidates(
 
 def _scan_cold(
     geo: _Geometry, blk: _Candidates, xa: Tensor, ya: Tensor, wi: Tensor, wj: Tensor,
-    kdt: torch.dtype, scan, tiles: bool,
+    kdt: torch.dtype,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:  # fmt: skip
     """The cold group's (blocks ``n_hot:`` of ``blk``) overlaps at the reference and at
     the start ``(B,)`` and fields at the start ``c0, d0 (B, N)``: swept from their
     coordinates ``xa, ya`` (the weights ``wi, wj (B0, k, N)``: the reference, then the
-    start where it differs) and dropped. With ``tiles`` (the fused kernels, planar
-    particles), bounds from a grid over each cloud first (:func:`._fused.tile_bounds`):
+    start where it differs) and dropped. With the fused kernels (``geo.fused``) and planar
+    particles, bounds from a grid over each cloud first (:func:`._fused.tile_bounds`):
     a block whose bound stays below ``HOT`` at the start and 1 at the reference keeps the
     bounds in place of its overlaps and fields and is not swept. The loop only compares
     them with thresholds, and a block is rebuilt whenever its bound exceeds one, so its
     decisions are those of the exact values."""
     nh = blk.n_hot
     XT = geo.XT
-    cells = _fused.tile_cells(XT.shape[3], xa.shape[0] - nh) if tiles else 0
+    scan = _fused.scan if geo.fused else _scan
+    cells = _fused.tile_cells(XT.shape[3], xa.shape[0] - nh) if geo.fused else 0
     if cells and XT.shape[2] == 2:
         sl = slice(nh, None)
         Wc = torch.stack([geo.Wall] if geo.start_is_ref else [geo.Wall, geo.Wstart])
@@ -430,17 +434,13 @@ def _scan_cold(
 
 
 def _pair_blocks(
-    problem: CouplingProblem,
-    geo: _Geometry,
-    kdt: torch.dtype,
-    wdt: torch.dtype,
-    fused: bool = False,
+    problem: CouplingProblem, geo: _Geometry, kdt: torch.dtype, wdt: torch.dtype
 ) -> _PairBlocks:
     """The free-free blocks: the hot ones built into the workspace, the cold ones scanned
     (their overlaps and fields at the start, or bounds on them: :func:`_scan_cold`) and
-    dropped (``fused``: the fused kernels' coordinates and sweep, and the cold blocks'
+    dropped (``geo.fused``: the fused kernels' coordinates and sweep, and the cold blocks'
     bounds from grids first; else the tensor operations)."""
-    scan, augmented = (_fused.scan, _fused.augmented) if fused else (_scan, _augmented)
+    scan, augmented = (_fused.scan, _fused.augmented) if geo.fused else (_scan, _augmented)
     T, d, N = problem.T, problem.d, geo.X.shape[2]
     dev = problem.device
     fset = set(problem.free_agents)
@@ -471,7 +471,7 @@ def _pair_blocks(
             table = workspace(B0 * N * N, kdt, dev, "hot").view(B0, N, N)
             sh, ch_, dh = scan(xa[:nh], ya[:nh], wi[:nh], wj[:nh], kdt, table[:nh])
             # the cold blocks are not stored: rebuilt from their coordinates when needed
-            sc_ref, sc, cold_c0, cold_d0 = _scan_cold(geo, blk, xa, ya, wi, wj, kdt, scan, fused)
+            sc_ref, sc, cold_c0, cold_d0 = _scan_cold(geo, blk, xa, ya, wi, wj, kdt)
             cold_c0, cold_d0 = cold_c0.to(wdt), cold_d0.to(wdt)
             passes = 1
             ref_ok = bool((sh[:, 0] <= 1.0).all()) and bool((sc_ref <= 1.0).all())
@@ -490,12 +490,11 @@ def _pair_blocks(
 
 
 def _fixed_blocks(
-    problem: CouplingProblem, geo: _Geometry, kdt: torch.dtype, wdt: torch.dtype,
-    fused: bool = False,
-) -> _FixedBlocks:  # fmt: skip
-    """The blocks of a free agent with a fixed partner, reduced to their fields (``fused``:
-    by the fused kernels)."""
-    scan, augmented = (_fused.scan, _fused.augmented) if fused else (_scan, _augmented)
+    problem: CouplingProblem, geo: _Geometry, kdt: torch.dtype, wdt: torch.dtype
+) -> _FixedBlocks:
+    """The blocks of a free agent with a fixed partner, reduced to their fields
+    (``geo.fused``: by the fused kernels)."""
+    scan, augmented = (_fused.scan, _fused.augmented) if geo.fused else (_scan, _augmented)
     T, N = problem.T, geo.X.shape[2]
     dev = problem.device
     fset = set(problem.free_agents)
