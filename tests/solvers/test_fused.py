@@ -248,7 +248,8 @@ def test_fused_moments_and_gaussian_estimates_match_torch(d):
     """The clouds' weighted means and covariances under one and two weight sets, and the
     overlaps of the moment-matched Gaussians (the larger over the sets), in one kernel each
     and by the tensor operations: the same float64 values within 1e-12 (relative), for
-    weights with zeros, a point mass and one agent's clouds away from the others'."""
+    weights with zeros, a point mass and one agent's clouds away from the others'; a
+    covariance that is not positive definite gets an infinite estimate."""
     g = torch.Generator().manual_seed(d)
     A, T, N = 3, 4, 37
     XT = torch.randn(A, T, d, N, generator=g, dtype=F64) * 0.7
@@ -277,6 +278,12 @@ def test_fused_moments_and_gaussian_estimates_match_torch(d):
         assert est.shape == (3, T)
         assert torch.allclose(est, ref, rtol=1e-12, atol=0.0)
         assert bool((est > 0).all()) and bool(torch.isfinite(est).all())
+    # a covariance that is not positive definite (unreachable with a positive variance):
+    # no estimate to order the block by, so it goes first
+    bad = var.clone()
+    bad[1, 2] = -100.0
+    est = _fused.gauss_estimates(want, ia, ja, bad, logb)
+    assert est[1, 2] == math.inf and bool(torch.isfinite(est[0]).all())
 
 
 @needs_numba

@@ -482,9 +482,11 @@ def gauss_estimates(mu, cov, ia, ja, var, logb, out):
     """``out[p, t] = max_k N(mu_k[ia[p], t] - mu_k[ja[p], t]; 0, C_i + C_j + var[p, t] I)
     / b[p, t]`` (``b = exp(logb)``) over the ``K`` moment sets ``mu (K, A, T, d)``, ``cov
     (K, A, T, d, d)``: the overlaps of moment-matched Gaussians, by a Cholesky factor of the
-    ``d x d`` covariance."""
+    ``d x d`` covariance (:func:`_cholesky`; ``inf``, the blocks built first, where it is
+    not positive definite)."""
     K, _, T, d = mu.shape
     P = ia.shape[0]
+    S = np.empty((d, d))
     L = np.empty((d, d))
     z = np.empty(d)
     half_log_2pi = 0.5 * d * math.log(2.0 * math.pi)
@@ -493,17 +495,13 @@ def gauss_estimates(mu, cov, ia, ja, var, logb, out):
         for t in range(T):
             best = -np.inf
             for k in range(K):
-                for r in range(d):  # L L^T = C_i + C_j + var I
-                    for c in range(r + 1):
-                        acc = cov[k, i, t, r, c] + cov[k, j, t, r, c]
-                        if r == c:
-                            acc += var[p, t]
-                        for q in range(c):
-                            acc -= L[r, q] * L[c, q]
-                        if r == c:
-                            L[r, r] = math.sqrt(acc)
-                        else:
-                            L[r, c] = acc / L[c, c]
+                for r in range(d):
+                    for c in range(d):
+                        S[r, c] = cov[k, i, t, r, c] + cov[k, j, t, r, c]
+                    S[r, r] += var[p, t]
+                if not _cholesky(S, L, d):
+                    best = np.inf
+                    break
                 quad = 0.0
                 logdet = 0.0
                 for r in range(d):  # L z = mu_i - mu_j
