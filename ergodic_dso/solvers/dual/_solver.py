@@ -301,4 +301,3 @@ def compile_kernels() -> float:
                       np.ones(1, dtype=np.bool_), np.zeros((1, 1, 2), dtype=dt),
                       np.zeros((1, 1, 2), dtype=dt))  # fmt: skip
     return time.perf_counter() - t0
-
