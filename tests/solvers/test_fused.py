@@ -473,6 +473,8 @@ def _loop_cases():
     parts = _crossing(6, 48, 16, seed=8, spread=0.3, h=0.12)
     out["crowd"] = (eds.CouplingProblem(parts, max_overlap=0.25 * _max_overlap(parts)), {})
     out["crowd-closed-loop"] = (out["crowd"][0], {"tol": 1e-2})
+    parts = _crossing(6, 48, 16, seed=15, spread=0.3, h=0.12)  # a check promotes a block
+    out["crowd-promote"] = (eds.CouplingProblem(parts, max_overlap=0.25 * _max_overlap(parts)), {})
     x = torch.tensor([[[-1.0], [1.0]]], dtype=F64)
     free = eds.ParticlePreference(x, None, 0.1)
     left = eds.ParticlePreference(torch.tensor([[[-1.0]]], dtype=F64), None, 0.1)
@@ -512,19 +514,22 @@ def test_compiled_loop_gives_the_python_loop_to_the_bit(monkeypatch, name, dtype
     default) and as the Python loop calling the same fused kernels one by one: the same
     weights, multipliers, violations, history, status and counts to the bit, on float32
     and float64 (the compiled loop makes the same calls in the same order, and its
-    bookkeeping rounds as Python's does; a check of the cold blocks that rebuilds none is
-    made inside the run). Also checks that the cases meet the loop's events they are there
-    for."""
+    bookkeeping rounds as Python's does; the checks of the cold blocks are made inside the
+    run, which returns after one only where blocks are to be promoted). Also checks that
+    the cases meet the loop's events they are there for."""
     prob, opts = LOOP_CASES[name]
     opts = {**opts, "dtype": dtype}
     if dtype == F32 and name == "stuck":
         pytest.skip("its bound is too far below its kernel values for float32")
     segments = []
+    rebuilt = []  # tables the checks made in the compiled run rebuilt
     orig = _fused.segment
 
     def counted(*args):
+        before = args[3].cold_reads
         out = orig(*args)
         segments.append(int(out[0]))
+        rebuilt.append(args[3].cold_reads - before)
         return out
 
     checks = []
@@ -547,11 +552,13 @@ def test_compiled_loop_gives_the_python_loop_to_the_bit(monkeypatch, name, dtype
         assert a.status == "max_iterations" and segments[-1] == ev.LAST
     if name == "stuck":
         assert a.status == "infeasible" and segments[-1] == ev.DONE
-    if name.startswith("crowd"):  # checks that rebuild blocks, and checks made in the run
-        assert ev.CHECK in segments
-        assert 0 < checks.count(True) < checks.count(False)
+    if name.startswith("crowd"):  # checks made in the run that rebuild blocks
+        assert ev.CHECK not in segments and sum(rebuilt) > 0
+        assert 0 < checks.count(True) < checks.count(False)  # (the last check: the loop's)
     if name == "crowd":
         assert ev.SHRINK in segments
+    if name == "crowd-promote":
+        assert ev.PROMOTE in segments
 
 
 @needs_numba
@@ -742,7 +749,7 @@ def test_compiled_loop_paused_after_every_iteration_gives_the_same_solve(monkeyp
 @needs_numba
 def test_compiled_loop_event_codes_are_the_loops():
     K = _fused.kernels()
-    names = ["CHECK", "DONE", "DIVERGED", "LAST", "SHRINK", "FAILED", "END", "PAUSE"]
+    names = ["CHECK", "DONE", "DIVERGED", "LAST", "SHRINK", "FAILED", "END", "PAUSE", "PROMOTE"]
     assert [getattr(K, f"_EV_{n}") for n in names] == [_loop.Event[n].value for n in names]
 
 

@@ -82,9 +82,10 @@ prefetches the row a few rows ahead where the tables outgrow a cache); the
 subproblem's dual (its Newton steps and line search), the outer step (pass, model step,
 fields) and the per-step statistics are one kernel call each, so that a small problem is
 not a few thousand tensor operations; and the outer iterations on a layout, with the
-judgement of the steps and the checks of the cold blocks that rebuild none, are one
-compiled run that calls those kernels (``_numba.run_segment``): Python sees the loop only
-where the layout changes, cold blocks are rebuilt, or it ends.
+judgement of the steps and the checks of the cold blocks (bounds, and the blocks that may
+exceed the promotion threshold rebuilt and evaluated exactly), are one compiled run that
+calls those kernels (``_numba.run_segment``): Python sees the loop only where the layout
+changes, cold blocks are promoted, or it ends.
 ``tests/solvers/test_fused.py`` holds the kernels to the torch path, and the compiled loop
 to the Python loop on the same kernels (to the bit).
 

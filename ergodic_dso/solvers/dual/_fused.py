@@ -375,31 +375,41 @@ def step_stats(lay, st, lt: Tensor, tau: float) -> tuple[list, list, list]:
 
 
 def cold_check(tb, W: Tensor, thr: float) -> tuple[Tensor, int]:
-    """:func:`ergodic_dso.solvers.dual._passes.cold_check` (same arguments, results and
-    updates of ``tb``): the bounds in one kernel, the blocks above ``thr`` rebuilt by the
-    fused sweep."""
+    """:func:`ergodic_dso.solvers.dual._passes.cold_check` (same arguments and results;
+    ``tb``'s references of the rebuilt blocks are updated in place) in one kernel
+    (``_numba.cold_check``): the bounds, and the blocks above ``thr`` rebuilt by the fused
+    sweep."""
     blk = tb.cold
     if blk.bt.numel() == 0:
         return W.new_zeros(0), 0
+    ub = np.empty(blk.bt.numel(), dtype=_NP[tb.wdt])
+    built = kernels().cold_check(
+        _np(W.contiguous()), *_cold_arrays(tb), _scalar(thr, tb.wdt), *_cold_coordinates(tb),
+        _floor(tb.kdt), ub,
+    )  # fmt: skip
+    return torch.from_numpy(ub), int(built)
+
+
+def _cold_arrays(tb) -> list[np.ndarray]:
+    """numpy views of the cold blocks' rows, references and flags (``bi, bj, c0, d0, wi0,
+    wj0, alive``), which the check updates in place."""
     v = tb.arrays
-    ub, need = kernels().cold_bounds(
-        _np(W.contiguous()), _view(v, "cold_bi", blk.bi), _view(v, "cold_bj", blk.bj),
+    return [
+        _view(v, "cold_bi", tb.cold.bi), _view(v, "cold_bj", tb.cold.bj),
         _view(v, "cold_c0", tb.cold_c0), _view(v, "cold_d0", tb.cold_d0),
         _view(v, "cold_wi0", tb.cold_wi0), _view(v, "cold_wj0", tb.cold_wj0),
-        _view(v, "cold_alive", tb.cold_alive), _scalar(thr, tb.wdt),
-    )  # fmt: skip
-    ub = torch.from_numpy(ub)
-    if not need.any():
-        return ub, 0
-    idx = torch.from_numpy(np.flatnonzero(need))
-    wi, wj = W.index_select(0, blk.bi[idx]), W.index_select(0, blk.bj[idx])
-    s, c, d = scan(tb.cold_xa[idx], tb.cold_ya[idx], wi.unsqueeze(1), wj.unsqueeze(1), tb.kdt,
-                   None)  # fmt: skip
-    tb.cold_c0 = tb.cold_c0.index_copy(0, idx, c[:, 0].to(tb.wdt))
-    tb.cold_d0 = tb.cold_d0.index_copy(0, idx, d[:, 0].to(tb.wdt))
-    tb.cold_wi0 = tb.cold_wi0.index_copy(0, idx, wi)
-    tb.cold_wj0 = tb.cold_wj0.index_copy(0, idx, wj)
-    return ub.index_copy(0, idx, s[:, 0].to(tb.wdt)), idx.numel()
+        _view(v, "cold_alive", tb.cold_alive),
+    ]  # fmt: skip
+
+
+def _cold_coordinates(tb) -> tuple[np.ndarray, np.ndarray]:
+    """The cold blocks' augmented coordinates as the sweep reads them, ``xt, ya (n, D,
+    N)`` (made once per tables: ``tb.cold_xa`` is the transposed view of ``xt``)."""
+    hit = tb.arrays.get("cold_xt")
+    if hit is None or hit[0] is not tb.cold_xa:
+        xt = _np(tb.cold_xa.transpose(1, 2).contiguous())
+        tb.arrays["cold_xt"] = (tb.cold_xa, xt)
+    return tb.arrays["cold_xt"][1], _view(tb.arrays, "cold_ya", tb.cold_ya)
 
 
 _SEGMENT_STATE = ("l", "w", "c", "d", "s")
@@ -416,9 +426,10 @@ def segment(tb, lay, st, run, opts, it: int, tail: bool, rest_viol: float, rest_
     updates of ``st`` and ``run``) as one compiled run (``_numba.run_segment``): the
     iterations on a layout until the loop has something to do. The live steps' state
     moves into two buffers kept in ``st.arrays`` (each pass writes the other one); ``st``'s
-    tensors are views of the current one when it returns. A check of the cold blocks that
-    rebuilds none is made in the run (their bounds into ``tb.s_cold``, as
-    :func:`cold_check` writes them); one that rebuilds blocks is left to the loop. The run
+    tensors are views of the current one when it returns. A check of the cold blocks is made
+    in the run (:func:`cold_check`'s kernel: bounds and exact overlaps into ``tb.s_cold``,
+    the tables it rebuilt counted in ``run.cold_reads``); the run returns after it only
+    where blocks are to be promoted (``Event.PROMOTE``), which the loop does. The run
     pauses once its passes have read about :data:`PAUSE_ENTRIES` table entries (at least
     one iteration). The event is returned as its code (``_loop.Event``'s value)."""
     a = _layout_arrays(lay)
@@ -449,8 +460,7 @@ def segment(tb, lay, st, run, opts, it: int, tail: bool, rest_viol: float, rest_
     reg, tiny = _REG_MATRIX[wdt]
     per_pass = max(lay.blk.numel() * tb.N * tb.N, 1)  # the entries one pass reads
     pause_at = it + max(1, PAUSE_ENTRIES // per_pass)
-    v = tb.arrays
-    event, it, cur, has_prev, since, n_pass, inner, last, checked = kernels().run_segment(
+    event, it, cur, has_prev, since, n_pass, inner, last, checked, built = kernels().run_segment(
         _view(tb.arrays, "K", tb.hot.K), a["blk"], a["bi"], a["bj"], a["bt"], a["xi"],
         a["cx"], a["wi"], a["mw"], a["con_t"], a["rowstep"], a["dead"], a["flatpos"],
         a["both"], a["gsrc"], a["gsrc0"], a["gcon"], int(lay.E), len(tb.free), int(lay.Tl),
@@ -464,14 +474,12 @@ def segment(tb, lay, st, run, opts, it: int, tail: bool, rest_viol: float, rest_
         bool(np.isfinite(rest_obj)), float(rules.shrink), int(rules.shrink_min),
         int(rules.stall), float(rules.dual_rel), float(rules.gtol_floor),
         float(rules.dual_floor), float(rules.stalled), float(rules.diverge), run.rec, run.rec_kl,
-        seg["fw"], a["rows"],
-        _view(v, "cold_bi", tb.cold.bi), _view(v, "cold_bj", tb.cold.bj),
-        _view(v, "cold_c0", tb.cold_c0), _view(v, "cold_d0", tb.cold_d0),
-        _view(v, "cold_wi0", tb.cold_wi0), _view(v, "cold_wj0", tb.cold_wj0),
-        _view(v, "cold_alive", tb.cold_alive), _scalar(rules.promote, wdt), seg["s_cold"],
+        seg["fw"], a["rows"], *_cold_arrays(tb), _scalar(rules.promote, wdt), seg["s_cold"],
+        *_cold_coordinates(tb), _floor(tb.kdt),
     )  # fmt: skip
-    if checked:  # a check made in the run (no block rebuilt): its bounds
+    if checked:  # a check made in the run: its bounds and exact overlaps
         tb.s_cold = torch.from_numpy(seg["s_cold"].copy())
+    run.cold_reads += built
     seg["cur"], seg["has_prev"] = cur, has_prev
     run.since_check, run.n_pass, run.inner = since, n_pass, run.inner + inner
     for k in _SEGMENT_STATE:

@@ -120,6 +120,8 @@ class Event(IntEnum):
     FAILED = 5  # non-finite objective or stationarity
     END = 6  # the iterations spent
     PAUSE = 7  # the compiled run's share of work made (nothing of the next iteration)
+    PROMOTE = 8  # an iteration's first half and a check of the cold blocks made (compiled
+    # run: tb.s_cold holds it): blocks are to join the passes
 
 
 # the outer iterations of the fused path as one compiled run per layout (False: the
@@ -160,6 +162,7 @@ class _Run:
     full: _State  # the full state (its weights: the cold blocks' checks)
     since_check: int = 0
     inner: int = 0
+    cold_reads: int = 0  # tables of cold blocks the checks rebuilt
     rules: _Rules = _Rules()
 
 
@@ -205,7 +208,6 @@ def run_loop(
         from tqdm.auto import tqdm
 
         bar = tqdm(total=max_iter, desc="dual SCP", leave=False)
-    cold_reads = 0
     # a weight that underflowed may grow again (half the exponent range: no subnormals)
     floor = 0.5 * math.log(torch.finfo(wdt).tiny)
     steps = _Steps(
@@ -246,16 +248,18 @@ def run_loop(
                 bar.update(1)
                 bar.set_postfix(objective=f"{obj:.4g}", violation=f"{viol:.2g}")
         tail = False
-        if event == Event.CHECK:
+        if event in (Event.CHECK, Event.PROMOTE):
             # the blocks left out of the passes: those close to their bound join them
-            tb.s_cold, read = cold_check(tb, full.w.index_copy(0, lay.rows, st.w), _PROMOTE)
-            cold_reads += read
+            if event == Event.CHECK:  # (the compiled run makes the check itself)
+                fw = full.w.index_copy(0, lay.rows, st.w)
+                tb.s_cold, read = cold_check(tb, fw, _PROMOTE)
+                run.cold_reads += read
             up = (tb.s_cold > _PROMOTE) & tb.cold_alive
             if bool(up.any()):
                 _leave(full, lay, st)
                 for t in torch.unique(tb.cold.bt[up]).tolist():
                     live[t] = True
-                cold_reads += _take_cold(tb, full, up)
+                run.cold_reads += _take_cold(tb, full, up)
                 lay, st, rest_obj, rest_viol = _enter(tb, full, live)
                 it += 1
             else:
@@ -291,11 +295,11 @@ def run_loop(
     _leave(full, lay, st)
     if tb.cold.bt.numel():  # the report needs them at the final weights, exact above 1
         tb.s_cold, read = cold_check(tb, full.w, 1.0)
-        cold_reads += read
+        run.cold_reads += read
     # tables of cold blocks read one by one count as (a fraction of) passes
     n_pass = run.n_pass
     stored = tb.hot.bt.numel() + int(tb.cold_alive.sum())
-    n_pass += math.ceil(cold_reads / stored) if cold_reads else 0
+    n_pass += math.ceil(run.cold_reads / stored) if run.cold_reads else 0
     return Outcome(
         l=full.l,
         s=full.s,

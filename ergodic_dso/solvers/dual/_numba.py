@@ -1419,13 +1419,49 @@ def cold_bounds(W, bi, bj, c0, d0, wi0, wj0, alive, thr):
     return ub, need
 
 
+@njit(error_model="numpy", cache=True)
+def cold_check(W, bi, bj, c0, d0, wi0, wj0, alive, thr, xt, ya, floor, ub):
+    """The cold blocks' check (``_passes.cold_check``) in one kernel: their bounds
+    (:func:`cold_bounds`) at the weights ``W (rows, N)`` into ``ub (n,)``; every alive block
+    whose bound exceeds ``thr`` rebuilt from its augmented coordinates ``xt, ya (n, D, N)``
+    (one :func:`build_blocks` sweep of that block, its table dropped) and evaluated exactly:
+    its overlap into ``ub``, its fields at ``W`` into ``c0, d0 (n, N)`` and those weights
+    into ``wi0, wj0`` (the bounds' new references, in place). Returns the number of blocks
+    rebuilt."""
+    n, N = c0.shape
+    bound, need = cold_bounds(W, bi, bj, c0, d0, wi0, wj0, alive, thr)
+    kdt = xt.dtype
+    wi = np.empty((1, 1, N), dtype=kdt)
+    wj = np.empty((1, 1, N), dtype=kdt)
+    c = np.empty((1, 1, N), dtype=kdt)
+    d = np.empty((1, 1, N), dtype=kdt)
+    s = np.empty((1, 1), dtype=kdt)
+    none = np.empty((0, N, N), dtype=kdt)
+    built = 0
+    for b in range(n):
+        ub[b] = bound[b]
+        if not need[b]:
+            continue
+        wi[0, 0, :] = W[bi[b]]
+        wj[0, 0, :] = W[bj[b]]
+        build_blocks(xt[b : b + 1], ya[b : b + 1], floor, wi, wj, none, False, c, d, s)
+        c0[b] = c[0, 0]
+        d0[b] = d[0, 0]
+        wi0[b] = W[bi[b]]
+        wj0[b] = W[bj[b]]
+        ub[b] = s[0, 0]
+        built += 1
+    return built
+
+
 # ------------------------------------------------------------------- the loop, compiled
 
 # the judgement of the steps, the Python body's own function compiled
 judge_steps = njit(error_model="numpy", cache=True)(_judge_steps)
 
 # where a run of :func:`run_segment` stops (``_loop.Event`` names them)
-_EV_CHECK, _EV_DONE, _EV_DIVERGED, _EV_LAST, _EV_SHRINK, _EV_FAILED, _EV_END, _EV_PAUSE = range(8)
+(_EV_CHECK, _EV_DONE, _EV_DIVERGED, _EV_LAST, _EV_SHRINK, _EV_FAILED, _EV_END, _EV_PAUSE,
+ _EV_PROMOTE) = range(9)
 
 
 @njit(inline="always")
@@ -1442,7 +1478,7 @@ def run_segment(
     reg_scalar, reg_matrix, tiny, it, tail, max_iter, pause_at, since_check, check_every,
     check_cold, n_pass, rest_viol, rest_finite, shrink, shrink_min, stall_max, dual_rel, gtol_floor,
     dual_floor, stalled, diverge, rec, rec_kl, fw, rows, cbi, cbj, c0, d0, wi0, wj0, alive, thr,
-    s_cold,
+    s_cold, cxt, cya, kfloor,
 ):  # fmt: skip
     """Outer iterations of the loop on one layout (``_loop.run_loop``), until something
     the kernels cannot do is due: the same kernels, in the same order, on the same values
@@ -1453,17 +1489,18 @@ def run_segment(
     step), ``cur`` the current one, each pass writing the other; ``lam (Cl,)`` the
     multipliers and ``lt (F*Tl, N)`` the subproblem's solution are updated in place, as are
     the per-step records ``vprev, stall, stuck, live (T,)``. A due check of the cold
-    blocks is made here when their bounds (``cold_bounds`` at the full weights ``fw (F*T,
-    N)``, whose local ``rows`` take the current ones; ``thr`` the promotion threshold)
-    need no block rebuilt: no block can then be promoted, the bounds go into ``s_cold``
-    and the iteration goes on; otherwise the loop makes the check. From iteration ``it`` (its
-    second half, from the convergence checks on, where ``tail``): per iteration the
-    subproblem's dual, the per-step statistics and the judgement of every step (history
-    into ``rec[it] = (violation, stationarity, dual steps, passes, live steps, Tl)`` and
-    ``rec_kl[it, :Tl]``), then the pass and model step. Returns ``(event, it, cur,
-    has_prev, since_check, n_pass, dual steps made, last iteration recorded, whether
-    ``s_cold`` was written)``; ``event`` is one of the ``_EV_*`` codes: a check of the cold
-    blocks due that rebuilds blocks (``it``'s first half made), every step frozen,
+    blocks is made here (:func:`cold_check` at the full weights ``fw (F*T, N)``, whose
+    local ``rows`` take the current ones; ``thr`` the promotion threshold; ``cxt, cya``
+    the blocks' augmented coordinates, ``kfloor`` their exponent's floor): the bounds and
+    exact overlaps go into ``s_cold``, and the iteration goes on unless a block is to be
+    promoted, which the loop does. From iteration ``it`` (its second half, from the
+    convergence checks on, where ``tail``): per iteration the subproblem's dual, the
+    per-step statistics and the judgement of every step (history into ``rec[it] =
+    (violation, stationarity, dual steps, passes, live steps, Tl)`` and ``rec_kl[it,
+    :Tl]``), then the pass and model step. Returns ``(event, it, cur, has_prev,
+    since_check, n_pass, dual steps made, last iteration recorded, whether ``s_cold`` was
+    written, tables the checks rebuilt)``; ``event`` is one of the ``_EV_*`` codes: blocks
+    to promote after a check made here (``it``'s first half made), every step frozen,
     diverging multipliers, the last iteration, a smaller layout due (``it``'s pass made),
     non-finite iterates, the iterations spent, or a pause before iteration ``pause_at``
     (nothing of it made: the loop calls the run again, having had the chance to take a
@@ -1474,6 +1511,7 @@ def run_segment(
     inner = 0
     last_rec = -1
     checked = False
+    built = 0
     dtol = np.empty(Tl, dtype=lv.dtype)
     ik = like(lv, 1.0 / (1.0 + tau))
     keep = np.empty(Tl, dtype=np.bool_)
@@ -1483,9 +1521,11 @@ def run_segment(
     while True:
         if not tail:
             if it >= max_iter:
-                return _EV_END, it, cur, has_prev, since_check, n_pass, inner, last_rec, checked
+                return (_EV_END, it, cur, has_prev, since_check, n_pass, inner, last_rec,
+                        checked, built)
             if it >= pause_at:
-                return _EV_PAUSE, it, cur, has_prev, since_check, n_pass, inner, last_rec, checked
+                return (_EV_PAUSE, it, cur, has_prev, since_check, n_pass, inner, last_rec,
+                        checked, built)
             l, w, c, d, s = L[cur], Wt[cur], C[cur], Dd[cur], S[cur]
             for j in range(Tl):
                 dtol[j] = _pmax(dual_rel * vprev[lsteps[j]], dual_floor * tol)
@@ -1523,7 +1563,8 @@ def run_segment(
             rec[it, 3], rec[it, 4], rec[it, 5] = n_pass, n_live, Tl
             last_rec = it
             if not (finite and res_finite):
-                return _EV_FAILED, it, cur, has_prev, since_check, n_pass, inner, last_rec, checked
+                return (_EV_FAILED, it, cur, has_prev, since_check, n_pass, inner, last_rec,
+                        checked, built)
             # the steps done
             judge_steps(lsteps, stats[0], stats[1], stats[2], vprev, stall, stuck, done, tol,
                         gtol, gtol_floor, stalled, stall_max)  # fmt: skip
@@ -1540,18 +1581,20 @@ def run_segment(
                 w = Wt[cur]
                 for r in range(FT):
                     fw[rows[r]] = w[r]
-                ub, need = cold_bounds(fw, cbi, cbj, c0, d0, wi0, wj0, alive, thr)
-                if need.any():
-                    return (_EV_CHECK, it, cur, has_prev, since_check, n_pass, inner, last_rec,
-                            checked)  # fmt: skip
-                s_cold[:] = ub
+                built += cold_check(fw, cbi, cbj, c0, d0, wi0, wj0, alive, thr, cxt, cya, kfloor,
+                                    s_cold)  # fmt: skip
                 checked = True
+                for b in range(s_cold.shape[0]):
+                    if alive[b] and s_cold[b] > thr:  # blocks to promote: the loop's work
+                        return (_EV_PROMOTE, it, cur, has_prev, since_check, n_pass, inner,
+                                last_rec, checked, built)  # fmt: skip
         tail = False
         any_live = False
         for t in range(T):
             any_live = any_live or live[t]
         if not any_live:
-            return _EV_DONE, it, cur, has_prev, since_check, n_pass, inner, last_rec, checked
+            return (_EV_DONE, it, cur, has_prev, since_check, n_pass, inner, last_rec,
+                    checked, built)
         top = lam[0] if lam.shape[0] else like(lam, -np.inf)
         for e in range(lam.shape[0]):  # torch's max: a NaN wins
             if np.isnan(lam[e]):
@@ -1559,9 +1602,11 @@ def run_segment(
                 break
             top = _pmax(top, lam[e])
         if top > diverge:
-            return _EV_DIVERGED, it, cur, has_prev, since_check, n_pass, inner, last_rec, checked
+            return (_EV_DIVERGED, it, cur, has_prev, since_check, n_pass, inner, last_rec,
+                    checked, built)
         if it == max_iter - 1:
-            return _EV_LAST, it, cur, has_prev, since_check, n_pass, inner, last_rec, checked
+            return (_EV_LAST, it, cur, has_prev, since_check, n_pass, inner, last_rec,
+                    checked, built)
         for j in range(Tl):
             keep[j] = live[lsteps[j]]
         o = 1 - cur
@@ -1580,7 +1625,8 @@ def run_segment(
             n_live += live[t]
         frozen = (Tl - n_live) * (FT * nS) // max(Tl, 1) * N
         if n_live <= shrink * Tl and frozen >= shrink_min:
-            return _EV_SHRINK, it, cur, has_prev, since_check, n_pass, inner, last_rec, checked
+            return (_EV_SHRINK, it, cur, has_prev, since_check, n_pass, inner, last_rec,
+                    checked, built)
         it += 1
 
 
