@@ -586,6 +586,8 @@ def test_fused_layout_is_the_torch_layout(name):
                 x, y = getattr(a, f.name), getattr(b, f.name)
                 if isinstance(x, torch.Tensor):
                     assert x.dtype == y.dtype and torch.equal(x, y), f.name
+                    if x.is_floating_point():  # (-0.0 and 0.0 too)
+                        assert torch.equal(x.signbit(), y.signbit()), f.name
                 else:
                     assert x == y, f.name
 

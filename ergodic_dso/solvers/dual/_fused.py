@@ -491,6 +491,20 @@ def segment(tb, lay, st, run, opts, it: int, tail: bool, rest_viol: float, rest_
     return event, it, last
 
 
+def layout_masks(tb, rows: Tensor, pos: Tensor, Tl: int, E: int, neg: float) -> tuple:
+    """The masks of :func:`ergodic_dso.solvers.dual._passes._assemble` on numpy arrays
+    (the same values and dtypes as its tensor operations): ``both (Tl*E,)`` 1 at the blocks'
+    flat positions ``pos``, ``dead (F*Tl, N)`` float32 ``neg`` on the unusable particles of
+    ``rows`` and ``-0.0`` elsewhere (``(~usable) * neg``), ``rowstep (F*Tl,)`` the local step
+    of every local row."""
+    both = np.zeros(Tl * E, dtype=_NP[tb.wdt])
+    both[_np(pos)] = 1.0
+    usable = _view(tb.arrays, "usable", tb.usable)[_np(rows)]
+    dead = np.where(usable, np.float32(-0.0), np.float32(neg))
+    rowstep = np.arange(len(tb.free) * Tl, dtype=np.int64) % max(Tl, 1)
+    return torch.from_numpy(both), torch.from_numpy(dead), torch.from_numpy(rowstep)
+
+
 def layout_maps(tb, live: Tensor) -> tuple:
     """The integer maps of :func:`ergodic_dso.solvers.dual._passes.make_layout` for the
     ``live (T,)`` steps in one kernel (``_numba.layout_maps``): ``steps, rows, cons, blk,

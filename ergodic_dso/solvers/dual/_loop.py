@@ -546,44 +546,52 @@ def _enter(
     objective and largest violation of the other steps."""
     T, F, dev, lv = tb.T, len(tb.free), tb.lv.device, tb.lv
     lay = make_layout(tb, torch.tensor(live, dtype=torch.bool, device=dev))
+    rows, blk, cons = lay.rows, lay.blk, lay.cons
     prev = None
     if full.prev is not None:
         pw, pc, pd = full.prev
-        prev = (pw[lay.rows], pc[lay.blk], pd[lay.blk])
+        prev = (pw.index_select(0, rows), pc.index_select(0, blk), pd.index_select(0, blk))
     st = _Local(
-        l=full.l[lay.rows],
-        w=full.w[lay.rows],
-        c=full.c[lay.blk],
-        d=full.d[lay.blk],
-        s=full.s[lay.cons],
-        lam=full.lam[lay.cons],
+        l=full.l.index_select(0, rows),
+        w=full.w.index_select(0, rows),
+        c=full.c.index_select(0, blk),
+        d=full.d.index_select(0, blk),
+        s=full.s.index_select(0, cons),
+        lam=full.lam.index_select(0, cons),
         prev=prev,
-        lv=lv[lay.rows],
+        lv=lv.index_select(0, rows),
         steps=lay.steps.tolist(),
     )
     # the objective and the violations of the steps outside the layout
-    out = torch.ones(T * F, dtype=torch.bool, device=dev)
-    out[lay.rows] = False
-    rest_obj = float((full.w[out] * (full.l[out] - lv[out])).sum())
-    outc = torch.ones(full.s.numel(), dtype=torch.bool, device=dev)
-    outc[lay.cons] = False
-    rest_viol = float((full.s[outc] - 1.0).max()) if bool(outc.any()) else -1.0
+    out = torch.ones(T * F, dtype=torch.bool, device=dev).index_fill_(0, rows, False)
+    out = torch.nonzero(out).squeeze(-1)
+    kl = full.l.index_select(0, out).sub_(lv.index_select(0, out))
+    rest_obj = float(kl.mul_(full.w.index_select(0, out)).sum())  # sum w (l - lv)
+    outc = torch.ones(full.s.numel(), dtype=torch.bool, device=dev).index_fill_(0, cons, False)
+    outc = torch.nonzero(outc).squeeze(-1)
+    rest_viol = float((full.s.index_select(0, outc) - 1.0).max()) if outc.numel() else -1.0
     return lay, st, rest_obj, rest_viol
 
 
 def _leave(full: _State, lay: Layout, st: _Local) -> None:
-    """Write the local state ``st`` of ``lay`` back into ``full``."""
-    full.l = full.l.index_copy(0, lay.rows, st.l)
-    full.w = full.w.index_copy(0, lay.rows, st.w)
-    full.c = full.c.index_copy(0, lay.blk, st.c)
-    full.d = full.d.index_copy(0, lay.blk, st.d)
-    full.s = full.s.index_copy(0, lay.cons, st.s)
-    full.lam = full.lam.index_copy(0, lay.cons, st.lam)
+    """Write the local state ``st`` of ``lay`` back into ``full`` (in place: the loop owns
+    ``full``'s tensors; the previous step is 0 outside the layout)."""
+    rows, blk, cons = lay.rows, lay.blk, lay.cons
+    full.l.index_copy_(0, rows, st.l)
+    full.w.index_copy_(0, rows, st.w)
+    full.c.index_copy_(0, blk, st.c)
+    full.d.index_copy_(0, blk, st.d)
+    full.s.index_copy_(0, cons, st.s)
+    full.lam.index_copy_(0, cons, st.lam)
     if st.prev is not None:
-        pw = torch.zeros_like(full.w).index_copy_(0, lay.rows, st.prev[0])
-        pc = torch.zeros_like(full.c).index_copy_(0, lay.blk, st.prev[1])
-        pd = torch.zeros_like(full.d).index_copy_(0, lay.blk, st.prev[2])
-        full.prev = (pw, pc, pd)
+        if full.prev is None:
+            full.prev = (torch.zeros_like(full.w), torch.zeros_like(full.c),
+                         torch.zeros_like(full.d))  # fmt: skip
+        else:
+            for x in full.prev:
+                x.zero_()
+        for x, idx, y in zip(full.prev, (rows, blk, blk), st.prev, strict=True):
+            x.index_copy_(0, idx, y)
     else:
         full.prev = None
 

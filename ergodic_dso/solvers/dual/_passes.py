@@ -115,13 +115,19 @@ def make_layout(tb: Tables, live: Tensor) -> Layout:
 
 
 def _assemble(tb: Tables, steps, rows, cons, blk, runs, bi, bj, bt, xk, xi, wk, wi, con_t, E,
-              flatpos, gsrc, gcon, hidx) -> Layout:  # fmt: skip
+              flatpos, gsrc, gcon, hidx, masks=None) -> Layout:  # fmt: skip
     """The :class:`Layout` of the index maps (:func:`make_layout`'s, or the fused
-    kernel's): the fields, weights and masks they select."""
+    kernel's): the fields, weights and masks they select (``masks``: ``both, dead,
+    rowstep`` made already)."""
     Tl, nbl = steps.numel(), blk.numel()
     dev = tb.lv.device
-    both = torch.zeros(Tl * E, dtype=tb.wdt, device=dev)
-    both[flatpos[:nbl]] = 1.0
+    if masks is None:
+        both = torch.zeros(Tl * E, dtype=tb.wdt, device=dev)
+        both[flatpos[:nbl]] = 1.0
+        dead = (~tb.usable[rows]) * NEG
+        rowstep = torch.arange(len(tb.free) * Tl, device=dev) % max(Tl, 1)
+    else:
+        both, dead, rowstep = masks
     return Layout(
         Tl=Tl,
         steps=steps,
@@ -132,9 +138,9 @@ def _assemble(tb: Tables, steps, rows, cons, blk, runs, bi, bj, bt, xk, xi, wk, 
         bi=bi,
         bj=bj,
         bt=bt,
-        cx=tb.cx[xk],
+        cx=tb.cx.index_select(0, xk),
         xi=xi,
-        mw=tb.mw[wk],
+        mw=tb.mw.index_select(0, wk),
         wi=wi,
         con_t=con_t,
         E=E,
@@ -143,8 +149,8 @@ def _assemble(tb: Tables, steps, rows, cons, blk, runs, bi, bj, bt, xk, xi, wk, 
         gcon=gcon,
         hidx=hidx,
         both=both,
-        dead=(~tb.usable[rows]) * NEG,
-        rowstep=torch.arange(len(tb.free) * Tl, device=dev) % max(Tl, 1),
+        dead=dead,
+        rowstep=rowstep,
     )
 
 
@@ -152,8 +158,9 @@ def _fused_layout(tb: Tables, live: Tensor) -> Layout:
     """:func:`make_layout` with the index maps from the fused kernel."""
     (steps, rows, cons, blk, bi, bj, bt, xk, xi, wk, wi, con_t, flatpos, gsrc, gcon, runs,
      E) = _fused.layout_maps(tb, live)  # fmt: skip
+    masks = _fused.layout_masks(tb, rows, flatpos[: blk.numel()], steps.numel(), E, NEG)
     return _assemble(tb, steps, rows, cons, blk, runs, bi, bj, bt, xk, xi, wk, wi, con_t, E,
-                     flatpos, gsrc, gcon, gcon.new_zeros(0))  # fmt: skip
+                     flatpos, gsrc, gcon, gcon.new_zeros(0), masks)  # fmt: skip
 
 
 def pass_all(tb: Tables, W: Tensor) -> tuple[Tensor, Tensor]:
