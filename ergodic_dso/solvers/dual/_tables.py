@@ -224,6 +224,7 @@ def build_tables(
     fx = _fixed_blocks(problem, geo, kdt, wdt)
     wr = _wall_rows(problem, geo, wdt)
     cold, start = pb.cold, geo.start
+    w0 = start.exp().to(wdt)  # the start weights: the cold blocks' first references
     tb = Tables(
         free=free, T=T, N=N, wdt=wdt, kdt=kdt, lv=geo.lv.to(wdt), usable=geo.umask,
         start=start.to(wdt), ref_ok=pb.ref_ok and fx.ref_ok and wr.ref_ok, hot=pb.hot,
@@ -231,7 +232,7 @@ def build_tables(
         cold_alive=torch.ones(cold.bt.numel(), dtype=torch.bool, device=dev),
         cold_c0=pb.cold_c0.contiguous(), cold_d0=pb.cold_d0.contiguous(),
         cold_xa=pb.cold_xa, cold_ya=pb.cold_ya,
-        cold_wi0=start.exp().to(wdt)[cold.bi], cold_wj0=start.exp().to(wdt)[cold.bj],
+        cold_wi0=w0.index_select(0, cold.bi), cold_wj0=w0.index_select(0, cold.bj),
         c0=pb.c0, d0=pb.d0, cx=fx.cx, xi=fx.xi, xt=fx.xt, xpair=fx.xpair, mw=wr.mw, wi=wr.wi,
         wt=wr.wt, wagent=wr.wagent, passes=max(pb.passes, fx.passes), fused=fused,
     )  # fmt: skip
@@ -466,9 +467,11 @@ def _pair_blocks(
             a_, b_, t_ = blk.a, blk.b, blk.t
             nh = blk.n_hot
             xa, ya = augmented(xc, a_, b_, t_, mu0, blk.var, blk.logc, kdt)
-            cols = [Wall] if start_is_ref else [Wall, Wstart]
-            wi = torch.stack([W[a_, t_] for W in cols], 1)  # (B0, k, N)
-            wj = torch.stack([W[b_, t_] for W in cols], 1)
+            # the weights of each block's two agents, (B0, k, N): the reference (and the
+            # start) gathered from one (A T, k, N) stack in the tables' dtype
+            Wc = torch.stack([Wall] if start_is_ref else [Wall, Wstart], 2).to(kdt)
+            Wc = Wc.view(-1, Wc.shape[2], N)
+            wi, wj = Wc.index_select(0, a_ * T + t_), Wc.index_select(0, b_ * T + t_)
             table = workspace(B0 * N * N, kdt, dev, "hot").view(B0, N, N)
             sh, ch_, dh = scan(xa[:nh], ya[:nh], wi[:nh], wj[:nh], kdt, table[:nh])
             # the cold blocks are not stored: rebuilt from their coordinates when needed
