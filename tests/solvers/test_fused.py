@@ -564,7 +564,7 @@ def test_compiled_loop_gives_the_python_loop_to_the_bit(monkeypatch, name, dtype
 @needs_numba
 @pytest.mark.parametrize("name", sorted(LOOP_CASES))
 def test_fused_layout_is_the_torch_layout(name):
-    """The layout of the live steps from the fused kernel (``_numba.layout_maps``) and from
+    """The layout of the live steps from the fused kernel (``_numba.layout_all``) and from
     the tensor operations: every index map, field and run the same, for every step live,
     none, and random subsets."""
     from ergodic_dso.solvers.dual._passes import make_layout

@@ -412,6 +412,52 @@ def _cold_coordinates(tb) -> tuple[np.ndarray, np.ndarray]:
     return tb.arrays["cold_xt"][1], _view(tb.arrays, "cold_ya", tb.cold_ya)
 
 
+def local_state(tb, lay, full) -> tuple[dict, dict]:
+    """The live steps' state for the compiled run (``_numba.local_state``, the same values
+    as the tensor gathers of ``_loop._enter``), straight into the run's buffers: returns
+    the local tensors ``l, w, c, d, s, lam, lv`` and ``prev`` (views of the buffers) and
+    the ``arrays`` of the local state, which hold the buffers (``"segment"``, as
+    :func:`segment` reads them)."""
+    has_prev = full.prev is not None
+    pw, pc, pd = (_np(x.contiguous()) for x in full.prev) if has_prev else (
+        np.zeros((0, tb.N), dtype=_NP[tb.wdt]),) * 3  # fmt: skip
+    L, Wt, C, Dd, S, PW, PC, PD, lam, lv, lt, fw = kernels().local_state(
+        _np(lay.rows), _np(lay.blk), _np(lay.cons), _np(full.l.contiguous()),
+        _np(full.w.contiguous()), _np(full.c.contiguous()), _np(full.d.contiguous()),
+        _np(full.s.contiguous()), _np(full.lam.contiguous()), _np(tb.lv.contiguous()), pw, pc,
+        pd, has_prev,
+    )  # fmt: skip
+    seg = {"l": L, "w": Wt, "c": C, "d": Dd, "s": S, "pw": PW, "pc": PC, "pd": PD, "cur": 0,
+           "has_prev": has_prev, "lam": lam, "lt": lt, "lsteps": _np(lay.steps), "fw": fw,
+           "s_cold": np.empty(tb.cold.bt.numel(), dtype=_NP[tb.wdt])}  # fmt: skip
+    out = {k: torch.from_numpy(seg[k][0]) for k in _SEGMENT_STATE}
+    out["lam"], out["lv"] = torch.from_numpy(lam), torch.from_numpy(lv)
+    out["prev"] = tuple(torch.from_numpy(seg[k][0]) for k in ("pw", "pc", "pd")) if has_prev \
+        else None  # fmt: skip
+    arrays = {"segment": seg, "lv": (out["lv"], lv)}
+    return out, arrays
+
+
+def leave_local(lay, full, st) -> None:
+    """``_loop._leave`` in one kernel (``_numba.leave_local``): the local state ``st`` of
+    ``lay`` written into ``full``'s tensors in place (the previous step: 0 outside the
+    layout; ``full.prev`` allocated where it is ``None``)."""
+    has_prev = st.prev is not None
+    if has_prev and full.prev is None:
+        full.prev = (torch.zeros_like(full.w), torch.zeros_like(full.c), torch.zeros_like(full.d))
+    if not has_prev:
+        full.prev = None
+    empty = np.zeros((0, full.w.shape[1]), dtype=_NP[full.w.dtype])
+    prev = [_np(x) for x in full.prev] if has_prev else [empty] * 3
+    local = [_np(x.contiguous()) for x in st.prev] if has_prev else [empty] * 3
+    kernels().leave_local(
+        _np(lay.rows), _np(lay.blk), _np(lay.cons), _np(full.l), _np(full.w), _np(full.c),
+        _np(full.d), _np(full.s), _np(full.lam), *prev, _np(st.l.contiguous()),
+        _np(st.w.contiguous()), _np(st.c.contiguous()), _np(st.d.contiguous()),
+        _np(st.s.contiguous()), _np(st.lam.contiguous()), *local, has_prev,
+    )  # fmt: skip
+
+
 _SEGMENT_STATE = ("l", "w", "c", "d", "s")
 #: Table entries the passes of one compiled run may read before it pauses (returns to the
 #: loop, which calls it again): 2^30, well under a second of passes on one core, so that a
@@ -491,29 +537,21 @@ def segment(tb, lay, st, run, opts, it: int, tail: bool, rest_viol: float, rest_
     return event, it, last
 
 
-def layout_masks(tb, rows: Tensor, pos: Tensor, Tl: int, E: int, neg: float) -> tuple:
-    """The masks of :func:`ergodic_dso.solvers.dual._passes._assemble` on numpy arrays
-    (the same values and dtypes as its tensor operations): ``both (Tl*E,)`` 1 at the blocks'
-    flat positions ``pos``, ``dead (F*Tl, N)`` float32 ``neg`` on the unusable particles of
-    ``rows`` and ``-0.0`` elsewhere (``(~usable) * neg``), ``rowstep (F*Tl,)`` the local step
-    of every local row."""
-    both = np.zeros(Tl * E, dtype=_NP[tb.wdt])
-    both[_np(pos)] = 1.0
-    usable = _view(tb.arrays, "usable", tb.usable)[_np(rows)]
-    dead = np.where(usable, np.float32(-0.0), np.float32(neg))
-    rowstep = np.arange(len(tb.free) * Tl, dtype=np.int64) % max(Tl, 1)
-    return torch.from_numpy(both), torch.from_numpy(dead), torch.from_numpy(rowstep)
-
-
-def layout_maps(tb, live: Tensor) -> tuple:
+def layout_maps(tb, live: Tensor, neg: float) -> tuple:
     """The integer maps of :func:`ergodic_dso.solvers.dual._passes.make_layout` for the
-    ``live (T,)`` steps in one kernel (``_numba.layout_maps``): ``steps, rows, cons, blk,
+    ``live (T,)`` steps in one kernel (``_numba.layout_all``): ``steps, rows, cons, blk,
     bi, bj, bt, xk, xi, wk, wi, con_t, flatpos, gsrc, gcon`` as tensors, the runs of
-    consecutive blocks as a list, and ``E``."""
+    consecutive blocks as a list, ``E``, and the masks and fields of ``_passes._assemble``
+    (``both, dead, rowstep, cx, mw``; ``dead`` is ``neg`` on unusable particles), the
+    tensor operations' values, dtypes and signs."""
     v = tb.arrays
-    *maps, runs, E = kernels().layout_maps(
+    *maps, runs, E, both, dead, rowstep, cx, mw = kernels().layout_all(
         _np(live.contiguous()), len(tb.free), _view(v, "hot_bt", tb.hot.bt),
         _view(v, "hot_bi", tb.hot.bi), _view(v, "hot_bj", tb.hot.bj), _view(v, "xt", tb.xt),
         _view(v, "xi", tb.xi), _view(v, "wt", tb.wt), _view(v, "wi", tb.wi),
+        _view(v, "usable", tb.usable), _view(v, "cx", tb.cx), _view(v, "mw", tb.mw),
+        np.float32(neg), np.empty(0, dtype=_NP[tb.wdt]),
     )  # fmt: skip
-    return (*(torch.from_numpy(m) for m in maps), [tuple(r) for r in runs.tolist()], int(E))
+    extra = tuple(torch.from_numpy(x) for x in (both, dead, rowstep, cx, mw))
+    return (*(torch.from_numpy(m) for m in maps), [tuple(r) for r in runs.tolist()], int(E),
+            extra)  # fmt: skip

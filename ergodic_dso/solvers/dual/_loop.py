@@ -256,7 +256,7 @@ def run_loop(
                 run.cold_reads += read
             up = (tb.s_cold > _PROMOTE) & tb.cold_alive
             if bool(up.any()):
-                _leave(full, lay, st)
+                _leave(tb, full, lay, st)
                 for t in torch.unique(tb.cold.bt[up]).tolist():
                     live[t] = True
                 run.cold_reads += _take_cold(tb, full, up)
@@ -285,14 +285,14 @@ def run_loop(
         elif event == Event.PAUSE:  # back in Python (a Ctrl-C is taken here): go on
             pass
         elif event == Event.SHRINK:  # a smaller layout pays off
-            _leave(full, lay, st)
+            _leave(tb, full, lay, st)
             lay, st, rest_obj, rest_viol = _enter(tb, full, live)
             it += 1
         else:  # Event.LAST, Event.END
             break
     if bar is not None:
         bar.close()
-    _leave(full, lay, st)
+    _leave(tb, full, lay, st)
     if tb.cold.bt.numel():  # the report needs them at the final weights, exact above 1
         tb.s_cold, read = cold_check(tb, full.w, 1.0)
         run.cold_reads += read
@@ -518,7 +518,7 @@ def _start(
         c, d = c[:, 0], d[:, 0]
         n_pass += 1 if nh else 0
     else:  # they came with the tables (steps without constraints hold no block)
-        c, d = tb.c0, tb.d0
+        c, d = tb.c0.contiguous(), tb.d0.contiguous()
     s = values(tb, w, c)
     lam_e = torch.zeros(C, dtype=wdt, device=dev)  # one multiplier per constraint
     if multipliers is not None:
@@ -547,21 +547,25 @@ def _enter(
     T, F, dev, lv = tb.T, len(tb.free), tb.lv.device, tb.lv
     lay = make_layout(tb, torch.tensor(live, dtype=torch.bool, device=dev))
     rows, blk, cons = lay.rows, lay.blk, lay.cons
-    prev = None
-    if full.prev is not None:
-        pw, pc, pd = full.prev
-        prev = (pw.index_select(0, rows), pc.index_select(0, blk), pd.index_select(0, blk))
-    st = _Local(
-        l=full.l.index_select(0, rows),
-        w=full.w.index_select(0, rows),
-        c=full.c.index_select(0, blk),
-        d=full.d.index_select(0, blk),
-        s=full.s.index_select(0, cons),
-        lam=full.lam.index_select(0, cons),
-        prev=prev,
-        lv=lv.index_select(0, rows),
-        steps=lay.steps.tolist(),
-    )
+    if tb.fused and COMPILED_LOOP:  # straight into the compiled run's buffers
+        local, arrays = _fused.local_state(tb, lay, full)
+        st = _Local(**local, steps=lay.steps.tolist(), arrays=arrays)
+    else:
+        prev = None
+        if full.prev is not None:
+            pw, pc, pd = full.prev
+            prev = (pw.index_select(0, rows), pc.index_select(0, blk), pd.index_select(0, blk))
+        st = _Local(
+            l=full.l.index_select(0, rows),
+            w=full.w.index_select(0, rows),
+            c=full.c.index_select(0, blk),
+            d=full.d.index_select(0, blk),
+            s=full.s.index_select(0, cons),
+            lam=full.lam.index_select(0, cons),
+            prev=prev,
+            lv=lv.index_select(0, rows),
+            steps=lay.steps.tolist(),
+        )
     # the objective and the violations of the steps outside the layout
     out = torch.ones(T * F, dtype=torch.bool, device=dev).index_fill_(0, rows, False)
     out = torch.nonzero(out).squeeze(-1)
@@ -573,9 +577,12 @@ def _enter(
     return lay, st, rest_obj, rest_viol
 
 
-def _leave(full: _State, lay: Layout, st: _Local) -> None:
+def _leave(tb: Tables, full: _State, lay: Layout, st: _Local) -> None:
     """Write the local state ``st`` of ``lay`` back into ``full`` (in place: the loop owns
     ``full``'s tensors; the previous step is 0 outside the layout)."""
+    if tb.fused:  # (one kernel)
+        _fused.leave_local(lay, full, st)
+        return
     rows, blk, cons = lay.rows, lay.blk, lay.cons
     full.l.index_copy_(0, rows, st.l)
     full.w.index_copy_(0, rows, st.w)

@@ -1633,6 +1633,73 @@ def run_segment(
 # ------------------------------------------------------------------------ the layout
 
 
+@njit(error_model="numpy", cache=True)
+def local_state(rows, blk, cons, l, w, c, d, s, lam, lv, pw, pc, pd, has_prev):
+    """The live steps' state for :func:`run_segment`, gathered from the full state: its two
+    buffers ``L, Wt (2, F*Tl, N)``, ``C, Dd (2, nb, N)``, ``S (2, Cl)`` and ``PW, PC, PD``
+    (the previous step, zero where ``has_prev`` is false) with the local rows ``rows``,
+    blocks ``blk`` and constraints ``cons`` of ``l, w, lv (F*T, N)``, ``c, d, pw, pc, pd``
+    and ``s, lam`` in the first; the multipliers ``lam_l (Cl,)``, the reference
+    ``lv_l (F*Tl, N)``, a zero subproblem solution ``lt`` and a copy of the full weights."""
+    FT, N, nb, nc = rows.shape[0], l.shape[1], blk.shape[0], cons.shape[0]
+    dt = l.dtype
+    L = np.empty((2, FT, N), dtype=dt)
+    Wt = np.empty((2, FT, N), dtype=dt)
+    C = np.empty((2, nb, N), dtype=dt)
+    Dd = np.empty((2, nb, N), dtype=dt)
+    S = np.empty((2, nc), dtype=dt)
+    PW = np.zeros((2, FT, N), dtype=dt)
+    PC = np.zeros((2, nb, N), dtype=dt)
+    PD = np.zeros((2, nb, N), dtype=dt)
+    lam_l = np.empty(nc, dtype=dt)
+    lv_l = np.empty((FT, N), dtype=dt)
+    for r in range(FT):
+        q = rows[r]
+        L[0, r] = l[q]
+        Wt[0, r] = w[q]
+        lv_l[r] = lv[q]
+        if has_prev:
+            PW[0, r] = pw[q]
+    for b in range(nb):
+        q = blk[b]
+        C[0, b] = c[q]
+        Dd[0, b] = d[q]
+        if has_prev:
+            PC[0, b] = pc[q]
+            PD[0, b] = pd[q]
+    for e in range(nc):
+        S[0, e] = s[cons[e]]
+        lam_l[e] = lam[cons[e]]
+    return L, Wt, C, Dd, S, PW, PC, PD, lam_l, lv_l, np.zeros((FT, N), dtype=dt), w.copy()
+
+
+@njit(error_model="numpy", cache=True)
+def leave_local(rows, blk, cons, l, w, c, d, s, lam, pw, pc, pd, Ll, Wl, Cl, Dl, Sl, laml, PWl,
+                PCl, PDl, has_prev):  # fmt: skip
+    """The local state written back into the full one, in place (``_loop._leave``): rows
+    ``rows`` of ``l, w`` from ``Ll, Wl``, blocks ``blk`` of ``c, d`` from ``Cl, Dl``,
+    constraints ``cons`` of ``s, lam`` from ``Sl, laml``; where ``has_prev``, the previous
+    step ``pw, pc, pd`` zeroed and given the local one's rows and blocks."""
+    for r in range(rows.shape[0]):
+        l[rows[r]] = Ll[r]
+        w[rows[r]] = Wl[r]
+    for b in range(blk.shape[0]):
+        c[blk[b]] = Cl[b]
+        d[blk[b]] = Dl[b]
+    for e in range(cons.shape[0]):
+        s[cons[e]] = Sl[e]
+        lam[cons[e]] = laml[e]
+    if has_prev:
+        pw[:] = 0
+        pc[:] = 0
+        pd[:] = 0
+        for r in range(rows.shape[0]):
+            pw[rows[r]] = PWl[r]
+        for b in range(blk.shape[0]):
+            pc[blk[b]] = PCl[b]
+            pd[blk[b]] = PDl[b]
+
+
 @njit(cache=True)
 def _rank_in_group(key, groups):
     """Stable position of every entry of ``key`` among those with the same key (the order
@@ -1745,3 +1812,36 @@ def layout_maps(live, F, hot_bt, hot_bi, hot_bj, xt, xi_full, wt, wi_full):
         runs[r, 1] = blk[q] + 1
     return (steps, rows, cons, blk, bi, bj, bt, xk, xi, wk, wi, con_t, flatpos, gsrc, gcon,
             runs, E)  # fmt: skip
+
+
+@njit(cache=True)
+def layout_all(live, F, hot_bt, hot_bi, hot_bj, xt, xi_full, wt, wi_full, usable, cx_full,
+               mw_full, neg, like_w):  # fmt: skip
+    """:func:`layout_maps` and the layout's masks and fields in one call: also ``both
+    (Tl*E,)`` (dtype of ``like_w``) 1 at the blocks' flat positions, ``dead (F*Tl, N)``
+    float32 ``neg`` on the unusable particles of the local rows (``usable (F*T, N)``) and
+    ``-0.0`` elsewhere (``(~usable) * neg``, as the tensor operations give it), ``rowstep
+    (F*Tl,)`` the local step of every local row, and the fixed-partner fields and wall
+    masses of the live steps, ``cx_full[xk]`` and ``mw_full[wk]``."""
+    (steps, rows, cons, blk, bi, bj, bt, xk, xi, wk, wi, con_t, flatpos, gsrc, gcon, runs,
+     E) = layout_maps(live, F, hot_bt, hot_bi, hot_bj, xt, xi_full, wt, wi_full)  # fmt: skip
+    Tl, FTl, N = steps.shape[0], rows.shape[0], usable.shape[1]
+    both = np.zeros(Tl * E, dtype=like_w.dtype)
+    for q in range(blk.shape[0]):
+        both[flatpos[q]] = 1.0
+    dead = np.empty((FTl, N), dtype=np.float32)
+    nz = np.float32(-0.0)
+    for r in range(FTl):
+        for n in range(N):
+            dead[r, n] = nz if usable[rows[r], n] else neg
+    rowstep = np.empty(FTl, dtype=np.int64)
+    for r in range(FTl):
+        rowstep[r] = r % max(Tl, 1)
+    cx = np.empty((xk.shape[0], cx_full.shape[1]), dtype=cx_full.dtype)
+    for q in range(xk.shape[0]):
+        cx[q] = cx_full[xk[q]]
+    mw = np.empty((wk.shape[0], mw_full.shape[1]), dtype=mw_full.dtype)
+    for q in range(wk.shape[0]):
+        mw[q] = mw_full[wk[q]]
+    return (steps, rows, cons, blk, bi, bj, bt, xk, xi, wk, wi, con_t, flatpos, gsrc, gcon,
+            runs, E, both, dead, rowstep, cx, mw)  # fmt: skip

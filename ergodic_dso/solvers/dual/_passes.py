@@ -63,7 +63,7 @@ class Layout:
 
 def make_layout(tb: Tables, live: Tensor) -> Layout:
     """The layout of the steps ``live (T,)`` (bool). (With ``tb.fused``: its index maps by
-    one kernel, :func:`._fused.layout_maps`, the same integers.)"""
+    one kernel, :func:`._fused.layout_maps`, the same values.)"""
     if tb.fused:
         return _fused_layout(tb, live)
     T, F = tb.T, len(tb.free)
@@ -115,19 +115,20 @@ def make_layout(tb: Tables, live: Tensor) -> Layout:
 
 
 def _assemble(tb: Tables, steps, rows, cons, blk, runs, bi, bj, bt, xk, xi, wk, wi, con_t, E,
-              flatpos, gsrc, gcon, hidx, masks=None) -> Layout:  # fmt: skip
+              flatpos, gsrc, gcon, hidx, extra=None) -> Layout:  # fmt: skip
     """The :class:`Layout` of the index maps (:func:`make_layout`'s, or the fused
-    kernel's): the fields, weights and masks they select (``masks``: ``both, dead,
-    rowstep`` made already)."""
+    kernel's): the fields, weights and masks they select (``extra``: ``both, dead,
+    rowstep, cx, mw`` made already)."""
     Tl, nbl = steps.numel(), blk.numel()
     dev = tb.lv.device
-    if masks is None:
+    if extra is None:
         both = torch.zeros(Tl * E, dtype=tb.wdt, device=dev)
         both[flatpos[:nbl]] = 1.0
         dead = (~tb.usable[rows]) * NEG
         rowstep = torch.arange(len(tb.free) * Tl, device=dev) % max(Tl, 1)
+        cx, mw = tb.cx.index_select(0, xk), tb.mw.index_select(0, wk)
     else:
-        both, dead, rowstep = masks
+        both, dead, rowstep, cx, mw = extra
     return Layout(
         Tl=Tl,
         steps=steps,
@@ -138,9 +139,9 @@ def _assemble(tb: Tables, steps, rows, cons, blk, runs, bi, bj, bt, xk, xi, wk, 
         bi=bi,
         bj=bj,
         bt=bt,
-        cx=tb.cx.index_select(0, xk),
+        cx=cx,
         xi=xi,
-        mw=tb.mw.index_select(0, wk),
+        mw=mw,
         wi=wi,
         con_t=con_t,
         E=E,
@@ -157,10 +158,9 @@ def _assemble(tb: Tables, steps, rows, cons, blk, runs, bi, bj, bt, xk, xi, wk, 
 def _fused_layout(tb: Tables, live: Tensor) -> Layout:
     """:func:`make_layout` with the index maps from the fused kernel."""
     (steps, rows, cons, blk, bi, bj, bt, xk, xi, wk, wi, con_t, flatpos, gsrc, gcon, runs,
-     E) = _fused.layout_maps(tb, live)  # fmt: skip
-    masks = _fused.layout_masks(tb, rows, flatpos[: blk.numel()], steps.numel(), E, NEG)
+     E, extra) = _fused.layout_maps(tb, live, NEG)  # fmt: skip
     return _assemble(tb, steps, rows, cons, blk, runs, bi, bj, bt, xk, xi, wk, wi, con_t, E,
-                     flatpos, gsrc, gcon, gcon.new_zeros(0), masks)  # fmt: skip
+                     flatpos, gsrc, gcon, gcon.new_zeros(0), extra)  # fmt: skip
 
 
 def pass_all(tb: Tables, W: Tensor) -> tuple[Tensor, Tensor]:
