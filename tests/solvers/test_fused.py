@@ -811,3 +811,31 @@ def test_solver_runs_without_numba():
                          timeout=300)  # fmt: skip
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip().endswith("ok")
+
+
+@needs_numba
+def test_compile_kernels_leaves_nothing_to_compile_for_a_solve(monkeypatch):
+    """After ``compile_kernels`` (what the planners call once per process), a solve on
+    every path of the fused kernels (the cold blocks' grid bounds included, float32 and
+    float64, cold and warm-started) compiles no new signature of any kernel: no planning
+    call pays a compile."""
+    import numba
+
+    from ergodic_dso.solvers.dual import compile_kernels
+
+    compile_kernels()
+    K = _fused.kernels()
+
+    def signatures():
+        return {n: len(f.signatures) for n in dir(K)
+                if isinstance(f := getattr(K, n), numba.core.registry.CPUDispatcher)}  # fmt: skip
+
+    before = signatures()
+    monkeypatch.setattr(_fused, "TILE_MIN_PARTICLES", 0)
+    monkeypatch.setattr(_fused, "TILE_MIN_ENTRIES", 0)
+    prob, _ = LOOP_CASES["crowd-promote"]
+    for dtype in (F32, F64):
+        first = solve_dual(prob, backend="numba", dtype=dtype, max_iter=3)
+        solve_dual(prob, backend="numba", dtype=dtype, warm_start=first)
+    after = signatures()
+    assert {n: (before[n], after[n]) for n in after if after[n] != before.get(n)} == {}

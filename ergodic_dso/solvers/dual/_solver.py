@@ -295,6 +295,13 @@ def compile_kernels() -> float:
         for dtype in (torch.float32, torch.float64):
             first = solve_dual(problem, dtype=dtype, backend="numba", max_iter=3)
             solve_dual(problem, warm_start=first, dtype=dtype, backend="numba")
+    # the cold blocks' grid bounds (used only where the cold blocks are many and large)
+    one, f8 = np.zeros(1, dtype=np.int64), torch.float64
+    _fused.tile_bounds(torch.zeros(1, 1, 2, 2, dtype=f8), torch.zeros(1, 1, 2, dtype=f8),
+                       torch.ones(1, 1, 2, dtype=f8), torch.ones(1, 1, 1, 2, dtype=f8),
+                       torch.from_numpy(one), torch.from_numpy(one), torch.from_numpy(one),
+                       torch.ones(1, dtype=f8), torch.zeros(1, dtype=f8), torch.float32,
+                       2)  # fmt: skip
     for dt in (np.float32, np.float64):  # the pass from Python (blocks that join the passes)
         one = np.zeros(1, dtype=np.int64)
         K.pass_blocks(np.ones((1, 2, 2), dtype=dt), one, one, one, np.ones((1, 1, 2), dtype=dt),
