@@ -80,10 +80,11 @@ def kl(
     check_int("n_samples", n_samples, 1)
     gauss = isinstance(p, GaussianPreference) and isinstance(q, GaussianPreference)
     parts = isinstance(p, ParticlePreference)
+    same = None  # whether p reweights q's particles (checked once)
     if method == "auto":
         if gauss:
             method = "closed"
-        elif parts and isinstance(q, ParticlePreference) and same_support(p, q):
+        elif parts and isinstance(q, ParticlePreference) and (same := same_support(p, q)):
             method = "weights"
         elif parts:
             method = "plugin"
@@ -94,7 +95,9 @@ def kl(
             raise ValueError("kl method 'closed' needs two GaussianPreference arguments")
         return kl_gaussian(p, q)  # type: ignore[arg-type]
     if method == "weights":
-        if not (parts and isinstance(q, ParticlePreference) and same_support(p, q)):
+        if same is None:
+            same = parts and isinstance(q, ParticlePreference) and same_support(p, q)
+        if not same:
             raise ValueError(
                 "kl method 'weights' needs two ParticlePreference on the same particles"
             )

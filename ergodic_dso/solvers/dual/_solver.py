@@ -207,10 +207,17 @@ def _finish(problem: CouplingProblem, tb: Tables, out: Outcome, t0: float) -> So
     pdt, dev = problem.dtype, tb.lv.device
     l3 = torch.where(tb.usable & (l > 0.5 * NEG), l, -math.inf).reshape(F, T, -1)
     prefs: list[Preference] = []
+    normal = None  # every free agent's rows normalised at once where none is padded
+    if F and all(problem.init[a].N == l3.shape[-1] for a in tb.free):
+        normal = l3.to(torch.float64)
+        normal = normal - torch.logsumexp(normal, -1, keepdim=True)
     for a, q in enumerate(problem.init):
         if a in tb.free:
-            lw = l3[tb.free.index(a), :, : q.N].to(torch.float64)
-            lw = (lw - torch.logsumexp(lw, -1, keepdim=True)).to(q.dtype)
+            if normal is not None:
+                lw = normal[tb.free.index(a)].to(q.dtype)
+            else:
+                lw = l3[tb.free.index(a), :, : q.N].to(torch.float64)
+                lw = (lw - torch.logsumexp(lw, -1, keepdim=True)).to(q.dtype)
             prefs.append(
                 ParticlePreference(q.particles.detach(), lw, q.bandwidth.detach(), validate=False)
             )
