@@ -118,9 +118,10 @@ def solve_anatomy(size: tuple[int, int, int], repeats: int) -> dict:
         return eds.solve(bp.build_particle_problem(parts, bound))
 
     whole = _median_time(solve, repeats)
-    _fused.advance = advance
     _loop.COMPILED_LOOP = False  # one call per pass (the compiled loop's passes to the bit)
     try:
+        solve()  # (the kernels' first calls from Python load them from numba's cache)
+        _fused.advance = advance
         res = solve()
     finally:
         _fused.advance = orig
