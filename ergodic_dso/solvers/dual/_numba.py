@@ -601,19 +601,45 @@ def tile_fields(XT, lo, hi, Wc, a, b, t, var, logc, G, margin, floor, c0, d0, ub
     by the tables' floor ``floor`` (an entry is at least that) so that it bounds the
     tables' rounded values too."""
     nq, k, N = a.shape[0], Wc.shape[0], XT.shape[3]
-    cell_i = np.empty((2, N), dtype=np.int64)
-    cell_j = np.empty((2, N), dtype=np.int64)
-    iv_i = np.empty((2, 2, G))
-    iv_j = np.empty((2, 2, G))
-    Mi, Mj, Ex, Ey = np.empty((G, G)), np.empty((G, G)), np.empty((G, G)), np.empty((G, G))
+    A, T = XT.shape[0], XT.shape[1]
+    # every cloud's grid and cell masses once (a cloud is in several blocks): ``slot[a, t]``
+    # its row in the arrays below, -1 where no block holds it
+    slot = np.full((A, T), -1, dtype=np.int64)
+    nc = 0
+    for q in range(nq):
+        for ag in (a[q], b[q]):
+            if slot[ag, t[q]] < 0:
+                slot[ag, t[q]] = nc
+                nc += 1
+    cells = np.empty((nc, 2, N), dtype=np.int64)
+    ivs = np.empty((nc, 2, 2, G))
+    occs = np.empty((nc, G, G), dtype=np.bool_)
+    Ms = np.zeros((nc, k, G, G))
+    sums = np.zeros((nc, k))
+    for ag in range(A):
+        for tq in range(T):
+            r = slot[ag, tq]
+            if r < 0:
+                continue
+            _grid(XT[ag, tq], lo[ag, tq], hi[ag, tq], G, cells[r], ivs[r], occs[r])
+            cr = cells[r]
+            for kk in range(k):
+                w = Wc[kk, ag, tq]
+                M = Ms[r, kk]
+                sw = 0.0
+                for n in range(N):
+                    M[cr[0, n], cr[1, n]] += w[n]
+                    sw += w[n]
+                sums[r, kk] = sw
+    Ex, Ey = np.empty((G, G)), np.empty((G, G))
     ExT, EyT, tmp = np.empty((G, G)), np.empty((G, G)), np.empty((G, G))
     F, Fd, tmpT = np.empty((G, G)), np.empty((G, G)), np.empty((G, G))
-    occ_i, occ_j = np.empty((G, G), dtype=np.bool_), np.empty((G, G), dtype=np.bool_)
     up = 1.0 + margin
     for q in range(nq):
         ai, bj, tq = a[q], b[q], t[q]
-        _grid(XT[ai, tq], lo[ai, tq], hi[ai, tq], G, cell_i, iv_i, occ_i)
-        _grid(XT[bj, tq], lo[bj, tq], hi[bj, tq], G, cell_j, iv_j, occ_j)
+        ri, rj = slot[ai, tq], slot[bj, tq]
+        cell_i, iv_i, occ_i = cells[ri], ivs[ri], occs[ri]
+        cell_j, iv_j, occ_j = cells[rj], ivs[rj], occs[rj]
         h = 0.5 / var[q]
         C = math.exp(logc[q])
         _gaps(iv_i, iv_j, 0, h, Ex)
@@ -623,16 +649,8 @@ def tile_fields(XT, lo, hi, Wc, a, b, t, var, logc, G, margin, floor, c0, d0, ub
                 ExT[g1, g2] = Ex[g2, g1]
                 EyT[g1, g2] = Ey[g2, g1]
         for kk in range(k):
-            wi, wj = Wc[kk, ai, tq], Wc[kk, bj, tq]
-            Mi[:, :] = 0.0
-            Mj[:, :] = 0.0
-            si = 0.0
-            sj = 0.0
-            for n in range(N):
-                Mi[cell_i[0, n], cell_i[1, n]] += wi[n]
-                Mj[cell_j[0, n], cell_j[1, n]] += wj[n]
-                si += wi[n]
-                sj += wj[n]
+            Mi, Mj = Ms[ri, kk], Ms[rj, kk]
+            si, sj = sums[ri, kk], sums[rj, kk]
             _sandwich(Ex, Mj, EyT, occ_i, tmp, tmpT, F)  # F = E_x M_j E_y^T
             tot = 0.0
             for gx in range(G):
