@@ -839,3 +839,66 @@ def test_compile_kernels_leaves_nothing_to_compile_for_a_solve(monkeypatch):
         solve_dual(prob, backend="numba", dtype=dtype, warm_start=first)
     after = signatures()
     assert {n: (before[n], after[n]) for n in after if after[n] != before.get(n)} == {}
+
+
+@needs_numba
+@pytest.mark.parametrize("name", ["crowd", "walls", "fixed"])
+@pytest.mark.parametrize("dtype", [F32, F64])
+def test_fused_layout_entry_and_exit_are_the_tensor_operations(monkeypatch, name, dtype):
+    """The compiled path's entry into a layout (``_fused.local_state``: the live steps'
+    state gathered into the compiled run's buffers) and exit (``_fused.leave_local``: the
+    state written back in place) against the tensor gathers and copies of
+    ``_loop._enter`` and ``_loop._leave``: the same local state, objective and violation
+    of the other steps, and full state to the bit, with and without a previous step, on
+    random subsets of the steps."""
+    prob, _ = LOOP_CASES[name]
+    g = torch.Generator().manual_seed(1)
+    with torch.inference_mode():
+        tb = build_tables(prob, dtype, dtype, [None] * prob.A, True)
+        full, _, _, _ = _loop._start(prob, tb, None)
+        full.lam = torch.rand(full.lam.shape, generator=g, dtype=dtype)
+        for trial in range(4):
+            live = (torch.rand(prob.T, generator=g) < 0.6).tolist()
+            live[trial % prob.T] = True
+            full.prev = None if trial % 2 else tuple(
+                torch.randn(x.shape, generator=g, dtype=dtype) for x in (full.w, full.c, full.d)
+            )  # fmt: skip
+            lays, locals_, rests = [], [], []
+            for compiled in (True, False):
+                monkeypatch.setattr(_loop, "COMPILED_LOOP", compiled)
+                lay, st, ro, rv = _loop._enter(tb, full, live)
+                lays.append(lay)
+                locals_.append(st)
+                rests.append((ro, rv))
+            a, b = locals_
+            assert rests[0] == rests[1]
+            for k in ("l", "w", "c", "d", "s", "lam", "lv"):
+                assert torch.equal(getattr(a, k), getattr(b, k)), k
+            assert (a.prev is None) == (b.prev is None)
+            if a.prev is not None:
+                assert all(torch.equal(x, y) for x, y in zip(a.prev, b.prev, strict=True))
+            # a new local state back into two copies of the full one, by each exit
+            new = _loop._Local(
+                **{k: torch.randn(getattr(b, k).shape, generator=g, dtype=dtype)
+                   for k in ("l", "w", "c", "d", "s", "lam", "lv")},  # fmt: skip
+                prev=None if trial % 2 else tuple(
+                    torch.randn(x.shape, generator=g, dtype=dtype) for x in b.prev
+                ),  # fmt: skip
+                steps=b.steps,
+            )
+            outs = []
+            for fused in (True, False):
+                f = _loop._State(**{k: getattr(full, k).clone() for k in
+                                    ("l", "w", "c", "d", "s", "lam")}, prev=None)  # fmt: skip
+                if full.prev is not None:
+                    f.prev = tuple(x.clone() for x in full.prev)
+                tb.fused = fused
+                _loop._leave(tb, f, lays[1], new)
+                tb.fused = True
+                outs.append(f)
+            fa, fb = outs
+            for k in ("l", "w", "c", "d", "s", "lam"):
+                assert torch.equal(getattr(fa, k), getattr(fb, k)), k
+            assert (fa.prev is None) == (fb.prev is None)
+            if fa.prev is not None:
+                assert all(torch.equal(x, y) for x, y in zip(fa.prev, fb.prev, strict=True))
