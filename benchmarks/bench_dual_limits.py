@@ -12,8 +12,10 @@ remaining ideas of issue 18 would buy: one thread, the fused CPU kernels (numba)
   from its own optimal multipliers (what a better start could save);
 * where a default ``solve(problem)``'s time goes by stage (``--sections A,N,T ...``,
   default (2, 256, 20) and (8, 196, 25)): the front (``solve``'s method choice), the
-  problem's checks, the tables' build, the outer loop, the result; means over the repeats,
-  the stages timed by wrapping the solver's functions (about a microsecond each);
+  problem's checks, the tables' build, the outer loop, the result, and the time inside the
+  kernels against the rest (the Python and tensor operations around them); means over the
+  repeats, the stages and every kernel call from Python timed by wrapping them (about a
+  microsecond each);
 * the outer loop compiled (one kernel call per layout, the default) against its Python
   body on the same kernels (``--loops A,N,T ...``), and the cold blocks certified by
   grids where that pays (the default) against all of them swept (``--grids A,N,T ...``),
@@ -137,7 +139,9 @@ def solve_sections(size: tuple[int, int, int], repeats: int) -> dict:
     """Mean milliseconds per default ``solve(problem)`` at ``size`` and per stage of it:
     ``front`` (``solve`` around ``solve_dual``), ``checks`` (``check_problem``, the
     kernel-ratio test included), ``tables`` (``build_tables``), ``loop`` (``run_loop``),
-    ``result`` (``_finish``); the rest of ``solve_dual`` is ``other``."""
+    ``result`` (``_finish``); the rest of ``solve_dual`` is ``other``. Also ``kernels``,
+    the time inside the numba kernels called from Python (each call timed), and
+    ``outside``, the rest of the solve: its Python and tensor operations."""
     import bench_planning as bp
     import torch
     from distnav_adapter import make_test_particles
@@ -170,11 +174,21 @@ def solve_sections(size: tuple[int, int, int], repeats: int) -> dict:
         solve()
     saved = {n: getattr(_solver, n) for n in names}
     front_dual = _front.SOLVERS["dual"]
+    # the kernels as Python calls them (their calls from compiled code are bound already)
+    from numba.core.registry import CPUDispatcher
+
+    from ergodic_dso.solvers.dual import _fused
+
+    K = _fused.kernels()
+    kernels = {n: f for n in dir(K) if isinstance(f := getattr(K, n), CPUDispatcher)}
+    acc["kernels"] = 0.0
     total = 0.0
     try:
         for n, key in names.items():
             setattr(_solver, n, timed(saved[n], key))
         _front.SOLVERS["dual"] = timed(front_dual, "dual")
+        for n, f in kernels.items():
+            setattr(K, n, timed(f, "kernels"))
         for _ in range(repeats):
             t0 = time.perf_counter()
             solve()
@@ -183,9 +197,12 @@ def solve_sections(size: tuple[int, int, int], repeats: int) -> dict:
         for n, fn in saved.items():
             setattr(_solver, n, fn)
         _front.SOLVERS["dual"] = front_dual
+        for n, f in kernels.items():
+            setattr(K, n, f)
     dual = acc.pop("dual")
     acc["front"] = total - dual
     acc["other"] = dual - sum(acc[k] for k in ("checks", "tables", "loop", "result"))
+    acc["outside"] = total - acc["kernels"]
     return {"total": 1e3 * total / repeats, **{k: 1e3 * v / repeats for k, v in acc.items()}}
 
 
@@ -341,6 +358,8 @@ def main(argv=None) -> None:
         parts = ", ".join(f"{k} {sec[k]:.2f} ({sec[k] / sec['total']:.0%})"
                           for k in ("front", "checks", "tables", "loop", "result", "other"))
         print(f"  {sz}: {sec['total']:.2f} ms: {parts}")
+        print(f"    in the kernels {sec['kernels']:.2f} ({sec['kernels'] / sec['total']:.0%}), "
+              f"outside them {sec['outside']:.2f} ({sec['outside'] / sec['total']:.0%})")
     sides = {
         "loops": ("the outer loop compiled against its Python body on the same kernels",
                   "compiled", "Python loop", loop_paths),
