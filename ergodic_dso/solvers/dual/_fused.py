@@ -470,37 +470,18 @@ def segment(tb, lay, st, run, opts, it: int, tail: bool, rest_viol: float, rest_
             floor: float):  # fmt: skip
     """:func:`ergodic_dso.solvers.dual._loop._segment` (same arguments, results and
     updates of ``st`` and ``run``) as one compiled run (``_numba.run_segment``): the
-    iterations on a layout until the loop has something to do. The live steps' state
-    moves into two buffers kept in ``st.arrays`` (each pass writes the other one); ``st``'s
-    tensors are views of the current one when it returns. A check of the cold blocks is made
+    iterations on a layout until the loop has something to do. The live steps' state is in
+    two buffers kept in ``st.arrays`` (:func:`local_state` fills them when the loop enters
+    the layout; each pass writes the other one); ``st``'s tensors are views of the current
+    one when it returns. A check of the cold blocks is made
     in the run (:func:`cold_check`'s kernel: bounds and exact overlaps into ``tb.s_cold``,
     the tables it rebuilt counted in ``run.cold_reads``); the run returns after it only
     where blocks are to be promoted (``Event.PROMOTE``), which the loop does. The run
     pauses once its passes have read about :data:`PAUSE_ENTRIES` table entries (at least
     one iteration). The event is returned as its code (``_loop.Event``'s value)."""
     a = _layout_arrays(lay)
-    seg = st.arrays.get("segment")
+    seg = st.arrays["segment"]  # the layout's buffers (:func:`local_state`)
     wdt = tb.wdt
-    dt = _NP[wdt]
-    if seg is None:  # the first run on this layout: the state into the buffers
-        seg = {}
-        for k in _SEGMENT_STATE:
-            x = _np(getattr(st, k).contiguous())
-            buf = np.empty((2, *x.shape), dtype=x.dtype)
-            buf[0] = x
-            seg[k] = buf
-        for k, src in (("pw", "w"), ("pc", "c"), ("pd", "d")):
-            seg[k] = np.zeros_like(seg[src])
-        if st.prev is not None:
-            for k, x in zip(("pw", "pc", "pd"), st.prev, strict=True):
-                seg[k][0] = _np(x.contiguous())
-        seg["cur"], seg["has_prev"] = 0, st.prev is not None
-        seg["lam"] = _np(st.lam.contiguous()).copy()
-        seg["lt"] = np.zeros(seg["l"].shape[1:], dtype=dt)
-        seg["lsteps"] = np.asarray(st.steps, dtype=np.int64)
-        seg["fw"] = _np(run.full.w.contiguous()).copy()  # the full weights, for the checks
-        seg["s_cold"] = np.empty(tb.cold.bt.numel(), dtype=dt)
-        st.arrays["segment"] = seg
     steps = run.steps
     rules = run.rules
     reg, tiny = _REG_MATRIX[wdt]

@@ -310,7 +310,6 @@ def compile_kernels() -> float:
                        torch.ones(1, dtype=f8), torch.zeros(1, dtype=f8), torch.float32,
                        2)  # fmt: skip
     for dt in (np.float32, np.float64):  # the pass from Python (blocks that join the passes)
-        one = np.zeros(1, dtype=np.int64)
         K.pass_blocks(np.ones((1, 2, 2), dtype=dt), one, one, one, np.ones((1, 1, 2), dtype=dt),
                       np.ones(1, dtype=np.bool_), np.zeros((1, 1, 2), dtype=dt),
                       np.zeros((1, 1, 2), dtype=dt))  # fmt: skip
