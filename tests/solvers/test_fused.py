@@ -265,7 +265,7 @@ def test_fused_moments_and_gaussian_estimates_match_torch(d):
     var = 0.05 + torch.rand(3, T, generator=g, dtype=F64)
     logb = torch.log(0.1 + torch.rand(3, T, generator=g, dtype=F64))
     for Ws in ([W1], [W1, W2]):
-        got = _fused.moments(XT, Ws)
+        got = _fused.moments(XT, torch.stack(Ws))
         want = [_tables._moments(XT, W) for W in Ws]
         for (gm, gc), (wm, wc) in zip(got, want, strict=True):
             assert gm.shape == (A, T, d) and gc.shape == (A, T, d, d)

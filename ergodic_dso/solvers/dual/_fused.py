@@ -153,10 +153,10 @@ def far_from_first(XT: Tensor, usable: Tensor, first_ok: Tensor, ic: Tensor, jc:
     return torch.from_numpy(out)
 
 
-def moments(XT: Tensor, Ws: list[Tensor]) -> list[tuple[Tensor, Tensor]]:
+def moments(XT: Tensor, Ws: Tensor) -> list[tuple[Tensor, Tensor]]:
     """:func:`ergodic_dso.solvers.dual._tables._moments` of ``XT (A, T, d, N)`` under each
-    weight set of ``Ws`` (float64), in one kernel (``_numba.moments_into``)."""
-    W = torch.stack(Ws).contiguous()
+    weight set of ``Ws (k, A, T, N)`` (float64), in one kernel (``_numba.moments_into``)."""
+    W = Ws.contiguous()
     K, A, T, _ = W.shape
     d = XT.shape[2]
     mu = np.empty((K, A, T, d))

@@ -135,13 +135,12 @@ class _Geometry:
     # bounding boxes and moments
     lo: Tensor  # (A, T, d)
     hi: Tensor  # (A, T, d)
-    mom: list[tuple[Tensor, Tensor]]  # means and covariances at Wall (and at Wstart)
+    mom: list[tuple[Tensor, Tensor]]  # means and covariances under each weight set of Wk
     mu0: Tensor  # (A, T, d) the means at Wall
     xc: Tensor  # (A, T, d, N) the particles centred on them
     # the weights, (A, T, N)
     Wall: Tensor  # the references of free agents, the weights of fixed ones
-    Wstart: Tensor  # the starting weights
-    start_is_ref: bool  # the free agents start at their references
+    Wk: Tensor  # (k, A, T, N) Wall, and the starting weights where the start differs
     # the free agents' rows (F*T, N)
     afree: Tensor  # (A,) position of each agent among the free ones (-1: fixed)
     lv: Tensor  # reference log-weights, NEG on unusable particles
@@ -308,15 +307,15 @@ def _geometry(
         um = usable.unsqueeze(-2)
         lo = torch.where(um, XT, big).amin(-1)  # (A, T, d)
         hi = torch.where(um, XT, -big).amax(-1)
-    Ws = [Wall] + ([] if start_is_ref else [Wstart])
-    mom = _fused.moments(XT, Ws) if fused else [_moments(XT, W) for W in Ws]
+    Wk = torch.stack([Wall] if start_is_ref else [Wall, Wstart])  # (k, A, T, N)
+    mom = _fused.moments(XT, Wk) if fused else [_moments(XT, W) for W in Wk]
     mu0 = mom[0][0]
     xc = XT - mu0.unsqueeze(-1)  # (A, T, d, N)
     extra = 0.0 if problem.collision_width is None else float(problem.collision_width) ** 2
     return _Geometry(
         X=X, XT=XT, h2=h2, usable=usable, first_ok=first_ok, lo=lo, hi=hi, mom=mom, mu0=mu0,
-        xc=xc, Wall=Wall, Wstart=Wstart, start_is_ref=start_is_ref, afree=afree, lv=lv,
-        umask=umask, start=start, extra=extra, fused=fused,
+        xc=xc, Wall=Wall, Wk=Wk, afree=afree, lv=lv, umask=umask, start=start, extra=extra,
+        fused=fused,
     )  # fmt: skip
 
 
@@ -416,9 +415,8 @@ def _scan_cold(
     cells = _fused.tile_cells(XT.shape[3], xa.shape[0] - nh) if geo.fused else 0
     if cells and XT.shape[2] == 2:
         sl = slice(nh, None)
-        Wc = torch.stack([geo.Wall] if geo.start_is_ref else [geo.Wall, geo.Wstart])
         ub, c0, d0 = _fused.tile_bounds(
-            XT, geo.lo, geo.hi, Wc, blk.a[sl], blk.b[sl], blk.t[sl], blk.var[sl], blk.logc[sl],
+            XT, geo.lo, geo.hi, geo.Wk, blk.a[sl], blk.b[sl], blk.t[sl], blk.var[sl], blk.logc[sl],
             kdt, cells,
         )  # fmt: skip
         s_ref, s = ub[:, 0], ub[:, -1]
@@ -448,7 +446,6 @@ def _pair_blocks(
     fset = set(problem.free_agents)
     pairs = list(problem.pairs)
     el = torch.zeros(0, dtype=torch.long, device=dev)
-    Wall, Wstart, start_is_ref = geo.Wall, geo.Wstart, geo.start_is_ref
     xc, mu0, afree = geo.xc, geo.mu0, geo.afree
     passes = 0
     ref_ok = True
@@ -468,10 +465,10 @@ def _pair_blocks(
             nh = blk.n_hot
             xa, ya = augmented(xc, a_, b_, t_, mu0, blk.var, blk.logc, kdt)
             # the weights of each block's two agents, (B0, k, N): the reference (and the
-            # start) gathered from one (A T, k, N) stack in the tables' dtype
-            Wc = torch.stack([Wall] if start_is_ref else [Wall, Wstart], 2).to(kdt)
-            Wc = Wc.view(-1, Wc.shape[2], N)
-            wi, wj = Wc.index_select(0, a_ * T + t_), Wc.index_select(0, b_ * T + t_)
+            # start), gathered in the tables' dtype
+            Wc = geo.Wk.to(kdt).flatten(1, 2)  # (k, A T, N)
+            wi = Wc.index_select(1, a_ * T + t_).transpose(0, 1)
+            wj = Wc.index_select(1, b_ * T + t_).transpose(0, 1)
             table = workspace(B0 * N * N, kdt, dev, "hot").view(B0, N, N)
             sh, ch_, dh = scan(xa[:nh], ya[:nh], wi[:nh], wj[:nh], kdt, table[:nh])
             # the cold blocks are not stored: rebuilt from their coordinates when needed
