@@ -208,9 +208,12 @@ def _finish(problem: CouplingProblem, tb: Tables, out: Outcome, t0: float) -> So
     l3 = torch.where(tb.usable & (l > 0.5 * NEG), l, -math.inf).reshape(F, T, -1)
     prefs: list[Preference] = []
     normal = None  # every free agent's rows normalised at once where none is padded
-    if F and all(problem.init[a].N == l3.shape[-1] for a in tb.free):
+    free = [problem.init[a] for a in tb.free]
+    if F and all(q.N == l3.shape[-1] for q in free):
         normal = l3.to(torch.float64)
         normal = normal - torch.logsumexp(normal, -1, keepdim=True)
+        if len({q.dtype for q in free}) == 1:
+            normal = normal.to(free[0].dtype)  # (F, T, N): each agent's rows a view
     for a, q in enumerate(problem.init):
         if a in tb.free:
             if normal is not None:
@@ -223,7 +226,7 @@ def _finish(problem: CouplingProblem, tb: Tables, out: Outcome, t0: float) -> So
             )
         else:
             prefs.append(q.detach())
-    obj = float(problem.divergence_terms(prefs).sum()) if F else 0.0
+    obj = _objective(problem, tb, prefs, normal) if F else 0.0
     P = len(problem.pairs)
     nh, nx = tb.hot.bt.numel(), tb.xt.numel()
     s = s.to(pdt)
@@ -264,6 +267,25 @@ def _finish(problem: CouplingProblem, tb: Tables, out: Outcome, t0: float) -> So
         evaluations=out.passes,
         message=out.message,
     )
+
+
+def _objective(
+    problem: CouplingProblem, tb: Tables, prefs: list[Preference], lw: Tensor | None
+) -> float:
+    """The KL objective ``sum_i sum_t sum_n w_n (log w_n - log v_n)`` of the result, as
+    :meth:`~ergodic_dso.problem.coupling.CouplingProblem.divergence_terms` evaluates it
+    (``kl``'s importance-weight form: the dual takes only agents reweighted on their
+    reference's particles), in one set of tensor operations where every free agent's
+    log-weights ``lw (F, T, N)`` share a dtype and so do their references' (each step's
+    sum over its particles is the same reduction as agent by agent, so the same bits);
+    the problem's own evaluation otherwise."""
+    refs = [problem.references[a] for a in tb.free]
+    if lw is None or lw.dtype != prefs[tb.free[0]].dtype or len({r.dtype for r in refs}) != 1:
+        return float(problem.divergence_terms(prefs).sum())
+    lv = torch.stack([r.log_weights for r in refs])
+    w = lw.exp()
+    ratio = torch.where(w > 0, lw - lv, torch.zeros_like(w))
+    return float((w * ratio).sum(-1).sum())
 
 
 def _warm_problems() -> list[CouplingProblem]:
