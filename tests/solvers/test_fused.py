@@ -317,6 +317,59 @@ def test_fused_boxes_and_far_test_are_the_tensor_operations_to_the_bit(d):
     assert float(got[1]) == -big
 
 
+@needs_numba
+@pytest.mark.parametrize("name", sorted(PROBLEMS))
+def test_fused_candidates_are_the_tensor_operations(name):
+    """The candidate blocks of every problem kind (the box, far-particle and exact tests,
+    the Gaussian estimates and the order, hot ones first and each group step-major) in one
+    kernel and by the tensor operations on the same geometry: the same blocks in the same
+    order, the same fields to the bit, the same number of hot ones."""
+    prob = PROBLEMS[name]
+    geo = _tables._geometry(prob, [None] * prob.A, True)
+    free = set(prob.free_agents)
+    rows = [(p, i, j) for p, (i, j) in enumerate(prob.pairs) if i in free and j in free]
+    if not rows:
+        pytest.skip("no pair of free agents")
+    got = _tables._candidates(prob, geo, rows)
+    want = _tables._candidates(prob, dataclasses.replace(geo, fused=False), rows)
+    assert got.n_hot == want.n_hot and got.pair.numel() > 0
+    for f in ("pair", "a", "b", "t", "var", "logc", "logb"):
+        x, y = getattr(got, f), getattr(want, f)
+        assert x.dtype == y.dtype and torch.equal(x, y), f
+
+
+@needs_numba
+@pytest.mark.parametrize("case", ["boxes", "particles"])
+def test_fused_candidates_refuse_an_infeasible_bound_as_the_tensor_operations(case):
+    """A bound below every entry of a block, found by the boxes (two tight clouds on one
+    spot) or only by the particles' exact distances (wide clouds that interleave, whose
+    boxes and far-particle test cannot decide): the kernel raises the tensor operations'
+    error, naming the same agents and step."""
+    g = torch.Generator().manual_seed(3)
+    T, N = 3, 20
+    y = 1e-3 * torch.randn(T, N, 2, generator=g, dtype=F64)  # a cluster at the origin
+    y[1:] += 5.0  # far at steps 1 and 2: only step 0 is infeasible
+    if case == "boxes":  # a second cluster beside it: a bound far below every entry
+        x, bound = 0.1 + 1e-3 * torch.randn(T, N, 2, generator=g, dtype=F64), 1e-3
+    else:  # a ring of radius 1 around it: the entries N(1; 0, 2 I) = 0.062 are above the
+        # bound 0.055, but the boxes' corners (sqrt(2) apart, 0.048) and the far-particle
+        # test (the ring's distances to the cluster's first particle) cannot tell
+        ang = torch.linspace(0.0, 2 * math.pi, N + 1, dtype=F64)[:N]
+        x = torch.stack([ang.cos(), ang.sin()], -1)[None].repeat(T, 1, 1)
+        x = x + 1e-4 * torch.randn(T, N, 2, generator=g, dtype=F64)
+        bound = 0.055
+    a, b = eds.ParticlePreference(x, None, 1.0), eds.ParticlePreference(y, None, 1.0)
+    prob = eds.CouplingProblem([a, b], max_overlap=bound)
+    geo = _tables._geometry(prob, [None] * prob.A, True)
+    rows = [(0, 0, 1)]
+    msgs = []
+    for gg in (geo, dataclasses.replace(geo, fused=False)):
+        with pytest.raises(ValueError, match="infeasible safety bound") as err:
+            _tables._candidates(prob, gg, rows)
+        msgs.append(str(err.value))
+    assert msgs[0] == msgs[1] and "step 0" in msgs[0]
+
+
 # ------------------------------------------------------------- the iteration's pieces
 
 

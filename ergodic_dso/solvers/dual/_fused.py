@@ -165,6 +165,27 @@ def moments(XT: Tensor, Ws: Tensor) -> list[tuple[Tensor, Tensor]]:
     return [(torch.from_numpy(mu[k]), torch.from_numpy(cov[k])) for k in range(K)]
 
 
+def candidate_blocks(
+    XT: Tensor, usable: Tensor, first_ok: Tensor, lo: Tensor, hi: Tensor,
+    mom: list[tuple[Tensor, Tensor]], pidx: Tensor, ia: Tensor, ja: Tensor, var: Tensor,
+    logc: Tensor, logb: Tensor, thr: Tensor, big: float, hot: float,
+) -> tuple[int, int, tuple[Tensor, ...], int]:  # fmt: skip
+    """The candidate blocks of :func:`ergodic_dso.solvers.dual._tables._candidates` (its
+    box, far-particle and exact tests, Gaussian estimates and order) in one kernel
+    (``_numba.candidate_blocks``, the tensor operations' values and order): ``(bad, hit,
+    (pair, a, b, t, var, logc, logb), n_hot)``, ``bad``/``hit`` the first block ``p * T +
+    t`` put above its bound by the boxes / the particles (-1 where none)."""
+    mu = torch.stack([m for m, _ in mom]).contiguous()
+    cov = torch.stack([c for _, c in mom]).contiguous()
+    bad, hit, *fields, n_hot = kernels().candidate_blocks(
+        _np(XT.contiguous()), _np(usable.contiguous()), _np(first_ok.contiguous()),
+        _np(lo.contiguous()), _np(hi.contiguous()), _np(mu), _np(cov), _np(pidx), _np(ia),
+        _np(ja), _np(var.contiguous()), _np(logc.contiguous()), _np(logb.contiguous()),
+        _np(thr.contiguous()), float(big), float(hot),
+    )  # fmt: skip
+    return int(bad), int(hit), tuple(torch.from_numpy(f) for f in fields), int(n_hot)
+
+
 def gauss_estimates(mom: list[tuple[Tensor, Tensor]], ia: Tensor, ja: Tensor, var: Tensor,
                     logb: Tensor) -> Tensor:  # fmt: skip
     """The largest of :func:`ergodic_dso.solvers.dual._tables._gauss_overlap` over the

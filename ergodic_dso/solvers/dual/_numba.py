@@ -451,6 +451,105 @@ def far_from_first(XT, usable, first_ok, ic, jc, tc, big, out):
         out[q] = top
 
 
+@njit(error_model="numpy", cache=True)
+def _first_block(P, T, test):
+    """The first ``p * T + t`` (row-major) with ``test[p, t]``, -1 where none."""
+    for p in range(P):
+        for t in range(T):
+            if test[p, t]:
+                return p * T + t
+    return -1
+
+
+@njit(error_model="numpy", cache=True)
+def candidate_blocks(XT, usable, first_ok, lo, hi, mu, cov, pidx, ia, ja, var, logc, logb, thr,
+                     big, hot):  # fmt: skip
+    """``_tables._candidates``' tests and order for the agent pairs ``(ia[p], ja[p])``
+    (``var, logc, logb, thr (P, T)``), the tensor operations' values and order: the box
+    test (``d_min^2 = sum_k max(lo_j - hi_i, lo_i - hi_j, 0)^2 < thr``, candidates;
+    ``d_max^2 < thr``, every entry above 1), the far-particle test on the candidates
+    (:func:`far_from_first`) and the exact largest distance where it cannot decide, the
+    Gaussian estimates (:func:`gauss_estimates`), and the candidates ordered hot ones
+    (estimate ``>= hot``) first, each group step-major. The sums run over the coordinates
+    in order, without contraction, as the tensor operations do. Returns ``(bad, hit, pair,
+    a, b, t, var, logc, logb, n_hot)``: ``bad``/``hit`` the first block (``p * T + t``)
+    whose boxes / particles put every entry above 1 (-1 where none; then the rest is
+    empty), the candidates' fields ``(n,)``."""
+    A, T, d, N = XT.shape
+    P = ia.shape[0]
+    cand = np.zeros((P, T), dtype=np.bool_)
+    test = np.zeros((P, T), dtype=np.bool_)
+    for p in range(P):
+        i, j = ia[p], ja[p]
+        for t in range(T):
+            dmin = 0.0
+            dmax = 0.0
+            for k in range(d):
+                g = max(lo[j, t, k] - hi[i, t, k], lo[i, t, k] - hi[j, t, k])
+                g = g if g > 0.0 else 0.0
+                sp = max(hi[j, t, k] - lo[i, t, k], hi[i, t, k] - lo[j, t, k])
+                dmin += g * g
+                dmax += sp * sp
+            cand[p, t] = dmin < thr[p, t]
+            test[p, t] = dmax < thr[p, t]
+    ei = np.empty(0, dtype=ia.dtype)
+    ef = np.empty(0)
+    bad = _first_block(P, T, test)
+    if bad >= 0:
+        return bad, -1, ei, ei, ei, ei, ef, ef, ef, 0
+    # the far-particle test on the candidates; the exact largest distance where it fails
+    for p in range(P):
+        i, j = ia[p], ja[p]
+        for t in range(T):
+            test[p, t] = False
+            if not cand[p, t]:
+                continue
+            f = first_ok[j, t]
+            far = -big
+            for n in range(N):
+                if usable[i, t, n]:
+                    acc = 0.0
+                    for k in range(d):
+                        dx = XT[i, t, k, n] - XT[j, t, k, f]
+                        acc += dx * dx
+                    far = acc if acc > far else far
+            if far < thr[p, t]:
+                top = -big
+                for n in range(N):
+                    for m in range(N):
+                        if usable[i, t, n] and usable[j, t, m]:
+                            acc = 0.0
+                            for k in range(d):
+                                dx = XT[i, t, k, n] - XT[j, t, k, m]
+                                acc += dx * dx
+                            top = acc if acc > top else top
+                test[p, t] = top < thr[p, t]
+    hit = _first_block(P, T, test)
+    if hit >= 0:
+        return -1, hit, ei, ei, ei, ei, ef, ef, ef, 0
+    est = np.empty((P, T))
+    gauss_estimates(mu, cov, ia, ja, var, logb, est)
+    n = 0
+    n_hot = 0
+    for p in range(P):
+        for t in range(T):
+            if cand[p, t]:
+                n += 1
+                n_hot += est[p, t] >= hot
+    o_pair, o_a = np.empty(n, dtype=ia.dtype), np.empty(n, dtype=ia.dtype)
+    o_b, o_t = np.empty(n, dtype=ia.dtype), np.empty(n, dtype=ia.dtype)
+    o_var, o_logc, o_logb = np.empty(n), np.empty(n), np.empty(n)
+    q = 0
+    for group in range(2):  # the hot blocks, then the others, each step-major
+        for t in range(T):
+            for p in range(P):
+                if cand[p, t] and (est[p, t] >= hot) == (group == 0):
+                    o_pair[q], o_a[q], o_b[q], o_t[q] = pidx[p], ia[p], ja[p], t
+                    o_var[q], o_logc[q], o_logb[q] = var[p, t], logc[p, t], logb[p, t]
+                    q += 1
+    return -1, -1, o_pair, o_a, o_b, o_t, o_var, o_logc, o_logb, n_hot
+
+
 @njit(error_model="numpy", fastmath=_SUM, cache=True)
 def moments_into(XT, W, mu, cov):
     """Weighted means ``mu (K, A, T, d)`` and covariances ``cov (K, A, T, d, d)`` of the

@@ -72,6 +72,14 @@ class Tables:
     arrays: dict = field(default_factory=dict)  # numpy views for the fused kernels
 
 
+def _stacked(xs: list[Tensor], dtype: torch.dtype) -> Tensor:
+    """``torch.stack(xs)`` in ``dtype``: stacked first and converted once where they share a
+    dtype, each converted first otherwise (the same values either way)."""
+    if len({x.dtype for x in xs}) == 1:
+        return torch.stack(xs).to(dtype)
+    return torch.stack([x.to(dtype) for x in xs])
+
+
 def _pad(x: Tensor, n: int, value: float) -> Tensor:
     """Pad axis 1 (the particles of a ``(T, N, ...)`` tensor) to ``n`` with ``value``."""
     k = x.shape[1]
@@ -257,19 +265,24 @@ def _geometry(
     free = problem.free_agents
     F = len(free)
     N = max(q.N for q in init)
-    X = torch.stack([_pad(q.particles.detach(), N, 0.0) for q in init]).to(gdt)  # (A,T,N,d)
-    h2 = torch.stack([q.bandwidth.detach() ** 2 for q in init]).to(gdt)  # (A, T)
-    LW = torch.stack(
+    # (stacked in the agents' dtype and converted once where they share it: elementwise
+    # operations, so the same values as agent by agent)
+    X = _stacked([_pad(q.particles.detach(), N, 0.0) for q in init], gdt)  # (A, T, N, d)
+    bw = [q.bandwidth.detach() for q in init]
+    if len({b.dtype for b in bw}) == 1:  # (squared in their dtype, as agent by agent)
+        h2 = (torch.stack(bw) ** 2).to(gdt)  # (A, T)
+    else:
+        h2 = torch.stack([(b**2).to(gdt) for b in bw])
+    LW = _stacked(
         [
             _pad(
-                (problem.references[a] if problem.modes[a] != "fixed" else q)
-                .log_weights.detach()
-                .to(gdt),
+                (problem.references[a] if problem.modes[a] != "fixed" else q).log_weights.detach(),
                 N,
                 -math.inf,
             )
             for a, q in enumerate(init)
-        ]
+        ],
+        gdt,
     )  # (A, T, N): the references of free agents, the weights of fixed ones
     usable = LW > -math.inf
     first_ok = usable.to(torch.int64).argmax(-1)  # (A, T) a usable particle
@@ -284,8 +297,8 @@ def _geometry(
     rows = []
     for a in free:
         lw = l0[a] if l0[a] is not None else init[a].log_weights.detach()
-        rows.append(_pad(lw.to(gdt), N, -math.inf))
-    start = torch.stack(rows).reshape(F * T, N) if F else lv.clone()
+        rows.append(_pad(lw, N, -math.inf))
+    start = _stacked(rows, gdt).reshape(F * T, N) if F else lv.clone()
     start = torch.where(umask, start, -math.inf)
     lse = torch.logsumexp(start, -1, keepdim=True)
     start = torch.where(torch.isfinite(lse), start - lse, lv)
@@ -337,6 +350,15 @@ def _candidates(
     var = h2[ia] + h2[ja] + extra  # (P, T)
     logc = -logb - 0.5 * d * torch.log(2.0 * math.pi * var)
     thr = 2.0 * var * logc  # an entry exceeds 1 below this squared distance
+    if geo.fused and d <= 3:  # the tests and the order below in one kernel
+        bad, hit, fields, n_hot = _fused.candidate_blocks(
+            XT, usable, first_ok, lo, hi, mom, pidx, ia, ja, var, logc, logb, thr, big, 0.8 * HOT
+        )
+        for q in (bad, hit):
+            if q >= 0:
+                p, t = divmod(q, thr.shape[1])
+                _raise_pair(int(ia[p]), int(ja[p]), t, float(logb[p, t].exp()))
+        return _Candidates(*fields, n_hot=n_hot)
     gap = torch.clamp(torch.maximum(lo[ja] - hi[ia], lo[ia] - hi[ja]), min=0.0)
     span = torch.maximum(hi[ja] - lo[ia], hi[ia] - lo[ja])
     dmin, dmax = (gap * gap).sum(-1), (span * span).sum(-1)
