@@ -173,6 +173,26 @@ def test_reported_violations_and_objective_match_the_problem():
     assert res.evaluations >= res.iterations >= 1
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, F64])
+@pytest.mark.parametrize("kind", ["equal", "fixed", "unequal"])
+def test_objective_is_the_problems_divergence_to_the_bit(kind, dtype):
+    """The result's objective is the problem's own sum of divergences at its preferences to
+    the bit, whether the result evaluates it for all free agents at once (equal particle
+    counts) or agent by agent (unequal counts)."""
+    parts = _crossing(3, 30, 4, seed=2, dtype=dtype)
+    modes = None
+    if kind == "fixed":
+        modes = ["weights", "fixed", "weights"]
+    elif kind == "unequal":
+        q = parts[2]
+        parts[2] = eds.ParticlePreference(q.particles[:, :22], None, 0.15)
+    prob = eds.CouplingProblem(parts, optimize=modes, max_overlap=0.5 * _max_overlap(parts))
+    res = solve_dual(prob, tol=1e-3)
+    with torch.no_grad():
+        assert res.objective == float(prob.divergence_terms(res.preferences).sum())
+    assert res.objective > 0
+
+
 # ---------------------------------------------------------------------- problem variants
 
 
