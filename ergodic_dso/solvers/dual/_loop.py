@@ -566,14 +566,17 @@ def _enter(
             lv=lv.index_select(0, rows),
             steps=lay.steps.tolist(),
         )
-    # the objective and the violations of the steps outside the layout
-    out = torch.ones(T * F, dtype=torch.bool, device=dev).index_fill_(0, rows, False)
-    out = torch.nonzero(out).squeeze(-1)
-    kl = full.l.index_select(0, out).sub_(lv.index_select(0, out))
-    rest_obj = float(kl.mul_(full.w.index_select(0, out)).sum())  # sum w (l - lv)
-    outc = torch.ones(full.s.numel(), dtype=torch.bool, device=dev).index_fill_(0, cons, False)
-    outc = torch.nonzero(outc).squeeze(-1)
-    rest_viol = float((full.s.index_select(0, outc) - 1.0).max()) if outc.numel() else -1.0
+    # the objective and the violations of the steps outside the layout (none: 0 and -1)
+    rest_obj, rest_viol = 0.0, -1.0
+    if rows.numel() < T * F:
+        out = torch.ones(T * F, dtype=torch.bool, device=dev).index_fill_(0, rows, False)
+        out = torch.nonzero(out).squeeze(-1)
+        kl = full.l.index_select(0, out).sub_(lv.index_select(0, out))
+        rest_obj = float(kl.mul_(full.w.index_select(0, out)).sum())  # sum w (l - lv)
+    if cons.numel() < full.s.numel():
+        outc = torch.ones(full.s.numel(), dtype=torch.bool, device=dev).index_fill_(0, cons, False)
+        outc = torch.nonzero(outc).squeeze(-1)
+        rest_viol = float((full.s.index_select(0, outc) - 1.0).max())
     return lay, st, rest_obj, rest_viol
 
 
