@@ -8,7 +8,7 @@ import pkgutil as _pkgutil
 from ergodic_dso.distributions.base import Preference, flexibility
 from ergodic_dso.distributions.gaussian import GaussianPreference
 from ergodic_dso.distributions.mixture import GaussianMixturePreference
-from ergodic_dso.distributions.particles import ParticlePreference
+from ergodic_dso.distributions.particles import ParticlePreference, TrajectorySampler
 from ergodic_dso.distributions.priors import gaussian_process_noise, straight_line_intent
 from ergodic_dso.measures.divergences import DIVERGENCES, ergodic_metric, kl, wasserstein2
 from ergodic_dso.measures.overlaps import (
@@ -59,6 +59,7 @@ __all__ = [
     "GaussianPreference",
     "ParticlePreference",
     "Preference",
+    "TrajectorySampler",
     "Walls",
     "ball_volume",
     "ergodic_metric",

@@ -8,6 +8,7 @@ log-weights. Shapes: ``T`` steps, ``N`` particles, ``d`` dimensions.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import torch
 from torch import Tensor
@@ -31,7 +32,13 @@ from ergodic_dso.distributions.base import Preference
 from ergodic_dso.distributions.components import Components
 from ergodic_dso.distributions.priors import gaussian_process_noise
 
-__all__ = ["PRIOR_BANDWIDTH_FRACTION", "ParticlePreference"]
+__all__ = [
+    "PRIOR_BANDWIDTH_FRACTION",
+    "ParticlePreference",
+    "TrajectoryDraws",
+    "TrajectorySampler",
+    "trajectory_draws",
+]
 
 # Default bandwidth of particle sets made from a prior, as a fraction of the prior's spread
 # sqrt(tr Cov / d). Scott's rule over-smooths and inflates every overlap, which limits how
@@ -161,35 +168,25 @@ class ParticlePreference(Preference):
             plans that are motions: each is a smooth motion from the agent's position
             rather than a jump to an independent draw of the first step.
         """
-        check_instance("prior", prior, Preference, "a GaussianPreference or a "
-                       "GaussianMixturePreference")
-        if isinstance(prior, ParticlePreference):
-            raise ValueError("prior must be Gaussian or a Gaussian mixture to sample trajectories")
-        check_int("n", n, 1)
-        c = prior.components()
+        c = _check_prior(prior, n)
+        draws = _draws(prior, c, n, generator, lengthscale, dt, kernel, anchored)
+        return cls._from_draws(prior, c, draws, bandwidth)
+
+    @classmethod
+    def _from_draws(
+        cls, prior: Preference, c: Components, draws: TrajectoryDraws, bandwidth
+    ) -> ParticlePreference:
+        """The trajectory samples ``x_n^t = m_k^t + L_k^t z_n^t`` of :meth:`from_preference`
+        for the prior's components ``c`` and the random ``draws``."""
         T, K, d = c.means.shape
         full = c.full_cov().expand(T, K, d, d)
         chol = torch.linalg.cholesky(full)
-        # One component per trajectory. With the same mixture weights at every step they are
-        # drawn by those weights and the particles are uniformly weighted; with weights that
-        # change over time they are drawn by the time-averaged weights pi_bar and particle n
-        # (component k) carries the importance weight pi_k^t / pi_bar_k at step t, so that
-        # every step's weighted marginal is still the prior's.
-        constant = bool((c.log_weights == c.log_weights[:1]).all())
-        w_bar = c.log_weights[0].exp() if constant else c.log_weights.exp().mean(0)
-        comp = torch.multinomial(w_bar.detach().cpu().float(), n, True, generator=generator)
-        comp = comp.to(prior.device)
-        lw = None if constant else (c.log_weights - torch.log(w_bar))[:, comp]
-        z = gaussian_process_noise(
-            T, n, d, dt, lengthscale, kernel, generator, prior.dtype, anchored=anchored
-        )
-        z = z.to(prior.device)
-        m = c.means[:, comp]  # (T, n, d)
-        L = chol[:, comp]  # (T, n, d, d)
-        x = m + (L @ z.unsqueeze(-1)).squeeze(-1)
+        m = c.means[:, draws.comp]  # (T, n, d)
+        L = chol[:, draws.comp]  # (T, n, d, d)
+        x = m + (L @ draws.z.unsqueeze(-1)).squeeze(-1)
         if isinstance(bandwidth, str) and bandwidth == "prior":
             bandwidth = PRIOR_BANDWIDTH_FRACTION * torch.sqrt(prior.flexibility() / d)
-        return cls(x, lw, bandwidth, normalize=lw is not None)
+        return cls(x, draws.lw, bandwidth, normalize=draws.lw is not None)
 
     def components(self) -> Components:
         return Components(self._x, self._lw, (self._h**2).unsqueeze(-1), "iso")
@@ -265,6 +262,123 @@ class ParticlePreference(Preference):
         return ParticlePreference(
             self._x.detach(), self._lw.detach(), self._h.detach(), validate=False
         )
+
+
+class TrajectoryDraws(NamedTuple):
+    """The random part of :meth:`ParticlePreference.from_preference`'s samples of a prior
+    with ``K`` components, ``T`` steps, ``d`` dimensions and ``n`` trajectories."""
+
+    comp: Tensor  # (n,) the component each trajectory follows
+    lw: Tensor | None  # (T, n) importance log-weights; None: uniform (constant mixture weights)
+    z: Tensor  # (T, n, d) standard normal noise correlated in time, the prior's dtype
+
+
+def _check_prior(prior: object, n: object) -> Components:
+    """The components of a Gaussian or Gaussian-mixture ``prior`` to sample ``n``
+    trajectories of (the errors of :meth:`ParticlePreference.from_preference`)."""
+    check_instance("prior", prior, Preference, "a GaussianPreference or a "
+                   "GaussianMixturePreference")  # fmt: skip
+    if isinstance(prior, ParticlePreference):
+        raise ValueError("prior must be Gaussian or a Gaussian mixture to sample trajectories")
+    check_int("n", n, 1)
+    return prior.components()
+
+
+def trajectory_draws(
+    prior: Preference,
+    n: int,
+    generator: torch.Generator | None = None,
+    lengthscale: float | None = 1.0,
+    dt: float = 0.2,
+    kernel: str = "se",
+    anchored: bool = False,
+) -> TrajectoryDraws:
+    """The draws of :meth:`ParticlePreference.from_preference` (same arguments, in the same
+    order from ``generator``): a component per trajectory by the time-averaged mixture
+    weights ``pi_bar_k`` (and the importance log-weights ``log pi_k^t - log pi_bar_k``
+    where the weights change over time), then the temporally correlated noise
+    (:func:`~ergodic_dso.distributions.priors.gaussian_process_noise`)."""
+    c = _check_prior(prior, n)
+    return _draws(prior, c, n, generator, lengthscale, dt, kernel, anchored)
+
+
+def _draws(
+    prior: Preference, c: Components, n: int, generator: torch.Generator | None,
+    lengthscale: float | None, dt: float, kernel: str, anchored: bool,
+) -> TrajectoryDraws:  # fmt: skip
+    """:func:`trajectory_draws` for the prior's components ``c``."""
+    T, K, d = c.means.shape
+    # One component per trajectory. With the same mixture weights at every step they are
+    # drawn by those weights and the particles are uniformly weighted; with weights that
+    # change over time they are drawn by the time-averaged weights pi_bar and particle n
+    # (component k) carries the importance weight pi_k^t / pi_bar_k at step t, so that
+    # every step's weighted marginal is still the prior's.
+    constant = bool((c.log_weights == c.log_weights[:1]).all())
+    w_bar = c.log_weights[0].exp() if constant else c.log_weights.exp().mean(0)
+    comp = torch.multinomial(w_bar.detach().cpu().float(), n, True, generator=generator)
+    comp = comp.to(prior.device)
+    lw = None if constant else (c.log_weights - torch.log(w_bar))[:, comp]
+    z = gaussian_process_noise(
+        T, n, d, dt, lengthscale, kernel, generator, prior.dtype, anchored=anchored
+    )
+    return TrajectoryDraws(comp, lw, z.to(prior.device))
+
+
+class TrajectorySampler:
+    """Trajectory samples of Gaussian and Gaussian-mixture priors from a fixed seed, as a
+    planner re-draws them at every call so that particle ``n`` keeps its noise draw.
+
+    ``sampler.sample(prior)`` is ``ParticlePreference.from_preference(prior, n,
+    torch.Generator().manual_seed(seed), bandwidth, lengthscale, dt, kernel, anchored)``,
+    the same particles to the bit. The draws of a prior with one component (a Gaussian)
+    do not depend on the prior: every trajectory follows that component with a uniform
+    weight, and the noise comes from the seed alone. They are drawn once per ``(T, d,
+    dtype, device)`` and kept, which saves a re-planning call the noise's draw and
+    temporal Cholesky factor per agent; mixtures are drawn at every call.
+
+    Parameters
+    ----------
+    n : int, trajectories per prior
+    seed : int, the generator's seed at every call
+    lengthscale, dt, kernel, anchored : as in :meth:`ParticlePreference.from_preference`
+    """
+
+    def __init__(
+        self,
+        n: int,
+        seed: int,
+        *,
+        lengthscale: float | None = 1.0,
+        dt: float = 0.2,
+        kernel: str = "se",
+        anchored: bool = False,
+    ) -> None:
+        check_int("n", n, 1)
+        check_int("seed", seed)
+        self.n, self.seed = int(n), int(seed)
+        self.lengthscale, self.dt, self.kernel, self.anchored = lengthscale, dt, kernel, anchored
+        self._kept: dict[tuple, TrajectoryDraws] = {}
+
+    def draws(self, prior: Preference) -> TrajectoryDraws:
+        """The draws of :meth:`sample` for ``prior`` (those of a one-component prior kept)."""
+        return self._draws(prior, _check_prior(prior, self.n))
+
+    def _draws(self, prior: Preference, c: Components) -> TrajectoryDraws:
+        T, K, d = c.means.shape
+        key = (T, d, prior.dtype, str(prior.device))
+        if K == 1 and key in self._kept:
+            return self._kept[key]
+        out = _draws(prior, c, self.n, torch.Generator().manual_seed(self.seed),
+                     self.lengthscale, self.dt, self.kernel, self.anchored)  # fmt: skip
+        if K == 1:
+            self._kept[key] = out
+        return out
+
+    def sample(self, prior: Preference, bandwidth: float | Tensor | str | None = "prior"
+               ) -> ParticlePreference:  # fmt: skip
+        """``n`` trajectory samples of ``prior`` (see the class)."""
+        c = _check_prior(prior, self.n)
+        return ParticlePreference._from_draws(prior, c, self._draws(prior, c), bandwidth)
 
 
 def _checked_log_weights(log_weights: object, x: Tensor, normalize: bool, validate: bool) -> Tensor:

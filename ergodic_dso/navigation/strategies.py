@@ -38,7 +38,7 @@ import torch
 from ergodic_dso.distributions.base import Preference
 from ergodic_dso.distributions.gaussian import GaussianPreference
 from ergodic_dso.distributions.mixture import GaussianMixturePreference
-from ergodic_dso.distributions.particles import ParticlePreference
+from ergodic_dso.distributions.particles import ParticlePreference, TrajectorySampler
 from ergodic_dso.measures.walls import Walls
 from ergodic_dso.navigation._side_search import (  # noqa: F401 (TIE_RTOL: importable here)
     TIE_RTOL,
@@ -509,6 +509,8 @@ class ParticleDSC(Strategy):
     def __init__(self, config: PlannerConfig | None = None, **overrides: Any) -> None:
         super().__init__(config, **overrides)
         self._fallback: GaussianDSC | None = None  # the Gaussian planner of the fallback
+        # per agent (and whether the samples are anchored): its prior's trajectory sampler
+        self._samplers: dict[tuple[int, bool], TrajectorySampler] = {}
 
     def reset(self) -> None:
         super().reset()
@@ -616,24 +618,23 @@ class ParticleDSC(Strategy):
         return result
 
     def _particles(self, priors: list[Preference]) -> list[ParticlePreference]:
+        """Agent ``k``'s trajectory samples of its prior from the seed ``seed * 1000 + k`` at
+        every call (its :class:`~ergodic_dso.distributions.particles.TrajectorySampler`,
+        which keeps a Gaussian prior's draws)."""
         cfg = self.config
+        anchored = self._plan_motion is not None and cfg.anchored_samples
         out = []
         for k, p in enumerate(priors):
             if isinstance(p, ParticlePreference):
                 out.append(p)
                 continue
-            g = torch.Generator().manual_seed(cfg.seed * 1000 + k)
-            out.append(
-                ParticlePreference.from_preference(
-                    p,
-                    cfg.n_particles,
-                    g,
-                    bandwidth=cfg.bandwidth,
-                    lengthscale=cfg.gp_lengthscale,
-                    dt=cfg.dt,
-                    anchored=self._plan_motion is not None and cfg.anchored_samples,
-                )
-            )
+            sampler = self._samplers.get((k, anchored))
+            if sampler is None:
+                sampler = self._samplers[(k, anchored)] = TrajectorySampler(
+                    cfg.n_particles, cfg.seed * 1000 + k, lengthscale=cfg.gp_lengthscale,
+                    dt=cfg.dt, anchored=anchored,
+                )  # fmt: skip
+            out.append(sampler.sample(p, bandwidth=cfg.bandwidth))
         return out
 
     def build_problem(self, priors, radii, walls):

@@ -501,6 +501,60 @@ def test_anchored_trajectories_start_at_the_prior_start():
     assert bool((err <= 5 * spread / math.sqrt(n)).all())
 
 
+def _same_particles(p, q):
+    return (torch.equal(p.particles, q.particles) and torch.equal(p.log_weights, q.log_weights)
+            and torch.equal(p.bandwidth, q.bandwidth))  # fmt: skip
+
+
+@pytest.mark.parametrize("anchored", [False, True])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_trajectory_sampler_is_from_preference_with_its_seed(dtype, anchored):
+    """A sampler's samples are ``from_preference``'s from a generator with its seed, to the
+    bit, call after call: Gaussian priors that move and change spread between calls (whose
+    draws it keeps: the second and third calls reuse the first call's noise), a mixture
+    whose weights change over time (drawn at every call), a fixed bandwidth and priors of
+    another horizon (drawn and kept apart)."""
+    sampler = eds.TrajectorySampler(40, 7, lengthscale=0.8, dt=0.25, anchored=anchored)
+
+    def line(x0, std, T=6):
+        return eds.GaussianPreference.straight_line(
+            torch.tensor([x0, 0.0], dtype=dtype), torch.tensor([5.0, 1.0], dtype=dtype), 1.2,
+            0.25, T, std=std,
+        )
+
+    def want(prior, bandwidth="prior"):
+        return eds.ParticlePreference.from_preference(
+            prior, 40, torch.Generator().manual_seed(7), bandwidth=bandwidth,
+            lengthscale=0.8, dt=0.25, anchored=anchored,
+        )
+
+    for prior in (line(0.0, 0.3), line(0.4, 0.5), line(-1.0, 0.2), line(0.0, 0.3, T=9)):
+        assert _same_particles(sampler.sample(prior), want(prior))
+    assert _same_particles(sampler.sample(line(0.2, 0.3), 0.05), want(line(0.2, 0.3), 0.05))
+    assert len(sampler._kept) == 2  # one per horizon
+    assert sampler.draws(line(3.0, 0.1)).z is sampler.draws(line(0.0, 0.3)).z  # kept
+    means = torch.tensor([[-1.0, 0.0], [1.0, 0.5]], dtype=dtype).expand(6, 2, 2)
+    covs = (0.2 * torch.eye(2, dtype=dtype)).expand(6, 2, 2, 2)
+    lw = torch.log(torch.linspace(0.2, 0.8, 6, dtype=dtype))
+    mix = eds.GaussianMixturePreference(
+        means, covs, torch.stack([lw, torch.log1p(-lw.exp())], -1)
+    )
+    got = sampler.sample(mix)
+    assert _same_particles(got, want(mix))
+    assert not bool((got.log_weights == got.log_weights[0, 0]).all())  # importance weights
+    assert len(sampler._kept) == 2  # a mixture's draws are not kept
+
+
+def test_trajectory_sampler_refuses_bad_input():
+    with pytest.raises(ValueError, match="n must be an integer >= 1"):
+        eds.TrajectorySampler(0, 1)
+    with pytest.raises(TypeError, match="seed must be an integer"):
+        eds.TrajectorySampler(10, 1.5)
+    parts = eds.ParticlePreference(torch.zeros(2, 3, 2, dtype=torch.float64), None, 0.1)
+    with pytest.raises(ValueError, match="prior must be Gaussian"):
+        eds.TrajectorySampler(10, 1).sample(parts)
+
+
 # -- straight-line intent -----------------------------------------------------------------
 
 
