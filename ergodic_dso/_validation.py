@@ -52,6 +52,8 @@ def check_shape(name: str, t: Tensor, shape: Sequence[int | None], what: str) ->
 
 def check_finite(name: str, t: Tensor, allow_neg_inf: bool = False) -> None:
     """Raise if ``t`` holds NaN or infinity (``-inf`` allowed for log-weights when asked)."""
+    if bool(torch.isfinite(t).all()):  # (the common case in one reduction)
+        return
     bad = torch.isnan(t) | (t == float("inf"))
     if not allow_neg_inf:
         bad = bad | (t == float("-inf"))
