@@ -184,9 +184,14 @@ class ParticlePreference(Preference):
         m = c.means[:, draws.comp]  # (T, n, d)
         L = chol[:, draws.comp]  # (T, n, d, d)
         x = m + (L @ draws.z.unsqueeze(-1)).squeeze(-1)
-        if isinstance(bandwidth, str) and bandwidth == "prior":
-            bandwidth = PRIOR_BANDWIDTH_FRACTION * torch.sqrt(prior.flexibility() / d)
-        return cls(x, draws.lw, bandwidth, normalize=draws.lw is not None)
+        if not (isinstance(bandwidth, str) and bandwidth == "prior"):
+            return cls(x, draws.lw, bandwidth, normalize=draws.lw is not None)
+        # the prior's own moments: the samples have its shape and are finite, and the
+        # bandwidth is positive; what is left to check is their range
+        h = PRIOR_BANDWIDTH_FRACTION * torch.sqrt(prior.flexibility() / d)
+        check_coordinates("particles", x)
+        check_variances("bandwidth", h * h, "squares")
+        return cls(x, draws.lw, h, normalize=draws.lw is not None, validate=False)
 
     def components(self) -> Components:
         return Components(self._x, self._lw, (self._h**2).unsqueeze(-1), "iso")
