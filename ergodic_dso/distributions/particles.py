@@ -173,6 +173,17 @@ class ParticlePreference(Preference):
         return cls._from_draws(prior, c, draws, bandwidth)
 
     @classmethod
+    def _trusted(cls, x: Tensor, lw: Tensor, h: Tensor) -> ParticlePreference:
+        """A particle set of tensors its caller guarantees: particles ``x (T, N, d)``,
+        normalised log-weights ``lw (T, N)`` and bandwidths ``h (T,)`` of one floating dtype
+        and device (what ``ParticlePreference(x, lw, h, validate=False)`` keeps of them,
+        without the conversions that leave them as they are): a solver's result on its
+        problem's particles."""
+        p = cls.__new__(cls)
+        p._x, p._lw, p._h = x, lw, h
+        return p
+
+    @classmethod
     def _from_draws(
         cls, prior: Preference, c: Components, draws: TrajectoryDraws, bandwidth
     ) -> ParticlePreference:

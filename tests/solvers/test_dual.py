@@ -191,6 +191,12 @@ def test_objective_is_the_problems_divergence_to_the_bit(kind, dtype):
     with torch.no_grad():
         assert res.objective == float(prob.divergence_terms(res.preferences).sum())
     assert res.objective > 0
+    for i in prob.free_agents:  # the result's particle sets: the problem's, in its dtype
+        p, q = res.preferences[i], prob.init[i]
+        assert p.particles is not None and torch.equal(p.particles, q.particles)
+        assert p.log_weights.shape == (q.T, q.N) and p.log_weights.dtype == dtype
+        assert torch.equal(p.bandwidth, q.bandwidth) and p.bandwidth.dtype == dtype
+        assert torch.allclose(p.weights.sum(-1), torch.ones(q.T, dtype=dtype))
 
 
 # ---------------------------------------------------------------------- problem variants

@@ -221,9 +221,8 @@ def _finish(problem: CouplingProblem, tb: Tables, out: Outcome, t0: float) -> So
             else:
                 lw = l3[tb.free.index(a), :, : q.N].to(torch.float64)
                 lw = (lw - torch.logsumexp(lw, -1, keepdim=True)).to(q.dtype)
-            prefs.append(
-                ParticlePreference(q.particles.detach(), lw, q.bandwidth.detach(), validate=False)
-            )
+            x, h = q.particles.detach(), q.bandwidth.detach()
+            prefs.append(ParticlePreference._trusted(x, lw, h))
         else:
             prefs.append(q.detach())
     obj = _objective(problem, tb, prefs, normal) if F else 0.0
