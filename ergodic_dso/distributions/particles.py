@@ -37,7 +37,6 @@ __all__ = [
     "ParticlePreference",
     "TrajectoryDraws",
     "TrajectorySampler",
-    "trajectory_draws",
 ]
 
 # Default bandwidth of particle sets made from a prior, as a fraction of the prior's spread
@@ -300,29 +299,15 @@ def _check_prior(prior: object, n: object) -> Components:
     return prior.components()
 
 
-def trajectory_draws(
-    prior: Preference,
-    n: int,
-    generator: torch.Generator | None = None,
-    lengthscale: float | None = 1.0,
-    dt: float = 0.2,
-    kernel: str = "se",
-    anchored: bool = False,
-) -> TrajectoryDraws:
-    """The draws of :meth:`ParticlePreference.from_preference` (same arguments, in the same
-    order from ``generator``): a component per trajectory by the time-averaged mixture
-    weights ``pi_bar_k`` (and the importance log-weights ``log pi_k^t - log pi_bar_k``
-    where the weights change over time), then the temporally correlated noise
-    (:func:`~ergodic_dso.distributions.priors.gaussian_process_noise`)."""
-    c = _check_prior(prior, n)
-    return _draws(prior, c, n, generator, lengthscale, dt, kernel, anchored)
-
-
 def _draws(
     prior: Preference, c: Components, n: int, generator: torch.Generator | None,
     lengthscale: float | None, dt: float, kernel: str, anchored: bool,
 ) -> TrajectoryDraws:  # fmt: skip
-    """:func:`trajectory_draws` for the prior's components ``c``."""
+    """The draws of :meth:`ParticlePreference.from_preference` from ``generator`` for the
+    prior's components ``c``, in its order: a component per trajectory by the time-averaged
+    mixture weights ``pi_bar_k`` (and the importance log-weights ``log pi_k^t - log
+    pi_bar_k`` where the weights change over time), then the temporally correlated noise
+    (:func:`~ergodic_dso.distributions.priors.gaussian_process_noise`)."""
     T, K, d = c.means.shape
     # One component per trajectory. With the same mixture weights at every step they are
     # drawn by those weights and the particles are uniformly weighted; with weights that
