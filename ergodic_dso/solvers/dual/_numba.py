@@ -431,24 +431,30 @@ def boxes_into(XT, usable, big, lo, hi):
                 hi[a, t, k] = mx
 
 
+@njit(error_model="numpy", inline="always")
+def _far_from(XT, usable, i, j, t, m, big):
+    """The largest squared distance from the usable particles of agent ``i`` at step ``t``
+    to particle ``m`` of agent ``j`` there (``-big`` where none is usable), summed over the
+    coordinates in order as the tensor operations do."""
+    d, N = XT.shape[2], XT.shape[3]
+    top = -big
+    for n in range(N):
+        if usable[i, t, n]:
+            acc = 0.0
+            for k in range(d):
+                dx = XT[i, t, k, n] - XT[j, t, k, m]
+                acc += dx * dx
+            top = acc if acc > top else top
+    return top
+
+
 @njit(error_model="numpy", cache=True)
 def far_from_first(XT, usable, first_ok, ic, jc, tc, big, out):
-    """``out[q]``: the largest squared distance from the usable particles of agent ``ic[q]``
-    at step ``tc[q]`` to the first usable particle of agent ``jc[q]`` there (``-big`` where
-    none is usable), summed over the coordinates in order as the tensor operations do."""
-    d, N = XT.shape[2], XT.shape[3]
+    """``out[q]``: :func:`_far_from` the first usable particle of agent ``jc[q]`` at step
+    ``tc[q]``, for agent ``ic[q]``."""
     for q in range(ic.shape[0]):
         i, j, t = ic[q], jc[q], tc[q]
-        f = first_ok[j, t]
-        top = -big
-        for n in range(N):
-            if usable[i, t, n]:
-                acc = 0.0
-                for k in range(d):
-                    dx = XT[i, t, k, n] - XT[j, t, k, f]
-                    acc += dx * dx
-                top = acc if acc > top else top
-        out[q] = top
+        out[q] = _far_from(XT, usable, i, j, t, first_ok[j, t], big)
 
 
 @njit(error_model="numpy", cache=True)
@@ -504,26 +510,14 @@ def candidate_blocks(XT, usable, first_ok, lo, hi, mu, cov, pidx, ia, ja, var, l
             test[p, t] = False
             if not cand[p, t]:
                 continue
-            f = first_ok[j, t]
-            far = -big
-            for n in range(N):
-                if usable[i, t, n]:
-                    acc = 0.0
-                    for k in range(d):
-                        dx = XT[i, t, k, n] - XT[j, t, k, f]
-                        acc += dx * dx
-                    far = acc if acc > far else far
-            if far < thr[p, t]:
-                top = -big
-                for n in range(N):
-                    for m in range(N):
-                        if usable[i, t, n] and usable[j, t, m]:
-                            acc = 0.0
-                            for k in range(d):
-                                dx = XT[i, t, k, n] - XT[j, t, k, m]
-                                acc += dx * dx
-                            top = acc if acc > top else top
-                test[p, t] = top < thr[p, t]
+            if not _far_from(XT, usable, i, j, t, first_ok[j, t], big) < thr[p, t]:
+                continue  # a particle far enough: not every entry is above 1
+            top = -big
+            for m in range(N):
+                if usable[j, t, m]:
+                    far = _far_from(XT, usable, i, j, t, m, big)
+                    top = far if far > top else top
+            test[p, t] = top < thr[p, t]
     hit = _first_block(P, T, test)
     if hit >= 0:
         return -1, hit, ei, ei, ei, ei, ef, ef, ef, 0
