@@ -27,7 +27,7 @@ from ergodic_dso.distributions.particles import ParticlePreference
 from ergodic_dso.measures._support import same_support
 from ergodic_dso.measures.overlaps import overlap
 
-__all__ = ["DIVERGENCES", "ergodic_metric", "kl", "kl_gaussian", "wasserstein2"]
+__all__ = ["DIVERGENCES", "ergodic_metric", "kl", "kl_gaussian", "kl_weights", "wasserstein2"]
 
 _SEED = 0
 
@@ -48,6 +48,17 @@ def kl_gaussian(p: GaussianPreference, q: GaussianPreference) -> Tensor:
     logdet_q = 2 * torch.log(torch.diagonal(Lq, dim1=-2, dim2=-1)).sum(-1)
     logdet_p = 2 * torch.log(torch.diagonal(Lp, dim1=-2, dim2=-1)).sum(-1)
     return 0.5 * (trace + maha - d + logdet_q - logdet_p)
+
+
+def kl_weights(lw: Tensor, lv: Tensor) -> Tensor:
+    """``sum_n w_n (log w_n - log v_n)`` over the last axis, ``(...,)``, for log-weights
+    ``lw, lv (..., N)`` of the same particles (:func:`kl`'s ``"weights"`` form; ``w_n = 0``
+    terms count 0). Each row is the same reduction however many rows are stacked."""
+    w = lw.exp()
+    # Mask the log-ratio, not the product: 0 * (-inf) in the unused branch of a where
+    # would still send NaN into the gradient.
+    ratio = torch.where(w > 0, lw - lv, torch.zeros_like(w))
+    return (w * ratio).sum(-1)
 
 
 def kl(
@@ -101,12 +112,7 @@ def kl(
             raise ValueError(
                 "kl method 'weights' needs two ParticlePreference on the same particles"
             )
-        lw, lv = p.log_weights, q.log_weights
-        w = lw.exp()
-        # Mask the log-ratio, not the product: 0 * (-inf) in the unused branch of a where
-        # would still send NaN into the gradient.
-        ratio = torch.where(w > 0, lw - lv, torch.zeros_like(w))
-        return (w * ratio).sum(-1)
+        return kl_weights(p.log_weights, q.log_weights)
     if method == "plugin":
         if not parts:
             raise ValueError("kl method 'plugin' needs p to be a ParticlePreference")

@@ -80,11 +80,8 @@ def max_log_kernel_ratio(problem: CouplingProblem) -> float:
         return -math.inf
     # every pair at once: the squared bandwidths per agent (A, T), the pairs' bounds (P, T)
     agents, ii, jj = _pair_rows(pairs, init[pairs[0][0]].device)
-    bw = [init[a].bandwidth for a in agents]  # (stacked, then each entry as agent by agent)
-    if len({b.dtype for b in bw}) == 1:
-        h2 = torch.stack(bw).double() ** 2
-    else:
-        h2 = torch.stack([b.double() ** 2 for b in bw])
+    # (stacked in the problem's dtype, then converted: the same values as agent by agent)
+    h2 = torch.stack([init[a].bandwidth for a in agents]).double() ** 2
     var = h2[ii] + h2[jj] + w2
     log_kmax = -0.5 * problem.d * torch.log(2.0 * math.pi * var)
     lb = problem.log_bounds.stacked(pairs).to(log_kmax)

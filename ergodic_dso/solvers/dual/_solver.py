@@ -13,6 +13,7 @@ from torch import Tensor
 
 from ergodic_dso.distributions.base import Preference
 from ergodic_dso.distributions.particles import ParticlePreference
+from ergodic_dso.measures.divergences import kl_weights
 from ergodic_dso.problem.coupling import CouplingProblem
 from ergodic_dso.solvers.dual._check import MAX_LOG_RATIO_FLOAT32, check_problem
 from ergodic_dso.solvers.dual._fused import use_fused
@@ -212,8 +213,7 @@ def _finish(problem: CouplingProblem, tb: Tables, out: Outcome, t0: float) -> So
     if F and all(q.N == l3.shape[-1] for q in free):
         normal = l3.to(torch.float64)
         normal = normal - torch.logsumexp(normal, -1, keepdim=True)
-        if len({q.dtype for q in free}) == 1:
-            normal = normal.to(free[0].dtype)  # (F, T, N): each agent's rows a view
+        normal = normal.to(problem.dtype)  # (F, T, N): each agent's rows a view
     for a, q in enumerate(problem.init):
         if a in tb.free:
             if normal is not None:
@@ -268,23 +268,18 @@ def _finish(problem: CouplingProblem, tb: Tables, out: Outcome, t0: float) -> So
     )
 
 
-def _objective(
-    problem: CouplingProblem, tb: Tables, prefs: list[Preference], lw: Tensor | None
-) -> float:
+def _objective(problem: CouplingProblem, tb: Tables, prefs: list[Preference],
+               lw: Tensor | None) -> float:  # fmt: skip
     """The KL objective ``sum_i sum_t sum_n w_n (log w_n - log v_n)`` of the result, as
     :meth:`~ergodic_dso.problem.coupling.CouplingProblem.divergence_terms` evaluates it
-    (``kl``'s importance-weight form: the dual takes only agents reweighted on their
-    reference's particles), in one set of tensor operations where every free agent's
-    log-weights ``lw (F, T, N)`` share a dtype and so do their references' (each step's
-    sum over its particles is the same reduction as agent by agent, so the same bits);
-    the problem's own evaluation otherwise."""
-    refs = [problem.references[a] for a in tb.free]
-    if lw is None or lw.dtype != prefs[tb.free[0]].dtype or len({r.dtype for r in refs}) != 1:
+    (``kl``'s importance-weight form, :func:`~ergodic_dso.measures.divergences.kl_weights`:
+    the dual takes only agents reweighted on their reference's particles), for every free
+    agent's log-weights ``lw (F, T, N)`` at once (the same bits as agent by agent); the
+    problem's own evaluation where ``lw`` is ``None`` (agents of unequal particle counts)."""
+    if lw is None:
         return float(problem.divergence_terms(prefs).sum())
-    lv = torch.stack([r.log_weights for r in refs])
-    w = lw.exp()
-    ratio = torch.where(w > 0, lw - lv, torch.zeros_like(w))
-    return float((w * ratio).sum(-1).sum())
+    lv = torch.stack([problem.references[a].log_weights for a in tb.free])
+    return float(kl_weights(lw, lv).sum())
 
 
 def _warm_problems() -> list[CouplingProblem]:

@@ -72,14 +72,6 @@ class Tables:
     arrays: dict = field(default_factory=dict)  # numpy views for the fused kernels
 
 
-def _stacked(xs: list[Tensor], dtype: torch.dtype) -> Tensor:
-    """``torch.stack(xs)`` in ``dtype``: stacked first and converted once where they share a
-    dtype, each converted first otherwise (the same values either way)."""
-    if len({x.dtype for x in xs}) == 1:
-        return torch.stack(xs).to(dtype)
-    return torch.stack([x.to(dtype) for x in xs])
-
-
 def _pad(x: Tensor, n: int, value: float) -> Tensor:
     """Pad axis 1 (the particles of a ``(T, N, ...)`` tensor) to ``n`` with ``value``."""
     k = x.shape[1]
@@ -265,15 +257,11 @@ def _geometry(
     free = problem.free_agents
     F = len(free)
     N = max(q.N for q in init)
-    # (stacked in the agents' dtype and converted once where they share it: elementwise
-    # operations, so the same values as agent by agent)
-    X = _stacked([_pad(q.particles.detach(), N, 0.0) for q in init], gdt)  # (A, T, N, d)
-    bw = [q.bandwidth.detach() for q in init]
-    if len({b.dtype for b in bw}) == 1:  # (squared in their dtype, as agent by agent)
-        h2 = (torch.stack(bw) ** 2).to(gdt)  # (A, T)
-    else:
-        h2 = torch.stack([(b**2).to(gdt) for b in bw])
-    LW = _stacked(
+    # (stacked in the problem's dtype, then converted once: elementwise operations, so the
+    # same values as agent by agent)
+    X = torch.stack([_pad(q.particles.detach(), N, 0.0) for q in init]).to(gdt)  # (A,T,N,d)
+    h2 = (torch.stack([q.bandwidth.detach() for q in init]) ** 2).to(gdt)  # (A, T)
+    LW = torch.stack(
         [
             _pad(
                 (problem.references[a] if problem.modes[a] != "fixed" else q).log_weights.detach(),
@@ -281,9 +269,8 @@ def _geometry(
                 -math.inf,
             )
             for a, q in enumerate(init)
-        ],
-        gdt,
-    )  # (A, T, N): the references of free agents, the weights of fixed ones
+        ]
+    ).to(gdt)  # (A, T, N): the references of free agents, the weights of fixed ones
     usable = LW > -math.inf
     first_ok = usable.to(torch.int64).argmax(-1)  # (A, T) a usable particle
     if not bool(usable.all()):
@@ -298,7 +285,7 @@ def _geometry(
     for a in free:
         lw = l0[a] if l0[a] is not None else init[a].log_weights.detach()
         rows.append(_pad(lw, N, -math.inf))
-    start = _stacked(rows, gdt).reshape(F * T, N) if F else lv.clone()
+    start = torch.stack(rows).to(gdt).reshape(F * T, N) if F else lv.clone()
     start = torch.where(umask, start, -math.inf)
     lse = torch.logsumexp(start, -1, keepdim=True)
     start = torch.where(torch.isfinite(lse), start - lse, lv)
